@@ -1,0 +1,86 @@
+"""Maximal robust positively invariant sets (Kolmanovsky–Gilbert recursion)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from controller.polytope import Polytope, SetError, Zonotope, _lp_max
+
+
+class InvariantSetError(SetError):
+    """The maximal RPI set does not exist or the recursion did not terminate."""
+
+
+def spectral_radius(M: np.ndarray) -> float:
+    return float(np.max(np.abs(np.linalg.eigvals(M))))
+
+
+def maximal_rpi(
+    Phi: np.ndarray,
+    constraints: Polytope,
+    disturbance: Polytope | Zonotope,
+    E: np.ndarray | None = None,
+    max_iter: int = 200,
+    tol: float = 1e-9,
+) -> Polytope:
+    """Maximal robust positively invariant set of ``z+ = Phi z + E d``, ``d in D``, inside ``Y``.
+
+    ``O_inf = {z : Y.H Phi^k z <= Y.h - sum_{i<k} h_D(E' Phi^i' Y.H') for all k >= 0}``; the
+    recursion stops at the first k whose rows are all redundant for the set built so far
+    (then every later row is redundant too, by invariance).
+
+    Parameters
+    ----------
+    Phi : ndarray, shape (n, n)
+        Closed-loop matrix; must be Schur (spectral radius < 1).
+    constraints : Polytope
+        State constraint set Y in R^n (input constraints enter as preimages).
+    disturbance : Polytope or Zonotope
+        D in R^q.
+    E : ndarray, shape (n, q), optional
+        Disturbance input matrix (identity by default).
+
+    Raises
+    ------
+    InvariantSetError
+        If Phi is not Schur, the tightened constraints become empty, or the recursion
+        reaches ``max_iter``.
+    """
+    Phi = np.asarray(Phi, dtype=float)
+    n = Phi.shape[0]
+    E = np.eye(n) if E is None else np.asarray(E, dtype=float)
+    rho = spectral_radius(Phi)
+    if rho >= 1.0:
+        raise InvariantSetError(f"closed loop is not Schur (spectral radius {rho:.4f} >= 1)")
+    Y = constraints.without_duplicate_rows()
+    H0, h0 = Y.H, Y.h
+    H_all = [H0]
+    h_all = [h0]
+    Hk = H0.copy()
+    tightening = np.zeros_like(h0)
+    for k in range(1, max_iter + 1):
+        # tightening accumulates h_D(E' (Phi^{k-1})' H_r) over k
+        tightening = tightening + np.asarray(disturbance.support(Hk @ E))
+        Hk = Hk @ Phi
+        hk = h0 - tightening
+        H_cur = np.vstack(H_all)
+        h_cur = np.concatenate(h_all)
+        redundant = True
+        for r in range(Hk.shape[0]):
+            try:
+                val = _lp_max(Hk[r], H_cur, h_cur)
+            except SetError as exc:
+                raise InvariantSetError(f"invariant set recursion failed at k={k}: {exc}") from exc
+            if val > hk[r] + tol:
+                redundant = False
+                break
+        if redundant:
+            O = Polytope(H_cur, h_cur)
+            if O.is_empty():
+                raise InvariantSetError("maximal RPI set is empty")
+            return O.minimal()
+        H_all.append(Hk.copy())
+        h_all.append(hk)
+        if Polytope(np.vstack(H_all), np.concatenate(h_all)).is_empty():
+            raise InvariantSetError("maximal RPI set is empty: disturbance too large for constraints")
+    raise InvariantSetError(f"maximal RPI recursion did not terminate within {max_iter} steps")

@@ -1,0 +1,333 @@
+"""Convex polytopes in H-representation, and zonotopes, with the set operations the thesis uses.
+
+A :class:`Polytope` is ``{x : H x <= h}``. A :class:`Zonotope` is ``{c + G t : |t|_inf <= 1}``;
+images of boxes under linear maps and their Minkowski sums (the tubes F_j of (2.6)) are
+zonotopes, whose support function ``h(a) = a'c + |G' a|_1`` is exact and needs no LP.
+
+Every operation is exact:
+
+* support functions by LP (HiGHS) for polytopes, closed form for zonotopes;
+* Pontryagin difference ``X ⊖ S = {x : H x <= h - h_S(H_i)}`` by support functions;
+* Minkowski sums by vertex sums and a convex hull (qhull), or generator concatenation for
+  zonotopes;
+* affine images (invertible maps: by substitution; otherwise by vertices) and preimages;
+* redundancy removal by one LP per row;
+* vertex enumeration through scipy's ``HalfspaceIntersection`` (qhull).
+
+Docstrings follow numpydoc. Shapes: ``n`` state dimension, ``r`` number of rows.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import linprog
+from scipy.spatial import ConvexHull, HalfspaceIntersection, QhullError
+
+TOL = 1e-9
+
+
+class SetError(ValueError):
+    """A set operation that cannot be carried out (empty set, unbounded LP, bad shapes)."""
+
+
+def _lp_max(c: np.ndarray, H: np.ndarray, h: np.ndarray) -> float:
+    """Return max c'x s.t. Hx <= h (raises SetError if infeasible or unbounded)."""
+    res = linprog(-c, A_ub=H, b_ub=h, bounds=[(None, None)] * H.shape[1], method="highs")
+    if res.status == 2:
+        raise SetError("polytope is empty")
+    if res.status == 3:
+        raise SetError("polytope is unbounded in the requested direction")
+    if res.status != 0:
+        raise SetError(f"support LP failed: {res.message}")
+    return float(-res.fun)
+
+
+@dataclass(frozen=True)
+class Polytope:
+    """The polytope ``{x : H x <= h}``.
+
+    Parameters
+    ----------
+    H : ndarray, shape (r, n)
+    h : ndarray, shape (r,)
+    """
+
+    H: np.ndarray
+    h: np.ndarray
+
+    def __post_init__(self) -> None:
+        H = np.atleast_2d(np.asarray(self.H, dtype=float))
+        h = np.asarray(self.h, dtype=float).reshape(-1)
+        if H.shape[0] != h.shape[0]:
+            raise SetError(f"H has {H.shape[0]} rows but h has {h.shape[0]} entries")
+        if not (np.all(np.isfinite(H)) and np.all(np.isfinite(h))):
+            raise SetError("polytope data must be finite")
+        object.__setattr__(self, "H", H)
+        object.__setattr__(self, "h", h)
+
+    # -- constructors -------------------------------------------------------------------
+    @classmethod
+    def box(cls, lower: np.ndarray, upper: np.ndarray) -> Polytope:
+        """The box ``{x : lower <= x <= upper}``."""
+        lo = np.asarray(lower, dtype=float).reshape(-1)
+        up = np.asarray(upper, dtype=float).reshape(-1)
+        if lo.shape != up.shape or np.any(lo > up):
+            raise SetError(f"box needs lower <= upper of equal length, got {lo} and {up}")
+        n = lo.size
+        return cls(np.vstack([np.eye(n), -np.eye(n)]), np.concatenate([up, -lo]))
+
+    @classmethod
+    def from_vertices(cls, V: np.ndarray) -> Polytope:
+        """Convex hull of the rows of ``V`` (must be full-dimensional)."""
+        V = np.atleast_2d(np.asarray(V, dtype=float))
+        if V.shape[1] == 1:
+            return cls.box(V.min(axis=0), V.max(axis=0))
+        try:
+            hull = ConvexHull(V)
+        except QhullError as exc:
+            raise SetError(f"convex hull failed (set not full-dimensional?): {exc}") from exc
+        eq = hull.equations  # rows [a, b] with a'x + b <= 0, |a| = 1
+        return cls(eq[:, :-1], -eq[:, -1]).without_duplicate_rows()
+
+    # -- basic queries ------------------------------------------------------------------
+    @property
+    def dim(self) -> int:
+        return self.H.shape[1]
+
+    def contains(self, x: np.ndarray, tol: float = 1e-9) -> np.ndarray | bool:
+        """Membership of a point (shape (n,)) or of points (shape (k, n))."""
+        x = np.asarray(x, dtype=float)
+        if x.ndim == 1:
+            return bool(np.all(self.H @ x <= self.h + tol))
+        return np.all(x @ self.H.T <= self.h + tol, axis=1)
+
+    def support(self, a: np.ndarray) -> np.ndarray | float:
+        """Support function ``h_P(a) = max_{x in P} a'x`` of one direction or rows of directions."""
+        a = np.asarray(a, dtype=float)
+        if a.ndim == 1:
+            return _lp_max(a, self.H, self.h)
+        return np.array([_lp_max(row, self.H, self.h) for row in a])
+
+    def is_empty(self) -> bool:
+        res = linprog(np.zeros(self.dim), A_ub=self.H, b_ub=self.h,
+                      bounds=[(None, None)] * self.dim, method="highs")
+        return res.status == 2
+
+    def chebyshev_center(self) -> tuple[np.ndarray, float]:
+        """Centre and radius of the largest inscribed ball (radius <= 0 means no interior)."""
+        norms = np.linalg.norm(self.H, axis=1)
+        n = self.dim
+        c = np.zeros(n + 1)
+        c[-1] = -1.0
+        res = linprog(c, A_ub=np.hstack([self.H, norms[:, None]]), b_ub=self.h,
+                      bounds=[(None, None)] * n + [(None, None)], method="highs")
+        if res.status == 3:
+            raise SetError("polytope is unbounded")
+        if res.status != 0:
+            raise SetError("polytope is empty")
+        return res.x[:n], float(res.x[-1])
+
+    # -- operations ---------------------------------------------------------------------
+    def pontryagin_diff(self, S: Polytope | Zonotope) -> Polytope:
+        """``self ⊖ S = {x : x + s in self for all s in S}`` (exact, by support functions)."""
+        return Polytope(self.H, self.h - np.asarray(S.support(self.H)))
+
+    def minkowski_sum(self, other: Polytope | Zonotope) -> Polytope:
+        """``self ⊕ other`` by vertex sums and a convex hull."""
+        Va, Vb = self.vertices(), other.vertices()
+        sums = (Va[:, None, :] + Vb[None, :, :]).reshape(-1, self.dim)
+        return Polytope.from_vertices(sums)
+
+    def linear_map(self, M: np.ndarray) -> Polytope:
+        """Image ``{M x : x in self}``; by substitution when M is square and invertible."""
+        M = np.atleast_2d(np.asarray(M, dtype=float))
+        if M.shape[0] == M.shape[1] and np.linalg.cond(M) < 1e12:
+            return Polytope(self.H @ np.linalg.inv(M), self.h)
+        return Polytope.from_vertices(self.vertices() @ M.T)
+
+    def preimage(self, M: np.ndarray) -> Polytope:
+        """``{x : M x in self}``."""
+        return Polytope(self.H @ np.atleast_2d(M), self.h)
+
+    def intersect(self, other: Polytope) -> Polytope:
+        return Polytope(np.vstack([self.H, other.H]), np.concatenate([self.h, other.h]))
+
+    def cartesian(self, other: Polytope) -> Polytope:
+        """``self × other``."""
+        n1, n2 = self.dim, other.dim
+        H = np.block([[self.H, np.zeros((self.H.shape[0], n2))],
+                      [np.zeros((other.H.shape[0], n1)), other.H]])
+        return Polytope(H, np.concatenate([self.h, other.h]))
+
+    def scaled(self, s: float) -> Polytope:
+        """``s * self`` for s > 0."""
+        if s <= 0:
+            raise SetError("scaling factor must be positive")
+        return Polytope(self.H, s * self.h)
+
+    def normalized(self) -> Polytope:
+        """Rows scaled to unit norm (zero rows with h >= 0 dropped)."""
+        norms = np.linalg.norm(self.H, axis=1)
+        zero = norms < TOL
+        if np.any(self.h[zero] < -TOL):
+            raise SetError("polytope is empty (0 <= negative)")
+        keep = ~zero
+        return Polytope(self.H[keep] / norms[keep, None], self.h[keep] / norms[keep])
+
+    def without_duplicate_rows(self, tol: float = 1e-9) -> Polytope:
+        P = self.normalized()
+        data = np.hstack([P.H, P.h[:, None]])
+        keep: list[int] = []
+        for i, row in enumerate(data):
+            if not any(np.allclose(row, data[j], atol=tol) for j in keep):
+                keep.append(i)
+        return Polytope(P.H[keep], P.h[keep])
+
+    def minimal(self, tol: float = 1e-9) -> Polytope:
+        """Remove redundant rows, one LP per row (a row is redundant if relaxing it changes nothing)."""
+        P = self.without_duplicate_rows()
+        H, h = P.H, P.h
+        keep = np.ones(len(h), dtype=bool)
+        for i in range(len(h)):
+            keep[i] = False
+            Hi = np.vstack([H[keep], H[i]])
+            hi = np.concatenate([h[keep], [h[i] + 1.0]])
+            try:
+                val = _lp_max(H[i], Hi, hi)
+            except SetError:
+                val = np.inf
+            keep[i] = val > h[i] + tol
+        return Polytope(H[keep], h[keep])
+
+    def vertices(self) -> np.ndarray:
+        """Vertices (shape (k, n)) through qhull's half-space intersection."""
+        if self.dim == 1:
+            lo = -self.support(np.array([-1.0]))
+            hi = self.support(np.array([1.0]))
+            return np.array([[lo], [hi]])
+        c, r = self.chebyshev_center()
+        if r <= 1e-10:
+            raise SetError("polytope has no interior; vertex enumeration needs a full-dimensional set")
+        hs = HalfspaceIntersection(np.hstack([self.H, -self.h[:, None]]), c)
+        V = hs.intersections
+        # qhull reports a vertex once per facet set meeting there: merge near-duplicates.
+        V = V[np.all(np.isfinite(V), axis=1)]
+        return np.unique(np.round(V, 10), axis=0)
+
+    def volume(self) -> float:
+        """Lebesgue measure (area in 2-D)."""
+        V = self.vertices()
+        if self.dim == 1:
+            return float(V.max() - V.min())
+        return float(ConvexHull(V).volume)
+
+    def polygon(self) -> np.ndarray:
+        """2-D vertices in counter-clockwise order (for plotting)."""
+        if self.dim != 2:
+            raise SetError("polygon() needs a 2-D polytope")
+        V = self.vertices()
+        hull = ConvexHull(V)
+        return V[hull.vertices]
+
+
+@dataclass(frozen=True)
+class Zonotope:
+    """The zonotope ``{c + G t : |t|_inf <= 1}``.
+
+    Parameters
+    ----------
+    G : ndarray, shape (n, q)
+        Generators as columns.
+    c : ndarray, shape (n,)
+    """
+
+    G: np.ndarray
+    c: np.ndarray
+
+    def __post_init__(self) -> None:
+        G = np.asarray(self.G, dtype=float)
+        if G.ndim == 1:
+            G = G[:, None]
+        object.__setattr__(self, "G", G)
+        object.__setattr__(self, "c", np.asarray(self.c, dtype=float).reshape(-1))
+
+    @classmethod
+    def from_box(cls, lower: np.ndarray, upper: np.ndarray) -> Zonotope:
+        lo = np.asarray(lower, dtype=float)
+        up = np.asarray(upper, dtype=float)
+        return cls(np.diag((up - lo) / 2.0), (up + lo) / 2.0)
+
+    @classmethod
+    def point(cls, c: np.ndarray) -> Zonotope:
+        c = np.asarray(c, dtype=float).reshape(-1)
+        return cls(np.zeros((c.size, 0)), c)
+
+    @property
+    def dim(self) -> int:
+        return self.c.size
+
+    def support(self, a: np.ndarray) -> np.ndarray | float:
+        a = np.asarray(a, dtype=float)
+        if a.ndim == 1:
+            return float(a @ self.c + np.abs(self.G.T @ a).sum())
+        return a @ self.c + np.abs(a @ self.G).sum(axis=1)
+
+    def linear_map(self, M: np.ndarray) -> Zonotope:
+        M = np.atleast_2d(np.asarray(M, dtype=float))
+        return Zonotope(M @ self.G, M @ self.c)
+
+    def minkowski_sum(self, other: Zonotope) -> Zonotope:
+        return Zonotope(np.hstack([self.G, other.G]), self.c + other.c)
+
+    def scaled(self, s: float) -> Zonotope:
+        return Zonotope(s * self.G, s * self.c)
+
+    def vertices(self) -> np.ndarray:
+        """All corner images ``c + G t``, t in {-1, 1}^q, reduced to the hull's vertices."""
+        q = self.G.shape[1]
+        if q == 0:
+            return self.c[None, :]
+        if q > 16:
+            # 2^q corners would be too many: go through the H-representation.
+            return self.to_polytope().vertices()
+        T = np.array(list(itertools.product([-1.0, 1.0], repeat=q)))
+        P = self.c + T @ self.G.T
+        if self.dim == 1:
+            return np.array([[P.min()], [P.max()]])
+        hull = ConvexHull(P)
+        return P[hull.vertices]
+
+    def facet_normals(self) -> np.ndarray:
+        """Unit normals (both signs) of every candidate facet: one per (n-1)-subset of generators.
+
+        For a full-dimensional zonotope these include every facet normal, so
+        ``{x : N x <= h_Z(N)}`` equals the zonotope exactly (extra rows are redundant, not wrong).
+        """
+        n = self.dim
+        G = self.G[:, np.linalg.norm(self.G, axis=0) > TOL]
+        if n == 1:
+            return np.array([[1.0], [-1.0]])
+        rows = []
+        for idx in itertools.combinations(range(G.shape[1]), n - 1):
+            sub = G[:, idx]
+            # the normal is orthogonal to the n-1 generators: last left-singular vector
+            u, s, _ = np.linalg.svd(sub, full_matrices=True)
+            if s.size and s[-1] < 1e-12 * max(1.0, s[0]):
+                continue
+            nrm = u[:, -1]
+            rows.append(nrm)
+            rows.append(-nrm)
+        if not rows:
+            raise SetError("zonotope is not full-dimensional")
+        N = np.array(rows)
+        # merge parallel duplicates
+        N = np.unique(np.round(N, 12), axis=0)
+        return N
+
+    def to_polytope(self) -> Polytope:
+        """Exact H-representation."""
+        N = self.facet_normals()
+        return Polytope(N, self.support(N)).without_duplicate_rows()

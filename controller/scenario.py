@@ -1,0 +1,368 @@
+"""Scenarios: the system, the controller, the run and the network, in one validated object.
+
+A scenario is a plain TOML file or a built-in (the thesis' examples), so the main job runs
+with no file at all. Defaults live here and only here; precedence is: explicit CLI flag >
+scenario file > the defaults below.
+
+TOML layout (every key optional except where a built-in base is absent)::
+
+    base = "ch2-event"            # start from a built-in and override
+    name = "my-plant"
+    controller = "event"          # see CONTROLLERS
+    A = [[1.1, 1.0], [0.0, 1.3]]
+    B = [[1.0], [1.0]]
+    X = { lower = [-30, -10], upper = [30, 10] }      # or { H = [[...]], h = [...] }
+    U = { lower = [-5], upper = [5] }
+    W = { lower = [-0.2, -0.2], upper = [0.2, 0.2] }
+    gains = ["lqr", [[-0.0333, -0.4527]]]             # K_0, K_1, ...
+    N = 5
+    Gamma = 20000
+    Q = [[1, 0], [0, 1]]
+    R = [[1]]
+    x0 = [-30, 10]
+    steps = 1000
+    seed = 0
+    sampling_period_s = 0.01
+    disturbance = "uniform"       # uniform | vertices | zero
+    [options]                     # controller-specific (validated by the controller)
+    terminal_reading = "x-block"
+    [network]
+    delay_ms = 0.0
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from controller.polytope import Polytope, SetError
+
+
+class ScenarioError(ValueError):
+    """A scenario that is malformed or inconsistent; the message names the field."""
+
+
+DISTURBANCES = ("uniform", "vertices", "zero")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Everything a run needs. Arrays are numpy; sets are :class:`Polytope`.
+
+    Parameters
+    ----------
+    name : str
+    controller : str
+        Controller family (a key of :data:`CONTROLLERS`).
+    A, B : ndarray, shapes (n, n), (n, m)
+    X, U, W : Polytope
+        State, input and disturbance sets.
+    gains : tuple
+        ``"lqr"`` or an (m, n) array per gain; the first is K_0.
+    N : int
+        Prediction horizon.
+    Gamma : ndarray, shape (v, v)
+        Weight on the interpolation variables in (2.13).
+    Q, R : ndarray
+        Stage-cost weights.
+    x0 : ndarray, shape (n,)
+    steps : int
+        Simulation length T_sim.
+    seed : int
+        Seed of the disturbance generator (and of the network models).
+    sampling_period_s : float
+        Physical length of one step (10 ms in the thesis scenarios).
+    disturbance : str
+        ``uniform`` on W, W's ``vertices``, or ``zero``.
+    options : dict
+        Controller-specific settings, validated by the controller's builder.
+    network : dict
+        Network settings (delay, jitter, loss, fallback) for ``ncs run``.
+    """
+
+    name: str
+    controller: str
+    A: np.ndarray
+    B: np.ndarray
+    X: Polytope
+    U: Polytope
+    W: Polytope
+    gains: tuple
+    N: int
+    Gamma: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    x0: np.ndarray
+    steps: int = 1000
+    seed: int = 0
+    sampling_period_s: float = 0.01
+    disturbance: str = "uniform"
+    options: dict = field(default_factory=dict)
+    network: dict = field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def m(self) -> int:
+        return self.B.shape[1]
+
+    def replace(self, **changes: Any) -> Scenario:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        """The scenario as resolved, JSON-serialisable (used in recordings' metadata)."""
+        def arr(a: np.ndarray) -> list:
+            return np.asarray(a, dtype=float).tolist()
+
+        def poly(P: Polytope) -> dict:
+            return {"H": arr(P.H), "h": arr(P.h)}
+
+        return {
+            "name": self.name, "controller": self.controller, "A": arr(self.A), "B": arr(self.B),
+            "X": poly(self.X), "U": poly(self.U), "W": poly(self.W),
+            "gains": [g if isinstance(g, str) else arr(g) for g in self.gains],
+            "N": self.N, "Gamma": arr(self.Gamma), "Q": arr(self.Q), "R": arr(self.R),
+            "x0": arr(self.x0), "steps": self.steps, "seed": self.seed,
+            "sampling_period_s": self.sampling_period_s, "disturbance": self.disturbance,
+            "options": _jsonable(self.options), "network": _jsonable(self.network),
+        }
+
+
+def _jsonable(d: dict) -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, np.ndarray):
+            out[k] = v.tolist()
+        elif isinstance(v, dict):
+            out[k] = _jsonable(v)
+        else:
+            out[k] = v
+    return out
+
+
+# -- parsing helpers -------------------------------------------------------------------------
+def _matrix(value: Any, field_name: str, shape: tuple[int | None, int | None] | None = None) -> np.ndarray:
+    try:
+        M = np.array(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ScenarioError(f"field '{field_name}': not a numeric matrix ({exc})") from None
+    if M.ndim == 1:
+        M = M[None, :] if shape and shape[0] == 1 else M[:, None]
+    if M.ndim != 2:
+        raise ScenarioError(f"field '{field_name}': expected a matrix, got {M.ndim}-D data")
+    if not np.all(np.isfinite(M)):
+        raise ScenarioError(f"field '{field_name}': entries must be finite")
+    if shape:
+        for got, want, what in zip(M.shape, shape, ("rows", "columns")):
+            if want is not None and got != want:
+                raise ScenarioError(f"field '{field_name}': expected {want} {what}, got {got}")
+    return M
+
+
+def _vector(value: Any, field_name: str, size: int) -> np.ndarray:
+    try:
+        v = np.array(value, dtype=float).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise ScenarioError(f"field '{field_name}': not a numeric vector ({exc})") from None
+    if v.size != size:
+        raise ScenarioError(f"field '{field_name}': expected {size} entries, got {v.size}")
+    if not np.all(np.isfinite(v)):
+        raise ScenarioError(f"field '{field_name}': entries must be finite")
+    return v
+
+
+def _polytope(value: Any, field_name: str, dim: int) -> Polytope:
+    if isinstance(value, Polytope):
+        P = value
+    elif isinstance(value, dict) and {"lower", "upper"} <= value.keys():
+        lo = _vector(value["lower"], f"{field_name}.lower", dim)
+        up = _vector(value["upper"], f"{field_name}.upper", dim)
+        if np.any(lo > up):
+            raise ScenarioError(f"field '{field_name}': lower must not exceed upper")
+        P = Polytope.box(lo, up)
+    elif isinstance(value, dict) and {"H", "h"} <= value.keys():
+        H = _matrix(value["H"], f"{field_name}.H", (None, dim))
+        h = _vector(value["h"], f"{field_name}.h", H.shape[0])
+        P = Polytope(H, h)
+    else:
+        raise ScenarioError(f"field '{field_name}': give either {{lower, upper}} or {{H, h}}")
+    if P.dim != dim:
+        raise ScenarioError(f"field '{field_name}': expected a set in R^{dim}, got R^{P.dim}")
+    try:
+        if not P.contains(np.zeros(dim)):
+            raise ScenarioError(f"field '{field_name}': the set must contain the origin")
+        _, radius = P.chebyshev_center()
+    except SetError as exc:
+        raise ScenarioError(f"field '{field_name}': {exc}") from None
+    if radius <= 1e-12:
+        raise ScenarioError(f"field '{field_name}': the set must have an interior")
+    return P
+
+
+KNOWN_KEYS = {
+    "base", "name", "controller", "A", "B", "X", "U", "W", "gains", "N", "Gamma", "Q", "R",
+    "x0", "steps", "seed", "sampling_period_s", "disturbance", "options", "network",
+}
+
+
+def scenario_from_mapping(data: dict, base: Scenario | None = None) -> Scenario:
+    """Build and validate a scenario from a mapping (a parsed TOML file), over ``base``."""
+    unknown = set(data) - KNOWN_KEYS
+    if unknown:
+        raise ScenarioError(f"unknown field '{sorted(unknown)[0]}' (known: {', '.join(sorted(KNOWN_KEYS))})")
+    if base is None and "base" in data:
+        base = builtin(str(data["base"]))
+    get = lambda key, default=None: data.get(key, getattr(base, key, default) if base else default)  # noqa: E731
+    for key in ("A", "B", "X", "U", "W", "N", "x0", "controller"):
+        if get(key) is None:
+            raise ScenarioError(f"missing field '{key}' (or give base = a built-in scenario)")
+    A = _matrix(get("A"), "A")
+    n = A.shape[0]
+    if A.shape != (n, n):
+        raise ScenarioError(f"field 'A': must be square, got {A.shape[0]}x{A.shape[1]}")
+    B = _matrix(get("B"), "B", (n, None))
+    m = B.shape[1]
+    X = _polytope(get("X"), "X", n)
+    U = _polytope(get("U"), "U", m)
+    W = _polytope(get("W"), "W", n)
+    gains_raw = get("gains", ("lqr",))
+    if isinstance(gains_raw, (str, np.ndarray)):
+        gains_raw = [gains_raw]
+    gains: list = []
+    for i, g in enumerate(gains_raw):
+        if isinstance(g, str):
+            if g != "lqr" or i != 0:
+                raise ScenarioError(f"field 'gains[{i}]': only the first gain may be \"lqr\"")
+            gains.append("lqr")
+        else:
+            gains.append(_matrix(g, f"gains[{i}]", (m, n)))
+    N = get("N")
+    if not isinstance(N, (int, np.integer)) or isinstance(N, bool) or N < 1:
+        raise ScenarioError(f"field 'N': must be a positive integer, got {N!r}")
+    v = max(len(gains) - 1, 0)
+    Gamma_raw = get("Gamma", 0.0)
+    Gamma = np.atleast_2d(np.array(Gamma_raw, dtype=float)) if np.ndim(Gamma_raw) else float(Gamma_raw) * np.eye(max(v, 1))[:v, :v]
+    if Gamma.shape != (v, v):
+        raise ScenarioError(f"field 'Gamma': expected {v}x{v} (one row per low gain), got {Gamma.shape}")
+    Q = _matrix(get("Q", np.eye(n)), "Q", (n, n))
+    R = _matrix(get("R", np.eye(m)), "R", (m, m))
+    for name_, M in (("Q", Q), ("R", R)):
+        if not np.allclose(M, M.T) or np.min(np.linalg.eigvalsh((M + M.T) / 2)) < -1e-12:
+            raise ScenarioError(f"field '{name_}': must be symmetric positive semidefinite")
+    x0 = _vector(get("x0"), "x0", n)
+    steps = get("steps", 1000)
+    if not isinstance(steps, (int, np.integer)) or isinstance(steps, bool) or steps < 1:
+        raise ScenarioError(f"field 'steps': must be a positive integer, got {steps!r}")
+    seed = get("seed", 0)
+    if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
+        raise ScenarioError(f"field 'seed': must be a non-negative integer, got {seed!r}")
+    dt = get("sampling_period_s", 0.01)
+    if not isinstance(dt, (int, float)) or isinstance(dt, bool) or dt <= 0:
+        raise ScenarioError(f"field 'sampling_period_s': must be a positive number, got {dt!r}")
+    dist = get("disturbance", "uniform")
+    if dist not in DISTURBANCES:
+        raise ScenarioError(f"field 'disturbance': one of {', '.join(DISTURBANCES)}, got {dist!r}")
+    controller = str(get("controller"))
+    if controller not in CONTROLLERS:
+        raise ScenarioError(f"field 'controller': one of {', '.join(sorted(CONTROLLERS))}, got {controller!r}")
+    options = dict(getattr(base, "options", {}) if base else {})
+    if "options" in data:
+        if not isinstance(data["options"], dict):
+            raise ScenarioError("field 'options': must be a table")
+        options.update(data["options"])
+    network = dict(getattr(base, "network", {}) if base else {})
+    if "network" in data:
+        if not isinstance(data["network"], dict):
+            raise ScenarioError("field 'network': must be a table")
+        network.update(data["network"])
+    return Scenario(
+        name=str(get("name", "custom")), controller=controller, A=A, B=B, X=X, U=U, W=W,
+        gains=tuple(gains), N=int(N), Gamma=Gamma, Q=Q, R=R, x0=x0, steps=int(steps),
+        seed=int(seed), sampling_period_s=float(dt), disturbance=dist, options=options,
+        network=network,
+    )
+
+
+def load_scenario(spec: str) -> Scenario:
+    """A built-in scenario by name, or a TOML file by path."""
+    if spec in BUILTINS:
+        return builtin(spec)
+    path = Path(spec)
+    if not path.exists():
+        raise ScenarioError(f"no built-in scenario or file named '{spec}' (try `ncs scenarios`)")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot read: {exc.strerror}") from None
+    return scenario_from_mapping(data)
+
+
+# -- built-ins ------------------------------------------------------------------------------
+BUILTINS: dict[str, tuple[str, Callable[[], Scenario]]] = {}
+
+
+def register_builtin(name: str, description: str, make: Callable[[], Scenario]) -> None:
+    BUILTINS[name] = (description, make)
+
+
+def builtin(name: str) -> Scenario:
+    if name not in BUILTINS:
+        raise ScenarioError(f"no built-in scenario '{name}' (known: {', '.join(sorted(BUILTINS))})")
+    return BUILTINS[name][1]()
+
+
+# Thesis example (2.44)-(2.46).
+THESIS_CH2 = {
+    "A": [[1.1, 1.0], [0.0, 1.3]],
+    "B": [[1.0], [1.0]],
+    "X": {"lower": [-30.0, -10.0], "upper": [30.0, 10.0]},
+    "U": {"lower": [-5.0], "upper": [5.0]},
+    "W": {"lower": [-0.2, -0.2], "upper": [0.2, 0.2]},
+    "gains": ["lqr", [[-0.0333, -0.4527]]],
+    "N": 5,
+    "Gamma": 20000.0,
+    "Q": [[1.0, 0.0], [0.0, 1.0]],
+    "R": [[1.0]],
+    "x0": [-30.0, 10.0],
+    "steps": 1000,
+    "seed": 0,
+    "sampling_period_s": 0.01,
+    "disturbance": "uniform",
+}
+
+
+def _ch2(controller: str) -> Callable[[], Scenario]:
+    def make() -> Scenario:
+        return scenario_from_mapping({**THESIS_CH2, "name": f"ch2-{controller}", "controller": controller})
+    return make
+
+
+register_builtin("ch2-event", "Thesis ch. 2 example (2.44): dynamic event-triggered tube MPC", _ch2("event"))
+register_builtin("ch2-periodic", "Thesis ch. 2 example (2.44): the same MPC solved every step", _ch2("periodic"))
+
+
+# -- controllers ----------------------------------------------------------------------------
+def _build_ch2(scn: Scenario):
+    from controller.interpolation import InterpolationMPC
+
+    return InterpolationMPC.from_scenario(scn)
+
+
+CONTROLLERS: dict[str, Callable[[Scenario], Any]] = {
+    "event": _build_ch2,
+    "periodic": _build_ch2,
+}
+
+
+def build_controller(scn: Scenario):
+    """The controller object of a scenario (same object in simulation, process and replay)."""
+    return CONTROLLERS[scn.controller](scn)

@@ -1,0 +1,105 @@
+"""The single-process reference closed loop: plant, sensor trigger, plan buffer, controller.
+
+No network and no I/O: ``ncs simulate`` prints what this returns, and ``ncs run`` with zero
+delay and no loss must reproduce it exactly (same inputs, same trigger times, same Jp).
+
+Timing convention (2.14)-(2.18): at step t the sensor measures x(t); if the plan buffer says a
+measurement is due (threshold left, plan exhausted, scheduled, or no plan yet) the
+controller solves on x(t) and the new plan's input ``inputs[0]`` is applied at t itself.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from controller.plan import Decision, Plan
+from controller.scenario import Scenario, build_controller
+from plant.disturbance import Disturbance
+from plant.models import LinearPlant
+from plant.plan_buffer import PlanBuffer
+from recordings.metrics import run_summary
+
+
+@dataclass
+class Trajectory:
+    """A closed-loop run. Shapes: x (T+1, n), u (T, m), w (T, n)."""
+
+    x: np.ndarray
+    u: np.ndarray
+    w: np.ndarray
+    trigger_times: list[int] = field(default_factory=list)
+    trigger_reasons: list[str] = field(default_factory=list)
+    plans: list[Plan] = field(default_factory=list)
+    solve_times_s: list[float] = field(default_factory=list)
+
+
+def make_plant(scn: Scenario):
+    """The plant model of a scenario (linear unless the controller family says otherwise)."""
+    factory = scn.options.get("_plant_factory")
+    if factory is not None:
+        return factory(scn)
+    return LinearPlant(scn.A, scn.B, scn.x0)
+
+
+def disturbance_sequence(scn: Scenario, seed: int, steps: int) -> np.ndarray:
+    """The disturbance realisation of a seed: shared by every controller run on that seed."""
+    return Disturbance(scn.W, scn.disturbance, seed).sequence(steps)
+
+
+def simulate(
+    scn: Scenario,
+    seed: int | None = None,
+    steps: int | None = None,
+    controller=None,
+    progress: Callable[[int], None] | None = None,
+) -> Trajectory:
+    """Run the closed loop for ``steps`` steps with the disturbance of ``seed``."""
+    seed = scn.seed if seed is None else seed
+    steps = scn.steps if steps is None else steps
+    ctrl = build_controller(scn) if controller is None else controller
+    plant = make_plant(scn)
+    w = disturbance_sequence(scn, seed, steps)
+    x = np.zeros((steps + 1, scn.n))
+    u = np.zeros((steps, scn.m))
+    x[0] = plant.reset()
+    buffer = PlanBuffer()
+    traj = Trajectory(x=x, u=u, w=w)
+    for t in range(steps):
+        reason = buffer.trigger_reason(t, x[t])
+        if reason is not None:
+            decision: Decision = ctrl.step(t, x[t])
+            buffer.install(decision.plan)
+            traj.trigger_times.append(t)
+            traj.trigger_reasons.append(reason)
+            traj.plans.append(decision.plan)
+            traj.solve_times_s.append(decision.solve_time_s)
+        u[t] = buffer.input_at(t)
+        x[t + 1] = plant.step(u[t], w[t])
+        if progress is not None:
+            progress(t)
+    return traj
+
+
+def summarize(scn: Scenario, traj: Trajectory, seed: int, controller=None) -> dict:
+    """The keys of ``ncs simulate --json`` for one run."""
+    plans = traj.plans
+    return run_summary(
+        scenario=scn.name,
+        controller=scn.controller,
+        seed=seed,
+        x=traj.x,
+        u=traj.u,
+        trigger_times=traj.trigger_times,
+        Q=scn.Q,
+        R=scn.R,
+        X=scn.X,
+        U=scn.U,
+        lambda_first=[float(v) for v in plans[0].lam] if plans and plans[0].lam.size else None,
+        infeasible_solves=sum(1 for p in plans if p.status != "optimal"),
+        terminal_reading=getattr(controller, "terminal_reading", scn.options.get("terminal_reading")),
+        solve_times_s=traj.solve_times_s,
+        horizons=[p.horizon for p in plans] if scn.controller not in ("event", "periodic") else None,
+    )
