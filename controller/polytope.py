@@ -331,3 +331,34 @@ class Zonotope:
         """Exact H-representation."""
         N = self.facet_normals()
         return Polytope(N, self.support(N)).without_duplicate_rows()
+
+
+def box_as_zonotope(P: Polytope, tol: float = 1e-12) -> Zonotope | None:
+    """The zonotope equal to ``P`` when ``P`` is an axis-aligned box, else None."""
+    n = P.dim
+    Q = P.without_duplicate_rows()
+    if Q.H.shape[0] != 2 * n:
+        return None
+    up = np.full(n, np.nan)
+    lo = np.full(n, np.nan)
+    for row, val in zip(Q.H, Q.h):
+        k = int(np.argmax(np.abs(row)))
+        if np.sum(np.abs(row) > tol) != 1:
+            return None
+        if row[k] > 0:
+            up[k] = val / row[k]
+        else:
+            lo[k] = val / row[k]
+    if np.any(np.isnan(up)) or np.any(np.isnan(lo)):
+        return None
+    return Zonotope.from_box(lo, up)
+
+
+def cartesian_power(S: Polytope | Zonotope, k: int) -> Polytope | Zonotope:
+    """``S × S × ... × S`` (k factors)."""
+    if isinstance(S, Zonotope):
+        return Zonotope(np.kron(np.eye(k), S.G), np.tile(S.c, k))
+    out = S
+    for _ in range(k - 1):
+        out = out.cartesian(S)
+    return out
