@@ -441,6 +441,35 @@ class EpigraphQP:
         return res.status == 0
 
 
+def solve_all_rows_cvxpy(tab: HorizonTables, x: np.ndarray, worst_case: bool = True) -> HorizonSolution:
+    """Reference: P_N^H(x) through cvxpy + Clarabel with every vertex row at once.
+
+    Slow (rebuilds the problem, tens of milliseconds): for the tests' exactness checks and the
+    benchmark (``controller/bench_minmax.py``), never in the loop.
+    """
+    import cvxpy as cp
+
+    d = tab.Hc.shape[0]
+    c = cp.Variable(d)
+    tau = cp.Variable()
+    Hs = (tab.Hc + tab.Hc.T) / 2
+    obj = 0.5 * cp.quad_form(c, cp.psd_wrap(Hs)) + (tab.Fc @ x) @ c + float(x @ tab.Cx @ x)
+    cons = [tab.Ac @ c <= tab.bc - tab.Ax @ x]
+    if worst_case:
+        obj = obj + tau
+        cons.append(tab.VGc @ c + tab.VGx @ x + tab.qv <= tau)
+    prob = cp.Problem(cp.Minimize(obj), cons)
+    prob.solve(solver=cp.CLARABEL)
+    if prob.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
+        return HorizonSolution(H=tab.H, feasible=False, status="infeasible")
+    if prob.status != cp.OPTIMAL:
+        raise MinMaxError(f"cvxpy/Clarabel status {prob.status} for H={tab.H}")
+    cv = np.asarray(c.value)
+    val = worst_case_cost(tab, x, cv)[0] if worst_case else nominal_cost(tab, x, cv)
+    return HorizonSolution(H=tab.H, feasible=True, value=val, lower_bound=float(prob.value), c=cv,
+                           status="optimal")
+
+
 # -- controller ------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class MinMaxSettings:

@@ -1,0 +1,166 @@
+"""Linear self-triggered min-max MPC (chapter 3): exactness of the fast worst case and tables."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from controller.minmax import (
+    HorizonSolution,
+    MinMaxError,
+    MinMaxSettings,
+    SelfTriggeredMinMaxMPC,
+    choose_horizon,
+    cost_of_sequence,
+    solve_all_rows_cvxpy,
+    worst_case_cost,
+)
+from controller.polytope import Polytope
+
+A = np.array([[1.1, 1.0], [0.0, 1.3]])
+B = np.array([[1.0], [1.0]])
+Q, R = np.eye(2), np.eye(1)
+X = Polytope.box([-30, -10], [30, 10])
+U = Polytope.box([-5], [5])
+V = Polytope.box([-0.2, -0.2], [0.2, 0.2])
+N = 5
+
+
+@pytest.fixture(scope="module")
+def ctrl() -> SelfTriggeredMinMaxMPC:
+    return SelfTriggeredMinMaxMPC.from_data(A, B, Q, R, X, U, V, N, settings=MinMaxSettings(beta=5.0))
+
+
+def _vertex_sequences() -> list[np.ndarray]:
+    Vv = V.vertices()
+    return [np.array(s) for s in itertools.product(Vv, repeat=N)]
+
+
+def test_fast_worst_case_equals_brute_force_over_all_vertex_sequences(ctrl):
+    rng = np.random.default_rng(0)
+    seqs = _vertex_sequences()
+    assert len(seqs) == 4 ** N
+    for _ in range(4):
+        x = rng.uniform([-12, -5], [12, 5])
+        for H in range(1, N + 1):
+            c = rng.normal(scale=2.0, size=N)
+            fast, _ = worst_case_cost(ctrl.tables[H], x, c)
+            brute = max(cost_of_sequence(A, B, ctrl.K, Q, R, ctrl.P, N, H, 5.0, x, c, v) for v in seqs)
+            assert fast == pytest.approx(brute, rel=1e-10, abs=1e-9)
+
+
+def test_optimal_worst_case_matches_clarabel_on_all_vertex_rows(ctrl):
+    rng = np.random.default_rng(1)
+    for _ in range(6):
+        x = rng.uniform([-15, -6], [15, 6])
+        for sol in ctrl.solve_all(x):
+            ref = solve_all_rows_cvxpy(ctrl.tables[sol.H], x)
+            assert sol.feasible == ref.feasible, (x, sol.H)
+            if sol.feasible:
+                assert sol.value == pytest.approx(ref.value, rel=1e-6, abs=1e-6)
+                # the returned value is the exact worst case of the returned decision
+                assert sol.value == pytest.approx(worst_case_cost(ctrl.tables[sol.H], x, sol.c)[0])
+
+
+def test_tightened_constraints_equal_sampled_worst_cases(ctrl):
+    rng = np.random.default_rng(2)
+    seqs = np.array(_vertex_sequences())
+    x = np.array([-8.0, 3.0])
+    for H in range(1, N + 1):
+        tab = ctrl.tables[H]
+        c = rng.normal(size=N)
+        # brute force: simulate every vertex sequence, collect states and inputs
+        worst_rows = []
+        states = np.zeros((len(seqs), N + 1, 2))
+        inputs = np.zeros((len(seqs), N))
+        for s, v in enumerate(seqs):
+            xj = x.copy()
+            states[s, 0] = xj
+            for j in range(N):
+                uj = c[j] if j < H else float((ctrl.K @ xj)[0]) + c[j]
+                inputs[s, j] = uj
+                xj = A @ xj + B[:, 0] * uj + v[j]
+                states[s, j + 1] = xj
+        for j in range(N + 1):
+            if 1 <= j < N:
+                worst_rows.append((states[:, j] @ X.H.T).max(axis=0) - X.h)
+            elif j == N:
+                worst_rows.append((states[:, j] @ ctrl.Xf.H.T).max(axis=0) - ctrl.Xf.h)
+            if j < N:
+                worst_rows.append((inputs[:, j:j + 1] @ U.H.T).max(axis=0) - U.h)
+        brute = np.concatenate(worst_rows)
+        tabled = tab.Ac @ c + tab.Ax @ x - tab.bc
+        np.testing.assert_allclose(tabled, brute, atol=1e-9)
+
+
+def test_terminal_lmi_gives_the_decrease_condition(ctrl):
+    rng = np.random.default_rng(3)
+    AK = A + B @ ctrl.K
+    for _ in range(500):
+        x = rng.normal(size=2) * 5
+        v = rng.normal(size=2)
+        lhs = (AK @ x + v) @ ctrl.P @ (AK @ x + v) - x @ ctrl.P @ x
+        rhs = -(x @ Q @ x + (ctrl.K @ x) @ R @ (ctrl.K @ x)) + ctrl.sigma * v @ v
+        assert lhs <= rhs + 1e-6 * (1 + abs(rhs))
+    assert ctrl.sigma > 0
+
+
+def test_terminal_set_is_robust_positively_invariant_and_admissible(ctrl):
+    AK = A + B @ ctrl.K
+    Vf = ctrl.Xf.vertices()
+    for vf in Vf:
+        for v in V.vertices():
+            assert ctrl.Xf.contains(AK @ vf + v, tol=1e-7)
+        assert U.contains(ctrl.K @ vf, tol=1e-7)
+        assert X.contains(vf, tol=1e-7)
+
+
+def test_h_rule_min_breaks_ties_towards_the_larger_h():
+    sols = [HorizonSolution(H=1, feasible=True, value=3.0), HorizonSolution(H=2, feasible=True, value=2.0),
+            HorizonSolution(H=3, feasible=True, value=2.0), HorizonSolution(H=4, feasible=False)]
+    assert choose_horizon(sols, "min", 1e-9).H == 3
+
+
+def test_h_rule_threshold_takes_the_largest_h_not_worse_than_h1():
+    sols = [HorizonSolution(H=1, feasible=True, value=3.0), HorizonSolution(H=2, feasible=True, value=1.0),
+            HorizonSolution(H=3, feasible=True, value=2.9), HorizonSolution(H=4, feasible=True, value=3.1)]
+    assert choose_horizon(sols, "threshold", 1e-9).H == 3
+    assert choose_horizon(sols, "min", 1e-9).H == 2
+
+
+def test_unknown_h_rule_is_rejected_with_the_known_ones():
+    with pytest.raises(MinMaxError, match="min, threshold"):
+        SelfTriggeredMinMaxMPC.from_data(A, B, Q, R, X, U, V, N, settings=MinMaxSettings(h_rule="max"))
+
+
+def test_beta_below_one_is_rejected():
+    with pytest.raises(MinMaxError, match="beta"):
+        SelfTriggeredMinMaxMPC.from_data(A, B, Q, R, X, U, V, N, settings=MinMaxSettings(beta=0.5))
+
+
+def test_plan_carries_h_star_inputs_and_nominal_states(ctrl):
+    x = np.array([-10.0, 4.0])
+    dec = ctrl.step(0, x)
+    H = dec.plan.horizon
+    assert dec.plan.kind == "scheduled" and dec.plan.status == "optimal"
+    assert dec.plan.inputs.shape == (H, 1) and dec.plan.nominal.shape == (H + 1, 2)
+    np.testing.assert_allclose(dec.plan.nominal[0], x)
+    for i in range(H):
+        np.testing.assert_allclose(dec.plan.nominal[i + 1], A @ dec.plan.nominal[i] + B @ dec.plan.inputs[i])
+    assert dec.extra["H"] == H
+    assert H > 1  # a transient from [-10, 4]: the scheme skips samples here
+
+
+def test_one_decision_for_all_h_is_fast(ctrl):
+    import time
+
+    rng = np.random.default_rng(4)
+    times = []
+    for _ in range(30):
+        x = rng.uniform([-10, -4], [10, 4])
+        t0 = time.perf_counter()
+        ctrl.step(0, x)
+        times.append(time.perf_counter() - t0)
+    assert np.median(times) < 0.01  # well under the 10 ms sampling period
