@@ -1,0 +1,260 @@
+"""Chapter 3 design report, regions of attraction, figures and the reproduce table.
+
+Everything in the chapter 3 example is ours (SPEC: the thesis' section 3.6 is missing from our
+copy): the system is the chapter 2 one with V = W, Q = I, R = 1, N = 5, x(0) = [-10, 4].
+
+* :func:`design_report` — K, P, sigma, X_f facets, and ``region_of_attraction_areas`` with
+  ``minmax_self`` (union over H of the feasible sets of P_N^H), ``tube_self`` (the
+  constraint-tightening tube baseline) and ``minmax_periodic`` (H = 1 only).
+* :func:`design_figures` — Fig. 3.1 (regions of attraction), PNG.
+* :func:`simulation_figures` — Figs. 3.2-3.4 (x1, x2, u with the sampling instants), PNG.
+* :func:`reproduce_ch3` — average sampling period and Jp over seeds for a sweep of beta.
+"""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from controller.polytope import Polytope, SetError
+
+
+def union_area(sets: list[Polytope]) -> float:
+    """Exact area of a union of convex polygons by inclusion-exclusion (intersections are convex)."""
+    sets = [S for S in sets if S is not None]
+    total = 0.0
+    for k in range(1, len(sets) + 1):
+        for combo in itertools.combinations(sets, k):
+            inter = combo[0]
+            for S in combo[1:]:
+                inter = inter.intersect(S)
+            try:
+                _, r = inter.chebyshev_center()
+            except SetError:
+                continue
+            if r <= 1e-9:
+                continue
+            total += (-1) ** (k + 1) * inter.volume()
+    return float(total)
+
+
+def feasible_sets(ctrl, horizons=None) -> dict[int, Polytope | None]:
+    """The feasible set of P_N^H (projection onto x) for each H of the controller."""
+    horizons = ctrl.settings.horizons if horizons is None else horizons
+    return {H: ctrl.feasible_set(H) for H in horizons}
+
+
+def region_of_attraction_areas(ctrl) -> dict:
+    """Areas of the regions of attraction of the min-max (self, periodic) and tube schemes.
+
+    The min-max and tube constraint tables are the same for the same K and X_f (the cost does
+    not enter feasibility), so the tube's sets are recomputed from its own tables to measure
+    SPEC's statement that they coincide rather than assume it.
+    """
+    from controller.minmax import MinMaxSettings
+    from controller.tube_self import TubeSelfTriggeredMPC
+
+    horizons = tuple(range(1, ctrl.N + 1))
+    mm = ctrl if tuple(ctrl.settings.horizons) == horizons and ctrl.settings.worst_case else None
+    if mm is None:
+        from controller.minmax import SelfTriggeredMinMaxMPC
+
+        mm = SelfTriggeredMinMaxMPC(ctrl.A, ctrl.B, ctrl.Q, ctrl.R, ctrl.X, ctrl.U, ctrl.V, ctrl.N,
+                                    ctrl.K, ctrl.P, ctrl.sigma, ctrl.Xf,
+                                    MinMaxSettings(beta=ctrl.settings.beta, horizons=horizons))
+    tube = TubeSelfTriggeredMPC(ctrl.A, ctrl.B, ctrl.Q, ctrl.R, ctrl.X, ctrl.U, ctrl.V, ctrl.N,
+                                ctrl.K, ctrl.P, ctrl.sigma, ctrl.Xf,
+                                MinMaxSettings(beta=ctrl.settings.beta, horizons=horizons,
+                                               worst_case=False))
+    F_mm = feasible_sets(mm, horizons)
+    F_tube = feasible_sets(tube, horizons)
+    per_h = {str(H): (S.volume() if S is not None else 0.0) for H, S in F_mm.items()}
+    return {
+        "minmax_self": union_area(list(F_mm.values())),
+        "tube_self": union_area(list(F_tube.values())),
+        "minmax_periodic": per_h["1"],
+        "minmax_per_H": per_h,
+        "terminal_set": ctrl.Xf.volume(),
+        "state_set": ctrl.X.volume(),
+        "_sets": {"minmax": F_mm, "tube": F_tube},
+    }
+
+
+def design_report(ctrl) -> dict:
+    """``ncs design ch3-* --json``: terminal ingredients and region-of-attraction areas."""
+    areas = region_of_attraction_areas(ctrl)
+    sets = areas.pop("_sets")
+    nested = all(
+        sets["minmax"][H] is None or sets["minmax"][H + 1] is None
+        or np.all(sets["minmax"][H + 1].contains(sets["minmax"][H].vertices(), tol=1e-6))
+        for H in range(1, ctrl.N)
+    )
+    return {
+        "family": ctrl.family,
+        "reconstructed": ("policy u_j = c_j (j < H), K x_j + c_j (j >= H); H* rule; terminal LMI "
+                          "and X_f (SPEC chapter 3, reconstructed); the example is ours"),
+        "beta": ctrl.settings.beta,
+        "h_rule": ctrl.settings.h_rule,
+        "horizons": list(ctrl.settings.horizons),
+        "N": ctrl.N,
+        "K": ctrl.K.tolist(),
+        "P": ctrl.P.tolist(),
+        "sigma": ctrl.sigma,
+        "xf_facets": {"H": ctrl.Xf.H.tolist(), "h": ctrl.Xf.h.tolist()},
+        "xf_vertices": ctrl.Xf.polygon().tolist() if ctrl.Xf.dim == 2 else None,
+        "region_of_attraction_areas": areas,
+        "feasible_sets_nested_in_H": bool(nested),
+        "vertex_sequences": int(ctrl.tables[ctrl.settings.horizons[0]].VGc.shape[0]),
+    }
+
+
+def design_figures(ctrl, out_dir) -> list[Path]:
+    """Fig. 3.1: regions of attraction of the min-max (union over H), tube and periodic schemes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    areas = region_of_attraction_areas(ctrl)
+    sets = areas["_sets"]
+    fig, ax = plt.subplots(figsize=(10, 4.5))
+
+    def draw(S: Polytope | None, **kw) -> None:
+        if S is None:
+            return
+        V = S.polygon()
+        V = np.vstack([V, V[:1]])
+        ax.plot(V[:, 0], V[:, 1], **kw)
+
+    draw(ctrl.X, color="k", lw=1, label="X")
+    cmap = plt.get_cmap("viridis")
+    for H, S in sets["minmax"].items():
+        draw(S, color=cmap(H / (ctrl.N + 1)), lw=1.5, label=f"min-max feasible set, H={H}")
+    for H, S in sets["tube"].items():
+        draw(S, color="tab:red", lw=0.8, ls="--", label="tube baseline" if H == 1 else None)
+    draw(ctrl.Xf, color="tab:orange", lw=2, label="X_f")
+    ax.set_xlabel("x1")
+    ax.set_ylabel("x2")
+    ax.set_title(f"Fig. 3.1 (ours): regions of attraction; areas: min-max {areas['minmax_self']:.1f}, "
+                 f"tube {areas['tube_self']:.1f}, periodic {areas['minmax_periodic']:.1f}", fontsize=9)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    path = out / "fig3_1_regions_of_attraction.png"
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return [path]
+
+
+def simulation_figures(scn, traj, out_dir, steps: int = 50) -> list[Path]:
+    """Figs. 3.2-3.4: x1, x2 and u over the first ``steps`` steps, sampling instants marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    T = min(steps, traj.u.shape[0])
+    t = np.arange(T + 1)
+    samples = [k for k in traj.trigger_times if k <= T]
+    paths = []
+    series = [("fig3_2_x1.png", "x1", traj.x[:T + 1, 0], t),
+              ("fig3_3_x2.png", "x2", traj.x[:T + 1, 1], t),
+              ("fig3_4_u.png", "u", traj.u[:T, 0], t[:T])]
+    for fname, label, y, tt in series:
+        fig, ax = plt.subplots(figsize=(7, 3))
+        if label == "u":
+            ax.step(tt, y, where="post", lw=1.2)
+        else:
+            ax.plot(tt, y, lw=1.2)
+        ys = [y[k] for k in samples if k < len(y)]
+        ax.plot([k for k in samples if k < len(y)], ys, "o", ms=4, label="sampling instants")
+        ax.set_xlabel("t (steps)")
+        ax.set_ylabel(label)
+        ax.set_title(f"{scn.name}: {label} (ours)", fontsize=9)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        p = out / fname
+        fig.savefig(p, dpi=120)
+        plt.close(fig)
+        paths.append(p)
+    return paths
+
+
+def _stats(values: list[float]) -> tuple[float, float]:
+    a = np.asarray(values, dtype=float)
+    return float(a.mean()), float(a.std(ddof=1)) if a.size > 1 else 0.0
+
+
+def reproduce_ch3(seeds: list[int], betas: list[float], progress: Callable[[str], None] | None = None,
+                  steps: int | None = None, h_rules: tuple[str, ...] = ("min", "threshold")) -> dict:
+    """Average sampling period and Jp over seeds for the self-triggered, periodic and tube schemes.
+
+    For each beta: the self-triggered min-max MPC with each H* rule, the tube baseline, and once
+    the periodic min-max MPC with beta = 1 (the standard min-max; SPEC). Every run of a seed
+    uses the same disturbance realisation (i.i.d. uniform on W).
+
+    Returns
+    -------
+    dict
+        ``{"table_markdown": str, "rows": [...], "areas": {...}}``.
+    """
+    from controller.minmax import MinMaxSettings, SelfTriggeredMinMaxMPC
+    from controller.scenario import builtin
+    from controller.tube_self import TubeSelfTriggeredMPC
+    from plant.simulation import simulate, summarize
+
+    base = builtin("ch3-self")
+    steps = base.steps if steps is None else steps
+    design = SelfTriggeredMinMaxMPC.from_scenario(base)
+    shared = (design.A, design.B, design.Q, design.R, design.X, design.U, design.V, design.N,
+              design.K, design.P, design.sigma, design.Xf)
+
+    configs: list[tuple[str, float, str, object]] = [
+        ("periodic min-max", 1.0, "-", SelfTriggeredMinMaxMPC(*shared, MinMaxSettings(beta=1.0, horizons=(1,))))]
+    for beta in betas:
+        for rule in h_rules:
+            configs.append(("self-triggered min-max", beta, rule,
+                            SelfTriggeredMinMaxMPC(*shared, MinMaxSettings(beta=beta, h_rule=rule))))
+        configs.append(("tube self-triggered", beta, "min",
+                        TubeSelfTriggeredMPC(*shared, MinMaxSettings(beta=beta, worst_case=False))))
+    rows = []
+    for label, beta, rule, ctrl in configs:
+        scn = base.replace(options={**base.options, "beta": beta})
+        per = []
+        for seed in seeds:
+            traj = simulate(scn, seed=seed, steps=steps, controller=ctrl)
+            r = summarize(scn, traj, seed)
+            per.append(r)
+            if progress is not None:
+                progress(f"{label} beta={beta:g} rule={rule} seed={seed}: Jp={r['Jp']:.4f} "
+                         f"avg period={r['avg_sampling_period']:.4f}")
+        aps, jps = _stats([r["avg_sampling_period"] for r in per]), _stats([r["Jp"] for r in per])
+        first30 = _stats([r["triggers_first_30"] for r in per])
+        rows.append({
+            "controller": label, "beta": beta, "h_rule": rule, "seeds": list(seeds), "steps": steps,
+            "avg_sampling_period_mean": aps[0], "avg_sampling_period_std": aps[1],
+            "Jp_mean": jps[0], "Jp_std": jps[1], "solves_first_30_mean": first30[0],
+            "constraint_violations": int(sum(r["constraint_violations"] for r in per)),
+            "infeasible_solves": int(sum(r["infeasible_solves"] for r in per)),
+            "H_histogram": {str(h): int(sum(r["H"].count(h) for r in per)) for h in range(1, base.N + 1)},
+        })
+    areas = region_of_attraction_areas(design)
+    areas.pop("_sets")
+    lines = ["| controller | beta | H* rule | avg sampling period | Jp | solves in first 30 steps | violations | infeasible |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['controller']} | {r['beta']:g} | {r['h_rule']} | "
+                     f"{r['avg_sampling_period_mean']:.4f} ± {r['avg_sampling_period_std']:.4f} | "
+                     f"{r['Jp_mean']:.4f} ± {r['Jp_std']:.4f} | {r['solves_first_30_mean']:.1f} | "
+                     f"{r['constraint_violations']} | {r['infeasible_solves']} |")
+    lines.append("")
+    lines.append(f"Region-of-attraction areas: min-max self-triggered {areas['minmax_self']:.2f}, "
+                 f"tube self-triggered {areas['tube_self']:.2f}, periodic min-max "
+                 f"{areas['minmax_periodic']:.2f} (X: {areas['state_set']:.0f}, X_f: {areas['terminal_set']:.2f}).")
+    return {"table_markdown": "\n".join(lines), "rows": rows, "areas": areas}
