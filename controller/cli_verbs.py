@@ -1,8 +1,154 @@
-"""CLI verbs of the controller side: scenarios, design, simulate, reproduce, bench."""
+"""CLI verbs of the controller side: scenarios, design, simulate, reproduce, bench.
+
+stdout carries the result (a table, or one JSON object with ``--json``); progress bars and
+notes go to stderr, so scripts can read stdout as it is.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+CH2 = ("event", "periodic")
+
+
+def _report_module(scn):
+    """The report module of a scenario's controller family (chapter 2 or chapter 3)."""
+    if scn.controller in CH2:
+        from controller import ch2_report
+
+        return ch2_report
+    from controller import ch3_report
+
+    return ch3_report
+
+
+def _progress(total: int, desc: str, enabled: bool = True):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, file=sys.stderr, leave=False, mininterval=0.2,
+                disable=not enabled or None, delay=1.0)
+
+
+def _scenario(args: argparse.Namespace):
+    from controller.scenario import load_scenario
+
+    scn = load_scenario(args.scenario)
+    if getattr(args, "steps", None) is not None:
+        if args.steps < 1:
+            from network.cli import UsageError
+
+            raise UsageError("--steps must be a positive integer")
+        scn = scn.replace(steps=args.steps)
+    return scn
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
+
+
+def _design(args: argparse.Namespace) -> int:
+    from controller.scenario import build_controller
+
+    scn = _scenario(args)
+    ctrl = build_controller(scn)
+    if scn.controller in CH2:
+        from controller import ch2_report
+
+        report = ch2_report.design_report(ctrl.design)
+        figures = (lambda out: ch2_report.design_figures(ctrl.design, out))
+    else:
+        report = ctrl.design_report()
+        figures = ctrl.design_figures
+    report = {"scenario": scn.name, "controller": scn.controller, **report}
+    if args.out:
+        report["figures"] = [str(p) for p in figures(Path(args.out))]
+    if args.json:
+        print(json.dumps(report, default=_json_default))
+    else:
+        for key, val in report.items():
+            if key in ("P",):
+                val = np.round(np.array(val), 1).tolist()
+            print(f"{key:24s} {json.dumps(val, default=_json_default)}")
+    return 0
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from controller.scenario import build_controller
+    from network.cli import parse_seeds
+    from plant.simulation import simulate, summarize
+
+    scn = _scenario(args)
+    seeds = parse_seeds(args.seeds) if args.seeds else [scn.seed if args.seed is None else args.seed]
+    ctrl = build_controller(scn)
+    runs = []
+    with _progress(len(seeds) * scn.steps, f"simulate {scn.name}") as bar:
+        for seed in seeds:
+            traj = simulate(scn, seed=seed, controller=ctrl, progress=lambda t: bar.update(1))
+            runs.append(summarize(scn, traj, seed, ctrl))
+            if args.out:
+                out = Path(args.out) if len(seeds) == 1 else Path(args.out) / f"seed{seed}"
+                runs[-1]["figures"] = [str(p) for p in _report_module(scn).simulation_figures(scn, traj, out)]
+    if args.json:
+        print(json.dumps(runs[0] if len(runs) == 1 and not args.seeds else {"runs": runs}, default=_json_default))
+    else:
+        for r in runs:
+            print(f"{r['scenario']} seed {r['seed']}: Jp {r['Jp']:.4f}, solves {r['solves']}, "
+                  f"avg sampling period {r['avg_sampling_period']:.4f}, triggers t<30 {r['triggers_first_30']}, "
+                  f"violations {r['constraint_violations']}, infeasible {r['infeasible_solves']}, "
+                  f"solve median {r['solve_time_us']['median']:.0f} us")
+    bad = sum(r["infeasible_solves"] for r in runs)
+    if bad:
+        print(f"ncs simulate: note: {bad} infeasible solve(s); the fallback was applied (see plans' note)",
+              file=sys.stderr)
+    return 0
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    from controller.scenario import load_scenario
+    from network.cli import UsageError, parse_seeds
+
+    seeds = parse_seeds(args.seeds)
+    if args.chapter == "ch2":
+        from controller.ch2_report import reproduce_ch2
+
+        scn = load_scenario("ch2-event")
+        with _progress(2 * len(seeds), "Table 2.1") as bar:
+            result = reproduce_ch2(scn, seeds, progress=bar.update)
+    elif args.chapter == "ch3":
+        from controller.ch3_report import reproduce_ch3
+
+        betas = [float(b) for b in args.betas.split(",")] if args.betas else [1.0, 2.0, 5.0, 10.0]
+        with _progress(0, "chapter 3") as bar:
+            result = reproduce_ch3(seeds, betas, progress=bar.update)
+    else:
+        raise UsageError(f"unknown chapter {args.chapter!r} (ch2 or ch3)")
+    if args.json:
+        print(json.dumps(result, default=_json_default))
+    else:
+        print(result["table_markdown"])
+        print(f"\nCommand: ncs reproduce {args.chapter} --seeds {args.seeds}")
+    return 0
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from controller.bench_ch2 import bench_decision
+
+    result = bench_decision(repeats=args.repeats)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for line in result["lines"]:
+            print(line)
+    return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -16,3 +162,31 @@ def register(sub: argparse._SubParsersAction) -> None:
         return 0
 
     p.set_defaults(func=_list)
+
+    p = sub.add_parser("design", help="offline design of a scenario (sets, gains, LMIs, regions)")
+    p.add_argument("scenario", help="built-in name (see `ncs scenarios`) or a TOML file")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--out", metavar="DIR", help="write the design figures (Fig. 2.1 / 3.1) as PNG")
+    p.set_defaults(func=_design)
+
+    p = sub.add_parser("simulate", help="single-process closed loop (the reference simulation)")
+    p.add_argument("scenario")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--seed", type=int, help="disturbance seed (default: the scenario's)")
+    g.add_argument("--seeds", metavar="A-B", help="a range of seeds; --json prints {\"runs\": [...]}")
+    p.add_argument("--steps", type=int, help="number of steps (default: the scenario's)")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--out", metavar="DIR", help="write the trajectory figures as PNG")
+    p.set_defaults(func=_simulate)
+
+    p = sub.add_parser("reproduce", help="the thesis' comparison tables, ours beside theirs")
+    p.add_argument("chapter", choices=["ch2", "ch3"])
+    p.add_argument("--seeds", default="0-9", metavar="A-B")
+    p.add_argument("--betas", help="ch3: comma-separated beta values")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_reproduce)
+
+    p = sub.add_parser("bench", help="benchmark one controller decision against the cvxpy path")
+    p.add_argument("--repeats", type=int, default=300)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_bench)

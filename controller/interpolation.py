@@ -435,6 +435,9 @@ class InterpolationMPC:
         self.terminal_reading = d.terminal_reading
         v = d.v
         self._template = QPTemplate(d)
+        self._Phi_pow = np.array([[np.linalg.matrix_power(P, j) for j in range(d.N + 1)] for P in d.Phi_p])
+        self._KPhi_pow = np.array([[d.K[p] @ self._Phi_pow[p, j] for j in range(d.N)] for p in range(d.v + 1)])
+        self._trigger_G: dict[tuple[int, ...], tuple[np.ndarray, ...]] = {}
         rows = self._template.rows
         self._rows = rows
         # Dense sparsity patterns kept fixed, so per-solve updates change values only.
@@ -503,33 +506,28 @@ class InterpolationMPC:
         return "optimal", lam, val, int(res.info.iter)
 
     def trigger_halfspaces(self, lam: np.ndarray) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]]:
-        """(2.17) as half-spaces G_i e <= g_i on the deviation e, for i = 1..N-1."""
+        """(2.17) as half-spaces G_i e <= g_i on the deviation e, for i = 1..N-1.
+
+        Rows: ``N_i A e <= Σ_p λ_p h_{Φ_p F^p_i}(N_i)`` (x-block), then for each p >= 1 with
+        λ_p > 0 the p-block rows ``N^p_i A e <= h_{Φ_p F^p_i}(N^p_i)``; a p with λ_p = 0 has a
+        vacuous block (0 ∈ 0·T) and contributes no rows.
+        """
         d = self.design
         weights = np.concatenate([[1.0 - lam.sum()], lam])
-        G, g = [], []
-        for i in range(d.N - 1):
-            Gi = [d.trig_NA[i]]
-            gi = [weights @ d.trig_S[i]]
-            for p in range(1, d.v + 1):
-                if lam[p - 1] > 1e-12:
-                    Gi.append(d.trig_NpA[i][p - 1])
-                    gi.append(d.trig_Sp[i][p - 1])
-            G.append(np.vstack(Gi))
-            g.append(np.concatenate(gi))
-        return tuple(G), tuple(g)
+        active = tuple(p for p in range(1, d.v + 1) if lam[p - 1] > 1e-12)
+        G = self._trigger_G.get(active)
+        if G is None:
+            G = tuple(np.vstack([d.trig_NA[i]] + [d.trig_NpA[i][p - 1] for p in active]) for i in range(d.N - 1))
+            self._trigger_G[active] = G
+        g = tuple(np.concatenate([weights @ d.trig_S[i]] + [d.trig_Sp[i][p - 1] for p in active])
+                  for i in range(d.N - 1))
+        return G, g
 
     def nominal(self, x: np.ndarray, lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nominal inputs u*(j), j < N, and states x*(j), j <= N, of (2.13c-e)."""
-        d = self.design
         weights = np.concatenate([[1.0 - lam.sum()], lam])
-        xs = np.zeros((d.N + 1, d.n))
-        us = np.zeros((d.N, d.m))
-        parts = [w * x for w in weights]
-        for j in range(d.N + 1):
-            xs[j] = sum(parts)
-            if j < d.N:
-                us[j] = sum(d.K[p] @ parts[p] for p in range(d.v + 1))
-                parts = [d.Phi_p[p] @ parts[p] for p in range(d.v + 1)]
+        xs = np.einsum("p,pjab,b->ja", weights, self._Phi_pow, x)
+        us = np.einsum("p,pjab,b->ja", weights, self._KPhi_pow, x)
         return us, xs
 
     def step(self, t: int, x: np.ndarray) -> Decision:
