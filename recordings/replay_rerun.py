@@ -1,0 +1,556 @@
+"""Export runs to a Rerun recording (.rrd), laid out for trigger-timing analysis.
+
+Everything is logged in bulk with ``send_columns`` on two timelines: ``step`` (the virtual
+step, a sequence) and ``sim_time`` (virtual time, a duration of ``step * dt`` seconds, or the
+exact virtual send / delivery time of a message). Entity paths read like the system::
+
+    plant/state/x1..        plant/input/u1..        plant/disturbance/w1..
+    controller/lambda/lambda1..   controller/solve_time_us   controller/cost   controller/H
+    controller/status       (text: fallback plans only)
+    network/uplink/{sent,delivered,dropped}      cumulative counts, at send / delivery time
+    network/uplink/{delay_ms,bytes}              per message
+    network/downlink/...                         likewise
+    trigger/reason          (text: initial, threshold, exhausted, scheduled, recovery)
+    trigger/<reason>        inter-event time ending at each trigger, one series per reason
+    phase/X                 the constraint set (static)
+    phase/trajectory        the whole state trajectory (static)
+    phase/state             the current state (per step)
+    phase/triggers          states at the trigger instants, coloured by reason (static)
+    phase/plan/nominal      at each trigger, the nominal prediction of its plan
+    phase/plan/thresholds   at each trigger, nominal[i] + {e : G_i e <= g_i}, i = 1..H-1
+
+Several runs go into one recording under an entity prefix each (``<label>/plant/...``), and
+the blueprint overlays their time series and puts their phase planes side by side.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+import socket
+import subprocess
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from controller.polytope import Polytope, SetError
+from recordings.run_data import LINKS, STATUS_DELIVERED, STATUS_DROPPED, LinkMessage, RunData, is_event_plan
+
+APPLICATION_ID = "ncs-replay"
+
+REASON_COLORS = {
+    "initial": (160, 160, 160),
+    "threshold": (230, 80, 60),
+    "exhausted": (240, 180, 40),
+    "scheduled": (70, 140, 230),
+    "recovery": (190, 90, 220),
+}
+OTHER_REASON_COLOR = (120, 200, 120)
+LINK_COLORS = {"uplink": (70, 160, 230), "downlink": (240, 140, 50)}
+
+# Default cap on the plans whose prediction and threshold polytopes are drawn in the phase
+# plane: each costs a vertex enumeration per plan step, and beyond a few thousand nobody
+# scrubs through them one by one.
+MAX_PLAN_OVERLAYS = 2000
+
+
+@dataclass
+class ExportReport:
+    """What :func:`export_rrd` wrote.
+
+    Parameters
+    ----------
+    path : Path
+    entities : dict
+        Entity path -> number of rows logged (static entities count 1).
+    seconds : float
+        Wall-clock time of the export (logging and flushing).
+    notes : list of str
+        Things left out, and why (e.g. plan overlays beyond the cap).
+    ranges : dict
+        Entity path -> (min, max) of the scalars logged there (sets the plots' y ranges).
+    """
+
+    path: Path
+    entities: dict[str, int] = field(default_factory=dict)
+    ranges: dict[str, tuple[float, float]] = field(default_factory=dict)
+    seconds: float = 0.0
+    notes: list[str] = field(default_factory=list)
+
+
+def entity_prefix(label: str) -> str:
+    """An entity-path-safe prefix for a run label (letters, digits, ``_`` and ``-``)."""
+    safe = re.sub(r"[^A-Za-z0-9_-]+", "_", label).strip("_")
+    return safe or "run"
+
+
+def _path(prefix: str, rest: str) -> str:
+    return f"{prefix}/{rest}" if prefix else rest
+
+
+def _delay_ms(msg: LinkMessage) -> float:
+    """The shim's own delay figure when recorded, else delivered minus sent."""
+    return float(msg.delay_ms) if msg.delay_ms is not None else float(msg.delay_s) * 1e3
+
+
+def _closed(V: np.ndarray) -> np.ndarray:
+    return np.vstack([V, V[:1]])
+
+
+class _Deferred:
+    """Collects ``log`` / ``send_columns`` calls so that the blueprint, which needs the value
+    ranges, can be given to ``save`` before any data is sent (as Rerun requires)."""
+
+    def __init__(self) -> None:
+        self.ops: list[tuple[str, tuple, dict]] = []
+
+    def log(self, *args, **kwargs) -> None:
+        self.ops.append(("log", args, kwargs))
+
+    def send_columns(self, *args, **kwargs) -> None:
+        self.ops.append(("send_columns", args, kwargs))
+
+    def replay(self, rec: rr.RecordingStream) -> None:
+        for name, args, kwargs in self.ops:
+            getattr(rec, name)(*args, **kwargs)
+
+
+class _Logger:
+    """Sends the columns of one run, remembering what it sent (for the report)."""
+
+    def __init__(self, rec: _Deferred, run: RunData, prefix: str, report: ExportReport,
+                 max_plan_overlays: int, title: str) -> None:
+        self.rec, self.run, self.prefix, self.report = rec, run, prefix, report
+        self.max_plan_overlays = max_plan_overlays
+        self.title = title
+        self.dt = run.dt
+
+    # -- low level -------------------------------------------------------------------------
+    def path(self, rest: str) -> str:
+        return _path(self.prefix, rest)
+
+    def indexes(self, steps: np.ndarray, sim_s: np.ndarray | None = None) -> list[rr.TimeColumn]:
+        steps = np.asarray(steps, dtype=np.int64)
+        sim = steps * self.dt if sim_s is None else np.asarray(sim_s, float)
+        return [rr.TimeColumn("step", sequence=steps), rr.TimeColumn("sim_time", duration=sim)]
+
+    def scalars(self, rest: str, steps: np.ndarray, values: np.ndarray, name: str,
+                color: tuple[int, int, int] | None = None, points: bool = False,
+                sim_s: np.ndarray | None = None) -> None:
+        values = np.asarray(values, float)
+        keep = np.isfinite(values)
+        if not np.any(keep):
+            return
+        steps = np.asarray(steps)[keep]
+        sim = None if sim_s is None else np.asarray(sim_s, float)[keep]
+        entity = self.path(rest)
+        label = f"{self.title}: {name}" if self.title else name
+        style = (rr.SeriesPoints(names=label, colors=color, marker_sizes=3.0) if points
+                 else rr.SeriesLines(names=label, colors=color))
+        self.rec.log(entity, style, static=True)
+        self.rec.send_columns(entity, indexes=self.indexes(steps, sim),
+                              columns=rr.Scalars.columns(scalars=values[keep]))
+        self.report.entities[entity] = int(keep.sum())
+        self.report.ranges[entity] = (float(values[keep].min()), float(values[keep].max()))
+
+    # -- groups ----------------------------------------------------------------------------
+    def plant(self) -> None:
+        run = self.run
+        T = run.steps
+        kx = np.arange(run.x.shape[0])
+        for i in range(run.n):
+            self.scalars(f"plant/state/x{i + 1}", kx, run.x[:, i], f"x{i + 1}")
+        for j in range(run.m):
+            self.scalars(f"plant/input/u{j + 1}", np.arange(T), run.u[:, j], f"u{j + 1}")
+        for i in range(run.w.shape[1]):
+            self.scalars(f"plant/disturbance/w{i + 1}", np.arange(T), run.w[:, i], f"w{i + 1}")
+
+    def controller(self) -> None:
+        run = self.run
+        if not run.plans:
+            return
+        tk = np.array([p.t for p in run.plans], dtype=np.int64)
+        v = max((p.lam.size for p in run.plans), default=0)
+        for p in range(v):
+            lam = np.array([pl.lam[p] if pl.lam.size > p else np.nan for pl in run.plans])
+            self.scalars(f"controller/lambda/lambda{p + 1}", tk, lam, f"lambda{p + 1}", points=False)
+        st = np.asarray(run.solve_times_s, float) * 1e6
+        self.scalars("controller/solve_time_us", tk, st, "solve time (us)", points=True)
+        self.scalars("controller/cost", tk, np.array([p.cost for p in run.plans]), "cost", points=True)
+        self.scalars("controller/H", tk, np.array([p.horizon for p in run.plans], float), "H", points=True)
+        bad = [(p.t, f"{p.status}: {p.note}".rstrip(": ")) for p in run.plans if p.status != "optimal"]
+        if bad:
+            entity = self.path("controller/status")
+            self.rec.send_columns(
+                entity, indexes=self.indexes(np.array([b[0] for b in bad])),
+                columns=rr.TextLog.columns(text=[b[1] for b in bad], level=["WARN"] * len(bad)))
+            self.report.entities[entity] = len(bad)
+
+    def network(self) -> None:
+        for link in LINKS:
+            msgs = sorted(self.run.messages(link), key=lambda m: (m.sent_s, m.seq))
+            if not msgs:
+                continue
+            color = LINK_COLORS[link]
+            sent_s = np.array([m.sent_s for m in msgs])
+            sent_k = self.step_of(sent_s)
+            self.scalars(f"network/{link}/sent", sent_k, np.arange(1, len(msgs) + 1), f"{link} sent",
+                         color=color, sim_s=sent_s)
+            self.scalars(f"network/{link}/bytes", sent_k, np.array([m.nbytes for m in msgs], float),
+                         f"{link} bytes", color=color, points=True, sim_s=sent_s)
+            deliv = sorted((m for m in msgs if m.status == STATUS_DELIVERED), key=lambda m: (m.delivered_s, m.seq))
+            if deliv:
+                d_s = np.array([m.delivered_s for m in deliv])
+                d_k = self.step_of(d_s)
+                self.scalars(f"network/{link}/delivered", d_k, np.arange(1, len(deliv) + 1),
+                             f"{link} delivered", color=color, sim_s=d_s)
+                self.scalars(f"network/{link}/delay_ms", d_k, np.array([_delay_ms(m) for m in deliv]),
+                             f"{link} delay (ms)", color=color, points=True, sim_s=d_s)
+            drops = [m for m in msgs if m.status == STATUS_DROPPED]
+            if drops:
+                x_s = np.array([m.sent_s for m in drops])
+                self.scalars(f"network/{link}/dropped", self.step_of(x_s), np.arange(1, len(drops) + 1),
+                             f"{link} dropped", color=(200, 40, 40), sim_s=x_s)
+
+    def step_of(self, seconds: np.ndarray) -> np.ndarray:
+        """The step during which a virtual time falls (a delivery at 3.4 dt is seen at step 3)."""
+        return np.floor(np.asarray(seconds, float) / self.dt + 1e-9).astype(np.int64)
+
+    def triggers(self) -> None:
+        run = self.run
+        if not run.trigger_times:
+            return
+        tk = np.array(run.trigger_times, dtype=np.int64)
+        gaps = np.diff(tk, prepend=tk[0]).astype(float)  # 0 for the first trigger
+        reasons = np.array(run.trigger_reasons, dtype=object)
+        entity = self.path("trigger/reason")
+        self.rec.send_columns(entity, indexes=self.indexes(tk),
+                              columns=rr.TextLog.columns(text=list(reasons), level=["INFO"] * len(tk)))
+        self.report.entities[entity] = len(tk)
+        for reason in dict.fromkeys(reasons):
+            sel = reasons == reason
+            self.scalars(f"trigger/{entity_prefix(str(reason))}", tk[sel], gaps[sel], f"{reason} (inter-event)",
+                         color=REASON_COLORS.get(reason, OTHER_REASON_COLOR), points=True)
+
+    def phase(self) -> None:
+        run = self.run
+        if run.n < 2:
+            self.report.notes.append(f"{run.label}: no phase plane (the state has one component)")
+            return
+        rec = self.rec
+        if run.n > 2:
+            self.report.notes.append(f"{run.label}: phase plane shows (x1, x2) only; sets are not drawn for n > 2")
+        else:
+            try:
+                X = run.polytope("X").polygon()
+                rec.log(self.path("phase/X"), rr.LineStrips2D([_closed(X)], colors=[(200, 200, 200)],
+                                                                radii=[-1.0]), static=True)
+                self.report.entities[self.path("phase/X")] = 1
+            except (KeyError, SetError) as exc:
+                self.report.notes.append(f"{run.label}: constraint set X not drawn ({exc})")
+        xy = run.x[:, :2]
+        xy = xy[np.all(np.isfinite(xy), axis=1)]
+        rec.log(self.path("phase/trajectory"), rr.LineStrips2D([xy], colors=[(90, 130, 200)], radii=[-0.75]),
+                static=True)
+        self.report.entities[self.path("phase/trajectory")] = 1
+        k = np.arange(xy.shape[0])
+        rec.send_columns(self.path("phase/state"), indexes=self.indexes(k),
+                         columns=rr.Points2D.columns(positions=xy, radii=np.full(len(k), -5.0),
+                                                     colors=np.tile([255, 255, 255], (len(k), 1))))
+        self.report.entities[self.path("phase/state")] = len(k)
+        if run.trigger_times:
+            tk = np.array(run.trigger_times)
+            tk = tk[tk < run.x.shape[0]]
+            colors = [REASON_COLORS.get(r, OTHER_REASON_COLOR) for r in run.trigger_reasons[: len(tk)]]
+            rec.log(self.path("phase/triggers"), rr.Points2D(run.x[tk, :2], colors=colors, radii=-3.0,
+                                                             labels=None), static=True)
+            self.report.entities[self.path("phase/triggers")] = 1
+        self.plan_overlays()
+
+    def plan_overlays(self) -> None:
+        run = self.run
+        plans = run.plans[: self.max_plan_overlays]
+        if len(run.plans) > len(plans):
+            self.report.notes.append(
+                f"{run.label}: prediction and threshold polytopes drawn for the first {len(plans)} of "
+                f"{len(run.plans)} plans (raise max_plan_overlays to draw more)")
+        if not plans:
+            return
+        nominal_strips: list[np.ndarray] = []
+        threshold_strips: list[np.ndarray] = []
+        counts: list[int] = []
+        cache: dict[bytes, np.ndarray | None] = {}
+        failed = 0
+        draw_sets = run.n == 2
+        for plan in plans:
+            nom = np.asarray(plan.nominal, float)[:, :2]
+            nominal_strips.append(nom)
+            c = 0
+            if draw_sets and is_event_plan(plan):
+                for i, (G, g) in enumerate(zip(plan.G, plan.g), start=1):
+                    if i >= nom.shape[0]:
+                        break
+                    key = np.asarray(G, float).tobytes() + np.asarray(g, float).tobytes()
+                    if key not in cache:
+                        try:
+                            cache[key] = Polytope(np.asarray(G, float), np.asarray(g, float)).polygon()
+                        except (SetError, ValueError):
+                            # An empty or unbounded threshold set has no polygon to draw.
+                            cache[key] = None
+                    poly = cache[key]
+                    if poly is None:
+                        failed += 1
+                        continue
+                    threshold_strips.append(_closed(nom[i] + poly))
+                    c += 1
+            counts.append(c)
+        tk = np.array([p.t for p in plans], dtype=np.int64)
+        self.rec.send_columns(
+            self.path("phase/plan/nominal"), indexes=self.indexes(tk),
+            columns=rr.LineStrips2D.columns(strips=nominal_strips, colors=np.tile([255, 200, 60], (len(tk), 1)),
+                                            radii=np.full(len(tk), -1.0)))
+        self.report.entities[self.path("phase/plan/nominal")] = len(tk)
+        if threshold_strips:
+            # Rows with no polytope (scheduled plans) clear the previous plan's polytopes.
+            self.rec.send_columns(
+                self.path("phase/plan/thresholds"), indexes=self.indexes(tk),
+                columns=rr.LineStrips2D.columns(strips=threshold_strips).partition(counts))
+            self.report.entities[self.path("phase/plan/thresholds")] = len(tk)
+        if failed:
+            self.report.notes.append(f"{run.label}: {failed} threshold set(s) empty or unbounded, not drawn")
+
+
+def _lane_range(ranges: dict[str, tuple[float, float]], contents: list[str]) -> rrb.ScalarAxis | None:
+    """A y axis covering every entity a lane shows (the viewer's own fit can lag behind
+    data that streams in, which leaves headless screenshots with empty-looking plots)."""
+    lo, hi = np.inf, -np.inf
+    for entity, (a, b) in ranges.items():
+        path = f"/{entity}"
+        for c in contents:
+            if path == c or (c.endswith("/**") and path.startswith(c[:-2])):
+                lo, hi = min(lo, a), max(hi, b)
+    if not np.isfinite(lo):
+        return None
+    pad = 0.05 * (hi - lo) if hi > lo else max(abs(hi), 1.0) * 0.1
+    return rrb.ScalarAxis(range=(lo - pad, hi + pad))
+
+
+def blueprint(runs: Sequence[RunData], prefixes: Sequence[str],
+              ranges: dict[str, tuple[float, float]] | None = None) -> rrb.Blueprint:
+    """The trigger-timing layout: stacked time series on one linked time axis, phase plane beside.
+
+    With several runs, each time series view overlays all of them, and each run has its own
+    trigger lane and phase plane. ``ranges`` (entity -> (min, max)) fixes the y axes.
+    """
+    link = rrb.TimeAxis(link=rrb.components.LinkAxis.LinkToGlobal)
+    ranges = ranges or {}
+
+    def series(name: str, *rests: str, only: Sequence[str] | None = None) -> rrb.TimeSeriesView:
+        contents = [f"/{_path(p, r)}" for p in (prefixes if only is None else only) for r in rests]
+        return rrb.TimeSeriesView(name=name, origin="/", contents=contents, axis_x=link,
+                                  axis_y=_lane_range(ranges, contents),
+                                  plot_legend=rrb.PlotLegend(corner="RightTop", visible=True))
+
+    has_lambda = any(r.plans and r.plans[0].lam.size for r in runs)
+    controller_lane = (series("λ* (interpolation)", "controller/lambda/**") if has_lambda
+                       else series("H (steps to next sample)", "controller/H"))
+    lanes = [
+        series("state x", "plant/state/**"),
+        series("input u", "plant/input/**"),
+        controller_lane,
+        series("transmissions (cumulative)", *(f"network/{lk}/{what}" for lk in LINKS
+                                               for what in ("sent", "delivered", "dropped"))),
+    ]
+    for p, run in zip(prefixes, runs):
+        title = f"triggers: inter-event time by reason{' (' + run.label + ')' if len(runs) > 1 else ''}"
+        lanes.append(series(title, "trigger/**", only=[p]))
+    phase_views = []
+    for p, run in zip(prefixes, runs):
+        bounds = None
+        if "X" in run.scenario and run.n == 2:
+            try:
+                V = run.polytope("X").polygon()
+                lo, hi = V.min(axis=0), V.max(axis=0)
+                pad = 0.05 * (hi - lo)
+                bounds = rrb.VisualBounds2D(x_range=(lo[0] - pad[0], hi[0] + pad[0]),
+                                            y_range=(lo[1] - pad[1], hi[1] + pad[1]))
+            except SetError:
+                bounds = None
+        phase_views.append(rrb.Spatial2DView(name=f"phase plane{' ' + run.label if len(runs) > 1 else ''}",
+                                             origin=f"/{_path(p, 'phase')}", visual_bounds=bounds))
+    # The trigger log goes on top: the headless viewer's notifications cover the top right.
+    right = rrb.Vertical(rrb.TextLogView(name="trigger reasons", origin="/",
+                                         contents=[f"/{_path(p, 'trigger/reason')}" for p in prefixes]
+                                         + [f"/{_path(p, 'controller/status')}" for p in prefixes]),
+                         *phase_views,
+                         row_shares=[2] + [5] * len(phase_views))
+    main = rrb.Horizontal(rrb.Vertical(*lanes), right, column_shares=[3, 2], name="trigger timing")
+    details = rrb.Vertical(
+        series("disturbance w", "plant/disturbance/**"),
+        series("solve time (µs)", "controller/solve_time_us"),
+        series("optimal cost", "controller/cost"),
+        series("observed delay (ms)", *(f"network/{lk}/delay_ms" for lk in LINKS)),
+        series("message size (bytes)", *(f"network/{lk}/bytes" for lk in LINKS)),
+        name="details",
+    )
+    return rrb.Blueprint(
+        rrb.Tabs(main, details, active_tab=0),
+        rrb.TimePanel(timeline="step", play_state="following", state="collapsed"),
+        collapse_panels=True,
+    )
+
+
+def export_rrd(
+    runs: RunData | Sequence[RunData],
+    path: str | Path,
+    *,
+    max_plan_overlays: int = MAX_PLAN_OVERLAYS,
+    recording_id: str | None = None,
+) -> ExportReport:
+    """Write one or several runs to a .rrd file with the trigger-timing blueprint.
+
+    Parameters
+    ----------
+    runs : RunData or sequence of RunData
+        One run is logged at the root; several are logged under ``<label>/`` each (labels
+        must then be distinct).
+    path : str or Path
+        Output file (overwritten).
+    max_plan_overlays : int
+        Draw the prediction and thresholds of at most this many plans per run.
+    recording_id : str, optional
+        Fixed recording id (default: derived from the labels, so re-exports compare equal).
+
+    Returns
+    -------
+    ExportReport
+    """
+    runs = [runs] if isinstance(runs, RunData) else list(runs)
+    if not runs:
+        raise ValueError("export_rrd: give at least one run")
+    if len(runs) == 1:
+        prefixes = [""]
+    else:
+        prefixes = [entity_prefix(r.label) for r in runs]
+        if len(set(prefixes)) != len(prefixes):
+            raise ValueError(f"runs need distinct labels to share one recording, got {[r.label for r in runs]}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    report = ExportReport(path=path)
+    start = time.perf_counter()
+    ops = _Deferred()
+    for run, prefix in zip(runs, prefixes):
+        log = _Logger(ops, run, prefix, report, max_plan_overlays, run.label if len(runs) > 1 else "")
+        log.plant()
+        log.controller()
+        log.network()
+        log.triggers()
+        log.phase()
+        if run.problems:
+            report.notes.extend(f"{run.label}: {p}" for p in run.problems)
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id or "+".join(p or runs[0].label
+                                                                                   for p in prefixes))
+    rec.save(path, default_blueprint=blueprint(runs, prefixes, report.ranges))
+    try:
+        ops.replay(rec)
+        rec.flush()
+    finally:
+        rec.disconnect()
+    report.seconds = time.perf_counter() - start
+    return report
+
+
+# -- headless screenshots ----------------------------------------------------------------------
+class ScreenshotError(RuntimeError):
+    """The headless viewer could not render (usually: no Vulkan driver installed)."""
+
+
+def viewer_binary() -> str:
+    """The real Rerun viewer binary shipped in the rerun-sdk wheel (not the Python wrapper)."""
+    try:
+        import rerun_cli
+
+        candidate = Path(rerun_cli.__file__).parent / "rerun"
+        if candidate.is_file():
+            return str(candidate)
+    except ImportError:
+        pass
+    found = shutil.which("rerun")
+    if found is None:
+        raise ScreenshotError("no Rerun viewer binary found (is rerun-sdk installed in this environment?)")
+    return found
+
+
+def free_loopback_port() -> int:
+    """A TCP port that is free on 127.0.0.1 right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def screenshot(rrd: str | Path, out_png: str | Path, *, width: int = 1280, height: int = 720,
+               port: int | None = None, settle_s: float = 1.0, timeout_s: float = 30.0) -> Path:
+    """Render a .rrd headless (with its blueprint) and save a PNG of the whole viewer.
+
+    Starts its own viewer process bound to 127.0.0.1 on its own port, opens the file, waits
+    until the viewer reports nothing left to load (the command line's ``--screenshot-to``
+    can fire before lazily loaded chunks arrive and leave empty plots), lets it draw for
+    ``settle_s`` and saves the screenshot; the process is ended before returning.
+
+    Raises
+    ------
+    ScreenshotError
+        When the viewer does not start (without a Vulkan driver it panics: install Debian's
+        ``mesa-vulkan-drivers``) or does not answer within ``timeout_s``.
+    """
+    from rerun.experimental import ViewerClient
+
+    rrd, out_png = Path(rrd).resolve(), Path(out_png).resolve()
+    if not rrd.is_file():
+        raise ScreenshotError(f"{rrd}: no such recording")
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    port = free_loopback_port() if port is None else port
+    cmd = [viewer_binary(), "--headless", "--bind", "127.0.0.1", "--port", str(port),
+           "--window-size", f"{width}x{height}", "--hide-welcome-screen"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + timeout_s
+    try:
+        client = None
+        while client is None:
+            if proc.poll() is not None:
+                err = (proc.stderr.read() if proc.stderr else "")[-600:]
+                hint = " (no Vulkan driver? `apt-get install -y mesa-vulkan-drivers`)" if "adapter" in err.lower() \
+                    or "vulkan" in err.lower() or "panic" in err.lower() else ""
+                raise ScreenshotError(f"the headless viewer exited with status {proc.returncode}{hint}: {err.strip()}")
+            if time.monotonic() > deadline:
+                raise ScreenshotError(f"the headless viewer did not answer on 127.0.0.1:{port} within {timeout_s:.0f} s")
+            try:
+                candidate = ViewerClient.connect(f"rerun+http://127.0.0.1:{port}/proxy")
+                candidate.get_state()
+                client = candidate
+            except (RuntimeError, ConnectionError, OSError, ValueError):
+                time.sleep(0.1)
+        client.open(str(rrd))
+        while client.get_state().loading:
+            if time.monotonic() > deadline:
+                raise ScreenshotError(f"the viewer was still loading {rrd.name} after {timeout_s:.0f} s")
+            time.sleep(0.1)
+        time.sleep(settle_s)
+        client.save_screenshot(str(out_png))
+        while not out_png.is_file():
+            if time.monotonic() > deadline:
+                raise ScreenshotError(f"the viewer did not write {out_png} within {timeout_s:.0f} s")
+            time.sleep(0.05)
+        return out_png
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)

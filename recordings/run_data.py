@@ -1,0 +1,469 @@
+"""A run as analysed and replayed: per-step arrays, per-message link records, plans, diagnostics.
+
+:class:`RunData` is the in-memory form that the Rerun export (:mod:`recordings.replay_rerun`)
+and the trigger-timing analysis (:mod:`recordings.analysis`) read. It is built either
+
+* from the messages of a recording, :func:`run_data_from_messages`, an iterable of
+  ``(topic, log_time_ns, message)`` as the MCAP reader yields them; or
+* from a single-process simulation, :func:`run_data_from_trajectory`, which is what a run over
+  a perfect network (no delay, no loss) records.
+
+A damaged recording gives a :class:`RunData` of what is intact: per-step arrays are cut to the
+longest prefix of steps that is complete, and every gap found is listed in
+:attr:`RunData.problems` in words a user can act on.
+
+Shapes: ``T`` steps, ``n`` states, ``m`` inputs, ``v`` interpolation weights.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any, Iterable
+
+import numpy as np
+
+from controller.plan import TRIGGER_EVENT, Plan
+from controller.polytope import Polytope
+from network.messages import plan_from_wire
+
+LINKS = ("uplink", "downlink")
+
+STATUS_DELIVERED = "delivered"
+STATUS_DROPPED = "dropped"
+STATUS_UNKNOWN = "unknown"  # sent, but neither delivery nor drop is in the recording
+
+
+@dataclass(frozen=True)
+class LinkMessage:
+    """One message on one link, as the recorder saw both ends of its hop.
+
+    Parameters
+    ----------
+    link : str
+        ``"uplink"`` (plant to controller: a measurement) or ``"downlink"`` (a plan).
+    seq : int
+        Per-link sequence number.
+    step : int
+        Virtual step of the measurement the message carries (uplink) or answers (downlink).
+    sent_s : float
+        Virtual send time in seconds since the start of the run.
+    delivered_s : float or None
+        Virtual delivery time in seconds; None when dropped or unknown.
+    status : str
+        ``"delivered"``, ``"dropped"`` or ``"unknown"`` (the recording ends before the shim's
+        verdict, or the verdict is missing).
+    nbytes : int
+        Payload size on the wire (compact JSON, as the shim counts it), in bytes.
+    delay_ms : float or None
+        The delay the shim applied (its own figure; equals delivered minus sent up to
+        rounding). None unless delivered.
+    late : bool
+        Delivered after the link's deadline.
+    answers : int
+        Downlink only: the uplink sequence number of the measurement this plan answers
+        (-1 on the uplink).
+    reason : str
+        Uplink only: why the sensor sent (``""`` on the downlink).
+    """
+
+    link: str
+    seq: int
+    step: int
+    sent_s: float
+    delivered_s: float | None
+    status: str
+    nbytes: int
+    delay_ms: float | None = None
+    late: bool = False
+    answers: int = -1
+    reason: str = ""
+
+    @property
+    def delay_s(self) -> float | None:
+        """Observed delay, delivered minus sent (None unless delivered)."""
+        if self.delivered_s is None:
+            return None
+        return self.delivered_s - self.sent_s
+
+
+@dataclass
+class RunData:
+    """Everything the replay and the analysis read from one run.
+
+    Parameters
+    ----------
+    label : str
+        Short name used for entity prefixes and table rows (default: the run id).
+    metadata : dict
+        What the recording says about itself: ``run`` (id), ``controller``, ``seed``,
+        ``terminal_reading``, ``source`` (``"mcap"`` or ``"simulation"``), ...
+    scenario : dict
+        The scenario as resolved (:meth:`controller.scenario.Scenario.to_dict`).
+    t : ndarray, shape (T,)
+        Steps 0..T-1 that are intact.
+    x : ndarray, shape (T + 1, n) or (T, n)
+        States; ``x[T]`` (the state after the last input) when the recording has it.
+    u : ndarray, shape (T, m)
+        Applied inputs.
+    w : ndarray, shape (T, n)
+        Disturbances (NaN where the recording does not carry them).
+    trigger_times : list of int
+        Steps at which a measurement was solved on (t = 0 included).
+    trigger_reasons : list of str
+        Why each was sent (:mod:`plant.plan_buffer` reasons).
+    plans : list of Plan
+        The plan answering each trigger, aligned with ``trigger_times``.
+    solve_times_s : list of float
+        Wall-clock solve time of each plan (diagnostics channel), aligned with ``plans``.
+    uplink, downlink : list of LinkMessage
+    fallback_steps : list of int
+        Steps at which the plant applied its fallback instead of a plan input.
+    events : list of dict
+        Nodes' non-routine events (fallback, late plan, recovery, rejected message).
+    reports : dict
+        Each node's final report (counters), by node name.
+    problems : list of str
+        What is not intact (empty for a complete recording).
+    summary : dict or None
+        The run's own summary when the recording carries one.
+    """
+
+    label: str
+    metadata: dict
+    scenario: dict
+    t: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+    w: np.ndarray
+    trigger_times: list[int] = field(default_factory=list)
+    trigger_reasons: list[str] = field(default_factory=list)
+    plans: list[Plan] = field(default_factory=list)
+    solve_times_s: list[float] = field(default_factory=list)
+    uplink: list[LinkMessage] = field(default_factory=list)
+    downlink: list[LinkMessage] = field(default_factory=list)
+    fallback_steps: list[int] = field(default_factory=list)
+    events: list[dict] = field(default_factory=list)
+    reports: dict = field(default_factory=dict)
+    problems: list[str] = field(default_factory=list)
+    summary: dict | None = None
+
+    @property
+    def steps(self) -> int:
+        return int(self.u.shape[0])
+
+    @property
+    def n(self) -> int:
+        return int(self.x.shape[1])
+
+    @property
+    def m(self) -> int:
+        return int(self.u.shape[1])
+
+    @property
+    def dt(self) -> float:
+        """Sampling period in seconds (the scenario's ``sampling_period_s``)."""
+        return float(self.scenario.get("sampling_period_s", 0.01))
+
+    @property
+    def intact(self) -> bool:
+        return not self.problems
+
+    def messages(self, link: str) -> list[LinkMessage]:
+        if link not in LINKS:
+            raise ValueError(f"unknown link {link!r} (one of {', '.join(LINKS)})")
+        return self.uplink if link == "uplink" else self.downlink
+
+    def polytope(self, name: str) -> Polytope:
+        """A set of the scenario (``"X"``, ``"U"``, ``"W"``) as a :class:`Polytope`."""
+        if name not in self.scenario:
+            raise KeyError(f"the recording's scenario has no set {name!r}")
+        s = self.scenario[name]
+        return Polytope(np.asarray(s["H"], float), np.asarray(s["h"], float))
+
+    def matrix(self, name: str) -> np.ndarray:
+        """A matrix of the scenario (``"Q"``, ``"R"``, ``"A"``, ...) as a 2-D array."""
+        if name not in self.scenario:
+            raise KeyError(f"the recording's scenario has no matrix {name!r}")
+        return np.atleast_2d(np.asarray(self.scenario[name], float))
+
+
+
+# -- from a recording's messages ----------------------------------------------------------------
+def topic_parts(topic: str) -> tuple[str, list[str]]:
+    """Split ``ncs/<run>/<rest...>`` into (run, rest); raises ValueError for foreign topics."""
+    parts = topic.strip("/").split("/")
+    if len(parts) < 3 or parts[0] != "ncs":
+        raise ValueError(f"topic {topic!r} is not under ncs/<run>/")
+    return parts[1], parts[2:]
+
+
+def wire_size(msg: dict) -> int:
+    """Bytes of a message on the wire (the compact JSON of :func:`network.messages.encode`)."""
+    return len(json.dumps(msg, separators=(",", ":"), allow_nan=False))
+
+
+class _Builder:
+    """Accumulates the messages of one run (network/keys.py layout); :meth:`finish` builds it.
+
+    * ``meta``: the scenario as resolved, seed, steps;
+    * ``plant/telemetry``: per-step x, u, w in batches ``[t0, t1)`` (the plant's ground truth);
+    * ``tx/<link>/...`` and ``rx/<link>/...``: both hops of every message; ``shim/<link>/drop``:
+      the shim's drop notices;
+    * ``<node>/diag``: wall-clock diagnostics (solve times); ``<node>/event``, ``<node>/report``.
+    """
+
+    def __init__(self) -> None:
+        self.run: str | None = None
+        self.meta: dict | None = None
+        self.batches: dict[int, dict] = {}
+        self.tx: dict[str, dict[int, dict]] = {link: {} for link in LINKS}
+        self.rx: dict[str, dict[int, dict]] = {link: {} for link in LINKS}
+        self.drops: dict[str, dict[int, dict]] = {link: {} for link in LINKS}
+        self.diags: list[dict] = []
+        self.events: list[dict] = []
+        self.reports: dict[str, dict] = {}
+        self.summary: dict | None = None
+        self.problems: list[str] = []
+        self.foreign = 0
+        self.unknown_topics: dict[str, int] = {}
+
+    def add(self, topic: str, log_time_ns: int, msg: Any) -> None:
+        try:
+            run, rest = topic_parts(topic)
+        except ValueError:
+            self.foreign += 1
+            return
+        if self.run is None:
+            self.run = run
+        elif run != self.run:
+            raise ValueError(f"the recording mixes runs {self.run!r} and {run!r}; analyse one run at a time")
+        if not isinstance(msg, dict):
+            self.problems.append(f"{topic}: message logged at {log_time_ns} ns is not a JSON object; skipped")
+            return
+        kind = msg.get("type")
+        head = rest[0]
+        if kind == "meta" or rest == ["meta"]:
+            self.meta = msg
+        elif kind == "telemetry":
+            self.batches[int(msg["t0"])] = msg
+        elif head in ("tx", "rx") and len(rest) > 1 and rest[1] in LINKS:
+            (self.tx if head == "tx" else self.rx)[rest[1]][int(msg["seq"])] = msg
+        elif kind == "drop":
+            self.drops[msg["link"]][int(msg["seq"])] = msg
+        elif kind == "diag":
+            self.diags.append(msg)
+        elif kind == "event":
+            self.events.append(msg)
+        elif kind == "report":
+            self.reports[str(msg.get("node", rest[0]))] = msg.get("data", {})
+        elif kind == "summary" or rest == ["summary"]:
+            self.summary = msg.get("data", msg)
+        else:
+            key = "/".join(rest)
+            self.unknown_topics[key] = self.unknown_topics.get(key, 0) + 1
+
+    # -- assembling ------------------------------------------------------------------------
+    def _telemetry(self, n: int, m: int, expected: int, problems: list[str]) -> tuple:
+        xs, us, ws, trig, src = [], [], [], [], []
+        T = 0
+        x_next = None
+        while T in self.batches:
+            b = self.batches[T]
+            t1 = int(b["t1"])
+            xs.extend(b["x"]); us.extend(b["u"]); ws.extend(b["w"])
+            trig.extend(b["trigger"]); src.extend(b["source"])
+            x_next = b["x_next"]
+            T = t1
+        if expected and T < expected:
+            problems.append(
+                f"plant telemetry is intact for steps 0..{T - 1} of {expected} ({expected - T} missing:"
+                " the recording is truncated or damaged); analysed the intact prefix")
+        later = sorted(t0 for t0 in self.batches if t0 > T)
+        if later:
+            problems.append(f"{len(later)} telemetry batch(es) after the first gap (step {T}) were ignored")
+        x = np.array(xs, float).reshape(T, n)
+        if x_next is not None:
+            x = np.vstack([x, np.asarray(x_next, float).reshape(1, n)])
+        u = np.array(us, float).reshape(T, m)
+        w = np.array(ws, float).reshape(T, n)
+        fallback = [k for k, s in enumerate(src) if s == "fallback"]
+        return T, x, u, w, fallback
+
+    def _links(self, dt: float, problems: list[str]) -> dict[str, list[LinkMessage]]:
+        out: dict[str, list[LinkMessage]] = {}
+        for link in LINKS:
+            msgs = []
+            for seq in sorted(self.tx[link]):
+                tx = self.tx[link][seq]
+                rx = self.rx[link].get(seq)
+                step = int(tx["t"]) if link == "uplink" else int(tx["plan"]["t"])
+                sent = float(tx["vt"]) * dt
+                if rx is not None:
+                    hop = rx["hop"]
+                    msgs.append(LinkMessage(link, seq, step, sent, float(hop["vt_delivered"]) * dt,
+                                            STATUS_DELIVERED, wire_size(tx), float(hop["delay_ms"]),
+                                            bool(hop["late"]), int(tx.get("answers", -1)), tx.get("reason", "")))
+                else:
+                    status = STATUS_DROPPED if seq in self.drops[link] else STATUS_UNKNOWN
+                    msgs.append(LinkMessage(link, seq, step, sent, None, status, wire_size(tx), None, False,
+                                            int(tx.get("answers", -1)), tx.get("reason", "")))
+            unknown = sum(1 for msg in msgs if msg.status == STATUS_UNKNOWN)
+            if unknown:
+                problems.append(f"{link}: {unknown} message(s) sent with neither delivery nor drop recorded")
+            orphans = (set(self.rx[link]) | set(self.drops[link])) - set(self.tx[link])
+            if orphans:
+                problems.append(f"{link}: {len(orphans)} delivery/drop record(s) for messages never recorded as sent")
+            out[link] = msgs
+        return out
+
+    def _solve_times(self) -> dict[int, float]:
+        """Solve time (s) by the step of the plan it produced, from the controller's diagnostics."""
+        out: dict[int, float] = {}
+        for d in self.diags:
+            data = d.get("data", {})
+            st = data.get("solve_time_s")
+            if st is None and "solve_time_us" in data:
+                st = float(data["solve_time_us"]) * 1e-6
+            t = data.get("t", data.get("plan_t"))
+            if st is not None and t is not None:
+                out[int(t)] = float(st)
+        return out
+
+    def finish(self, label: str | None) -> RunData:
+        problems = list(self.problems)
+        if self.meta is None or not isinstance(self.meta.get("scenario"), dict):
+            raise ValueError(
+                "the recording has no run metadata (ncs/<run>/meta with the scenario): it cannot be "
+                "analysed. Was it written by `ncs run`, and is its beginning intact?")
+        meta = {k: v for k, v in self.meta.items() if k not in ("type", "scenario")}
+        scenario = self.meta["scenario"]
+        dt = float(scenario.get("sampling_period_s", 0.01))
+        n, m = len(scenario["A"]), len(scenario["B"][0])
+        expected = int(self.meta.get("steps", scenario.get("steps", 0)))
+        T, x, u, w, fallback = self._telemetry(n, m, expected, problems)
+        links = self._links(dt, problems)
+        # A trigger instant is a measurement the controller solved on: one plan on the downlink
+        # (SPEC, "What every run reports"); its reason is that of the measurement it answers.
+        reasons = {msg.seq: msg.reason for msg in links["uplink"]}
+        solve_times = self._solve_times()
+        plans, times, why, st = [], [], [], []
+        for seq in sorted(self.tx["downlink"]):
+            tx = self.tx["downlink"][seq]
+            plan = plan_from_wire(tx["plan"], n, m)
+            if plan.t >= T:
+                continue
+            plans.append(plan)
+            times.append(plan.t)
+            why.append(reasons.get(int(tx["answers"]), ""))
+            st.append(solve_times.get(plan.t, math.nan))
+        beyond = sum(1 for tx in self.tx["downlink"].values() if int(tx["plan"]["t"]) >= T)
+        if beyond and T < expected:
+            problems.append(f"{beyond} plan(s) after the intact prefix were left out")
+        if any(r == "" for r in why):
+            problems.append(f"{sum(1 for r in why if r == '')} plan(s) answer a measurement missing from the recording")
+        if plans and all(math.isnan(s) for s in st):
+            problems.append("no solve times in the recording (controller diagnostics missing)")
+        elif any(math.isnan(s) for s in st):
+            problems.append(f"solve times missing for {sum(1 for s in st if math.isnan(s))} plan(s)")
+        if self.foreign:
+            problems.append(f"{self.foreign} message(s) on topics outside ncs/<run>/ were ignored")
+        run = self.run or str(self.meta.get("run_id", "run"))
+        meta.setdefault("run_id", run)
+        meta["scenario"] = scenario.get("name")
+        meta["controller"] = scenario.get("controller")
+        meta["source"] = "mcap"
+        if "terminal_reading" not in meta:
+            meta["terminal_reading"] = scenario.get("options", {}).get("terminal_reading")
+        return RunData(
+            label=label or run, metadata=meta, scenario=scenario, t=np.arange(T), x=x, u=u, w=w,
+            trigger_times=times, trigger_reasons=why, plans=plans, solve_times_s=st,
+            uplink=links["uplink"], downlink=links["downlink"], fallback_steps=fallback,
+            events=self.events, reports=self.reports, problems=problems, summary=self.summary,
+        )
+
+
+def run_data_from_messages(messages: Iterable[tuple[str, int, Any]], *, label: str | None = None) -> RunData:
+    """Build a :class:`RunData` from a recording's ``(topic, log_time_ns, message)`` stream.
+
+    Parameters
+    ----------
+    messages : iterable of (str, int, dict)
+        Decoded messages in any order (everything is keyed by step and sequence number).
+    label : str, optional
+        Defaults to the run id in the topics.
+
+    Raises
+    ------
+    ValueError
+        When the stream holds no run metadata, or messages of more than one run.
+    """
+    b = _Builder()
+    for topic, log_time_ns, msg in messages:
+        b.add(topic, log_time_ns, msg)
+    return b.finish(label)
+
+
+# -- from the single-process simulation -------------------------------------------------------
+def messages_from_trajectory(
+    scenario: Any, traj: Any, seed: int, run_id: str = "sim", batch: int = 100
+) -> list[tuple[str, int, dict]]:
+    """The messages a run over a perfect network (no delay, no loss) records for ``traj``.
+
+    Built with the wire declarations of :mod:`network.messages`, on the keys of
+    :mod:`network.keys`: one measurement and one plan per trigger instant, delivered at once;
+    telemetry in batches of ``batch`` steps; one controller diagnostic per solve.
+
+    Parameters
+    ----------
+    scenario : controller.scenario.Scenario
+    traj : plant.simulation.Trajectory
+    seed : int
+    run_id : str
+    batch : int
+        Telemetry batch length in steps.
+    """
+    from network import messages as wire
+    from network.keys import Keys
+
+    keys = Keys(run_id)
+    dt_ns = int(round(scenario.sampling_period_s * 1e9))
+    scn = scenario.to_dict()
+    T = int(traj.u.shape[0])
+    out: list[tuple[str, int, dict]] = [(keys.meta, 0, {
+        "type": "meta", "run_id": run_id, "scenario": scn, "seed": int(seed), "steps": T,
+        "network": scn.get("network", {}), "mode": "virtual", "versions": {}, "git_commit": None})]
+    reasons: list[str | None] = [None] * T
+    for k, r in zip(traj.trigger_times, traj.trigger_reasons):
+        reasons[k] = r
+    for seq, (tk, reason, plan, st) in enumerate(
+            zip(traj.trigger_times, traj.trigger_reasons, traj.plans, traj.solve_times_s)):
+        ts = int(tk) * dt_ns
+        meas = wire.measurement(seq, int(tk), float(tk), traj.x[tk], reason)
+        out.append((keys.tx_uplink, ts, meas))
+        out.append((keys.rx_uplink, ts, wire.forwarded(meas, 0.0, float(tk), False)))
+        pm = wire.plan_message(seq, seq, float(tk), plan)
+        out.append((keys.diag("controller"), ts, wire.diag("controller", float(tk),
+                                                           {"t": int(tk), "solve_time_s": float(st)})))
+        out.append((keys.tx_downlink, ts, pm))
+        out.append((keys.rx_downlink, ts, wire.forwarded(pm, 0.0, float(tk), False)))
+    for t0 in range(0, T, batch):
+        t1 = min(T, t0 + batch)
+        out.append((keys.telemetry, t1 * dt_ns, {
+            "type": "telemetry", "t0": t0, "t1": t1, "x": traj.x[t0:t1].tolist(),
+            "x_next": traj.x[t1].tolist(), "u": traj.u[t0:t1].tolist(), "w": traj.w[t0:t1].tolist(),
+            "trigger": reasons[t0:t1], "source": ["plan"] * (t1 - t0),
+            "plan_t": [0] * (t1 - t0), "meas_sent": 0, "answers": 0}))
+    out.sort(key=lambda item: item[1])
+    return out
+
+
+def run_data_from_trajectory(scenario: Any, traj: Any, seed: int, *, label: str | None = None) -> RunData:
+    """What a run over a perfect network records, from :func:`plant.simulation.simulate`."""
+    return run_data_from_messages(messages_from_trajectory(scenario, traj, seed), label=label or scenario.name)
+
+
+def is_event_plan(plan: Plan) -> bool:
+    """Whether a plan carries threshold sets (an event-triggered plan)."""
+    return plan.kind == TRIGGER_EVENT and len(plan.G) > 0

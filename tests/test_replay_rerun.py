@@ -1,0 +1,212 @@
+"""Replay of a run in Rerun: what the .rrd holds, that Rerun accepts it, and what it looks like."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rerun.chunk import RrdReader
+
+from controller.polytope import Polytope
+from controller.scenario import builtin
+from plant.simulation import simulate
+from recordings.replay_rerun import ScreenshotError, export_rrd, screenshot
+from recordings.run_data import RunData, run_data_from_trajectory
+
+STEPS = 60
+RERUN = Path(sys.executable).parent / "rerun"
+
+
+@pytest.fixture(scope="module")
+def event_run() -> RunData:
+    scn = builtin("ch2-event")
+    return run_data_from_trajectory(scn, simulate(scn, seed=0, steps=STEPS), 0, label="ch2-event")
+
+
+@pytest.fixture(scope="module")
+def periodic_run() -> RunData:
+    scn = builtin("ch2-periodic")
+    return run_data_from_trajectory(scn, simulate(scn, seed=0, steps=30), 0, label="ch2-periodic")
+
+
+@pytest.fixture(scope="module")
+def event_rrd(event_run, tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("rrd") / "event.rrd"
+    export_rrd(event_run, path)
+    return path
+
+
+def read_back(path: Path) -> dict[str, dict]:
+    """Entity -> {"step": steps, "<component>": values} over the recording's temporal chunks,
+    rows sorted by step (stable), and {"static": {...}} for static data."""
+    out: dict[str, dict] = {}
+    for chunk in RrdReader(path).stream():
+        rb = chunk.to_record_batch()
+        cols = {name: rb.column(name).to_pylist() for name in rb.schema.names if name != "rerun.controls.RowId"}
+        entity = chunk.entity_path.lstrip("/")
+        slot = out.setdefault(entity, {"static": {}})
+        if chunk.is_static:
+            slot["static"].update(cols)
+            continue
+        for name, values in cols.items():
+            slot.setdefault(name, []).extend(values)
+    for slot in out.values():
+        if "step" in slot:
+            order = np.argsort(np.asarray(slot["step"]), kind="stable")
+            for name in list(slot):
+                if name != "static":
+                    slot[name] = [slot[name][i] for i in order]
+    return out
+
+
+def scalars(slot: dict) -> np.ndarray:
+    return np.array([v[0] for v in slot["Scalars:scalars"]])
+
+
+def test_rrd_holds_exactly_the_plant_values_of_the_recording(event_run, event_rrd):
+    data = read_back(event_rrd)
+    for i in range(event_run.n):
+        slot = data[f"plant/state/x{i + 1}"]
+        assert slot["step"] == list(range(STEPS + 1))
+        assert np.array_equal(scalars(slot), event_run.x[:, i])
+    slot = data["plant/input/u1"]
+    assert slot["step"] == list(range(STEPS))
+    assert np.array_equal(scalars(slot), event_run.u[:, 0])
+    for i in range(event_run.n):
+        assert np.array_equal(scalars(data[f"plant/disturbance/w{i + 1}"]), event_run.w[:, i])
+
+
+def test_rrd_holds_exactly_the_controller_values_at_the_trigger_instants(event_run, event_rrd):
+    data = read_back(event_rrd)
+    tk = event_run.trigger_times
+    assert data["controller/lambda/lambda1"]["step"] == tk
+    assert np.array_equal(scalars(data["controller/lambda/lambda1"]), [p.lam[0] for p in event_run.plans])
+    assert np.array_equal(scalars(data["controller/cost"]), [p.cost for p in event_run.plans])
+    assert np.array_equal(scalars(data["controller/H"]), [p.horizon for p in event_run.plans])
+    assert np.array_equal(scalars(data["controller/solve_time_us"]), np.array(event_run.solve_times_s) * 1e6)
+
+
+def test_rrd_holds_every_trigger_with_its_reason(event_run, event_rrd):
+    data = read_back(event_rrd)
+    slot = data["trigger/reason"]
+    assert slot["step"] == event_run.trigger_times
+    assert [t[0] for t in slot["TextLog:text"]] == event_run.trigger_reasons
+    # one inter-event series per reason, together exactly the triggers
+    per_reason = {e.split("/")[1]: d for e, d in data.items() if e.startswith("trigger/") and e != "trigger/reason"}
+    assert set(per_reason) == set(event_run.trigger_reasons)
+    steps = sorted(s for d in per_reason.values() for s in d["step"])
+    assert steps == event_run.trigger_times
+    gaps = dict(zip(event_run.trigger_times, np.diff(event_run.trigger_times, prepend=0)))
+    for reason, d in per_reason.items():
+        assert np.array_equal(scalars(d), [gaps[s] for s in d["step"]])
+
+
+def test_rrd_holds_the_link_counters_delays_and_sizes_of_every_message(event_run, event_rrd):
+    data = read_back(event_rrd)
+    for link in ("uplink", "downlink"):
+        msgs = event_run.messages(link)
+        assert len(msgs) == len(event_run.trigger_times)
+        assert np.array_equal(scalars(data[f"network/{link}/sent"]), np.arange(1, len(msgs) + 1))
+        assert np.array_equal(scalars(data[f"network/{link}/delivered"]), np.arange(1, len(msgs) + 1))
+        assert np.array_equal(scalars(data[f"network/{link}/bytes"]), [m.nbytes for m in msgs])
+        assert np.array_equal(scalars(data[f"network/{link}/delay_ms"]), np.zeros(len(msgs)))
+        assert data[f"network/{link}/sent"]["step"] == [m.step for m in msgs]
+        assert f"network/{link}/dropped" not in data  # nothing was dropped
+
+
+def test_rrd_has_both_timelines_with_sim_time_in_virtual_seconds(event_run, event_rrd):
+    data = read_back(event_rrd)
+    slot = data["plant/state/x1"]
+    # durations come back as ns integers or timedeltas; both convert through numpy
+    sim = np.array(slot["sim_time"], dtype="timedelta64[ns]").astype(np.int64)
+    assert np.array_equal(sim, np.round(np.arange(STEPS + 1) * event_run.dt * 1e9).astype(np.int64))
+
+
+def test_phase_plane_draws_each_threshold_polytope_around_its_nominal_prediction(event_run, event_rrd):
+    data = read_back(event_rrd)
+    nominal = data["phase/plan/nominal"]
+    assert nominal["step"] == event_run.trigger_times
+    plan = next(p for p in event_run.plans if p.horizon > 1 and p.G)
+    k = event_run.trigger_times.index(plan.t)
+    assert np.allclose(np.array(nominal["LineStrips2D:strips"][k][0]), plan.nominal[:, :2])
+    strips = data["phase/plan/thresholds"]["LineStrips2D:strips"][k]
+    assert len(strips) == plan.horizon - 1
+    for i, strip in enumerate(strips, start=1):
+        V = np.array(strip)
+        assert np.allclose(V[0], V[-1])  # closed
+        # positions travel as float32 in Rerun: about 1e-6 relative at |x| ~ 30
+        e = V - plan.nominal[i]
+        assert np.all(e @ plan.G[i - 1].T <= plan.g[i - 1] + 1e-4)
+        # every vertex lies on the boundary of the threshold set
+        assert np.all(np.max(e @ plan.G[i - 1].T - plan.g[i - 1], axis=1) > -1e-4)
+    X = Polytope(np.array(event_run.scenario["X"]["H"]), np.array(event_run.scenario["X"]["h"]))
+    Xv = np.array(data["phase/X"]["static"]["LineStrips2D:strips"][0][0])
+    assert np.all(X.contains(Xv, tol=1e-9))
+
+
+def test_rerun_rrd_verify_accepts_the_export(event_rrd, periodic_run, event_run, tmp_path):
+    both = tmp_path / "both.rrd"
+    export_rrd([periodic_run, event_run], both)
+    res = subprocess.run([str(RERUN), "rrd", "verify", str(event_rrd), str(both)],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stdout + res.stderr
+
+
+def test_two_recordings_replay_side_by_side_under_their_labels(periodic_run, event_run, tmp_path):
+    path = tmp_path / "both.rrd"
+    export_rrd([periodic_run, event_run], path)
+    reader = RrdReader(path)
+    assert len(reader.recordings()) == 1 and len(reader.blueprints()) == 1
+    data = read_back(path)
+    for run in (periodic_run, event_run):
+        slot = data[f"{run.label}/plant/state/x1"]
+        assert np.array_equal(scalars(slot), run.x[:, 0])
+        assert data[f"{run.label}/trigger/reason"]["step"] == run.trigger_times
+    assert not any(e.startswith("plant/") for e in data)
+
+
+def test_export_refuses_two_runs_with_the_same_label(event_run, tmp_path):
+    with pytest.raises(ValueError, match="distinct labels"):
+        export_rrd([event_run, event_run], tmp_path / "x.rrd")
+
+
+def _ensure_vulkan() -> str | None:
+    """None when a Vulkan driver is present (installing Debian's mesa-vulkan-drivers if we
+    can), else the reason to skip."""
+    icd = Path("/usr/share/vulkan/icd.d")
+    if icd.is_dir() and any(icd.glob("lvp_icd*.json")):
+        return None
+    apt = shutil.which("apt-get")
+    if apt is None:
+        return "no Vulkan driver and no apt-get to install mesa-vulkan-drivers"
+    import os
+
+    if os.geteuid() != 0:
+        return "no Vulkan driver, and installing mesa-vulkan-drivers needs root"
+    res = subprocess.run([apt, "install", "-y", "mesa-vulkan-drivers"], capture_output=True, text=True,
+                         timeout=600)
+    if res.returncode != 0 or not any(icd.glob("lvp_icd*.json")):
+        return f"could not install mesa-vulkan-drivers: {res.stderr.strip()[-300:]}"
+    return None
+
+
+def test_headless_screenshot_of_a_replay_is_produced_and_not_blank(event_rrd, tmp_path):
+    reason = _ensure_vulkan()
+    if reason:
+        pytest.skip(reason)
+    import matplotlib.image as mpimg
+
+    try:
+        out = screenshot(event_rrd, tmp_path / "shot.png", width=1280, height=720)
+    except ScreenshotError as exc:
+        pytest.fail(str(exc))
+    img = mpimg.imread(out)
+    assert img.shape[0] >= 720 and img.shape[1] >= 1280
+    rgb = (img[..., :3] * 255).astype(np.uint8).reshape(-1, 3)
+    colours = np.unique(rgb, axis=0)
+    assert len(colours) > 200  # plots, text and the phase plane, not a flat frame
+    assert rgb.std() > 10
