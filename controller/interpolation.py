@@ -539,7 +539,7 @@ class InterpolationMPC:
         if lam is None:
             u = self._saturate(d.K[0] @ x)
             plan = Plan(t=t, inputs=u[None, :], nominal=np.vstack([x, d.A @ x + d.B @ u]),
-                        kind=TRIGGER_SCHEDULED, lam=np.zeros(d.v), cost=float("nan"), status="fallback",
+                        kind=TRIGGER_SCHEDULED, lam=np.zeros(d.v), cost=0.0, status="fallback",
                         iterations=iters, note=f"QP {status}; applied sat(K_0 x); reading={d.terminal_reading}")
         else:
             us, xs = self.nominal(x, lam)

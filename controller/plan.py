@@ -44,7 +44,8 @@ class Plan:
     lam : ndarray, shape (v,)
         Interpolation weights lambda* (chapter 2); empty otherwise.
     cost : float
-        Optimal value of the online problem.
+        Optimal value of the online problem (0.0 and meaningless when status is not
+        ``"optimal"``: the wire format carries no NaN).
     status : str
         ``"optimal"`` or ``"fallback"`` (the optimisation failed; see ``note``).
     iterations : int
