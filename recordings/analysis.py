@@ -1,0 +1,226 @@
+"""Trigger-timing analysis of recorded runs, from the recording alone.
+
+:func:`analyze` gives, for one :class:`~recordings.run_data.RunData`, the summary of
+:func:`recordings.metrics.run_summary` (the keys ``ncs run --json`` and ``ncs simulate --json``
+print, computed by the same function, so they agree by construction) plus what only a recording
+shows: the inter-event time distribution, transmissions and bytes per link, observed delays,
+drops and recoveries, fallbacks, and whether the recording is intact.
+
+:func:`comparison_table` lays several analyses side by side; :func:`write_plots` draws
+communication against performance and the inter-event histograms (matplotlib, Agg backend).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from recordings.metrics import run_summary
+from recordings.run_data import LINKS, STATUS_DELIVERED, STATUS_DROPPED, STATUS_UNKNOWN, RunData
+
+# The chapter-2 controllers' default reading of (2.13h) (controller/interpolation.py), used
+# when neither the recording's metadata nor the scenario's options name one.
+CH2_CONTROLLERS = ("event", "periodic")
+CH2_DEFAULT_TERMINAL_READING = "x-block"
+
+
+def terminal_reading(run: RunData) -> str | None:
+    """Which reading of (2.13h) the run used, as far as the recording says."""
+    if run.metadata.get("terminal_reading") is not None:
+        return run.metadata["terminal_reading"]
+    reported = run.reports.get("controller", {}).get("terminal_reading")
+    if reported is not None:
+        return reported
+    opts = run.scenario.get("options", {}) or {}
+    if "terminal_reading" in opts:
+        return opts["terminal_reading"]
+    if run.scenario.get("controller") in CH2_CONTROLLERS:
+        return CH2_DEFAULT_TERMINAL_READING
+    return None
+
+
+def shared_summary(run: RunData) -> dict:
+    """The keys of ``ncs run --json`` that a recording determines, via :func:`run_summary`."""
+    plans = run.plans
+    controller = run.scenario.get("controller", run.metadata.get("controller"))
+    return run_summary(
+        scenario=run.scenario.get("name", run.metadata.get("scenario", "")),
+        controller=controller,
+        seed=int(run.metadata.get("seed", run.scenario.get("seed", 0))),
+        x=run.x,
+        u=run.u,
+        trigger_times=run.trigger_times,
+        Q=run.matrix("Q"),
+        R=run.matrix("R"),
+        X=run.polytope("X"),
+        U=run.polytope("U"),
+        lambda_first=[float(v) for v in plans[0].lam] if plans and plans[0].lam.size else None,
+        infeasible_solves=sum(1 for p in plans if p.status != "optimal"),
+        terminal_reading=terminal_reading(run),
+        solve_times_s=[s for s in run.solve_times_s if np.isfinite(s)],
+        horizons=[p.horizon for p in plans] if controller not in CH2_CONTROLLERS else None,
+    )
+
+
+def _stats(values: Sequence[float]) -> dict:
+    v = np.asarray(values, float)
+    if v.size == 0:
+        return {"mean": None, "median": None, "p99": None, "max": None}
+    return {"mean": float(v.mean()), "median": float(np.median(v)), "p99": float(np.percentile(v, 99)),
+            "max": float(v.max())}
+
+
+def link_summary(run: RunData, link: str) -> dict:
+    """Transmissions, bytes, delays and losses of one link.
+
+    The counter names are those of the shim's own counters (``network.shim.LinkCounters``):
+    ``sent``, ``delivered``, ``dropped``, ``late``, ``bytes``, ``bytes_delivered``,
+    ``mean_delay_ms``; ``unknown`` counts messages whose fate the recording does not show,
+    ``delayed`` those delivered with a positive delay, and ``delay_ms`` the observed
+    delay's distribution (delivered minus sent).
+    """
+    msgs = run.messages(link)
+    delivered = [m for m in msgs if m.status == STATUS_DELIVERED]
+    delays = [m.delay_ms if m.delay_ms is not None else m.delay_s * 1e3 for m in delivered]
+    return {
+        "sent": len(msgs),
+        "delivered": len(delivered),
+        "dropped": sum(1 for m in msgs if m.status == STATUS_DROPPED),
+        "unknown": sum(1 for m in msgs if m.status == STATUS_UNKNOWN),
+        "late": sum(1 for m in delivered if m.late),
+        "delayed": sum(1 for d in delays if d > 0),
+        "bytes": int(sum(m.nbytes for m in msgs)),
+        "bytes_delivered": int(sum(m.nbytes for m in delivered)),
+        "mean_delay_ms": float(np.mean(delays)) if delays else 0.0,
+        "delay_ms": _stats(delays),
+    }
+
+
+def analyze(run: RunData) -> dict:
+    """Everything ``ncs analyze --json`` prints for one recording.
+
+    The keys of :func:`recordings.metrics.run_summary` come first and equal the run's own
+    summary; then ``inter_event`` (distribution), ``trigger_reasons`` (counts), ``links``
+    (per link, :func:`link_summary`), ``recoveries``, ``fallback_steps``, ``events``
+    (counts by kind), ``label``, ``intact`` and ``problems`` (what is damaged or missing).
+    """
+    out = shared_summary(run)
+    gaps = out["inter_event_times"]
+    hist = Counter(int(g) for g in gaps)
+    out["inter_event"] = {
+        "histogram": {str(k): hist[k] for k in sorted(hist)},
+        "mean": float(np.mean(gaps)) if gaps else None,
+        "median": float(np.median(gaps)) if gaps else None,
+        "min": int(min(gaps)) if gaps else None,
+        "max": int(max(gaps)) if gaps else None,
+    }
+    out["trigger_reasons"] = dict(Counter(run.trigger_reasons))
+    out["links"] = {link: link_summary(run, link) for link in LINKS}
+    out["recoveries"] = sum(1 for r in run.trigger_reasons if r == "recovery")
+    out["fallback_steps"] = len(run.fallback_steps)
+    out["events"] = dict(Counter(str(e.get("kind", "?")) for e in run.events))
+    out["label"] = run.label
+    out["intact"] = run.intact
+    out["problems"] = list(run.problems)
+    return out
+
+
+# -- several recordings -------------------------------------------------------------------------
+TABLE_COLUMNS = (
+    ("recording", lambda a: a["label"]),
+    ("controller", lambda a: a["controller"]),
+    ("steps", lambda a: a["steps"]),
+    ("Jp", lambda a: f"{a['Jp']:.4f}"),
+    ("solves", lambda a: a["solves"]),
+    ("avg period", lambda a: "-" if a["avg_sampling_period"] is None else f"{a['avg_sampling_period']:.4f}"),
+    ("trig<30", lambda a: a["triggers_first_30"]),
+    ("up sent", lambda a: a["links"]["uplink"]["sent"]),
+    ("up bytes", lambda a: a["links"]["uplink"]["bytes"]),
+    ("down sent", lambda a: a["links"]["downlink"]["sent"]),
+    ("down bytes", lambda a: a["links"]["downlink"]["bytes"]),
+    ("dropped", lambda a: a["links"]["uplink"]["dropped"] + a["links"]["downlink"]["dropped"]),
+    ("delay ms", lambda a: _fmt(a["links"]["uplink"]["delay_ms"]["max"], a["links"]["downlink"]["delay_ms"]["max"])),
+    ("recov", lambda a: a["recoveries"]),
+    ("viol", lambda a: a["constraint_violations"]),
+    ("infeas", lambda a: a["infeasible_solves"]),
+    ("solve us", lambda a: "-" if a["solve_time_us"]["median"] is None else f"{a['solve_time_us']['median']:.0f}"),
+    ("intact", lambda a: "yes" if a["intact"] else "NO"),
+)
+
+
+def _fmt(*maxima: float | None) -> str:
+    vals = [m for m in maxima if m is not None]
+    return "-" if not vals else f"{max(vals):.2f}"
+
+
+def comparison_table(analyses: Sequence[dict]) -> str:
+    """One row per recording: performance against communication, as aligned text.
+
+    Recordings that are not intact are listed under the table with what is wrong.
+    """
+    header = [name for name, _ in TABLE_COLUMNS]
+    rows = [[str(f(a)) for _, f in TABLE_COLUMNS] for a in analyses]
+    widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(header)]
+    lines = ["  ".join(h.ljust(w) for h, w in zip(header, widths)),
+             "  ".join("-" * w for w in widths)]
+    lines += ["  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths))) for r in rows]
+    for a in analyses:
+        for p in a["problems"]:
+            lines.append(f"{a['label']}: {p}")
+    return "\n".join(lines)
+
+
+def write_plots(analyses: Sequence[dict], out_dir: str | Path) -> list[Path]:
+    """Communication vs performance and inter-event histograms, as PNG files in ``out_dir``.
+
+    Returns the paths written: ``communication_vs_performance.png`` (Jp against the
+    transmissions per step, both links) and ``inter_event_histogram.png``.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=110)
+    for a in analyses:
+        per_step = (a["links"]["uplink"]["sent"] + a["links"]["downlink"]["sent"]) / max(a["steps"], 1)
+        ax.scatter([per_step], [a["Jp"]], s=40, zorder=3)
+        ax.annotate(a["label"], (per_step, a["Jp"]), textcoords="offset points", xytext=(5, 5), fontsize=8)
+    ax.set_xlabel("transmissions per step (uplink + downlink)")
+    ax.set_ylabel("Jp")
+    ax.set_title("communication vs performance")
+    ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    p = out / "communication_vs_performance.png"
+    fig.savefig(p)
+    plt.close(fig)
+    paths.append(p)
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=110)
+    longest = max((max(a["inter_event_times"], default=1) for a in analyses), default=1)
+    bins = np.arange(0.5, longest + 1.5, 1.0)
+    k = max(len(analyses), 1)
+    width = 0.8 / k
+    for i, a in enumerate(analyses):
+        counts, _ = np.histogram(a["inter_event_times"], bins=bins)
+        centers = np.arange(1, longest + 1) - 0.4 + width * (i + 0.5)
+        ax.bar(centers, counts, width=width, label=a["label"])
+    ax.set_xlabel("inter-event time (steps)")
+    ax.set_ylabel("count")
+    ax.set_xticks(np.arange(1, longest + 1))
+    ax.set_title("inter-event times")
+    ax.legend(fontsize=8)
+    ax.grid(True, axis="y", alpha=0.3)
+    fig.tight_layout()
+    p = out / "inter_event_histogram.png"
+    fig.savefig(p)
+    plt.close(fig)
+    paths.append(p)
+    return paths

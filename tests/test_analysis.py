@@ -1,0 +1,137 @@
+"""Trigger-timing analysis from a recording alone: equal to the run's own summary, honest about damage."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+
+import pytest
+
+from controller.scenario import build_controller, builtin
+from network import messages as wire
+from network.keys import Keys
+from plant.simulation import simulate, summarize
+from recordings.analysis import analyze, comparison_table, write_plots
+from recordings.metrics import run_summary
+from recordings.run_data import messages_from_trajectory, run_data_from_messages
+
+STEPS = 60
+
+
+def _simulated(name: str, steps: int = STEPS, seed: int = 0):
+    scn = builtin(name)
+    ctrl = build_controller(scn)
+    traj = simulate(scn, seed=seed, steps=steps, controller=ctrl)
+    return scn, ctrl, traj
+
+
+@pytest.fixture(scope="module")
+def event_case():
+    scn, ctrl, traj = _simulated("ch2-event")
+    return scn, traj, summarize(scn, traj, 0, ctrl), messages_from_trajectory(scn, traj, 0, run_id="ev", batch=10)
+
+
+@pytest.fixture(scope="module")
+def self_case():
+    scn, ctrl, traj = _simulated("ch3-self", steps=40)
+    return scn, traj, summarize(scn, traj, 0, ctrl), messages_from_trajectory(scn, traj, 0, run_id="st", batch=10)
+
+
+def _json_roundtrip(messages):
+    """What a JSON recording gives back (floats round-trip exactly through repr)."""
+    return [(t, ts, json.loads(wire.encode(m))) for t, ts, m in messages]
+
+
+def test_analysis_of_a_recording_equals_the_runs_own_summary(event_case):
+    _, _, own, msgs = event_case
+    a = analyze(run_data_from_messages(_json_roundtrip(msgs)))
+    assert {k: a[k] for k in own} == own
+
+
+def test_analysis_of_a_self_triggered_recording_reports_its_horizons(self_case):
+    _, _, own, msgs = self_case
+    a = analyze(run_data_from_messages(_json_roundtrip(msgs)))
+    assert "H" in own
+    assert {k: a[k] for k in own} == own
+
+
+def test_every_trigger_is_one_uplink_measurement_and_one_downlink_plan(event_case):
+    _, traj, own, msgs = event_case
+    a = analyze(run_data_from_messages(msgs))
+    for link, kind in (("uplink", "measurement"), ("downlink", "plan")):
+        sizes = [len(wire.encode(m)) for t, _, m in msgs if t.endswith(f"/tx/{link}/{kind}")]
+        s = a["links"][link]
+        assert s["sent"] == s["delivered"] == own["solves"] == len(sizes)
+        assert s["dropped"] == s["unknown"] == s["delayed"] == 0
+        assert s["bytes"] == s["bytes_delivered"] == sum(sizes)
+        assert s["delay_ms"]["max"] == 0.0
+    assert sum(a["inter_event"]["histogram"].values()) == own["solves"] - 1
+    assert a["trigger_reasons"] == dict(Counter(traj.trigger_reasons))
+    assert a["intact"] and a["problems"] == []
+
+
+def test_observed_delays_and_drops_are_read_off_the_two_hops(event_case):
+    scn, _, _, msgs = event_case
+    keys = Keys("ev")
+    dt_steps_per_ms = 1.0 / (1000 * scn.sampling_period_s)
+    out = []
+    for topic, ts, m in msgs:
+        if topic == keys.rx_uplink and m["seq"] == 2:
+            out.append((keys.drop_uplink, ts, {"type": "drop", "link": "uplink", "seq": 2, "answers": 2,
+                                               "vt": m["vt"], "model": "bernoulli"}))
+            continue
+        if topic == keys.rx_downlink and m["seq"] == 3:
+            m = wire.forwarded({k: v for k, v in m.items() if k != "hop"} | {"type": "plan"}, 4.0,
+                               m["vt"] + 4.0 * dt_steps_per_ms, True)
+        out.append((topic, ts, m))
+    a = analyze(run_data_from_messages(out))
+    up, down = a["links"]["uplink"], a["links"]["downlink"]
+    assert (up["dropped"], up["delivered"]) == (1, up["sent"] - 1)
+    assert (down["delayed"], down["late"]) == (1, 1)
+    assert down["delay_ms"]["max"] == pytest.approx(4.0)
+    assert down["bytes_delivered"] == down["bytes"]
+
+
+def test_a_truncated_recording_is_analysed_up_to_the_damage_and_says_so(event_case):
+    scn, traj, _, msgs = event_case
+    cut = 30
+    kept = [(t, ts, m) for t, ts, m in msgs
+            if not (m["type"] == "telemetry" and m["t0"] >= cut)
+            and not (m["type"] == "measurement_rx" and m["t"] >= cut - 5)]
+    run = run_data_from_messages(kept)
+    a = analyze(run)
+    assert a["steps"] == cut and not a["intact"]
+    assert any("intact for steps 0..29 of 60" in p for p in a["problems"])
+    assert any("uplink" in p and "neither delivery nor drop" in p for p in a["problems"])
+    ref = run_summary(scenario=scn.name, controller=scn.controller, seed=0, x=traj.x[: cut + 1], u=traj.u[:cut],
+                      trigger_times=[t for t in traj.trigger_times if t < cut], Q=scn.Q, R=scn.R, X=scn.X, U=scn.U,
+                      lambda_first=None, infeasible_solves=0, terminal_reading=None, solve_times_s=[])
+    assert a["Jp"] == ref["Jp"] and a["trigger_times"] == ref["trigger_times"]
+    assert a["links"]["uplink"]["unknown"] > 0
+
+
+def test_a_recording_without_metadata_is_refused_with_what_to_check(event_case):
+    *_, msgs = event_case
+    with pytest.raises(ValueError, match="no run metadata"):
+        run_data_from_messages([m for m in msgs if m[2]["type"] != "meta"])
+
+
+def test_a_recording_mixing_runs_is_refused(event_case):
+    *_, msgs = event_case
+    other = [(t.replace("ncs/ev/", "ncs/other/"), ts, m) for t, ts, m in msgs[:5]]
+    with pytest.raises(ValueError, match="mixes runs"):
+        run_data_from_messages(msgs + other)
+
+
+def test_comparison_table_has_one_row_per_recording_and_lists_damage(event_case, tmp_path):
+    _, _, _, msgs = event_case
+    good = analyze(run_data_from_messages(msgs, label="event"))
+    bad = analyze(run_data_from_messages([m for m in msgs if not (m[2]["type"] == "telemetry" and m[2]["t0"] >= 30)],
+                                         label="event-cut"))
+    table = comparison_table([good, bad]).splitlines()
+    assert table[0].split()[:3] == ["recording", "controller", "steps"]
+    assert table[2].startswith("event ") and table[3].startswith("event-cut ")
+    assert any(line.startswith("event-cut: plant telemetry is intact") for line in table[4:])
+    paths = write_plots([good, bad], tmp_path / "plots")
+    assert [p.name for p in paths] == ["communication_vs_performance.png", "inter_event_histogram.png"]
+    assert all(p.stat().st_size > 5000 and p.read_bytes()[:4] == b"\x89PNG" for p in paths)
