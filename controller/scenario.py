@@ -138,6 +138,8 @@ class Scenario:
 def _jsonable(d: dict) -> dict:
     out = {}
     for k, v in d.items():
+        if k.startswith("_"):
+            continue  # private runtime hooks (e.g. "_plant_factory", a callable) are not data
         if isinstance(v, np.ndarray):
             out[k] = v.tolist()
         elif isinstance(v, dict):
@@ -350,6 +352,35 @@ register_builtin("ch2-event", "Thesis ch. 2 example (2.44): dynamic event-trigge
 register_builtin("ch2-periodic", "Thesis ch. 2 example (2.44): the same MPC solved every step", _ch2("periodic"))
 
 
+# Chapter 3 example (ours: the thesis' section 3.6 is missing from our copy, SPEC): the chapter 2
+# system with V = W, Q = I, R = 1, N = 5 and x(0) = [-10, 4] (feasible for every H with LQR K).
+def _ch3(controller: str, beta: float) -> Callable[[], Scenario]:
+    def make() -> Scenario:
+        return scenario_from_mapping({**THESIS_CH2, "name": controller, "controller": controller,
+                                      "gains": ["lqr"], "Gamma": 0.0, "x0": [-10.0, 4.0],
+                                      "options": {"beta": beta, "h_rule": "min"}})
+    return make
+
+
+def _ch3_nonlinear(controller: str) -> Callable[[], Scenario]:
+    def make() -> Scenario:
+        from plant.chen_allgower import chen_allgower_scenario
+
+        # the periodic baseline is the standard min-max (beta = 1), SPEC
+        return chen_allgower_scenario(controller, beta=1.0 if controller.endswith("periodic") else 5.0)
+    return make
+
+
+register_builtin("ch3-self", "Ch. 3 (ours): self-triggered min-max MPC, linear example", _ch3("ch3-self", 5.0))
+register_builtin("ch3-periodic", "Ch. 3 (ours): periodic min-max MPC (H = 1, beta = 1)", _ch3("ch3-periodic", 1.0))
+register_builtin("ch3-tube-self", "Ch. 3 (ours): tube-based self-triggered MPC baseline (Brunner et al. 2016)",
+                 _ch3("ch3-tube-self", 5.0))
+register_builtin("ch3-nonlinear-self", "Ch. 3 (ours): self-triggered min-max MPC, Chen-Allgower system",
+                 _ch3_nonlinear("ch3-nonlinear-self"))
+register_builtin("ch3-nonlinear-periodic", "Ch. 3 (ours): periodic min-max MPC, Chen-Allgower system",
+                 _ch3_nonlinear("ch3-nonlinear-periodic"))
+
+
 # -- controllers ----------------------------------------------------------------------------
 def _build_ch2(scn: Scenario):
     from controller.interpolation import InterpolationMPC
@@ -357,9 +388,32 @@ def _build_ch2(scn: Scenario):
     return InterpolationMPC.from_scenario(scn)
 
 
+def _build_ch3(scn: Scenario):
+    from controller.minmax import SelfTriggeredMinMaxMPC
+
+    return SelfTriggeredMinMaxMPC.from_scenario(scn)
+
+
+def _build_ch3_tube(scn: Scenario):
+    from controller.tube_self import TubeSelfTriggeredMPC
+
+    return TubeSelfTriggeredMPC.from_scenario(scn)
+
+
+def _build_ch3_nonlinear(scn: Scenario):
+    from controller.nonlinear_minmax import NonlinearMinMaxMPC
+
+    return NonlinearMinMaxMPC.from_scenario(scn)
+
+
 CONTROLLERS: dict[str, Callable[[Scenario], Any]] = {
     "event": _build_ch2,
     "periodic": _build_ch2,
+    "ch3-self": _build_ch3,
+    "ch3-periodic": _build_ch3,
+    "ch3-tube-self": _build_ch3_tube,
+    "ch3-nonlinear-self": _build_ch3_nonlinear,
+    "ch3-nonlinear-periodic": _build_ch3_nonlinear,
 }
 
 

@@ -61,6 +61,9 @@ def simulate(
     steps = scn.steps if steps is None else steps
     ctrl = build_controller(scn) if controller is None else controller
     plant = make_plant(scn)
+    if hasattr(plant, "seed_uncertainty"):
+        # plants with parametric uncertainty (plant/chen_allgower.py) draw it from the run's seed
+        plant.seed_uncertainty(seed)
     w = disturbance_sequence(scn, seed, steps)
     x = np.zeros((steps + 1, scn.n))
     u = np.zeros((steps, scn.m))
