@@ -19,6 +19,8 @@ initial error fed back through the open-loop phase, SPEC).
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 from controller.minmax import MinMaxSettings, SelfTriggeredMinMaxMPC
 
 
@@ -31,10 +33,6 @@ class TubeSelfTriggeredMPC(SelfTriggeredMinMaxMPC):
 
     family = "ch3-tube-self"
 
-    @classmethod
-    def from_data(cls, A, B, Q, R, X, U, V, N, K=None, settings: MinMaxSettings | None = None,
-                  P=None, sigma=None):
-        s = settings or MinMaxSettings()
-        s = MinMaxSettings(beta=s.beta, horizons=s.horizons, h_rule=s.h_rule, tie_tol=s.tie_tol,
-                           worst_case=False)
-        return super().from_data(A, B, Q, R, X, U, V, N, K, s, P, sigma)
+    def __init__(self, A, B, Q, R, X, U, V, N, K, P, sigma, Xf, settings: MinMaxSettings) -> None:
+        # the baseline's cost is nominal whatever the settings say
+        super().__init__(A, B, Q, R, X, U, V, N, K, P, sigma, Xf, replace(settings, worst_case=False))
