@@ -37,6 +37,7 @@ from typing import Sequence
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+from scipy.spatial import ConvexHull, HalfspaceIntersection, QhullError
 
 from controller.polytope import Polytope, SetError
 from recordings.run_data import LINKS, STATUS_DELIVERED, STATUS_DROPPED, LinkMessage, RunData, is_event_plan
@@ -96,6 +97,28 @@ def _path(prefix: str, rest: str) -> str:
 def _delay_ms(msg: LinkMessage) -> float:
     """The shim's own delay figure when recorded, else delivered minus sent."""
     return float(msg.delay_ms) if msg.delay_ms is not None else float(msg.delay_s) * 1e3
+
+
+def threshold_polygon(G: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """Vertices (counter-clockwise) of the 2-D threshold set ``{e : G e <= g}``.
+
+    The same polygon as ``Polytope(G, g).polygon()``; when ``g > 0`` the origin (no deviation)
+    is an interior point, so qhull runs directly without the Chebyshev-centre LP, which is
+    most of the cost when thousands of plans are drawn. Otherwise it defers to
+    :meth:`controller.polytope.Polytope.polygon`.
+    """
+    G, g = np.asarray(G, float), np.asarray(g, float)
+    if G.shape[1] != 2:
+        raise SetError("threshold_polygon() needs 2-D threshold sets")
+    if np.all(g > 1e-9 * max(1.0, float(np.abs(g).max()))):
+        try:
+            hs = HalfspaceIntersection(np.hstack([G, -g[:, None]]), np.zeros(2))
+            V = hs.intersections
+            V = np.unique(np.round(V[np.all(np.isfinite(V), axis=1)], 10), axis=0)
+            return V[ConvexHull(V).vertices]
+        except QhullError:
+            pass  # degenerate (e.g. unbounded): the exact route below says what is wrong
+    return Polytope(G, g).polygon()
 
 
 def _closed(V: np.ndarray) -> np.ndarray:
@@ -298,7 +321,7 @@ class _Logger:
                     key = np.asarray(G, float).tobytes() + np.asarray(g, float).tobytes()
                     if key not in cache:
                         try:
-                            cache[key] = Polytope(np.asarray(G, float), np.asarray(g, float)).polygon()
+                            cache[key] = threshold_polygon(G, g)
                         except (SetError, ValueError):
                             # An empty or unbounded threshold set has no polygon to draw.
                             cache[key] = None

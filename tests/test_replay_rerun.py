@@ -210,3 +210,17 @@ def test_headless_screenshot_of_a_replay_is_produced_and_not_blank(event_rrd, tm
     colours = np.unique(rgb, axis=0)
     assert len(colours) > 200  # plots, text and the phase plane, not a flat frame
     assert rgb.std() > 10
+
+
+def test_threshold_polygons_are_those_of_the_polytope_module(event_run):
+    from recordings.replay_rerun import threshold_polygon
+
+    def canonical(V):
+        return np.roll(V, -np.lexsort((V[:, 1], V[:, 0]))[0], axis=0)
+
+    sets = [(G, g) for p in event_run.plans[:10] for G, g in zip(p.G, p.g)]
+    assert sets
+    for G, g in sets:
+        fast, exact = threshold_polygon(G, g), Polytope(G, g).polygon()
+        assert fast.shape == exact.shape
+        assert np.allclose(canonical(fast), canonical(exact), atol=1e-9)

@@ -1,0 +1,113 @@
+"""Benchmark (printed): replay time of recordings of 10^3, 10^4 and 10^5 steps.
+
+``python -m recordings.bench_replay [--steps 1000 10000 100000] [--base 1000]``
+
+A run of the thesis' event-triggered controller (``ch2-event``, seed 0) is simulated once for
+``--base`` steps and tiled to each length (plans and trigger instants shifted), so every length
+has the same trigger density as a real run without paying for 10^5 solves. For each length it
+times, separately: writing the MCAP recording (when the recorder's writer is available),
+reading it back into :class:`~recordings.run_data.RunData`, the analysis, and the Rerun export
+(with the default cap on drawn threshold polytopes, and without the phase-plane overlays).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from controller.scenario import builtin
+from plant.simulation import Trajectory, simulate
+from recordings.analysis import analyze
+from recordings.replay_rerun import MAX_PLAN_OVERLAYS, export_rrd
+from recordings.run_data import messages_from_trajectory, run_data_from_messages
+
+
+def tiled(traj: Trajectory, steps: int) -> Trajectory:
+    """``traj`` repeated (shifted in time) up to ``steps`` steps."""
+    T = traj.u.shape[0]
+    reps = -(-steps // T)
+    x = np.vstack([traj.x[:T]] * reps + [traj.x[T:T + 1]])[: steps + 1]
+    u = np.vstack([traj.u] * reps)[:steps]
+    w = np.vstack([traj.w] * reps)[:steps]
+    out = Trajectory(x=x, u=u, w=w)
+    for r in range(reps):
+        for t, reason, plan, st in zip(traj.trigger_times, traj.trigger_reasons, traj.plans, traj.solve_times_s):
+            k = t + r * T
+            if k < steps:
+                out.trigger_times.append(k)
+                out.trigger_reasons.append(reason)
+                out.plans.append(dataclasses.replace(plan, t=k))
+                out.solve_times_s.append(st)
+    return out
+
+
+def _write_mcap(messages, path: Path) -> bool:
+    """Write through the recorder's MCAP writer if it is available (False otherwise)."""
+    try:
+        from recordings import mcap_io
+    except ImportError:
+        return False
+    mcap_io.write_messages(path, messages)
+    return True
+
+
+def _read_mcap(path: Path):
+    from recordings import mcap_io
+
+    return mcap_io.read_recording(path).messages
+
+
+def bench(steps_list: list[int], base: int) -> list[dict]:
+    scn = builtin("ch2-event")
+    t0 = time.perf_counter()
+    traj = simulate(scn, seed=0, steps=base)
+    print(f"simulated ch2-event for {base} steps in {time.perf_counter() - t0:.1f} s "
+          f"({len(traj.trigger_times)} triggers); tiling to each length")
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for steps in steps_list:
+            tr = tiled(traj, steps)
+            msgs = messages_from_trajectory(scn, tr, 0, run_id=f"bench{steps}")
+            row = {"steps": steps, "triggers": len(tr.trigger_times), "messages": len(msgs)}
+            mcap = Path(tmp) / f"bench{steps}.mcap"
+            t = time.perf_counter()
+            wrote = _write_mcap(msgs, mcap)
+            if wrote:
+                row["write_mcap_s"] = time.perf_counter() - t
+                row["mcap_MB"] = mcap.stat().st_size / 1e6
+                t = time.perf_counter()
+                msgs = list(_read_mcap(mcap))
+                row["read_mcap_s"] = time.perf_counter() - t
+            t = time.perf_counter()
+            run = run_data_from_messages(msgs)
+            row["build_s"] = time.perf_counter() - t
+            t = time.perf_counter()
+            analyze(run)
+            row["analyze_s"] = time.perf_counter() - t
+            rep = export_rrd(run, Path(tmp) / f"bench{steps}.rrd", max_plan_overlays=MAX_PLAN_OVERLAYS)
+            row["export_rrd_s"] = rep.seconds
+            row["rrd_MB"] = (Path(tmp) / f"bench{steps}.rrd").stat().st_size / 1e6
+            rep = export_rrd(run, Path(tmp) / f"bench{steps}-plain.rrd", max_plan_overlays=0)
+            row["export_rrd_no_overlays_s"] = rep.seconds
+            rows.append(row)
+            print("  " + ", ".join(f"{k} {v:.2f}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()),
+                  flush=True)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m recordings.bench_replay", description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, nargs="+", default=[1000, 10_000, 100_000])
+    ap.add_argument("--base", type=int, default=1000, help="steps actually simulated (then tiled)")
+    args = ap.parse_args(argv)
+    bench(args.steps, args.base)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
