@@ -1,0 +1,67 @@
+"""Benchmark (printed, not a timed test): one self-triggered min-max decision, all H.
+
+Run ``python -m controller.bench_minmax``. Compares, in the same run and on the same states,
+
+* the online solver of :mod:`controller.minmax` (constraint generation, small polished OSQP
+  QPs, exact worst case by the split cost), and
+* the same problem through cvxpy + Clarabel with every vertex row at once
+  (:func:`controller.minmax.solve_all_rows_cvxpy`),
+
+and prints the median time per decision, the ratio, and the largest value difference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from controller.minmax import solve_all_rows_cvxpy
+from controller.scenario import build_controller, builtin
+
+
+def main(samples: int = 20, seed: int = 0) -> dict:
+    ctrl = build_controller(builtin("ch3-self"))
+    rng = np.random.default_rng(seed)
+    states = [rng.uniform([-12, -5], [12, 5]) for _ in range(samples)]
+    ctrl.step(0, states[0])  # first call pays for lazy setup
+    fast, ref, diffs = [], [], []
+    for x in states:
+        t0 = time.perf_counter()
+        sols = ctrl.solve_all(x)
+        fast.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        refs = [solve_all_rows_cvxpy(ctrl.tables[H], x) for H in ctrl.settings.horizons]
+        ref.append(time.perf_counter() - t0)
+        for s, r in zip(sols, refs):
+            if s.feasible != r.feasible:
+                raise RuntimeError(f"feasibility disagrees at x={x}, H={s.H}")
+            if s.feasible:
+                diffs.append(abs(s.value - r.value) / max(1.0, abs(r.value)))
+    out = {
+        "decisions": samples,
+        "vertex_sequences": int(ctrl.tables[1].VGc.shape[0]),
+        "fast_median_ms": float(np.median(fast) * 1e3),
+        "fast_p99_ms": float(np.percentile(fast, 99) * 1e3),
+        "cvxpy_median_ms": float(np.median(ref) * 1e3),
+        "ratio": float(np.median(ref) / np.median(fast)),
+        "max_rel_value_difference": float(max(diffs) if diffs else 0.0),
+        "sampling_period_ms": 10.0,
+    }
+    print(f"one self-triggered decision (H = 1..{ctrl.N}, {out['vertex_sequences']} vertex sequences), "
+          f"{samples} random states")
+    print(f"  ours (constraint generation + OSQP): median {out['fast_median_ms']:.2f} ms, "
+          f"p99 {out['fast_p99_ms']:.2f} ms")
+    print(f"  cvxpy + Clarabel, all vertex rows:   median {out['cvxpy_median_ms']:.2f} ms")
+    print(f"  ratio {out['ratio']:.1f}x; largest relative value difference {out['max_rel_value_difference']:.2e}; "
+          f"sampling period 10 ms")
+    return out
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--samples", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args()
+    main(a.samples, a.seed)
