@@ -219,6 +219,7 @@ class _Builder:
         self.meta: dict | None = None
         self.batches: dict[int, dict] = {}
         self.tx: dict[str, dict[int, dict]] = {link: {} for link in LINKS}
+        self.tx_size: dict[str, dict[int, int]] = {link: {} for link in LINKS}
         self.rx: dict[str, dict[int, dict]] = {link: {} for link in LINKS}
         self.drops: dict[str, dict[int, dict]] = {link: {} for link in LINKS}
         self.diags: list[dict] = []
@@ -229,7 +230,7 @@ class _Builder:
         self.foreign = 0
         self.unknown_topics: dict[str, int] = {}
 
-    def add(self, topic: str, log_time_ns: int, msg: Any) -> None:
+    def add(self, topic: str, log_time_ns: int, msg: Any, nbytes: int | None = None) -> None:
         try:
             run, rest = topic_parts(topic)
         except ValueError:
@@ -250,6 +251,8 @@ class _Builder:
             self.batches[int(msg["t0"])] = msg
         elif head in ("tx", "rx") and len(rest) > 1 and rest[1] in LINKS:
             (self.tx if head == "tx" else self.rx)[rest[1]][int(msg["seq"])] = msg
+            if head == "tx" and nbytes is not None:
+                self.tx_size[rest[1]][int(msg["seq"])] = int(nbytes)
         elif kind == "drop":
             self.drops[msg["link"]][int(msg["seq"])] = msg
         elif kind == "diag":
@@ -300,14 +303,17 @@ class _Builder:
                 rx = self.rx[link].get(seq)
                 step = int(tx["t"]) if link == "uplink" else int(tx["plan"]["t"])
                 sent = float(tx["vt"]) * dt
+                size = self.tx_size[link].get(seq)
+                if size is None:
+                    size = wire_size(tx)
                 if rx is not None:
                     hop = rx["hop"]
                     msgs.append(LinkMessage(link, seq, step, sent, float(hop["vt_delivered"]) * dt,
-                                            STATUS_DELIVERED, wire_size(tx), float(hop["delay_ms"]),
+                                            STATUS_DELIVERED, size, float(hop["delay_ms"]),
                                             bool(hop["late"]), int(tx.get("answers", -1)), tx.get("reason", "")))
                 else:
                     status = STATUS_DROPPED if seq in self.drops[link] else STATUS_UNKNOWN
-                    msgs.append(LinkMessage(link, seq, step, sent, None, status, wire_size(tx), None, False,
+                    msgs.append(LinkMessage(link, seq, step, sent, None, status, size, None, False,
                                             int(tx.get("answers", -1)), tx.get("reason", "")))
             unknown = sum(1 for msg in msgs if msg.status == STATUS_UNKNOWN)
             if unknown:
@@ -384,13 +390,15 @@ class _Builder:
         )
 
 
-def run_data_from_messages(messages: Iterable[tuple[str, int, Any]], *, label: str | None = None) -> RunData:
+def run_data_from_messages(messages: Iterable[tuple], *, label: str | None = None) -> RunData:
     """Build a :class:`RunData` from a recording's ``(topic, log_time_ns, message)`` stream.
 
     Parameters
     ----------
-    messages : iterable of (str, int, dict)
-        Decoded messages in any order (everything is keyed by step and sequence number).
+    messages : iterable of (str, int, dict) or (str, int, dict, int)
+        Decoded messages in any order (everything is keyed by step and sequence number); an
+        optional fourth item is the payload's size in bytes as recorded (otherwise the size
+        of its compact JSON is computed, which is what the shim counts).
     label : str, optional
         Defaults to the run id in the topics.
 
@@ -400,8 +408,8 @@ def run_data_from_messages(messages: Iterable[tuple[str, int, Any]], *, label: s
         When the stream holds no run metadata, or messages of more than one run.
     """
     b = _Builder()
-    for topic, log_time_ns, msg in messages:
-        b.add(topic, log_time_ns, msg)
+    for item in messages:
+        b.add(*item)
     return b.finish(label)
 
 
