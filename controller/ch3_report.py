@@ -191,13 +191,14 @@ def _stats(values: list[float]) -> tuple[float, float]:
     return float(a.mean()), float(a.std(ddof=1)) if a.size > 1 else 0.0
 
 
-def reproduce_ch3(seeds: list[int], betas: list[float], progress: Callable[[str], None] | None = None,
+def reproduce_ch3(seeds: list[int], betas: list[float], progress: Callable[[int], None] | None = None,
                   steps: int | None = None, h_rules: tuple[str, ...] = ("min", "threshold")) -> dict:
     """Average sampling period and Jp over seeds for the self-triggered, periodic and tube schemes.
 
     For each beta: the self-triggered min-max MPC with each H* rule, the tube baseline, and once
     the periodic min-max MPC with beta = 1 (the standard min-max; SPEC). Every run of a seed
-    uses the same disturbance realisation (i.i.d. uniform on W).
+    uses the same disturbance realisation (i.i.d. uniform on W). ``progress(1)`` is called
+    after each run (``1 + len(betas) * (len(h_rules) + 1)`` configurations times the seeds).
 
     Returns
     -------
@@ -232,8 +233,7 @@ def reproduce_ch3(seeds: list[int], betas: list[float], progress: Callable[[str]
             r = summarize(scn, traj, seed)
             per.append(r)
             if progress is not None:
-                progress(f"{label} beta={beta:g} rule={rule} seed={seed}: Jp={r['Jp']:.4f} "
-                         f"avg period={r['avg_sampling_period']:.4f}")
+                progress(1)  # one run done (the CLI passes a progress bar's update)
         aps, jps = _stats([r["avg_sampling_period"] for r in per]), _stats([r["Jp"] for r in per])
         first30 = _stats([r["triggers_first_30"] for r in per])
         rows.append({
