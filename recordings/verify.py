@@ -1,0 +1,531 @@
+"""Recordings as regression tests: re-drive a fresh controller and plant from a recording.
+
+:func:`verify_messages` takes the messages of one recording, ``(topic, log_time_ns, message)``
+as :mod:`recordings.mcap_io` yields them in file order, and checks four things:
+
+* ``controller``: the scenario is rebuilt from the recording's metadata
+  (:func:`scenario_from_dict`, not today's defaults); every measurement the shim delivered to
+  the controller is fed to a fresh controller in recorded order, and each plan it produces is
+  compared with the plan recorded as sent on ``tx/downlink`` (exactly, or within a tolerance);
+* ``plant``: the plant is re-simulated from the recorded initial state, inputs and
+  disturbances and its states are compared with the telemetry; the recorded disturbances are
+  compared with the seed's realisation, every applied input with the plan it came from, and
+  every measurement with the state it claims to be;
+* ``network``: every delivery and every drop has its send, the shim's verdicts (delivered or
+  dropped, delay, delivery time, late) are those its seeded models draw, and no message is
+  delivered before its delay;
+* ``recording``: the counts of recorded messages equal the shim's counters, and log times are
+  monotone per channel.
+
+The result is a :class:`VerifyResult` holding the first divergence of each check; its
+:attr:`~VerifyResult.first` is the earliest in virtual time: time, topic, field, recorded
+value, replayed value. Pure: no I/O (the CLI, :mod:`recordings.cli_verify`, reads the file).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Iterable
+
+import numpy as np
+
+from controller.scenario import Scenario, ScenarioError, build_controller, scenario_from_mapping
+from network.messages import plan_to_wire
+from network.shim import links_from_network
+
+# Recording format versions this verifier understands (docs/recording-format.md). A recording
+# without a version is from before versioning (format 0) and is refused.
+SUPPORTED_FORMAT_VERSIONS = (1,)
+
+CHECKS = ("recording", "network", "controller", "plant")
+LINKS = ("uplink", "downlink")
+
+
+class RecordingError(ValueError):
+    """A recording that cannot be verified at all (no metadata, unknown format version)."""
+
+
+@dataclass(frozen=True)
+class Divergence:
+    """Where a recording and its replay first disagree.
+
+    Parameters
+    ----------
+    check : str
+        One of :data:`CHECKS`.
+    time : float
+        Virtual time in steps (the step of a state, the delivery time of a measurement).
+    topic : str
+        The recording's channel that holds the recorded value.
+    field : str
+        Path inside the message, e.g. ``plan.inputs[2][0]`` or ``x[41][1]``.
+    recorded, replayed : Any
+        The two values (JSON-like).
+    detail : str
+        One sentence of context.
+    """
+
+    check: str
+    time: float
+    topic: str
+    field: str
+    recorded: Any
+    replayed: Any
+    detail: str = ""
+
+    def line(self) -> str:
+        """The divergence in one line, for the CLI."""
+        return (f"{self.check}: t={_fmt_time(self.time)} topic={self.topic} field={self.field} "
+                f"recorded={_short(self.recorded)} replayed={_short(self.replayed)}"
+                + (f" ({self.detail})" if self.detail else ""))
+
+
+@dataclass
+class VerifyResult:
+    """What :func:`verify_messages` found.
+
+    Parameters
+    ----------
+    divergences : list of Divergence
+        The first divergence of each check that failed.
+    counts : dict
+        What was compared: ``plans``, ``states``, ``deliveries``, ``drops``, ``channels``, ...
+    incomplete : bool
+        The recording ends early (truncated file, or telemetry short of the run's steps):
+        only its intact prefix was verified.
+    notes : list of str
+        Facts worth a line that are not divergences (incomplete prefix, fallbacks unchecked).
+    tolerance : float
+        Absolute tolerance used for floats (0.0: exact).
+    """
+
+    divergences: list[Divergence] = field(default_factory=list)
+    counts: dict = field(default_factory=dict)
+    incomplete: bool = False
+    notes: list[str] = field(default_factory=list)
+    tolerance: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        """True when every check agrees (an incomplete recording can still be ok)."""
+        return not self.divergences
+
+    @property
+    def first(self) -> Divergence | None:
+        """The earliest divergence in virtual time (ties: in the order of :data:`CHECKS`)."""
+        if not self.divergences:
+            return None
+        return min(self.divergences, key=lambda d: (d.time, CHECKS.index(d.check)))
+
+
+def _fmt_time(t: float) -> str:
+    return str(int(t)) if float(t).is_integer() else f"{t:.6g}"
+
+
+def _short(v: Any, limit: int = 120) -> str:
+    s = repr(v)
+    return s if len(s) <= limit else s[: limit - 3] + "..."
+
+
+# -- the scenario from the recording's metadata ---------------------------------------------------
+def scenario_from_dict(d: dict) -> Scenario:
+    """Rebuild a :class:`Scenario` from :meth:`Scenario.to_dict` output (recorded metadata).
+
+    :func:`controller.scenario.scenario_from_mapping` does most of it; two things do not
+    round-trip through it, and are repaired here:
+
+    * ``Gamma`` of a controller without low gains is written as ``[]``, which the mapping reads
+      as a 1x0 matrix; it is the 0x0 matrix;
+    * ``options["_plant_factory"]`` (a callable, so not in the metadata) is restored for the
+      nonlinear chapter 3 families, whose plant is not the linear one.
+
+    Raises
+    ------
+    RecordingError
+        When the recorded scenario is not valid (the message names the field).
+    """
+    data = dict(d)
+    if isinstance(data.get("Gamma"), list) and np.asarray(data["Gamma"], float).size == 0:
+        data["Gamma"] = np.zeros((0, 0))
+    try:
+        scn = scenario_from_mapping(data)
+    except ScenarioError as exc:
+        raise RecordingError(f"the recorded scenario does not load: {exc}") from None
+    if scn.controller.startswith("ch3-nonlinear"):
+        from plant.chen_allgower import plant_from_scenario
+
+        scn = scn.replace(options={**scn.options, "_plant_factory": plant_from_scenario})
+    return scn
+
+
+# -- comparison of JSON-like values ----------------------------------------------------------------
+def first_difference(recorded: Any, replayed: Any, path: str, tol: float) -> tuple[str, Any, Any] | None:
+    """The first ``(path, recorded, replayed)`` where two JSON-like values differ, or None.
+
+    Numbers agree when equal (``tol == 0``) or within ``tol`` absolutely; integers, strings,
+    booleans and the structure (keys, lengths) must agree exactly.
+    """
+    if isinstance(recorded, dict) and isinstance(replayed, dict):
+        for k in sorted(set(recorded) | set(replayed)):
+            if k not in recorded or k not in replayed:
+                return (f"{path}.{k}", recorded.get(k, "<absent>"), replayed.get(k, "<absent>"))
+            d = first_difference(recorded[k], replayed[k], f"{path}.{k}", tol)
+            if d:
+                return d
+        return None
+    if isinstance(recorded, list) and isinstance(replayed, list):
+        if len(recorded) != len(replayed):
+            return (f"{path} (length)", len(recorded), len(replayed))
+        for i, (a, b) in enumerate(zip(recorded, replayed)):
+            d = first_difference(a, b, f"{path}[{i}]", tol)
+            if d:
+                return d
+        return None
+    if isinstance(recorded, bool) or isinstance(replayed, bool) or isinstance(recorded, str) \
+            or isinstance(replayed, str) or recorded is None or replayed is None:
+        return None if recorded == replayed and type(recorded) is type(replayed) else (path, recorded, replayed)
+    if isinstance(recorded, (int, float)) and isinstance(replayed, (int, float)):
+        if recorded == replayed:
+            return None
+        if tol > 0 and math.isfinite(recorded) and math.isfinite(replayed) and abs(recorded - replayed) <= tol:
+            return None
+        return (path, recorded, replayed)
+    return (path, recorded, replayed)
+
+
+def _array_difference(rec: np.ndarray, rep: np.ndarray, tol: float) -> tuple[tuple[int, ...], float, float] | None:
+    """First index (row-major) where two equal-shape arrays differ beyond ``tol``."""
+    bad = np.abs(rec - rep) > tol if tol > 0 else rec != rep
+    if not np.any(bad):
+        return None
+    idx = tuple(int(i) for i in np.argwhere(bad)[0])
+    return idx, float(rec[idx]), float(rep[idx])
+
+
+# -- the recording, sorted out ---------------------------------------------------------------------
+class _Recording:
+    """The messages of one run, by role (network/keys.py layout)."""
+
+    def __init__(self, messages: Iterable[tuple[str, int, Any]]) -> None:
+        self.meta: dict | None = None
+        self.meta_topic = ""
+        self.tx: dict[str, dict[int, tuple[str, int, dict]]] = {k: {} for k in LINKS}
+        self.rx: dict[str, dict[int, tuple[str, int, dict]]] = {k: {} for k in LINKS}
+        self.rx_order: dict[str, list[int]] = {k: [] for k in LINKS}
+        self.drops: dict[str, dict[int, tuple[str, int, dict]]] = {k: {} for k in LINKS}
+        self.telemetry: dict[int, dict] = {}
+        self.telemetry_topic = ""
+        self.reports: dict[str, tuple[str, dict]] = {}
+        self.events: list[dict] = []
+        self.log_times: dict[str, list[int]] = {}
+        self.duplicates: list[tuple[str, int, int]] = []
+        for topic, log_ns, msg in messages:
+            self.log_times.setdefault(topic, []).append(int(log_ns))
+            if not isinstance(msg, dict):
+                continue
+            parts = topic.strip("/").split("/")
+            rest = parts[2:] if len(parts) >= 3 and parts[0] == "ncs" else []
+            kind = msg.get("type")
+            if kind == "meta":
+                self.meta, self.meta_topic = msg, topic
+            elif kind == "telemetry":
+                self.telemetry[int(msg["t0"])] = msg
+                self.telemetry_topic = topic
+            elif len(rest) > 1 and rest[0] in ("tx", "rx") and rest[1] in LINKS and "seq" in msg:
+                table = self.tx if rest[0] == "tx" else self.rx
+                seq = int(msg["seq"])
+                if seq in table[rest[1]]:
+                    self.duplicates.append((topic, seq, int(log_ns)))
+                table[rest[1]][seq] = (topic, int(log_ns), msg)
+                if rest[0] == "rx":
+                    self.rx_order[rest[1]].append(seq)
+            elif kind == "drop" and msg.get("link") in LINKS:
+                self.drops[msg["link"]][int(msg["seq"])] = (topic, int(log_ns), msg)
+            elif kind == "report":
+                self.reports[str(msg.get("node", ""))] = (topic, msg.get("data", {}))
+            elif kind == "event":
+                self.events.append(msg)
+
+
+def _check_format(meta: dict, format_version: int | None) -> None:
+    version = format_version if format_version is not None else meta.get("format_version")
+    if version is None:
+        raise RecordingError(
+            "the recording states no format version (written before versioned recordings, format 0); "
+            f"this ncs verifies formats {', '.join(map(str, SUPPORTED_FORMAT_VERSIONS))}: re-record it "
+            "(`python -m recordings.make_golden` for the golden set)")
+    try:
+        v = int(version)
+    except (TypeError, ValueError):
+        raise RecordingError(f"the recording's format version {version!r} is not an integer") from None
+    if v not in SUPPORTED_FORMAT_VERSIONS:
+        raise RecordingError(
+            f"the recording is format version {v}; this ncs verifies formats "
+            f"{', '.join(map(str, SUPPORTED_FORMAT_VERSIONS))}: "
+            + ("re-record it with this version" if v < max(SUPPORTED_FORMAT_VERSIONS)
+               else "use the ncs that wrote it"))
+
+
+# -- the checks --------------------------------------------------------------------------------------
+def _check_recording(rec: _Recording, res: VerifyResult) -> Divergence | None:
+    """Log times monotone per channel; counts of recorded messages equal the shim's counters."""
+    res.counts["channels"] = len(rec.log_times)
+    for topic, times in sorted(rec.log_times.items()):
+        for i in range(1, len(times)):
+            if times[i] < times[i - 1]:
+                return Divergence("recording", times[i - 1] / 1e9 / _dt_or_one(rec), topic,
+                                  f"log_time[{i}]", times[i - 1], times[i],
+                                  "log times go backwards on this channel")
+    for topic, seq, log_ns in rec.duplicates:
+        return Divergence("recording", log_ns / 1e9 / _dt_or_one(rec), topic, f"seq={seq}", "one message",
+                          "two messages", "a sequence number is recorded twice on this channel")
+    shim = rec.reports.get("shim")
+    if shim is None:
+        res.notes.append("no shim report in the recording: counts not compared with the shim's counters")
+        return None
+    topic, data = shim
+    for link in LINKS:
+        counters = data.get(link, data.get("links", {}).get(link)) if isinstance(data, dict) else None
+        if not isinstance(counters, dict):
+            return Divergence("recording", math.inf, topic, f"data.{link}", "<absent>",
+                              "per-link counters", "the shim report has no counters for this link")
+        recorded = {"sent": len(rec.tx[link]), "delivered": len(rec.rx[link]), "dropped": len(rec.drops[link])}
+        for name, count in recorded.items():
+            if name in counters and int(counters[name]) != count:
+                return Divergence("recording", math.inf, topic, f"data.{link}.{name}", int(counters[name]),
+                                  count, "shim counter (recorded) vs messages in the recording (replayed)")
+    return None
+
+
+def _dt_or_one(rec: _Recording) -> float:
+    try:
+        return float(rec.meta["scenario"]["sampling_period_s"])  # type: ignore[index]
+    except (TypeError, KeyError, ValueError):
+        return 1.0
+
+
+def _check_network(rec: _Recording, scn: Scenario, seed: int, network: dict, tol: float,
+                   complete: bool, res: VerifyResult) -> Divergence | None:
+    """Every delivery/drop has its send; the shim's verdicts are its seeded models' draws."""
+    try:
+        links = links_from_network(network, seed, scn.sampling_period_s)
+    except ValueError as exc:
+        raise RecordingError(f"the recorded network settings do not load: {exc}") from None
+    eps = max(tol, 1e-9)
+    res.counts["deliveries"] = sum(len(rec.rx[k]) for k in LINKS)
+    res.counts["drops"] = sum(len(rec.drops[k]) for k in LINKS)
+    for link in LINKS:
+        model = links[link]
+        for table, what in ((rec.rx[link], "delivery"), (rec.drops[link], "drop")):
+            for seq, (topic, log_ns, _msg) in sorted(table.items()):
+                if seq not in rec.tx[link]:
+                    return Divergence("network", log_ns / 1e9 / scn.sampling_period_s, topic, f"seq={seq}",
+                                      f"a {what}", "no send", f"a {link} {what} without its send on tx/{link}")
+        for seq in sorted(rec.tx[link]):
+            tx_topic, tx_ns, tx = rec.tx[link][seq]
+            vt = float(tx["vt"])
+            verdict = model.judge(seq, vt, 0)
+            delivered = rec.rx[link].get(seq)
+            dropped = rec.drops[link].get(seq)
+            if delivered is None and dropped is None:
+                if complete:
+                    return Divergence("network", vt, tx_topic, f"seq={seq}", "neither delivered nor dropped",
+                                      "delivered" if verdict.delivered else "dropped",
+                                      "the shim's verdict on this message is missing")
+                continue
+            if delivered is not None and dropped is not None:
+                return Divergence("network", vt, tx_topic, f"seq={seq}", "delivered and dropped",
+                                  "delivered" if verdict.delivered else "dropped", "two verdicts for one message")
+            if dropped is not None and verdict.delivered:
+                return Divergence("network", vt, dropped[0], f"seq={seq}", "dropped", "delivered",
+                                  "the loss model does not drop this message")
+            if delivered is not None and not verdict.delivered:
+                return Divergence("network", vt, delivered[0], f"seq={seq}", "delivered", "dropped",
+                                  f"the loss model drops this message ({verdict.drop_model})")
+            if delivered is None:
+                continue
+            rx_topic, rx_ns, rx = delivered
+            body = {k: v for k, v in rx.items() if k not in ("type", "hop")}
+            sent = {k: v for k, v in tx.items() if k != "type"}
+            d = first_difference(sent, body, "", 0.0)
+            if d:
+                return Divergence("network", vt, rx_topic, f"seq={seq}{d[0]}", d[1], d[2],
+                                  "the delivered message differs from the one sent")
+            hop = rx["hop"]
+            if float(hop["vt_delivered"]) < vt + float(hop["delay_ms"]) / model.step_ms - eps:
+                return Divergence("network", vt, rx_topic, f"seq={seq}.hop.vt_delivered", hop["vt_delivered"],
+                                  vt + float(hop["delay_ms"]) / model.step_ms, "delivered before its delay")
+            if rx_ns < tx_ns:
+                return Divergence("network", vt, rx_topic, f"seq={seq} log_time", rx_ns, tx_ns,
+                                  "delivery logged before its send")
+            expect = {"delay_ms": verdict.delay_ms, "vt_delivered": verdict.vt_delivered, "late": verdict.late}
+            d = first_difference(hop, expect, f"seq={seq}.hop", tol)
+            if d:
+                return Divergence("network", vt, rx_topic, d[0], d[1], d[2], "not what the shim's delay model draws")
+    return None
+
+
+def _check_controller(rec: _Recording, scn: Scenario, tol: float, limit_t: int | None,
+                      res: VerifyResult) -> Divergence | None:
+    """Feed the delivered measurements to a fresh controller; compare its plans with tx/downlink."""
+    ctrl = build_controller(scn)
+    sent_by_answer: dict[int, tuple[str, int, dict]] = {}
+    for seq, item in rec.tx["downlink"].items():
+        sent_by_answer.setdefault(int(item[2]["answers"]), item)
+    compared = 0
+    for seq in rec.rx_order["uplink"]:
+        topic, _ns, meas = rec.rx["uplink"][seq]
+        when = float(meas["hop"]["vt_delivered"])
+        decision = ctrl.step(int(meas["t"]), np.asarray(meas["x"], dtype=float))
+        sent = sent_by_answer.get(seq)
+        if sent is None:
+            if limit_t is None or int(meas["t"]) < limit_t:
+                plan_topic = topic.replace("/rx/uplink/", "/tx/downlink/").replace("/measurement", "/plan")
+                return Divergence("controller", when, plan_topic, f"answers={seq}", "no plan", "a plan",
+                                  f"no plan was recorded for the measurement of step {meas['t']}")
+            break
+        plan_topic, _pns, plan_msg = sent
+        replayed = plan_to_wire(decision.plan)
+        d = first_difference(plan_msg["plan"], replayed, "plan", tol)
+        compared += 1
+        if d:
+            return Divergence("controller", when, plan_topic, f"seq={plan_msg['seq']}:{d[0]}", d[1], d[2],
+                              f"plan answering the measurement of step {meas['t']}")
+    res.counts["plans"] = compared
+    answered = set(rec.rx_order["uplink"])
+    for seq, (topic, _ns, plan_msg) in sorted(rec.tx["downlink"].items()):
+        if int(plan_msg["answers"]) not in answered:
+            return Divergence("controller", float(plan_msg["vt"]), topic, f"seq={seq}.answers",
+                              plan_msg["answers"], "no delivered measurement",
+                              "a plan answers a measurement the controller never received")
+    return None
+
+
+def _telemetry(rec: _Recording, n: int, m: int) -> dict[str, Any]:
+    xs, us, ws, src, plan_t = [], [], [], [], []
+    T, x_next = 0, None
+    while T in rec.telemetry:
+        b = rec.telemetry[T]
+        xs.extend(b["x"]); us.extend(b["u"]); ws.extend(b["w"])
+        src.extend(b["source"]); plan_t.extend(b["plan_t"])
+        x_next = b["x_next"]
+        T = int(b["t1"])
+    x = np.array(xs, float).reshape(T, n)
+    if x_next is not None:
+        x = np.vstack([x, np.asarray(x_next, float).reshape(1, n)])
+    return {"T": T, "x": x, "u": np.array(us, float).reshape(T, m), "w": np.array(ws, float).reshape(T, n),
+            "source": src, "plan_t": plan_t}
+
+
+def _check_plant(rec: _Recording, scn: Scenario, seed: int, tel: dict, tol: float,
+                 res: VerifyResult) -> Divergence | None:
+    """Re-simulate the plant from the recorded x(0), u and w; check w, u and measurements."""
+    from plant.simulation import disturbance_sequence, make_plant
+
+    T, x, u, w = tel["T"], tel["x"], tel["u"], tel["w"]
+    topic = rec.telemetry_topic or "plant/telemetry"
+    res.counts["states"] = T
+    if T == 0:
+        return None
+    d = _array_difference(x[0], np.asarray(scn.x0, float), tol)
+    if d:
+        return Divergence("plant", 0, topic, f"x[0][{d[0][0]}]", d[1], d[2], "initial state is not the scenario's x0")
+    w_seed = disturbance_sequence(scn, seed, T)
+    d = _array_difference(w, w_seed, tol)
+    if d:
+        return Divergence("plant", d[0][0], topic, f"w[{d[0][0]}][{d[0][1]}]", d[1], d[2],
+                          f"disturbance is not the realisation of seed {seed}")
+    plant = make_plant(scn)
+    if hasattr(plant, "seed_uncertainty"):
+        plant.seed_uncertainty(seed)
+    for t in range(min(T, x.shape[0] - 1)):
+        if hasattr(plant, "draw_mu"):
+            nxt = plant.next_state(x[t], u[t], w[t], plant.draw_mu())
+        else:
+            nxt = plant.next_state(x[t], u[t], w[t])
+        d = _array_difference(x[t + 1], np.asarray(nxt, float), tol)
+        if d:
+            return Divergence("plant", t + 1, topic, f"x[{t + 1}][{d[0][0]}]", d[1], d[2],
+                              f"state after applying u[{t}] and w[{t}] to x[{t}]")
+    plans = {int(msg["plan"]["t"]): msg["plan"] for _topic, _ns, msg in rec.rx["downlink"].values()}
+    fallbacks = 0
+    for t in range(T):
+        if tel["source"][t] != "plan":
+            fallbacks += 1
+            continue
+        p = int(tel["plan_t"][t])
+        body = plans.get(p)
+        i = t - p
+        if body is None or not 0 <= i < len(body["inputs"]):
+            return Divergence("plant", t, topic, f"plan_t[{t}]", p, "a delivered plan covering this step",
+                              "the input applied is from a plan the plant never received")
+        d = _array_difference(u[t], np.asarray(body["inputs"][i], float), tol)
+        if d:
+            return Divergence("plant", t, topic, f"u[{t}][{d[0][0]}]", d[1], d[2],
+                              f"input {i} of the plan of step {p}")
+    if fallbacks:
+        res.notes.append(f"{fallbacks} step(s) applied the plant's fallback (inputs not compared with a plan)")
+    for link_seq, (mtopic, _ns, meas) in sorted(rec.tx["uplink"].items()):
+        t = int(meas["t"])
+        if t >= x.shape[0]:
+            continue
+        d = _array_difference(np.asarray(meas["x"], float), x[t], tol)
+        if d:
+            return Divergence("plant", t, mtopic, f"seq={link_seq}.x[{d[0][0]}]", d[1], d[2],
+                              f"measurement is not the state x[{t}] of the telemetry")
+    return None
+
+
+def verify_messages(
+    messages: Iterable[tuple[str, int, Any]],
+    *,
+    tolerance: float = 0.0,
+    truncated: bool = False,
+    format_version: int | None = None,
+) -> VerifyResult:
+    """Verify one recording's messages (see the module docstring for what is checked).
+
+    Parameters
+    ----------
+    messages : iterable of (str, int, dict)
+        ``(topic, log_time_ns, decoded message)`` in the order they are in the file.
+    tolerance : float
+        Absolute tolerance on floats; 0.0 (the default) means exact equality.
+    truncated : bool
+        The reader found the file cut short (no footer / incomplete chunk).
+    format_version : int, optional
+        The version the file's own header states; else the metadata's ``format_version``.
+
+    Raises
+    ------
+    RecordingError
+        When the recording holds no metadata, an unsupported format version, or a scenario
+        that does not load.
+    """
+    if not (isinstance(tolerance, (int, float)) and math.isfinite(tolerance) and tolerance >= 0):
+        raise ValueError(f"tolerance must be a finite number >= 0, got {tolerance!r}")
+    rec = _Recording(messages)
+    if rec.meta is None or not isinstance(rec.meta.get("scenario"), dict):
+        raise RecordingError("the recording has no run metadata (ncs/<run>/meta with the scenario): "
+                             "was it written by `ncs run`, and is its beginning intact?")
+    _check_format(rec.meta, format_version)
+    scn = scenario_from_dict(rec.meta["scenario"])
+    seed = int(rec.meta.get("seed", scn.seed))
+    network = rec.meta.get("network", scn.network)
+    res = VerifyResult(tolerance=float(tolerance))
+    tel = _telemetry(rec, scn.n, scn.m)
+    expected = int(rec.meta.get("steps", scn.steps))
+    res.incomplete = bool(truncated) or tel["T"] < expected
+    if res.incomplete:
+        res.notes.append(f"recording incomplete: telemetry for {tel['T']} of {expected} steps"
+                         + ("; the file is truncated" if truncated else "")
+                         + ": verified the intact prefix")
+    found = [
+        _check_recording(rec, res),
+        _check_network(rec, scn, seed, network, tolerance, not res.incomplete, res),
+        _check_controller(rec, scn, tolerance, tel["T"] if res.incomplete else None, res),
+        _check_plant(rec, scn, seed, tel, tolerance, res),
+    ]
+    res.divergences = [d for d in found if d is not None]
+    return res
