@@ -18,6 +18,7 @@ from controller.scenario import ScenarioError
 # Modules that contribute verbs, in the order they appear in --help.
 VERB_MODULES = [
     "controller.cli_verbs",
+    "recordings.cli_verify",
 ]
 
 

@@ -1,0 +1,122 @@
+"""CLI verbs ``verify`` and ``golden`` (recordings as regression tests).
+
+``ncs verify RECORDING.mcap [MORE.mcap ...] [--tolerance T] [--allow-incomplete] [--json]``
+re-drives a fresh controller and plant from each recording (:mod:`recordings.verify`). Exit
+status: 0 when every recording agrees, 1 at the first divergence (one line: check, time,
+topic, field, recorded value, replayed value) or when a recording is incomplete (unless
+``--allow-incomplete``), 2 for bad input (missing or unreadable file, unsupported format).
+
+``ncs golden regenerate [NAME ...]`` rewrites ``recordings/golden/`` (:mod:`recordings.make_golden`);
+``ncs golden list`` names the goldens.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from network.cli import UsageError
+from recordings.verify import RecordingError, VerifyResult, verify_messages
+
+
+def verify_file(path: str | Path, tolerance: float = 0.0) -> VerifyResult:
+    """Read one recording and verify it.
+
+    Raises
+    ------
+    UsageError
+        The file does not exist or is not a readable recording, holds no metadata, or is of a
+        format version this ncs does not verify.
+    """
+    from recordings import mcap_io
+
+    path = Path(path)
+    if not path.is_file():
+        raise UsageError(f"{path}: no such recording")
+    try:
+        recording = mcap_io.read_recording(path)
+    except (OSError, ValueError) as exc:
+        raise UsageError(f"{path}: cannot read the recording: {exc}") from None
+    try:
+        result = verify_messages(recording.messages, tolerance=tolerance, truncated=not recording.complete,
+                                 format_version=recording.format_version)
+    except RecordingError as exc:
+        raise UsageError(f"{path}: {exc}") from None
+    result.notes[:0] = list(recording.problems)
+    return result
+
+
+def _result_json(path: str, res: VerifyResult) -> dict:
+    return {
+        "recording": path, "ok": res.ok, "incomplete": res.incomplete, "tolerance": res.tolerance,
+        "counts": res.counts, "notes": res.notes,
+        "first": None if res.first is None else vars(res.first),
+        "divergences": [vars(d) for d in res.divergences],
+    }
+
+
+def cmd_verify(args: argparse.Namespace) -> int:
+    if not (args.tolerance >= 0):
+        raise UsageError(f"--tolerance: must be >= 0, got {args.tolerance}")
+    status = 0
+    reports = []
+    for path in args.recordings:
+        res = verify_file(path, args.tolerance)
+        failed = not res.ok or (res.incomplete and not args.allow_incomplete)
+        status = max(status, int(failed))
+        if args.json:
+            reports.append(_result_json(path, res))
+            continue
+        for note in res.notes:
+            print(f"ncs verify: {path}: note: {note}", file=sys.stderr)
+        if res.ok:
+            what = ", ".join(f"{v} {k}" for k, v in res.counts.items())
+            tol = "exactly" if res.tolerance == 0 else f"within {res.tolerance:g}"
+            state = "INCOMPLETE, prefix agrees" if res.incomplete else "OK"
+            print(f"{path}: {state} ({what} agree {tol})")
+        else:
+            print(f"{path}: DIVERGES at {res.first.line()}")
+            for d in res.divergences:
+                if d is not res.first:
+                    print(f"  also {d.line()}")
+    if args.json:
+        print(json.dumps(reports if len(reports) > 1 else reports[0], default=str))
+    return status
+
+
+def cmd_golden(args: argparse.Namespace) -> int:
+    from recordings import make_golden
+
+    if args.action == "list":
+        for g in make_golden.GOLDENS:
+            print(f"{g.name}: {g.scenario}, {g.steps} steps, seed {g.seed}, delay {g.delay_ms} ms "
+                  f"+ jitter {g.jitter_ms} ms, loss {g.loss}")
+        return 0
+    try:
+        make_golden.regenerate(args.names or None)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    except RuntimeError as exc:
+        print(f"ncs golden: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("verify", help="re-drive a fresh controller and plant from recordings; exit 1 at a divergence",
+                       description="Check that a fresh controller decides exactly as recorded, the plant "
+                                   "re-simulates to the recorded states, and the recording's invariants hold.")
+    p.add_argument("recordings", nargs="+", metavar="RECORDING.mcap")
+    p.add_argument("--tolerance", type=float, default=0.0, metavar="T",
+                   help="absolute tolerance on floats (default 0: exact)")
+    p.add_argument("--allow-incomplete", action="store_true",
+                   help="exit 0 for a truncated recording whose intact prefix agrees")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.set_defaults(func=cmd_verify)
+
+    g = sub.add_parser("golden", help="list or regenerate the golden recordings (recordings/golden/)")
+    g.add_argument("action", choices=["list", "regenerate"])
+    g.add_argument("names", nargs="*", metavar="NAME", help="only these goldens (default: all)")
+    g.set_defaults(func=cmd_golden)
