@@ -1,0 +1,317 @@
+"""Wire messages: one JSON schema per message type, declared once.
+
+The same declarations validate what a node receives (:func:`decode`) and document the
+recording (the recorder writes them as the MCAP channels' ``jsonschema`` schemas). Numbers
+travel as JSON numbers: Python's ``repr`` of a float round-trips exactly, so a plan decoded on
+the plant side is bit-for-bit the plan the controller computed (which is what makes ``ncs run``
+with zero delay equal to ``ncs simulate``). NaN and infinities are not JSON and are refused
+on both sides.
+
+Times: ``t`` is an integer virtual step; ``vt`` is a virtual time in steps (a float: delays
+are modelled in time, not only in whole steps).
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import jsonschema
+import numpy as np
+
+from controller.plan import Plan
+
+
+class MessageError(ValueError):
+    """A message that is not valid JSON, fails its schema, or has the wrong dimensions."""
+
+
+_NUM = {"type": "number"}
+_VEC = {"type": "array", "items": _NUM}
+_MAT = {"type": "array", "items": _VEC}
+_HOP = {
+    "type": "object",
+    "description": "Added by the shim when it forwards a message: what the link did to it.",
+    "properties": {
+        "delay_ms": {"type": "number", "minimum": 0},
+        "vt_delivered": {"type": "number", "description": "virtual delivery time (steps)"},
+        "late": {"type": "boolean", "description": "delay above the link's deadline"},
+    },
+    "required": ["delay_ms", "vt_delivered", "late"],
+    "additionalProperties": False,
+}
+REASONS = ["initial", "threshold", "exhausted", "scheduled", "recovery", "periodic"]
+
+
+def _obj(title: str, description: str, properties: dict, required: list[str]) -> dict:
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": title,
+        "description": description,
+        "type": "object",
+        "properties": {"type": {"const": title}, **properties},
+        "required": ["type", *required],
+        "additionalProperties": False,
+    }
+
+
+_MEAS_PROPS = {
+    "seq": {"type": "integer", "minimum": 0, "description": "per-link sequence number (uplink)"},
+    "t": {"type": "integer", "minimum": 0, "description": "virtual step of the measurement"},
+    "vt": {"type": "number", "minimum": 0, "description": "virtual send time (steps)"},
+    "x": {**_VEC, "description": "measured state x(t), shape (n,)"},
+    "reason": {"enum": REASONS, "description": "why the sensor sent (plant.plan_buffer)"},
+    "resend": {"type": "integer", "minimum": 0, "description": "how many losses this recovers"},
+}
+_PLAN_BODY = {
+    "type": "object",
+    "description": "controller.plan.Plan",
+    "properties": {
+        "t": {"type": "integer", "minimum": 0},
+        "inputs": {**_MAT, "minItems": 1, "description": "shape (H, m)"},
+        "nominal": {**_MAT, "description": "shape (H+1, n)"},
+        "kind": {"enum": ["event", "scheduled"]},
+        "G": {"type": "array", "items": _MAT, "description": "H-1 matrices (r_i, n)"},
+        "g": {"type": "array", "items": _VEC, "description": "H-1 vectors (r_i,)"},
+        "lam": _VEC,
+        "cost": _NUM,
+        "status": {"type": "string"},
+        "iterations": {"type": "integer"},
+        "note": {"type": "string"},
+    },
+    "required": ["t", "inputs", "nominal", "kind", "G", "g", "lam", "cost", "status", "iterations", "note"],
+    "additionalProperties": False,
+}
+_PLAN_PROPS = {
+    "seq": {"type": "integer", "minimum": 0, "description": "per-link sequence number (downlink)"},
+    "answers": {"type": "integer", "minimum": 0, "description": "uplink seq of the measurement"},
+    "vt": {"type": "number", "minimum": 0, "description": "virtual send time (steps)"},
+    "plan": _PLAN_BODY,
+}
+
+SCHEMAS: dict[str, dict] = {
+    "measurement": _obj(
+        "measurement", "Plant -> controller: a sampled state, sent when the trigger fires.",
+        _MEAS_PROPS, ["seq", "t", "vt", "x", "reason", "resend"]),
+    "measurement_rx": _obj(
+        "measurement_rx", "A measurement as the shim delivered it to the controller.",
+        {**_MEAS_PROPS, "hop": _HOP}, ["seq", "t", "vt", "x", "reason", "resend", "hop"]),
+    "plan": _obj(
+        "plan", "Controller -> plant: the answer to one measurement.",
+        _PLAN_PROPS, ["seq", "answers", "vt", "plan"]),
+    "plan_rx": _obj(
+        "plan_rx", "A plan as the shim delivered it to the plant.",
+        {**_PLAN_PROPS, "hop": _HOP}, ["seq", "answers", "vt", "plan", "hop"]),
+    "drop": _obj(
+        "drop", "The shim's loss model dropped a message (stands for the sender's timeout).",
+        {
+            "link": {"enum": ["uplink", "downlink"]},
+            "seq": {"type": "integer", "minimum": 0},
+            "answers": {"type": "integer", "minimum": 0, "description": "uplink seq concerned"},
+            "vt": {"type": "number", "minimum": 0, "description": "virtual send time (steps)"},
+            "model": {"type": "string", "description": "which loss model and state dropped it"},
+        },
+        ["link", "seq", "answers", "vt", "model"]),
+    "telemetry": _obj(
+        "telemetry", "Per-step plant telemetry for steps t0 <= t < t1 (a batch).",
+        {
+            "t0": {"type": "integer", "minimum": 0},
+            "t1": {"type": "integer", "minimum": 1},
+            "x": {**_MAT, "description": "x(t), shape (t1-t0, n)"},
+            "x_next": {**_VEC, "description": "x(t1), the state after the batch"},
+            "u": {**_MAT, "description": "applied u(t), shape (t1-t0, m)"},
+            "w": {**_MAT, "description": "disturbance w(t), shape (t1-t0, n)"},
+            "trigger": {"type": "array", "items": {"enum": [*REASONS, None]}},
+            "source": {"type": "array", "items": {"enum": ["plan", "fallback"]}},
+            "plan_t": {"type": "array", "items": {"type": "integer"},
+                       "description": "step of the plan whose input was applied (-1: fallback)"},
+            "meas_sent": {"type": "integer", "minimum": 0, "description": "measurements sent so far"},
+            "answers": {"type": "integer", "minimum": 0, "description": "plans or drops received so far"},
+        },
+        ["t0", "t1", "x", "x_next", "u", "w", "trigger", "source", "plan_t", "meas_sent", "answers"]),
+    "event": _obj(
+        "event", "Something a node did that is not a routine step: fallback, late plan, recovery, "
+        "rejected message.",
+        {
+            "node": {"type": "string"},
+            "vt": {"type": "number", "minimum": 0},
+            "kind": {"type": "string"},
+            "detail": {"type": "object"},
+        },
+        ["node", "vt", "kind", "detail"]),
+    "report": _obj(
+        "report", "A node's final counters: its last message before it closes.",
+        {"node": {"type": "string"}, "vt": {"type": "number"}, "data": {"type": "object"}},
+        ["node", "vt", "data"]),
+    "diag": _obj(
+        "diag", "Wall-clock diagnostics (solve times, latencies): not deterministic.",
+        {"node": {"type": "string"}, "vt": {"type": "number"}, "data": {"type": "object"}},
+        ["node", "vt", "data"]),
+    "meta": _obj(
+        "meta", "Run metadata: the scenario as resolved, seed, versions, commit.",
+        {
+            "run_id": {"type": "string"},
+            "scenario": {"type": "object"},
+            "seed": {"type": "integer"},
+            "steps": {"type": "integer"},
+            "network": {"type": "object"},
+            "mode": {"enum": ["virtual", "realtime"]},
+            "versions": {"type": "object"},
+            "git_commit": {"type": ["string", "null"]},
+        },
+        ["run_id", "scenario", "seed", "steps", "network", "mode", "versions", "git_commit"]),
+    "control": _obj(
+        "control", "Launcher <-> nodes: ready, go, stop, exit.",
+        {"node": {"type": "string"}, "data": {"type": "object"}},
+        ["node", "data"]),
+}
+
+_VALIDATORS = {name: jsonschema.Draft202012Validator(s) for name, s in SCHEMAS.items()}
+
+
+def _refuse_constant(name: str) -> float:
+    raise MessageError(f"{name} is not a valid number on the wire (NaN and infinities are refused)")
+
+
+def encode(msg: dict) -> bytes:
+    """A message as compact JSON bytes (NaN refused: a sender bug should fail loudly)."""
+    try:
+        return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
+    except ValueError as exc:
+        raise MessageError(f"cannot encode {msg.get('type', '?')} message: {exc}") from None
+
+
+def parse(payload: bytes) -> dict:
+    """JSON bytes to a dict, refusing NaN/Infinity; :class:`MessageError` when malformed."""
+    try:
+        obj = json.loads(payload, parse_constant=_refuse_constant)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise MessageError(f"not JSON: {exc}") from None
+    if not isinstance(obj, dict):
+        raise MessageError(f"expected a JSON object, got {type(obj).__name__}")
+    return obj
+
+
+def validate(kind: str, msg: dict, n: int | None = None, m: int | None = None) -> dict:
+    """``msg`` itself if it satisfies the schema of ``kind`` (and dimensions n, m if given).
+
+    Raises
+    ------
+    MessageError
+        Naming the first failing field, e.g. ``plan.inputs[0]: expected 1 entries, got 2``.
+    """
+    validator = _VALIDATORS.get(kind)
+    if validator is None:
+        raise MessageError(f"unknown message type {kind!r} (known: {', '.join(SCHEMAS)})")
+    error = jsonschema.exceptions.best_match(validator.iter_errors(msg))
+    if error is not None:
+        where = ".".join(str(p) for p in error.absolute_path) or "(message)"
+        raise MessageError(f"{kind} message, field {where}: {error.message}")
+    if kind.startswith("measurement") and n is not None:
+        _check_len(msg["x"], n, "x")
+    if kind.startswith("plan") and n is not None and m is not None:
+        _check_plan_dims(msg["plan"], n, m)
+    return msg
+
+
+def decode(kind: str, payload: bytes, n: int | None = None, m: int | None = None) -> dict:
+    """Parse and validate one received message of type ``kind``."""
+    msg = parse(payload)
+    if msg.get("type") != kind:
+        raise MessageError(f"expected a {kind} message, got type {msg.get('type')!r}")
+    return validate(kind, msg, n, m)
+
+
+def _check_len(v: list, size: int, where: str) -> None:
+    if len(v) != size:
+        raise MessageError(f"field {where}: expected {size} entries, got {len(v)}")
+
+
+def _check_plan_dims(p: dict, n: int, m: int) -> None:
+    H = len(p["inputs"])
+    for i, row in enumerate(p["inputs"]):
+        _check_len(row, m, f"plan.inputs[{i}]")
+    _check_len(p["nominal"], H + 1, "plan.nominal (H+1 rows)")
+    for i, row in enumerate(p["nominal"]):
+        _check_len(row, n, f"plan.nominal[{i}]")
+    if p["kind"] == "event":
+        _check_len(p["G"], H - 1, "plan.G (H-1 matrices)")
+        _check_len(p["g"], H - 1, "plan.g (H-1 vectors)")
+    if len(p["G"]) != len(p["g"]):
+        raise MessageError("fields plan.G and plan.g: must have the same length")
+    for i, (Gi, gi) in enumerate(zip(p["G"], p["g"])):
+        _check_len(Gi, len(gi), f"plan.G[{i}] (one row per entry of plan.g[{i}])")
+        for j, row in enumerate(Gi):
+            _check_len(row, n, f"plan.G[{i}][{j}]")
+
+
+# -- Plan <-> wire ---------------------------------------------------------------------------
+def plan_to_wire(plan: Plan) -> dict:
+    """The ``plan`` body of a plan message (exact floats)."""
+    return {
+        "t": int(plan.t),
+        "inputs": np.asarray(plan.inputs, dtype=float).tolist(),
+        "nominal": np.asarray(plan.nominal, dtype=float).tolist(),
+        "kind": plan.kind,
+        "G": [np.asarray(G, dtype=float).tolist() for G in plan.G],
+        "g": [np.asarray(g, dtype=float).reshape(-1).tolist() for g in plan.g],
+        "lam": np.asarray(plan.lam, dtype=float).reshape(-1).tolist(),
+        "cost": float(plan.cost),
+        "status": str(plan.status),
+        "iterations": int(plan.iterations),
+        "note": str(plan.note),
+    }
+
+
+def plan_from_wire(body: dict, n: int, m: int) -> Plan:
+    """A :class:`Plan` from a validated ``plan`` body; shapes (H, m), (H+1, n), (r_i, n)."""
+    H = len(body["inputs"])
+    return Plan(
+        t=int(body["t"]),
+        inputs=np.array(body["inputs"], dtype=float).reshape(H, m),
+        nominal=np.array(body["nominal"], dtype=float).reshape(H + 1, n),
+        kind=body["kind"],
+        G=tuple(np.array(G, dtype=float).reshape(len(G), n) for G in body["G"]),
+        g=tuple(np.array(g, dtype=float) for g in body["g"]),
+        lam=np.array(body["lam"], dtype=float),
+        cost=float(body["cost"]),
+        status=body["status"],
+        iterations=int(body["iterations"]),
+        note=body["note"],
+    )
+
+
+def measurement(seq: int, t: int, vt: float, x: np.ndarray, reason: str, resend: int = 0) -> dict:
+    """A measurement message (``x`` shape (n,))."""
+    return {"type": "measurement", "seq": int(seq), "t": int(t), "vt": float(vt),
+            "x": np.asarray(x, dtype=float).tolist(), "reason": reason, "resend": int(resend)}
+
+
+def plan_message(seq: int, answers: int, vt: float, plan: Plan) -> dict:
+    """A plan message answering uplink ``answers``."""
+    return {"type": "plan", "seq": int(seq), "answers": int(answers), "vt": float(vt),
+            "plan": plan_to_wire(plan)}
+
+
+def forwarded(msg: dict, delay_ms: float, vt_delivered: float, late: bool) -> dict:
+    """The shim's copy of ``msg`` for the receiving side (type ``<type>_rx`` with ``hop``)."""
+    out = dict(msg)
+    out["type"] = f"{msg['type']}_rx"
+    out["hop"] = {"delay_ms": float(delay_ms), "vt_delivered": float(vt_delivered), "late": bool(late)}
+    return out
+
+
+def event(node: str, vt: float, kind: str, **detail: Any) -> dict:
+    return {"type": "event", "node": node, "vt": float(vt), "kind": kind, "detail": detail}
+
+
+def report(node: str, vt: float, data: dict) -> dict:
+    return {"type": "report", "node": node, "vt": float(vt), "data": data}
+
+
+def diag(node: str, vt: float, data: dict) -> dict:
+    return {"type": "diag", "node": node, "vt": float(vt), "data": data}
+
+
+def control(node: str, **data: Any) -> dict:
+    return {"type": "control", "node": node, "data": data}

@@ -1,0 +1,117 @@
+"""Zenoh connection options in one place (every node and the launcher use these).
+
+Defaults keep everything on loopback and start fast (ECOSYSTEM.md, "Zenoh"): explicit
+endpoints only, multicast and gossip scouting off, ``scouting.delay = 0`` so ``open()`` does
+not wait for peers that are not up yet, and a short connect retry so the start order of the
+processes costs milliseconds, not seconds. Precedence: explicit flag > ``--cfg KEY:VALUE`` >
+these defaults.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import time
+
+import zenoh
+
+LOOPBACK = "127.0.0.1"
+
+
+class SessionError(RuntimeError):
+    """A Zenoh session that could not be opened or connected (bad endpoint, port in use)."""
+
+
+def add_session_args(parser: argparse.ArgumentParser) -> None:
+    """The connection flags shared by every node: --mode, --listen, --connect, --cfg."""
+    g = parser.add_argument_group("zenoh connection")
+    g.add_argument("--mode", choices=("peer", "client", "router"), default="peer",
+                   help="zenoh session mode (default: peer; 'router' lets this node route for others)")
+    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable)")
+    g.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE",
+                   help="raw zenoh config entry, VALUE in JSON5, e.g. 'transport/unicast/lowlatency:true'")
+
+
+def session_config(listen: list[str], connect: list[str], mode: str = "peer",
+                   extra: list[str] = ()) -> zenoh.Config:
+    """A :class:`zenoh.Config` with explicit endpoints and scouting off."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    conf.insert_json5("scouting/delay", "0")
+    # retry fast: the peer we connect to may simply not be up yet
+    conf.insert_json5("connect/retry", json.dumps(
+        {"period_init_ms": 20, "period_max_ms": 100, "period_increase_factor": 1.5}))
+    # a listen endpoint that cannot be bound (port in use) must fail open(), not retry forever
+    conf.insert_json5("listen/exit_on_failure", "true")
+    for item in extra:
+        key, sep, value = item.partition(":")
+        if not sep:
+            raise SessionError(f"--cfg {item!r}: expected KEY:VALUE (VALUE in JSON5)")
+        try:
+            conf.insert_json5(key, value)
+        except (zenoh.ZError, ValueError) as exc:
+            raise SessionError(f"--cfg {item!r}: {exc}") from None
+    return conf
+
+
+def open_session(listen: list[str], connect: list[str], mode: str = "peer",
+                 extra: list[str] = ()) -> zenoh.Session:
+    """An open session; :class:`SessionError` with a one-line reason if it cannot open."""
+    conf = session_config(listen, connect, mode, extra)
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise SessionError(
+            f"cannot open zenoh session (listen {listen or '-'}, connect {connect or '-'}): {first}"
+        ) from None
+
+
+def session_from_args(args: argparse.Namespace) -> zenoh.Session:
+    return open_session(args.listen, args.connect, args.mode, args.cfg)
+
+
+def wait_for_peers(session: zenoh.Session, count: int, timeout_s: float, what: str) -> None:
+    """Block until the session has ``count`` peers (or routers), else :class:`SessionError`."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        info = session.info
+        have = len(info.peers_zid()) + len(info.routers_zid())
+        if have >= count:
+            return
+        if time.monotonic() > deadline:
+            raise SessionError(
+                f"{what}: only {have} of {count} zenoh peers reachable after {timeout_s:g} s "
+                "(check --connect endpoints and that the other nodes are running)"
+            )
+        time.sleep(0.002)
+
+
+def free_port(host: str = LOOPBACK) -> int:
+    """A TCP port on ``host`` that is free right now (the OS picks it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def tcp(port: int, host: str = LOOPBACK) -> str:
+    return f"tcp/{host}:{port}"
+
+
+def publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A publisher for control traffic: reliable, blocking on congestion, express (no batching).
+
+    Losses belong to the shim, where they are counted (ECOSYSTEM.md: DROP lost half a stream).
+    """
+    return session.declare_publisher(
+        key, congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE, express=True,
+    )
