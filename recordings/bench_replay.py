@@ -5,8 +5,7 @@
 A run of the thesis' event-triggered controller (``ch2-event``, seed 0) is simulated once for
 ``--base`` steps and tiled to each length (plans and trigger instants shifted), so every length
 has the same trigger density as a real run without paying for 10^5 solves. For each length it
-times, separately: writing the MCAP recording (when the recorder's writer is available),
-reading it back into :class:`~recordings.run_data.RunData`, the analysis, and the Rerun export
+times, separately: writing the MCAP recording (the recorder's writer), reading it back into :class:`~recordings.run_data.RunData`, the analysis, and the Rerun export
 (with the default cap on drawn threshold polytopes, and without the phase-plane overlays).
 """
 
@@ -46,20 +45,21 @@ def tiled(traj: Trajectory, steps: int) -> Trajectory:
     return out
 
 
-def _write_mcap(messages, path: Path) -> bool:
-    """Write through the recorder's MCAP writer if it is available (False otherwise)."""
-    try:
-        from recordings import mcap_io
-    except ImportError:
-        return False
-    mcap_io.write_messages(path, messages)
-    return True
+def _write_mcap(messages, path: Path) -> None:
+    """Write through the recorder's MCAP writer, as ``ncs run`` does."""
+    from network.messages import encode
+    from recordings.mcap_io import RecordingWriter
+
+    w = RecordingWriter(path, {"run_id": messages[0][2].get("run_id", "bench")})
+    for topic, ts, msg in messages:
+        w.add(topic, msg["type"], encode(msg), ts)
+    w.close()
 
 
-def _read_mcap(path: Path):
-    from recordings import mcap_io
+def _read_mcap(path: Path) -> list[tuple]:
+    from recordings.mcap_io import read_recording
 
-    return mcap_io.read_recording(path).messages
+    return [(m.topic, m.log_time_ns, m.data, len(m.raw)) for m in read_recording(path).messages]
 
 
 def bench(steps_list: list[int], base: int) -> list[dict]:
@@ -76,13 +76,12 @@ def bench(steps_list: list[int], base: int) -> list[dict]:
             row = {"steps": steps, "triggers": len(tr.trigger_times), "messages": len(msgs)}
             mcap = Path(tmp) / f"bench{steps}.mcap"
             t = time.perf_counter()
-            wrote = _write_mcap(msgs, mcap)
-            if wrote:
-                row["write_mcap_s"] = time.perf_counter() - t
-                row["mcap_MB"] = mcap.stat().st_size / 1e6
-                t = time.perf_counter()
-                msgs = list(_read_mcap(mcap))
-                row["read_mcap_s"] = time.perf_counter() - t
+            _write_mcap(msgs, mcap)
+            row["write_mcap_s"] = time.perf_counter() - t
+            row["mcap_MB"] = mcap.stat().st_size / 1e6
+            t = time.perf_counter()
+            msgs = _read_mcap(mcap)
+            row["read_mcap_s"] = time.perf_counter() - t
             t = time.perf_counter()
             run = run_data_from_messages(msgs)
             row["build_s"] = time.perf_counter() - t

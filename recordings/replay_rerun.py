@@ -50,6 +50,7 @@ REASON_COLORS = {
     "exhausted": (240, 180, 40),
     "scheduled": (70, 140, 230),
     "recovery": (190, 90, 220),
+    "periodic": (70, 200, 200),
 }
 OTHER_REASON_COLOR = (120, 200, 120)
 LINK_COLORS = {"uplink": (70, 160, 230), "downlink": (240, 140, 50)}

@@ -135,3 +135,62 @@ def test_comparison_table_has_one_row_per_recording_and_lists_damage(event_case,
     paths = write_plots([good, bad], tmp_path / "plots")
     assert [p.name for p in paths] == ["communication_vs_performance.png", "inter_event_histogram.png"]
     assert all(p.stat().st_size > 5000 and p.read_bytes()[:4] == b"\x89PNG" for p in paths)
+
+
+# -- through the recorder's MCAP files and the CLI ----------------------------------------------
+def _write_mcap(messages, path):
+    from recordings.mcap_io import RecordingWriter
+
+    w = RecordingWriter(path, {"run_id": messages[0][2]["run_id"]})
+    for topic, ts, m in messages:
+        w.add(topic, m["type"], wire.encode(m), ts)
+    w.close()
+    return path
+
+
+def _ncs(argv, capsys):
+    from network.cli import main
+
+    code = main(argv)
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_ncs_analyze_json_of_a_recording_equals_the_runs_own_summary(event_case, tmp_path, capsys):
+    _, _, own, msgs = event_case
+    path = _write_mcap(msgs, tmp_path / "event.mcap")
+    code, out, err = _ncs(["analyze", str(path), "--json"], capsys)
+    assert code == 0, err
+    a = json.loads(out)
+    assert {k: a[k] for k in own} == json.loads(json.dumps(own))
+    assert a["intact"] and err == ""
+
+
+def test_ncs_analyze_of_a_truncated_file_reports_the_intact_part_and_the_damage(event_case, tmp_path, capsys):
+    _, _, _, msgs = event_case
+    path = _write_mcap(msgs, tmp_path / "event.mcap")
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    code, out, err = _ncs(["analyze", str(cut), "--json"], capsys)
+    assert code == 0
+    a = json.loads(out)
+    assert not a["intact"] and a["steps"] < STEPS
+    assert a["problems"][0].startswith("the file is truncated or damaged")
+    assert "warning: cut: the file is truncated" in err
+
+
+def test_ncs_analyze_of_several_recordings_prints_one_table_and_writes_plots(event_case, self_case, tmp_path, capsys):
+    a = _write_mcap(event_case[3], tmp_path / "event.mcap")
+    b = _write_mcap(self_case[3], tmp_path / "self.mcap")
+    code, out, err = _ncs(["analyze", str(a), str(b), "--plots", str(tmp_path / "plots")], capsys)
+    assert code == 0, err
+    lines = out.splitlines()
+    assert lines[0].startswith("recording") and lines[2].startswith("event ") and lines[3].startswith("self ")
+    assert sorted(p.name for p in (tmp_path / "plots").iterdir()) == [
+        "communication_vs_performance.png", "inter_event_histogram.png"]
+
+
+def test_ncs_analyze_of_a_missing_file_is_a_usage_error(tmp_path, capsys):
+    code, _, err = _ncs(["analyze", str(tmp_path / "nope.mcap")], capsys)
+    assert code == 2 and "no such recording" in err

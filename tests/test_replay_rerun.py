@@ -224,3 +224,37 @@ def test_threshold_polygons_are_those_of_the_polytope_module(event_run):
         fast, exact = threshold_polygon(G, g), Polytope(G, g).polygon()
         assert fast.shape == exact.shape
         assert np.allclose(canonical(fast), canonical(exact), atol=1e-9)
+
+
+def test_ncs_replay_of_an_mcap_recording_holds_exactly_its_values(tmp_path, capsys):
+    """Through the recorder's writer and reader, the verb, and Rerun's own reader."""
+    from network.cli import main
+    from network.messages import encode
+    from recordings.mcap_io import RecordingWriter, plant_trajectory, read_recording
+    from recordings.run_data import messages_from_trajectory
+
+    scn = builtin("ch2-event")
+    traj = simulate(scn, seed=1, steps=40)
+    mcap = tmp_path / "ev.mcap"
+    w = RecordingWriter(mcap, {"run_id": "ev"})
+    for topic, ts, m in messages_from_trajectory(scn, traj, 1, run_id="ev", batch=10):
+        w.add(topic, m["type"], encode(m), ts)
+    w.close()
+    out = tmp_path / "ev.rrd"
+    assert main(["replay", str(mcap), "--rrd", str(out)]) == 0
+    assert f"{out}: " in capsys.readouterr().out
+
+    rec = read_recording(mcap)
+    plant = plant_trajectory(rec)
+    data = read_back(out)
+    for i in range(2):
+        assert np.array_equal(scalars(data[f"plant/state/x{i + 1}"]), plant["x"][:, i])
+        assert np.array_equal(scalars(data[f"plant/disturbance/w{i + 1}"]), plant["w"][:, i])
+    assert np.array_equal(scalars(data["plant/input/u1"]), plant["u"][:, 0])
+    meas = rec.on("tx/uplink/measurement")
+    assert data["trigger/reason"]["step"] == [m.data["t"] for m in meas]
+    assert [t[0] for t in data["trigger/reason"]["TextLog:text"]] == [m.data["reason"] for m in meas]
+    assert np.array_equal(scalars(data["network/uplink/bytes"]), [len(m.raw) for m in meas])
+    plans = rec.on("tx/downlink/plan")
+    assert np.array_equal(scalars(data["controller/lambda/lambda1"]), [m.data["plan"]["lam"][0] for m in plans])
+    assert np.array_equal(scalars(data["network/downlink/bytes"]), [len(m.raw) for m in plans])

@@ -1,0 +1,157 @@
+"""CLI verbs over recordings: ``ncs replay`` (to Rerun) and ``ncs analyze`` (trigger timing).
+
+``ncs replay RECORDING.mcap [MORE.mcap ...] [--rrd OUT.rrd] [--spawn] [--screenshot OUT.png]``
+    Converts recordings to one Rerun recording (several side by side, each under its label),
+    with the trigger-timing blueprint; opens the viewer, or renders a PNG headless.
+
+``ncs analyze RECORDING.mcap [MORE.mcap ...] [--json] [--plots DIR]``
+    From the recordings alone: the summary of ``ncs run --json`` (same keys, same values) plus
+    inter-event times, per-link transmissions, bytes, delays and drops. Several recordings give
+    one comparison table. A damaged recording is analysed as far as it is intact; what is not
+    is printed on stderr (and listed under ``problems`` in the JSON).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from network.cli import UsageError
+from recordings.run_data import RunData, run_data_from_messages
+
+
+def load_run(path: str | Path, label: str | None = None) -> RunData:
+    """A recording file as :class:`RunData` (what is intact of it, with its problems listed).
+
+    Raises
+    ------
+    UsageError
+        The file does not exist, is not an MCAP recording, or holds no run metadata.
+    """
+    from recordings.mcap_io import read_recording
+
+    path = Path(path)
+    if not path.is_file():
+        raise UsageError(f"{path}: no such recording")
+    try:
+        recording = read_recording(path)
+    except OSError as exc:
+        raise UsageError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    if not recording.messages and recording.error:
+        raise UsageError(f"{path}: not a readable MCAP recording ({recording.error})")
+    messages = [(m.topic, m.log_time_ns, m.data, len(m.raw)) for m in recording.messages]
+    if not any(m[2].get("type") == "meta" for m in messages) and "scenario" in recording.metadata:
+        # The file's metadata record carries the same run metadata as the meta message.
+        run_id = recording.metadata.get("run_id", "run")
+        messages.insert(0, (f"ncs/{run_id}/meta", 0, {"type": "meta", **recording.metadata}))
+    try:
+        run = run_data_from_messages(messages, label=label or path.stem)
+    except (ValueError, KeyError, TypeError) as exc:
+        raise UsageError(f"{path}: {exc}") from None
+    if not recording.complete:
+        run.problems.insert(0, f"the file is truncated or damaged ({recording.error}); "
+                               f"{len(recording.messages)} messages read up to the damage")
+    return run
+
+
+def _labels(paths: list[str]) -> list[str]:
+    """Distinct labels for recordings: their file stems, numbered if two share one."""
+    stems = [Path(p).stem for p in paths]
+    if len(set(stems)) == len(stems):
+        return stems
+    return [f"{s}-{i + 1}" for i, s in enumerate(stems)]
+
+
+def _warn(verb: str, runs: list[RunData]) -> None:
+    for run in runs:
+        for p in run.problems:
+            print(f"ncs {verb}: warning: {run.label}: {p}", file=sys.stderr)
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from recordings.replay_rerun import ScreenshotError, export_rrd, screenshot, viewer_binary
+
+    runs = [load_run(p, label) for p, label in zip(args.recordings, _labels(args.recordings))]
+    _warn("replay", runs)
+    out = Path(args.rrd) if args.rrd else Path(args.recordings[0]).with_suffix(".rrd")
+    if out.suffix != ".rrd":
+        raise UsageError(f"--rrd: the output should end in .rrd, got {out}")
+    report = export_rrd(runs, out, max_plan_overlays=args.max_overlays)
+    steps = sum(r.steps for r in runs)
+    print(f"{out}: {len(report.entities)} entities, {steps} steps, written in {report.seconds:.2f} s")
+    for note in report.notes:
+        print(f"  note: {note}")
+    if args.screenshot:
+        try:
+            png = screenshot(out, args.screenshot, width=args.width, height=args.height)
+        except ScreenshotError as exc:
+            print(f"ncs replay: error: screenshot: {exc}", file=sys.stderr)
+            return 1
+        print(f"{png}: screenshot {args.width}x{args.height}")
+    if args.spawn:
+        # The viewer outlives this command: it is the user's window, closed by the user.
+        subprocess.Popen([viewer_binary(), str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                         start_new_session=True)
+        print(f"viewer started on {out}")
+    return 0
+
+
+def _json_default(o):
+    import numpy as np
+
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def cmd_analyze(args: argparse.Namespace) -> int:
+    from recordings.analysis import analyze, comparison_table, write_plots
+
+    runs = [load_run(p, label) for p, label in zip(args.recordings, _labels(args.recordings))]
+    _warn("analyze", runs)
+    analyses = [analyze(r) for r in runs]
+    if args.plots:
+        for p in write_plots(analyses, args.plots):
+            print(f"wrote {p}", file=sys.stderr)
+    if args.json:
+        doc = analyses[0] if len(analyses) == 1 else {"runs": analyses}
+        print(json.dumps(doc, default=_json_default))
+        return 0
+    if len(analyses) == 1:
+        for key, val in analyses[0].items():
+            if key in ("trigger_times", "inter_event_times", "H") and isinstance(val, list) and len(val) > 12:
+                val = f"[{', '.join(map(str, val[:12]))}, ...] ({len(val)} values)"
+                print(f"{key:24s} {val}")
+                continue
+            print(f"{key:24s} {json.dumps(val, default=_json_default)}")
+    else:
+        print(comparison_table(analyses))
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("replay", help="convert recordings to a Rerun recording laid out for trigger timing",
+                       description="Convert MCAP recordings to one Rerun .rrd (several side by side).")
+    p.add_argument("recordings", nargs="+", metavar="RECORDING.mcap")
+    p.add_argument("--rrd", metavar="OUT.rrd", help="output file (default: the first recording with .rrd)")
+    p.add_argument("--spawn", action="store_true", help="open the Rerun viewer on the result")
+    p.add_argument("--screenshot", metavar="OUT.png",
+                   help="render headless to a PNG (needs a Vulkan driver: Debian's mesa-vulkan-drivers)")
+    p.add_argument("--width", type=int, default=1280, help="screenshot width (default 1280)")
+    p.add_argument("--height", type=int, default=720, help="screenshot height (default 720)")
+    p.add_argument("--max-overlays", type=int, default=2000, metavar="N",
+                   help="draw prediction and threshold polytopes of at most N plans per run (default 2000)")
+    p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser("analyze", help="trigger-timing analysis of recordings (one table for several)",
+                       description="Analyse MCAP recordings: Jp, solves, inter-event times, links, delays, drops.")
+    p.add_argument("recordings", nargs="+", metavar="RECORDING.mcap")
+    p.add_argument("--json", action="store_true",
+                   help="one JSON object (the keys of `ncs run --json`, plus the analysis); {\"runs\": [...]} for several")
+    p.add_argument("--plots", metavar="DIR", help="write communication-vs-performance and inter-event PNGs to DIR")
+    p.set_defaults(func=cmd_analyze)
