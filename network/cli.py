@@ -19,6 +19,7 @@ from controller.scenario import ScenarioError
 VERB_MODULES = [
     "controller.cli_verbs",
     "recordings.cli_verify",
+    "recordings.cli_replay",
 ]
 
 
