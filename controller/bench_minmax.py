@@ -2,8 +2,8 @@
 
 Run ``python -m controller.bench_minmax``. Compares, in the same run and on the same states,
 
-* the online solver of :mod:`controller.minmax` (constraint generation, small polished OSQP
-  QPs, exact worst case by the split cost), and
+* the online solver of :mod:`controller.minmax` (constraint generation on small dense QPs,
+  DAQP by default or OSQP with ``--backend osqp``, exact worst case by the split cost), and
 * the same problem through cvxpy + Clarabel with every vertex row at once
   (:func:`controller.minmax.solve_all_rows_cvxpy`),
 
@@ -21,8 +21,9 @@ from controller.minmax import solve_all_rows_cvxpy
 from controller.scenario import build_controller, builtin
 
 
-def main(samples: int = 20, seed: int = 0) -> dict:
-    ctrl = build_controller(builtin("ch3-self"))
+def main(samples: int = 20, seed: int = 0, backend: str = "daqp") -> dict:
+    scn = builtin("ch3-self")
+    ctrl = build_controller(scn.replace(options={**scn.options, "qp_backend": backend}))
     rng = np.random.default_rng(seed)
     states = [rng.uniform([-12, -5], [12, 5]) for _ in range(samples)]
     ctrl.step(0, states[0])  # first call pays for lazy setup
@@ -51,7 +52,7 @@ def main(samples: int = 20, seed: int = 0) -> dict:
     }
     print(f"one self-triggered decision (H = 1..{ctrl.N}, {out['vertex_sequences']} vertex sequences), "
           f"{samples} random states")
-    print(f"  ours (constraint generation + OSQP): median {out['fast_median_ms']:.2f} ms, "
+    print(f"  ours (constraint generation + {backend}): median {out['fast_median_ms']:.2f} ms, "
           f"p99 {out['fast_p99_ms']:.2f} ms")
     print(f"  cvxpy + Clarabel, all vertex rows:   median {out['cvxpy_median_ms']:.2f} ms")
     print(f"  ratio {out['ratio']:.1f}x; largest relative value difference {out['max_rel_value_difference']:.2e}; "
@@ -63,5 +64,6 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--backend", choices=["daqp", "osqp"], default="daqp")
     a = ap.parse_args()
-    main(a.samples, a.seed)
+    main(a.samples, a.seed, a.backend)

@@ -258,3 +258,41 @@ def reproduce_ch3(seeds: list[int], betas: list[float], progress: Callable[[int]
                  f"tube self-triggered {areas['tube_self']:.2f}, periodic min-max "
                  f"{areas['minmax_periodic']:.2f} (X: {areas['state_set']:.0f}, X_f: {areas['terminal_set']:.2f}).")
     return {"table_markdown": "\n".join(lines), "rows": rows, "areas": areas}
+
+
+def reproduce_ch3_nonlinear(seeds: list[int], steps: int = 80, v_bounds: tuple[float, ...] = (5e-4, 1e-6),
+                            beta: float = 5.0, progress: Callable[[int], None] | None = None) -> dict:
+    """The nonlinear example (ours): self-triggered vs periodic min-max on the Chen–Allgöwer system.
+
+    ``v_bounds`` sweeps the additive disturbance (1e-6: practically only the parametric
+    uncertainty in mu, which vanishes with u near the origin). mu is i.i.d. uniform.
+    """
+    from controller.polytope import Polytope
+    from plant.chen_allgower import chen_allgower_scenario
+    from plant.simulation import simulate, summarize
+
+    rows = []
+    for vb in v_bounds:
+        W = Polytope.box([-vb, -vb], [vb, vb])
+        for name, b in (("ch3-nonlinear-periodic", 1.0), ("ch3-nonlinear-self", beta)):
+            scn = chen_allgower_scenario(name, beta=b).replace(W=W, steps=steps)
+            per = []
+            for seed in seeds:
+                per.append(summarize(scn, simulate(scn, seed=seed), seed))
+                if progress is not None:
+                    progress(1)
+            aps, jps = _stats([r["avg_sampling_period"] for r in per]), _stats([r["Jp"] for r in per])
+            rows.append({"controller": name, "beta": b, "v_bound": vb, "steps": steps, "seeds": list(seeds),
+                         "avg_sampling_period_mean": aps[0], "avg_sampling_period_std": aps[1],
+                         "Jp_mean": jps[0], "Jp_std": jps[1],
+                         "constraint_violations": int(sum(r["constraint_violations"] for r in per)),
+                         "infeasible_solves": int(sum(r["infeasible_solves"] for r in per)),
+                         "solve_time_median_ms": float(np.median([r["solve_time_us"]["median"] for r in per]) / 1e3)})
+    lines = ["| controller | beta | additive bound | avg sampling period | Jp | violations | infeasible | median solve (ms) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['controller']} | {r['beta']:g} | {r['v_bound']:g} | "
+                     f"{r['avg_sampling_period_mean']:.3f} ± {r['avg_sampling_period_std']:.3f} | "
+                     f"{r['Jp_mean']:.5f} ± {r['Jp_std']:.5f} | {r['constraint_violations']} | "
+                     f"{r['infeasible_solves']} | {r['solve_time_median_ms']:.1f} |")
+    return {"table_markdown": "\n".join(lines), "rows": rows}

@@ -51,11 +51,14 @@ def test_fast_worst_case_equals_brute_force_over_all_vertex_sequences(ctrl):
             assert fast == pytest.approx(brute, rel=1e-10, abs=1e-9)
 
 
-def test_optimal_worst_case_matches_clarabel_on_all_vertex_rows(ctrl):
+@pytest.mark.parametrize("backend", ["daqp", "osqp"])
+def test_optimal_worst_case_matches_clarabel_on_all_vertex_rows(ctrl, backend):
+    c = SelfTriggeredMinMaxMPC(A, B, Q, R, X, U, V, N, ctrl.K, ctrl.P, ctrl.sigma, ctrl.Xf,
+                               MinMaxSettings(beta=5.0, qp_backend=backend))
     rng = np.random.default_rng(1)
     for _ in range(6):
         x = rng.uniform([-15, -6], [15, 6])
-        for sol in ctrl.solve_all(x):
+        for sol in c.solve_all(x):
             ref = solve_all_rows_cvxpy(ctrl.tables[sol.H], x)
             assert sol.feasible == ref.feasible, (x, sol.H)
             if sol.feasible:
@@ -133,6 +136,11 @@ def test_h_rule_threshold_takes_the_largest_h_not_worse_than_h1():
 def test_unknown_h_rule_is_rejected_with_the_known_ones():
     with pytest.raises(MinMaxError, match="min, threshold"):
         SelfTriggeredMinMaxMPC.from_data(A, B, Q, R, X, U, V, N, settings=MinMaxSettings(h_rule="max"))
+
+
+def test_unknown_qp_backend_is_rejected():
+    with pytest.raises(MinMaxError, match="daqp"):
+        SelfTriggeredMinMaxMPC.from_data(A, B, Q, R, X, U, V, N, settings=MinMaxSettings(qp_backend="cplex"))
 
 
 def test_beta_below_one_is_rejected():
