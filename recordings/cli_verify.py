@@ -39,13 +39,22 @@ def verify_file(path: str | Path, tolerance: float = 0.0) -> VerifyResult:
         recording = mcap_io.read_recording(path)
     except (OSError, ValueError) as exc:
         raise UsageError(f"{path}: cannot read the recording: {exc}") from None
+    messages = [(m.topic, m.log_time_ns, m.data) for m in recording.messages]
     try:
-        result = verify_messages(recording.messages, tolerance=tolerance, truncated=not recording.complete,
-                                 format_version=recording.format_version)
+        result = verify_messages(messages, tolerance=tolerance, truncated=not recording.complete,
+                                 format_version=recording_format_version(recording.metadata),
+                                 schemas=recording.schemas)
     except RecordingError as exc:
         raise UsageError(f"{path}: {exc}") from None
-    result.notes[:0] = list(recording.problems)
+    if recording.error:
+        result.notes.insert(0, f"read up to the last complete chunk: {recording.error}")
     return result
+
+
+def recording_format_version(metadata: dict) -> int | None:
+    """The format version in a recording's ``ncs`` metadata record (None: unversioned)."""
+    v = metadata.get("format_version")
+    return None if v is None else int(v)
 
 
 def _result_json(path: str, res: VerifyResult) -> dict:

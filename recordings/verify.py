@@ -24,6 +24,7 @@ value, replayed value. Pure: no I/O (the CLI, :mod:`recordings.cli_verify`, read
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, field
 from typing import Any, Iterable
@@ -248,8 +249,29 @@ class _Recording:
                 self.events.append(msg)
 
 
-def _check_format(meta: dict, format_version: int | None) -> None:
+def _check_schemas(schemas: dict[str, dict]) -> None:
+    """Refuse a recording whose embedded message schemas are not this ncs's (another format)."""
+    from network.messages import SCHEMAS
+
+    for name in sorted(schemas):
+        ours = SCHEMAS.get(name)
+        if ours is None:
+            raise RecordingError(f"the recording has messages of type {name!r}, which this ncs does not know: "
+                                 "it was written by another version of ncs; verify it with that version or re-record it")
+        recorded = json.loads(json.dumps(schemas[name], sort_keys=True))
+        if recorded != json.loads(json.dumps(ours, sort_keys=True)):
+            diff = first_difference(recorded, json.loads(json.dumps(ours)), name, 0.0)
+            where = diff[0] if diff else name
+            raise RecordingError(f"the recording's schema of {name!r} messages differs from this ncs's (at {where}): "
+                                 "it is of another format version; re-record it (`ncs golden regenerate` for the goldens)")
+
+
+def _check_format(meta: dict, format_version: int | None, schemas: dict[str, dict] | None) -> None:
+    if schemas is not None:
+        _check_schemas(schemas)
     version = format_version if format_version is not None else meta.get("format_version")
+    if version is None and schemas is not None:
+        return  # unversioned, but its embedded schemas are exactly ours: format 1
     if version is None:
         raise RecordingError(
             "the recording states no format version (written before versioned recordings, format 0); "
@@ -317,9 +339,12 @@ def _check_network(rec: _Recording, scn: Scenario, seed: int, network: dict, tol
     res.counts["drops"] = sum(len(rec.drops[k]) for k in LINKS)
     for link in LINKS:
         model = links[link]
+        last_tx_ns = max((item[1] for item in rec.tx[link].values()), default=-1)
         for table, what in ((rec.rx[link], "delivery"), (rec.drops[link], "drop")):
             for seq, (topic, log_ns, _msg) in sorted(table.items()):
-                if seq not in rec.tx[link]:
+                if seq not in rec.tx[link] and not (not complete and log_ns >= last_tx_ns):
+                    # (a file cut at a chunk boundary may hold a delivery whose send, logged at
+                    # the same virtual time, was in the lost chunk)
                     return Divergence("network", log_ns / 1e9 / scn.sampling_period_s, topic, f"seq={seq}",
                                       f"a {what}", "no send", f"a {link} {what} without its send on tx/{link}")
         for seq in sorted(rec.tx[link]):
@@ -366,7 +391,7 @@ def _check_network(rec: _Recording, scn: Scenario, seed: int, network: dict, tol
     return None
 
 
-def _check_controller(rec: _Recording, scn: Scenario, tol: float, limit_t: int | None,
+def _check_controller(rec: _Recording, scn: Scenario, tol: float, incomplete: bool,
                       res: VerifyResult) -> Divergence | None:
     """Feed the delivered measurements to a fresh controller; compare its plans with tx/downlink."""
     ctrl = build_controller(scn)
@@ -374,17 +399,19 @@ def _check_controller(rec: _Recording, scn: Scenario, tol: float, limit_t: int |
     for seq, item in rec.tx["downlink"].items():
         sent_by_answer.setdefault(int(item[2]["answers"]), item)
     compared = 0
-    for seq in rec.rx_order["uplink"]:
+    order = rec.rx_order["uplink"]
+    last_answered = max((i for i, seq in enumerate(order) if seq in sent_by_answer), default=-1)
+    for pos, seq in enumerate(order):
         topic, _ns, meas = rec.rx["uplink"][seq]
         when = float(meas["hop"]["vt_delivered"])
-        decision = ctrl.step(int(meas["t"]), np.asarray(meas["x"], dtype=float))
         sent = sent_by_answer.get(seq)
+        if sent is None and incomplete and pos > last_answered:
+            break  # the recording ends before the controller's answer
+        decision = ctrl.step(int(meas["t"]), np.asarray(meas["x"], dtype=float))
         if sent is None:
-            if limit_t is None or int(meas["t"]) < limit_t:
-                plan_topic = topic.replace("/rx/uplink/", "/tx/downlink/").replace("/measurement", "/plan")
-                return Divergence("controller", when, plan_topic, f"answers={seq}", "no plan", "a plan",
-                                  f"no plan was recorded for the measurement of step {meas['t']}")
-            break
+            plan_topic = topic.replace("/rx/uplink/", "/tx/downlink/").replace("/measurement", "/plan")
+            return Divergence("controller", when, plan_topic, f"answers={seq}", "no plan", "a plan",
+                              f"no plan was recorded for the measurement of step {meas['t']}")
         plan_topic, _pns, plan_msg = sent
         replayed = plan_to_wire(decision.plan)
         d = first_difference(plan_msg["plan"], replayed, "plan", tol)
@@ -483,6 +510,7 @@ def verify_messages(
     tolerance: float = 0.0,
     truncated: bool = False,
     format_version: int | None = None,
+    schemas: dict[str, dict] | None = None,
 ) -> VerifyResult:
     """Verify one recording's messages (see the module docstring for what is checked).
 
@@ -495,7 +523,11 @@ def verify_messages(
     truncated : bool
         The reader found the file cut short (no footer / incomplete chunk).
     format_version : int, optional
-        The version the file's own header states; else the metadata's ``format_version``.
+        The version the file's own metadata states; else the meta message's ``format_version``.
+    schemas : dict, optional
+        The JSON schemas embedded in the file, by message type: each must equal today's
+        declaration (:data:`network.messages.SCHEMAS`), else the recording is of another
+        format. An unversioned recording is accepted only with its schemas.
 
     Raises
     ------
@@ -509,7 +541,7 @@ def verify_messages(
     if rec.meta is None or not isinstance(rec.meta.get("scenario"), dict):
         raise RecordingError("the recording has no run metadata (ncs/<run>/meta with the scenario): "
                              "was it written by `ncs run`, and is its beginning intact?")
-    _check_format(rec.meta, format_version)
+    _check_format(rec.meta, format_version, schemas)
     scn = scenario_from_dict(rec.meta["scenario"])
     seed = int(rec.meta.get("seed", scn.seed))
     network = rec.meta.get("network", scn.network)
@@ -524,7 +556,7 @@ def verify_messages(
     found = [
         _check_recording(rec, res),
         _check_network(rec, scn, seed, network, tolerance, not res.incomplete, res),
-        _check_controller(rec, scn, tolerance, tel["T"] if res.incomplete else None, res),
+        _check_controller(rec, scn, tolerance, res.incomplete, res),
         _check_plant(rec, scn, seed, tel, tolerance, res),
     ]
     res.divergences = [d for d in found if d is not None]
