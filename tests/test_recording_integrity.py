@@ -1,0 +1,132 @@
+"""A recording cut short (run stopped by a signal, recorder killed) is read up to its last
+complete chunk, and the reader and ``ncs verify`` say that it is incomplete.
+
+The fast tests cut a file written by :class:`recordings.mcap_io.RecordingWriter` at many
+points; the slow one kills the recorder of a real ``ncs run``.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from network import messages as wire
+from network.cli import main as ncs
+from recordings.mcap_io import RecordingWriter, read_recording
+from recordings.verify import verify_messages
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_verify import _recording  # noqa: E402  (the synthetic recording of a perfect-network run)
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def whole(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("integrity") / "run.mcap"
+    w = RecordingWriter(path, {"run_id": "t", "seed": 0}, chunk_size=8 * 1024)
+    for topic, log_ns, m in _recording("ch2-event", steps=200):
+        w.add(topic, m["type"], wire.encode(m), log_ns)
+    w.close()
+    return path
+
+
+def _cut(src: Path, dst: Path, fraction: float) -> Path:
+    data = src.read_bytes()
+    dst.write_bytes(data[: int(len(data) * fraction)])
+    return dst
+
+
+def _verify(path: Path):
+    rec = read_recording(path)
+    return rec, verify_messages([(m.topic, m.log_time_ns, m.data) for m in rec.messages],
+                                truncated=not rec.complete, schemas=rec.schemas)
+
+
+def test_the_whole_file_is_complete_and_verifies(whole):
+    rec, res = _verify(whole)
+    assert rec.complete and res.ok and not res.incomplete
+
+
+@pytest.mark.parametrize("fraction", [0.35, 0.5, 0.61, 0.8, 0.97, 0.999])
+def test_a_cut_file_is_read_to_its_last_complete_chunk_and_its_prefix_verifies(whole, tmp_path, fraction):
+    cut = _cut(whole, tmp_path / "cut.mcap", fraction)
+    rec, res = _verify(cut)
+    assert not rec.complete and rec.error
+    assert res.incomplete
+    assert res.ok, res.first.line()
+    # the prefix is all the messages that came before the cut, none invented
+    full = read_recording(whole).messages
+    assert [m.raw for m in rec.messages] == [m.raw for m in full[: len(rec.messages)]]
+
+
+def test_ncs_verify_says_incomplete_and_exits_1_unless_allowed(whole, tmp_path, capsys):
+    cut = _cut(whole, tmp_path / "cut.mcap", 0.6)
+    assert ncs(["verify", str(cut)]) == 1
+    out, err = capsys.readouterr()
+    assert "INCOMPLETE" in out and "incomplete" in err
+    assert ncs(["verify", "--allow-incomplete", str(cut)]) == 0
+
+
+def test_a_file_cut_inside_its_header_is_refused_with_exit_2(whole, tmp_path, capsys):
+    cut = _cut(whole, tmp_path / "cut.mcap", 0.001)
+    assert ncs(["verify", str(cut)]) == 2
+    assert "no run metadata" in capsys.readouterr().err
+
+
+def test_a_missing_file_is_exit_2(tmp_path, capsys):
+    assert ncs(["verify", str(tmp_path / "nothing.mcap")]) == 2
+    assert "no such recording" in capsys.readouterr().err
+
+
+def test_a_file_that_is_not_mcap_is_exit_2(tmp_path, capsys):
+    bad = tmp_path / "bad.mcap"
+    bad.write_text("not an mcap file\n")
+    assert ncs(["verify", str(bad)]) == 2
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+def test_a_run_whose_recorder_is_killed_leaves_a_readable_incomplete_recording(tmp_path):
+    """Kill the recorder of a real `ncs run` mid-run: the file reads up to its last chunk."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "network.cli", "run", "ch2-event", "--steps", "3000", "--run-id", "killed",
+         "--out", str(tmp_path), "--json"],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        target = tmp_path / "killed.mcap"
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and not (target.exists() and target.stat().st_size > 100_000):
+            time.sleep(0.05)
+        assert target.exists(), "the run did not start writing its recording"
+        out, err = "", ""
+        pids = _pids_of(tmp_path, proc)
+        os.kill(pids["recorder"], signal.SIGKILL)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGTERM)
+            proc.wait(timeout=20)
+    assert proc.returncode != 0, "a run whose recorder died must not exit 0"
+    rec, res = _verify(target)
+    assert not rec.complete and res.incomplete
+    assert res.ok, res.first.line()
+
+
+def _pids_of(tmp_path: Path, proc: subprocess.Popen) -> dict[str, int]:
+    """PIDs of the run's nodes, from the launcher's process tree (children named by module)."""
+    out = subprocess.run(["ps", "-o", "pid=,args=", "--ppid", str(proc.pid)], capture_output=True, text=True).stdout
+    pids = {}
+    for line in out.splitlines():
+        pid, _, args = line.strip().partition(" ")
+        for node in ("plant", "controller", "shim", "recorder"):
+            if node in args.split() or f"node {node}" in args or f"nodes {node}" in args:
+                pids[node] = int(pid)
+    assert "recorder" in pids, f"recorder process not found among the launcher's children: {out!r}"
+    return pids
