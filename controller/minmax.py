@@ -113,6 +113,51 @@ def terminal_weight_lmi(A: np.ndarray, B: np.ndarray, K: np.ndarray, Q: np.ndarr
     return Pv, float(sigma.value)
 
 
+def joint_terminal_design(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray
+                          ) -> tuple[np.ndarray, np.ndarray, float]:
+    """K, P and sigma designed jointly **(reconstructed)**: the LMI in (S, Y) = (P^-1, K P^-1).
+
+    Congruence of the fixed-K LMI with diag(S, I, S) and Schur complements of the Q and R
+    terms give, linear in (S, Y, sigma)::
+
+        [[S, 0, S A' + Y'B', S Q^1/2, Y'R^1/2],
+         [0, sigma I, I, 0, 0],
+         [A S + B Y, I, S, 0, 0],
+         [Q^1/2 S, 0, 0, I, 0],
+         [R^1/2 Y, 0, 0, 0, I]] >= 0,
+
+    minimise sigma; then K = Y S^-1, P = S^-1. sigma is no larger than for any fixed K.
+
+    Raises
+    ------
+    MinMaxError
+        If Clarabel does not return an optimal solution.
+    """
+    import cvxpy as cp
+
+    n, m = B.shape
+    S = cp.Variable((n, n), symmetric=True)
+    Y = cp.Variable((m, n))
+    sigma = cp.Variable()
+    Qh, Rh = sla.sqrtm(Q).real, sla.sqrtm(R).real
+    Zn, Znm, Zmn = np.zeros((n, n)), np.zeros((n, m)), np.zeros((m, n))
+    In = np.eye(n)
+    M = cp.bmat([
+        [S, Zn, S @ A.T + Y.T @ B.T, S @ Qh, Y.T @ Rh],
+        [Zn, sigma * In, In, Zn, Znm],
+        [A @ S + B @ Y, In, S, Zn, Znm],
+        [Qh @ S, Zn, Zn, In, Znm],
+        [Rh @ Y, Zmn, Zmn, Zmn, np.eye(m)],
+    ])
+    prob = cp.Problem(cp.Minimize(sigma), [(M + M.T) / 2 >> 0, S >> 1e-6 * In])
+    prob.solve(solver=cp.CLARABEL)
+    if prob.status != cp.OPTIMAL:
+        raise MinMaxError(f"joint terminal LMI not solved (status {prob.status})")
+    Sv = (S.value + S.value.T) / 2
+    P = np.linalg.inv(Sv)
+    return Y.value @ P, (P + P.T) / 2, float(sigma.value)
+
+
 def terminal_set(A: np.ndarray, B: np.ndarray, K: np.ndarray, X: Polytope, U: Polytope,
                  V: Polytope) -> Polytope:
     """X_f: the maximal RPI set of x+ = (A + BK) x + v in {x in X : Kx in U} **(reconstructed)**.
@@ -606,6 +651,8 @@ class SelfTriggeredMinMaxMPC:
     def from_data(cls, A, B, Q, R, X, U, V, N, K=None, settings: MinMaxSettings | None = None,
                   P=None, sigma=None):
         A, B = np.asarray(A, float), np.asarray(B, float)
+        if isinstance(K, str) and K == "joint":
+            K, P, sigma = joint_terminal_design(A, B, np.asarray(Q, float), np.asarray(R, float))
         K = lqr_gain(A, B, Q, R) if K is None else np.asarray(K, float)
         if P is None:
             P, sigma = terminal_weight_lmi(A, B, K, Q, R)
@@ -627,8 +674,10 @@ class SelfTriggeredMinMaxMPC:
         settings = MinMaxSettings(beta=float(opts.get("beta", 5.0)), horizons=horizons,
                                   h_rule=str(opts.get("h_rule", "min")),
                                   qp_backend=str(opts.get("qp_backend", "daqp")), **overrides)
-        K = opts.get("K")
-        K = None if K in (None, "lqr") else np.atleast_2d(np.asarray(K, float))
+        K = opts.get("K")  # "lqr" (default), "joint" (joint LMI design of K and P), or a matrix
+        if isinstance(K, str) and K not in ("lqr", "joint"):
+            raise MinMaxError(f"option K must be 'lqr', 'joint' or an (m, n) matrix, got {K!r}")
+        K = None if K in (None, "lqr") else K if K == "joint" else np.atleast_2d(np.asarray(K, float))
         return cls.from_data(scn.A, scn.B, scn.Q, scn.R, scn.X, scn.U, scn.W, scn.N, K, settings)
 
     # -- online ----------------------------------------------------------------------------

@@ -172,3 +172,20 @@ def test_one_decision_for_all_h_is_fast(ctrl):
         ctrl.step(0, x)
         times.append(time.perf_counter() - t0)
     assert np.median(times) < 0.01  # well under the 10 ms sampling period
+
+
+def test_joint_design_of_k_and_p_gives_no_larger_sigma_and_the_decrease_condition(ctrl):
+    from controller.minmax import joint_terminal_design, terminal_weight_lmi
+
+    K, P, sigma = joint_terminal_design(A, B, Q, R)
+    assert sigma <= ctrl.sigma + 1e-6
+    assert np.max(np.abs(np.linalg.eigvals(A + B @ K))) < 1
+    _, sigma_fixed = terminal_weight_lmi(A, B, K, Q, R)
+    assert sigma == pytest.approx(sigma_fixed, rel=1e-5)
+    rng = np.random.default_rng(5)
+    AK = A + B @ K
+    for _ in range(300):
+        x, v = rng.normal(size=2) * 5, rng.normal(size=2)
+        lhs = (AK @ x + v) @ P @ (AK @ x + v) - x @ P @ x
+        rhs = -(x @ Q @ x + (K @ x) @ R @ (K @ x)) + sigma * v @ v
+        assert lhs <= rhs + 1e-5 * (1 + abs(rhs))
