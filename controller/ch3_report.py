@@ -192,7 +192,7 @@ def _stats(values: list[float]) -> tuple[float, float]:
 
 
 def reproduce_ch3(seeds: list[int], betas: list[float], progress: Callable[[int], None] | None = None,
-                  steps: int | None = None, h_rules: tuple[str, ...] = ("min", "threshold")) -> dict:
+                  steps: int | None = None, h_rules: tuple[str, ...] = ("min", "threshold", "excess")) -> dict:
     """Average sampling period and Jp over seeds for the self-triggered, periodic and tube schemes.
 
     For each beta: the self-triggered min-max MPC with each H* rule, the tube baseline, and once

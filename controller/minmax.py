@@ -61,7 +61,7 @@ from controller.invariant import maximal_rpi
 from controller.plan import TRIGGER_SCHEDULED, Decision, Plan
 from controller.polytope import Polytope
 
-H_RULES = ("min", "threshold")
+H_RULES = ("min", "threshold", "excess")
 QP_BACKENDS = ("osqp", "daqp")
 
 
@@ -568,7 +568,8 @@ class MinMaxSettings:
     horizons : tuple of int
         Candidate H (``(1,)`` is the periodic min-max baseline).
     h_rule : str
-        ``"min"`` (default, SPEC) or ``"threshold"`` (largest H with value <= value of H = 1).
+        ``"min"`` (default, SPEC), ``"threshold"`` (largest H with value <= value of H = 1), or
+        ``"excess"`` (ours: value minus the value at the origin; see :func:`choose_horizon`).
     tie_tol : float
         Relative tolerance under which two optimal values tie (ties go to the larger H).
     worst_case : bool
@@ -586,11 +587,25 @@ class MinMaxSettings:
     qp_backend: str = "daqp"
 
 
-def choose_horizon(solutions: list[HorizonSolution], rule: str, tie_tol: float) -> HorizonSolution:
-    """H* from the optimal values of the feasible H (SPEC, chapter 3 decision rule)."""
+def choose_horizon(solutions: list[HorizonSolution], rule: str, tie_tol: float,
+                   offsets: dict[int, float] | None = None) -> HorizonSolution:
+    """H* from the optimal values of the feasible H (SPEC, chapter 3 decision rule).
+
+    ``"min"``: minimiser of the value, ties to the larger H. ``"threshold"``: the largest H
+    whose value does not exceed that of H = 1. ``"excess"`` (ours, a variant SPEC invites):
+    minimiser of ``value_H(x) - offsets[H]`` with ``offsets[H] = value_H(0)``, the optimal
+    worst case at the origin, i.e. the pure-disturbance level of each H; it does not change the
+    constraints (so robust feasibility is kept) but the ISpS argument no longer applies to it.
+    """
     feas = [s for s in solutions if s.feasible]
     if not feas:
         raise MinMaxError("no H is feasible")
+    if rule == "excess":
+        if offsets is None:
+            raise MinMaxError("rule 'excess' needs the origin values (offsets)")
+        shifted = [HorizonSolution(H=s.H, feasible=True, value=s.value - offsets[s.H]) for s in feas]
+        pick = choose_horizon(shifted, "min", tie_tol)
+        return next(s for s in feas if s.H == pick.H)
     if rule == "min":
         best = min(s.value for s in feas)
         tied = [s for s in feas if s.value <= best + tie_tol * max(1.0, abs(best))]
@@ -645,6 +660,11 @@ class SelfTriggeredMinMaxMPC:
                     for H, tab in self.tables.items()}
         self._warm: dict[int, list[int]] = {}
         self.last_solutions: list[HorizonSolution] = []
+        self.origin_values: dict[int, float] | None = None
+        if settings.h_rule == "excess":
+            zero = np.zeros(self.A.shape[0])
+            sols = {H: self.qps[H].solve(zero) for H in settings.horizons}
+            self.origin_values = {H: (s.value if s.feasible else 0.0) for H, s in sols.items()}
 
     # -- construction --------------------------------------------------------------------
     @classmethod
@@ -705,7 +725,7 @@ class SelfTriggeredMinMaxMPC:
         t0 = time.perf_counter()
         sols = self.solve_all(x)
         try:
-            best = choose_horizon(sols, self.settings.h_rule, self.settings.tie_tol)
+            best = choose_horizon(sols, self.settings.h_rule, self.settings.tie_tol, self.origin_values)
         except MinMaxError:
             best = None
         elapsed = time.perf_counter() - t0

@@ -99,3 +99,11 @@ def test_self_triggered_plan_is_applied_open_loop_until_the_next_sampling_instan
     for p, q in zip(traj.plans, traj.plans[1:]):
         assert q.t == p.t + p.horizon
         np.testing.assert_allclose(traj.u[p.t:q.t], p.inputs)
+
+
+def test_excess_rule_variant_samples_less_near_the_origin_and_keeps_constraints(design):
+    """Ours: H* by value_H(x) - value_H(0) discounts the pure-disturbance level of each H."""
+    scn = builtin("ch3-self").replace(x0=np.array([0.3, -0.2]), disturbance="vertices")
+    r = summarize(scn, simulate(scn, seed=0, steps=100, controller=_like(design, beta=5.0, h_rule="excess")), 0)
+    assert r["avg_sampling_period"] > 4.0
+    assert r["constraint_violations"] == 0 and r["infeasible_solves"] == 0

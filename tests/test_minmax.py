@@ -134,7 +134,7 @@ def test_h_rule_threshold_takes_the_largest_h_not_worse_than_h1():
 
 
 def test_unknown_h_rule_is_rejected_with_the_known_ones():
-    with pytest.raises(MinMaxError, match="min, threshold"):
+    with pytest.raises(MinMaxError, match="min, threshold, excess"):
         SelfTriggeredMinMaxMPC.from_data(A, B, Q, R, X, U, V, N, settings=MinMaxSettings(h_rule="max"))
 
 
