@@ -20,6 +20,7 @@ VERB_MODULES = [
     "controller.cli_verbs",
     "recordings.cli_verify",
     "recordings.cli_replay",
+    "network.cli_run",
 ]
 
 

@@ -14,7 +14,8 @@ are modelled in time, not only in whole steps).
 from __future__ import annotations
 
 import json
-from typing import Any
+import math
+from typing import Any, Callable
 
 import jsonschema
 import numpy as np
@@ -166,7 +167,155 @@ SCHEMAS: dict[str, dict] = {
         ["node", "data"]),
 }
 
+def _compile(schema: dict, where: str = "") -> Callable[[Any, str], None]:
+    """A fast checker for the subset of JSON Schema used in :data:`SCHEMAS`.
+
+    ``jsonschema`` takes about 1.3 ms for one plan message, more than a Zenoh round trip, and
+    every plan is checked on the critical path of a transmission; this interpreter of the same
+    declarations takes a small fraction of that. ``tests/test_messages.py`` checks that it
+    accepts and refuses what ``jsonschema`` does.
+    """
+    checks: list[Callable[[Any, str], None]] = []
+    if "const" in schema:
+        c = schema["const"]
+        def _const(v: Any, path: str) -> None:
+            if v != c:
+                raise MessageError(f"field {path or '(message)'}: expected {c!r}, got {v!r}")
+        checks.append(_const)
+    if "enum" in schema:
+        options = list(schema["enum"])
+        def _enum(v: Any, path: str) -> None:
+            if not any(v == o and type(v) is type(o) for o in options):
+                raise MessageError(f"field {path}: {v!r} is not one of {options}")
+        checks.append(_enum)
+    t = schema.get("type")
+    if t is not None:
+        types = (t,) if isinstance(t, str) else tuple(t)
+        def _type(v: Any, path: str) -> None:
+            for ty in types:
+                if _is_type(v, ty):
+                    return
+            raise MessageError(f"field {path or '(message)'}: expected {' or '.join(types)}, got {type(v).__name__}")
+        checks.append(_type)
+    if "minimum" in schema:
+        lo = schema["minimum"]
+        def _min(v: Any, path: str) -> None:
+            if _is_type(v, "number") and v < lo:
+                raise MessageError(f"field {path}: {v!r} is less than the minimum {lo}")
+        checks.append(_min)
+    depth = _numeric_depth(schema)
+    if depth:
+        # vectors and matrices of numbers are most of a plan: one tight loop, no closure per entry
+        min_items = schema.get("minItems", 0)
+        def _tensor(v: Any, path: str) -> None:
+            if isinstance(v, list) and len(v) < min_items:
+                raise MessageError(f"field {path}: expected at least {min_items} entries")
+            _check_tensor(v, depth, path)
+        return _tensor
+    if "items" in schema:
+        item = _compile(schema["items"])
+        min_items = schema.get("minItems", 0)
+        def _items(v: Any, path: str) -> None:
+            if isinstance(v, list):
+                if len(v) < min_items:
+                    raise MessageError(f"field {path}: expected at least {min_items} entries")
+                for i, e in enumerate(v):
+                    item(e, f"{path}.{i}" if path else str(i))
+        checks.append(_items)
+    if "properties" in schema or "required" in schema:
+        props = {k: _compile(v) for k, v in schema.get("properties", {}).items()}
+        required = list(schema.get("required", ()))
+        closed = schema.get("additionalProperties", True) is False
+        def _props(v: Any, path: str) -> None:
+            if not isinstance(v, dict):
+                return
+            for k in required:
+                if k not in v:
+                    raise MessageError(f"field {path or '(message)'}: {k!r} is a required property")
+            for k, e in v.items():
+                check = props.get(k)
+                sub = f"{path}.{k}" if path else k
+                if check is not None:
+                    check(e, sub)
+                elif closed:
+                    raise MessageError(f"field {path or '(message)'}: unexpected property {k!r}")
+        checks.append(_props)
+
+    def run(v: Any, path: str = "") -> None:
+        for c in checks:
+            c(v, path)
+    return run
+
+
+def _numeric_depth(schema: dict) -> int:
+    """d > 0 if ``schema`` is exactly a d-deep nested array of numbers, else 0."""
+    if set(schema) - {"type", "items", "description", "minItems"} or schema.get("type") != "array":
+        return 0
+    item = schema.get("items", {})
+    if item.get("type") == "number" and set(item) <= {"type", "description"}:
+        return 1
+    d = _numeric_depth(item) if "minItems" not in item else 0
+    return d + 1 if d else 0
+
+
+def _tensor_ok(v: Any, depth: int) -> bool:
+    if type(v) is not list:
+        return False
+    if depth == 1:
+        for e in v:
+            te = type(e)
+            if not ((te is float and math.isfinite(e)) or te is int):
+                return False
+        return True
+    for e in v:
+        if not _tensor_ok(e, depth - 1):
+            return False
+    return True
+
+
+def _check_tensor(v: Any, depth: int, path: str) -> None:
+    if _tensor_ok(v, depth):
+        return
+    if type(v) is not list:
+        raise MessageError(f"field {path}: expected array, got {type(v).__name__}")
+    if depth == 1:
+        for i, e in enumerate(v):
+            te = type(e)
+            if not ((te is float and math.isfinite(e)) or te is int):
+                raise MessageError(f"field {path}.{i}: expected a finite number, got {e!r}")
+        return
+    for i, e in enumerate(v):
+        _check_tensor(e, depth - 1, f"{path}.{i}")
+
+
+def _is_type(v: Any, ty: str) -> bool:
+    if ty == "number":
+        return (type(v) is float and math.isfinite(v)) or type(v) is int
+    if ty == "integer":
+        return type(v) is int or (type(v) is float and v.is_integer())
+    if ty == "string":
+        return isinstance(v, str)
+    if ty == "boolean":
+        return type(v) is bool
+    if ty == "null":
+        return v is None
+    if ty == "array":
+        return isinstance(v, list)
+    if ty == "object":
+        return isinstance(v, dict)
+    raise ValueError(f"schema type {ty!r} is not supported by the fast checker")
+
+
+_CHECKERS = {name: _compile(s) for name, s in SCHEMAS.items()}
 _VALIDATORS = {name: jsonschema.Draft202012Validator(s) for name, s in SCHEMAS.items()}
+
+
+def validate_strict(kind: str, msg: dict) -> None:
+    """Validate with ``jsonschema`` itself (slow; for tests and offline checks)."""
+    error = jsonschema.exceptions.best_match(_VALIDATORS[kind].iter_errors(msg))
+    if error is not None:
+        where = ".".join(str(p) for p in error.absolute_path) or "(message)"
+        raise MessageError(f"{kind} message, field {where}: {error.message}")
 
 
 def _refuse_constant(name: str) -> float:
@@ -200,13 +349,13 @@ def validate(kind: str, msg: dict, n: int | None = None, m: int | None = None) -
     MessageError
         Naming the first failing field, e.g. ``plan.inputs[0]: expected 1 entries, got 2``.
     """
-    validator = _VALIDATORS.get(kind)
-    if validator is None:
+    check = _CHECKERS.get(kind)
+    if check is None:
         raise MessageError(f"unknown message type {kind!r} (known: {', '.join(SCHEMAS)})")
-    error = jsonschema.exceptions.best_match(validator.iter_errors(msg))
-    if error is not None:
-        where = ".".join(str(p) for p in error.absolute_path) or "(message)"
-        raise MessageError(f"{kind} message, field {where}: {error.message}")
+    try:
+        check(msg, "")
+    except MessageError as exc:
+        raise MessageError(f"{kind} message, {exc}") from None
     if kind.startswith("measurement") and n is not None:
         _check_len(msg["x"], n, "x")
     if kind.startswith("plan") and n is not None and m is not None:
@@ -315,3 +464,17 @@ def diag(node: str, vt: float, data: dict) -> dict:
 
 def control(node: str, **data: Any) -> dict:
     return {"type": "control", "node": node, "data": data}
+
+
+def forwarded_bytes(payload: bytes, msg: dict, delay_ms: float, vt_delivered: float, late: bool) -> bytes:
+    """``encode(forwarded(msg, ...))`` without re-encoding the body (the shim's hot path).
+
+    :func:`encode` writes ``type`` first, so the forwarded copy is the sender's bytes with the
+    type renamed and ``hop`` appended; anything not in that shape is re-encoded instead.
+    """
+    prefix = b'{"type":"' + msg["type"].encode() + b'",'
+    if payload.startswith(prefix) and payload.endswith(b"}"):
+        hop = {"delay_ms": float(delay_ms), "vt_delivered": float(vt_delivered), "late": bool(late)}
+        return (b'{"type":"' + msg["type"].encode() + b'_rx",' + payload[len(prefix):-1]
+                + b',"hop":' + json.dumps(hop, separators=(",", ":")).encode() + b"}")
+    return encode(forwarded(msg, delay_ms, vt_delivered, late))

@@ -1,0 +1,111 @@
+"""CLI verbs of the co-simulation: ``ncs run``, ``ncs node``, ``ncs bench-run``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def _network_overrides(args: argparse.Namespace) -> dict:
+    """Flags over the scenario's [network] table (explicit flag > scenario > defaults)."""
+    net: dict = {}
+    if args.network_json:
+        try:
+            net.update(json.loads(args.network_json))
+        except json.JSONDecodeError as exc:
+            from network.cli import UsageError
+
+            raise UsageError(f"--network-json: not JSON ({exc})") from None
+    for flag, key in (("delay_ms", "delay_ms"), ("jitter_ms", "jitter_ms"), ("loss", "loss"),
+                      ("loss_model", "loss_model"), ("fallback", "fallback"),
+                      ("resend_timeout_ms", "resend_timeout_ms")):
+        v = getattr(args, flag)
+        if v is not None:
+            net[key] = v
+    if args.delays_ms:
+        net["delays_ms"] = [float(v) for v in args.delays_ms.split(",") if v.strip()]
+    return net
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from network.cli import UsageError
+    from network.launcher import RunConfig, RunFailed, run
+    from network.session import SessionError
+
+    cfg = RunConfig(scenario=args.scenario, seed=args.seed, steps=args.steps, run_id=args.run_id,
+                    out=args.out, network=_network_overrides(args), realtime=args.realtime,
+                    period_ms=args.period_ms, controller_factory=args.controller_factory,
+                    watchdog_s=args.watchdog_s, progress=not args.json and sys.stderr.isatty())
+    try:
+        summary = run(cfg)
+    except (ValueError, SessionError) as exc:
+        raise UsageError(str(exc)) from None
+    except RunFailed as exc:
+        print(f"ncs run: error: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        t = summary["transmissions"]
+        print(f"{summary['scenario']} seed {summary['seed']}: Jp {summary['Jp']:.4f}, "
+              f"{summary['solves']} solves, avg sampling period {summary['avg_sampling_period']:.4f}, "
+              f"{summary['constraint_violations']} constraint violations")
+        for link in ("uplink", "downlink"):
+            c = t[link]
+            print(f"  {link:8s} sent {c['sent']}, delivered {c['delivered']}, dropped {c['dropped']}, "
+                  f"late {c['late']}, {c['bytes']} bytes")
+        n = summary["network"]
+        print(f"  late plans {n['late_plans']}, fallback steps {n['fallback_steps']} ({n['fallback']}), "
+              f"resends {n['resends']}")
+        print(f"  recording: {summary['recording']}")
+    return 0
+
+
+def _cmd_node(args: argparse.Namespace) -> int:
+    from network.nodes import node_main
+
+    return node_main(args)
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from network.bench_run import main as bench_main
+
+    return bench_main(args)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="co-simulate over Zenoh: plant, controller, shim, recorder as processes")
+    p.add_argument("scenario", help="built-in scenario name or TOML file")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--run-id", default=None, help="default <scenario>-s<seed>")
+    p.add_argument("--out", default="runs", help="directory of the recording (default: runs)")
+    p.add_argument("--delay-ms", type=float, default=None, help="constant delay per link")
+    p.add_argument("--jitter-ms", type=float, default=None, help="uniform extra delay in [0, J] per message")
+    p.add_argument("--delays-ms", default=None, help="per-message delays, comma-separated (both links)")
+    p.add_argument("--loss", type=float, default=None, help="loss probability per message (Bernoulli)")
+    p.add_argument("--loss-model", choices=("none", "bernoulli", "gilbert-elliott"), default=None)
+    p.add_argument("--fallback", choices=("hold", "zero"), default=None,
+                   help="input when no plan covers a step (default: hold the last input)")
+    p.add_argument("--resend-timeout-ms", type=float, default=None,
+                   help="a lost message is re-sent after this (default: one sampling period)")
+    p.add_argument("--network-json", default=None, help="JSON object merged over the scenario's [network]")
+    p.add_argument("--realtime", action="store_true", help="run against the wall clock")
+    p.add_argument("--period-ms", type=float, default=None, help="real-time step period")
+    p.add_argument("--watchdog-s", type=float, default=20.0, help="no progress for this long = a hung node")
+    p.add_argument("--controller-factory", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=_cmd_run)
+
+    from network.nodes import build_node_parser
+
+    pn = sub.add_parser("node", help="run one node by hand (--listen/--connect: nodes on different hosts)")
+    build_node_parser(pn)
+    pn.set_defaults(func=_cmd_node)
+
+    pb = sub.add_parser("bench-run", help="wall time per step of ncs run vs simulate vs a raw zenoh ping-pong")
+    pb.add_argument("scenario", nargs="?", default="ch2-event")
+    pb.add_argument("--steps", type=int, default=1000)
+    pb.add_argument("--controller-factory", default=None, help=argparse.SUPPRESS)
+    pb.set_defaults(func=_cmd_bench)

@@ -1,0 +1,361 @@
+"""``ncs run``: start the four node processes, watch them, stop them in order, summarise.
+
+Topology: peer-to-peer on loopback, no router. Every session listens on its own free port
+``tcp/127.0.0.1:P`` and connects to the sessions started before it, in the order launcher,
+recorder, shim, controller, plant (a full mesh, so no message takes two hops); multicast and
+gossip scouting are off (:mod:`network.session`).
+
+Start: each node declares its subscribers, waits for its four peers, says ``ready``; when all
+four are ready the launcher tells the plant ``go``.
+
+Ordered shutdown (tested): the plant finishes its steps, publishes its last telemetry and its
+report; the launcher then sends ``stop`` to the controller and the shim, which publish their
+reports; the recorder, holding all three reports (each the last message of its session, so
+everything before it has arrived), writes and closes the MCAP file and publishes ``exit``; every
+node then closes its session and exits. The launcher waits for each process, bounded in time.
+
+Failure: a node that exits early or a run that makes no progress for ``watchdog_s`` (the hang is
+blamed on the node holding the outstanding transmission) makes the launcher send ``abort``;
+the recorder closes the file with everything it has, the others exit, stragglers are killed
+(by PID, only the launcher's own children), and the run returns exit status 1 with one line
+naming the node.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from controller.scenario import Scenario
+from network import messages as wire
+from network.keys import Keys, check_run_id
+from network.messages import MessageError
+from network.nodes import resolve_run
+from network.session import SessionError, free_port, open_session, tcp
+from recordings.mcap_io import Recording, plant_trajectory, read_recording
+from recordings.metrics import run_summary
+
+ORDER = ("recorder", "shim", "controller", "plant")
+
+
+class RunFailed(RuntimeError):
+    """A node died or hung; ``node`` names it, ``recording`` is the (partial) MCAP path."""
+
+    def __init__(self, message: str, node: str, recording: Path | None, summary: dict | None = None) -> None:
+        super().__init__(message)
+        self.node, self.recording, self.summary = node, recording, summary
+
+
+@dataclass
+class RunConfig:
+    """One ``ncs run``.
+
+    Parameters
+    ----------
+    scenario : str
+        Built-in name or TOML path (each node loads it itself).
+    seed, steps : int or None
+        Overrides of the scenario's.
+    run_id : str or None
+        Default ``<scenario name>-s<seed>``: the same scenario and seed give the same key space
+        and hence the same recording.
+    out : str
+        Directory of the recording ``<out>/<run_id>.mcap``.
+    network : dict
+        Merged over the scenario's ``[network]`` table (delay_ms, jitter_ms, loss, ...).
+    realtime : bool
+    period_ms : float or None
+        Real-time step period (default: the scenario's sampling period).
+    controller_factory : str or None
+        ``MODULE:CALLABLE`` / ``FILE.py:CALLABLE`` (tests, plug-ins); default the scenario's.
+    watchdog_s : float
+        No progress for this long = a hung node.
+    startup_s : float
+        Time allowed for all nodes to become ready (the controller designs itself first).
+    progress : bool
+        A progress bar on stderr.
+    """
+
+    scenario: str
+    seed: int | None = None
+    steps: int | None = None
+    run_id: str | None = None
+    out: str = "runs"
+    network: dict = field(default_factory=dict)
+    realtime: bool = False
+    period_ms: float | None = None
+    controller_factory: str | None = None
+    watchdog_s: float = 20.0
+    startup_s: float = 120.0
+    progress: bool = False
+    node_args: dict = field(default_factory=dict)  # extra CLI flags per node (tests: fault injection)
+
+
+class _Args:
+    """The subset of node arguments :func:`resolve_run` reads."""
+
+    def __init__(self, cfg: RunConfig) -> None:
+        self.scenario, self.seed, self.steps = cfg.scenario, cfg.seed, cfg.steps
+        self.network_json = json.dumps(cfg.network)
+
+
+def _node_cmd(name: str, cfg: RunConfig, run_id: str, seed: int, steps: int, ports: dict, recording: Path) -> list[str]:
+    names = ("launcher", *ORDER)
+    earlier = names[: names.index(name)]
+    cmd = [sys.executable, "-m", "network.nodes", name, "--run-id", run_id, "--scenario", cfg.scenario,
+           "--seed", str(seed), "--steps", str(steps), "--network-json", json.dumps(cfg.network),
+           "--listen", tcp(ports[name]), "--peers", str(len(names) - 1),
+           "--idle-timeout-s", str(max(30.0, cfg.watchdog_s + 10.0)),
+           "--recording", str(recording)]
+    for other in earlier:
+        cmd += ["--connect", tcp(ports[other])]
+    if cfg.realtime:
+        cmd.append("--realtime")
+    if cfg.period_ms:
+        cmd += ["--period-ms", str(cfg.period_ms)]
+    if cfg.controller_factory and name == "controller":
+        cmd += ["--controller-factory", cfg.controller_factory]
+    cmd += list(cfg.node_args.get(name, ()))
+    return cmd
+
+
+def _last_line(path: Path) -> str:
+    try:
+        lines = [ln for ln in path.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return ""
+    return lines[-1].strip() if lines else ""
+
+
+def run(cfg: RunConfig) -> dict:
+    """Run the co-simulation; the summary dict (keys of ``ncs simulate --json`` and more).
+
+    Raises
+    ------
+    ScenarioError, ValueError
+        Bad scenario, network table or run id (exit status 2 at the CLI).
+    SessionError
+        The launcher's own session cannot open (exit status 2).
+    RunFailed
+        A node died or hung (exit status 1); the recording is readable up to the failure.
+    """
+    scn, seed, steps = resolve_run(_Args(cfg))
+    run_id = check_run_id(cfg.run_id or f"{scn.name}-s{seed}")
+    keys = Keys(run_id)
+    recording = Path(cfg.out) / f"{run_id}.mcap"
+    recording.parent.mkdir(parents=True, exist_ok=True)
+    ports = {name: free_port() for name in ("launcher", *ORDER)}
+    session = open_session([tcp(ports["launcher"])], [])
+    q: queue.Queue = queue.Queue()
+    subs = [session.declare_subscriber(k, lambda s: q.put((str(s.key_expr), s.payload.to_bytes())))
+            for k in (keys.root + "/control/ready", keys.root + "/*/report", keys.telemetry,
+                      keys.root + "/tx/**", keys.root + "/rx/**", keys.root + "/shim/*/drop")]
+    logdir = Path(tempfile.mkdtemp(prefix=f"ncs-{run_id}-"))
+    procs: dict[str, subprocess.Popen] = {}
+    t_wall = time.monotonic()
+    bar = None
+    try:
+        for name in ORDER:
+            err = open(logdir / f"{name}.err", "wb")
+            procs[name] = subprocess.Popen(_node_cmd(name, cfg, run_id, seed, steps, ports, recording),
+                                           stdout=subprocess.DEVNULL, stderr=err, stdin=subprocess.DEVNULL,
+                                           cwd=Path(__file__).resolve().parent.parent)
+            err.close()
+        state = _Monitor(keys, procs, logdir, recording)
+        state.wait_ready(q, cfg.startup_s)
+        if cfg.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=steps, desc=f"ncs run {run_id}", unit="step", file=sys.stderr, leave=False)
+        session.put(keys.control_go, wire.encode(wire.control("plant", verb="go")))
+        t_go = time.monotonic()
+        state.follow(q, session, cfg.watchdog_s, bar)
+        wall_run = time.monotonic() - t_go
+        state.wait_exits(10.0)
+    except RunFailed:
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+        for sub in subs:
+            sub.undeclare()
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait(timeout=5)
+        session.close()
+    rec = read_recording(recording)
+    summary = summary_from_recording(rec, scn, seed)
+    summary["recording"] = str(recording)
+    summary["run_id"] = run_id
+    summary["pids"] = {"launcher": os.getpid(), **{k: p.pid for k, p in procs.items()}}
+    summary["wall_s"] = {"total": time.monotonic() - t_wall, "run": wall_run,
+                         "per_step_us": wall_run / max(summary["steps"], 1) * 1e6}
+    return summary
+
+
+class _Monitor:
+    """The launcher's view of a run: readiness, progress, reports, and who to blame."""
+
+    def __init__(self, keys: Keys, procs: dict, logdir: Path, recording: Path) -> None:
+        self.keys, self.procs, self.logdir, self.recording = keys, procs, logdir, recording
+        self.ready: set[str] = set()
+        self.reports: dict[str, dict] = {}
+        self.step = 0
+        self.hops = {"tx_up": -1, "rx_up": -1, "drop_up": -1, "tx_down": -1, "rx_down": -1, "drop_down": -1}
+
+    def _fail(self, node: str, what: str, session=None) -> None:
+        if session is not None:
+            session.put(self.keys.control_stop, wire.encode(wire.control("*", verb="abort", reason=what)))
+            deadline = time.monotonic() + 5.0
+            rec = self.procs["recorder"]
+            while rec.poll() is None and time.monotonic() < deadline and node != "recorder":
+                time.sleep(0.02)
+        detail = _last_line(self.logdir / f"{node}.err")
+        msg = f"{node} {what} at step {self.step}"
+        if detail:
+            msg += f" ({detail})"
+        msg += f"; recording up to the failure: {self.recording}"
+        raise RunFailed(msg, node, self.recording)
+
+    def _check_procs(self, session, allowed: set[str]) -> None:
+        for name, p in self.procs.items():
+            code = p.poll()
+            if code is not None and name not in allowed:
+                if code == 0 and name in self.reports:
+                    continue
+                self._fail(name, f"died (exit status {code})", session)
+
+    def _take(self, key: str, payload: bytes, bar) -> None:
+        rel = key[len(self.keys.root) + 1:]
+        try:
+            msg = wire.parse(payload)
+        except MessageError:
+            return
+        if rel == "control/ready":
+            self.ready.add(str(msg.get("node")))
+        elif rel.endswith("/report"):
+            self.reports[str(msg.get("node"))] = msg.get("data", {})
+        elif rel == "plant/telemetry":
+            t1 = int(msg.get("t1", 0))
+            if bar is not None:
+                bar.update(t1 - self.step)
+            self.step = t1
+        else:
+            hop = {"tx/uplink/measurement": "tx_up", "rx/uplink/measurement": "rx_up",
+                   "shim/uplink/drop": "drop_up", "tx/downlink/plan": "tx_down",
+                   "rx/downlink/plan": "rx_down", "shim/downlink/drop": "drop_down"}.get(rel)
+            if hop is not None and isinstance(msg.get("seq"), int):
+                self.hops[hop] = max(self.hops[hop], msg["seq"] if "up" in hop else msg.get("answers", -1))
+
+    def blame(self) -> str:
+        """Who holds the outstanding transmission when nothing moves."""
+        h = self.hops
+        if h["tx_up"] > max(h["rx_up"], h["drop_up"]):
+            return "shim"
+        if h["rx_up"] > max(h["tx_down"], -1) and h["rx_up"] > h["drop_up"]:
+            return "controller"
+        if h["tx_down"] > max(h["rx_down"], h["drop_down"]):
+            return "shim"
+        return "plant"
+
+    def wait_ready(self, q: queue.Queue, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not set(ORDER) <= self.ready:
+            try:
+                self._take(*q.get(timeout=0.05), None)
+            except queue.Empty:
+                pass
+            for name, p in self.procs.items():
+                code = p.poll()
+                if code is not None:
+                    detail = _last_line(self.logdir / f"{name}.err")
+                    raise RunFailed(f"{name} exited during start-up (exit status {code})"
+                                    + (f": {detail}" if detail else ""), name, None)
+            if time.monotonic() > deadline:
+                missing = sorted(set(ORDER) - self.ready)
+                raise RunFailed(f"{', '.join(missing)} not ready after {timeout_s:g} s", missing[0], None)
+
+    def follow(self, q: queue.Queue, session, watchdog_s: float, bar) -> None:
+        last = time.monotonic()
+        stopping = False
+        while "recorder" not in self.reports:
+            try:
+                self._take(*q.get(timeout=0.05), bar)
+                last = time.monotonic()
+            except queue.Empty:
+                pass
+            if not stopping and "plant" in self.reports:
+                stopping = True
+                if self.reports["plant"].get("aborted"):
+                    self._fail("plant", f"stopped: {self.reports['plant']['aborted']}", session)
+                for node in ("controller", "shim"):
+                    session.put(self.keys.control_stop, wire.encode(wire.control(node, verb="stop")))
+                last = time.monotonic()
+            self._check_procs(session, allowed=set())
+            if time.monotonic() - last > watchdog_s:
+                node = self.blame() if not stopping else next(
+                    (n for n in ("controller", "shim", "recorder") if n not in self.reports), "recorder")
+                self._fail(node, f"hung (no progress for {watchdog_s:g} s)", session)
+
+    def wait_exits(self, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        for name, p in self.procs.items():
+            try:
+                code = p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(timeout=5)
+                raise RunFailed(f"{name} did not exit after the run (killed)", name, self.recording) from None
+            if code != 0:
+                self._fail(name, f"exited with status {code} after the run", None)
+
+
+def summary_from_recording(rec: Recording, scn: Scenario, seed: int) -> dict:
+    """The run's summary computed from its recording (so the summary is what was recorded).
+
+    ``trigger_times`` are the steps of the measurements delivered to the controller (each one
+    a solve): with a perfect network exactly those of :func:`plant.simulation.simulate`.
+    """
+    traj = plant_trajectory(rec)
+    delivered = sorted((m.data for m in rec.on("rx/uplink/measurement")), key=lambda d: d["seq"])
+    plans = sorted((m.data for m in rec.on("tx/downlink/plan")), key=lambda d: d["seq"])
+    diags = sorted((m.data for m in rec.on("controller/diag")), key=lambda d: d["data"].get("seq", 0))
+    reports = {m.data["node"]: m.data["data"] for m in rec.messages if m.data.get("type") == "report"}
+    T = int(traj["u"].shape[0])
+    x = traj["x"] if T else np.zeros((1, scn.n))
+    u = traj["u"] if T else np.zeros((0, scn.m))
+    ctrl_report = reports.get("controller", {})
+    out = run_summary(
+        scenario=scn.name, controller=scn.controller, seed=seed, x=x, u=u,
+        trigger_times=[int(d["t"]) for d in delivered], Q=scn.Q, R=scn.R, X=scn.X, U=scn.U,
+        lambda_first=[float(v) for v in plans[0]["plan"]["lam"]] if plans and plans[0]["plan"]["lam"] else None,
+        infeasible_solves=sum(1 for p in plans if p["plan"]["status"] != "optimal"),
+        terminal_reading=ctrl_report.get("terminal_reading", scn.options.get("terminal_reading")),
+        solve_times_s=[float(d["data"]["solve_time_s"]) for d in diags],
+        horizons=[len(p["plan"]["inputs"]) for p in plans] if scn.controller not in ("event", "periodic") else None,
+    ) if T else {"scenario": scn.name, "controller": scn.controller, "seed": seed, "steps": 0}
+    links = reports.get("shim", {}).get("links", {})
+    out["transmissions"] = {
+        link: {k: links.get(link, {}).get(k, 0) for k in ("sent", "delivered", "dropped", "late", "rejected", "bytes")}
+        for link in ("uplink", "downlink")}
+    plant = reports.get("plant", {})
+    out["network"] = {
+        "fallback": plant.get("fallback"),
+        **{k: plant.get(k, 0) for k in ("late_plans", "expired_plans", "fallback_steps", "fallback_events",
+                                        "resends", "losses_seen", "unexpected")},
+        "rejected": {"plant": plant.get("rejected", 0), "controller": ctrl_report.get("rejected", 0),
+                     "shim": sum(links.get(k, {}).get("rejected", 0) for k in ("uplink", "downlink"))},
+        "mode": rec.metadata.get("mode"),
+    }
+    out["recording_complete"] = rec.complete
+    return out
