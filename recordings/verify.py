@@ -39,6 +39,10 @@ from network.shim import links_from_network
 # without a version is from before versioning (format 0) and is refused.
 SUPPORTED_FORMAT_VERSIONS = (1,)
 
+# The plant's fallback when no plan covers a step (network.nodes.DEFAULT_FALLBACK; not imported
+# from there so that verifying needs no Zenoh).
+DEFAULT_FALLBACK = "hold"
+
 CHECKS = ("recording", "network", "controller", "plant")
 LINKS = ("uplink", "downlink")
 
@@ -413,10 +417,11 @@ def _check_controller(rec: _Recording, scn: Scenario, tol: float, incomplete: bo
             return Divergence("controller", when, plan_topic, f"answers={seq}", "no plan", "a plan",
                               f"no plan was recorded for the measurement of step {meas['t']}")
         plan_topic, _pns, plan_msg = sent
-        replayed = plan_to_wire(decision.plan)
-        d = first_difference(plan_msg["plan"], replayed, "plan", tol)
+        replayed = {"vt": when, "plan": plan_to_wire(decision.plan)}
+        d = first_difference({"vt": plan_msg["vt"], "plan": plan_msg["plan"]}, replayed, "", tol)
         compared += 1
         if d:
+            d = (d[0].lstrip("."), d[1], d[2])
             return Divergence("controller", when, plan_topic, f"seq={plan_msg['seq']}:{d[0]}", d[1], d[2],
                               f"plan answering the measurement of step {meas['t']}")
     res.counts["plans"] = compared
@@ -445,7 +450,7 @@ def _telemetry(rec: _Recording, n: int, m: int) -> dict[str, Any]:
             "source": src, "plan_t": plan_t}
 
 
-def _check_plant(rec: _Recording, scn: Scenario, seed: int, tel: dict, tol: float,
+def _check_plant(rec: _Recording, scn: Scenario, seed: int, network: dict, tel: dict, tol: float,
                  res: VerifyResult) -> Divergence | None:
     """Re-simulate the plant from the recorded x(0), u and w; check w, u and measurements."""
     from plant.simulation import disturbance_sequence, make_plant
@@ -477,9 +482,16 @@ def _check_plant(rec: _Recording, scn: Scenario, seed: int, tel: dict, tol: floa
                               f"state after applying u[{t}] and w[{t}] to x[{t}]")
     plans = {int(msg["plan"]["t"]): msg["plan"] for _topic, _ns, msg in rec.rx["downlink"].values()}
     fallbacks = 0
+    rule = network.get("fallback", DEFAULT_FALLBACK)
     for t in range(T):
         if tel["source"][t] != "plan":
             fallbacks += 1
+            # the plant's declared fallback (network.nodes.run_plant): hold the last input, or zero
+            held = u[t - 1] if rule == "hold" and t > 0 else np.zeros(scn.m)
+            d = _array_difference(u[t], held, tol)
+            if d:
+                return Divergence("plant", t, topic, f"u[{t}][{d[0][0]}]", d[1], d[2],
+                                  f"fallback {rule!r} applied at this step")
             continue
         p = int(tel["plan_t"][t])
         body = plans.get(p)
@@ -491,8 +503,7 @@ def _check_plant(rec: _Recording, scn: Scenario, seed: int, tel: dict, tol: floa
         if d:
             return Divergence("plant", t, topic, f"u[{t}][{d[0][0]}]", d[1], d[2],
                               f"input {i} of the plan of step {p}")
-    if fallbacks:
-        res.notes.append(f"{fallbacks} step(s) applied the plant's fallback (inputs not compared with a plan)")
+    res.counts["fallback_steps"] = fallbacks
     for link_seq, (mtopic, _ns, meas) in sorted(rec.tx["uplink"].items()):
         t = int(meas["t"])
         if t >= x.shape[0]:
@@ -557,7 +568,7 @@ def verify_messages(
         _check_recording(rec, res),
         _check_network(rec, scn, seed, network, tolerance, not res.incomplete, res),
         _check_controller(rec, scn, tolerance, res.incomplete, res),
-        _check_plant(rec, scn, seed, tel, tolerance, res),
+        _check_plant(rec, scn, seed, network, tel, tolerance, res),
     ]
     res.divergences = [d for d in found if d is not None]
     return res
