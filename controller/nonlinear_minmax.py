@@ -113,6 +113,8 @@ class NonlinearMinMaxMPC:
         self.Q, self.R, self.N, self.beta = np.asarray(Q, float), np.asarray(R, float), int(N), float(beta)
         self.horizons, self.h_rule, self.margin = tuple(horizons), h_rule, float(margin)
         self.max_sqp_iter = int(max_sqp_iter)
+        self.sqp_rtol = 1e-6  # stop when a feasible iterate improves the merit by less (relative)
+        self.trace: list | None = None  # set to [] to record (H, merit, step) per SQP iteration
         self.A, self.B = linearisation(self.T, self.mu0)
         self.K = lqr_gain(self.A, self.B, self.Q, self.R)
         P, self.sigma = terminal_weight_lmi(self.A, self.B, self.K, self.Q, self.R)
@@ -269,8 +271,11 @@ class NonlinearMinMaxMPC:
                 if radius < 1e-6:
                     break
                 continue
+            gain = merit - mn
             c, J, gJ, Hgn, g, G, merit = cn, Jn, gJn, Hn, gn, Gn, mn
-            if np.abs(step * dc).max() < 1e-6:
+            if self.trace is not None:
+                self.trace.append((H, merit, float(np.abs(step * dc).max())))
+            if np.abs(step * dc).max() < 1e-6 or (g.max() <= 0 and gain <= self.sqp_rtol * max(1.0, abs(merit))):
                 break
         if g.max() <= 1e-9:
             sol.feasible, sol.c, sol.value, sol.lower_bound = True, c, float(J.max()), float(J.max())
