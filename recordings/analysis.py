@@ -99,13 +99,72 @@ def link_summary(run: RunData, link: str) -> dict:
     }
 
 
+def transmissions(run: RunData) -> dict:
+    """Per link ``sent``, ``delivered``, ``dropped``, ``late``, ``rejected``, ``bytes``: the
+    ``transmissions`` of ``ncs run --json``, counted from the recorded messages (``rejected``:
+    the shim's rejection events, which have no message of their own on the link)."""
+    out = {}
+    for link in LINKS:
+        s = link_summary(run, link)
+        rejected = sum(1 for e in run.events if e.get("node") == "shim" and e.get("kind") == "rejected"
+                       and e.get("detail", {}).get("link") == link)
+        out[link] = {"sent": s["sent"], "delivered": s["delivered"], "dropped": s["dropped"], "late": s["late"],
+                     "rejected": rejected, "bytes": s["bytes"]}
+    return out
+
+
+def network_summary(run: RunData) -> dict:
+    """The ``network`` block of ``ncs run --json``, from the telemetry and the nodes' events.
+
+    ``fallback`` (the rule) comes from the plant's report or the scenario; every count is
+    recounted from the recording (fallback steps from the telemetry, the rest from the
+    ``<node>/event`` messages).
+    """
+    def count(node: str, kind: str, **detail) -> int:
+        return sum(1 for e in run.events if e.get("node") == node and e.get("kind") == kind
+                   and all(e.get("detail", {}).get(k) == v for k, v in detail.items()))
+
+    fallback = run.reports.get("plant", {}).get("fallback", (run.scenario.get("network") or {}).get("fallback"))
+    return {
+        "fallback": fallback,
+        "late_plans": count("plant", "late_plan"),
+        "expired_plans": count("plant", "late_plan", expired=True),
+        "fallback_steps": len(run.fallback_steps),
+        "fallback_events": count("plant", "fallback"),
+        "resends": count("plant", "recovery"),
+        "losses_seen": count("plant", "loss"),
+        "unexpected": count("plant", "unexpected"),
+        "rejected": {node: count(node, "rejected") for node in ("plant", "controller", "shim")},
+        "mode": run.metadata.get("mode"),
+    }
+
+
+def _check_against_reports(run: RunData, trans: dict, net: dict) -> list[str]:
+    """Where the nodes' own final counters (recorded reports) disagree with the recount."""
+    out = []
+    shim = run.reports.get("shim", {}).get("links", {})
+    for link, counts in trans.items():
+        for k, v in counts.items():
+            if link in shim and k in shim[link] and shim[link][k] != v:
+                out.append(f"{link} {k}: the shim counted {shim[link][k]}, the recording holds {v}")
+    plant = run.reports.get("plant", {})
+    for k, v in net.items():
+        if k in plant and not isinstance(v, dict) and k != "fallback" and plant[k] != v:
+            out.append(f"{k}: the plant counted {plant[k]}, the recording holds {v}")
+    return out
+
+
 def analyze(run: RunData) -> dict:
     """Everything ``ncs analyze --json`` prints for one recording.
 
     The keys of :func:`recordings.metrics.run_summary` come first and equal the run's own
-    summary; then ``inter_event`` (distribution), ``trigger_reasons`` (counts), ``links``
-    (per link, :func:`link_summary`), ``recoveries``, ``fallback_steps``, ``events``
-    (counts by kind), ``label``, ``intact`` and ``problems`` (what is damaged or missing).
+    summary; so do ``transmissions``, ``network``, ``recording_complete``, ``recording`` and
+    ``run_id`` (recounted from the messages; a disagreement with the nodes' own recorded
+    counters is listed under ``problems``). Then ``inter_event`` (distribution),
+    ``trigger_reasons`` (counts), ``links`` (per link, :func:`link_summary`), ``recoveries``,
+    ``fallback_steps``, ``events`` (counts by kind), ``label``, ``intact`` and ``problems``
+    (what is damaged or missing). Only the wall-clock keys of ``ncs run`` (``pids``,
+    ``wall_s``) are not in a recording.
     """
     out = shared_summary(run)
     gaps = out["inter_event_times"]
@@ -122,9 +181,16 @@ def analyze(run: RunData) -> dict:
     out["recoveries"] = sum(1 for r in run.trigger_reasons if r == "recovery")
     out["fallback_steps"] = len(run.fallback_steps)
     out["events"] = dict(Counter(str(e.get("kind", "?")) for e in run.events))
+    out["transmissions"] = transmissions(run)
+    out["network"] = network_summary(run)
+    out["recording_complete"] = run.complete
+    if "recording" in run.metadata:
+        out["recording"] = run.metadata["recording"]
+    out["run_id"] = run.metadata.get("run_id")
+    problems = list(run.problems) + _check_against_reports(run, out["transmissions"], out["network"])
     out["label"] = run.label
-    out["intact"] = run.intact
-    out["problems"] = list(run.problems)
+    out["intact"] = not problems
+    out["problems"] = problems
     return out
 
 

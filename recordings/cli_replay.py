@@ -51,6 +51,8 @@ def load_run(path: str | Path, label: str | None = None) -> RunData:
         run = run_data_from_messages(messages, label=label or path.stem)
     except (ValueError, KeyError, TypeError) as exc:
         raise UsageError(f"{path}: {exc}") from None
+    run.complete = recording.complete
+    run.metadata["recording"] = str(path)
     if not recording.complete:
         run.problems.insert(0, f"the file is truncated or damaged ({recording.error}); "
                                f"{len(recording.messages)} messages read up to the damage")

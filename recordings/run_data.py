@@ -110,13 +110,15 @@ class RunData:
     w : ndarray, shape (T, n)
         Disturbances (NaN where the recording does not carry them).
     trigger_times : list of int
-        Steps at which a measurement was solved on (t = 0 included).
+        Steps of the measurements delivered to the controller, i.e. solved on (t = 0
+        included), in uplink sequence order.
     trigger_reasons : list of str
-        Why each was sent (:mod:`plant.plan_buffer` reasons).
+        Why each was sent (:mod:`plant.plan_buffer` reasons), aligned with ``trigger_times``.
     plans : list of Plan
-        The plan answering each trigger, aligned with ``trigger_times``.
+        Every plan the controller sent, in downlink sequence order (one per solve).
     solve_times_s : list of float
-        Wall-clock solve time of each plan (diagnostics channel), aligned with ``plans``.
+        Wall-clock solve time of each plan (diagnostics channel; NaN where missing),
+        aligned with ``plans``.
     uplink, downlink : list of LinkMessage
     fallback_steps : list of int
         Steps at which the plant applied its fallback instead of a plan input.
@@ -128,6 +130,8 @@ class RunData:
         What is not intact (empty for a complete recording).
     summary : dict or None
         The run's own summary when the recording carries one.
+    complete : bool
+        False when the file itself is truncated or damaged (set by the file reader).
     """
 
     label: str
@@ -148,6 +152,7 @@ class RunData:
     reports: dict = field(default_factory=dict)
     problems: list[str] = field(default_factory=list)
     summary: dict | None = None
+    complete: bool = True
 
     @property
     def steps(self) -> int:
@@ -325,16 +330,13 @@ class _Builder:
         return out
 
     def _solve_times(self) -> dict[int, float]:
-        """Solve time (s) by the step of the plan it produced, from the controller's diagnostics."""
+        """Solve time (s) by the downlink sequence number of the plan it produced (controller diag)."""
         out: dict[int, float] = {}
         for d in self.diags:
             data = d.get("data", {})
-            st = data.get("solve_time_s")
-            if st is None and "solve_time_us" in data:
-                st = float(data["solve_time_us"]) * 1e-6
-            t = data.get("t", data.get("plan_t"))
-            if st is not None and t is not None:
-                out[int(t)] = float(st)
+            if d.get("node", "controller") != "controller" or "solve_time_s" not in data or "seq" not in data:
+                continue
+            out[int(data["seq"])] = float(data["solve_time_s"])
         return out
 
     def finish(self, label: str | None) -> RunData:
@@ -350,25 +352,31 @@ class _Builder:
         expected = int(self.meta.get("steps", scenario.get("steps", 0)))
         T, x, u, w, fallback = self._telemetry(n, m, expected, problems)
         links = self._links(dt, problems)
-        # A trigger instant is a measurement the controller solved on: one plan on the downlink
-        # (SPEC, "What every run reports"); its reason is that of the measurement it answers.
-        reasons = {msg.seq: msg.reason for msg in links["uplink"]}
+        # A trigger instant is one measurement delivered to the controller (each one a solve)
+        # and the plan it sends back (SPEC, "What every run reports"); as in the launcher's
+        # own summary (network/launcher.py), instants are the delivered measurements in
+        # sequence order, and plans are all plans sent, in sequence order.
+        delivered = [msg for msg in links["uplink"] if msg.status == STATUS_DELIVERED and 0 <= msg.step < T]
+        times = [msg.step for msg in delivered]
+        why = [msg.reason for msg in delivered]
         solve_times = self._solve_times()
-        plans, times, why, st = [], [], [], []
+        plans, st = [], []
         for seq in sorted(self.tx["downlink"]):
             tx = self.tx["downlink"][seq]
             plan = plan_from_wire(tx["plan"], n, m)
             if plan.t >= T:
                 continue
             plans.append(plan)
-            times.append(plan.t)
-            why.append(reasons.get(int(tx["answers"]), ""))
-            st.append(solve_times.get(plan.t, math.nan))
-        beyond = sum(1 for tx in self.tx["downlink"].values() if int(tx["plan"]["t"]) >= T)
-        if beyond and T < expected:
-            problems.append(f"{beyond} plan(s) after the intact prefix were left out")
-        if any(r == "" for r in why):
-            problems.append(f"{sum(1 for r in why if r == '')} plan(s) answer a measurement missing from the recording")
+            st.append(solve_times.get(seq, math.nan))
+        beyond = sum(1 for msg in links["uplink"] if msg.step >= T) + \
+            sum(1 for tx in self.tx["downlink"].values() if int(tx["plan"]["t"]) >= T)
+        if beyond:
+            problems.append(f"{beyond} measurement(s) and plan(s) after the intact prefix were left out")
+        answered = {int(tx["answers"]) for tx in self.tx["downlink"].values()}
+        unanswered = [msg.seq for msg in delivered if msg.seq not in answered]
+        if unanswered:
+            problems.append(f"{len(unanswered)} delivered measurement(s) have no plan in the recording "
+                            f"(first: uplink seq {unanswered[0]})")
         if plans and all(math.isnan(s) for s in st):
             problems.append("no solve times in the recording (controller diagnostics missing)")
         elif any(math.isnan(s) for s in st):
@@ -380,8 +388,6 @@ class _Builder:
         meta["scenario"] = scenario.get("name")
         meta["controller"] = scenario.get("controller")
         meta["source"] = "mcap"
-        if "terminal_reading" not in meta:
-            meta["terminal_reading"] = scenario.get("options", {}).get("terminal_reading")
         return RunData(
             label=label or run, metadata=meta, scenario=scenario, t=np.arange(T), x=x, u=u, w=w,
             trigger_times=times, trigger_reasons=why, plans=plans, solve_times_s=st,
@@ -453,7 +459,8 @@ def messages_from_trajectory(
         out.append((keys.rx_uplink, ts, wire.forwarded(meas, 0.0, float(tk), False)))
         pm = wire.plan_message(seq, seq, float(tk), plan)
         out.append((keys.diag("controller"), ts, wire.diag("controller", float(tk),
-                                                           {"t": int(tk), "solve_time_s": float(st)})))
+                                                           {"t": int(tk), "seq": seq, "answers": seq,
+                                                            "solve_time_s": float(st)})))
         out.append((keys.tx_downlink, ts, pm))
         out.append((keys.rx_downlink, ts, wire.forwarded(pm, 0.0, float(tk), False)))
     for t0 in range(0, T, batch):

@@ -103,8 +103,9 @@ def test_a_truncated_recording_is_analysed_up_to_the_damage_and_says_so(event_ca
     assert a["steps"] == cut and not a["intact"]
     assert any("intact for steps 0..29 of 60" in p for p in a["problems"])
     assert any("uplink" in p and "neither delivery nor drop" in p for p in a["problems"])
+    # measurements whose delivery is not in the file are not counted as solved on
     ref = run_summary(scenario=scn.name, controller=scn.controller, seed=0, x=traj.x[: cut + 1], u=traj.u[:cut],
-                      trigger_times=[t for t in traj.trigger_times if t < cut], Q=scn.Q, R=scn.R, X=scn.X, U=scn.U,
+                      trigger_times=[t for t in traj.trigger_times if t < cut - 5], Q=scn.Q, R=scn.R, X=scn.X, U=scn.U,
                       lambda_first=None, infeasible_solves=0, terminal_reading=None, solve_times_s=[])
     assert a["Jp"] == ref["Jp"] and a["trigger_times"] == ref["trigger_times"]
     assert a["links"]["uplink"]["unknown"] > 0
@@ -194,3 +195,28 @@ def test_ncs_analyze_of_several_recordings_prints_one_table_and_writes_plots(eve
 def test_ncs_analyze_of_a_missing_file_is_a_usage_error(tmp_path, capsys):
     code, _, err = _ncs(["analyze", str(tmp_path / "nope.mcap")], capsys)
     assert code == 2 and "no such recording" in err
+
+
+# -- against a real `ncs run` ------------------------------------------------------------------------
+WALL_CLOCK_KEYS = {"pids", "wall_s"}  # the only keys of `ncs run --json` a recording cannot hold
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("network", [[], ["--loss", "0.2", "--delay-ms", "3", "--jitter-ms", "4"]],
+                         ids=["perfect-network", "lossy-delayed-network"])
+def test_ncs_analyze_json_equals_what_ncs_run_json_printed(network, tmp_path, capsys):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    ncs = Path(sys.executable).parent / "ncs"
+    res = subprocess.run([str(ncs), "run", "ch2-event", "--steps", "40", "--json", "--out", str(tmp_path), *network],
+                         capture_output=True, text=True, timeout=240)
+    assert res.returncode == 0, res.stderr[-2000:]
+    printed = json.loads(res.stdout)
+    code, out, err = _ncs(["analyze", printed["recording"], "--json"], capsys)
+    assert code == 0, err
+    analysed = json.loads(out)
+    shared = {k: v for k, v in printed.items() if k not in WALL_CLOCK_KEYS}
+    assert {k: analysed.get(k) for k in shared} == shared
+    assert analysed["intact"], analysed["problems"]
