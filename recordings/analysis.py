@@ -199,7 +199,7 @@ TABLE_COLUMNS = (
     ("recording", lambda a: a["label"]),
     ("controller", lambda a: a["controller"]),
     ("steps", lambda a: a["steps"]),
-    ("Jp", lambda a: f"{a['Jp']:.4f}"),
+    ("Jp", lambda a: f"{a['Jp']:.4f}" if abs(a["Jp"]) < 1e6 else f"{a['Jp']:.3e}"),
     ("solves", lambda a: a["solves"]),
     ("avg period", lambda a: "-" if a["avg_sampling_period"] is None else f"{a['avg_sampling_period']:.4f}"),
     ("trig<30", lambda a: a["triggers_first_30"]),
@@ -261,6 +261,9 @@ def write_plots(analyses: Sequence[dict], out_dir: str | Path) -> list[Path]:
         ax.annotate(a["label"], (per_step, a["Jp"]), textcoords="offset points", xytext=(5, 5), fontsize=8)
     ax.set_xlabel("transmissions per step (uplink + downlink)")
     ax.set_ylabel("Jp")
+    jp = [a["Jp"] for a in analyses if a["Jp"] > 0]
+    if jp and max(jp) / min(jp) > 100:
+        ax.set_yscale("log")  # a diverged run would flatten all the others
     ax.set_title("communication vs performance")
     ax.grid(True, alpha=0.3)
     fig.tight_layout()
@@ -276,10 +279,11 @@ def write_plots(analyses: Sequence[dict], out_dir: str | Path) -> list[Path]:
     width = 0.8 / k
     for i, a in enumerate(analyses):
         counts, _ = np.histogram(a["inter_event_times"], bins=bins)
+        share = counts / max(counts.sum(), 1)  # recordings of different lengths side by side
         centers = np.arange(1, longest + 1) - 0.4 + width * (i + 0.5)
-        ax.bar(centers, counts, width=width, label=a["label"])
+        ax.bar(centers, share, width=width, label=f"{a['label']} ({counts.sum()})")
     ax.set_xlabel("inter-event time (steps)")
-    ax.set_ylabel("count")
+    ax.set_ylabel("share of inter-event intervals")
     ax.set_xticks(np.arange(1, longest + 1))
     ax.set_title("inter-event times")
     ax.legend(fontsize=8)

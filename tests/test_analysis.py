@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from collections import Counter
+from pathlib import Path
 
 import pytest
 
@@ -220,3 +221,20 @@ def test_ncs_analyze_json_equals_what_ncs_run_json_printed(network, tmp_path, ca
     shared = {k: v for k, v in printed.items() if k not in WALL_CLOCK_KEYS}
     assert {k: analysed.get(k) for k in shared} == shared
     assert analysed["intact"], analysed["problems"]
+
+
+GOLDEN = sorted((Path(__file__).resolve().parent.parent / "recordings" / "golden").glob("*.mcap"))
+
+
+@pytest.mark.parametrize("path", GOLDEN, ids=[p.stem for p in GOLDEN])
+def test_golden_recordings_recount_to_the_nodes_own_counters(path):
+    """Transmissions, drops, fallbacks and resends recounted from the messages agree with the
+    final reports the shim and the plant recorded (a disagreement would be listed)."""
+    from recordings.cli_replay import load_run
+
+    a = analyze(load_run(path))
+    assert a["intact"], a["problems"]
+    shim = load_run(path).reports["shim"]["links"]
+    for link in ("uplink", "downlink"):
+        assert a["transmissions"][link]["sent"] == shim[link]["sent"]
+        assert a["transmissions"][link]["bytes"] == shim[link]["bytes"]

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pytest
 from rerun.chunk import RrdReader
 
@@ -41,12 +42,19 @@ def event_rrd(event_run, tmp_path_factory) -> Path:
 
 
 def read_back(path: Path) -> dict[str, dict]:
-    """Entity -> {"step": steps, "<component>": values} over the recording's temporal chunks,
-    rows sorted by step (stable), and {"static": {...}} for static data."""
+    """Entity -> {"step": steps, "sim_time": ns, "<component>": values} over the recording's
+    temporal chunks, rows sorted by step (stable), and {"static": {...}} for static data."""
     out: dict[str, dict] = {}
     for chunk in RrdReader(path).stream():
         rb = chunk.to_record_batch()
-        cols = {name: rb.column(name).to_pylist() for name in rb.schema.names if name != "rerun.controls.RowId"}
+        cols = {}
+        for name in rb.schema.names:
+            if name == "rerun.controls.RowId":
+                continue
+            col = rb.column(name)
+            if pa.types.is_duration(col.type) or pa.types.is_timestamp(col.type):
+                col = col.cast(pa.int64())  # nanoseconds (datetime.timedelta would round to µs)
+            cols[name] = col.to_pylist()
         entity = chunk.entity_path.lstrip("/")
         slot = out.setdefault(entity, {"static": {}})
         if chunk.is_static:
@@ -258,3 +266,34 @@ def test_ncs_replay_of_an_mcap_recording_holds_exactly_its_values(tmp_path, caps
     plans = rec.on("tx/downlink/plan")
     assert np.array_equal(scalars(data["controller/lambda/lambda1"]), [m.data["plan"]["lam"][0] for m in plans])
     assert np.array_equal(scalars(data["network/downlink/bytes"]), [len(m.raw) for m in plans])
+
+
+GOLDEN_DELAY_LOSS = Path(__file__).resolve().parent.parent / "recordings" / "golden" / "ch2-event-delay-loss.mcap"
+
+
+@pytest.mark.skipif(not GOLDEN_DELAY_LOSS.exists(), reason="golden recording ch2-event-delay-loss.mcap not present")
+def test_replay_of_a_lossy_delayed_recording_holds_its_delays_drops_and_delivery_times(tmp_path):
+    from recordings.cli_replay import load_run
+    from recordings.mcap_io import read_recording
+
+    rec = read_recording(GOLDEN_DELAY_LOSS)
+    run = load_run(GOLDEN_DELAY_LOSS)
+    out = tmp_path / "dl.rrd"
+    export_rrd(run, out)
+    data = read_back(out)
+    dt_ns = run.dt * 1e9
+    for link, kind in (("uplink", "measurement"), ("downlink", "plan")):
+        sent = rec.on(f"tx/{link}/{kind}")
+        rx = sorted(rec.on(f"rx/{link}/{kind}"), key=lambda m: (m.data["hop"]["vt_delivered"], m.data["seq"]))
+        drops = rec.on(f"shim/{link}/drop")
+        assert rx and drops  # the scenario delays and drops on both links
+        assert scalars(data[f"network/{link}/sent"])[-1] == len(sent)
+        assert np.array_equal(scalars(data[f"network/{link}/dropped"]), np.arange(1, len(drops) + 1))
+        delays = data[f"network/{link}/delay_ms"]
+        order = np.argsort(np.array(delays["sim_time"], dtype="timedelta64[ns]").astype(np.int64), kind="stable")
+        assert np.array_equal(scalars(delays)[order], [m.data["hop"]["delay_ms"] for m in rx])
+        got_ns = np.sort(np.array(delays["sim_time"], dtype="timedelta64[ns]").astype(np.int64))
+        want_ns = np.round(np.array([m.data["hop"]["vt_delivered"] for m in rx]) * dt_ns).astype(np.int64)
+        assert np.all(np.abs(got_ns - want_ns) <= 1)
+        # a delivery is seen at the step during which it arrives
+        assert delays["step"] == sorted(int(np.floor(m.data["hop"]["vt_delivered"] + 1e-9)) for m in rx)
