@@ -5,7 +5,8 @@ copy): the system is the chapter 2 one with V = W, Q = I, R = 1, N = 5, x(0) = [
 
 * :func:`design_report` — K, P, sigma, X_f facets, and ``region_of_attraction_areas`` with
   ``minmax_self`` (union over H of the feasible sets of P_N^H), ``tube_self`` (the
-  constraint-tightening tube baseline) and ``minmax_periodic`` (H = 1 only).
+  constraint-tightening tube baseline), ``minmax_periodic`` (H = 1 only) and
+  ``tube_mayne_self`` (the Mayne-type variant with a fixed tube, ours: region only).
 * :func:`design_figures` — Fig. 3.1 (regions of attraction), PNG.
 * :func:`simulation_figures` — Figs. 3.2-3.4 (x1, x2, u with the sampling instants), PNG.
 * :func:`reproduce_ch3` — average sampling period and Jp over seeds for a sweep of beta.
@@ -47,6 +48,83 @@ def feasible_sets(ctrl, horizons=None) -> dict[int, Polytope | None]:
     return {H: ctrl.feasible_set(H) for H in horizons}
 
 
+def mayne_tube(ctrl, alpha: float = 0.05, max_terms: int = 200):
+    """An RPI outer approximation Z of the minimal RPI set of e+ = A_K e + v (ours).
+
+    ``Z = (1 - alpha)^-1 (V ⊕ A_K V ⊕ ... ⊕ A_K^{s-1} V)`` with the first s such that
+    ``A_K^s V ⊆ alpha V`` (Raković et al. 2005), as a zonotope (V must be a box).
+    """
+    from controller.polytope import Zonotope
+
+    n = ctrl.A.shape[0]
+    hi = np.asarray(ctrl.V.support(np.eye(n)), float)
+    lo = -np.asarray(ctrl.V.support(-np.eye(n)), float)
+    Vz = Zonotope.from_box(lo, hi)
+    if not np.allclose(Vz.to_polytope().volume(), ctrl.V.volume()):
+        raise SetError("the Mayne-type tube needs a box V")
+    AK = ctrl.A + ctrl.B @ ctrl.K
+    M = np.eye(n)
+    gens = []
+    for s in range(1, max_terms + 1):
+        gens.append(M @ Vz.G)
+        M = AK @ M
+        img = Zonotope(M @ Vz.G, np.zeros(n))
+        H = ctrl.V.H
+        if np.all(img.support(H) <= alpha * ctrl.V.h + 1e-12):
+            return Zonotope(np.hstack(gens) / (1 - alpha), np.zeros(n))
+    raise SetError(f"A_K^s V not inside alpha V within {max_terms} terms")
+
+
+def mayne_feasible_set(ctrl, H: int, Z, directions: int = 180) -> Polytope | None:
+    """Region of the Mayne-type tube variant for open-loop phase H (ours, SPEC baseline note).
+
+    Nominal z_0 with x - z_0 in the fixed tube Z; the known initial error is fed back through
+    the open-loop phase (u_j = c_j + K A_K^j e_0, j < H), so x_j - z_j = A_K^j e_0 + e_j(v) with
+    e_j(v) the exact error of the min-max tables. The nominal constraints are therefore the
+    min-max tables tightened further by the support of A_K^j Z (states, X_f) and K A_K^j Z
+    (inputs). Without the feedback of e_0 the open-loop phase would propagate Z through A.
+    """
+    from scipy.optimize import linprog
+
+    tab = ctrl.tables[H]
+    n, d, N = ctrl.A.shape[0], tab.Ac.shape[1], ctrl.N
+    AK = ctrl.A + ctrl.B @ ctrl.K
+    extra = []
+    M = np.eye(n)
+    nX, nU, nF = len(ctrl.X.h), len(ctrl.U.h), len(ctrl.Xf.h)
+    # row order of horizon_tables: for j = 0..N: [X rows (1 <= j < N) | Xf rows (j = N)], then U rows (j < N)
+    for j in range(N + 1):
+        if 1 <= j < N:
+            extra.append(Z.support(ctrl.X.H @ M))
+        elif j == N:
+            extra.append(Z.support(ctrl.Xf.H @ M))
+        if j < N:
+            extra.append(Z.support(ctrl.U.H @ ctrl.K @ M))
+        M = AK @ M
+    tight = np.concatenate(extra)
+    assert tight.size == tab.bc.size == (N - 1) * nX + nF + N * nU
+    Zp = Z.to_polytope()
+    # variables (x, z0, c)
+    A_ub = np.vstack([
+        np.hstack([np.zeros((len(tab.bc), n)), tab.Ax, tab.Ac]),
+        np.hstack([Zp.H, -Zp.H, np.zeros((len(Zp.h), d))]),
+        np.hstack([ctrl.X.H, np.zeros((nX, n + d))]),
+    ])
+    b_ub = np.concatenate([tab.bc - tight, Zp.h, ctrl.X.h])
+    pts = []
+    for th in np.linspace(0, 2 * np.pi, directions, endpoint=False):
+        obj = np.zeros(2 * n + d)
+        obj[:2] = -np.array([np.cos(th), np.sin(th)])
+        res = linprog(obj, A_ub=A_ub, b_ub=b_ub, bounds=[(None, None)] * (2 * n + d), method="highs")
+        if res.status == 2:
+            return None
+        if res.status != 0:
+            raise SetError(f"Mayne feasible-set LP failed for H={H}: {res.message}")
+        pts.append(res.x[:2])
+    pts = np.unique(np.round(np.array(pts), 9), axis=0)
+    return Polytope.from_vertices(pts) if len(pts) >= 3 else None
+
+
 def region_of_attraction_areas(ctrl) -> dict:
     """Areas of the regions of attraction of the min-max (self, periodic) and tube schemes.
 
@@ -72,14 +150,18 @@ def region_of_attraction_areas(ctrl) -> dict:
     F_mm = feasible_sets(mm, horizons)
     F_tube = feasible_sets(tube, horizons)
     per_h = {str(H): (S.volume() if S is not None else 0.0) for H, S in F_mm.items()}
+    Z = mayne_tube(mm)
+    F_mayne = {H: mayne_feasible_set(mm, H, Z) for H in horizons}
     return {
         "minmax_self": union_area(list(F_mm.values())),
         "tube_self": union_area(list(F_tube.values())),
         "minmax_periodic": per_h["1"],
         "minmax_per_H": per_h,
+        "tube_mayne_self": union_area(list(F_mayne.values())),
+        "tube_mayne_per_H": {str(H): (S.volume() if S is not None else 0.0) for H, S in F_mayne.items()},
         "terminal_set": ctrl.Xf.volume(),
         "state_set": ctrl.X.volume(),
-        "_sets": {"minmax": F_mm, "tube": F_tube},
+        "_sets": {"minmax": F_mm, "tube": F_tube, "mayne": F_mayne},
     }
 
 
@@ -137,11 +219,14 @@ def design_figures(ctrl, out_dir) -> list[Path]:
         draw(S, color=cmap(H / (ctrl.N + 1)), lw=1.5, label=f"min-max feasible set, H={H}")
     for H, S in sets["tube"].items():
         draw(S, color="tab:red", lw=0.8, ls="--", label="tube baseline" if H == 1 else None)
+    for H, S in sets["mayne"].items():
+        draw(S, color="tab:gray", lw=0.8, ls=":", label="Mayne-type tube (ours)" if H == 1 else None)
     draw(ctrl.Xf, color="tab:orange", lw=2, label="X_f")
     ax.set_xlabel("x1")
     ax.set_ylabel("x2")
     ax.set_title(f"Fig. 3.1 (ours): regions of attraction; areas: min-max {areas['minmax_self']:.1f}, "
-                 f"tube {areas['tube_self']:.1f}, periodic {areas['minmax_periodic']:.1f}", fontsize=9)
+                 f"tube {areas['tube_self']:.1f}, periodic {areas['minmax_periodic']:.1f}, "
+                 f"Mayne-type tube {areas['tube_mayne_self']:.1f}", fontsize=9)
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     path = out / "fig3_1_regions_of_attraction.png"
     fig.tight_layout()

@@ -13,8 +13,9 @@ baselines), so this is the parameterised version SPEC describes:
 * the sampling rule a parameter: ``"min"`` (minimiser of the relaxed nominal value, ties to the
   larger H) or ``"threshold"`` (largest H whose value does not exceed that of H = 1).
 
-Not implemented: the Mayne-type variant with a fixed invariant tube (it needs the known
-initial error fed back through the open-loop phase, SPEC).
+The Mayne-type variant with a fixed invariant tube (it needs the known initial error fed back
+through the open-loop phase, SPEC) exists only as a region of attraction:
+:func:`controller.ch3_report.mayne_feasible_set`; there is no controller for it.
 """
 
 from __future__ import annotations

@@ -49,3 +49,17 @@ def test_tube_sampling_rule_is_a_parameter(pair):
     dec = t.step(0, np.array([-10.0, 4.0]))
     vals = dec.extra["values"]
     assert vals[dec.plan.horizon] <= vals[1] + 1e-9
+
+
+def test_mayne_type_tube_region_is_strictly_smaller_and_inside_the_tightening_one(pair):
+    from controller.ch3_report import mayne_feasible_set, mayne_tube
+
+    mm, _ = pair
+    Z = mayne_tube(mm)
+    AK = mm.A + mm.B @ mm.K
+    for v in mm.V.vertices():  # Z is RPI for e+ = A_K e + v
+        assert np.all(Z.to_polytope().contains(Z.vertices() @ AK.T + v, tol=1e-9))
+    for H in (1, 3):
+        big, small = mm.feasible_set(H, directions=90), mayne_feasible_set(mm, H, Z, directions=90)
+        assert small.volume() < big.volume()
+        assert np.all(big.contains(small.vertices(), tol=1e-6))
