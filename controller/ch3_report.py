@@ -341,7 +341,8 @@ def reproduce_ch3(seeds: list[int], betas: list[float], progress: Callable[[int]
     lines.append("")
     lines.append(f"Region-of-attraction areas: min-max self-triggered {areas['minmax_self']:.2f}, "
                  f"tube self-triggered {areas['tube_self']:.2f}, periodic min-max "
-                 f"{areas['minmax_periodic']:.2f} (X: {areas['state_set']:.0f}, X_f: {areas['terminal_set']:.2f}).")
+                 f"{areas['minmax_periodic']:.2f}, Mayne-type fixed tube (ours) {areas['tube_mayne_self']:.2f} "
+                 f"(X: {areas['state_set']:.0f}, X_f: {areas['terminal_set']:.2f}).")
     return {"table_markdown": "\n".join(lines), "rows": rows, "areas": areas}
 
 
