@@ -30,6 +30,7 @@ import importlib.util
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -77,6 +78,10 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller-factory", default=None,
                    help="MODULE:CALLABLE or FILE.py:CALLABLE building the controller from the scenario "
                         "(default: controller.scenario.build_controller)")
+    p.add_argument("--inject", action="append", default=[], metavar="STEP:KIND", help=argparse.SUPPRESS)
+    # fault injection for tests: plant/controller publish a malformed message (KIND: type, dim,
+    # nan, json) on their tx link at virtual step STEP; controller KIND 'die' kills itself
+    # (SIGKILL) when it receives the measurement of STEP, 'hang' stops answering
     p.add_argument("--out", default="runs", help="recorder: directory of the MCAP file")
     p.add_argument("--recording", default=None, help="recorder: MCAP path (default: OUT/<run-id>.mcap)")
 
@@ -265,6 +270,40 @@ def wait_exit(inbox: Inbox, node: str, timeout_s: float = 10.0) -> None:
                 return
 
 
+MALFORMED = ("type", "dim", "nan", "json")
+
+
+def parse_injections(items: list[str]) -> dict[int, list[str]]:
+    out: dict[int, list[str]] = {}
+    for item in items:
+        step, _, kind = item.partition(":")
+        if kind not in ("type", "dim", "nan", "json", "die", "hang"):
+            raise ValueError(f"--inject {item!r}: KIND one of type, dim, nan, json, die, hang")
+        out.setdefault(int(step), []).append(kind)
+    return out
+
+
+def malformed(valid: dict, kind: str) -> bytes:
+    """A corrupted copy of a valid message (what a buggy or hostile sender might put)."""
+    bad = json.loads(json.dumps(valid))
+    if kind == "type":
+        bad["seq"] = "seven"
+    elif kind == "dim":
+        if "x" in bad:
+            bad["x"] = bad["x"] + [0.0]
+        else:
+            bad["plan"]["inputs"][0] = bad["plan"]["inputs"][0] + [0.0]
+    elif kind == "nan":
+        if "x" in bad:
+            bad["x"][0] = float("nan")
+        else:
+            bad["plan"]["inputs"][0][0] = float("nan")
+        return json.dumps(bad).encode()  # json writes NaN: not JSON, but what a sloppy sender emits
+    elif kind == "json":
+        return b'{"type": "measurement", "seq": '
+    return json.dumps(bad).encode()
+
+
 # -- plant ---------------------------------------------------------------------------------------
 def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
     """The plant process: model, disturbance, sensor trigger, plan buffer, actuator.
@@ -292,6 +331,7 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
     realtime = bool(args.realtime)
     period_s = (args.period_ms if args.period_ms else step_ms) / 1000.0
 
+    injections = parse_injections(args.inject)
     plant = make_plant(scn)
     w = disturbance_sequence(scn, seed, steps)
     x = plant.reset()
@@ -429,6 +469,8 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
                     pending, outstanding = None, None
                     counts["plans_applied"] += 1
                     buffer.install(plan)
+        for kind in (k for k in injections.get(t, ()) if k in MALFORMED):
+            pub_meas.put(malformed(wire.measurement(seq, t, float(t), x, "threshold"), kind))
         # 3. the actuator
         u = buffer.input_at(t)
         if u is None:
@@ -453,8 +495,9 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
     if rows["x"]:
         publish_telemetry(t_end, x)
     report = {"steps": t_end, "planned_steps": steps, "x_final": x.tolist(), "fallback": fallback,
-              "resend_timeout_steps": timeout_steps, "aborted": aborted, **counts,
-              "wall_s": time.monotonic() - t_start}
+              "resend_timeout_steps": timeout_steps, "aborted": aborted, **counts}
+    publisher(session, keys.diag("plant")).put(wire.encode(wire.diag(
+        "plant", float(t_end), {"wall_s": time.monotonic() - t_start, "steps": t_end})))
     publisher(session, keys.report("plant")).put(wire.encode(wire.report("plant", float(t_end), report)))
     if aborted is None:
         wait_exit(inbox, "plant")
@@ -468,6 +511,7 @@ def run_controller(args: argparse.Namespace, session: zenoh.Session) -> int:
     scn, seed, steps = resolve_run(args)
     keys = Keys(args.run_id)
     n, m = scn.n, scn.m
+    injections = parse_injections(args.inject)
     ctrl = load_factory(args.controller_factory)(scn)
     pub_plan = publisher(session, keys.tx_downlink)
     pub_diag = publisher(session, keys.diag("controller"))
@@ -495,6 +539,12 @@ def run_controller(args: argparse.Namespace, session: zenoh.Session) -> int:
             continue
         vt = float(msg["hop"]["vt_delivered"])
         last_vt = vt
+        faults = injections.get(int(msg["t"]), ())
+        if "die" in faults:
+            os.kill(os.getpid(), signal.SIGKILL)
+        if "hang" in faults:
+            time.sleep(args.idle_timeout_s + 5.0)
+            return EXIT_FAILED
         decision = ctrl.step(int(msg["t"]), np.array(msg["x"], dtype=float))
         inbox.touch()
         plan = decision.plan
@@ -502,6 +552,8 @@ def run_controller(args: argparse.Namespace, session: zenoh.Session) -> int:
         pub_diag.put(wire.encode(wire.diag("controller", vt, {
             "t": int(msg["t"]), "seq": seq, "answers": msg["seq"], "solve_time_s": float(decision.solve_time_s),
             "wall_ns": time.time_ns()})))
+        for kind in (k for k in faults if k in MALFORMED):
+            pub_plan.put(malformed(wire.plan_message(seq, msg["seq"], vt, plan), kind))
         seq += 1
         solves += 1
         infeasible += int(plan.status != "optimal")
@@ -658,9 +710,12 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
             else:
                 return
 
+    grace_until = None  # after an abort: a short wait for the plant's last telemetry and report
     while True:
+        if grace_until is not None and ("plant" in reports or time.monotonic() > grace_until):
+            break
         try:
-            key, payload = q.get(timeout=0.1)
+            key, payload = q.get(timeout=0.05)
         except queue.Empty:
             if time.monotonic() - last > args.idle_timeout_s:
                 abort_reason = f"nothing received for {args.idle_timeout_s:g} s"
@@ -675,7 +730,8 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
                 continue
             if verb == "abort":
                 abort_reason = data.get("reason", "aborted")
-                break
+                grace_until = time.monotonic() + 1.5
+                continue
             if verb == "stop" and "await" in data:
                 awaited = set(data["await"])
             if awaited <= reports:
@@ -700,7 +756,7 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
         if kind == "report":
             reports.add(str(msg["node"]))
         try_flush()
-        if awaited <= reports:
+        if awaited <= reports and grace_until is None:
             break
     sub.undeclare()
     writer.close()
