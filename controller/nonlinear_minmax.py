@@ -332,4 +332,37 @@ class NonlinearMinMaxMPC:
         }
 
     def design_figures(self, out_dir) -> list:
-        return []
+        """X_f and the nominal/scenario predictions of the first decision from x(0) = DEFAULTS
+        (ours; no region of attraction is computed for the nonlinear case)."""
+        from pathlib import Path
+
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        x0 = np.asarray(DEFAULTS["x0"], float)
+        dec = self.step(0, x0)
+        H = dec.plan.horizon
+        c = np.concatenate([dec.plan.inputs[:, 0], np.zeros(self.N - H)])
+        best = next(s for s in self.last_solutions if s.H == H)
+        xs, _, _, _ = self.rollout(x0, best.c if best.c.size else c, H, self.scen_mu, self.scen_v)
+        fig, ax = plt.subplots(figsize=(6, 5))
+        V = self.Xf.polygon()
+        V = np.vstack([V, V[:1]])
+        ax.plot(V[:, 0], V[:, 1], color="tab:orange", lw=2, label="X_f")
+        for s in range(xs.shape[0]):
+            ax.plot(xs[s, :, 0], xs[s, :, 1], lw=1 if s else 2, color="k" if s == 0 else "tab:blue",
+                    label="nominal" if s == 0 else ("vertex scenarios" if s == 1 else None))
+        ax.set_title(f"Chen-Allgower (ours): scenario predictions from x(0), H*={H}", fontsize=9)
+        ax.set_xlabel("x1")
+        ax.set_ylabel("x2")
+        ax.legend(fontsize=7)
+        path = out / "fig3_nonlinear_terminal_set.png"
+        fig.tight_layout()
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        self._warm = {}
+        return [path]
