@@ -12,6 +12,8 @@ exact virtual send / delivery time of a message). Entity paths read like the sys
     network/downlink/...                         likewise
     trigger/reason          (text: initial, threshold, exhausted, scheduled, recovery)
     trigger/<reason>        inter-event time ending at each trigger, one series per reason
+    trigger/on_state/x1..   the state at each trigger instant (marks the state plot)
+    trigger/on_input/u1..   the input at each trigger instant (marks the input plot)
     phase/X                 the constraint set (static)
     phase/trajectory        the whole state trajectory (static)
     phase/state             the current state (per step)
@@ -53,6 +55,7 @@ REASON_COLORS = {
     "periodic": (70, 200, 200),
 }
 OTHER_REASON_COLOR = (120, 200, 120)
+TRIGGER_MARK_COLOR = (200, 200, 200)
 LINK_COLORS = {"uplink": (70, 160, 230), "downlink": (240, 140, 50)}
 
 # Default cap on the plans whose prediction and threshold polytopes are drawn in the phase
@@ -165,7 +168,7 @@ class _Logger:
 
     def scalars(self, rest: str, steps: np.ndarray, values: np.ndarray, name: str,
                 color: tuple[int, int, int] | None = None, points: bool = False,
-                sim_s: np.ndarray | None = None) -> None:
+                sim_s: np.ndarray | None = None, marker_size: float = 3.0) -> None:
         values = np.asarray(values, float)
         keep = np.isfinite(values)
         if not np.any(keep):
@@ -174,7 +177,7 @@ class _Logger:
         sim = None if sim_s is None else np.asarray(sim_s, float)[keep]
         entity = self.path(rest)
         label = f"{self.title}: {name}" if self.title else name
-        style = (rr.SeriesPoints(names=label, colors=color, marker_sizes=3.0) if points
+        style = (rr.SeriesPoints(names=label, colors=color, marker_sizes=marker_size) if points
                  else rr.SeriesLines(names=label, colors=color))
         self.rec.log(entity, style, static=True)
         self.rec.send_columns(entity, indexes=self.indexes(steps, sim),
@@ -260,6 +263,15 @@ class _Logger:
             sel = reasons == reason
             self.scalars(f"trigger/{entity_prefix(str(reason))}", tk[sel], gaps[sel], f"{reason} (inter-event)",
                          color=REASON_COLORS.get(reason, OTHER_REASON_COLOR), points=True)
+        # The trigger instants marked on the state and input plots as well.
+        kx = tk[tk < run.x.shape[0]]
+        for i in range(run.n):
+            self.scalars(f"trigger/on_state/x{i + 1}", kx, run.x[kx, i], f"x{i + 1} at trigger",
+                         color=TRIGGER_MARK_COLOR, points=True, marker_size=1.5)
+        ku = tk[tk < run.steps]
+        for j in range(run.m):
+            self.scalars(f"trigger/on_input/u{j + 1}", ku, run.u[ku, j], f"u{j + 1} at trigger",
+                         color=TRIGGER_MARK_COLOR, points=True, marker_size=1.5)
 
     def phase(self) -> None:
         run = self.run
@@ -352,12 +364,16 @@ class _Logger:
 def _lane_range(ranges: dict[str, tuple[float, float]], contents: list[str]) -> rrb.ScalarAxis | None:
     """A y axis covering every entity a lane shows (the viewer's own fit can lag behind
     data that streams in, which leaves headless screenshots with empty-looking plots)."""
+    def matches(path: str, c: str) -> bool:
+        return path == c or (c.endswith("/**") and path.startswith(c[:-2]))
+
+    include = [c for c in contents if not c.startswith("- ")]
+    exclude = [c[2:] for c in contents if c.startswith("- ")]
     lo, hi = np.inf, -np.inf
     for entity, (a, b) in ranges.items():
         path = f"/{entity}"
-        for c in contents:
-            if path == c or (c.endswith("/**") and path.startswith(c[:-2])):
-                lo, hi = min(lo, a), max(hi, b)
+        if any(matches(path, c) for c in include) and not any(matches(path, c) for c in exclude):
+            lo, hi = min(lo, a), max(hi, b)
     if not np.isfinite(lo):
         return None
     pad = 0.05 * (hi - lo) if hi > lo else max(abs(hi), 1.0) * 0.1
@@ -375,7 +391,9 @@ def blueprint(runs: Sequence[RunData], prefixes: Sequence[str],
     ranges = ranges or {}
 
     def series(name: str, *rests: str, only: Sequence[str] | None = None) -> rrb.TimeSeriesView:
-        contents = [f"/{_path(p, r)}" for p in (prefixes if only is None else only) for r in rests]
+        # "- path" excludes (Rerun's query syntax)
+        contents = [f"- /{_path(p, r[2:])}" if r.startswith("- ") else f"/{_path(p, r)}"
+                    for p in (prefixes if only is None else only) for r in rests]
         return rrb.TimeSeriesView(name=name, origin="/", contents=contents, axis_x=link,
                                   axis_y=_lane_range(ranges, contents),
                                   plot_legend=rrb.PlotLegend(corner="RightTop", visible=True))
@@ -384,15 +402,15 @@ def blueprint(runs: Sequence[RunData], prefixes: Sequence[str],
     controller_lane = (series("λ* (interpolation)", "controller/lambda/**") if has_lambda
                        else series("H (steps to next sample)", "controller/H"))
     lanes = [
-        series("state x", "plant/state/**"),
-        series("input u", "plant/input/**"),
+        series("state x (dots: trigger instants)", "plant/state/**", "trigger/on_state/**"),
+        series("input u (dots: trigger instants)", "plant/input/**", "trigger/on_input/**"),
         controller_lane,
         series("transmissions (cumulative)", *(f"network/{lk}/{what}" for lk in LINKS
                                                for what in ("sent", "delivered", "dropped"))),
     ]
     for p, run in zip(prefixes, runs):
         title = f"triggers: inter-event time by reason{' (' + run.label + ')' if len(runs) > 1 else ''}"
-        lanes.append(series(title, "trigger/**", only=[p]))
+        lanes.append(series(title, "trigger/**", "- trigger/on_state/**", "- trigger/on_input/**", only=[p]))
     phase_views = []
     for p, run in zip(prefixes, runs):
         bounds = None

@@ -104,13 +104,20 @@ def test_rrd_holds_every_trigger_with_its_reason(event_run, event_rrd):
     assert slot["step"] == event_run.trigger_times
     assert [t[0] for t in slot["TextLog:text"]] == event_run.trigger_reasons
     # one inter-event series per reason, together exactly the triggers
-    per_reason = {e.split("/")[1]: d for e, d in data.items() if e.startswith("trigger/") and e != "trigger/reason"}
+    per_reason = {e.split("/")[1]: d for e, d in data.items()
+                  if e.startswith("trigger/") and e.count("/") == 1 and e != "trigger/reason"}
     assert set(per_reason) == set(event_run.trigger_reasons)
     steps = sorted(s for d in per_reason.values() for s in d["step"])
     assert steps == event_run.trigger_times
     gaps = dict(zip(event_run.trigger_times, np.diff(event_run.trigger_times, prepend=0)))
     for reason, d in per_reason.items():
         assert np.array_equal(scalars(d), [gaps[s] for s in d["step"]])
+    # and marked on the state and input plots
+    for i in range(event_run.n):
+        marks = data[f"trigger/on_state/x{i + 1}"]
+        assert marks["step"] == event_run.trigger_times
+        assert np.array_equal(scalars(marks), event_run.x[event_run.trigger_times, i])
+    assert np.array_equal(scalars(data["trigger/on_input/u1"]), event_run.u[event_run.trigger_times, 0])
 
 
 def test_rrd_holds_the_link_counters_delays_and_sizes_of_every_message(event_run, event_rrd):
