@@ -157,8 +157,20 @@ def run(cfg: RunConfig) -> dict:
     session = open_session([tcp(ports["launcher"])], [])
     q: queue.Queue = queue.Queue()
     subs = [session.declare_subscriber(k, lambda s: q.put((str(s.key_expr), s.payload.to_bytes())))
-            for k in (keys.root + "/control/ready", keys.root + "/*/report", keys.telemetry,
-                      keys.root + "/tx/**", keys.root + "/rx/**", keys.root + "/shim/*/drop")]
+            for k in (keys.root + "/control/ready", keys.root + "/*/report", keys.telemetry)]
+    # the link hops only to know who holds an outstanding transmission when a run hangs:
+    # counted in the callback, never parsed (plans are several KB)
+    hop_counts = {"tx_up": 0, "rx_up": 0, "drop_up": 0, "tx_down": 0, "rx_down": 0, "drop_down": 0}
+
+    def _counter(name: str):
+        def count(_sample) -> None:
+            hop_counts[name] += 1
+        return count
+
+    for name, k in (("tx_up", keys.tx_uplink), ("rx_up", keys.rx_uplink), ("drop_up", keys.drop_uplink),
+                    ("tx_down", keys.tx_downlink), ("rx_down", keys.rx_downlink),
+                    ("drop_down", keys.drop_downlink)):
+        subs.append(session.declare_subscriber(k, _counter(name)))
     logdir = Path(tempfile.mkdtemp(prefix=f"ncs-{run_id}-"))
     procs: dict[str, subprocess.Popen] = {}
     t_wall = time.monotonic()
@@ -170,7 +182,7 @@ def run(cfg: RunConfig) -> dict:
                                            stdout=subprocess.DEVNULL, stderr=err, stdin=subprocess.DEVNULL,
                                            cwd=Path(__file__).resolve().parent.parent)
             err.close()
-        state = _Monitor(keys, procs, logdir, recording)
+        state = _Monitor(keys, procs, logdir, recording, hop_counts)
         state.wait_ready(q, cfg.startup_s)
         if cfg.progress:
             from tqdm import tqdm
@@ -206,12 +218,12 @@ def run(cfg: RunConfig) -> dict:
 class _Monitor:
     """The launcher's view of a run: readiness, progress, reports, and who to blame."""
 
-    def __init__(self, keys: Keys, procs: dict, logdir: Path, recording: Path) -> None:
+    def __init__(self, keys: Keys, procs: dict, logdir: Path, recording: Path, hops: dict) -> None:
         self.keys, self.procs, self.logdir, self.recording = keys, procs, logdir, recording
         self.ready: set[str] = set()
         self.reports: dict[str, dict] = {}
         self.step = 0
-        self.hops = {"tx_up": -1, "rx_up": -1, "drop_up": -1, "tx_down": -1, "rx_down": -1, "drop_down": -1}
+        self.hops = hops  # messages seen per hop, counted by the launcher's subscribers
 
     def _fail(self, node: str, what: str, session=None) -> None:
         if session is not None:
@@ -250,21 +262,15 @@ class _Monitor:
             if bar is not None:
                 bar.update(t1 - self.step)
             self.step = t1
-        else:
-            hop = {"tx/uplink/measurement": "tx_up", "rx/uplink/measurement": "rx_up",
-                   "shim/uplink/drop": "drop_up", "tx/downlink/plan": "tx_down",
-                   "rx/downlink/plan": "rx_down", "shim/downlink/drop": "drop_down"}.get(rel)
-            if hop is not None and isinstance(msg.get("seq"), int):
-                self.hops[hop] = max(self.hops[hop], msg["seq"] if "up" in hop else msg.get("answers", -1))
 
     def blame(self) -> str:
-        """Who holds the outstanding transmission when nothing moves."""
+        """Who holds the outstanding transmission when nothing moves (one is in flight at most)."""
         h = self.hops
-        if h["tx_up"] > max(h["rx_up"], h["drop_up"]):
+        if h["tx_up"] > h["rx_up"] + h["drop_up"]:
             return "shim"
-        if h["rx_up"] > max(h["tx_down"], -1) and h["rx_up"] > h["drop_up"]:
+        if h["rx_up"] > h["tx_down"]:
             return "controller"
-        if h["tx_down"] > max(h["rx_down"], h["drop_down"]):
+        if h["tx_down"] > h["rx_down"] + h["drop_down"]:
             return "shim"
         return "plant"
 

@@ -48,6 +48,7 @@ from network.messages import MessageError
 from network.session import SessionError, add_session_args, publisher, session_from_args, wait_for_peers
 from network.shim import links_from_network
 from plant.plan_buffer import REASON_RECOVERY, PlanBuffer
+from recordings.metrics import percentile_us
 
 FALLBACKS = ("hold", "zero")
 DEFAULT_FALLBACK = "hold"
@@ -415,7 +416,9 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
         t0 = t1
         rows = {k: [] for k in rows}
 
+    step_wall = {"with": [], "without": []}  # wall time per step, by whether it transmitted
     for t in range(steps):
+        t_step = time.perf_counter()
         if realtime:
             # take what has arrived, until this step's wall-clock instant
             due = t_start + t * period_s
@@ -491,13 +494,16 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
         x = plant.step(u, w[t])
         if t + 1 - t0 >= TELEMETRY_BATCH:
             publish_telemetry(t + 1, x)
+        step_wall["with" if reason is not None else "without"].append(time.perf_counter() - t_step)
     t_end = t0 + len(rows["x"])
     if rows["x"]:
         publish_telemetry(t_end, x)
     report = {"steps": t_end, "planned_steps": steps, "x_final": x.tolist(), "fallback": fallback,
               "resend_timeout_steps": timeout_steps, "aborted": aborted, **counts}
     publisher(session, keys.diag("plant")).put(wire.encode(wire.diag(
-        "plant", float(t_end), {"wall_s": time.monotonic() - t_start, "steps": t_end})))
+        "plant", float(t_end), {"wall_s": time.monotonic() - t_start, "steps": t_end,
+                                "step_us": {k: percentile_us(v) for k, v in step_wall.items()},
+                                "steps_with_transmission": len(step_wall["with"])})))
     publisher(session, keys.report("plant")).put(wire.encode(wire.report("plant", float(t_end), report)))
     if aborted is None:
         wait_exit(inbox, "plant")
@@ -741,7 +747,12 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
         try:
             msg = wire.parse(payload)
             kind = kind or str(msg.get("type"))
-            wire.validate(kind, msg)
+            if msg.get("type") != kind:
+                raise MessageError(f"expected a {kind} message on {rel}, got type {msg.get('type')!r}")
+            # the shim's forwarded copies are built from messages it validated: checking them
+            # again would only cost CPU that the run's processes share
+            if not kind.endswith("_rx"):
+                wire.validate(kind, msg)
         except MessageError as exc:
             rejected += 1
             ev = wire.event("recorder", 0.0, "rejected", key=key, error=str(exc),

@@ -1,0 +1,152 @@
+"""Benchmark (printed, not a timed test): what a step of ``ncs run`` costs in virtual time.
+
+All measured in the same invocation, on the same machine:
+
+* ``simulate``: wall time per step of :func:`plant.simulation.simulate`, split into steps
+  with a solve (a transmission in ``ncs run``) and steps without;
+* ``ncs run``: the plant process's wall time per step, split the same way (from the
+  recording's ``plant/diag``), zero delay and no loss;
+* a raw Zenoh ping-pong between two processes with the session options of ``ncs run``
+  (FIFO subscriber, express publisher), for a measurement-sized and a plan-sized payload.
+
+The aim (issue 3): a step without a transmission costs about what it costs in ``simulate``;
+a step with one costs no more than three round trips plus the controller's decision.
+Usage: ``ncs bench-run [SCENARIO] [--steps T]`` or ``python -m network.bench_run``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from network.session import free_port, open_session, publisher, tcp, wait_for_peers
+
+
+def _pong(port: int) -> int:
+    """The far end of the ping-pong: echo every message until an empty one."""
+    session = open_session([], [tcp(port)])
+    sub = session.declare_subscriber("bench/ping")
+    pub = publisher(session, "bench/pong")
+    wait_for_peers(session, 1, 10.0, "pong")
+    session.put("bench/ready", b"1")
+    while True:
+        data = sub.recv().payload.to_bytes()
+        pub.put(data)
+        if not data:
+            break
+    time.sleep(0.05)
+    session.close()
+    return 0
+
+
+def ping_pong(sizes: tuple[int, ...] = (64, 8192), n: int = 2000) -> dict[int, dict]:
+    """Median and p99 round trip (us) between this process and a child, per payload size."""
+    port = free_port()
+    session = open_session([tcp(port)], [])
+    sub = session.declare_subscriber("bench/pong")
+    ready = session.declare_subscriber("bench/ready")
+    pub = publisher(session, "bench/ping")
+    child = subprocess.Popen([sys.executable, "-m", "network.bench_run", "--pong", str(port)],
+                             cwd=Path(__file__).resolve().parent.parent)
+    try:
+        ready.recv()
+        time.sleep(0.1)
+        out = {}
+        for size in sizes:
+            payload = b"x" * size
+            for _ in range(100):  # warm-up
+                pub.put(payload)
+                sub.recv()
+            ts = np.empty(n)
+            for i in range(n):
+                t = time.perf_counter()
+                pub.put(payload)
+                sub.recv()
+                ts[i] = time.perf_counter() - t
+            out[size] = {"median": float(np.median(ts) * 1e6), "p99": float(np.percentile(ts, 99) * 1e6)}
+        pub.put(b"")
+        child.wait(timeout=10)
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait(timeout=5)
+        session.close()
+    return out
+
+
+def simulate_steps(scenario: str, steps: int, factory: str | None) -> dict:
+    """Per-step wall time of the single-process loop, with and without a solve."""
+    from controller.scenario import load_scenario
+    from network.nodes import load_factory
+    from plant.simulation import simulate
+
+    scn = load_scenario(scenario)
+    ctrl = load_factory(factory)(scn)
+    stamps = [time.perf_counter()]
+    traj = simulate(scn, steps=steps, controller=ctrl, progress=lambda t: stamps.append(time.perf_counter()))
+    dts = np.diff(stamps)
+    solved = np.zeros(steps, dtype=bool)
+    solved[traj.trigger_times] = True
+    solve = np.array(traj.solve_times_s)
+    return {"with": float(np.median(dts[solved]) * 1e6), "without": float(np.median(dts[~solved]) * 1e6),
+            "decision": float(np.median(solve) * 1e6) if solve.size else 0.0, "solves": int(solved.sum())}
+
+
+def run_steps(scenario: str, steps: int, factory: str | None) -> dict:
+    """Per-step wall time of the plant process of ``ncs run`` (zero delay, no loss)."""
+    from network.launcher import RunConfig, run
+    from recordings.mcap_io import read_recording
+
+    with tempfile.TemporaryDirectory() as out:
+        summary = run(RunConfig(scenario=scenario, steps=steps, out=out, run_id="bench",
+                                controller_factory=factory))
+        rec = read_recording(summary["recording"])
+    diag = next(m.data["data"] for m in rec.on("plant/diag"))
+    return {"with": diag["step_us"]["with"]["median"], "without": diag["step_us"]["without"]["median"],
+            "with_p99": diag["step_us"]["with"]["p99"], "without_p99": diag["step_us"]["without"]["p99"],
+            "per_step": summary["wall_s"]["per_step_us"], "solves": summary["solves"],
+            "decision": summary["solve_time_us"]["median"] or 0.0}
+
+
+def main(args: argparse.Namespace | None = None) -> int:
+    if args is None:
+        p = argparse.ArgumentParser(prog="python -m network.bench_run")
+        p.add_argument("scenario", nargs="?", default="ch2-event")
+        p.add_argument("--steps", type=int, default=1000)
+        p.add_argument("--controller-factory", default=None)
+        p.add_argument("--pong", type=int, default=None, help=argparse.SUPPRESS)
+        p.add_argument("--json", action="store_true")
+        args = p.parse_args()
+        if args.pong is not None:
+            return _pong(args.pong)
+    sim = simulate_steps(args.scenario, args.steps, args.controller_factory)
+    net = run_steps(args.scenario, args.steps, args.controller_factory)
+    rtt = ping_pong()
+    out = {"scenario": args.scenario, "steps": args.steps, "simulate_us": sim, "run_us": net, "ping_pong_us": rtt}
+    if getattr(args, "json", False):
+        print(json.dumps(out))
+        return 0
+    r64, r8k = rtt[64]["median"], rtt[8192]["median"]
+    print(f"ncs bench-run {args.scenario}, {args.steps} steps (medians, microseconds per step)")
+    print(f"  simulate      without a solve {sim['without']:9.1f}   with a solve {sim['with']:9.1f}"
+          f"   (decision {sim['decision']:.1f}, {sim['solves']} solves)")
+    print(f"  ncs run       without a tx    {net['without']:9.1f}   with a tx    {net['with']:9.1f}"
+          f"   (p99 {net['without_p99']:.1f} / {net['with_p99']:.1f}; whole run {net['per_step']:.1f} per step)")
+    print(f"  zenoh ping-pong round trip     64 B {r64:7.1f} (p99 {rtt[64]['p99']:.1f})"
+          f"   8 KiB {r8k:7.1f} (p99 {rtt[8192]['p99']:.1f})")
+    budget = 3 * r8k + net["decision"]
+    print(f"  target for a step with a tx: 3 round trips (8 KiB) + decision = {budget:.1f}"
+          f" -> {'met' if net['with'] <= budget else 'NOT met'} ({net['with']:.1f})")
+    print(f"  a step without a tx vs simulate: {net['without'] / max(sim['without'], 1e-9):.2f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
