@@ -304,3 +304,24 @@ def test_replay_of_a_lossy_delayed_recording_holds_its_delays_drops_and_delivery
         assert np.all(np.abs(got_ns - want_ns) <= 1)
         # a delivery is seen at the step during which it arrives
         assert delays["step"] == sorted(int(np.floor(m.data["hop"]["vt_delivered"] + 1e-9)) for m in rx)
+
+
+GOLDEN_EVENT = GOLDEN_DELAY_LOSS.with_name("ch2-event.mcap")
+
+
+@pytest.mark.skipif(not GOLDEN_EVENT.exists(), reason="golden recording ch2-event.mcap not present")
+def test_replay_of_a_truncated_file_shows_the_intact_part_and_warns(tmp_path, capsys):
+    from network.cli import main
+
+    cut = tmp_path / "cut.mcap"
+    data = GOLDEN_EVENT.read_bytes()
+    cut.write_bytes(data[: len(data) // 3])
+    out = tmp_path / "cut.rrd"
+    assert main(["replay", str(cut), "--rrd", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "warning: cut: the file is truncated or damaged" in err
+    assert "plant telemetry is intact for steps 0.." in err
+    steps = read_back(out)["plant/input/u1"]["step"]
+    assert 0 < len(steps) < 300 and steps == list(range(len(steps)))
+    res = subprocess.run([str(RERUN), "rrd", "verify", str(out)], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
