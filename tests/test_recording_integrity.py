@@ -96,7 +96,7 @@ def test_a_file_that_is_not_mcap_is_exit_2(tmp_path, capsys):
 def test_a_run_whose_recorder_is_killed_leaves_a_readable_incomplete_recording(tmp_path):
     """Kill the recorder of a real `ncs run` mid-run: the file reads up to its last chunk."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "network.cli", "run", "ch2-event", "--steps", "3000", "--run-id", "killed",
+        [sys.executable, "-m", "network.cli", "run", "ch2-event", "--steps", "20000", "--run-id", "killed",
          "--out", str(tmp_path), "--json"],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
@@ -117,6 +117,36 @@ def test_a_run_whose_recorder_is_killed_leaves_a_readable_incomplete_recording(t
     rec, res = _verify(target)
     assert not rec.complete and res.incomplete
     assert res.ok, res.first.line()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_run_stopped_by_a_signal_leaves_a_recording_that_verify_and_analyze_read(tmp_path, sig, capsys):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "network.cli", "run", "ch2-event", "--steps", "20000", "--run-id", "stopped",
+         "--out", str(tmp_path), "--json"],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    target = tmp_path / "stopped.mcap"
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and not (target.exists() and target.stat().st_size > 100_000):
+            time.sleep(0.05)
+        assert target.exists(), "the run did not start writing its recording"
+        proc.send_signal(sig)
+        proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=20)
+    assert proc.returncode != 0, "a run stopped by a signal must not exit 0"
+    rec, res = _verify(target)
+    assert res.incomplete, "a stopped run's recording must say it is incomplete"
+    assert res.ok, res.first.line()
+    assert ncs(["verify", "--allow-incomplete", str(target)]) == 0
+    capsys.readouterr()
+    assert ncs(["analyze", str(target)]) == 0
+    assert "truncated" in capsys.readouterr().err
 
 
 def _pids_of(tmp_path: Path, proc: subprocess.Popen) -> dict[str, int]:
