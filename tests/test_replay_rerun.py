@@ -203,7 +203,11 @@ def _ensure_vulkan() -> str | None:
     if os.geteuid() != 0:
         return "no Vulkan driver, and installing mesa-vulkan-drivers needs root"
     res = subprocess.run([apt, "install", "-y", "mesa-vulkan-drivers"], capture_output=True, text=True,
-                         timeout=600)
+                         timeout=300)
+    if res.returncode != 0:  # package lists may be missing on a fresh machine
+        subprocess.run([apt, "update", "-qq"], capture_output=True, text=True, timeout=300)
+        res = subprocess.run([apt, "install", "-y", "mesa-vulkan-drivers"], capture_output=True, text=True,
+                             timeout=300)
     if res.returncode != 0 or not any(icd.glob("lvp_icd*.json")):
         return f"could not install mesa-vulkan-drivers: {res.stderr.strip()[-300:]}"
     return None
