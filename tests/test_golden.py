@@ -113,3 +113,29 @@ def test_the_recording_format_doc_names_every_message_type_and_topic():
     for topic in ("tx/uplink/measurement", "rx/uplink/measurement", "tx/downlink/plan", "rx/downlink/plan",
                   "plant/telemetry", "/meta", "shim/uplink/drop"):
         assert topic in doc
+
+
+def test_ncs_verify_json_reports_counts_and_the_first_divergence(tmp_path, capsys):
+    assert ncs(["verify", "--json", str(GOLDEN_FILES[0])]) == 0
+    report = __import__("json").loads(capsys.readouterr().out)
+    assert report["ok"] is True and report["first"] is None and report["counts"]["plans"] > 0
+
+
+def test_a_negative_tolerance_is_bad_input(capsys):
+    assert ncs(["verify", "--tolerance", "-1", str(GOLDEN_FILES[0])]) == 2
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_regenerating_a_golden_gives_the_same_messages(tmp_path):
+    """Virtual time: the same scenario, seed and run id record the same messages (diag and
+    the run metadata, which names the git commit and package versions, left out)."""
+    from recordings.make_golden import regenerate
+
+    name = "ch3-tube-self"
+    (new,) = regenerate([name], out_dir=tmp_path)
+
+    def content(path: Path) -> list:
+        return [c for c in read_recording(path).content() if not c[0].endswith("/meta")]
+
+    assert content(new) == content(GOLDEN_DIR / f"{name}.mcap")
