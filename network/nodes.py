@@ -463,15 +463,26 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
             seq += 1
             counts["meas_sent"] += 1
             pub_meas.put(wire.encode(msg))
-            if not realtime:
+            if realtime:
+                # the actuator acts at 90 % of the period: a plan that arrives before then is
+                # applied at this step, as with zero delay; later ones are late
+                act_at = t_start + (t + 0.9) * period_s
+                while (pending is None and recovery_at is None and aborted is None
+                       and time.monotonic() < act_at):
+                    got = inbox.try_recv()
+                    if got is not None:
+                        handle(*got, t)
+                    else:
+                        time.sleep(0.0002)
+            else:
                 wait_answer(t)
-                if aborted is not None:
-                    break
-                if pending is not None and pending[0] <= t:
-                    _, plan = pending
-                    pending, outstanding = None, None
-                    counts["plans_applied"] += 1
-                    buffer.install(plan)
+            if aborted is not None:
+                break
+            if pending is not None and pending[0] <= t:
+                _, plan = pending
+                pending, outstanding = None, None
+                counts["plans_applied"] += 1
+                buffer.install(plan)
         for kind in (k for k in injections.get(t, ()) if k in MALFORMED):
             pub_meas.put(malformed(wire.measurement(seq, t, float(t), x, "threshold"), kind))
         # 3. the actuator
