@@ -79,6 +79,9 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller-factory", default=None,
                    help="MODULE:CALLABLE or FILE.py:CALLABLE building the controller from the scenario "
                         "(default: controller.scenario.build_controller)")
+    p.add_argument("--start-after", default="", metavar="NODES",
+                   help="plant started by hand: start when these nodes are up, e.g. recorder,shim,controller "
+                        "(without it the plant waits for the launcher's go)")
     p.add_argument("--inject", action="append", default=[], metavar="STEP:KIND", help=argparse.SUPPRESS)
     # fault injection for tests: plant/controller publish a malformed message (KIND: type, dim,
     # nan, json) on their tx link at virtual step STEP; controller KIND 'die' kills itself
@@ -250,10 +253,39 @@ def control_verb(payload: bytes) -> tuple[str, dict]:
     return str(data.get("verb", "")), data
 
 
+_TOKENS: list = []  # liveliness tokens live as long as the node's session
+
+
 def announce_ready(session: zenoh.Session, keys: Keys, node: str, args: argparse.Namespace) -> None:
+    """Say ``ready`` (to the launcher) and hold a liveliness token (for nodes started by hand)."""
     if args.peers:
         wait_for_peers(session, args.peers, 10.0, node)
+    _TOKENS.append(session.liveliness().declare_token(f"{keys.root}/alive/{node}"))
     session.put(keys.control_ready, wire.encode(wire.control(node, verb="ready", pid=os.getpid())))
+
+
+def wait_alive(session: zenoh.Session, keys: Keys, nodes: list[str], timeout_s: float) -> None:
+    """Block until every node in ``nodes`` holds its liveliness token (already or later)."""
+    seen: set[str] = set()
+    cond = threading.Condition()
+
+    def on_token(sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            with cond:
+                seen.add(str(sample.key_expr).rsplit("/", 1)[-1])
+                cond.notify_all()
+
+    sub = session.liveliness().declare_subscriber(f"{keys.root}/alive/*", on_token, history=True)
+    deadline = time.monotonic() + timeout_s
+    with cond:
+        while not set(nodes) <= seen:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                missing = ", ".join(sorted(set(nodes) - seen))
+                raise SessionError(f"plant: {missing} not reachable after {timeout_s:g} s "
+                                   "(start them first, or check --connect endpoints and --run-id)")
+            cond.wait(min(left, 0.1))
+    sub.undeclare()
 
 
 def wait_exit(inbox: Inbox, node: str, timeout_s: float = 10.0) -> None:
@@ -343,13 +375,18 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
     inbox = Inbox(session, keys.root + "/rx/downlink/**", keys.root + "/rx/downlink/local", keys, "plant",
                   args.idle_timeout_s, side_keys=(keys.drop_uplink, keys.drop_downlink))
     announce_ready(session, keys, "plant", args)
-    # wait for the launcher's go: every other node has declared its subscribers by then
-    while True:
-        key, payload = inbox.recv()
-        if key.endswith("/control/go"):
-            break
-        if key.endswith("/control/stop"):
-            return EXIT_FAILED
+    if args.start_after:
+        # started by hand: begin when the named nodes are up (their subscribers are declared
+        # before their liveliness tokens)
+        wait_alive(session, keys, [n for n in args.start_after.split(",") if n], args.idle_timeout_s)
+    else:
+        # wait for the launcher's go: every other node has declared its subscribers by then
+        while True:
+            key, payload = inbox.recv()
+            if key.endswith("/control/go"):
+                break
+            if key.endswith("/control/stop"):
+                return EXIT_FAILED
 
     counts = {"meas_sent": 0, "answers": 0, "plans_applied": 0, "late_plans": 0, "expired_plans": 0,
               "fallback_steps": 0, "fallback_events": 0, "resends": 0, "losses_seen": 0,
@@ -516,6 +553,10 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
                                 "step_us": {k: percentile_us(v) for k, v in step_wall.items()},
                                 "steps_with_transmission": len(step_wall["with"])})))
     publisher(session, keys.report("plant")).put(wire.encode(wire.report("plant", float(t_end), report)))
+    if args.start_after and aborted is None:
+        # no launcher: the plant itself tells the others that the run is over
+        for node in ("controller", "shim"):
+            session.put(keys.control_stop, wire.encode(wire.control(node, verb="stop")))
     if aborted is None:
         wait_exit(inbox, "plant")
     inbox.close()
