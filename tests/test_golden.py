@@ -57,9 +57,9 @@ def _rewrite(src: Path, dst: Path, alter) -> None:
 
 @pytest.mark.timeout(120)
 def test_a_golden_with_one_altered_plan_value_fails_and_names_the_place(tmp_path, capsys):
-    src = GOLDEN_DIR / "ch2-event-delay-loss.mcap"
+    src = GOLDEN_DIR / "ch2-event-loss.mcap"
     if not src.exists():
-        pytest.fail("golden ch2-event-delay-loss.mcap missing: run `ncs golden regenerate`")
+        pytest.fail("golden ch2-event-loss.mcap missing: run `ncs golden regenerate`")
     target = {}
 
     def alter(topic: str, data: dict):
@@ -84,7 +84,7 @@ def test_a_golden_with_one_altered_plan_value_fails_and_names_the_place(tmp_path
 
 @pytest.mark.timeout(120)
 def test_a_golden_copied_unchanged_still_verifies(tmp_path):
-    src = GOLDEN_FILES[0]
+    src = GOLDEN_DIR / "ch2-event.mcap"
     copy = tmp_path / "copy.mcap"
     _rewrite(src, copy, lambda topic, data: None)
     assert ncs(["verify", str(copy)]) == 0
@@ -116,13 +116,13 @@ def test_the_recording_format_doc_names_every_message_type_and_topic():
 
 
 def test_ncs_verify_json_reports_counts_and_the_first_divergence(tmp_path, capsys):
-    assert ncs(["verify", "--json", str(GOLDEN_FILES[0])]) == 0
+    assert ncs(["verify", "--json", str(GOLDEN_DIR / "ch2-event.mcap")]) == 0
     report = __import__("json").loads(capsys.readouterr().out)
     assert report["ok"] is True and report["first"] is None and report["counts"]["plans"] > 0
 
 
 def test_a_negative_tolerance_is_bad_input(capsys):
-    assert ncs(["verify", "--tolerance", "-1", str(GOLDEN_FILES[0])]) == 2
+    assert ncs(["verify", "--tolerance", "-1", str(GOLDEN_DIR / "ch2-event.mcap")]) == 2
 
 
 @pytest.mark.slow
