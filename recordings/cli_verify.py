@@ -85,7 +85,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
         for note in res.notes:
             print(f"ncs verify: {path}: note: {note}", file=sys.stderr)
         if res.ok:
-            what = ", ".join(f"{v} {k}" for k, v in res.counts.items())
+            what = ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in res.counts.items())
             tol = "exactly" if res.tolerance == 0 else f"within {res.tolerance:g}"
             state = "INCOMPLETE, prefix agrees" if res.incomplete else "OK"
             print(f"{path}: {state} ({what} agree {tol})")
