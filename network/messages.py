@@ -2,7 +2,7 @@
 
 The same declarations validate what a node receives (:func:`decode`) and document the
 recording (the recorder writes them as the MCAP channels' ``jsonschema`` schemas). Numbers
-travel as JSON numbers: Python's ``repr`` of a float round-trips exactly, so a plan decoded on
+travel as JSON numbers in their shortest round-trip form, so a plan decoded on
 the plant side is bit-for-bit the plan the controller computed (which is what makes ``ncs run``
 with zero delay equal to ``ncs simulate``). NaN and infinities are not JSON and are refused
 on both sides.
@@ -13,12 +13,13 @@ are modelled in time, not only in whole steps).
 
 from __future__ import annotations
 
-import json
 import math
+from itertools import chain
 from typing import Any, Callable
 
 import jsonschema
 import numpy as np
+import orjson
 
 from controller.plan import Plan
 
@@ -258,19 +259,18 @@ def _numeric_depth(schema: dict) -> int:
     return d + 1 if d else 0
 
 
+_NUMBER_TYPES = {float, int}
+
+
 def _tensor_ok(v: Any, depth: int) -> bool:
     if type(v) is not list:
         return False
-    if depth == 1:
-        for e in v:
-            te = type(e)
-            if not ((te is float and math.isfinite(e)) or te is int):
-                return False
-        return True
-    for e in v:
-        if not _tensor_ok(e, depth - 1):
+    # map() and chain() keep the per-entry work in C: a plan holds hundreds of numbers
+    for _ in range(depth - 1):
+        if not set(map(type, v)) <= {list}:
             return False
-    return True
+        v = list(chain.from_iterable(v))
+    return set(map(type, v)) <= _NUMBER_TYPES and all(map(math.isfinite, v))
 
 
 def _check_tensor(v: Any, depth: int, path: str) -> None:
@@ -318,24 +318,38 @@ def validate_strict(kind: str, msg: dict) -> None:
         raise MessageError(f"{kind} message, field {where}: {error.message}")
 
 
-def _refuse_constant(name: str) -> float:
-    raise MessageError(f"{name} is not a valid number on the wire (NaN and infinities are refused)")
-
-
 def encode(msg: dict) -> bytes:
-    """A message as compact JSON bytes (NaN refused: a sender bug should fail loudly)."""
+    """A message as compact JSON bytes (NaN refused: a sender bug should fail loudly).
+
+    orjson writes a plan in a tenth of the time of :mod:`json` (both write the shortest
+    representation that reads back to the same float, so values round-trip exactly), but it
+    writes NaN and infinities as ``null``: a ``null`` in the output is checked for that.
+    """
     try:
-        return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
-    except ValueError as exc:
+        out = orjson.dumps(msg)
+    except TypeError as exc:
         raise MessageError(f"cannot encode {msg.get('type', '?')} message: {exc}") from None
+    if b"null" in out and _has_nonfinite(msg):
+        raise MessageError(f"cannot encode {msg.get('type', '?')} message: NaN or infinity in it")
+    return out
+
+
+def _has_nonfinite(v: Any) -> bool:
+    if type(v) is float:
+        return not math.isfinite(v)
+    if isinstance(v, dict):
+        return any(_has_nonfinite(e) for e in v.values())
+    if isinstance(v, (list, tuple)):
+        return any(_has_nonfinite(e) for e in v)
+    return False
 
 
 def parse(payload: bytes) -> dict:
     """JSON bytes to a dict, refusing NaN/Infinity; :class:`MessageError` when malformed."""
     try:
-        obj = json.loads(payload, parse_constant=_refuse_constant)
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise MessageError(f"not JSON: {exc}") from None
+        obj = orjson.loads(payload)
+    except orjson.JSONDecodeError as exc:
+        raise MessageError(f"not JSON (NaN and Infinity are not JSON either): {exc}") from None
     if not isinstance(obj, dict):
         raise MessageError(f"expected a JSON object, got {type(obj).__name__}")
     return obj
@@ -376,13 +390,18 @@ def _check_len(v: list, size: int, where: str) -> None:
         raise MessageError(f"field {where}: expected {size} entries, got {len(v)}")
 
 
+def _check_rows(rows: list, size: int, where: str) -> None:
+    if set(map(len, rows)) <= {size}:
+        return
+    for i, row in enumerate(rows):
+        _check_len(row, size, f"{where}[{i}]")
+
+
 def _check_plan_dims(p: dict, n: int, m: int) -> None:
     H = len(p["inputs"])
-    for i, row in enumerate(p["inputs"]):
-        _check_len(row, m, f"plan.inputs[{i}]")
+    _check_rows(p["inputs"], m, "plan.inputs")
     _check_len(p["nominal"], H + 1, "plan.nominal (H+1 rows)")
-    for i, row in enumerate(p["nominal"]):
-        _check_len(row, n, f"plan.nominal[{i}]")
+    _check_rows(p["nominal"], n, "plan.nominal")
     if p["kind"] == "event":
         _check_len(p["G"], H - 1, "plan.G (H-1 matrices)")
         _check_len(p["g"], H - 1, "plan.g (H-1 vectors)")
@@ -390,8 +409,7 @@ def _check_plan_dims(p: dict, n: int, m: int) -> None:
         raise MessageError("fields plan.G and plan.g: must have the same length")
     for i, (Gi, gi) in enumerate(zip(p["G"], p["g"])):
         _check_len(Gi, len(gi), f"plan.G[{i}] (one row per entry of plan.g[{i}])")
-        for j, row in enumerate(Gi):
-            _check_len(row, n, f"plan.G[{i}][{j}]")
+        _check_rows(Gi, n, f"plan.G[{i}]")
 
 
 # -- Plan <-> wire ---------------------------------------------------------------------------
@@ -476,5 +494,5 @@ def forwarded_bytes(payload: bytes, msg: dict, delay_ms: float, vt_delivered: fl
     if payload.startswith(prefix) and payload.endswith(b"}"):
         hop = {"delay_ms": float(delay_ms), "vt_delivered": float(vt_delivered), "late": bool(late)}
         return (b'{"type":"' + msg["type"].encode() + b'_rx",' + payload[len(prefix):-1]
-                + b',"hop":' + json.dumps(hop, separators=(",", ":")).encode() + b"}")
+                + b',"hop":' + orjson.dumps(hop) + b"}")
     return encode(forwarded(msg, delay_ms, vt_delivered, late))
