@@ -360,7 +360,8 @@ def summary_from_recording(rec: Recording, scn: Scenario, seed: int) -> dict:
         **{k: plant.get(k, 0) for k in ("late_plans", "expired_plans", "fallback_steps", "fallback_events",
                                         "resends", "losses_seen", "unexpected")},
         "rejected": {"plant": plant.get("rejected", 0), "controller": ctrl_report.get("rejected", 0),
-                     "shim": sum(links.get(k, {}).get("rejected", 0) for k in ("uplink", "downlink"))},
+                     "shim": sum(links.get(k, {}).get("rejected", 0) for k in ("uplink", "downlink")),
+                     "recorder": len(rec.on("recorder/event"))},
         "mode": rec.metadata.get("mode"),
     }
     out["recording_complete"] = rec.complete

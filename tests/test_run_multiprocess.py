@@ -210,3 +210,41 @@ def test_run_json_prints_the_summary_keys(tmp_path):
         assert key in s
     for link in ("uplink", "downlink"):
         assert {"sent", "delivered", "dropped", "bytes"} <= set(s["transmissions"][link])
+
+
+def test_realtime_run_completes_against_the_wall_clock(tmp_path):
+    got = run(_cfg(tmp_path, steps=40, realtime=True, period_ms=10.0))
+    assert got["steps"] == 40 and got["network"]["mode"] == "realtime"
+    assert got["wall_s"]["run"] >= 40 * 0.010 * 0.9  # it kept to the clock
+    assert got["transmissions"]["uplink"]["sent"] == got["solves"] + got["transmissions"]["uplink"]["dropped"]
+
+
+def test_nodes_started_by_hand_with_explicit_endpoints_make_a_complete_recording(tmp_path):
+    from network.session import free_port
+
+    ncs = str(Path(sys.executable).parent / "ncs")
+    pr, ps, pc = free_port(), free_port(), free_port()
+    common = ["--run-id", "byhand", "--scenario", "ch2-event", "--steps", "50",
+              "--controller-factory", FACTORY, "--idle-timeout-s", "20"]
+    ep = lambda p: f"tcp/127.0.0.1:{p}"  # noqa: E731
+    procs = [
+        subprocess.Popen([ncs, "node", "recorder", *common, "--listen", ep(pr), "--out", str(tmp_path)]),
+        subprocess.Popen([ncs, "node", "shim", *common, "--listen", ep(ps), "--connect", ep(pr)]),
+        subprocess.Popen([ncs, "node", "controller", *common, "--listen", ep(pc), "--connect", ep(pr),
+                          "--connect", ep(ps)]),
+    ]
+    try:
+        plant = subprocess.run([ncs, "node", "plant", *common, "--connect", ep(pr), "--connect", ep(ps),
+                                "--connect", ep(pc), "--start-after", "recorder,shim,controller"],
+                               capture_output=True, text=True, timeout=90)
+        codes = [p.wait(timeout=30) for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    assert plant.returncode == 0, plant.stderr
+    assert codes == [0, 0, 0]
+    rec = read_recording(tmp_path / "byhand.mcap")
+    assert rec.complete
+    _, traj = _reference(50)
+    assert np.array_equal(plant_trajectory(rec)["x"], traj.x)
