@@ -238,3 +238,28 @@ def test_golden_recordings_recount_to_the_nodes_own_counters(path):
     for link in ("uplink", "downlink"):
         assert a["transmissions"][link]["sent"] == shim[link]["sent"]
         assert a["transmissions"][link]["bytes"] == shim[link]["bytes"]
+
+
+def test_the_files_metadata_record_stands_in_for_a_missing_meta_message(event_case, tmp_path, capsys):
+    from recordings.mcap_io import RecordingWriter
+
+    _, _, own, msgs = event_case
+    meta = next(m for _, _, m in msgs if m["type"] == "meta")
+    w = RecordingWriter(tmp_path / "nometa.mcap", {k: v for k, v in meta.items() if k != "type"})
+    for topic, ts, m in msgs:
+        if m["type"] != "meta":
+            w.add(topic, m["type"], wire.encode(m), ts)
+    w.close()
+    code, out, err = _ncs(["analyze", str(tmp_path / "nometa.mcap"), "--json"], capsys)
+    assert code == 0, err
+    assert json.loads(out)["Jp"] == own["Jp"]
+
+
+def test_ncs_analyze_json_of_several_recordings_lists_them_in_order(event_case, self_case, tmp_path, capsys):
+    a = _write_mcap(event_case[3], tmp_path / "event.mcap")
+    b = _write_mcap(self_case[3], tmp_path / "self.mcap")
+    code, out, err = _ncs(["analyze", str(a), str(b), "--json"], capsys)
+    assert code == 0, err
+    runs = json.loads(out)["runs"]
+    assert [r["label"] for r in runs] == ["event", "self"]
+    assert [r["Jp"] for r in runs] == [event_case[2]["Jp"], self_case[2]["Jp"]]
