@@ -7,7 +7,9 @@ All measured in the same invocation, on the same machine:
 * ``ncs run``: the plant process's wall time per step, split the same way (from the
   recording's ``plant/diag``), zero delay and no loss;
 * a raw Zenoh ping-pong between two processes with the session options of ``ncs run``
-  (FIFO subscriber, express publisher), for a measurement-sized and a plan-sized payload.
+  (FIFO subscriber, express publisher), for a measurement-sized and a plan-sized payload;
+* the same four hops as a transmission (plant, shim, controller, shim, plant) through two
+  bare relay processes: the floor of a transmission with no node code at all.
 
 The aim (issue 3): a step without a transmission costs about what it costs in ``simulate``;
 a step with one costs no more than three round trips plus the controller's decision.
@@ -44,6 +46,67 @@ def _pong(port: int) -> int:
     time.sleep(0.05)
     session.close()
     return 0
+
+
+def _relay(role: str, port0: int, port1: int) -> int:
+    """A bare relay standing for the shim or the controller: no decoding, no work."""
+    if role == "shim":
+        session = open_session([tcp(port1)], [tcp(port0)])
+        sub = session.declare_subscriber("bench/tx/**")
+        pubs = {"bench/tx/up": publisher(session, "bench/rx/up"), "bench/tx/down": publisher(session, "bench/rx/down")}
+        peers = 2
+    else:
+        session = open_session([], [tcp(port0), tcp(port1)])
+        sub = session.declare_subscriber("bench/rx/up")
+        pubs = {"bench/rx/up": publisher(session, "bench/tx/down")}
+        peers = 2
+    wait_for_peers(session, peers, 10.0, role)
+    session.put(f"bench/ready/{role}", b"1")
+    while True:
+        sample = sub.recv()
+        data = sample.payload.to_bytes()
+        pubs[str(sample.key_expr)].put(data)
+        if not data and (role == "controller" or str(sample.key_expr) == "bench/tx/down"):
+            break
+    time.sleep(0.05)
+    session.close()
+    return 0
+
+
+def relay_loop(size: int = 8192, n: int = 1000) -> dict:
+    """The floor of one transmission: plant -> shim -> controller -> shim -> plant, bare relays."""
+    p0, p1 = free_port(), free_port()
+    session = open_session([tcp(p0)], [])
+    sub = session.declare_subscriber("bench/rx/down")
+    ready = session.declare_subscriber("bench/ready/*")
+    pub = publisher(session, "bench/tx/up")
+    root = Path(__file__).resolve().parent.parent
+    kids = [subprocess.Popen([sys.executable, "-m", "network.bench_run", "--relay", role, str(p0), str(p1)], cwd=root)
+            for role in ("shim", "controller")]
+    try:
+        ready.recv()
+        ready.recv()
+        time.sleep(0.2)
+        payload = b"x" * size
+        for _ in range(100):
+            pub.put(payload)
+            sub.recv()
+        ts = np.empty(n)
+        for i in range(n):
+            t = time.perf_counter()
+            pub.put(payload)
+            sub.recv()
+            ts[i] = time.perf_counter() - t
+        pub.put(b"")
+        for k in kids:
+            k.wait(timeout=10)
+    finally:
+        for k in kids:
+            if k.poll() is None:
+                k.kill()
+                k.wait(timeout=5)
+        session.close()
+    return {"median": float(np.median(ts) * 1e6), "p99": float(np.percentile(ts, 99) * 1e6)}
 
 
 def ping_pong(sizes: tuple[int, ...] = (64, 8192), n: int = 2000) -> dict[int, dict]:
@@ -122,14 +185,19 @@ def main(args: argparse.Namespace | None = None) -> int:
         p.add_argument("--steps", type=int, default=1000)
         p.add_argument("--controller-factory", default=None)
         p.add_argument("--pong", type=int, default=None, help=argparse.SUPPRESS)
+        p.add_argument("--relay", nargs=3, default=None, help=argparse.SUPPRESS)
         p.add_argument("--json", action="store_true")
         args = p.parse_args()
         if args.pong is not None:
             return _pong(args.pong)
+        if args.relay is not None:
+            return _relay(args.relay[0], int(args.relay[1]), int(args.relay[2]))
     sim = simulate_steps(args.scenario, args.steps, args.controller_factory)
     net = run_steps(args.scenario, args.steps, args.controller_factory)
     rtt = ping_pong()
-    out = {"scenario": args.scenario, "steps": args.steps, "simulate_us": sim, "run_us": net, "ping_pong_us": rtt}
+    loop = relay_loop()
+    out = {"scenario": args.scenario, "steps": args.steps, "simulate_us": sim, "run_us": net, "ping_pong_us": rtt,
+           "relay_loop_us": loop}
     if getattr(args, "json", False):
         print(json.dumps(out))
         return 0
@@ -141,6 +209,8 @@ def main(args: argparse.Namespace | None = None) -> int:
           f"   (p99 {net['without_p99']:.1f} / {net['with_p99']:.1f}; whole run {net['per_step']:.1f} per step)")
     print(f"  zenoh ping-pong round trip     64 B {r64:7.1f} (p99 {rtt[64]['p99']:.1f})"
           f"   8 KiB {r8k:7.1f} (p99 {rtt[8192]['p99']:.1f})")
+    print(f"  bare 4-hop loop plant>shim>controller>shim>plant, 3 processes, 8 KiB: {loop['median']:.1f}"
+          f" (p99 {loop['p99']:.1f})")
     budget = 3 * r8k + net["decision"]
     print(f"  target for a step with a tx: 3 round trips (8 KiB) + decision = {budget:.1f}"
           f" -> {'met' if net['with'] <= budget else 'NOT met'} ({net['with']:.1f})")
