@@ -166,7 +166,14 @@ def analyze(run: RunData) -> dict:
     (what is damaged or missing). Only the wall-clock keys of ``ncs run`` (``pids``,
     ``wall_s``) are not in a recording.
     """
-    out = shared_summary(run)
+    if run.steps == 0:
+        # Nothing of the plant's telemetry is intact: the same minimal summary as ncs run's.
+        out = {"scenario": run.scenario.get("name", run.metadata.get("scenario", "")),
+               "controller": run.scenario.get("controller", run.metadata.get("controller")),
+               "seed": int(run.metadata.get("seed", run.scenario.get("seed", 0))), "steps": 0,
+               "inter_event_times": []}
+    else:
+        out = shared_summary(run)
     gaps = out["inter_event_times"]
     hist = Counter(int(g) for g in gaps)
     out["inter_event"] = {
@@ -227,8 +234,14 @@ def comparison_table(analyses: Sequence[dict]) -> str:
 
     Recordings that are not intact are listed under the table with what is wrong.
     """
+    def cell(f, a) -> str:
+        try:
+            return str(f(a))
+        except (KeyError, TypeError):  # a recording with no intact step has no Jp, ...
+            return "-"
+
     header = [name for name, _ in TABLE_COLUMNS]
-    rows = [[str(f(a)) for _, f in TABLE_COLUMNS] for a in analyses]
+    rows = [[cell(f, a) for _, f in TABLE_COLUMNS] for a in analyses]
     widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(header)]
     lines = ["  ".join(h.ljust(w) for h, w in zip(header, widths)),
              "  ".join("-" * w for w in widths)]
@@ -256,12 +269,14 @@ def write_plots(analyses: Sequence[dict], out_dir: str | Path) -> list[Path]:
 
     fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=110)
     for a in analyses:
+        if "Jp" not in a:
+            continue
         per_step = (a["links"]["uplink"]["sent"] + a["links"]["downlink"]["sent"]) / max(a["steps"], 1)
         ax.scatter([per_step], [a["Jp"]], s=40, zorder=3)
         ax.annotate(a["label"], (per_step, a["Jp"]), textcoords="offset points", xytext=(5, 5), fontsize=8)
     ax.set_xlabel("transmissions per step (uplink + downlink)")
     ax.set_ylabel("Jp")
-    jp = [a["Jp"] for a in analyses if a["Jp"] > 0]
+    jp = [a["Jp"] for a in analyses if a.get("Jp", 0) > 0]
     if jp and max(jp) / min(jp) > 100:
         ax.set_yscale("log")  # a diverged run would flatten all the others
     ax.set_title("communication vs performance")

@@ -284,7 +284,10 @@ class _Builder:
             trig.extend(b["trigger"]); src.extend(b["source"])
             x_next = b["x_next"]
             T = t1
-        if expected and T < expected:
+        if expected and T == 0:
+            problems.append(f"no plant telemetry is intact (0 of {expected} steps): the recording is "
+                            "truncated or damaged before its first batch; nothing per step to analyse")
+        elif expected and T < expected:
             problems.append(
                 f"plant telemetry is intact for steps 0..{T - 1} of {expected} ({expected - T} missing:"
                 " the recording is truncated or damaged); analysed the intact prefix")

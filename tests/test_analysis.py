@@ -263,3 +263,12 @@ def test_ncs_analyze_json_of_several_recordings_lists_them_in_order(event_case, 
     runs = json.loads(out)["runs"]
     assert [r["label"] for r in runs] == ["event", "self"]
     assert [r["Jp"] for r in runs] == [event_case[2]["Jp"], self_case[2]["Jp"]]
+
+
+def test_a_recording_with_no_intact_step_gives_the_minimal_summary(event_case, tmp_path, capsys):
+    _, _, _, msgs = event_case
+    path = _write_mcap([m for m in msgs if m[2]["type"] == "meta" or m[1] == 0], tmp_path / "start.mcap")
+    code, out, err = _ncs(["analyze", str(path), str(path), "--plots", str(tmp_path / "p")], capsys)
+    assert code == 0, err
+    assert "no plant telemetry is intact (0 of 60 steps)" in err
+    assert out.splitlines()[2].split()[:3] == ["start-1", "event", "0"]
