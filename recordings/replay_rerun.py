@@ -291,6 +291,8 @@ class _Logger:
                 self.report.notes.append(f"{run.label}: constraint set X not drawn ({exc})")
         xy = run.x[:, :2]
         xy = xy[np.all(np.isfinite(xy), axis=1)]
+        if xy.shape[0] == 0:
+            return
         rec.log(self.path("phase/trajectory"), rr.LineStrips2D([xy], colors=[(90, 130, 200)], radii=[-0.75]),
                 static=True)
         self.report.entities[self.path("phase/trajectory")] = 1
