@@ -134,7 +134,7 @@ def network_summary(run: RunData) -> dict:
         "resends": count("plant", "recovery"),
         "losses_seen": count("plant", "loss"),
         "unexpected": count("plant", "unexpected"),
-        "rejected": {node: count(node, "rejected") for node in ("plant", "controller", "shim")},
+        "rejected": {node: count(node, "rejected") for node in ("plant", "controller", "shim", "recorder")},
         "mode": run.metadata.get("mode"),
     }
 
