@@ -175,14 +175,20 @@ class Inbox:
     """
 
     def __init__(self, session: zenoh.Session, key: str, wake_key: str, keys: Keys, node: str,
-                 idle_timeout_s: float, side_keys: tuple[str, ...] = ()) -> None:
+                 idle_timeout_s: float, side_keys: tuple[str, ...] = (), fold_control: bool = True,
+                 capacity: int | None = None) -> None:
         self.session, self.wake_key, self.node = session, wake_key, node
         self.idle_timeout_s = idle_timeout_s
         self.last = time.monotonic()
         self.timed_out = False
         self._stop = False
-        self.sub = session.declare_subscriber(key)
-        self._side = [session.declare_subscriber(keys.root + "/control/*", self._on_control)]
+        if capacity is None:
+            self.sub = session.declare_subscriber(key)
+        else:
+            self.sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
+        self._side = []
+        if fold_control:
+            self._side.append(session.declare_subscriber(keys.root + "/control/*", self._on_control))
         for k in side_keys:
             self._side.append(session.declare_subscriber(k, self._on_side))
         self._watch = threading.Thread(target=self._watchdog, daemon=True)
@@ -238,6 +244,10 @@ class Inbox:
         att = sample.attachment
         key = att.to_bytes().decode() if att is not None else str(sample.key_expr)
         return key, sample.payload.to_bytes()
+
+    def wake(self, payload: bytes) -> None:
+        """Put ``payload`` into this inbox (from any thread): ends a blocked :meth:`recv`."""
+        self._local(self.wake_key, payload)
 
     def touch(self) -> None:
         """Tell the idle watchdog the node is busy (long local work is not a hang)."""
@@ -478,7 +488,7 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
             counts["plans_applied"] += 1
             if at > plan.t:
                 counts["late_plans"] += 1
-                expired = at - plan.t >= plan.horizon
+                expired = at - plan.t >= plan.length
                 counts["expired_plans"] += int(expired)
                 event(t, "late_plan", plan_t=plan.t, applied_from=at - plan.t, expired=expired)
             buffer.install(plan)
@@ -729,8 +739,6 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
     been answered and the recorder holds all hops of them; then they are written up to that
     time (so the file is readable up to a failure, and its order does not depend on arrival).
     """
-    import queue
-
     from recordings.mcap_io import RecordingWriter, vt_to_ns
 
     scn, seed, steps = resolve_run(args)
@@ -742,10 +750,11 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
             "versions": package_versions(), "git_commit": git_commit()}
     writer = RecordingWriter(path, {k: v for k, v in meta.items() if k != "type"})
     writer.add(keys.meta, "meta", wire.encode(meta), 0)
-    q: queue.Queue = queue.Queue()
-    # a callback, not a FIFO: the recorder is off the critical path and must never apply
-    # back-pressure to the run (a FIFO channel is bounded)
-    sub = session.declare_subscriber(keys.all, lambda s: q.put((str(s.key_expr), s.payload.to_bytes())))
+    # a FIFO large enough never to push back on the run (at about 10 messages per transmission
+    # it holds far more than a run produces between two reads); its recv() is the cheapest
+    # receive path, and on two shared cores the recorder's CPU is the run's CPU
+    inbox = Inbox(session, keys.all, keys.root + "/recorder/local", keys, "recorder", args.idle_timeout_s,
+                  fold_control=False, capacity=1 << 20)
     announce_ready(session, keys, "recorder", args)
     counts = {k: 0 for k in ("tx_up", "rx_up", "tx_down", "rx_down", "drop_up", "drop_down")}
     topic_count = {keys.tx_uplink: "tx_up", keys.rx_uplink: "rx_up", keys.tx_downlink: "tx_down",
@@ -755,7 +764,7 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
     awaited = {"plant", "controller", "shim"}
     rejected = 0
     abort_reason = None
-    last = time.monotonic()
+    local_key = keys.root + "/recorder/local"
 
     def try_flush() -> None:
         while watermarks:
@@ -768,18 +777,17 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
             else:
                 return
 
-    grace_until = None  # after an abort: a short wait for the plant's last telemetry and report
+    grace = None  # after an abort: a short wait for the plant's last telemetry and report
     while True:
-        if grace_until is not None and ("plant" in reports or time.monotonic() > grace_until):
+        if grace is not None and ("plant" in reports or time.monotonic() > grace):
             break
         try:
-            key, payload = q.get(timeout=0.05)
-        except queue.Empty:
-            if time.monotonic() - last > args.idle_timeout_s:
-                abort_reason = f"nothing received for {args.idle_timeout_s:g} s"
-                break
-            continue
-        last = time.monotonic()
+            key, payload = inbox.recv()
+        except NodeError as exc:
+            abort_reason = str(exc)
+            break
+        if key == local_key:
+            continue  # the grace timer's wake-up
         rel = key[len(keys.root) + 1:]
         if rel.startswith("control/"):
             try:
@@ -788,7 +796,8 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
                 continue
             if verb == "abort":
                 abort_reason = data.get("reason", "aborted")
-                grace_until = time.monotonic() + 1.5
+                grace = time.monotonic() + 1.5
+                threading.Timer(1.6, inbox.wake, args=(b"{}",)).start()
                 continue
             if verb == "stop" and "await" in data:
                 awaited = set(data["await"])
@@ -819,15 +828,16 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
         if kind == "report":
             reports.add(str(msg["node"]))
         try_flush()
-        if awaited <= reports and grace_until is None:
+        if awaited <= reports and grace is None:
             break
-    sub.undeclare()
+    inbox.close()
     writer.close()
     report = {"path": str(path), "messages": writer.written, "rejected": rejected,
               "aborted": abort_reason, "reports": sorted(reports)}
-    session.put(keys.report("recorder"), wire.encode(wire.report("recorder", 0.0, report)))
-    session.put(keys.control_exit, wire.encode(wire.control("*", verb="exit")))
-    time.sleep(0.05)  # let the exit reach the others before this session closes
+    if not session.is_closed():
+        session.put(keys.report("recorder"), wire.encode(wire.report("recorder", 0.0, report)))
+        session.put(keys.control_exit, wire.encode(wire.control("*", verb="exit")))
+        time.sleep(0.05)  # let the exit reach the others before this session closes
     return 0 if abort_reason is None else EXIT_FAILED
 
 
