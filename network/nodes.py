@@ -464,6 +464,7 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
         rows = {k: [] for k in rows}
 
     step_wall = {"with": [], "without": []}  # wall time per step, by whether it transmitted
+    answer_wall: list[float] = []  # from sending a measurement to knowing its answer
     for t in range(steps):
         t_step = time.perf_counter()
         if realtime:
@@ -522,7 +523,9 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
                     else:
                         time.sleep(0.0002)
             else:
+                t_wait = time.perf_counter()
                 wait_answer(t)
+                answer_wall.append(time.perf_counter() - t_wait)
             if aborted is not None:
                 break
             if pending is not None and pending[0] <= t:
@@ -561,7 +564,8 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
     publisher(session, keys.diag("plant")).put(wire.encode(wire.diag(
         "plant", float(t_end), {"wall_s": time.monotonic() - t_start, "steps": t_end,
                                 "step_us": {k: percentile_us(v) for k, v in step_wall.items()},
-                                "steps_with_transmission": len(step_wall["with"])})))
+                                "steps_with_transmission": len(step_wall["with"]),
+                                "answer_wait_us": percentile_us(answer_wall)})))
     publisher(session, keys.report("plant")).put(wire.encode(wire.report("plant", float(t_end), report)))
     if args.start_after and aborted is None:
         # no launcher: the plant itself tells the others that the run is over
