@@ -489,7 +489,8 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
             counts["plans_applied"] += 1
             if at > plan.t:
                 counts["late_plans"] += 1
-                expired = at - plan.t >= plan.length
+                # a plan may carry inputs past its H (Plan.length): expired = none left to apply
+                expired = at - plan.t >= getattr(plan, "length", plan.horizon)
                 counts["expired_plans"] += int(expired)
                 event(t, "late_plan", plan_t=plan.t, applied_from=at - plan.t, expired=expired)
             buffer.install(plan)
