@@ -13,8 +13,19 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
+# The thesis' chapter-2 scenario end to end over real processes (plant, controller, shim,
+# recorder over Zenoh on loopback), recorded to MCAP, verified, analysed and replayed to Rerun.
+OUT ?= runs/main
+NCS := $(VENV)/bin/ncs
 main: $(STAMP)
-	$(VENV)/bin/ncs reproduce ch2
+	mkdir -p $(OUT)
+	$(NCS) run ch2-event --seed 0 --out $(OUT)
+	$(NCS) run ch2-periodic --seed 0 --out $(OUT)
+	$(NCS) run ch2-event --seed 0 --delay-ms 4 --jitter-ms 4 --loss 0.05 --run-id ch2-event-s0-lossy --out $(OUT)
+	$(NCS) verify $(OUT)/ch2-event-s0.mcap $(OUT)/ch2-periodic-s0.mcap $(OUT)/ch2-event-s0-lossy.mcap
+	$(NCS) analyze $(OUT)/ch2-periodic-s0.mcap $(OUT)/ch2-event-s0.mcap $(OUT)/ch2-event-s0-lossy.mcap --plots $(OUT)/plots
+	$(NCS) replay $(OUT)/ch2-periodic-s0.mcap $(OUT)/ch2-event-s0.mcap --rrd $(OUT)/ch2-side-by-side.rrd
+	$(NCS) reproduce ch2 --seeds 0-9
 
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest

@@ -27,9 +27,14 @@ example"):
 * The cost (2.13a) is ``z(t_k)' P z(t_k) + Λ' Γ Λ`` with z(t_k) = (x, λ_1 x, ..., λ_v x): the
   Hessian and the constraint matrix depend on x, so each solve updates OSQP's matrix values
   (same sparsity pattern, no new factorisation structure) and its vectors.
-* When the QP is infeasible the controller does not hide it: the plan has status
-  ``"fallback"``, applies the saturated performance feedback sat_U(K_0 x) for one step and asks
-  for a new measurement at the next step (H = 1).
+* When the QP is infeasible (x outside the feasible region: a lost or late message, a
+  disturbance beyond W) the controller does not hide it: the plan has status ``"fallback"``
+  and asks for a new measurement at the next step (H = 1). Its input is that of the
+  least-violating interpolation: first an LP finds the smallest total relaxation s* >= 0 of
+  (2.13f-h) (rows scaled to unit norm), then the QP is solved with the constraints relaxed by
+  s*; the inputs are saturated into U. This is ours (the thesis assumes feasibility); it lets
+  the loop recover when the state re-enters the feasible region, and the run counts it as an
+  infeasible solve.
 """
 
 from __future__ import annotations
@@ -43,6 +48,7 @@ import numpy as np
 import osqp
 import scipy.linalg
 import scipy.sparse as sp
+from scipy.optimize import linprog
 
 from controller.invariant import maximal_rpi, spectral_radius
 from controller.plan import TRIGGER_EVENT, TRIGGER_SCHEDULED, Decision, Plan
@@ -466,7 +472,9 @@ class InterpolationMPC:
 
     def solve(self, x: np.ndarray) -> tuple[str, np.ndarray | None, float | None, int]:
         """Solve (2.13) at x: status, Λ*, optimal value, iterations."""
-        qp = self._template.at(np.asarray(x, dtype=float))
+        return self._solve_qp(self._template.at(np.asarray(x, dtype=float)))
+
+    def _solve_qp(self, qp: QPData) -> tuple[str, np.ndarray | None, float | None, int]:
         if self.design.qp_solver == "daqp":
             return self._solve_daqp(qp)
         return self._solve_osqp(qp)
@@ -484,6 +492,23 @@ class InterpolationMPC:
             return {-1: "primal infeasible"}.get(flag, f"daqp exit {flag}"), None, None, iters
         lam = np.asarray(lam, dtype=float)
         return "optimal", lam, float(0.5 * lam @ qp.H @ lam + qp.q @ lam + qp.c), iters
+
+    def least_violation(self, qp: QPData) -> tuple[np.ndarray | None, float]:
+        """The least-violating Λ of an infeasible (2.13) and the total relaxation (see module doc)."""
+        v, rows = self.design.v, qp.b_in.size
+        scale = np.maximum(np.linalg.norm(qp.A_in, axis=1), 1e-9)
+        A, b = qp.A_in / scale[:, None], qp.b_in / scale
+        # variables (Λ, s): min 1's  s.t.  A Λ - s <= b, 1'Λ <= 1, 0 <= Λ, 0 <= s
+        c = np.concatenate([np.zeros(v), np.ones(rows)])
+        A_ub = np.vstack([np.hstack([A, -np.eye(rows)]), np.concatenate([np.ones(v), np.zeros(rows)])[None, :]])
+        res = linprog(c, A_ub=A_ub, b_ub=np.concatenate([b, [1.0]]),
+                      bounds=[(0, 1)] * v + [(0, None)] * rows, method="highs")
+        if res.status != 0:
+            return None, float("inf")
+        s_star = res.x[v:] * scale
+        relaxed = QPData(H=qp.H, q=qp.q, c=qp.c, A_in=qp.A_in, b_in=qp.b_in + s_star * (1 + 1e-9) + 1e-9)
+        _, lam, _, _ = self._solve_qp(relaxed)
+        return (lam if lam is not None else res.x[:v]), float(res.fun)
 
     def _solve_osqp(self, qp: QPData) -> tuple[str, np.ndarray | None, float | None, int]:
         """OSQP on the prebuilt problem, updating values only (kept for comparison; see module doc)."""
@@ -534,13 +559,19 @@ class InterpolationMPC:
         """One decision: measurement x(t) in, plan out."""
         start = time.perf_counter()
         x = np.asarray(x, dtype=float)
-        status, lam, val, iters = self.solve(x)
+        qp = self._template.at(x)
+        status, lam, val, iters = self._solve_qp(qp)
         d = self.design
         if lam is None:
-            u = self._saturate(d.K[0] @ x)
-            plan = Plan(t=t, inputs=u[None, :], nominal=np.vstack([x, d.A @ x + d.B @ u]),
-                        kind=TRIGGER_SCHEDULED, lam=np.zeros(d.v), cost=0.0, status="fallback",
-                        iterations=iters, note=f"QP {status}; applied sat(K_0 x); reading={d.terminal_reading}")
+            lam_r, violation = self.least_violation(qp)
+            if lam_r is None:
+                lam_r, how = np.zeros(d.v), "the performance gain K_0"
+            else:
+                how = f"least-violating interpolation (relaxation {violation:.4g})"
+            us, xs = self._saturated_rollout(x, np.clip(lam_r, 0.0, 1.0))
+            plan = Plan(t=t, inputs=us, nominal=xs, kind=TRIGGER_SCHEDULED, lam=np.clip(lam_r, 0.0, 1.0),
+                        cost=0.0, status="fallback", iterations=iters, sample_after=1,
+                        note=f"QP {status}; applied {how}, saturated; reading={d.terminal_reading}")
         else:
             us, xs = self.nominal(x, lam)
             if self.mode == "event":
@@ -548,9 +579,22 @@ class InterpolationMPC:
                 plan = Plan(t=t, inputs=us, nominal=xs, kind=TRIGGER_EVENT, G=G, g=g, lam=lam, cost=val,
                             status="optimal", iterations=iters, note=f"reading={d.terminal_reading}")
             else:
-                plan = Plan(t=t, inputs=us[:1], nominal=xs[:2], kind=TRIGGER_SCHEDULED, lam=lam, cost=val,
-                            status="optimal", iterations=iters, note=f"reading={d.terminal_reading}")
+                # periodic: measure again after one step; the rest of the prediction rides along
+                # for the steps a delayed or lost answer leaves uncovered
+                plan = Plan(t=t, inputs=us, nominal=xs, kind=TRIGGER_SCHEDULED, lam=lam, cost=val,
+                            status="optimal", iterations=iters, note=f"reading={d.terminal_reading}",
+                            sample_after=1)
         return Decision(plan=plan, solve_time_s=time.perf_counter() - start)
+
+    def _saturated_rollout(self, x: np.ndarray, lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Inputs and states of the interpolation policy from x, each input saturated into U."""
+        d = self.design
+        us, _ = self.nominal(x, lam)
+        us = np.array([self._saturate(u) for u in us])
+        xs = [x]
+        for u in us:
+            xs.append(d.A @ xs[-1] + d.B @ u)
+        return us, np.array(xs)
 
     def _saturate(self, u: np.ndarray) -> np.ndarray:
         """Scale u back into U along the ray from 0 (U contains 0)."""

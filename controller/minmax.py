@@ -735,14 +735,17 @@ class SelfTriggeredMinMaxMPC:
             # No H feasible (x outside the region of attraction): saturated K x, re-measure next step.
             u0 = np.clip(self.K @ x, -self.U.support(-np.eye(m)), self.U.support(np.eye(m)))
             plan = Plan(t=t, inputs=u0[None, :], nominal=np.vstack([x, self.A @ x + self.B @ u0]),
-                        kind=TRIGGER_SCHEDULED, cost=float("nan"), status="fallback",
+                        kind=TRIGGER_SCHEDULED, cost=0.0, status="fallback",
                         iterations=iters, note="no H feasible: saturated Kx for one step")
             return Decision(plan=plan, solve_time_s=elapsed, extra={"values": values, "H": 1})
         H = best.H
-        inputs = best.c.reshape(self.N, m)[:H]
-        nominal = self.nominal_states(H, x, best.c)[:H + 1]
+        tab = self.tables[H]
+        # The whole nominal sequence rides along (u_j = c_j before H, K xbar_j + c_j after): only
+        # the first H are applied unless the next plan is delayed or lost (controller/plan.py).
+        inputs = (tab.Ux @ x + tab.Uu @ best.c).reshape(self.N, m)
+        nominal = self.nominal_states(H, x, best.c)
         plan = Plan(t=t, inputs=inputs.copy(), nominal=nominal.copy(), kind=TRIGGER_SCHEDULED,
-                    cost=float(best.value), status="optimal", iterations=iters,
+                    cost=float(best.value), status="optimal", iterations=iters, sample_after=H,
                     note=f"H*={H} rule={self.settings.h_rule} beta={self.settings.beta:g}")
         return Decision(plan=plan, solve_time_s=elapsed,
                         extra={"values": values, "H": H, "qp_solves": sum(s.qp_solves for s in sols)})

@@ -305,7 +305,7 @@ class NonlinearMinMaxMPC:
         if best is None:
             u0 = np.clip(self.K @ x, self.u_lo, self.u_hi)
             plan = Plan(t=t, inputs=u0[None, :], nominal=np.vstack([x, chen_allgower_step(x, u0, self.mu0, self.T)]),
-                        kind=TRIGGER_SCHEDULED, cost=float("nan"), status="fallback", iterations=iters,
+                        kind=TRIGGER_SCHEDULED, cost=0.0, status="fallback", iterations=iters,
                         note="no H feasible for the scenario set: saturated Kx for one step")
             return Decision(plan=plan, solve_time_s=elapsed, extra={"values": values, "H": 1})
         H = best.H
@@ -314,7 +314,8 @@ class NonlinearMinMaxMPC:
             if s.feasible:
                 self._warm[s.H] = np.concatenate([best.c[H:], np.zeros(H)])
         xs, us, _, _ = self.rollout(x, best.c, H, self.scen_mu[:1], self.scen_v[:1])
-        plan = Plan(t=t, inputs=best.c[:H].reshape(H, 1).copy(), nominal=xs[0, :H + 1].copy(),
+        # the nominal scenario's whole sequence rides along (applied past H only under delay/loss)
+        plan = Plan(t=t, inputs=us[0].reshape(self.N, 1).copy(), nominal=xs[0].copy(), sample_after=H,
                     kind=TRIGGER_SCHEDULED, cost=float(best.value), status="optimal", iterations=iters,
                     note=f"H*={H} rule={self.h_rule} beta={self.beta:g} (scenario max, 9 scenarios)")
         return Decision(plan=plan, solve_time_s=elapsed, extra={"values": values, "H": H})
@@ -346,9 +347,8 @@ class NonlinearMinMaxMPC:
         x0 = np.asarray(DEFAULTS["x0"], float)
         dec = self.step(0, x0)
         H = dec.plan.horizon
-        c = np.concatenate([dec.plan.inputs[:, 0], np.zeros(self.N - H)])
         best = next(s for s in self.last_solutions if s.H == H)
-        xs, _, _, _ = self.rollout(x0, best.c if best.c.size else c, H, self.scen_mu, self.scen_v)
+        xs, _, _, _ = self.rollout(x0, best.c, H, self.scen_mu, self.scen_v)
         fig, ax = plt.subplots(figsize=(6, 5))
         V = self.Xf.polygon()
         V = np.vstack([V, V[:1]])

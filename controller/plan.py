@@ -10,6 +10,12 @@ A plan answers one measurement taken at virtual step ``t``. It holds the inputs 
 * periodic: H = 1.
 
 The plant needs no MPC code: it applies inputs, measures, and tests half-spaces.
+
+``inputs`` may run past H (``sample_after``): the whole predicted input sequence travels with
+the plan, so that when the network delays a plan the plant can apply it "from where it should
+be" (index ``t_now - t``) even beyond H, and a periodic plan (H = 1) that arrives one step late
+is still usable. Without delay, inputs past H are never applied: a new plan always answers
+the measurement taken at step t + H at the latest.
 A plan is a deterministic function of the measurement the controller received; wall-clock
 diagnostics (solve times) travel separately (:class:`Decision`).
 """
@@ -32,9 +38,9 @@ class Plan:
     ----------
     t : int
         Virtual step of the measurement this plan answers (the plan's step 0).
-    inputs : ndarray, shape (H, m)
+    inputs : ndarray, shape (L, m), L >= H
         ``inputs[i]`` is applied at step ``t + i``.
-    nominal : ndarray, shape (H + 1, n)
+    nominal : ndarray, shape (L + 1, n)
         Nominal predicted states; ``nominal[0]`` is the measurement itself.
     kind : str
         ``"event"`` or ``"scheduled"``.
@@ -52,6 +58,9 @@ class Plan:
         Solver iterations (deterministic for a given input).
     note : str
         Human-readable remark (which fallback, which terminal reading, ...).
+    sample_after : int or None
+        H: the plant sends its next measurement at step ``t + H`` at the latest (plan
+        exhausted / scheduled). None means H = L.
     """
 
     t: int
@@ -65,10 +74,25 @@ class Plan:
     status: str = "optimal"
     iterations: int = 0
     note: str = ""
+    sample_after: int | None = None
+
+    def __post_init__(self) -> None:
+        L = self.inputs.shape[0]
+        if L < 1 or self.nominal.shape[0] != L + 1:
+            raise ValueError(f"a plan needs L >= 1 inputs and L + 1 nominal states, got {L} and {self.nominal.shape[0]}")
+        if self.sample_after is not None and not 1 <= self.sample_after <= L:
+            raise ValueError(f"sample_after must be in 1..{L}, got {self.sample_after}")
+        if self.kind == TRIGGER_EVENT and len(self.G) != self.horizon - 1:
+            raise ValueError(f"an event plan needs H - 1 = {self.horizon - 1} threshold sets, got {len(self.G)}")
 
     @property
     def horizon(self) -> int:
-        """Number of steps the plan covers before a measurement is due at the latest."""
+        """H: steps the plan covers before a measurement is due at the latest."""
+        return int(self.inputs.shape[0] if self.sample_after is None else self.sample_after)
+
+    @property
+    def length(self) -> int:
+        """L: steps for which the plan holds an input (L >= H)."""
         return int(self.inputs.shape[0])
 
     def deviation_inside(self, i: int, e: np.ndarray) -> bool:

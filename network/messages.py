@@ -70,8 +70,10 @@ _PLAN_BODY = {
     "description": "controller.plan.Plan",
     "properties": {
         "t": {"type": "integer", "minimum": 0},
-        "inputs": {**_MAT, "minItems": 1, "description": "shape (H, m)"},
-        "nominal": {**_MAT, "description": "shape (H+1, n)"},
+        "inputs": {**_MAT, "minItems": 1, "description": "shape (L, m), L >= H: the whole prediction"},
+        "nominal": {**_MAT, "description": "shape (L+1, n)"},
+        "sample_after": {"type": "integer", "minimum": 1,
+                         "description": "H: the next measurement is due at step t+H at the latest"},
         "kind": {"enum": ["event", "scheduled"]},
         "G": {"type": "array", "items": _MAT, "description": "H-1 matrices (r_i, n)"},
         "g": {"type": "array", "items": _VEC, "description": "H-1 vectors (r_i,)"},
@@ -81,7 +83,8 @@ _PLAN_BODY = {
         "iterations": {"type": "integer"},
         "note": {"type": "string"},
     },
-    "required": ["t", "inputs", "nominal", "kind", "G", "g", "lam", "cost", "status", "iterations", "note"],
+    "required": ["t", "inputs", "nominal", "sample_after", "kind", "G", "g", "lam", "cost", "status",
+                 "iterations", "note"],
     "additionalProperties": False,
 }
 _PLAN_PROPS = {
@@ -398,9 +401,11 @@ def _check_rows(rows: list, size: int, where: str) -> None:
 
 
 def _check_plan_dims(p: dict, n: int, m: int) -> None:
-    H = len(p["inputs"])
+    L, H = len(p["inputs"]), p["sample_after"]
+    if H > L:
+        raise MessageError(f"field plan.sample_after: {H} exceeds the {L} inputs of the plan")
     _check_rows(p["inputs"], m, "plan.inputs")
-    _check_len(p["nominal"], H + 1, "plan.nominal (H+1 rows)")
+    _check_len(p["nominal"], L + 1, "plan.nominal (L+1 rows)")
     _check_rows(p["nominal"], n, "plan.nominal")
     if p["kind"] == "event":
         _check_len(p["G"], H - 1, "plan.G (H-1 matrices)")
@@ -419,6 +424,7 @@ def plan_to_wire(plan: Plan) -> dict:
         "t": int(plan.t),
         "inputs": np.asarray(plan.inputs, dtype=float).tolist(),
         "nominal": np.asarray(plan.nominal, dtype=float).tolist(),
+        "sample_after": int(plan.horizon),
         "kind": plan.kind,
         "G": [np.asarray(G, dtype=float).tolist() for G in plan.G],
         "g": [np.asarray(g, dtype=float).reshape(-1).tolist() for g in plan.g],
@@ -431,12 +437,13 @@ def plan_to_wire(plan: Plan) -> dict:
 
 
 def plan_from_wire(body: dict, n: int, m: int) -> Plan:
-    """A :class:`Plan` from a validated ``plan`` body; shapes (H, m), (H+1, n), (r_i, n)."""
-    H = len(body["inputs"])
+    """A :class:`Plan` from a validated ``plan`` body; shapes (L, m), (L+1, n), (r_i, n)."""
+    L = len(body["inputs"])
     return Plan(
         t=int(body["t"]),
-        inputs=np.array(body["inputs"], dtype=float).reshape(H, m),
-        nominal=np.array(body["nominal"], dtype=float).reshape(H + 1, n),
+        inputs=np.array(body["inputs"], dtype=float).reshape(L, m),
+        nominal=np.array(body["nominal"], dtype=float).reshape(L + 1, n),
+        sample_after=int(body["sample_after"]),
         kind=body["kind"],
         G=tuple(np.array(G, dtype=float).reshape(len(G), n) for G in body["G"]),
         g=tuple(np.array(g, dtype=float) for g in body["g"]),

@@ -375,7 +375,7 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
     period_s = (args.period_ms if args.period_ms else step_ms) / 1000.0
 
     injections = parse_injections(args.inject)
-    plant = make_plant(scn)
+    plant = make_plant(scn, seed)
     w = disturbance_sequence(scn, seed, steps)
     x = plant.reset()
     buffer = PlanBuffer()
@@ -490,7 +490,7 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
             if at > plan.t:
                 counts["late_plans"] += 1
                 # a plan may carry inputs past its H (Plan.length): expired = none left to apply
-                expired = at - plan.t >= getattr(plan, "length", plan.horizon)
+                expired = at - plan.t >= plan.length
                 counts["expired_plans"] += int(expired)
                 event(t, "late_plan", plan_t=plan.t, applied_from=at - plan.t, expired=expired)
             buffer.install(plan)

@@ -39,10 +39,14 @@ class PlanBuffer:
         return None
 
     def input_at(self, t: int) -> np.ndarray | None:
-        """The plan's input for step ``t``, or None when no plan covers ``t``."""
+        """The plan's input for step ``t``, or None when no plan covers ``t``.
+
+        Steps past H are covered too (up to the plan's length L): they are reached only while
+        the answer to a measurement is delayed or lost.
+        """
         if self.plan is None:
             return None
         i = t - self.plan.t
-        if 0 <= i < self.plan.horizon:
+        if 0 <= i < self.plan.length:
             return self.plan.inputs[i]
         return None

@@ -36,12 +36,18 @@ class Trajectory:
     solve_times_s: list[float] = field(default_factory=list)
 
 
-def make_plant(scn: Scenario):
-    """The plant model of a scenario (linear unless the controller family says otherwise)."""
+def make_plant(scn: Scenario, seed: int | None = None):
+    """The plant model of a scenario (linear unless the controller family says otherwise).
+
+    A plant with parametric uncertainty (plant/chen_allgower.py) draws it from ``seed``, the
+    run's seed, so that every place that builds the plant (simulation, plant node, verify)
+    gets the same realisation.
+    """
     factory = scn.options.get("_plant_factory")
-    if factory is not None:
-        return factory(scn)
-    return LinearPlant(scn.A, scn.B, scn.x0)
+    plant = factory(scn) if factory is not None else LinearPlant(scn.A, scn.B, scn.x0)
+    if hasattr(plant, "seed_uncertainty"):
+        plant.seed_uncertainty(scn.seed if seed is None else seed)
+    return plant
 
 
 def disturbance_sequence(scn: Scenario, seed: int, steps: int) -> np.ndarray:
@@ -60,10 +66,7 @@ def simulate(
     seed = scn.seed if seed is None else seed
     steps = scn.steps if steps is None else steps
     ctrl = build_controller(scn) if controller is None else controller
-    plant = make_plant(scn)
-    if hasattr(plant, "seed_uncertainty"):
-        # plants with parametric uncertainty (plant/chen_allgower.py) draw it from the run's seed
-        plant.seed_uncertainty(seed)
+    plant = make_plant(scn, seed)
     w = disturbance_sequence(scn, seed, steps)
     x = np.zeros((steps + 1, scn.n))
     u = np.zeros((steps, scn.m))

@@ -468,9 +468,7 @@ def _check_plant(rec: _Recording, scn: Scenario, seed: int, network: dict, tel: 
     if d:
         return Divergence("plant", d[0][0], topic, f"w[{d[0][0]}][{d[0][1]}]", d[1], d[2],
                           f"disturbance is not the realisation of seed {seed}")
-    plant = make_plant(scn)
-    if hasattr(plant, "seed_uncertainty"):
-        plant.seed_uncertainty(seed)
+    plant = make_plant(scn, seed)
     for t in range(min(T, x.shape[0] - 1)):
         if hasattr(plant, "draw_mu"):
             nxt = plant.next_state(x[t], u[t], w[t], plant.draw_mu())

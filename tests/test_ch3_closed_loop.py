@@ -98,7 +98,7 @@ def test_self_triggered_plan_is_applied_open_loop_until_the_next_sampling_instan
     traj = simulate(scn, seed=0, steps=40, controller=_like(design, beta=5.0))
     for p, q in zip(traj.plans, traj.plans[1:]):
         assert q.t == p.t + p.horizon
-        np.testing.assert_allclose(traj.u[p.t:q.t], p.inputs)
+        np.testing.assert_allclose(traj.u[p.t:q.t], p.inputs[:p.horizon])
 
 
 def test_excess_rule_variant_samples_less_near_the_origin_and_keeps_constraints(design):

@@ -152,10 +152,12 @@ def test_plan_carries_h_star_inputs_and_nominal_states(ctrl):
     x = np.array([-10.0, 4.0])
     dec = ctrl.step(0, x)
     H = dec.plan.horizon
+    N = ctrl.N
     assert dec.plan.kind == "scheduled" and dec.plan.status == "optimal"
-    assert dec.plan.inputs.shape == (H, 1) and dec.plan.nominal.shape == (H + 1, 2)
+    # H* open-loop inputs, then the nominal feedback part (applied only under delay or loss)
+    assert dec.plan.inputs.shape == (N, 1) and dec.plan.nominal.shape == (N + 1, 2)
     np.testing.assert_allclose(dec.plan.nominal[0], x)
-    for i in range(H):
+    for i in range(N):
         np.testing.assert_allclose(dec.plan.nominal[i + 1], A @ dec.plan.nominal[i] + B @ dec.plan.inputs[i])
     assert dec.extra["H"] == H
     assert H > 1  # a transient from [-10, 4]: the scheme skips samples here
