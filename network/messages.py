@@ -24,6 +24,11 @@ import orjson
 from controller.plan import Plan
 
 
+# The recording format (docs/recording-format.md): any change to a schema below is a format
+# change. 2: plans carry ``sample_after`` (H) and their whole prediction.
+FORMAT_VERSION = 2
+
+
 class MessageError(ValueError):
     """A message that is not valid JSON, fails its schema, or has the wrong dimensions."""
 

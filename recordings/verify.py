@@ -32,12 +32,12 @@ from typing import Any, Iterable
 import numpy as np
 
 from controller.scenario import Scenario, ScenarioError, build_controller, scenario_from_mapping
-from network.messages import plan_to_wire
+from network.messages import FORMAT_VERSION, plan_to_wire
 from network.shim import links_from_network
 
 # Recording format versions this verifier understands (docs/recording-format.md). A recording
 # without a version is from before versioning (format 0) and is refused.
-SUPPORTED_FORMAT_VERSIONS = (1,)
+SUPPORTED_FORMAT_VERSIONS = (FORMAT_VERSION,)
 
 # The plant's fallback when no plan covers a step (network.nodes.DEFAULT_FALLBACK; not imported
 # from there so that verifying needs no Zenoh).

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from controller.scenario import BUILTINS, builtin
+from network.messages import FORMAT_VERSION
 from plant.simulation import simulate
 from recordings.run_data import messages_from_trajectory, wire_size
 from recordings.verify import (
@@ -58,7 +59,7 @@ def _first_plan(msgs: list, after_t: int) -> dict:
 
 
 def test_a_faithful_recording_verifies_exactly(ch2_event):
-    res = verify_messages(ch2_event, format_version=1)
+    res = verify_messages(ch2_event, format_version=FORMAT_VERSION)
     assert res.ok, res.first.line()
     assert not res.incomplete
     assert res.counts["plans"] == sum(1 for t, _n, _m in ch2_event if "/tx/downlink/" in t)
@@ -70,7 +71,7 @@ def test_one_altered_plan_value_fails_and_names_time_topic_field_and_values(ch2_
     plan = _first_plan(msgs, 10)
     recorded = plan["plan"]["inputs"][1][0] + 1e-9
     plan["plan"]["inputs"][1][0] = recorded
-    res = verify_messages(msgs, format_version=1)
+    res = verify_messages(msgs, format_version=FORMAT_VERSION)
     assert not res.ok
     d = next(d for d in res.divergences if d.check == "controller")
     assert d.topic == "ncs/t/tx/downlink/plan"
@@ -86,15 +87,15 @@ def test_a_tolerance_accepts_a_small_change_and_refuses_a_large_one(ch2_event):
     for topic, _n, m in msgs:  # both hops, as a controller that decides differently would send it
         if "/downlink/" in topic and m.get("seq") == seq:
             m["plan"]["cost"] += 1e-9
-    assert verify_messages(msgs, format_version=1, tolerance=1e-6).ok
-    assert not verify_messages(msgs, format_version=1, tolerance=1e-12).ok
+    assert verify_messages(msgs, format_version=FORMAT_VERSION, tolerance=1e-6).ok
+    assert not verify_messages(msgs, format_version=FORMAT_VERSION, tolerance=1e-12).ok
 
 
 def test_an_altered_state_fails_the_plant_check_at_that_step(ch2_event):
     msgs = copy.deepcopy(ch2_event)
     tel = next(m for _t, _n, m in msgs if m["type"] == "telemetry")
     tel["x"][30][1] += 0.5
-    res = verify_messages(msgs, format_version=1)
+    res = verify_messages(msgs, format_version=FORMAT_VERSION)
     d = next(d for d in res.divergences if d.check == "plant")
     assert (d.time, d.field) == (30, "x[30][1]")
 
@@ -103,13 +104,13 @@ def test_an_altered_disturbance_is_not_the_seeds_realisation(ch2_event):
     msgs = copy.deepcopy(ch2_event)
     tel = next(m for _t, _n, m in msgs if m["type"] == "telemetry")
     tel["w"][7][0] = 0.0
-    d = next(d for d in verify_messages(msgs, format_version=1).divergences if d.check == "plant")
+    d = next(d for d in verify_messages(msgs, format_version=FORMAT_VERSION).divergences if d.check == "plant")
     assert (d.time, d.field) == (7, "w[7][0]")
 
 
 def test_a_delivery_without_its_send_is_found(ch2_event):
     msgs = [item for item in ch2_event if not (item[0].endswith("tx/uplink/measurement") and item[2]["seq"] == 3)]
-    d = next(d for d in verify_messages(msgs, format_version=1).divergences if d.check == "network")
+    d = next(d for d in verify_messages(msgs, format_version=FORMAT_VERSION).divergences if d.check == "network")
     assert "without its send" in d.detail and d.field == "seq=3"
 
 
@@ -117,7 +118,7 @@ def test_a_delivery_that_differs_from_its_send_is_found(ch2_event):
     msgs = copy.deepcopy(ch2_event)
     rx = next(m for t, _n, m in msgs if t.endswith("rx/uplink/measurement") and m["seq"] == 4)
     rx["x"][0] += 1.0
-    d = next(d for d in verify_messages(msgs, format_version=1).divergences if d.check == "network")
+    d = next(d for d in verify_messages(msgs, format_version=FORMAT_VERSION).divergences if d.check == "network")
     assert d.field == "seq=4.x[0]"
 
 
@@ -125,7 +126,7 @@ def test_a_delay_the_model_did_not_draw_is_found(ch2_event):
     msgs = copy.deepcopy(ch2_event)
     rx = next(m for t, _n, m in msgs if t.endswith("rx/downlink/plan") and m["seq"] == 2)
     rx["hop"]["delay_ms"] = 3.0
-    d = next(d for d in verify_messages(msgs, format_version=1).divergences if d.check == "network")
+    d = next(d for d in verify_messages(msgs, format_version=FORMAT_VERSION).divergences if d.check == "network")
     assert d.field in ("seq=2.hop.vt_delivered", "seq=2.hop.delay_ms")
 
 
@@ -133,14 +134,14 @@ def test_log_times_going_backwards_on_a_channel_are_found(ch2_event):
     msgs = list(ch2_event)
     i, j = [k for k, item in enumerate(msgs) if item[0].endswith("tx/uplink/measurement")][5:7]
     msgs[i], msgs[j] = msgs[j], msgs[i]
-    d = next(d for d in verify_messages(msgs, format_version=1).divergences if d.check == "recording")
+    d = next(d for d in verify_messages(msgs, format_version=FORMAT_VERSION).divergences if d.check == "recording")
     assert d.topic == "ncs/t/tx/uplink/measurement" and "backwards" in d.detail
 
 
 def test_counts_that_differ_from_the_shims_counters_are_found(ch2_event):
     msgs = copy.deepcopy(ch2_event)
     msgs[-1][2]["data"]["downlink"]["delivered"] += 1
-    d = next(d for d in verify_messages(msgs, format_version=1).divergences if d.check == "recording")
+    d = next(d for d in verify_messages(msgs, format_version=FORMAT_VERSION).divergences if d.check == "recording")
     assert d.field == "data.downlink.delivered"
 
 
@@ -156,26 +157,26 @@ def test_a_recording_of_an_unknown_format_version_is_refused(ch2_event):
 
 def test_a_recording_without_metadata_is_refused(ch2_event):
     with pytest.raises(RecordingError, match="no run metadata"):
-        verify_messages([item for item in ch2_event if item[2]["type"] != "meta"], format_version=1)
+        verify_messages([item for item in ch2_event if item[2]["type"] != "meta"], format_version=FORMAT_VERSION)
 
 
 def test_the_scenario_comes_from_the_metadata_not_from_todays_defaults(ch2_event):
     msgs = copy.deepcopy(ch2_event)
     meta = next(m for _t, _n, m in msgs if m["type"] == "meta")
     meta["scenario"]["Gamma"] = [[1.0]]  # a different design: its plans differ from the recorded ones
-    d = next(d for d in verify_messages(msgs, format_version=1).divergences if d.check == "controller")
+    d = next(d for d in verify_messages(msgs, format_version=FORMAT_VERSION).divergences if d.check == "controller")
     assert d.time == 0
 
 
 def test_a_truncated_recording_is_incomplete_and_its_prefix_verifies(ch2_event):
     msgs = [item for item in ch2_event if item[1] <= 40 * 10_000_000 and item[2]["type"] != "report"]
     msgs = [item for item in msgs if not (item[2]["type"] == "telemetry" and item[2]["t1"] > 40)]
-    res = verify_messages(msgs, format_version=1, truncated=True)
+    res = verify_messages(msgs, format_version=FORMAT_VERSION, truncated=True)
     assert res.incomplete and res.ok, res.first and res.first.line()
 
 
 def test_a_chapter_3_recording_verifies():
-    res = verify_messages(_recording("ch3-self", steps=40), format_version=1)
+    res = verify_messages(_recording("ch3-self", steps=40), format_version=FORMAT_VERSION)
     assert res.ok, res.first.line()
 
 
