@@ -203,13 +203,20 @@ def links_from_network(network: dict, seed: int, sampling_period_s: float) -> di
 
     Keys: ``delay_ms``, ``jitter_ms``, ``delays_ms`` (per-message list), ``deadline_ms``,
     ``loss`` (Bernoulli probability, shorthand), ``loss_model`` (none | bernoulli |
-    gilbert-elliott), ``p_gb``, ``p_bg``, ``loss_good``, ``loss_bad``; and sub-tables
+    gilbert-elliott), ``p_gb``, ``p_bg``, ``loss_good``, ``loss_bad``, ``burst_len``; and sub-tables
     ``uplink`` / ``downlink`` with the same keys overriding the flat ones for that link.
-    ``fallback`` and ``resend_timeout_ms`` belong to the plant (see ``network.nodes``).
+    ``fallback``, ``resend_timeout_ms`` and ``compensate_steps`` belong to the plant and the
+    controller (see ``network.nodes``).
+
+    Gilbert–Elliott given by its mean loss rate: with ``loss_model = "gilbert-elliott"``,
+    ``loss = p`` and no ``p_gb``, the chain is the Gilbert model (``loss_good = 0``,
+    ``loss_bad = 1``) with mean burst length ``burst_len`` messages (default 4):
+    ``p_bg = 1 / burst_len`` and ``p_gb = p p_bg / (1 - p)``, so that the stationary loss rate
+    ``p_gb / (p_gb + p_bg)`` is p.
     """
     known = {"delay_ms", "jitter_ms", "delays_ms", "deadline_ms", "loss", "loss_model", "p_gb",
-             "p_bg", "loss_good", "loss_bad"}
-    plant_keys = {"fallback", "resend_timeout_ms", "uplink", "downlink"}
+             "p_bg", "loss_good", "loss_bad", "burst_len"}
+    plant_keys = {"fallback", "resend_timeout_ms", "compensate_steps", "uplink", "downlink"}
     unknown = set(network) - known - plant_keys
     if unknown:
         raise ValueError(f"network: unknown key '{sorted(unknown)[0]}' (known: {', '.join(sorted(known | plant_keys))})")
@@ -230,8 +237,18 @@ def links_from_network(network: dict, seed: int, sampling_period_s: float) -> di
             per_message_ms=tuple(float(v) for v in cfg.get("delays_ms", ())),
             deadline_ms=float(cfg.get("deadline_ms", 0.0)),
         )
+        p_gb, p_bg = float(cfg.get("p_gb", 0.0)), float(cfg.get("p_bg", 1.0))
+        if kind == "gilbert-elliott" and "p_gb" not in cfg:
+            if not 0.0 < p < 1.0:
+                raise ValueError("network: gilbert-elliott needs its mean loss rate 'loss' in (0, 1) "
+                                 "or its transition probabilities 'p_gb' and 'p_bg'")
+            burst = float(cfg.get("burst_len", 4.0))
+            if burst < 1.0:
+                raise ValueError(f"network burst_len: the mean burst length must be >= 1 message, got {burst}")
+            p_bg = 1.0 / burst
+            p_gb = p * p_bg / (1.0 - p)
         loss = LossModel(
-            kind=kind, p=p, p_gb=float(cfg.get("p_gb", 0.0)), p_bg=float(cfg.get("p_bg", 1.0)),
+            kind=kind, p=p, p_gb=p_gb, p_bg=p_bg,
             loss_good=float(cfg.get("loss_good", 0.0)), loss_bad=float(cfg.get("loss_bad", 1.0)),
         )
         out[name] = Link(name, delay, loss, seed, sampling_period_s)

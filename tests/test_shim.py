@@ -76,3 +76,20 @@ def test_network_table_flat_keys_apply_to_both_links_and_subtables_override():
 def test_bad_network_tables_are_refused_with_the_key_named(net):
     with pytest.raises(ValueError, match="network"):
         links_from_network(net, 0, 0.01)
+
+
+def test_gilbert_elliott_from_its_mean_loss_rate_loses_that_share_in_bursts():
+    # loss = 0.2 with mean bursts of 4: p_bg = 0.25, p_gb = 0.0625; the stationary rate is 0.2.
+    links = links_from_network({"loss": 0.2, "loss_model": "gilbert-elliott"}, seed=1, sampling_period_s=0.01)
+    lm = links["uplink"].loss
+    lost = [lm.lost(1, "uplink", k) is not None for k in range(20000)]
+    rate = sum(lost) / len(lost)
+    # 20000 correlated draws: the rate's standard error is about 0.2*0.8*sqrt(8/20000) ~ 0.006.
+    assert abs(rate - 0.2) < 0.03
+    bursts = [len(b) for b in "".join("x" if v else "." for v in lost).split(".") if b]
+    assert abs(sum(bursts) / len(bursts) - 4.0) < 0.5
+
+
+def test_gilbert_elliott_without_a_rate_is_refused():
+    with pytest.raises(ValueError, match="gilbert-elliott needs"):
+        links_from_network({"loss_model": "gilbert-elliott"}, seed=0, sampling_period_s=0.01)
