@@ -19,7 +19,7 @@ def _network_overrides(args: argparse.Namespace) -> dict:
             raise UsageError(f"--network-json: not JSON ({exc})") from None
     for flag, key in (("delay_ms", "delay_ms"), ("jitter_ms", "jitter_ms"), ("loss", "loss"),
                       ("loss_model", "loss_model"), ("fallback", "fallback"),
-                      ("resend_timeout_ms", "resend_timeout_ms")):
+                      ("resend_timeout_ms", "resend_timeout_ms"), ("compensate_steps", "compensate_steps")):
         v = getattr(args, flag)
         if v is not None:
             net[key] = v
@@ -90,6 +90,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="input when no plan covers a step (default: hold the last input)")
     p.add_argument("--resend-timeout-ms", type=float, default=None,
                    help="a lost message is re-sent after this (default: one sampling period)")
+    p.add_argument("--compensate-steps", type=int, default=None, metavar="D",
+                   help="delay-aware loop (ours, not the thesis): plans start D steps after their "
+                        "measurement, from the predicted state (default: the scenario's, else 0 = off)")
     p.add_argument("--network-json", default=None, help="JSON object merged over the scenario's [network]")
     p.add_argument("--realtime", action="store_true", help="run against the wall clock")
     p.add_argument("--period-ms", type=float, default=None, help="real-time step period")

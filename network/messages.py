@@ -25,8 +25,9 @@ from controller.plan import Plan
 
 
 # The recording format (docs/recording-format.md): any change to a schema below is a format
-# change. 2: plans carry ``sample_after`` (H) and their whole prediction.
-FORMAT_VERSION = 2
+# change. 2: plans carry ``sample_after`` (H) and their whole prediction. 3: measurements carry
+# ``u_ahead`` (the delay-aware loop, controller/delay.py).
+FORMAT_VERSION = 3
 
 
 class MessageError(ValueError):
@@ -69,6 +70,8 @@ _MEAS_PROPS = {
     "x": {**_VEC, "description": "measured state x(t), shape (n,)"},
     "reason": {"enum": REASONS, "description": "why the sensor sent (plant.plan_buffer)"},
     "resend": {"type": "integer", "minimum": 0, "description": "how many losses this recovers"},
+    "u_ahead": {**_MAT, "description": "shape (d, m): inputs the plant applies at t..t+d-1 from what it "
+                                       "holds (network.compensate_steps = d; empty when d = 0 and at t = 0)"},
 }
 _PLAN_BODY = {
     "type": "object",
@@ -102,10 +105,10 @@ _PLAN_PROPS = {
 SCHEMAS: dict[str, dict] = {
     "measurement": _obj(
         "measurement", "Plant -> controller: a sampled state, sent when the trigger fires.",
-        _MEAS_PROPS, ["seq", "t", "vt", "x", "reason", "resend"]),
+        _MEAS_PROPS, ["seq", "t", "vt", "x", "reason", "resend", "u_ahead"]),
     "measurement_rx": _obj(
         "measurement_rx", "A measurement as the shim delivered it to the controller.",
-        {**_MEAS_PROPS, "hop": _HOP}, ["seq", "t", "vt", "x", "reason", "resend", "hop"]),
+        {**_MEAS_PROPS, "hop": _HOP}, ["seq", "t", "vt", "x", "reason", "resend", "u_ahead", "hop"]),
     "plan": _obj(
         "plan", "Controller -> plant: the answer to one measurement.",
         _PLAN_PROPS, ["seq", "answers", "vt", "plan"]),
@@ -380,6 +383,8 @@ def validate(kind: str, msg: dict, n: int | None = None, m: int | None = None) -
         raise MessageError(f"{kind} message, {exc}") from None
     if kind.startswith("measurement") and n is not None:
         _check_len(msg["x"], n, "x")
+        if m is not None:
+            _check_rows(msg["u_ahead"], m, "u_ahead")
     if kind.startswith("plan") and n is not None and m is not None:
         _check_plan_dims(msg["plan"], n, m)
     return msg
@@ -460,10 +465,12 @@ def plan_from_wire(body: dict, n: int, m: int) -> Plan:
     )
 
 
-def measurement(seq: int, t: int, vt: float, x: np.ndarray, reason: str, resend: int = 0) -> dict:
-    """A measurement message (``x`` shape (n,))."""
+def measurement(seq: int, t: int, vt: float, x: np.ndarray, reason: str, resend: int = 0,
+                u_ahead: np.ndarray | list = ()) -> dict:
+    """A measurement message (``x`` shape (n,), ``u_ahead`` shape (d, m), empty when d = 0)."""
     return {"type": "measurement", "seq": int(seq), "t": int(t), "vt": float(vt),
-            "x": np.asarray(x, dtype=float).tolist(), "reason": reason, "resend": int(resend)}
+            "x": np.asarray(x, dtype=float).tolist(), "reason": reason, "resend": int(resend),
+            "u_ahead": [np.asarray(u, dtype=float).reshape(-1).tolist() for u in u_ahead]}
 
 
 def plan_message(seq: int, answers: int, vt: float, plan: Plan) -> dict:

@@ -41,6 +41,7 @@ from typing import Any, Callable
 import numpy as np
 import zenoh
 
+from controller.delay import DelayCompensated, compensated, compensation_of
 from controller.scenario import Scenario, build_controller, load_scenario
 from network import messages as wire
 from network.keys import Keys
@@ -109,6 +110,7 @@ def resolve_run(args: argparse.Namespace) -> tuple[Scenario, int, int]:
     if fb not in FALLBACKS:
         raise ValueError(f"network fallback {fb!r}: one of {', '.join(FALLBACKS)}")
     links_from_network(scn.network, seed, scn.sampling_period_s)  # validates the network table
+    compensation_of(scn)  # compensate_steps: an integer >= 0, and a linear plant when >= 1
     return scn, seed, steps
 
 
@@ -361,7 +363,15 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
       input, ``zero``); each fallback stretch is an event;
     * a lost measurement or plan (drop notice, standing for a timeout of
       ``resend_timeout_ms``, default one sampling period) is recovered by sending a fresh
-      measurement with reason ``recovery`` at the first step after the timeout.
+      measurement with reason ``recovery`` at the first step after the timeout;
+    * delay-aware loop (``network.compensate_steps = d >= 1``, :mod:`controller.delay`): each
+      measurement after step 0 carries ``u_ahead``, the d inputs the actuator will apply at
+      t .. t+d-1 from the plan in force (else the fallback); a plan that starts later than its
+      delivery waits in the buffer, and no measurement is sent while it waits; a plan's due
+      measurement is sent d steps before its step H (:class:`PlanBuffer`). The run starts
+      when the first plan is in: the answer to the measurement of step 0 is applied from step 0
+      whatever its delay, and a loss at step 0 is re-sent at once (the loop is closed before
+      the plant starts moving, as at a real commissioning).
     """
     from plant.simulation import disturbance_sequence, make_plant
 
@@ -370,6 +380,7 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
     n, m = scn.n, scn.m
     step_ms = 1000.0 * scn.sampling_period_s
     fallback = scn.network.get("fallback", DEFAULT_FALLBACK)
+    d_comp = compensation_of(scn)
     timeout_steps = max(1, math.ceil(float(scn.network.get("resend_timeout_ms", step_ms)) / step_ms - 1e-9))
     realtime = bool(args.realtime)
     period_s = (args.period_ms if args.period_ms else step_ms) / 1000.0
@@ -378,7 +389,7 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
     plant = make_plant(scn, seed)
     w = disturbance_sequence(scn, seed, steps)
     x = plant.reset()
-    buffer = PlanBuffer()
+    buffer = PlanBuffer(lead=d_comp)
     pub_meas = publisher(session, keys.tx_uplink)
     pub_tel = publisher(session, keys.telemetry)
     pub_event = publisher(session, keys.event("plant"))
@@ -447,6 +458,8 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
             return
         plan = wire.plan_from_wire(msg["plan"], n, m)
         at = t if realtime else max(t, math.ceil(msg["hop"]["vt_delivered"] - 1e-9))
+        if d_comp and outstanding["t"] == 0:
+            at = t  # start-up of the delay-aware loop: the plant has not moved yet
         pending = (at, plan)
 
     def wait_answer(t: int) -> None:
@@ -482,7 +495,23 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
             inbox.touch()
         if aborted is not None:
             break
-        # 1. a plan whose delivery step has come is installed (late: applied from its middle)
+        if realtime and d_comp and outstanding is not None and pending is None:
+            # delay-aware loop in real time: an answer due to start at this step may still be on
+            # its way; take it until the actuation instant, else it would be read only at the
+            # next step's start and be late by construction
+            act_at = t_start + (t + 0.9) * period_s
+            while (pending is None and recovery_at is None and aborted is None
+                   and time.monotonic() < act_at):
+                got = inbox.try_recv()
+                if got is not None:
+                    handle(*got, t)
+                else:
+                    time.sleep(0.0002)
+            if aborted is not None:
+                break
+        # 1. a plan whose delivery step has come is installed (late: applied from its middle;
+        # starting later, with compensate_steps >= 1: it waits for its start step)
+        buffer.advance(t)
         if pending is not None and pending[0] <= t:
             at, plan = pending
             pending, outstanding = None, None
@@ -493,19 +522,24 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
                 expired = at - plan.t >= plan.length
                 counts["expired_plans"] += int(expired)
                 event(t, "late_plan", plan_t=plan.t, applied_from=at - plan.t, expired=expired)
-            buffer.install(plan)
-        # 2. the sensor: one measurement outstanding at a time
+            buffer.install(plan, t)
+        # 2. the sensor: one measurement outstanding at a time (and none while an answer waits
+        # for its start step)
         reason = None
         if outstanding is None:
-            reason = buffer.trigger_reason(t, x)
+            reason = None if buffer.waiting else buffer.trigger_reason(t, x)
         elif recovery_at is not None and t >= recovery_at:
             reason = REASON_RECOVERY
             counts["resends"] += 1
             resend_count += 1
             event(t, "recovery", lost=outstanding["seq"], resend=resend_count)
             outstanding, recovery_at = None, None
-        if reason is not None:
-            msg = wire.measurement(seq, t, float(t), x, reason, resend_count if reason == REASON_RECOVERY else 0)
+        # start-up of the delay-aware loop: wait for the first plan, re-sending lost ones at once
+        startup = bool(d_comp) and buffer.plan is None
+        while reason is not None:
+            ahead = buffer.inputs_ahead(t, d_comp, last_u, fallback) if d_comp and t > 0 else ()
+            msg = wire.measurement(seq, t, float(t), x, reason, resend_count if reason == REASON_RECOVERY else 0,
+                                   ahead)
             if reason != REASON_RECOVERY:
                 resend_count = 0
             outstanding = {"seq": seq, "t": t}
@@ -517,7 +551,7 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
                 # applied at this step, as with zero delay; later ones are late
                 act_at = t_start + (t + 0.9) * period_s
                 while (pending is None and recovery_at is None and aborted is None
-                       and time.monotonic() < act_at):
+                       and (startup or time.monotonic() < act_at)):
                     got = inbox.try_recv()
                     if got is not None:
                         handle(*got, t)
@@ -527,13 +561,24 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
                 t_wait = time.perf_counter()
                 wait_answer(t)
                 answer_wall.append(time.perf_counter() - t_wait)
-            if aborted is not None:
-                break
+            if startup and recovery_at is not None and aborted is None:
+                reason = REASON_RECOVERY
+                counts["resends"] += 1
+                resend_count += 1
+                event(t, "recovery", lost=outstanding["seq"], resend=resend_count)
+                outstanding, recovery_at = None, None
+                continue
+            break
+        if aborted is not None:
+            break
+        if reason is not None:
             if pending is not None and pending[0] <= t:
                 _, plan = pending
                 pending, outstanding = None, None
                 counts["plans_applied"] += 1
-                buffer.install(plan)
+                buffer.install(plan, t)
+            if startup and realtime:
+                t_start = time.monotonic()  # the wall-clock schedule starts with the first plan
         for kind in (k for k in injections.get(t, ()) if k in MALFORMED):
             pub_meas.put(malformed(wire.measurement(seq, t, float(t), x, "threshold"), kind))
         # 3. the actuator
@@ -585,7 +630,7 @@ def run_controller(args: argparse.Namespace, session: zenoh.Session) -> int:
     keys = Keys(args.run_id)
     n, m = scn.n, scn.m
     injections = parse_injections(args.inject)
-    ctrl = load_factory(args.controller_factory)(scn)
+    ctrl = compensated(scn, load_factory(args.controller_factory)(scn))
     pub_plan = publisher(session, keys.tx_downlink)
     pub_diag = publisher(session, keys.diag("controller"))
     pub_event = publisher(session, keys.event("controller"))
@@ -618,7 +663,11 @@ def run_controller(args: argparse.Namespace, session: zenoh.Session) -> int:
         if "hang" in faults:
             time.sleep(args.idle_timeout_s + 5.0)
             return EXIT_FAILED
-        decision = ctrl.step(int(msg["t"]), np.array(msg["x"], dtype=float))
+        if isinstance(ctrl, DelayCompensated):
+            decision = ctrl.step(int(msg["t"]), np.array(msg["x"], dtype=float),
+                                 np.array(msg["u_ahead"], dtype=float).reshape(-1, m))
+        else:
+            decision = ctrl.step(int(msg["t"]), np.array(msg["x"], dtype=float))
         inbox.touch()
         plan = decision.plan
         pub_plan.put(wire.encode(wire.plan_message(seq, msg["seq"], vt, plan)))

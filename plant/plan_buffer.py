@@ -14,25 +14,83 @@ REASON_RECOVERY = "recovery"
 
 
 class PlanBuffer:
-    """Holds the current plan; says which input to apply and whether to measure now."""
+    """Holds the plan in force (and at most one plan that starts later); says which input to
+    apply and whether to measure now.
 
-    def __init__(self) -> None:
+    A plan that starts in the future (``plan.t`` after the step at which it is installed:
+    the delay-aware loop, :mod:`controller.delay`) waits as :attr:`next_plan` while the plan
+    in force keeps being applied; :meth:`advance` switches at its start step.
+
+    Parameters
+    ----------
+    lead : int
+        Steps of delay compensation d (``network.compensate_steps``). The measurement that an
+        exhausted or scheduled plan asks for is due ``lead`` steps before its step H (but not
+        before its step 0), so that its answer, which starts d steps after it, takes over at
+        step H as in the thesis' schedule. 0 (the default): at step H, the thesis' rule.
+    """
+
+    def __init__(self, lead: int = 0) -> None:
         self.plan: Plan | None = None
+        self.next_plan: Plan | None = None
+        self.lead = int(lead)
 
-    def install(self, plan: Plan) -> None:
-        self.plan = plan
+    def install(self, plan: Plan, t: int | None = None) -> None:
+        """Take ``plan``, received at step ``t``.
+
+        With ``t`` None, or ``plan.t <= t`` (a plan for now, or a late one applied from its
+        middle), it is in force at once; otherwise it replaces any waiting plan and takes
+        force at step ``plan.t``.
+        """
+        if t is not None:
+            self.advance(t)
+        if t is None or plan.t <= t:
+            self.plan, self.next_plan = plan, None
+        else:
+            self.next_plan = plan
+
+    def advance(self, t: int) -> None:
+        """Put the waiting plan in force when step ``t`` reaches its start."""
+        if self.next_plan is not None and self.next_plan.t <= t:
+            self.plan, self.next_plan = self.next_plan, None
+
+    @property
+    def waiting(self) -> bool:
+        """A plan has been received that is not in force yet (no measurement is due then)."""
+        return self.next_plan is not None
+
+    def inputs_ahead(self, t: int, d: int, last_u: np.ndarray, fallback: str) -> np.ndarray:
+        """The d inputs the actuator will apply at t .. t+d-1 from the plan in force.
+
+        Where the plan does not cover a step, the declared fallback: ``"hold"`` repeats the
+        input before it (``last_u`` before step t), ``"zero"`` applies zeros.
+
+        Returns
+        -------
+        ndarray, shape (d, m)
+        """
+        prev = np.asarray(last_u, dtype=float)
+        out = []
+        for k in range(d):
+            u = self.input_at(t + k)
+            if u is None:
+                u = prev if fallback == "hold" else np.zeros_like(prev)
+            prev = np.asarray(u, dtype=float)
+            out.append(prev)
+        return np.array(out, dtype=float).reshape(d, prev.shape[0])
 
     def trigger_reason(self, t: int, x: np.ndarray) -> str | None:
         """Why the plant must send a measurement at step ``t`` with state ``x`` (None: it need not).
 
         (2.14): at plan step i = t - t_k >= 1 the sensor sends when the deviation from the
         nominal prediction leaves {e : G_i e <= g_i}; at i = H the plan is exhausted
-        (T_N = empty set), or, for a self-triggered plan, the scheduled instant has come.
+        (T_N = empty set), or, for a self-triggered plan, the scheduled instant has come
+        (``lead`` steps earlier with delay compensation: ours, not the thesis).
         """
         if self.plan is None:
             return REASON_INITIAL
         i = t - self.plan.t
-        if i >= self.plan.horizon:
+        if i >= max(self.plan.horizon - self.lead, 0):
             return REASON_EXHAUSTED if self.plan.kind == TRIGGER_EVENT else REASON_SCHEDULED
         if i >= 1 and not self.plan.deviation_inside(i, x - self.plan.nominal[i]):
             return REASON_THRESHOLD

@@ -39,6 +39,8 @@ class Golden:
     seed : int
     delay_ms, jitter_ms, loss : float
         Network settings passed to ``ncs run`` (0: a perfect network).
+    compensate_steps : int
+        The delay-aware loop's d (``ncs run --compensate-steps``; 0: off).
     """
 
     name: str
@@ -48,6 +50,7 @@ class Golden:
     delay_ms: float = 0.0
     jitter_ms: float = 0.0
     loss: float = 0.0
+    compensate_steps: int = 0
 
     def run_args(self) -> list[str]:
         args = ["run", self.scenario, "--steps", str(self.steps), "--seed", str(self.seed),
@@ -58,6 +61,8 @@ class Golden:
             args += ["--jitter-ms", repr(self.jitter_ms)]
         if self.loss:
             args += ["--loss", repr(self.loss)]
+        if self.compensate_steps:
+            args += ["--compensate-steps", str(self.compensate_steps)]
         return args
 
 
@@ -69,6 +74,9 @@ GOLDENS: tuple[Golden, ...] = (
     Golden("ch2-event", "ch2-event", 300),
     Golden("ch2-event-loss", "ch2-event", 300, seed=1, loss=0.1),
     Golden("ch2-event-delay-loss", "ch2-event", 150, seed=1, delay_ms=3.0, jitter_ms=6.0, loss=0.1),
+    # the delay-aware loop (ours): up to 16 ms of delay against d = 1 step, so some plans are late
+    Golden("ch2-event-comp-delay-loss", "ch2-event", 200, seed=1, delay_ms=4.0, jitter_ms=12.0, loss=0.1,
+           compensate_steps=1),
     Golden("ch2-periodic", "ch2-periodic", 200),
     Golden("ch3-self", "ch3-self", 200),
     Golden("ch3-self-loss", "ch3-self", 200, seed=2, loss=0.1),

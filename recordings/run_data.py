@@ -457,7 +457,9 @@ def messages_from_trajectory(
     for seq, (tk, reason, plan, st) in enumerate(
             zip(traj.trigger_times, traj.trigger_reasons, traj.plans, traj.solve_times_s)):
         ts = int(tk) * dt_ns
-        meas = wire.measurement(seq, int(tk), float(tk), traj.x[tk], reason)
+        # the delay-aware loop's measurements carry the inputs the plant was about to apply
+        ahead = traj.u_ahead[seq] if seq < len(getattr(traj, "u_ahead", ())) else ()
+        meas = wire.measurement(seq, int(tk), float(tk), traj.x[tk], reason, 0, ahead)
         out.append((keys.tx_uplink, ts, meas))
         out.append((keys.rx_uplink, ts, wire.forwarded(meas, 0.0, float(tk), False)))
         pm = wire.plan_message(seq, seq, float(tk), plan)

@@ -397,8 +397,18 @@ def _check_network(rec: _Recording, scn: Scenario, seed: int, network: dict, tol
 
 def _check_controller(rec: _Recording, scn: Scenario, tol: float, incomplete: bool,
                       res: VerifyResult) -> Divergence | None:
-    """Feed the delivered measurements to a fresh controller; compare its plans with tx/downlink."""
-    ctrl = build_controller(scn)
+    """Feed the delivered measurements to a fresh controller; compare its plans with tx/downlink.
+
+    With ``compensate_steps >= 1`` the controller is wrapped as in the controller node
+    (:func:`controller.delay.compensated`) and each measurement's recorded ``u_ahead`` is fed
+    with it.
+    """
+    from controller.delay import DelayCompensated, compensated
+
+    try:
+        ctrl = compensated(scn, build_controller(scn))
+    except ScenarioError as exc:
+        raise RecordingError(f"the recorded scenario does not load: {exc}") from None
     sent_by_answer: dict[int, tuple[str, int, dict]] = {}
     for seq, item in rec.tx["downlink"].items():
         sent_by_answer.setdefault(int(item[2]["answers"]), item)
@@ -411,7 +421,11 @@ def _check_controller(rec: _Recording, scn: Scenario, tol: float, incomplete: bo
         sent = sent_by_answer.get(seq)
         if sent is None and incomplete and pos > last_answered:
             break  # the recording ends before the controller's answer
-        decision = ctrl.step(int(meas["t"]), np.asarray(meas["x"], dtype=float))
+        if isinstance(ctrl, DelayCompensated):
+            decision = ctrl.step(int(meas["t"]), np.asarray(meas["x"], dtype=float),
+                                 np.asarray(meas["u_ahead"], dtype=float).reshape(-1, scn.m))
+        else:
+            decision = ctrl.step(int(meas["t"]), np.asarray(meas["x"], dtype=float))
         if sent is None:
             plan_topic = topic.replace("/rx/uplink/", "/tx/downlink/").replace("/measurement", "/plan")
             return Divergence("controller", when, plan_topic, f"answers={seq}", "no plan", "a plan",
@@ -510,6 +524,15 @@ def _check_plant(rec: _Recording, scn: Scenario, seed: int, network: dict, tel: 
         if d:
             return Divergence("plant", t, mtopic, f"seq={link_seq}.x[{d[0][0]}]", d[1], d[2],
                               f"measurement is not the state x[{t}] of the telemetry")
+        # delay-aware loop: no plan answering this measurement (nor any other) can take force
+        # before t + d, so u_ahead must be exactly the inputs then applied
+        for k, ua in enumerate(meas.get("u_ahead", [])):
+            if t + k >= T:
+                break
+            d = _array_difference(np.asarray(ua, float), u[t + k], tol)
+            if d:
+                return Divergence("plant", t + k, mtopic, f"seq={link_seq}.u_ahead[{k}][{d[0][0]}]", d[1], d[2],
+                                  f"u_ahead is not the input u[{t + k}] the plant applied")
     return None
 
 
