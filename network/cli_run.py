@@ -63,9 +63,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_node(args: argparse.Namespace) -> int:
-    from network.nodes import node_main
+    from network.nodes import exit_node_process, node_main
 
-    return node_main(args)
+    exit_node_process(node_main(args))
+    return 0  # not reached
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:

@@ -939,5 +939,18 @@ def node_main(args: argparse.Namespace) -> int:
             session.close()
 
 
+def exit_node_process(code: int) -> None:
+    """End a node process at once, once its session is closed and its output flushed.
+
+    Interpreter finalisation with Zenoh's native threads and the inbox watchdog still alive
+    aborted a node now and then under load ("FATAL: exception not rethrown", SIGABRT) after
+    it had finished its work; ``os._exit`` skips that finalisation (nothing is left to clean
+    up: the recording is closed and the session too).
+    """
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(node_main(build_node_parser().parse_args()))
+    exit_node_process(node_main(build_node_parser().parse_args()))
