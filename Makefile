@@ -22,8 +22,9 @@ main: $(STAMP)
 	$(NCS) run ch2-event --seed 0 --out $(OUT)
 	$(NCS) run ch2-periodic --seed 0 --out $(OUT)
 	$(NCS) run ch2-event --seed 0 --loss 0.1 --run-id ch2-event-s0-lossy --out $(OUT)
-	$(NCS) verify $(OUT)/ch2-event-s0.mcap $(OUT)/ch2-periodic-s0.mcap $(OUT)/ch2-event-s0-lossy.mcap
-	$(NCS) analyze $(OUT)/ch2-periodic-s0.mcap $(OUT)/ch2-event-s0.mcap $(OUT)/ch2-event-s0-lossy.mcap --plots $(OUT)/plots
+	$(NCS) run ch2-event --seed 0 --delay-ms 4 --loss 0.05 --compensate-steps 1 --run-id ch2-event-s0-delayed --out $(OUT)
+	$(NCS) verify $(OUT)/ch2-event-s0.mcap $(OUT)/ch2-periodic-s0.mcap $(OUT)/ch2-event-s0-lossy.mcap $(OUT)/ch2-event-s0-delayed.mcap
+	$(NCS) analyze $(OUT)/ch2-periodic-s0.mcap $(OUT)/ch2-event-s0.mcap $(OUT)/ch2-event-s0-lossy.mcap $(OUT)/ch2-event-s0-delayed.mcap --plots $(OUT)/plots
 	$(NCS) replay $(OUT)/ch2-periodic-s0.mcap $(OUT)/ch2-event-s0.mcap --rrd $(OUT)/ch2-side-by-side.rrd
 	$(NCS) reproduce ch2 --seeds 0-9
 
