@@ -145,7 +145,7 @@ def compensation_of(scn: Scenario) -> int:
         prediction uses the linear model A, B).
     """
     d = compensate_steps(scn.network)
-    if d and (scn.options.get("_plant_factory") is not None or scn.controller.startswith("ch3-nonlinear")):
+    if d and scn.plant != "linear":
         raise ScenarioError(f"network.{COMPENSATE_KEY} = {d}: the delay-aware loop predicts with the linear "
                             f"model (A, B); scenario {scn.name!r} has a nonlinear plant: use compensate_steps = 0")
     return d

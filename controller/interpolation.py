@@ -238,7 +238,6 @@ def _options(scn: Scenario) -> tuple[str, str, str]:
     reading = opts.pop("terminal_reading", "x-block")
     source = opts.pop("P_source", "solve")
     solver = opts.pop("qp_solver", "daqp")
-    opts.pop("_plant_factory", None)
     if opts:
         raise ScenarioError(f"field 'options.{sorted(opts)[0]}': unknown option for controller '{scn.controller}' "
                             "(known: terminal_reading, P_source, qp_solver)")

@@ -683,11 +683,11 @@ class SelfTriggeredMinMaxMPC:
     def from_scenario(cls, scn, **overrides):
         """From a chapter 3 scenario: options ``beta``, ``h_rule``, ``horizons``, ``K``."""
         opts = dict(scn.options)
-        known = {"beta", "h_rule", "horizons", "K", "_plant_factory", "qp_backend"}
+        known = {"beta", "h_rule", "horizons", "K", "qp_backend"}
         unknown = {k for k in opts if k not in known}
         if unknown:
             raise MinMaxError(f"unknown option(s) {sorted(unknown)} for a chapter 3 scenario "
-                              f"(known: {', '.join(sorted(known - {'_plant_factory'}))})")
+                              f"(known: {', '.join(sorted(known))})")
         horizons = tuple(int(h) for h in opts.get("horizons", range(1, scn.N + 1)))
         if scn.controller in ("ch3-periodic",):
             horizons = (1,)

@@ -136,12 +136,12 @@ class NonlinearMinMaxMPC:
     @classmethod
     def from_scenario(cls, scn):
         o = dict(scn.options)
-        known = {"beta", "h_rule", "horizons", "T", "mu_nominal", "mu_delta", "mu_law", "_plant_factory",
+        known = {"beta", "h_rule", "horizons", "T", "mu_nominal", "mu_delta", "mu_law",
                  "margin", "omega", "terminal_scale"}
         unknown = set(o) - known
         if unknown:
             raise MinMaxError(f"unknown option(s) {sorted(unknown)} for {scn.controller} "
-                              f"(known: {', '.join(sorted(known - {'_plant_factory'}))})")
+                              f"(known: {', '.join(sorted(known))})")
         mu0, dmu = float(o.get("mu_nominal", DEFAULTS["mu_nominal"])), float(o.get("mu_delta", DEFAULTS["mu_delta"]))
         horizons = tuple(int(h) for h in o.get("horizons", range(1, scn.N + 1)))
         if scn.controller == "ch3-nonlinear-periodic":

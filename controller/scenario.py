@@ -48,6 +48,8 @@ class ScenarioError(ValueError):
 
 
 DISTURBANCES = ("uniform", "vertices", "zero")
+# Plant models by name; plant/simulation.py maps each to its constructor (tested to agree).
+PLANT_MODELS = ("linear", "chen-allgower")
 
 
 @dataclass(frozen=True)
@@ -81,6 +83,9 @@ class Scenario:
         ``uniform`` on W, W's ``vertices``, or ``zero``.
     options : dict
         Controller-specific settings, validated by the controller's builder.
+    plant : str
+        The plant model (a name of :data:`PLANT_MODELS`): ``linear`` is (2.1) with A, B;
+        ``chen-allgower`` the nonlinear chapter 3 example (A, B are then its linearisation).
     network : dict
         Network settings (delay, jitter, loss, fallback) for ``ncs run``.
     """
@@ -104,6 +109,7 @@ class Scenario:
     disturbance: str = "uniform"
     options: dict = field(default_factory=dict)
     network: dict = field(default_factory=dict)
+    plant: str = "linear"
 
     @property
     def n(self) -> int:
@@ -132,14 +138,13 @@ class Scenario:
             "x0": arr(self.x0), "steps": self.steps, "seed": self.seed,
             "sampling_period_s": self.sampling_period_s, "disturbance": self.disturbance,
             "options": _jsonable(self.options), "network": _jsonable(self.network),
+            "plant": self.plant,
         }
 
 
 def _jsonable(d: dict) -> dict:
     out = {}
     for k, v in d.items():
-        if k.startswith("_"):
-            continue  # private runtime hooks (e.g. "_plant_factory", a callable) are not data
         if isinstance(v, np.ndarray):
             out[k] = v.tolist()
         elif isinstance(v, dict):
@@ -210,7 +215,7 @@ def _polytope(value: Any, field_name: str, dim: int) -> Polytope:
 
 KNOWN_KEYS = {
     "base", "name", "controller", "A", "B", "X", "U", "W", "gains", "N", "Gamma", "Q", "R",
-    "x0", "steps", "seed", "sampling_period_s", "disturbance", "options", "network",
+    "x0", "steps", "seed", "sampling_period_s", "disturbance", "options", "network", "plant",
 }
 
 
@@ -271,6 +276,9 @@ def scenario_from_mapping(data: dict, base: Scenario | None = None) -> Scenario:
     dist = get("disturbance", "uniform")
     if dist not in DISTURBANCES:
         raise ScenarioError(f"field 'disturbance': one of {', '.join(DISTURBANCES)}, got {dist!r}")
+    plant = get("plant", "linear")
+    if plant not in PLANT_MODELS:
+        raise ScenarioError(f"field 'plant': one of {', '.join(PLANT_MODELS)}, got {plant!r}")
     controller = str(get("controller"))
     if controller not in CONTROLLERS:
         raise ScenarioError(f"field 'controller': one of {', '.join(sorted(CONTROLLERS))}, got {controller!r}")
@@ -288,7 +296,7 @@ def scenario_from_mapping(data: dict, base: Scenario | None = None) -> Scenario:
         name=str(get("name", "custom")), controller=controller, A=A, B=B, X=X, U=U, W=W,
         gains=tuple(gains), N=int(N), Gamma=Gamma, Q=Q, R=R, x0=x0, steps=int(steps),
         seed=int(seed), sampling_period_s=float(dt), disturbance=dist, options=options,
-        network=network,
+        network=network, plant=str(plant),
     )
 
 

@@ -128,7 +128,7 @@ class ChenAllgowerPlant:
 
 
 def plant_from_scenario(scn) -> ChenAllgowerPlant:
-    """The ``_plant_factory`` of the chapter 3 nonlinear scenarios."""
+    """The plant of the scenarios with ``plant = "chen-allgower"`` (plant/simulation.PLANTS)."""
     o = scn.options
     mu0, dmu = float(o.get("mu_nominal", DEFAULTS["mu_nominal"])), float(o.get("mu_delta", DEFAULTS["mu_delta"]))
     return ChenAllgowerPlant(scn.x0, T=float(o.get("T", DEFAULTS["T"])), mu_lo=mu0 - dmu, mu_hi=mu0 + dmu,
@@ -143,12 +143,11 @@ def chen_allgower_scenario(controller: str, **options):
     A, B = linearisation(T, mu0)
     xb, ub, vb = DEFAULTS["x_bound"], DEFAULTS["u_bound"], DEFAULTS["v_bound"]
     opts = {"beta": 5.0, "h_rule": "min", "T": T, "mu_nominal": mu0, "mu_delta": DEFAULTS["mu_delta"],
-            "mu_law": "uniform", "horizons": [1, 2, 3, 4, 5], "omega": DEFAULTS["omega"],
-            "_plant_factory": plant_from_scenario, **options}
+            "mu_law": "uniform", "horizons": [1, 2, 3, 4, 5], "omega": DEFAULTS["omega"], **options}
     return scenario_from_mapping({
         "name": controller, "controller": controller, "A": A.tolist(), "B": B.tolist(),
         "X": {"lower": [-xb, -xb], "upper": [xb, xb]}, "U": {"lower": [-ub], "upper": [ub]},
         "W": {"lower": [-vb, -vb], "upper": [vb, vb]}, "gains": ["lqr"], "N": DEFAULTS["N"], "Gamma": 0.0,
         "Q": [[1.0, 0.0], [0.0, 1.0]], "R": [[1.0]], "x0": DEFAULTS["x0"], "steps": 200, "seed": 0,
-        "sampling_period_s": 0.01, "disturbance": "uniform", "options": opts,
+        "sampling_period_s": 0.01, "disturbance": "uniform", "options": opts, "plant": "chen-allgower",
     })

@@ -48,15 +48,27 @@ class Trajectory:
     fallback_steps: int = 0
 
 
+def _chen_allgower(scn: Scenario):
+    from plant.chen_allgower import plant_from_scenario
+
+    return plant_from_scenario(scn)
+
+
+# The constructors of controller.scenario.PLANT_MODELS.
+PLANTS = {
+    "linear": lambda scn: LinearPlant(scn.A, scn.B, scn.x0),
+    "chen-allgower": _chen_allgower,
+}
+
+
 def make_plant(scn: Scenario, seed: int | None = None):
-    """The plant model of a scenario (linear unless the controller family says otherwise).
+    """The plant model named by the scenario's ``plant`` field.
 
     A plant with parametric uncertainty (plant/chen_allgower.py) draws it from ``seed``, the
     run's seed, so that every place that builds the plant (simulation, plant node, verify)
     gets the same realisation.
     """
-    factory = scn.options.get("_plant_factory")
-    plant = factory(scn) if factory is not None else LinearPlant(scn.A, scn.B, scn.x0)
+    plant = PLANTS[scn.plant](scn)
     if hasattr(plant, "seed_uncertainty"):
         plant.seed_uncertainty(scn.seed if seed is None else seed)
     return plant

@@ -137,13 +137,9 @@ def _short(v: Any, limit: int = 120) -> str:
 def scenario_from_dict(d: dict) -> Scenario:
     """Rebuild a :class:`Scenario` from :meth:`Scenario.to_dict` output (recorded metadata).
 
-    :func:`controller.scenario.scenario_from_mapping` does most of it; two things do not
-    round-trip through it, and are repaired here:
-
-    * ``Gamma`` of a controller without low gains is written as ``[]``, which the mapping reads
-      as a 1x0 matrix; it is the 0x0 matrix;
-    * ``options["_plant_factory"]`` (a callable, so not in the metadata) is restored for the
-      nonlinear chapter 3 families, whose plant is not the linear one.
+    :func:`controller.scenario.scenario_from_mapping` does most of it; one thing does not
+    round-trip through it, and is repaired here: ``Gamma`` of a controller without low gains
+    is written as ``[]``, which the mapping reads as a 1x0 matrix; it is the 0x0 matrix.
 
     Raises
     ------
@@ -157,10 +153,6 @@ def scenario_from_dict(d: dict) -> Scenario:
         scn = scenario_from_mapping(data)
     except ScenarioError as exc:
         raise RecordingError(f"the recorded scenario does not load: {exc}") from None
-    if scn.controller.startswith("ch3-nonlinear"):
-        from plant.chen_allgower import plant_from_scenario
-
-        scn = scn.replace(options={**scn.options, "_plant_factory": plant_from_scenario})
     return scn
 
 

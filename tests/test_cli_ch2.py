@@ -92,3 +92,17 @@ def test_user_toml_scenario_runs(tmp_path):
     assert out.returncode == 0, out.stderr
     r = json.loads(out.stdout)
     assert r["scenario"] == "mine" and r["solves"] == 30
+
+
+def test_every_declared_plant_model_has_a_constructor():
+    from controller.scenario import PLANT_MODELS
+    from plant.simulation import PLANTS
+
+    assert set(PLANTS) == set(PLANT_MODELS)
+
+
+def test_unknown_plant_model_is_exit_2(tmp_path):
+    f = tmp_path / "bad.toml"
+    f.write_text('base = "ch2-event"\nplant = "pendulum"\n')
+    out = ncs("simulate", str(f), "--steps", "5")
+    assert out.returncode == 2 and "field 'plant'" in out.stderr

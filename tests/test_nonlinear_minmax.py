@@ -46,7 +46,7 @@ def test_simulation_reseeds_mu_with_the_run_seed():
     scn = builtin("ch3-nonlinear-periodic")
     plant = make_plant(scn)
     assert isinstance(plant, ChenAllgowerPlant)
-    assert scn.to_dict()["options"].get("_plant_factory") is None  # not data: left out
+    assert scn.plant == "chen-allgower" and scn.to_dict()["plant"] == "chen-allgower"
 
 
 def test_rollout_sensitivities_match_finite_differences(ctrl):
