@@ -9,6 +9,7 @@ TOML layout (every key optional except where a built-in base is absent)::
     base = "ch2-event"            # start from a built-in and override
     name = "my-plant"
     controller = "event"          # see CONTROLLERS
+    plant = "linear"              # linear | chen-allgower (see PLANT_MODELS)
     A = [[1.1, 1.0], [0.0, 1.3]]
     B = [[1.0], [1.0]]
     X = { lower = [-30, -10], upper = [30, 10] }      # or { H = [[...]], h = [...] }
