@@ -348,7 +348,7 @@ def summary_from_recording(rec: Recording, scn: Scenario, seed: int) -> dict:
         infeasible_solves=sum(1 for p in plans if p["plan"]["status"] != "optimal"),
         terminal_reading=ctrl_report.get("terminal_reading", scn.options.get("terminal_reading")),
         solve_times_s=[float(d["data"]["solve_time_s"]) for d in diags],
-        horizons=[len(p["plan"]["inputs"]) for p in plans] if scn.controller not in ("event", "periodic") else None,
+        horizons=[p["plan"]["sample_after"] for p in plans] if scn.controller not in ("event", "periodic") else None,
     ) if T else {"scenario": scn.name, "controller": scn.controller, "seed": seed, "steps": 0}
     links = reports.get("shim", {}).get("links", {})
     out["transmissions"] = {
@@ -363,6 +363,7 @@ def summary_from_recording(rec: Recording, scn: Scenario, seed: int) -> dict:
                      "shim": sum(links.get(k, {}).get("rejected", 0) for k in ("uplink", "downlink")),
                      "recorder": len(rec.on("recorder/event"))},
         "mode": rec.metadata.get("mode"),
+        "compensate_steps": int(scn.network.get("compensate_steps", 0)),
     }
     out["recording_complete"] = rec.complete
     return out

@@ -136,6 +136,7 @@ def network_summary(run: RunData) -> dict:
         "unexpected": count("plant", "unexpected"),
         "rejected": {node: count(node, "rejected") for node in ("plant", "controller", "shim", "recorder")},
         "mode": run.metadata.get("mode"),
+        "compensate_steps": int((run.scenario.get("network") or {}).get("compensate_steps", 0)),
     }
 
 

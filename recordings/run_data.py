@@ -363,16 +363,22 @@ class _Builder:
         times = [msg.step for msg in delivered]
         why = [msg.reason for msg in delivered]
         solve_times = self._solve_times()
+        # A plan belongs to the run when the measurement it answers does: with the delay-aware
+        # loop (network.compensate_steps) a plan starts after its measurement, possibly at T.
+        measured_at = {msg.seq: msg.step for msg in links["uplink"]}
+
+        def answered_step(tx: dict) -> int:
+            return measured_at.get(int(tx["answers"]), int(tx["plan"]["t"]))
+
         plans, st = [], []
         for seq in sorted(self.tx["downlink"]):
             tx = self.tx["downlink"][seq]
-            plan = plan_from_wire(tx["plan"], n, m)
-            if plan.t >= T:
+            if answered_step(tx) >= T:
                 continue
-            plans.append(plan)
+            plans.append(plan_from_wire(tx["plan"], n, m))
             st.append(solve_times.get(seq, math.nan))
         beyond = sum(1 for msg in links["uplink"] if msg.step >= T) + \
-            sum(1 for tx in self.tx["downlink"].values() if int(tx["plan"]["t"]) >= T)
+            sum(1 for tx in self.tx["downlink"].values() if answered_step(tx) >= T)
         if beyond:
             problems.append(f"{beyond} measurement(s) and plan(s) after the intact prefix were left out")
         answered = {int(tx["answers"]) for tx in self.tx["downlink"].values()}

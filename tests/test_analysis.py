@@ -203,15 +203,19 @@ WALL_CLOCK_KEYS = {"pids", "wall_s"}  # the only keys of `ncs run --json` a reco
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("network", [[], ["--loss", "0.2", "--delay-ms", "3", "--jitter-ms", "4"]],
-                         ids=["perfect-network", "lossy-delayed-network"])
-def test_ncs_analyze_json_equals_what_ncs_run_json_printed(network, tmp_path, capsys):
+@pytest.mark.parametrize("scenario, network", [
+    ("ch2-event", []),
+    ("ch2-event", ["--loss", "0.2", "--delay-ms", "3", "--jitter-ms", "4"]),
+    ("ch2-event", ["--delay-ms", "4", "--compensate-steps", "1"]),
+    ("ch3-self", []),  # self-triggered: the H* of every decision is in both summaries
+], ids=["perfect-network", "lossy-delayed-network", "compensated-delay", "self-triggered"])
+def test_ncs_analyze_json_equals_what_ncs_run_json_printed(scenario, network, tmp_path, capsys):
     import subprocess
     import sys
     from pathlib import Path
 
     ncs = Path(sys.executable).parent / "ncs"
-    res = subprocess.run([str(ncs), "run", "ch2-event", "--steps", "40", "--json", "--out", str(tmp_path), *network],
+    res = subprocess.run([str(ncs), "run", scenario, "--steps", "40", "--json", "--out", str(tmp_path), *network],
                          capture_output=True, text=True, timeout=240)
     assert res.returncode == 0, res.stderr[-2000:]
     printed = json.loads(res.stdout)
