@@ -19,7 +19,10 @@ example"):
   only the x-block of z(N) by ``⊕_p lambda_p F^p_N`` (the error that actually enters x(N); the
   partition errors are an artefact of the augmented description), which is feasible and
   gives the closed loop the thesis reports. ``"literal"`` and ``"none"`` are selectable;
-  every plan and run reports which one was used.
+  every plan and run reports which one was used. The x-block reading does not guarantee that
+  the true z(N) lies in Z_f, so recursive feasibility under it is shown by measurement for
+  this example (no violation or infeasible solve over seeds, vertex and adversarial
+  disturbances, random feasible x(0)), not proved; "none" gives the same closed loop here.
 * Trigger sets (2.17): ``T_i = 𝒜^{-1}(F0_{i+1}(Λ*) ⊖ (W × λ_1* W × ...))``. Since
   F^p_{i+1} = W ⊕ Φ_p F^p_i, ⊕_p λ_p W = W (Σ λ_p = 1, W convex) and (S ⊕ W) ⊖ W = S, the
   test "(e, λ_1 e, ..., λ_v e) ∈ T_i" is exactly: ``A e ∈ ⊕_p λ_p Φ_p F^p_i`` and, for each
@@ -521,7 +524,10 @@ class InterpolationMPC:
         status = res.info.status
         if status not in ("solved",):
             return status, None, None, int(res.info.iter)
+        # snap OSQP's near-zero weights to 0: a λ_p of 1e-11 would switch on the p-block of
+        # the trigger test (2.17) and make trigger times depend on the solver's round-off
         lam = np.clip(res.x, 0.0, 1.0)
+        lam[lam < 1e-9] = 0.0
         # Guard against a polished point that is infeasible beyond tolerance.
         viol = np.max(np.concatenate([qp.A_in @ lam - qp.b_in, [lam.sum() - 1.0]]))
         if viol > 1e-6 * max(1.0, np.max(np.abs(qp.b_in))):

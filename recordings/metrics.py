@@ -19,7 +19,11 @@ def performance_index(x: np.ndarray, u: np.ndarray, Q: np.ndarray, R: np.ndarray
 
 
 def constraint_violations(x: np.ndarray, u: np.ndarray, X: Polytope, U: Polytope, tol: float = 1e-7) -> int:
-    """Number of steps t at which x(t) is outside X or u(t) is outside U."""
+    """Number of steps t < T at which x(t) is outside X or u(t) is outside U.
+
+    x(T), the state after the last input, is not counted: it is the state the run hands on,
+    and Jp (also over t < T) does not weigh it either.
+    """
     T = u.shape[0]
     bad_x = ~X.contains(x[:T], tol=tol)
     bad_u = ~U.contains(u, tol=tol)
