@@ -87,16 +87,7 @@ def relay_loop(size: int = 8192, n: int = 1000) -> dict:
         ready.recv()
         ready.recv()
         time.sleep(0.2)
-        payload = b"x" * size
-        for _ in range(100):
-            pub.put(payload)
-            sub.recv()
-        ts = np.empty(n)
-        for i in range(n):
-            t = time.perf_counter()
-            pub.put(payload)
-            sub.recv()
-            ts[i] = time.perf_counter() - t
+        stats = _timed_round_trips(pub, sub, b"x" * size, n)
         pub.put(b"")
         for k in kids:
             k.wait(timeout=10)
@@ -106,6 +97,20 @@ def relay_loop(size: int = 8192, n: int = 1000) -> dict:
                 k.kill()
                 k.wait(timeout=5)
         session.close()
+    return stats
+
+
+def _timed_round_trips(pub, sub, payload: bytes, n: int) -> dict:
+    """Median and p99 (us) of ``n`` put-then-receive round trips, after 100 warm-up ones."""
+    for _ in range(100):
+        pub.put(payload)
+        sub.recv()
+    ts = np.empty(n)
+    for i in range(n):
+        t = time.perf_counter()
+        pub.put(payload)
+        sub.recv()
+        ts[i] = time.perf_counter() - t
     return {"median": float(np.median(ts) * 1e6), "p99": float(np.percentile(ts, 99) * 1e6)}
 
 
@@ -123,17 +128,7 @@ def ping_pong(sizes: tuple[int, ...] = (64, 8192), n: int = 2000) -> dict[int, d
         time.sleep(0.1)
         out = {}
         for size in sizes:
-            payload = b"x" * size
-            for _ in range(100):  # warm-up
-                pub.put(payload)
-                sub.recv()
-            ts = np.empty(n)
-            for i in range(n):
-                t = time.perf_counter()
-                pub.put(payload)
-                sub.recv()
-                ts[i] = time.perf_counter() - t
-            out[size] = {"median": float(np.median(ts) * 1e6), "p99": float(np.percentile(ts, 99) * 1e6)}
+            out[size] = _timed_round_trips(pub, sub, b"x" * size, n)
         pub.put(b"")
         child.wait(timeout=10)
     finally:
