@@ -53,6 +53,7 @@ import scipy.linalg
 import scipy.sparse as sp
 from scipy.optimize import linprog
 
+from controller.errors import DesignError
 from controller.invariant import maximal_rpi, spectral_radius
 from controller.plan import TRIGGER_EVENT, TRIGGER_SCHEDULED, Decision, Plan
 from controller.polytope import Polytope, SetError, Zonotope, box_as_zonotope, cartesian_power
@@ -70,10 +71,6 @@ THESIS_P = np.array([
     [-398.4, -1368.3, 495.4, 1842.4],
 ])
 THESIS_SIGMA = 8186.2
-
-
-class DesignError(ValueError):
-    """The offline design failed (gain not stabilising, LMI infeasible, no invariant set)."""
 
 
 def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:

@@ -57,6 +57,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 from scipy.optimize import linprog
 
+from controller.errors import RunError
 from controller.invariant import maximal_rpi
 from controller.plan import TRIGGER_SCHEDULED, Decision, Plan
 from controller.polytope import Polytope
@@ -65,7 +66,7 @@ H_RULES = ("min", "threshold", "excess")
 QP_BACKENDS = ("osqp", "daqp")
 
 
-class MinMaxError(RuntimeError):
+class MinMaxError(RunError):
     """The min-max design or an online solve failed; the message says what to change."""
 
 
@@ -777,12 +778,12 @@ class SelfTriggeredMinMaxMPC:
         return Polytope.from_vertices(pts)
 
     def design_report(self) -> dict:
-        """Terminal ingredients and region-of-attraction areas (see controller.ch3_report)."""
-        from controller.ch3_report import design_report
+        """Terminal ingredients and region-of-attraction areas (see recordings.report_ch3)."""
+        from recordings.report_ch3 import design_report
 
         return design_report(self)
 
     def design_figures(self, out_dir) -> list:
-        from controller.ch3_report import design_figures
+        from recordings.report_ch3 import design_figures
 
         return design_figures(self, out_dir)

@@ -54,7 +54,7 @@ from controller.minmax import (
 )
 from controller.plan import TRIGGER_SCHEDULED, Decision, Plan
 from controller.polytope import Polytope
-from plant.chen_allgower import DEFAULTS, chen_allgower_step, linearisation
+from controller.chen_allgower import DEFAULTS, chen_allgower_step, linearisation
 
 
 

@@ -26,11 +26,9 @@ import numpy as np
 from scipy.optimize import linprog
 from scipy.spatial import ConvexHull, HalfspaceIntersection, QhullError
 
+from controller.errors import SetError
+
 TOL = 1e-9
-
-
-class SetError(ValueError):
-    """A set operation that cannot be carried out (empty set, unbounded LP, bad shapes)."""
 
 
 def _lp_max(c: np.ndarray, H: np.ndarray, h: np.ndarray) -> float:

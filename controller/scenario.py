@@ -41,14 +41,15 @@ from typing import Any, Callable
 
 import numpy as np
 
+from controller.chen_allgower import chen_allgower_mapping
+from controller.errors import ScenarioError
 from controller.polytope import Polytope, SetError
 
 
-class ScenarioError(ValueError):
-    """A scenario that is malformed or inconsistent; the message names the field."""
-
-
 DISTURBANCES = ("uniform", "vertices", "zero")
+# Controller families by name; controller/registry.py maps each to its class (tested to agree).
+CONTROLLER_FAMILIES = ("event", "periodic", "ch3-self", "ch3-periodic", "ch3-tube-self",
+                       "ch3-nonlinear-self", "ch3-nonlinear-periodic")
 # Plant models by name; plant/simulation.py maps each to its constructor (tested to agree).
 PLANT_MODELS = ("linear", "chen-allgower")
 
@@ -61,7 +62,7 @@ class Scenario:
     ----------
     name : str
     controller : str
-        Controller family (a key of :data:`CONTROLLERS`).
+        Controller family (a name of :data:`CONTROLLER_FAMILIES`).
     A, B : ndarray, shapes (n, n), (n, m)
     X, U, W : Polytope
         State, input and disturbance sets.
@@ -281,8 +282,9 @@ def scenario_from_mapping(data: dict, base: Scenario | None = None) -> Scenario:
     if plant not in PLANT_MODELS:
         raise ScenarioError(f"field 'plant': one of {', '.join(PLANT_MODELS)}, got {plant!r}")
     controller = str(get("controller"))
-    if controller not in CONTROLLERS:
-        raise ScenarioError(f"field 'controller': one of {', '.join(sorted(CONTROLLERS))}, got {controller!r}")
+    if controller not in CONTROLLER_FAMILIES:
+        raise ScenarioError(f"field 'controller': one of {', '.join(sorted(CONTROLLER_FAMILIES))}, "
+                            f"got {controller!r}")
     options = dict(getattr(base, "options", {}) if base else {})
     if "options" in data:
         if not isinstance(data["options"], dict):
@@ -373,10 +375,9 @@ def _ch3(controller: str, beta: float) -> Callable[[], Scenario]:
 
 def _ch3_nonlinear(controller: str) -> Callable[[], Scenario]:
     def make() -> Scenario:
-        from plant.chen_allgower import chen_allgower_scenario
-
         # the periodic baseline is the standard min-max (beta = 1), SPEC
-        return chen_allgower_scenario(controller, beta=1.0 if controller.endswith("periodic") else 5.0)
+        return scenario_from_mapping(chen_allgower_mapping(controller,
+                                                           beta=1.0 if controller.endswith("periodic") else 5.0))
     return make
 
 
@@ -388,44 +389,3 @@ register_builtin("ch3-nonlinear-self", "Ch. 3 (ours): self-triggered min-max MPC
                  _ch3_nonlinear("ch3-nonlinear-self"))
 register_builtin("ch3-nonlinear-periodic", "Ch. 3 (ours): periodic min-max MPC, Chen-Allgower system",
                  _ch3_nonlinear("ch3-nonlinear-periodic"))
-
-
-# -- controllers ----------------------------------------------------------------------------
-def _build_ch2(scn: Scenario):
-    from controller.interpolation import InterpolationMPC
-
-    return InterpolationMPC.from_scenario(scn)
-
-
-def _build_ch3(scn: Scenario):
-    from controller.minmax import SelfTriggeredMinMaxMPC
-
-    return SelfTriggeredMinMaxMPC.from_scenario(scn)
-
-
-def _build_ch3_tube(scn: Scenario):
-    from controller.tube_self import TubeSelfTriggeredMPC
-
-    return TubeSelfTriggeredMPC.from_scenario(scn)
-
-
-def _build_ch3_nonlinear(scn: Scenario):
-    from controller.nonlinear_minmax import NonlinearMinMaxMPC
-
-    return NonlinearMinMaxMPC.from_scenario(scn)
-
-
-CONTROLLERS: dict[str, Callable[[Scenario], Any]] = {
-    "event": _build_ch2,
-    "periodic": _build_ch2,
-    "ch3-self": _build_ch3,
-    "ch3-periodic": _build_ch3,
-    "ch3-tube-self": _build_ch3_tube,
-    "ch3-nonlinear-self": _build_ch3_nonlinear,
-    "ch3-nonlinear-periodic": _build_ch3_nonlinear,
-}
-
-
-def build_controller(scn: Scenario):
-    """The controller object of a scenario (same object in simulation, process and replay)."""
-    return CONTROLLERS[scn.controller](scn)

@@ -15,7 +15,7 @@ baselines), so this is the parameterised version SPEC describes:
 
 The Mayne-type variant with a fixed invariant tube (it needs the known initial error fed back
 through the open-loop phase, SPEC) exists only as a region of attraction:
-:func:`controller.ch3_report.mayne_feasible_set`; there is no controller for it.
+:func:`recordings.report_ch3.mayne_feasible_set`; there is no controller for it.
 """
 
 from __future__ import annotations

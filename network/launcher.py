@@ -35,19 +35,20 @@ from pathlib import Path
 
 import numpy as np
 
+from controller.errors import RunError
 from controller.scenario import Scenario
 from network import messages as wire
 from network.keys import Keys, check_run_id
 from network.messages import MessageError
-from network.nodes import resolve_run
-from network.session import SessionError, free_port, open_session, tcp
+from network.nodes.runtime import resolve_run
+from network.session import free_port, open_session, tcp
 from recordings.mcap_io import Recording, plant_trajectory, read_recording
 from recordings.metrics import run_summary
 
 ORDER = ("recorder", "shim", "controller", "plant")
 
 
-class RunFailed(RuntimeError):
+class RunFailed(RunError):
     """A node died or hung; ``node`` names it, ``recording`` is the (partial) MCAP path."""
 
     def __init__(self, message: str, node: str, recording: Path | None, summary: dict | None = None) -> None:

@@ -21,6 +21,7 @@ import jsonschema
 import numpy as np
 import orjson
 
+from controller.errors import InputError
 from controller.plan import Plan
 
 
@@ -30,7 +31,7 @@ from controller.plan import Plan
 FORMAT_VERSION = 3
 
 
-class MessageError(ValueError):
+class MessageError(InputError):
     """A message that is not valid JSON, fails its schema, or has the wrong dimensions."""
 
 

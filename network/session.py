@@ -16,10 +16,12 @@ import time
 
 import zenoh
 
+from controller.errors import InputError
+
 LOOPBACK = "127.0.0.1"
 
 
-class SessionError(RuntimeError):
+class SessionError(InputError):
     """A Zenoh session that could not be opened or connected (bad endpoint, port in use)."""
 
 

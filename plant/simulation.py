@@ -26,7 +26,8 @@ from typing import Callable
 import numpy as np
 
 from controller.plan import Decision, Plan
-from controller.scenario import Scenario, build_controller
+from controller.scenario import Scenario
+from controller.registry import build_controller
 from plant.disturbance import Disturbance
 from plant.models import LinearPlant
 from plant.plan_buffer import PlanBuffer

@@ -41,6 +41,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 from scipy.spatial import ConvexHull, HalfspaceIntersection, QhullError
 
+from controller.errors import RunError
 from controller.polytope import Polytope, SetError
 from recordings.run_data import LINKS, STATUS_DELIVERED, STATUS_DROPPED, LinkMessage, RunData, is_event_plan
 
@@ -510,7 +511,7 @@ def export_rrd(
 
 
 # -- headless screenshots ----------------------------------------------------------------------
-class ScreenshotError(RuntimeError):
+class ScreenshotError(RunError):
     """The headless viewer could not render (usually: no Vulkan driver installed)."""
 
 

@@ -19,7 +19,7 @@ as :mod:`recordings.mcap_io` yields them in file order, and checks four things:
 
 The result is a :class:`VerifyResult` holding the first divergence of each check; its
 :attr:`~VerifyResult.first` is the earliest in virtual time: time, topic, field, recorded
-value, replayed value. Pure: no I/O (the CLI, :mod:`recordings.cli_verify`, reads the file).
+value, replayed value. Pure: no I/O (the CLI, :mod:`network.cli.verify`, reads the file).
 """
 
 from __future__ import annotations
@@ -31,7 +31,9 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from controller.scenario import Scenario, ScenarioError, build_controller, scenario_from_mapping
+from controller.errors import InputError
+from controller.scenario import Scenario, ScenarioError, scenario_from_mapping
+from controller.registry import build_controller
 from network.messages import FORMAT_VERSION, plan_to_wire
 from network.shim import links_from_network
 
@@ -47,7 +49,7 @@ CHECKS = ("recording", "network", "controller", "plant")
 LINKS = ("uplink", "downlink")
 
 
-class RecordingError(ValueError):
+class RecordingError(InputError):
     """A recording that cannot be verified at all (no metadata, unknown format version)."""
 
 

@@ -8,7 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from controller.scenario import build_controller, builtin
+from controller.scenario import builtin
+
+from controller.registry import build_controller
 from network import messages as wire
 from network.keys import Keys
 from plant.simulation import simulate, summarize
@@ -234,7 +236,7 @@ GOLDEN = sorted((Path(__file__).resolve().parent.parent / "recordings" / "golden
 def test_golden_recordings_recount_to_the_nodes_own_counters(path):
     """Transmissions, drops, fallbacks and resends recounted from the messages agree with the
     final reports the shim and the plant recorded (a disagreement would be listed)."""
-    from recordings.cli_replay import load_run
+    from network.cli.replay import load_run
 
     a = analyze(load_run(path))
     assert a["intact"], a["problems"]

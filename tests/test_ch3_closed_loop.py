@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from controller.minmax import MinMaxSettings, SelfTriggeredMinMaxMPC
-from controller.scenario import build_controller, builtin
+from controller.scenario import builtin
+from controller.registry import build_controller
 from plant.simulation import simulate, summarize
 
 

@@ -12,7 +12,8 @@ import pytest
 
 from controller.delay import DelayCompensated, compensated, compensate_steps, predict_state
 from controller.plan import Decision, Plan
-from controller.scenario import ScenarioError, build_controller, load_scenario
+from controller.scenario import ScenarioError, load_scenario
+from controller.registry import build_controller
 from network import messages as wire
 from network.messages import MessageError
 from plant.plan_buffer import PlanBuffer
@@ -192,7 +193,7 @@ def test_run_without_delay_equals_simulate_with_the_same_compensation(tmp_path):
 @pytest.mark.timeout(240)
 def test_verify_re_drives_a_compensated_run_with_delay_and_loss(tmp_path):
     from network.launcher import RunConfig, run
-    from recordings.cli_verify import verify_file
+    from network.cli.verify import verify_file
 
     got = run(RunConfig(scenario="ch2-event", seed=1, steps=300, out=str(tmp_path), watchdog_s=30.0,
                         network={"compensate_steps": 1, "delay_ms": 4.0, "jitter_ms": 12.0, "loss": 0.1}))
@@ -218,7 +219,7 @@ def test_one_step_of_compensation_keeps_the_loop_bounded_under_a_4_ms_delay(tmp_
 def _golden(name: str) -> tuple[list, dict]:
     import copy
 
-    from recordings.cli_verify import recording_format_version
+    from network.cli.verify import recording_format_version
     from recordings.make_golden import GOLDEN_DIR
     from recordings.mcap_io import read_recording
 

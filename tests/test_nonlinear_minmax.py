@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controller.scenario import build_controller, builtin
+from controller.scenario import builtin
+
+from controller.registry import build_controller
 from plant.chen_allgower import ChenAllgowerPlant, chen_allgower_scenario, chen_allgower_step
 from plant.simulation import make_plant, simulate, summarize
 

@@ -284,7 +284,7 @@ GOLDEN_DELAY_LOSS = Path(__file__).resolve().parent.parent / "recordings" / "gol
 
 @pytest.mark.skipif(not GOLDEN_DELAY_LOSS.exists(), reason="golden recording ch2-event-delay-loss.mcap not present")
 def test_replay_of_a_lossy_delayed_recording_holds_its_delays_drops_and_delivery_times(tmp_path):
-    from recordings.cli_replay import load_run
+    from network.cli.replay import load_run
     from recordings.mcap_io import read_recording
 
     rec = read_recording(GOLDEN_DELAY_LOSS)

@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 from controller.plan import Decision, Plan
-from controller.scenario import build_controller, load_scenario
+from controller.scenario import load_scenario
+from controller.registry import build_controller
 from network.launcher import RunConfig, RunFailed, run
 from network.shim import links_from_network
 from plant.simulation import simulate, summarize

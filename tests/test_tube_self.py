@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from controller.minmax import MinMaxSettings
-from controller.scenario import build_controller, builtin
+from controller.scenario import builtin
+from controller.registry import build_controller
 from controller.tube_self import TubeSelfTriggeredMPC
 from plant.simulation import simulate, summarize
 
@@ -52,7 +53,7 @@ def test_tube_sampling_rule_is_a_parameter(pair):
 
 
 def test_mayne_type_tube_region_is_strictly_smaller_and_inside_the_tightening_one(pair):
-    from controller.ch3_report import mayne_feasible_set, mayne_tube
+    from recordings.report_ch3 import mayne_feasible_set, mayne_tube
 
     mm, _ = pair
     Z = mayne_tube(mm)

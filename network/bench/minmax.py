@@ -1,6 +1,6 @@
 """Benchmark (printed, not a timed test): one self-triggered min-max decision, all H.
 
-Run ``python -m controller.bench_minmax``. Compares, in the same run and on the same states,
+Run ``python -m network.bench.minmax``. Compares, in the same run and on the same states,
 
 * the online solver of :mod:`controller.minmax` (constraint generation on small dense QPs,
   DAQP by default or OSQP with ``--backend osqp``, exact worst case by the split cost), and
@@ -18,7 +18,8 @@ import time
 import numpy as np
 
 from controller.minmax import solve_all_rows_cvxpy
-from controller.scenario import build_controller, builtin
+from controller.scenario import builtin
+from controller.registry import build_controller
 
 
 def main(samples: int = 20, seed: int = 0, backend: str = "daqp") -> dict:

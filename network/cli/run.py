@@ -14,7 +14,7 @@ def _network_overrides(args: argparse.Namespace) -> dict:
         try:
             net.update(json.loads(args.network_json))
         except json.JSONDecodeError as exc:
-            from network.cli import UsageError
+            from controller.errors import UsageError
 
             raise UsageError(f"--network-json: not JSON ({exc})") from None
     for flag, key in (("delay_ms", "delay_ms"), ("jitter_ms", "jitter_ms"), ("loss", "loss"),
@@ -29,7 +29,7 @@ def _network_overrides(args: argparse.Namespace) -> dict:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from network.cli import UsageError
+    from controller.errors import UsageError
     from network.launcher import RunConfig, RunFailed, run
     from network.session import SessionError
 
@@ -70,7 +70,7 @@ def _cmd_node(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from network.bench_run import main as bench_main
+    from network.bench.run import main as bench_main
 
     return bench_main(args)
 

@@ -1,6 +1,6 @@
 """Benchmark (printed): replay time of recordings of 10^3, 10^4 and 10^5 steps.
 
-``python -m recordings.bench_replay [--steps 1000 10000 100000] [--base 1000]``
+``python -m network.bench.replay [--steps 1000 10000 100000] [--base 1000]``
 
 A run of the thesis' event-triggered controller (``ch2-event``, seed 0) is simulated once for
 ``--base`` steps and tiled to each length (plans and trigger instants shifted), so every length
@@ -100,7 +100,7 @@ def bench(steps_list: list[int], base: int) -> list[dict]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m recordings.bench_replay", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m network.bench.replay", description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, nargs="+", default=[1000, 10_000, 100_000])
     ap.add_argument("--base", type=int, default=1000, help="steps actually simulated (then tiled)")
     args = ap.parse_args(argv)

@@ -2,8 +2,9 @@
 
 Each verb lives in the module that owns its subject and exposes ``register(subparsers)``,
 which adds its sub-parser and sets ``func`` (a callable taking the parsed args and returning
-an exit status). Errors a user can act on (:class:`UsageError`, ``ScenarioError``, set and
-solver errors) become one line on stderr and exit status 2; a run that failed returns 1.
+an exit status). Every error the project raises derives from :class:`controller.errors.NcsError`; the CLI
+catches that root alone and prints one line: bad input (:class:`~controller.errors.InputError`)
+exits 2, a failed design, run or check (:class:`~controller.errors.RunError`) exits 1.
 """
 
 from __future__ import annotations
@@ -12,20 +13,15 @@ import argparse
 import importlib
 import sys
 
-from controller.polytope import SetError
-from controller.scenario import ScenarioError
+from controller.errors import NcsError, UsageError
 
 # Modules that contribute verbs, in the order they appear in --help.
 VERB_MODULES = [
-    "controller.cli_verbs",
-    "recordings.cli_verify",
-    "recordings.cli_replay",
-    "network.cli_run",
+    "network.cli.design",
+    "network.cli.verify",
+    "network.cli.replay",
+    "network.cli.run",
 ]
-
-
-class UsageError(ValueError):
-    """Bad command-line input (exit status 2)."""
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -62,13 +58,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (UsageError, ScenarioError, SetError) as exc:
+    except NcsError as exc:
         print(f"ncs {args.verb}: error: {exc}", file=sys.stderr)
-        return 2
+        return exc.exit_status
     except KeyboardInterrupt:
         print(f"ncs {args.verb}: interrupted", file=sys.stderr)
         return 130
 
-
-if __name__ == "__main__":
-    sys.exit(main())

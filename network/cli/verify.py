@@ -17,7 +17,7 @@ import json
 import sys
 from pathlib import Path
 
-from network.cli import UsageError
+from controller.errors import UsageError
 from recordings.verify import RecordingError, VerifyResult, verify_messages
 
 

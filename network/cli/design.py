@@ -19,10 +19,10 @@ CH2 = ("event", "periodic")
 def _report_module(scn):
     """The report module of a scenario's controller family (chapter 2 or chapter 3)."""
     if scn.controller in CH2:
-        from controller import ch2_report
+        from recordings import report_ch2 as ch2_report
 
         return ch2_report
-    from controller import ch3_report
+    from recordings import report_ch3 as ch3_report
 
     return ch3_report
 
@@ -40,7 +40,7 @@ def _scenario(args: argparse.Namespace):
     scn = load_scenario(args.scenario)
     if getattr(args, "steps", None) is not None:
         if args.steps < 1:
-            from network.cli import UsageError
+            from controller.errors import UsageError
 
             raise UsageError("--steps must be a positive integer")
         scn = scn.replace(steps=args.steps)
@@ -56,12 +56,12 @@ def _json_default(o):
 
 
 def _design(args: argparse.Namespace) -> int:
-    from controller.scenario import build_controller
+    from controller.registry import build_controller
 
     scn = _scenario(args)
     ctrl = build_controller(scn)
     if scn.controller in CH2:
-        from controller import ch2_report
+        from recordings import report_ch2 as ch2_report
 
         report = ch2_report.design_report(ctrl.design)
         figures = (lambda out: ch2_report.design_figures(ctrl.design, out))
@@ -82,7 +82,7 @@ def _design(args: argparse.Namespace) -> int:
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    from controller.scenario import build_controller
+    from controller.registry import build_controller
     from network.cli import parse_seeds
     from plant.simulation import simulate, summarize
 
@@ -114,17 +114,18 @@ def _simulate(args: argparse.Namespace) -> int:
 
 def _reproduce(args: argparse.Namespace) -> int:
     from controller.scenario import load_scenario
-    from network.cli import UsageError, parse_seeds
+    from controller.errors import UsageError
+    from network.cli import parse_seeds
 
     seeds = parse_seeds(args.seeds)
     if args.chapter == "ch2":
-        from controller.ch2_report import reproduce_ch2
+        from recordings.report_ch2 import reproduce_ch2
 
         scn = load_scenario("ch2-event")
         with _progress(2 * len(seeds), "Table 2.1") as bar:
             result = reproduce_ch2(scn, seeds, progress=bar.update)
     elif args.chapter == "ch3":
-        from controller.ch3_report import reproduce_ch3
+        from recordings.report_ch3 import reproduce_ch3
 
         betas = [float(b) for b in args.betas.split(",")] if args.betas else [1.0, 2.0, 5.0, 10.0]
         with _progress(0, "chapter 3") as bar:
@@ -140,7 +141,7 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from controller.bench_ch2 import bench_decision
+    from network.bench.decision import bench_decision
 
     result = bench_decision(repeats=args.repeats)
     if args.json:

@@ -13,7 +13,7 @@ All measured in the same invocation, on the same machine:
 
 The aim (issue 3): a step without a transmission costs about what it costs in ``simulate``;
 a step with one costs no more than three round trips plus the controller's decision.
-Usage: ``ncs bench-run [SCENARIO] [--steps T]`` or ``python -m network.bench_run``.
+Usage: ``ncs bench-run [SCENARIO] [--steps T]`` or ``python -m network.bench.run``.
 """
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ def relay_loop(size: int = 8192, n: int = 1000) -> dict:
     ready = session.declare_subscriber("bench/ready/*")
     pub = publisher(session, "bench/tx/up")
     root = Path(__file__).resolve().parent.parent
-    kids = [subprocess.Popen([sys.executable, "-m", "network.bench_run", "--relay", role, str(p0), str(p1)], cwd=root)
+    kids = [subprocess.Popen([sys.executable, "-m", "network.bench.run", "--relay", role, str(p0), str(p1)], cwd=root)
             for role in ("shim", "controller")]
     try:
         ready.recv()
@@ -121,7 +121,7 @@ def ping_pong(sizes: tuple[int, ...] = (64, 8192), n: int = 2000) -> dict[int, d
     sub = session.declare_subscriber("bench/pong")
     ready = session.declare_subscriber("bench/ready")
     pub = publisher(session, "bench/ping")
-    child = subprocess.Popen([sys.executable, "-m", "network.bench_run", "--pong", str(port)],
+    child = subprocess.Popen([sys.executable, "-m", "network.bench.run", "--pong", str(port)],
                              cwd=Path(__file__).resolve().parent.parent)
     try:
         ready.recv()
@@ -142,7 +142,7 @@ def ping_pong(sizes: tuple[int, ...] = (64, 8192), n: int = 2000) -> dict[int, d
 def simulate_steps(scenario: str, steps: int, factory: str | None) -> dict:
     """Per-step wall time of the single-process loop, with and without a solve."""
     from controller.scenario import load_scenario
-    from network.nodes import load_factory
+    from network.nodes.runtime import load_factory
     from plant.simulation import simulate
 
     scn = load_scenario(scenario)
@@ -175,7 +175,7 @@ def run_steps(scenario: str, steps: int, factory: str | None) -> dict:
 
 def main(args: argparse.Namespace | None = None) -> int:
     if args is None:
-        p = argparse.ArgumentParser(prog="python -m network.bench_run")
+        p = argparse.ArgumentParser(prog="python -m network.bench.run")
         p.add_argument("scenario", nargs="?", default="ch2-event")
         p.add_argument("--steps", type=int, default=1000)
         p.add_argument("--controller-factory", default=None)

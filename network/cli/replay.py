@@ -19,7 +19,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from network.cli import UsageError
+from controller.errors import UsageError
 from recordings.run_data import RunData, run_data_from_messages
 
 

@@ -1,0 +1,74 @@
+"""The four node programs: plant, controller, shim, recorder. Each is its own OS process.
+
+
+Nodes are thin: they decode, call the pure core (plant loop, controller, shim models, MCAP
+writer), encode and publish; what they share is :mod:`network.nodes.runtime`.
+
+Virtual time (default): the plant advances freely while no measurement is outstanding; when it
+sends one it waits for the answer's fate (the plan, stamped by the shim with its virtual
+delivery time, or a drop notice) and applies the plan from the step at which it arrives.
+Real time (``--realtime``): the plant steps against the wall clock and the shim holds each
+message for its delay.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from typing import Callable
+
+import zenoh
+
+from controller.errors import NcsError
+from network.nodes.controller import run_controller
+from network.nodes.plant import run_plant
+from network.nodes.recorder import run_recorder
+from network.nodes.runtime import EXIT_USAGE, add_run_args, resolve_run
+from network.nodes.shim import run_shim
+from network.session import add_session_args, session_from_args
+
+# -- entry point -----------------------------------------------------------------------------------
+NODE_MAINS: dict[str, Callable[[argparse.Namespace, zenoh.Session], int]] = {
+    "plant": run_plant, "controller": run_controller, "shim": run_shim, "recorder": run_recorder,
+}
+
+
+def build_node_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    p = parser or argparse.ArgumentParser(prog="ncs node", description="run one node of a co-simulation")
+    p.add_argument("node", choices=sorted(NODE_MAINS), help="which node")
+    add_run_args(p)
+    add_session_args(p)
+    return p
+
+
+def node_main(args: argparse.Namespace) -> int:
+    """Run one node; one-line errors: exit 2 for bad input or endpoints, 1 for a failed run."""
+    try:
+        resolve_run(args)  # bad scenario or network table: fail before touching the network
+        session = session_from_args(args)
+    except (NcsError, ValueError) as exc:
+        print(f"ncs node {args.node}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        return NODE_MAINS[args.node](args, session)
+    except NcsError as exc:
+        print(f"ncs node {args.node}: error: {exc}", file=sys.stderr)
+        return exc.exit_status
+    finally:
+        if not session.is_closed():
+            session.close()
+
+
+def exit_node_process(code: int) -> None:
+    """End a node process at once, once its session is closed and its output flushed.
+
+    Interpreter finalisation with Zenoh's native threads and the inbox watchdog still alive
+    aborted a node now and then under load ("FATAL: exception not rethrown", SIGABRT) after
+    it had finished its work; ``os._exit`` skips that finalisation (nothing is left to clean
+    up: the recording is closed and the session too).
+    """
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+

@@ -1,0 +1,87 @@
+"""The controller node: a measurement in, ``ctrl.step``, a plan out."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import time
+
+import numpy as np
+import zenoh
+
+from controller.delay import DelayCompensated, compensated
+from network import messages as wire
+from network.keys import Keys
+from network.messages import MessageError
+from network.nodes.runtime import (EXIT_FAILED, MALFORMED, Inbox, announce_ready, control_verb, load_factory,
+                                   malformed, parse_injections, resolve_run, wait_exit)
+from network.session import publisher
+
+# -- controller ------------------------------------------------------------------------------------
+def run_controller(args: argparse.Namespace, session: zenoh.Session) -> int:
+    """The controller process: a measurement in, ``ctrl.step(t, x)``, a plan out."""
+    scn, seed, steps = resolve_run(args)
+    keys = Keys(args.run_id)
+    n, m = scn.n, scn.m
+    injections = parse_injections(args.inject)
+    ctrl = compensated(scn, load_factory(args.controller_factory)(scn))
+    pub_plan = publisher(session, keys.tx_downlink)
+    pub_diag = publisher(session, keys.diag("controller"))
+    pub_event = publisher(session, keys.event("controller"))
+    inbox = Inbox(session, keys.root + "/rx/uplink/**", keys.root + "/rx/uplink/local", keys, "controller",
+                  args.idle_timeout_s)
+    announce_ready(session, keys, "controller", args)
+    seq = solves = rejected = infeasible = 0
+    lam_first = None
+    last_vt = 0.0
+    stop_reason = None
+    while True:
+        key, payload = inbox.recv()
+        if "/control/" in key:
+            verb, data = control_verb(payload)
+            if verb in ("stop", "abort"):
+                stop_reason = verb
+                break
+            continue
+        try:
+            msg = wire.decode("measurement_rx", payload, n, m)
+        except MessageError as exc:
+            rejected += 1
+            pub_event.put(wire.encode(wire.event("controller", last_vt, "rejected", key=key, error=str(exc))))
+            continue
+        vt = float(msg["hop"]["vt_delivered"])
+        last_vt = vt
+        faults = injections.get(int(msg["t"]), ())
+        if "die" in faults:
+            os.kill(os.getpid(), signal.SIGKILL)
+        if "hang" in faults:
+            time.sleep(args.idle_timeout_s + 5.0)
+            return EXIT_FAILED
+        if isinstance(ctrl, DelayCompensated):
+            decision = ctrl.step(int(msg["t"]), np.array(msg["x"], dtype=float),
+                                 np.array(msg["u_ahead"], dtype=float).reshape(-1, m))
+        else:
+            decision = ctrl.step(int(msg["t"]), np.array(msg["x"], dtype=float))
+        inbox.touch()
+        plan = decision.plan
+        pub_plan.put(wire.encode(wire.plan_message(seq, msg["seq"], vt, plan)))
+        pub_diag.put(wire.encode(wire.diag("controller", vt, {
+            "t": int(msg["t"]), "seq": seq, "answers": msg["seq"], "solve_time_s": float(decision.solve_time_s),
+            "wall_ns": time.time_ns()})))
+        for kind in (k for k in faults if k in MALFORMED):
+            pub_plan.put(malformed(wire.plan_message(seq, msg["seq"], vt, plan), kind))
+        seq += 1
+        solves += 1
+        infeasible += int(plan.status != "optimal")
+        if lam_first is None:
+            lam_first = [float(v) for v in plan.lam]
+    report = {"solves": solves, "plans_sent": seq, "rejected": rejected, "infeasible_solves": infeasible,
+              "lambda_first": lam_first, "controller_class": type(ctrl).__name__,
+              "terminal_reading": getattr(ctrl, "terminal_reading", scn.options.get("terminal_reading"))}
+    publisher(session, keys.report("controller")).put(
+        wire.encode(wire.report("controller", last_vt, report)))
+    if stop_reason == "stop":
+        wait_exit(inbox, "controller")
+    inbox.close()
+    return 0

@@ -1,0 +1,149 @@
+"""The recorder node: everything under ``ncs/<run>/**`` into one MCAP file, in virtual-time order."""
+
+from __future__ import annotations
+
+import argparse
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from network import messages as wire
+from network.keys import Keys
+from network.messages import MessageError
+from network.nodes.runtime import (EXIT_FAILED, Inbox, NodeError, announce_ready, control_verb, git_commit,
+                                   package_versions, resolve_run)
+from recordings.mcap_io import RecordingWriter, vt_to_ns
+
+# -- recorder --------------------------------------------------------------------------------------
+_TYPE_OF = {"tx/uplink/measurement": "measurement", "rx/uplink/measurement": "measurement_rx",
+            "tx/downlink/plan": "plan", "rx/downlink/plan": "plan_rx",
+            "shim/uplink/drop": "drop", "shim/downlink/drop": "drop", "plant/telemetry": "telemetry",
+            "meta": "meta"}
+
+
+def message_vt(msg: dict) -> float:
+    """The virtual time a message is logged at: delivery time on rx hops, else send time."""
+    kind = msg.get("type")
+    if kind in ("measurement_rx", "plan_rx"):
+        return float(msg["hop"]["vt_delivered"])
+    if kind == "telemetry":
+        return float(msg["t1"])
+    return float(msg.get("vt", 0.0))
+
+
+def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
+    """Everything under ``ncs/<run>/**`` into one MCAP file, in virtual-time order.
+
+    Messages are kept until the plant's telemetry says every transmission before a time has
+    been answered and the recorder holds all hops of them; then they are written up to that
+    time (so the file is readable up to a failure, and its order does not depend on arrival).
+    """
+
+    scn, seed, steps = resolve_run(args)
+    keys = Keys(args.run_id)
+    dt = scn.sampling_period_s
+    path = Path(args.recording) if args.recording else Path(args.out) / f"{args.run_id}.mcap"
+    meta = {"type": "meta", "run_id": args.run_id, "scenario": scn.to_dict(), "seed": seed, "steps": steps,
+            "network": scn.to_dict()["network"], "mode": "realtime" if args.realtime else "virtual",
+            "versions": package_versions(), "git_commit": git_commit()}
+    writer = RecordingWriter(path, {**{k: v for k, v in meta.items() if k != "type"},
+                                    "format_version": wire.FORMAT_VERSION})
+    writer.add(keys.meta, "meta", wire.encode(meta), 0)
+    # a FIFO large enough never to push back on the run (at about 10 messages per transmission
+    # it holds far more than a run produces between two reads); its recv() is the cheapest
+    # receive path, and on two shared cores the recorder's CPU is the run's CPU
+    inbox = Inbox(session, keys.all, keys.root + "/recorder/local", keys, "recorder", args.idle_timeout_s,
+                  fold_control=False, capacity=1 << 20)
+    announce_ready(session, keys, "recorder", args)
+    counts = {k: 0 for k in ("tx_up", "rx_up", "tx_down", "rx_down", "drop_up", "drop_down")}
+    topic_count = {keys.tx_uplink: "tx_up", keys.rx_uplink: "rx_up", keys.tx_downlink: "tx_down",
+                   keys.rx_downlink: "rx_down", keys.drop_uplink: "drop_up", keys.drop_downlink: "drop_down"}
+    watermarks: list[tuple[int, int]] = []  # (t1, meas_sent) of telemetry batches not flushed yet
+    reports: set[str] = set()
+    awaited = {"plant", "controller", "shim"}
+    rejected = 0
+    abort_reason = None
+    local_key = keys.root + "/recorder/local"
+
+    def try_flush() -> None:
+        while watermarks:
+            t1, S = watermarks[0]
+            c = counts
+            if (c["tx_up"] >= S and c["rx_up"] + c["drop_up"] >= S and c["tx_down"] + c["drop_up"] >= S
+                    and c["rx_down"] + c["drop_down"] + c["drop_up"] >= S):
+                writer.flush_before(vt_to_ns(t1, dt))
+                watermarks.pop(0)
+            else:
+                return
+
+    grace = None  # after an abort: a short wait for the plant's last telemetry and report
+    while True:
+        if grace is not None and ("plant" in reports or time.monotonic() > grace):
+            break
+        try:
+            key, payload = inbox.recv()
+        except NodeError as exc:
+            abort_reason = str(exc)
+            break
+        if key == local_key:
+            continue  # the grace timer's wake-up
+        rel = key[len(keys.root) + 1:]
+        if rel.startswith("control/"):
+            try:
+                verb, data = control_verb(payload)
+            except MessageError:
+                continue
+            if verb == "abort":
+                abort_reason = data.get("reason", "aborted")
+                grace = time.monotonic() + 1.5
+                threading.Timer(1.6, inbox.wake, args=(b"{}",)).start()
+                continue
+            if verb == "stop" and "await" in data:
+                awaited = set(data["await"])
+            if awaited <= reports:
+                break
+            continue
+        kind = _TYPE_OF.get(rel)
+        try:
+            msg = wire.parse(payload)
+            kind = kind or str(msg.get("type"))
+            if msg.get("type") != kind:
+                raise MessageError(f"expected a {kind} message on {rel}, got type {msg.get('type')!r}")
+            # the shim's forwarded copies are built from messages it validated: checking them
+            # again would only cost CPU that the run's processes share
+            if not kind.endswith("_rx"):
+                wire.validate(kind, msg)
+        except MessageError as exc:
+            rejected += 1
+            ev = wire.event("recorder", 0.0, "rejected", key=key, error=str(exc),
+                            payload=payload[:2000].decode("utf-8", "replace"))
+            writer.add(keys.event("recorder"), "event", wire.encode(ev), writer_time_hint(writer))
+            continue
+        if key in topic_count:
+            counts[topic_count[key]] += 1
+        writer.add(key, kind, payload, vt_to_ns(message_vt(msg), dt))
+        if kind == "telemetry":
+            watermarks.append((int(msg["t1"]), int(msg["meas_sent"])))
+        if kind == "report":
+            reports.add(str(msg["node"]))
+        try_flush()
+        if awaited <= reports and grace is None:
+            break
+    inbox.close()
+    writer.close()
+    report = {"path": str(path), "messages": writer.written, "rejected": rejected,
+              "aborted": abort_reason, "reports": sorted(reports)}
+    if not session.is_closed():
+        session.put(keys.report("recorder"), wire.encode(wire.report("recorder", 0.0, report)))
+        session.put(keys.control_exit, wire.encode(wire.control("*", verb="exit")))
+        time.sleep(0.05)  # let the exit reach the others before this session closes
+    return 0 if abort_reason is None else EXIT_FAILED
+
+
+def writer_time_hint(writer: Any) -> int:
+    """Log time for a recorder event: the earliest time still queued (keeps it near its cause)."""
+    pending = getattr(writer, "_pending", [])
+    return min((p[0] for p in pending), default=0)

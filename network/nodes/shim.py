@@ -1,0 +1,92 @@
+"""The shim node: the network, the only path between plant and controller (delay, loss, counters)."""
+
+from __future__ import annotations
+
+import argparse
+import heapq
+import time
+
+import zenoh
+
+from network import messages as wire
+from network.keys import Keys
+from network.messages import MessageError
+from network.nodes.runtime import Inbox, announce_ready, control_verb, resolve_run, wait_exit
+from network.shim import links_from_network
+from network.session import publisher
+
+# -- shim ------------------------------------------------------------------------------------------
+def run_shim(args: argparse.Namespace, session: zenoh.Session) -> int:
+    """The network: the only path between plant and controller (delay, loss, counters)."""
+    scn, seed, steps = resolve_run(args)
+    keys = Keys(args.run_id)
+    n, m = scn.n, scn.m
+    links = links_from_network(scn.network, seed, scn.sampling_period_s)
+    realtime = bool(args.realtime)
+    pub = {"uplink": publisher(session, keys.rx_uplink), "downlink": publisher(session, keys.rx_downlink)}
+    pub_drop = {"uplink": publisher(session, keys.drop_uplink), "downlink": publisher(session, keys.drop_downlink)}
+    pub_event = publisher(session, keys.event("shim"))
+    inbox = Inbox(session, keys.root + "/tx/**", keys.root + "/tx/local", keys, "shim", args.idle_timeout_s)
+    announce_ready(session, keys, "shim", args)
+    held: list[tuple[float, int, str, bytes]] = []  # real time: (due wall time, order, link, bytes)
+    order = 0
+    last_vt = 0.0
+    stop_reason = None
+
+    def release_due() -> None:
+        now = time.monotonic()
+        while held and held[0][0] <= now:
+            _, _, link, data = heapq.heappop(held)
+            pub[link].put(data)
+
+    while True:
+        if realtime:
+            got = inbox.try_recv()
+            if got is None:
+                release_due()
+                time.sleep(0.0002)
+                continue
+            key, payload = got
+        else:
+            key, payload = inbox.recv()
+        if "/control/" in key:
+            verb, _ = control_verb(payload)
+            if verb in ("stop", "abort"):
+                stop_reason = verb
+                break
+            continue
+        link = "uplink" if key == keys.tx_uplink else "downlink" if key == keys.tx_downlink else None
+        if link is None:
+            continue
+        try:
+            if link == "uplink":
+                msg = wire.decode("measurement", payload, n, m)
+                answers = msg["seq"]
+            else:
+                msg = wire.decode("plan", payload, n, m)
+                answers = msg["answers"]
+        except MessageError as exc:
+            links[link].counters.rejected += 1
+            pub_event.put(wire.encode(wire.event("shim", last_vt, "rejected", link=link, key=key, error=str(exc))))
+            continue
+        last_vt = float(msg["vt"])
+        verdict = links[link].judge(msg["seq"], msg["vt"], len(payload))
+        if not verdict.delivered:
+            pub_drop[link].put(wire.encode({"type": "drop", "link": link, "seq": msg["seq"], "answers": answers,
+                                            "vt": float(msg["vt"]), "model": verdict.drop_model}))
+            continue
+        data = wire.forwarded_bytes(payload, msg, verdict.delay_ms, verdict.vt_delivered, verdict.late)
+        if realtime and verdict.delay_ms > 0:
+            heapq.heappush(held, (time.monotonic() + verdict.delay_ms / 1000.0, order, link, data))
+            order += 1
+        else:
+            pub[link].put(data)
+    for _, _, link, data in sorted(held):
+        pub[link].put(data)
+    report = {"links": {k: v.counters.as_dict() for k, v in links.items()},
+              "models": {k: {"delay": repr(v.delay), "loss": v.loss.kind} for k, v in links.items()}}
+    publisher(session, keys.report("shim")).put(wire.encode(wire.report("shim", last_vt, report)))
+    if stop_reason == "stop":
+        wait_exit(inbox, "shim")
+    inbox.close()
+    return 0
