@@ -776,14 +776,3 @@ class SelfTriggeredMinMaxMPC:
         if len(pts) < 3:
             return None
         return Polytope.from_vertices(pts)
-
-    def design_report(self) -> dict:
-        """Terminal ingredients and region-of-attraction areas (see recordings.report_ch3)."""
-        from recordings.report_ch3 import design_report
-
-        return design_report(self)
-
-    def design_figures(self, out_dir) -> list:
-        from recordings.report_ch3 import design_figures
-
-        return design_figures(self, out_dir)

@@ -31,7 +31,6 @@ from controller.registry import build_controller
 from plant.disturbance import Disturbance
 from plant.models import LinearPlant
 from plant.plan_buffer import PlanBuffer
-from recordings.metrics import run_summary
 
 
 @dataclass
@@ -135,25 +134,3 @@ def simulate(
         if progress is not None:
             progress(t)
     return traj
-
-
-def summarize(scn: Scenario, traj: Trajectory, seed: int, controller=None) -> dict:
-    """The keys of ``ncs simulate --json`` for one run."""
-    plans = traj.plans
-    return run_summary(
-        scenario=scn.name,
-        controller=scn.controller,
-        seed=seed,
-        x=traj.x,
-        u=traj.u,
-        trigger_times=traj.trigger_times,
-        Q=scn.Q,
-        R=scn.R,
-        X=scn.X,
-        U=scn.U,
-        lambda_first=[float(v) for v in plans[0].lam] if plans and plans[0].lam.size else None,
-        infeasible_solves=sum(1 for p in plans if p.status != "optimal"),
-        terminal_reading=getattr(controller, "terminal_reading", scn.options.get("terminal_reading")),
-        solve_times_s=traj.solve_times_s,
-        horizons=[p.horizon for p in plans] if scn.controller not in ("event", "periodic") else None,
-    )

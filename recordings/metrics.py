@@ -9,6 +9,8 @@ from __future__ import annotations
 import numpy as np
 
 from controller.polytope import Polytope
+from controller.scenario import Scenario
+from plant.simulation import Trajectory
 
 
 def performance_index(x: np.ndarray, u: np.ndarray, Q: np.ndarray, R: np.ndarray) -> float:
@@ -83,3 +85,25 @@ def run_summary(
     if horizons is not None:
         out["H"] = [int(h) for h in horizons]
     return out
+
+
+def summarize(scn: Scenario, traj: Trajectory, seed: int, controller=None) -> dict:
+    """The keys of ``ncs simulate --json`` for one run."""
+    plans = traj.plans
+    return run_summary(
+        scenario=scn.name,
+        controller=scn.controller,
+        seed=seed,
+        x=traj.x,
+        u=traj.u,
+        trigger_times=traj.trigger_times,
+        Q=scn.Q,
+        R=scn.R,
+        X=scn.X,
+        U=scn.U,
+        lambda_first=[float(v) for v in plans[0].lam] if plans and plans[0].lam.size else None,
+        infeasible_solves=sum(1 for p in plans if p.status != "optimal"),
+        terminal_reading=getattr(controller, "terminal_reading", scn.options.get("terminal_reading")),
+        solve_times_s=traj.solve_times_s,
+        horizons=[p.horizon for p in plans] if scn.controller not in ("event", "periodic") else None,
+    )

@@ -189,7 +189,8 @@ def reproduce_ch2(
     scn: Scenario, seeds: list[int], progress: Callable[[int], None] | None = None
 ) -> dict:
     """Table 2.1 over seeds: both controllers on the same disturbance realisation per seed."""
-    from plant.simulation import simulate, summarize
+    from plant.simulation import simulate
+    from recordings.metrics import summarize
 
     d = design(scn)
     rows = {"periodic": [], "event": []}

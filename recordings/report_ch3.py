@@ -167,6 +167,8 @@ def region_of_attraction_areas(ctrl) -> dict:
 
 def design_report(ctrl) -> dict:
     """``ncs design ch3-* --json``: terminal ingredients and region-of-attraction areas."""
+    if ctrl.family.startswith("ch3-nonlinear"):
+        return nonlinear_design_report(ctrl)
     areas = region_of_attraction_areas(ctrl)
     sets = areas.pop("_sets")
     nested = all(
@@ -195,6 +197,8 @@ def design_report(ctrl) -> dict:
 
 def design_figures(ctrl, out_dir) -> list[Path]:
     """Fig. 3.1: regions of attraction of the min-max (union over H), tube and periodic schemes."""
+    if ctrl.family.startswith("ch3-nonlinear"):
+        return nonlinear_design_figures(ctrl, out_dir)
     import matplotlib
 
     matplotlib.use("Agg")
@@ -293,7 +297,8 @@ def reproduce_ch3(seeds: list[int], betas: list[float], progress: Callable[[int]
     from controller.minmax import MinMaxSettings, SelfTriggeredMinMaxMPC
     from controller.scenario import builtin
     from controller.tube_self import TubeSelfTriggeredMPC
-    from plant.simulation import simulate, summarize
+    from plant.simulation import simulate
+    from recordings.metrics import summarize
 
     base = builtin("ch3-self")
     steps = base.steps if steps is None else steps
@@ -355,7 +360,8 @@ def reproduce_ch3_nonlinear(seeds: list[int], steps: int = 80, v_bounds: tuple[f
     """
     from controller.polytope import Polytope
     from plant.chen_allgower import chen_allgower_scenario
-    from plant.simulation import simulate, summarize
+    from plant.simulation import simulate
+    from recordings.metrics import summarize
 
     rows = []
     for vb in v_bounds:
@@ -382,3 +388,58 @@ def reproduce_ch3_nonlinear(seeds: list[int], steps: int = 80, v_bounds: tuple[f
                      f"{r['Jp_mean']:.5f} ± {r['Jp_std']:.5f} | {r['constraint_violations']} | "
                      f"{r['infeasible_solves']} | {r['solve_time_median_ms']:.1f} |")
     return {"table_markdown": "\n".join(lines), "rows": rows}
+
+
+def nonlinear_design_report(ctrl) -> dict:
+    """``ncs design ch3-nonlinear-* --json``: the terminal ingredients of the nonlinear design."""
+    return {
+        "family": ctrl.family,
+        "reconstructed": "scenario-based min-max over 9 constant vertex scenarios, SQP (ours)",
+        "beta": ctrl.beta, "h_rule": ctrl.h_rule, "horizons": list(ctrl.horizons), "N": ctrl.N,
+        "T": ctrl.T, "mu_interval": [ctrl.mu_lo, ctrl.mu_hi],
+        "K": ctrl.K.tolist(), "P": ctrl.P.tolist(), "sigma": ctrl.sigma,
+        "xf_facets": {"H": ctrl.Xf.H.tolist(), "h": ctrl.Xf.h.tolist()},
+        "xf_area": ctrl.Xf.volume(), "residual_bound": ctrl.residual_bound.tolist(),
+        "margin": ctrl.margin,
+    }
+
+
+def nonlinear_design_figures(ctrl, out_dir) -> list[Path]:
+    """X_f and the nominal/scenario predictions of the first decision from x(0) = DEFAULTS (ours).
+
+    No region of attraction is computed for the nonlinear case. The decision is taken by a
+    copy of ``ctrl``, so the controller the caller holds keeps its warm start.
+    """
+    import copy
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from controller.chen_allgower import DEFAULTS
+
+    probe = copy.deepcopy(ctrl)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    x0 = np.asarray(DEFAULTS["x0"], float)
+    dec = probe.step(0, x0)
+    H = dec.plan.horizon
+    best = next(s for s in probe.last_solutions if s.H == H)
+    xs, _, _, _ = probe.rollout(x0, best.c, H, probe.scen_mu, probe.scen_v)
+    fig, ax = plt.subplots(figsize=(6, 5))
+    V = probe.Xf.polygon()
+    V = np.vstack([V, V[:1]])
+    ax.plot(V[:, 0], V[:, 1], color="tab:orange", lw=2, label="X_f")
+    for s in range(xs.shape[0]):
+        ax.plot(xs[s, :, 0], xs[s, :, 1], lw=1 if s else 2, color="k" if s == 0 else "tab:blue",
+                label="nominal" if s == 0 else ("vertex scenarios" if s == 1 else None))
+    ax.set_title(f"Chen-Allgower (ours): scenario predictions from x(0), H*={H}", fontsize=9)
+    ax.set_xlabel("x1")
+    ax.set_ylabel("x2")
+    ax.legend(fontsize=7)
+    path = out / "fig3_nonlinear_terminal_set.png"
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return [path]

@@ -13,7 +13,8 @@ from controller.scenario import builtin
 from controller.registry import build_controller
 from network import messages as wire
 from network.keys import Keys
-from plant.simulation import simulate, summarize
+from plant.simulation import simulate
+from recordings.metrics import summarize
 from recordings.analysis import analyze, comparison_table, write_plots
 from recordings.metrics import run_summary
 from recordings.run_data import messages_from_trajectory, run_data_from_messages

@@ -8,7 +8,8 @@ import pytest
 from controller.minmax import MinMaxSettings, SelfTriggeredMinMaxMPC
 from controller.scenario import builtin
 from controller.registry import build_controller
-from plant.simulation import simulate, summarize
+from plant.simulation import simulate
+from recordings.metrics import summarize
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from controller.interpolation import InterpolationMPC
-from plant.simulation import simulate, summarize
+from plant.simulation import simulate
+from recordings.metrics import summarize
 
 
 @pytest.mark.parametrize("law", ["uniform", "vertices"])

@@ -17,7 +17,8 @@ from controller.registry import build_controller
 from network import messages as wire
 from network.messages import MessageError
 from plant.plan_buffer import PlanBuffer
-from plant.simulation import simulate, summarize
+from plant.simulation import simulate
+from recordings.metrics import summarize
 
 
 def scheduled(t: int, L: int, H: int, offset: float = 0.0) -> Plan:

@@ -9,7 +9,8 @@ from controller.scenario import builtin
 
 from controller.registry import build_controller
 from plant.chen_allgower import ChenAllgowerPlant, chen_allgower_scenario, chen_allgower_step
-from plant.simulation import make_plant, simulate, summarize
+from plant.simulation import make_plant, simulate
+from recordings.metrics import summarize
 
 
 @pytest.fixture(scope="module")

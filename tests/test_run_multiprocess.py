@@ -20,7 +20,8 @@ from controller.scenario import load_scenario
 from controller.registry import build_controller
 from network.launcher import RunConfig, RunFailed, run
 from network.shim import links_from_network
-from plant.simulation import simulate, summarize
+from plant.simulation import simulate
+from recordings.metrics import summarize
 from recordings.mcap_io import plant_trajectory, read_recording
 
 HERE = Path(__file__).resolve()

@@ -9,7 +9,8 @@ from controller.minmax import MinMaxSettings
 from controller.scenario import builtin
 from controller.registry import build_controller
 from controller.tube_self import TubeSelfTriggeredMPC
-from plant.simulation import simulate, summarize
+from plant.simulation import simulate
+from recordings.metrics import summarize
 
 
 @pytest.fixture(scope="module")

@@ -61,13 +61,15 @@ def _design(args: argparse.Namespace) -> int:
     scn = _scenario(args)
     ctrl = build_controller(scn)
     if scn.controller in CH2:
-        from recordings import report_ch2 as ch2_report
+        from recordings import report_ch2
 
-        report = ch2_report.design_report(ctrl.design)
-        figures = (lambda out: ch2_report.design_figures(ctrl.design, out))
+        report = report_ch2.design_report(ctrl.design)
+        figures = (lambda out: report_ch2.design_figures(ctrl.design, out))
     else:
-        report = ctrl.design_report()
-        figures = ctrl.design_figures
+        from recordings import report_ch3
+
+        report = report_ch3.design_report(ctrl)
+        figures = (lambda out: report_ch3.design_figures(ctrl, out))
     report = {"scenario": scn.name, "controller": scn.controller, **report}
     if args.out:
         report["figures"] = [str(p) for p in figures(Path(args.out))]
@@ -84,7 +86,8 @@ def _design(args: argparse.Namespace) -> int:
 def _simulate(args: argparse.Namespace) -> int:
     from controller.registry import build_controller
     from network.cli import parse_seeds
-    from plant.simulation import simulate, summarize
+    from plant.simulation import simulate
+    from recordings.metrics import summarize
 
     scn = _scenario(args)
     seeds = parse_seeds(args.seeds) if args.seeds else [scn.seed if args.seed is None else args.seed]
