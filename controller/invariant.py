@@ -12,6 +12,7 @@ class InvariantSetError(SetError):
 
 
 def spectral_radius(M: np.ndarray) -> float:
+    """Largest modulus of the eigenvalues of a square matrix ``M``."""
     return float(np.max(np.abs(np.linalg.eigvals(M))))
 
 
@@ -39,6 +40,11 @@ def maximal_rpi(
         D in R^q.
     E : ndarray, shape (n, q), optional
         Disturbance input matrix (identity by default).
+    max_iter : int, optional
+        Largest k of the recursion before giving up.
+    tol : float, optional
+        A row is redundant for the set built so far when its support there exceeds its
+        bound by no more than ``tol``.
 
     Raises
     ------

@@ -93,6 +93,7 @@ class Polytope:
     # -- basic queries ------------------------------------------------------------------
     @property
     def dim(self) -> int:
+        """Dimension n of the space."""
         return self.H.shape[1]
 
     def contains(self, x: np.ndarray, tol: float = 1e-9) -> np.ndarray | bool:
@@ -110,6 +111,7 @@ class Polytope:
         return np.array([_lp_max(row, self.H, self.h) for row in a])
 
     def is_empty(self) -> bool:
+        """Whether no point satisfies ``H x <= h`` (an LP)."""
         res = linprog(np.zeros(self.dim), A_ub=self.H, b_ub=self.h,
                       bounds=[(None, None)] * self.dim, method="highs")
         return res.status == 2
@@ -151,6 +153,7 @@ class Polytope:
         return Polytope(self.H @ np.atleast_2d(M), self.h)
 
     def intersect(self, other: Polytope) -> Polytope:
+        """``self ∩ other``: the two systems of inequalities stacked."""
         return Polytope(np.vstack([self.H, other.H]), np.concatenate([self.h, other.h]))
 
     def cartesian(self, other: Polytope) -> Polytope:
@@ -176,6 +179,7 @@ class Polytope:
         return Polytope(self.H[keep] / norms[keep, None], self.h[keep] / norms[keep])
 
     def without_duplicate_rows(self, tol: float = 1e-9) -> Polytope:
+        """The same set with rows equal up to ``tol`` (after normalisation) kept once."""
         P = self.normalized()
         data = np.hstack([P.H, P.h[:, None]])
         keep: list[int] = []
@@ -254,33 +258,40 @@ class Zonotope:
 
     @classmethod
     def from_box(cls, lower: np.ndarray, upper: np.ndarray) -> Zonotope:
+        """The box ``lower <= x <= upper`` as a zonotope (one generator per axis)."""
         lo = np.asarray(lower, dtype=float)
         up = np.asarray(upper, dtype=float)
         return cls(np.diag((up - lo) / 2.0), (up + lo) / 2.0)
 
     @classmethod
     def point(cls, c: np.ndarray) -> Zonotope:
+        """The single point ``c`` (no generators)."""
         c = np.asarray(c, dtype=float).reshape(-1)
         return cls(np.zeros((c.size, 0)), c)
 
     @property
     def dim(self) -> int:
+        """Dimension n of the space."""
         return self.c.size
 
     def support(self, a: np.ndarray) -> np.ndarray | float:
+        """Support function ``h_Z(a) = a'c + |G'a|_1`` of one direction or rows of directions."""
         a = np.asarray(a, dtype=float)
         if a.ndim == 1:
             return float(a @ self.c + np.abs(self.G.T @ a).sum())
         return a @ self.c + np.abs(a @ self.G).sum(axis=1)
 
     def linear_map(self, M: np.ndarray) -> Zonotope:
+        """Image ``{M x : x in self}`` (exact: generators and centre mapped)."""
         M = np.atleast_2d(np.asarray(M, dtype=float))
         return Zonotope(M @ self.G, M @ self.c)
 
     def minkowski_sum(self, other: Zonotope) -> Zonotope:
+        """``self ⊕ other``: generators concatenated, centres added."""
         return Zonotope(np.hstack([self.G, other.G]), self.c + other.c)
 
     def scaled(self, s: float) -> Zonotope:
+        """``s * self``."""
         return Zonotope(s * self.G, s * self.c)
 
     def vertices(self) -> np.ndarray:

@@ -489,18 +489,22 @@ def forwarded(msg: dict, delay_ms: float, vt_delivered: float, late: bool) -> di
 
 
 def event(node: str, vt: float, kind: str, **detail: Any) -> dict:
+    """An ``event`` message: what ``node`` did (``kind``, with ``detail``) at virtual time ``vt``."""
     return {"type": "event", "node": node, "vt": float(vt), "kind": kind, "detail": detail}
 
 
 def report(node: str, vt: float, data: dict) -> dict:
+    """A ``report`` message: ``node``'s final counters ``data``, its last message before it closes."""
     return {"type": "report", "node": node, "vt": float(vt), "data": data}
 
 
 def diag(node: str, vt: float, data: dict) -> dict:
+    """A ``diag`` message: ``node``'s wall-clock diagnostics ``data`` (not deterministic)."""
     return {"type": "diag", "node": node, "vt": float(vt), "data": data}
 
 
 def control(node: str, **data: Any) -> dict:
+    """A ``control`` message between the launcher and ``node`` (``data``: verb and its arguments)."""
     return {"type": "control", "node": node, "data": data}
 
 

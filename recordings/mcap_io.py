@@ -122,6 +122,7 @@ class JsonDecoderFactory(DecoderFactory):
     """For ``mcap.reader.make_reader(..., decoder_factories=[JsonDecoderFactory()])``."""
 
     def decoder_for(self, message_encoding: str, schema: Optional[Schema]) -> Optional[Callable[[bytes], Any]]:
+        """A JSON decoder for ``message_encoding == "json"``, else None (the schema is not needed)."""
         if message_encoding == "json":
             return lambda data: json.loads(data)
         return None
@@ -129,6 +130,8 @@ class JsonDecoderFactory(DecoderFactory):
 
 @dataclass
 class RecordedMessage:
+    """One message of a recording: its topic, log time, schema name, decoded body and bytes."""
+
     topic: str
     log_time_ns: int
     schema: str
@@ -148,6 +151,7 @@ class Recording:
     error: str | None = None
 
     def topics(self) -> list[str]:
+        """The topics recorded, sorted, each once."""
         return sorted({m.topic for m in self.messages})
 
     def on(self, suffix: str) -> list[RecordedMessage]:
@@ -224,6 +228,7 @@ def plant_trajectory(rec: Recording) -> dict:
 
 
 def iter_content(rec: Recording, include_diag: bool = False) -> Iterator[RecordedMessage]:
+    """The messages of ``rec`` that two identical runs share (``diag`` topics only if asked)."""
     for m in rec.messages:
         if include_diag or not is_diag(m.topic):
             yield m

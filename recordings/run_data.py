@@ -156,14 +156,17 @@ class RunData:
 
     @property
     def steps(self) -> int:
+        """Number of steps T (inputs applied)."""
         return int(self.u.shape[0])
 
     @property
     def n(self) -> int:
+        """State dimension n."""
         return int(self.x.shape[1])
 
     @property
     def m(self) -> int:
+        """Input dimension m."""
         return int(self.u.shape[1])
 
     @property
@@ -173,9 +176,11 @@ class RunData:
 
     @property
     def intact(self) -> bool:
+        """Whether nothing is missing (``problems`` is empty)."""
         return not self.problems
 
     def messages(self, link: str) -> list[LinkMessage]:
+        """The messages of one link, ``"uplink"`` or ``"downlink"``, in sequence order."""
         if link not in LINKS:
             raise ValueError(f"unknown link {link!r} (one of {', '.join(LINKS)})")
         return self.uplink if link == "uplink" else self.downlink
