@@ -1,12 +1,19 @@
 # The two commands of the README: `make main` (the thesis scenario, end to end) and
 # `make test` (the test suite). Each creates .venv and installs the pinned project first.
-PY ?= python3.11
+# The interpreter: PY=... on the command line, else the first of these whose version is in
+# pyproject's requires-python (3.11 to 3.13). A pyenv shim without its version fails the check.
+PY_CANDIDATES := python3.11 python3.12 python3.13 python3
+PY_IN_RANGE := import sys; sys.exit(not (3, 11) <= sys.version_info[:2] < (3, 14))
+ifeq ($(origin PY),undefined)
+PY := $(firstword $(foreach p,$(PY_CANDIDATES),$(shell $(p) -c '$(PY_IN_RANGE)' >/dev/null 2>&1 && echo $(p))))
+endif
 VENV := .venv
 STAMP := $(VENV)/.installed
 
 .PHONY: setup main test test-fast bench
 
 $(STAMP): pyproject.toml
+	@test -x $(VENV)/bin/python || test -n "$(PY)" || { echo "make: no Python 3.11-3.13 found (tried $(PY_CANDIDATES)); install one or pass PY=/path/to/python3.x" >&2; exit 1; }
 	test -x $(VENV)/bin/python || $(PY) -m venv $(VENV)
 	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check -e '.[test]'
 	touch $(STAMP)
