@@ -41,5 +41,9 @@ test: $(STAMP)
 test-fast: $(STAMP)
 	$(VENV)/bin/python -m pytest -m 'not slow'
 
+# The four printed benchmarks of `ncs bench NAME` (about 2 min: `replay` goes to 10^5 steps).
 bench: $(STAMP)
-	$(VENV)/bin/ncs bench
+	$(VENV)/bin/ncs bench decision
+	$(VENV)/bin/ncs bench minmax
+	$(VENV)/bin/ncs bench run
+	$(VENV)/bin/ncs bench replay

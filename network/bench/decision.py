@@ -1,6 +1,6 @@
-"""Benchmark: one chapter-2 controller decision (QP (2.13) + trigger half-spaces (2.17)).
+"""One chapter-2 controller decision (QP (2.13) + trigger half-spaces (2.17)) against cvxpy.
 
-Compares, in one process and on the same states (taken from a closed-loop run), the
+``ncs bench decision [--repeats N] [--json]`` (also plain ``ncs bench``). Compares, in one process and on the same states (taken from a closed-loop run), the
 controller's own path (QP template + DAQP, and the OSQP option) with the same problem
 through cvxpy with Parameters (solver Clarabel), and prints medians and ratios. A ratio, not
 an absolute time, is the figure to read: the machines are shared and noisy.
@@ -8,15 +8,12 @@ an absolute time, is the figure to read: the machines are shared and noisy.
 
 from __future__ import annotations
 
+import argparse
+import json
 import time
 import warnings
 
-import cvxpy as cp
 import numpy as np
-
-from controller.interpolation import InterpolationMPC, design
-from controller.scenario import load_scenario
-from plant.simulation import simulate
 
 
 def _median_us(fn, states: list[np.ndarray]) -> float:
@@ -29,6 +26,25 @@ def _median_us(fn, states: list[np.ndarray]) -> float:
 
 
 def bench_decision(repeats: int = 300) -> dict:
+    """Median decision time of the controller's paths and of cvxpy, on ``repeats`` states.
+
+    Parameters
+    ----------
+    repeats : int
+        Number of closed-loop states (of ``ch2-event``, seed 0) each path decides on.
+
+    Returns
+    -------
+    dict
+        ``ncs_daqp_us``, ``ncs_osqp_us``, ``cvxpy_us`` (medians, microseconds), the ratios
+        ``ratio_daqp`` and ``ratio_osqp``, and ``lines``, the printed report.
+    """
+    import cvxpy as cp
+
+    from controller.interpolation import InterpolationMPC, design
+    from controller.scenario import load_scenario
+    from plant.simulation import simulate
+
     scn = load_scenario("ch2-event")
     d = design(scn)
     ctrl = InterpolationMPC(d, "event")
@@ -78,6 +94,19 @@ def bench_decision(repeats: int = 300) -> dict:
             "ratio_daqp": ref / ours, "ratio_osqp": ref / ours_osqp, "lines": lines}
 
 
-if __name__ == "__main__":
-    for line in bench_decision()["lines"]:
-        print(line)
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``ncs bench decision``."""
+    parser.add_argument("--repeats", type=int, default=300, help="closed-loop states decided on (default 300)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run the benchmark with the parsed options and print its report; exit status 0."""
+    result = bench_decision(repeats=args.repeats)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for line in result["lines"]:
+            print(line)
+    return 0

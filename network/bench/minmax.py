@@ -1,6 +1,7 @@
-"""Benchmark (printed, not a timed test): one self-triggered min-max decision, all H.
+"""One self-triggered min-max decision (all H) against cvxpy.
 
-Run ``python -m network.bench.minmax``. Compares, in the same run and on the same states,
+``ncs bench minmax [--samples N] [--seed S] [--backend daqp|osqp] [--json]``. Printed, not a
+timed test. Compares, in the same run and on the same states,
 
 * the online solver of :mod:`controller.minmax` (constraint generation on small dense QPs,
   DAQP by default or OSQP with ``--backend osqp``, exact worst case by the split cost), and
@@ -13,16 +14,40 @@ and prints the median time per decision, the ratio, and the largest value differ
 from __future__ import annotations
 
 import argparse
+import json
 import time
 
 import numpy as np
 
-from controller.minmax import solve_all_rows_cvxpy
-from controller.scenario import builtin
-from controller.registry import build_controller
 
+def bench_minmax(samples: int = 20, seed: int = 0, backend: str = "daqp", echo: bool = True) -> dict:
+    """Time one ``ch3-self`` decision (every horizon) by our solver and by cvxpy + Clarabel.
 
-def main(samples: int = 20, seed: int = 0, backend: str = "daqp") -> dict:
+    Parameters
+    ----------
+    samples : int
+        Number of random states (uniform in the box [-12, 12] x [-5, 5]).
+    seed : int
+        Seed of the states.
+    backend : {"daqp", "osqp"}
+        The QP solver of the constraint generation.
+    echo : bool
+        Print the report.
+
+    Returns
+    -------
+    dict
+        Median and p99 times (ms), their ratio, and the largest relative value difference.
+
+    Raises
+    ------
+    RuntimeError
+        If the two solvers disagree on feasibility at a state.
+    """
+    from controller.minmax import solve_all_rows_cvxpy
+    from controller.registry import build_controller
+    from controller.scenario import builtin
+
     scn = builtin("ch3-self")
     ctrl = build_controller(scn.replace(options={**scn.options, "qp_backend": backend}))
     rng = np.random.default_rng(seed)
@@ -51,6 +76,8 @@ def main(samples: int = 20, seed: int = 0, backend: str = "daqp") -> dict:
         "max_rel_value_difference": float(max(diffs) if diffs else 0.0),
         "sampling_period_ms": 10.0,
     }
+    if not echo:
+        return out
     print(f"one self-triggered decision (H = 1..{ctrl.N}, {out['vertex_sequences']} vertex sequences), "
           f"{samples} random states")
     print(f"  ours (constraint generation + {backend}): median {out['fast_median_ms']:.2f} ms, "
@@ -61,10 +88,18 @@ def main(samples: int = 20, seed: int = 0, backend: str = "daqp") -> dict:
     return out
 
 
-if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--samples", type=int, default=20)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--backend", choices=["daqp", "osqp"], default="daqp")
-    a = ap.parse_args()
-    main(a.samples, a.seed, a.backend)
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``ncs bench minmax``."""
+    parser.add_argument("--samples", type=int, default=20, help="random states (default 20)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the states (default 0)")
+    parser.add_argument("--backend", choices=["daqp", "osqp"], default="daqp", help="QP solver (default daqp)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run the benchmark with the parsed options and print its report; exit status 0."""
+    out = bench_minmax(args.samples, args.seed, args.backend, echo=not args.json)
+    if args.json:
+        print(json.dumps(out))
+    return 0

@@ -1,6 +1,6 @@
-"""Benchmark (printed): replay time of recordings of 10^3, 10^4 and 10^5 steps.
+"""Replay time of recordings of 10^3, 10^4 and 10^5 steps: write, read, analyse, export.
 
-``python -m network.bench.replay [--steps 1000 10000 100000] [--base 1000]``
+``ncs bench replay [--steps 1000 10000 100000] [--base 1000] [--json]``. Printed, not a timed test.
 
 A run of the thesis' event-triggered controller (``ch2-event``, seed 0) is simulated once for
 ``--base`` steps and tiled to each length (plans and trigger instants shifted), so every length
@@ -13,21 +13,22 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import tempfile
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from controller.scenario import builtin
-from plant.simulation import Trajectory, simulate
-from recordings.analysis import analyze
-from recordings.replay_rerun import MAX_PLAN_OVERLAYS, export_rrd
-from recordings.run_data import messages_from_trajectory, run_data_from_messages
+if TYPE_CHECKING:
+    from plant.simulation import Trajectory
 
 
 def tiled(traj: Trajectory, steps: int) -> Trajectory:
     """``traj`` repeated (shifted in time) up to ``steps`` steps."""
+    from plant.simulation import Trajectory
+
     T = traj.u.shape[0]
     reps = -(-steps // T)
     x = np.vstack([traj.x[:T]] * reps + [traj.x[T:T + 1]])[: steps + 1]
@@ -62,12 +63,35 @@ def _read_mcap(path: Path) -> list[tuple]:
     return [(m.topic, m.log_time_ns, m.data, len(m.raw)) for m in read_recording(path).messages]
 
 
-def bench(steps_list: list[int], base: int) -> list[dict]:
+def bench(steps_list: list[int], base: int, echo: bool = True) -> list[dict]:
+    """Time each stage of the replay for recordings of each length in ``steps_list``.
+
+    Parameters
+    ----------
+    steps_list : list of int
+        Lengths (steps) of the recordings.
+    base : int
+        Steps actually simulated, then tiled to each length.
+    echo : bool
+        Print progress and one line per length.
+
+    Returns
+    -------
+    list of dict
+        One row per length: sizes and the seconds of each stage.
+    """
+    from controller.scenario import builtin
+    from plant.simulation import simulate
+    from recordings.analysis import analyze
+    from recordings.replay_rerun import MAX_PLAN_OVERLAYS, export_rrd
+    from recordings.run_data import messages_from_trajectory, run_data_from_messages
+
     scn = builtin("ch2-event")
     t0 = time.perf_counter()
     traj = simulate(scn, seed=0, steps=base)
-    print(f"simulated ch2-event for {base} steps in {time.perf_counter() - t0:.1f} s "
-          f"({len(traj.trigger_times)} triggers); tiling to each length")
+    if echo:
+        print(f"simulated ch2-event for {base} steps in {time.perf_counter() - t0:.1f} s "
+              f"({len(traj.trigger_times)} triggers); tiling to each length")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for steps in steps_list:
@@ -94,19 +118,23 @@ def bench(steps_list: list[int], base: int) -> list[dict]:
             rep = export_rrd(run, Path(tmp) / f"bench{steps}-plain.rrd", max_plan_overlays=0)
             row["export_rrd_no_overlays_s"] = rep.seconds
             rows.append(row)
-            print("  " + ", ".join(f"{k} {v:.2f}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()),
-                  flush=True)
+            if echo:
+                print("  " + ", ".join(f"{k} {v:.2f}" if isinstance(v, float) else f"{k} {v}"
+                                       for k, v in row.items()), flush=True)
     return rows
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m network.bench.replay", description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, nargs="+", default=[1000, 10_000, 100_000])
-    ap.add_argument("--base", type=int, default=1000, help="steps actually simulated (then tiled)")
-    args = ap.parse_args(argv)
-    bench(args.steps, args.base)
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``ncs bench replay``."""
+    parser.add_argument("--steps", type=int, nargs="+", default=[1000, 10_000, 100_000],
+                        help="lengths of the recordings (default 1000 10000 100000)")
+    parser.add_argument("--base", type=int, default=1000, help="steps actually simulated, then tiled (default 1000)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run the benchmark with the parsed options and print its report; exit status 0."""
+    rows = bench(args.steps, args.base, echo=not args.json)
+    if args.json:
+        print(json.dumps({"base": args.base, "rows": rows}))
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -1,6 +1,6 @@
-"""Benchmark (printed, not a timed test): what a step of ``ncs run`` costs in virtual time.
+"""What a step of ``ncs run`` costs: against ``simulate`` and a raw Zenoh round trip.
 
-All measured in the same invocation, on the same machine:
+``ncs bench run [SCENARIO] [--steps T] [--json]``. Printed, not a timed test; all measured in the same invocation, on the same machine:
 
 * ``simulate``: wall time per step of :func:`plant.simulation.simulate`, split into steps
   with a solve (a transmission in ``ncs run``) and steps without;
@@ -13,7 +13,10 @@ All measured in the same invocation, on the same machine:
 
 The aim (issue 3): a step without a transmission costs about what it costs in ``simulate``;
 a step with one costs no more than three round trips plus the controller's decision.
-Usage: ``ncs bench-run [SCENARIO] [--steps T]`` or ``python -m network.bench.run``.
+
+The ping-pong's far end and the relays are this module run as a child process
+(``python -m network.bench.run --pong PORT`` or ``--relay ROLE PORT0 PORT1``), an internal
+mechanism, not a command.
 """
 
 from __future__ import annotations
@@ -28,11 +31,11 @@ from pathlib import Path
 
 import numpy as np
 
-from network.session import free_port, open_session, publisher, tcp, wait_for_peers
-
 
 def _pong(port: int) -> int:
     """The far end of the ping-pong: echo every message until an empty one."""
+    from network.session import open_session, publisher, tcp, wait_for_peers
+
     session = open_session([], [tcp(port)])
     sub = session.declare_subscriber("bench/ping")
     pub = publisher(session, "bench/pong")
@@ -50,6 +53,8 @@ def _pong(port: int) -> int:
 
 def _relay(role: str, port0: int, port1: int) -> int:
     """A bare relay standing for the shim or the controller: no decoding, no work."""
+    from network.session import open_session, publisher, tcp, wait_for_peers
+
     if role == "shim":
         session = open_session([tcp(port1)], [tcp(port0)])
         sub = session.declare_subscriber("bench/tx/**")
@@ -74,7 +79,22 @@ def _relay(role: str, port0: int, port1: int) -> int:
 
 
 def relay_loop(size: int = 8192, n: int = 1000) -> dict:
-    """The floor of one transmission: plant -> shim -> controller -> shim -> plant, bare relays."""
+    """The floor of one transmission: plant -> shim -> controller -> shim -> plant, bare relays.
+
+    Parameters
+    ----------
+    size : int
+        Payload bytes.
+    n : int
+        Timed round trips.
+
+    Returns
+    -------
+    dict
+        ``median`` and ``p99`` of the loop, microseconds.
+    """
+    from network.session import free_port, open_session, publisher, tcp
+
     p0, p1 = free_port(), free_port()
     session = open_session([tcp(p0)], [])
     sub = session.declare_subscriber("bench/rx/down")
@@ -115,7 +135,22 @@ def _timed_round_trips(pub, sub, payload: bytes, n: int) -> dict:
 
 
 def ping_pong(sizes: tuple[int, ...] = (64, 8192), n: int = 2000) -> dict[int, dict]:
-    """Median and p99 round trip (us) between this process and a child, per payload size."""
+    """Median and p99 round trip (us) between this process and a child, per payload size.
+
+    Parameters
+    ----------
+    sizes : tuple of int
+        Payload sizes, bytes.
+    n : int
+        Timed round trips per size.
+
+    Returns
+    -------
+    dict of int to dict
+        Size -> ``median`` and ``p99``, microseconds.
+    """
+    from network.session import free_port, open_session, publisher, tcp
+
     port = free_port()
     session = open_session([tcp(port)], [])
     sub = session.declare_subscriber("bench/pong")
@@ -173,20 +208,16 @@ def run_steps(scenario: str, steps: int, factory: str | None) -> dict:
             "decision": summary["solve_time_us"]["median"] or 0.0}
 
 
-def main(args: argparse.Namespace | None = None) -> int:
-    if args is None:
-        p = argparse.ArgumentParser(prog="python -m network.bench.run")
-        p.add_argument("scenario", nargs="?", default="ch2-event")
-        p.add_argument("--steps", type=int, default=1000)
-        p.add_argument("--controller-factory", default=None)
-        p.add_argument("--pong", type=int, default=None, help=argparse.SUPPRESS)
-        p.add_argument("--relay", nargs=3, default=None, help=argparse.SUPPRESS)
-        p.add_argument("--json", action="store_true")
-        args = p.parse_args()
-        if args.pong is not None:
-            return _pong(args.pong)
-        if args.relay is not None:
-            return _relay(args.relay[0], int(args.relay[1]), int(args.relay[2]))
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``ncs bench run``."""
+    parser.add_argument("scenario", nargs="?", default="ch2-event", help="scenario (default ch2-event)")
+    parser.add_argument("--steps", type=int, default=1000, help="steps of each run (default 1000)")
+    parser.add_argument("--controller-factory", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run the benchmark with the parsed options and print its report; exit status 0."""
     sim = simulate_steps(args.scenario, args.steps, args.controller_factory)
     net = run_steps(args.scenario, args.steps, args.controller_factory)
     rtt = ping_pong()
@@ -197,7 +228,7 @@ def main(args: argparse.Namespace | None = None) -> int:
         print(json.dumps(out))
         return 0
     r64, r8k = rtt[64]["median"], rtt[8192]["median"]
-    print(f"ncs bench-run {args.scenario}, {args.steps} steps (medians, microseconds per step)")
+    print(f"ncs bench run {args.scenario}, {args.steps} steps (medians, microseconds per step)")
     print(f"  simulate      without a solve {sim['without']:9.1f}   with a solve {sim['with']:9.1f}"
           f"   (decision {sim['decision']:.1f}, {sim['solves']} solves)")
     print(f"  ncs run       without a tx    {net['without']:9.1f}   with a tx    {net['with']:9.1f}"
@@ -213,5 +244,19 @@ def main(args: argparse.Namespace | None = None) -> int:
     return 0
 
 
+
+def _child_main(argv: list[str] | None = None) -> int:
+    """The child processes of the measurements: ping-pong's far end or a relay."""
+    p = argparse.ArgumentParser(prog="python -m network.bench.run",
+                                description="internal: a helper process of `ncs bench run`")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--pong", type=int, metavar="PORT")
+    g.add_argument("--relay", nargs=3, metavar=("ROLE", "PORT0", "PORT1"))
+    args = p.parse_args(argv)
+    if args.pong is not None:
+        return _pong(args.pong)
+    return _relay(args.relay[0], int(args.relay[1]), int(args.relay[2]))
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(_child_main())

@@ -143,16 +143,30 @@ def _reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
-def _bench(args: argparse.Namespace) -> int:
-    from network.bench.decision import bench_decision
+def _register_bench(sub: argparse._SubParsersAction) -> None:
+    """``ncs bench [NAME] [options]``: one sub-parser per module of :mod:`network.bench`."""
+    import importlib
 
-    result = bench_decision(repeats=args.repeats)
-    if args.json:
-        print(json.dumps(result))
-    else:
-        for line in result["lines"]:
-            print(line)
-    return 0
+    from network.bench import BENCHMARKS, DEFAULT
+
+    names = ", ".join(BENCHMARKS)
+    p = sub.add_parser("bench", help=f"printed benchmarks ({names}; default {DEFAULT})",
+                       description=f"Printed benchmarks: ratios measured in one run, not timed tests. "
+                                   f"`ncs bench` alone runs `ncs bench {DEFAULT}` with its defaults; "
+                                   f"`ncs bench NAME --help` lists a benchmark's options.")
+    benches = p.add_subparsers(dest="bench", metavar="NAME")
+    parsers = {}
+    for name, summary in BENCHMARKS.items():
+        module = importlib.import_module(f"network.bench.{name}")
+        q = benches.add_parser(name, help=summary, description=module.__doc__.split("\n\n")[0])
+        module.add_arguments(q)
+        q.set_defaults(func=module.main)
+        parsers[name] = q
+
+    def _default(args: argparse.Namespace) -> int:
+        return importlib.import_module(f"network.bench.{DEFAULT}").main(parsers[DEFAULT].parse_args([]))
+
+    p.set_defaults(func=_default)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -190,7 +204,4 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_reproduce)
 
-    p = sub.add_parser("bench", help="benchmark one controller decision against the cvxpy path")
-    p.add_argument("--repeats", type=int, default=300)
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=_bench)
+    _register_bench(sub)

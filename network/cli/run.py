@@ -1,4 +1,4 @@
-"""CLI verbs of the co-simulation: ``ncs run``, ``ncs node``, ``ncs bench-run``."""
+"""CLI verbs of the co-simulation: ``ncs run``, ``ncs node`` (its benchmark: ``ncs bench run``)."""
 
 from __future__ import annotations
 
@@ -69,12 +69,6 @@ def _cmd_node(args: argparse.Namespace) -> int:
     return 0  # not reached
 
 
-def _cmd_bench(args: argparse.Namespace) -> int:
-    from network.bench.run import main as bench_main
-
-    return bench_main(args)
-
-
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="co-simulate over Zenoh: plant, controller, shim, recorder as processes")
     p.add_argument("scenario", help="built-in scenario name or TOML file")
@@ -107,9 +101,3 @@ def register(sub: argparse._SubParsersAction) -> None:
     pn = sub.add_parser("node", help="run one node by hand (--listen/--connect: nodes on different hosts)")
     build_node_parser(pn)
     pn.set_defaults(func=_cmd_node)
-
-    pb = sub.add_parser("bench-run", help="wall time per step of ncs run vs simulate vs a raw zenoh ping-pong")
-    pb.add_argument("scenario", nargs="?", default="ch2-event")
-    pb.add_argument("--steps", type=int, default=1000)
-    pb.add_argument("--controller-factory", default=None, help=argparse.SUPPRESS)
-    pb.set_defaults(func=_cmd_bench)
