@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import os
 import queue
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -172,6 +173,7 @@ def run(cfg: RunConfig) -> dict:
                     ("tx_down", keys.tx_downlink), ("rx_down", keys.rx_downlink),
                     ("drop_down", keys.drop_downlink)):
         subs.append(session.declare_subscriber(k, _counter(name)))
+    # the nodes' stderr: removed after a clean run, kept (and named) after a failed one
     logdir = Path(tempfile.mkdtemp(prefix=f"ncs-{run_id}-"))
     procs: dict[str, subprocess.Popen] = {}
     t_wall = time.monotonic()
@@ -194,7 +196,10 @@ def run(cfg: RunConfig) -> dict:
         state.follow(q, session, cfg.watchdog_s, bar)
         wall_run = time.monotonic() - t_go
         state.wait_exits(10.0)
-    except RunFailed:
+    except RunFailed as exc:
+        raise RunFailed(f"{exc}; node logs kept in {logdir}", exc.node, exc.recording, exc.summary) from exc
+    except BaseException as exc:
+        exc.add_note(f"node logs kept in {logdir}")
         raise
     finally:
         if bar is not None:
@@ -213,6 +218,7 @@ def run(cfg: RunConfig) -> dict:
     summary["pids"] = {"launcher": os.getpid(), **{k: p.pid for k, p in procs.items()}}
     summary["wall_s"] = {"total": time.monotonic() - t_wall, "run": wall_run,
                          "per_step_us": wall_run / max(summary["steps"], 1) * 1e6}
+    shutil.rmtree(logdir, ignore_errors=True)
     return summary
 
 
