@@ -1,8 +1,9 @@
 """One chapter-2 controller decision (QP (2.13) + trigger half-spaces (2.17)) against cvxpy.
 
-``ncs bench decision [--repeats N] [--json]`` (also plain ``ncs bench``). Compares, in one process and on the same states (taken from a closed-loop run), the
-controller's own path (QP template + DAQP, and the OSQP option) with the same problem
-through cvxpy with Parameters (solver Clarabel), and prints medians and ratios. A ratio, not
+``ncs bench decision [--repeats N] [--json]`` (also plain ``ncs bench``). Compares, in one
+process and on the same states (taken from a closed-loop run), the controller's own path (QP
+template + DAQP, and the OSQP option) with the same problem through cvxpy with Parameters
+(solver Clarabel), and prints medians and ratios. A ratio, not
 an absolute time, is the figure to read: the machines are shared and noisy.
 """
 

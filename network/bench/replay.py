@@ -1,12 +1,14 @@
 """Replay time of recordings of 10^3, 10^4 and 10^5 steps: write, read, analyse, export.
 
-``ncs bench replay [--steps 1000 10000 100000] [--base 1000] [--json]``. Printed, not a timed test.
+``ncs bench replay [--steps 1000 10000 100000] [--base 1000] [--json]``. Printed, not a
+timed test.
 
 A run of the thesis' event-triggered controller (``ch2-event``, seed 0) is simulated once for
 ``--base`` steps and tiled to each length (plans and trigger instants shifted), so every length
 has the same trigger density as a real run without paying for 10^5 solves. For each length it
-times, separately: writing the MCAP recording (the recorder's writer), reading it back into :class:`~recordings.run_data.RunData`, the analysis, and the Rerun export
-(with the default cap on drawn threshold polytopes, and without the phase-plane overlays).
+times, separately: writing the MCAP recording (the recorder's writer), reading it back into
+:class:`~recordings.run_data.RunData`, the analysis, and the Rerun export (with the default
+cap on drawn threshold polytopes, and without the phase-plane overlays).
 """
 
 from __future__ import annotations
@@ -128,7 +130,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``ncs bench replay``."""
     parser.add_argument("--steps", type=int, nargs="+", default=[1000, 10_000, 100_000],
                         help="lengths of the recordings (default 1000 10000 100000)")
-    parser.add_argument("--base", type=int, default=1000, help="steps actually simulated, then tiled (default 1000)")
+    parser.add_argument("--base", type=int, default=1000,
+                        help="steps actually simulated, then tiled (default 1000)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 

@@ -1,6 +1,7 @@
 """What a step of ``ncs run`` costs: against ``simulate`` and a raw Zenoh round trip.
 
-``ncs bench run [SCENARIO] [--steps T] [--json]``. Printed, not a timed test; all measured in the same invocation, on the same machine:
+``ncs bench run [SCENARIO] [--steps T] [--json]``. Printed, not a timed test; all measured in
+the same invocation, on the same machine:
 
 * ``simulate``: wall time per step of :func:`plant.simulation.simulate`, split into steps
   with a solve (a transmission in ``ncs run``) and steps without;
