@@ -1,13 +1,14 @@
 """Chapter 2: dynamic event-triggered tube MPC by interpolation, and its periodic counterpart.
 
-Offline (:func:`design`): the gains K_0 (LQR by default) and K_1..K_v, the augmented system
-(2.7)-(2.8), the terminal set Z_f (2.9) as the maximal robust positively invariant set, the
-terminal weight P and sigma from the LMI (2.11)/(2.46), support tables of the tubes (2.6),
-and the directions of the trigger sets (2.17).
+Offline (:func:`controller.interpolation_design.design`): the gains, the augmented system
+(2.7)-(2.8), Z_f (2.9), P and sigma (2.11)/(2.46), the tube support tables (2.6) and the
+directions of the trigger sets (2.17).
 
-Online (:class:`InterpolationMPC`): the QP (2.13) in the v interpolation weights Lambda,
-built once per scenario for OSQP and updated per solve, and the plan with its trigger
-half-spaces.
+Online (:class:`InterpolationMPC`, this module): the QP (2.13) in the v interpolation weights
+Lambda, assembled per state from a template built once per scenario (:class:`QPTemplate`) and
+solved by DAQP, a dense dual active-set solver (exact up to round-off, no state between
+solves); OSQP is selectable (``options.qp_solver = "osqp"``) for comparison. Then the plan
+with its trigger half-spaces.
 
 Readings chosen where the thesis is ambiguous (SPEC, "What we know from working the
 example"):
@@ -28,8 +29,8 @@ example"):
   test "(e, λ_1 e, ..., λ_v e) ∈ T_i" is exactly: ``A e ∈ ⊕_p λ_p Φ_p F^p_i`` and, for each
   p >= 1 with λ_p > 0, ``A e ∈ Φ_p F^p_i``. Both are half-space lists on e.
 * The cost (2.13a) is ``z(t_k)' P z(t_k) + Λ' Γ Λ`` with z(t_k) = (x, λ_1 x, ..., λ_v x): the
-  Hessian and the constraint matrix depend on x, so each solve updates OSQP's matrix values
-  (same sparsity pattern, no new factorisation structure) and its vectors.
+  Hessian and the constraint matrix depend on x, so each solve assembles them anew (DAQP
+  takes dense data; with OSQP the sparsity pattern is kept fixed and only values change).
 * When the QP is infeasible (x outside the feasible region: a lost or late message, a
   disturbance beyond W) the controller does not hide it: the plan has status ``"fallback"``
   and asks for a new measurement at the next step (H = 1). Its input is that of the
@@ -43,294 +44,20 @@ example"):
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cvxpy as cp
 import daqp
 import numpy as np
 import osqp
-import scipy.linalg
 import scipy.sparse as sp
 from scipy.optimize import linprog
 
-from controller.errors import DesignError
-from controller.invariant import maximal_rpi, spectral_radius
+from controller.interpolation_design import Design, design
 from controller.plan import TRIGGER_EVENT, TRIGGER_SCHEDULED, Decision, Plan
-from controller.polytope import Polytope, SetError, Zonotope, box_as_zonotope, cartesian_power
-from controller.scenario import Scenario, ScenarioError
-
-TERMINAL_READINGS = ("x-block", "literal", "none")
-QP_SOLVERS = ("daqp", "osqp")
-P_SOURCES = ("solve", "thesis")
-
-# The thesis' printed terminal weight (2.45) and sigma, for the option P_source = "thesis".
-THESIS_P = np.array([
-    [1980.1, 522.5, -1947.4, -398.4],
-    [522.5, 1517.3, -494.9, -1368.3],
-    [-1947.4, -494.9, 1953.3, 495.4],
-    [-398.4, -1368.3, 495.4, 1842.4],
-])
-THESIS_SIGMA = 8186.2
+from controller.scenario import CH2_FAMILIES, Scenario
 
 
-def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """Discrete LQR gain K (u = K x, plus sign) from scipy's Riccati solver."""
-    Pr = scipy.linalg.solve_discrete_are(A, B, Q, R)
-    return -np.linalg.solve(R + B.T @ Pr @ B, B.T @ Pr @ A)
-
-
-def augmented_system(A: np.ndarray, B: np.ndarray, K: list[np.ndarray]) -> np.ndarray:
-    """Φ of (2.7)-(2.8): first block row [Φ_0, B(K_1-K_0), ...], Φ_p on the rest of the diagonal."""
-    n, v = A.shape[0], len(K) - 1
-    Phi = np.zeros((n * (v + 1), n * (v + 1)))
-    Phi[:n, :n] = A + B @ K[0]
-    for p in range(1, v + 1):
-        Phi[:n, p * n:(p + 1) * n] = B @ (K[p] - K[0])
-        Phi[p * n:(p + 1) * n, p * n:(p + 1) * n] = A + B @ K[p]
-    return Phi
-
-
-def terminal_weight(
-    Phi: np.ndarray, Qbar: np.ndarray, Rbar: np.ndarray, E: np.ndarray | None = None
-) -> tuple[np.ndarray, float]:
-    """(2.46): min σ s.t. the LMI (2.11) holds and P ≻ 0, by cvxpy with Clarabel.
-
-    Returns P and σ. P is not unique; σ is (SPEC). SCS is not used: it is inaccurate here.
-    """
-    nz = Phi.shape[0]
-    E = np.eye(nz) if E is None else E
-    nd = E.shape[1]
-    P = cp.Variable((nz, nz), symmetric=True)
-    sigma = cp.Variable()
-    Z = np.zeros((nz, nd))
-    M = cp.bmat([
-        [P - Qbar - Rbar, Z, Phi.T @ P],
-        [Z.T, sigma * np.eye(nd), E.T @ P],
-        [P @ Phi, P @ E, P],
-    ])
-    # M is symmetric by construction; cvxpy needs to be told through (M + M')/2.
-    cons = [(M + M.T) / 2 >> 0, P >> 1e-6 * np.eye(nz)]
-    prob = cp.Problem(cp.Minimize(sigma), cons)
-    try:
-        prob.solve(solver=cp.CLARABEL)
-    except cp.error.SolverError as exc:
-        raise DesignError(f"LMI (2.46) solver failed: {exc}") from None
-    if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or P.value is None:
-        raise DesignError(f"LMI (2.46) is {prob.status}: no quadratic terminal weight for these gains")
-    Pv = (P.value + P.value.T) / 2
-    return Pv, float(sigma.value)
-
-
-def lmi_residual(P: np.ndarray, sigma: float, Phi: np.ndarray, Qbar: np.ndarray, Rbar: np.ndarray) -> float:
-    """Minimum eigenvalue of the LMI matrix of (2.11) (>= 0 means the LMI holds)."""
-    nz = Phi.shape[0]
-    E = np.eye(nz)
-    Z = np.zeros((nz, nz))
-    M = np.block([[P - Qbar - Rbar, Z, Phi.T @ P], [Z, sigma * E, E.T @ P], [P @ Phi, P @ E, P]])
-    return float(np.min(np.linalg.eigvalsh((M + M.T) / 2)))
-
-
-def _support_sum(W: Polytope | Zonotope, mats: list[np.ndarray], D: np.ndarray) -> np.ndarray:
-    """sum_k h_W(M_k' d) for each row d of D: the support of ⊕_k M_k W."""
-    out = np.zeros(D.shape[0])
-    for M in mats:
-        out += np.asarray(W.support(D @ M))
-    return out
-
-
-@dataclass(frozen=True)
-class Design:
-    """The offline design of (2.4)-(2.13). Shapes: n states, m inputs, v low gains, nz = n(v+1).
-
-    Parameters
-    ----------
-    A, B : system matrices.
-    K : list of ndarray (m, n)
-        K_0 (performance) then K_1..K_v (low gain).
-    Phi_p : list of ndarray (n, n)
-        A + B K_p.
-    Phi : ndarray (nz, nz)
-        Augmented dynamics (2.7).
-    P : ndarray (nz, nz), sigma : float
-        Terminal weight (2.11).
-    Zf : Polytope in R^nz
-        Terminal set (2.9).
-    X, U, W : the constraint and disturbance sets; ``Wset`` is W as a zonotope when it is a box.
-    N : horizon; Gamma : (v, v); Q, R : stage weights.
-    terminal_reading : str
-    P_source : str
-    hX, hU, hZ : ndarray
-        Tube support tables: ``hX[p, j, r] = h_{F^p_j}(H_X[r])``,
-        ``hU[p, j, r] = h_{F^p_j}(K_p' H_U[r])``, ``hZ[p, r] = h_{F^p_N}(block of H_f[r])``
-        (x-block for p = 0.., see :meth:`terminal_tightening`).
-    trig_N, trig_S : list
-        For i = 1..N-1: x-block normals N_i (times A) and support tables of Φ_p F^p_i on N_i.
-    trig_Np, trig_Sp : list
-        For i = 1..N-1 and p >= 1: normals and supports of Φ_p F^p_i (the p-block test).
-    """
-
-    A: np.ndarray
-    B: np.ndarray
-    K: list
-    Phi_p: list
-    Phi: np.ndarray
-    P: np.ndarray
-    sigma: float
-    Zf: Polytope
-    X: Polytope
-    U: Polytope
-    W: Polytope
-    Wset: Polytope | Zonotope
-    N: int
-    Gamma: np.ndarray
-    Q: np.ndarray
-    R: np.ndarray
-    terminal_reading: str
-    P_source: str
-    qp_solver: str
-    hX: np.ndarray
-    hU: np.ndarray
-    hZ0: np.ndarray
-    hZp: np.ndarray
-    trig_NA: list = field(default_factory=list)
-    trig_S: list = field(default_factory=list)
-    trig_NpA: list = field(default_factory=list)
-    trig_Sp: list = field(default_factory=list)
-
-    @property
-    def n(self) -> int:
-        return self.A.shape[0]
-
-    @property
-    def m(self) -> int:
-        return self.B.shape[1]
-
-    @property
-    def v(self) -> int:
-        return len(self.K) - 1
-
-
-def _tube_sets(Phi_p: np.ndarray, Wset: Polytope | Zonotope, i: int) -> Polytope | Zonotope:
-    """Φ_p F^p_i = ⊕_{l=1..i} Φ_p^l W (exact: zonotope generators, or vertex sums)."""
-    mats = [np.linalg.matrix_power(Phi_p, l) for l in range(1, i + 1)]
-    if isinstance(Wset, Zonotope):
-        G = np.hstack([M @ Wset.G for M in mats])
-        return Zonotope(G, np.zeros(Wset.dim))
-    S = Wset.linear_map(mats[0])
-    for M in mats[1:]:
-        S = S.minkowski_sum(Wset.linear_map(M))
-    return S
-
-
-def _normals_of_sum(sets: list[Polytope | Zonotope]) -> np.ndarray:
-    """Facet normals of ⊕ sets; valid for every positive scaling of the summands (same fan)."""
-    if all(isinstance(S, Zonotope) for S in sets):
-        G = np.hstack([S.G for S in sets])
-        return Zonotope(G, np.zeros(G.shape[0])).facet_normals()
-    total = sets[0] if isinstance(sets[0], Polytope) else sets[0].to_polytope()
-    for S in sets[1:]:
-        total = total.minkowski_sum(S if isinstance(S, Polytope) else S.to_polytope())
-    return total.normalized().H
-
-
-def _options(scn: Scenario) -> tuple[str, str, str]:
-    opts = dict(scn.options)
-    reading = opts.pop("terminal_reading", "x-block")
-    source = opts.pop("P_source", "solve")
-    solver = opts.pop("qp_solver", "daqp")
-    if opts:
-        raise ScenarioError(f"field 'options.{sorted(opts)[0]}': unknown option for controller '{scn.controller}' "
-                            "(known: terminal_reading, P_source, qp_solver)")
-    if solver not in QP_SOLVERS:
-        raise ScenarioError(f"field 'options.qp_solver': one of {', '.join(QP_SOLVERS)}, got {solver!r}")
-    if reading not in TERMINAL_READINGS:
-        raise ScenarioError(f"field 'options.terminal_reading': one of {', '.join(TERMINAL_READINGS)}, got {reading!r}")
-    if source not in P_SOURCES:
-        raise ScenarioError(f"field 'options.P_source': one of {', '.join(P_SOURCES)}, got {source!r}")
-    return reading, source, solver
-
-
-def design(scn: Scenario) -> Design:
-    """The offline design of a chapter-2 scenario (gains, Z_f, P, σ, tube and trigger tables)."""
-    reading, source, solver = _options(scn)
-    A, B, N = scn.A, scn.B, scn.N
-    n = A.shape[0]
-    K = [lqr_gain(A, B, scn.Q, scn.R) if isinstance(g, str) else np.asarray(g, float) for g in scn.gains]
-    if len(K) < 2:
-        raise ScenarioError("field 'gains': interpolation needs K_0 and at least one low gain K_1")
-    Phi_p = [A + B @ Kp for Kp in K]
-    for p, Ph in enumerate(Phi_p):
-        rho = spectral_radius(Ph)
-        if rho >= 1:
-            raise ScenarioError(f"field 'gains[{p}]': A + B K_{p} is not Schur (spectral radius {rho:.4f})")
-    v = len(K) - 1
-    Phi = augmented_system(A, B, K)
-    Wz = box_as_zonotope(scn.W)
-    Wset: Polytope | Zonotope = Wz if Wz is not None else scn.W
-
-    # (2.9) Z_f: maximal RPI of z+ = Φ z + d, d ∈ W^{v+1}, under x ∈ X, K_0 x + K̄ x̄ ∈ U.
-    Kbar = np.hstack([Kp - K[0] for Kp in K[1:]])
-    Hy = np.block([
-        [scn.X.H, np.zeros((scn.X.H.shape[0], n * v))],
-        [scn.U.H @ K[0], scn.U.H @ Kbar],
-    ])
-    Y = Polytope(Hy, np.concatenate([scn.X.h, scn.U.h]))
-    try:
-        Zf = maximal_rpi(Phi, Y, cartesian_power(Wset, v + 1))
-    except SetError as exc:
-        raise DesignError(f"terminal set (2.9): {exc}") from None
-
-    # (2.11) terminal weight.
-    Sx = np.hstack([np.eye(n), np.zeros((n, n * v))])
-    Qbar = Sx.T @ scn.Q @ Sx
-    KK = np.hstack([K[0], Kbar])
-    Rbar = KK.T @ scn.R @ KK
-    if source == "thesis":
-        if Phi.shape != THESIS_P.shape:
-            raise ScenarioError("field 'options.P_source': the thesis' P is 4x4; it fits only n = 2, v = 1")
-        P, sigma = THESIS_P.copy(), THESIS_SIGMA
-    else:
-        P, sigma = terminal_weight(Phi, Qbar, Rbar)
-
-    # (2.6) tube support tables.
-    powers = [[np.linalg.matrix_power(Ph, l) for l in range(N + 1)] for Ph in Phi_p]
-    HX, HU = scn.X.H, scn.U.H
-    hX = np.zeros((v + 1, N + 1, HX.shape[0]))
-    hU = np.zeros((v + 1, N + 1, HU.shape[0]))
-    for p in range(v + 1):
-        for j in range(1, N + 1):
-            hX[p, j] = _support_sum(Wset, powers[p][:j], HX)
-            hU[p, j] = _support_sum(Wset, powers[p][:j], HU @ K[p])
-    Hf = Zf.H
-    Hf0 = Hf[:, :n]
-    hZ0 = np.array([_support_sum(Wset, powers[p][:N], Hf0) for p in range(v + 1)])
-    hZp = np.array([_support_sum(Wset, powers[p][:N], Hf[:, p * n:(p + 1) * n]) if p else np.zeros(Hf.shape[0])
-                    for p in range(v + 1)])
-
-    # (2.17) trigger directions, i = 1..N-1.
-    trig_NA, trig_S, trig_NpA, trig_Sp = [], [], [], []
-    for i in range(1, N):
-        sets = [_tube_sets(Phi_p[p], Wset, i) for p in range(v + 1)]
-        Ni = _normals_of_sum(sets)
-        trig_NA.append(Ni @ A)
-        trig_S.append(np.array([np.asarray(S.support(Ni)) for S in sets]))
-        NpA, Sp = [], []
-        for p in range(1, v + 1):
-            Np = _normals_of_sum([sets[p]])
-            NpA.append(Np @ A)
-            Sp.append(np.asarray(sets[p].support(Np)))
-        trig_NpA.append(NpA)
-        trig_Sp.append(Sp)
-
-    return Design(
-        A=A, B=B, K=K, Phi_p=Phi_p, Phi=Phi, P=P, sigma=sigma, Zf=Zf, X=scn.X, U=scn.U, W=scn.W,
-        Wset=Wset, N=N, Gamma=scn.Gamma, Q=scn.Q, R=scn.R, terminal_reading=reading,
-        P_source=source, qp_solver=solver, hX=hX, hU=hU, hZ0=hZ0, hZp=hZp, trig_NA=trig_NA, trig_S=trig_S,
-        trig_NpA=trig_NpA, trig_Sp=trig_Sp,
-    )
-
-
-# -- the online problem (2.13) ------------------------------------------------------------
 @dataclass(frozen=True)
 class QPData:
     """(2.13) for one state x as  min ½ Λ'HΛ + q'Λ + c  s.t.  A_in Λ <= b_in, Λ >= 0, 1'Λ <= 1."""
@@ -400,11 +127,6 @@ class QPTemplate:
         return QPData(H=Hq, q=qv, c=float(x @ Pb[0][0] @ x), A_in=A_in, b_in=b_in)
 
 
-def qp_data(d: Design, x: np.ndarray) -> QPData:
-    """(2.13) at state x (builds the template; controllers keep theirs)."""
-    return QPTemplate(d).at(np.asarray(x, dtype=float))
-
-
 def solve_qp_cvxpy(qp: QPData) -> tuple[str, np.ndarray | None, float | None]:
     """Reference solution of one (2.13) through cvxpy (Clarabel): status, Λ, value."""
     v = qp.q.size
@@ -434,7 +156,7 @@ class InterpolationMPC:
     RHO0 = 0.1
 
     def __init__(self, d: Design, mode: str = "event") -> None:
-        if mode not in ("event", "periodic"):
+        if mode not in CH2_FAMILIES:
             raise ValueError(f"mode must be 'event' or 'periodic', got {mode!r}")
         self.design, self.mode = d, mode
         self.terminal_reading = d.terminal_reading

@@ -43,46 +43,30 @@ import time
 import numpy as np
 import daqp
 
+from controller.chen_allgower import chen_allgower_jacobians, chen_allgower_step, linearisation
+from controller.gains import lqr_gain, terminal_weight_lmi
 from controller.invariant import maximal_rpi
-from controller.minmax import (
-    H_RULES,
-    HorizonSolution,
-    MinMaxError,
-    choose_horizon,
-    lqr_gain,
-    terminal_weight_lmi,
-)
+from controller.minmax import choose_horizon
+from controller.minmax_qp import HorizonSolution, MinMaxError
 from controller.plan import TRIGGER_SCHEDULED, Decision, Plan
 from controller.polytope import Polytope
-from controller.chen_allgower import DEFAULTS, chen_allgower_step, linearisation
-
-
-
-def _f(x: np.ndarray, u: np.ndarray, mu: np.ndarray, T: float) -> np.ndarray:
-    """Vectorised Euler step: x (S, 2), u (S,), mu (S,) -> (S, 2)."""
-    x1, x2 = x[:, 0], x[:, 1]
-    return np.stack([x1 + T * (x2 + u * (mu + (1 - mu) * x1)),
-                     x2 + T * (x1 + u * (mu - 4 * (1 - mu) * x2))], axis=1)
-
-
-def _jac(x: np.ndarray, u: np.ndarray, mu: np.ndarray, T: float) -> tuple[np.ndarray, np.ndarray]:
-    x1, x2 = x[:, 0], x[:, 1]
-    S = x.shape[0]
-    fx = np.empty((S, 2, 2))
-    fx[:, 0, 0] = 1 + T * u * (1 - mu)
-    fx[:, 0, 1] = T
-    fx[:, 1, 0] = T
-    fx[:, 1, 1] = 1 - T * u * 4 * (1 - mu)
-    fu = T * np.stack([mu + (1 - mu) * x1, mu - 4 * (1 - mu) * x2], axis=1)
-    return fx, fu
+from controller.scenario import Scenario
+from controller.settings import NonlinearMinMaxOptions
 
 
 class NonlinearMinMaxMPC:
     """Scenario-based self-triggered min-max MPC for the Chen–Allgöwer system (see module doc).
 
+    The settings have no defaults here: they are those of
+    :class:`~controller.settings.NonlinearMinMaxOptions` (checked there), passed by
+    :meth:`from_scenario`.
+
     Parameters
     ----------
-    T, mu_lo, mu_hi, mu_nominal : float
+    T : float
+        Euler step of the model.
+    mu_lo, mu_hi, mu_nominal : float
+        Interval of mu and its nominal value (the linearisation's).
     V, X, U : Polytope
         Additive disturbance, state and input sets.
     Q, R : ndarray
@@ -97,17 +81,14 @@ class NonlinearMinMaxMPC:
         Half-width of the box Omega in which X_f is computed.
     terminal_scale : float
         Factor on the LMI's P (>= 1 adds margin for the nonlinearity).
+    max_sqp_iter : int
+        SQP iterations per H and decision.
     """
 
     family = "ch3-nonlinear-minmax"
 
-    def __init__(self, T, mu_lo, mu_hi, mu_nominal, V, X, U, Q, R, N, beta=5.0,
-                 horizons=(1, 2, 3, 4, 5), h_rule="min", margin=0.02, omega=0.3,
-                 terminal_scale=1.0, max_sqp_iter=12) -> None:
-        if beta < 1.0:
-            raise MinMaxError(f"beta must be >= 1, got {beta}")
-        if h_rule not in H_RULES:
-            raise MinMaxError(f"h_rule must be one of {', '.join(H_RULES)}, got {h_rule!r}")
+    def __init__(self, T, mu_lo, mu_hi, mu_nominal, V, X, U, Q, R, N, *, beta, horizons, h_rule, margin,
+                 omega, terminal_scale, max_sqp_iter=12) -> None:
         self.T, self.mu_lo, self.mu_hi, self.mu0 = float(T), float(mu_lo), float(mu_hi), float(mu_nominal)
         self.V, self.X, self.U = V, X, U
         self.Q, self.R, self.N, self.beta = np.asarray(Q, float), np.asarray(R, float), int(N), float(beta)
@@ -134,22 +115,28 @@ class NonlinearMinMaxMPC:
         self.last_solutions: list[HorizonSolution] = []
 
     @classmethod
-    def from_scenario(cls, scn):
-        o = dict(scn.options)
-        known = {"beta", "h_rule", "horizons", "T", "mu_nominal", "mu_delta", "mu_law",
-                 "margin", "omega", "terminal_scale"}
-        unknown = set(o) - known
-        if unknown:
-            raise MinMaxError(f"unknown option(s) {sorted(unknown)} for {scn.controller} "
-                              f"(known: {', '.join(sorted(known))})")
-        mu0, dmu = float(o.get("mu_nominal", DEFAULTS["mu_nominal"])), float(o.get("mu_delta", DEFAULTS["mu_delta"]))
-        horizons = tuple(int(h) for h in o.get("horizons", range(1, scn.N + 1)))
-        if scn.controller == "ch3-nonlinear-periodic":
-            horizons = (1,)
-        return cls(float(o.get("T", DEFAULTS["T"])), mu0 - dmu, mu0 + dmu, mu0, scn.W, scn.X, scn.U,
-                   scn.Q, scn.R, scn.N, beta=float(o.get("beta", 5.0)), horizons=horizons,
-                   h_rule=str(o.get("h_rule", "min")), margin=float(o.get("margin", 0.02)),
-                   omega=float(o.get("omega", 0.3)), terminal_scale=float(o.get("terminal_scale", 1.0)))
+    def from_scenario(cls, scn: Scenario) -> NonlinearMinMaxMPC:
+        """From a nonlinear chapter 3 scenario (its :class:`~controller.settings.NonlinearMinMaxOptions`).
+
+        Parameters
+        ----------
+        scn : Scenario
+
+        Returns
+        -------
+        NonlinearMinMaxMPC
+
+        Raises
+        ------
+        ScenarioError
+            When the scenario's options are not those of a nonlinear chapter 3 controller.
+        """
+        o = scn.opts if isinstance(scn.opts, NonlinearMinMaxOptions) else NonlinearMinMaxOptions.from_mapping(
+            scn.options, scn.controller, scn.N, scn.is_periodic)
+        m = o.model
+        return cls(m.T, m.mu_lo, m.mu_hi, m.mu_nominal, scn.W, scn.X, scn.U, scn.Q, scn.R, scn.N,
+                   beta=o.beta, horizons=o.horizons, h_rule=o.h_rule, margin=o.margin, omega=o.omega,
+                   terminal_scale=o.terminal_scale)
 
     # -- terminal set --------------------------------------------------------------------
     def _terminal_set(self, omega: float) -> tuple[Polytope, np.ndarray]:
@@ -159,7 +146,7 @@ class NonlinearMinMaxMPC:
         res = np.zeros(2)
         for mu in (self.mu_lo, self.mu_hi):
             u = (G @ self.K.T)[:, 0]
-            r = _f(G, u, np.full(len(G), mu), self.T) - G @ AK.T
+            r = chen_allgower_step(G, u, np.full(len(G), mu), self.T) - G @ AK.T
             res = np.maximum(res, np.abs(r).max(axis=0))
         res = 1.05 * res  # sampled bound: 5 % over the largest residual on the grid
         vb = np.asarray(self.V.support(np.eye(2)), float)
@@ -191,8 +178,8 @@ class NonlinearMinMaxMPC:
             du[:, j] += 1.0
             us[:, j] = uj
             dus[:, j] = du
-            fx, fu = _jac(xs[:, j], uj, mu, T)
-            xs[:, j + 1] = _f(xs[:, j], uj, mu, T) + v
+            fx, fu = chen_allgower_jacobians(xs[:, j], uj, mu, T)
+            xs[:, j + 1] = chen_allgower_step(xs[:, j], uj, mu, T) + v
             dxs[:, j + 1] = np.einsum("sab,sbn->san", fx, dxs[:, j]) + fu[:, :, None] * du[:, None, :]
         return xs, us, dxs, dus
 

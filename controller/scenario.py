@@ -25,10 +25,14 @@ TOML layout (every key optional except where a built-in base is absent)::
     seed = 0
     sampling_period_s = 0.01
     disturbance = "uniform"       # uniform | vertices | zero
-    [options]                     # controller-specific (validated by the controller)
+    [options]                     # controller-specific (controller/settings.py)
     terminal_reading = "x-block"
-    [network]
+    [network]                     # delay, loss, fallback (controller/settings.py)
     delay_ms = 0.0
+
+The ``[network]`` and ``[options]`` tables are parsed when the scenario is built
+(:mod:`controller.settings`, ``Scenario.net`` and ``Scenario.opts``); the scenario keeps the
+raw tables too, which is what a recording's metadata holds.
 """
 
 from __future__ import annotations
@@ -44,12 +48,23 @@ import numpy as np
 from controller.chen_allgower import chen_allgower_mapping
 from controller.errors import ScenarioError
 from controller.polytope import Polytope, SetError
+from controller.settings import (
+    ChenAllgowerSettings,
+    ControllerOptions,
+    InterpolationOptions,
+    MinMaxOptions,
+    NetworkSettings,
+    NonlinearMinMaxOptions,
+)
 
 
 DISTURBANCES = ("uniform", "vertices", "zero")
 # Controller families by name; controller/registry.py maps each to its class (tested to agree).
-CONTROLLER_FAMILIES = ("event", "periodic", "ch3-self", "ch3-periodic", "ch3-tube-self",
-                       "ch3-nonlinear-self", "ch3-nonlinear-periodic")
+CH2_FAMILIES = ("event", "periodic")  # chapter 2: interpolation MPC (InterpolationOptions)
+CH3_LINEAR_FAMILIES = ("ch3-self", "ch3-periodic", "ch3-tube-self")  # MinMaxOptions
+CH3_NONLINEAR_FAMILIES = ("ch3-nonlinear-self", "ch3-nonlinear-periodic")  # NonlinearMinMaxOptions
+PERIODIC_FAMILIES = ("periodic", "ch3-periodic", "ch3-nonlinear-periodic")  # solve every step (H = 1)
+CONTROLLER_FAMILIES = CH2_FAMILIES + CH3_LINEAR_FAMILIES + CH3_NONLINEAR_FAMILIES
 # Plant models by name; plant/simulation.py maps each to its constructor (tested to agree).
 PLANT_MODELS = ("linear", "chen-allgower")
 
@@ -84,12 +99,27 @@ class Scenario:
     disturbance : str
         ``uniform`` on W, W's ``vertices``, or ``zero``.
     options : dict
-        Controller-specific settings, validated by the controller's builder.
+        Controller-specific settings as given (parsed into :attr:`opts`).
+    network : dict
+        Network settings (delay, jitter, loss, fallback) as given (parsed into :attr:`net`).
     plant : str
         The plant model (a name of :data:`PLANT_MODELS`): ``linear`` is (2.1) with A, B;
         ``chen-allgower`` the nonlinear chapter 3 example (A, B are then its linearisation).
-    network : dict
-        Network settings (delay, jitter, loss, fallback) for ``ncs run``.
+
+    Attributes
+    ----------
+    net : NetworkSettings
+        The parsed ``network`` table.
+    opts : InterpolationOptions, MinMaxOptions or NonlinearMinMaxOptions
+        The parsed ``options`` of the controller family.
+    model : ChenAllgowerSettings
+        The Chen–Allgöwer model's parameters (from the options of a nonlinear family, else
+        the defaults); read by the ``chen-allgower`` plant.
+
+    Raises
+    ------
+    ScenarioError
+        When the ``network`` or ``options`` table does not parse (also after :meth:`replace`).
     """
 
     name: str
@@ -112,6 +142,30 @@ class Scenario:
     options: dict = field(default_factory=dict)
     network: dict = field(default_factory=dict)
     plant: str = "linear"
+    net: NetworkSettings = field(init=False, repr=False, compare=False)
+    opts: ControllerOptions = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        # parsed here, so that every scenario (built, loaded or replaced) carries checked settings
+        object.__setattr__(self, "net", NetworkSettings.from_mapping(self.network))
+        object.__setattr__(self, "opts", controller_options(self.controller, self.options, self.N, self.n, self.m))
+
+    @property
+    def is_ch2(self) -> bool:
+        """Whether the controller is chapter 2's interpolation MPC (event or periodic)."""
+        return self.controller in CH2_FAMILIES
+
+    @property
+    def is_periodic(self) -> bool:
+        """Whether the controller solves at every step (H = 1)."""
+        return self.controller in PERIODIC_FAMILIES
+
+    @property
+    def model(self) -> ChenAllgowerSettings:
+        """The Chen–Allgöwer model's parameters (see the class docstring)."""
+        if isinstance(self.opts, NonlinearMinMaxOptions):
+            return self.opts.model
+        return ChenAllgowerSettings()
 
     @property
     def n(self) -> int:
@@ -122,6 +176,22 @@ class Scenario:
         return self.B.shape[1]
 
     def replace(self, **changes: Any) -> Scenario:
+        """A copy with ``changes`` applied; its tables are parsed again.
+
+        Parameters
+        ----------
+        **changes
+            Fields to change (e.g. ``network={...}`` from ``ncs run``'s flags).
+
+        Returns
+        -------
+        Scenario
+
+        Raises
+        ------
+        ScenarioError
+            When the changed ``network`` or ``options`` does not parse.
+        """
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict:
@@ -142,6 +212,38 @@ class Scenario:
             "options": _jsonable(self.options), "network": _jsonable(self.network),
             "plant": self.plant,
         }
+
+
+def controller_options(controller: str, options: dict, N: int, n: int, m: int) -> ControllerOptions:
+    """The parsed ``[options]`` of a controller family (:mod:`controller.settings`).
+
+    Parameters
+    ----------
+    controller : str
+        The family (a name of :data:`CONTROLLER_FAMILIES`).
+    options : dict
+    N, n, m : int
+        Horizon, state and input dimensions.
+
+    Returns
+    -------
+    InterpolationOptions, MinMaxOptions or NonlinearMinMaxOptions
+
+    Raises
+    ------
+    ScenarioError
+        For an unknown family, an unknown key or a bad value.
+    """
+    if not isinstance(options, dict):
+        raise ScenarioError("field 'options': must be a table")
+    periodic = controller in PERIODIC_FAMILIES
+    if controller in CH2_FAMILIES:
+        return InterpolationOptions.from_mapping(options, controller)
+    if controller in CH3_LINEAR_FAMILIES:
+        return MinMaxOptions.from_mapping(options, controller, N, n, m, periodic)
+    if controller in CH3_NONLINEAR_FAMILIES:
+        return NonlinearMinMaxOptions.from_mapping(options, controller, N, periodic)
+    raise ScenarioError(f"field 'controller': one of {', '.join(sorted(CONTROLLER_FAMILIES))}, got {controller!r}")
 
 
 def _jsonable(d: dict) -> dict:
@@ -377,7 +479,7 @@ def _ch3_nonlinear(controller: str) -> Callable[[], Scenario]:
     def make() -> Scenario:
         # the periodic baseline is the standard min-max (beta = 1), SPEC
         return scenario_from_mapping(chen_allgower_mapping(controller,
-                                                           beta=1.0 if controller.endswith("periodic") else 5.0))
+                                                           beta=1.0 if controller in PERIODIC_FAMILIES else 5.0))
     return make
 
 

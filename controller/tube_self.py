@@ -22,7 +22,8 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from controller.minmax import MinMaxSettings, SelfTriggeredMinMaxMPC
+from controller.minmax import SelfTriggeredMinMaxMPC
+from controller.settings import MinMaxSettings
 
 
 class TubeSelfTriggeredMPC(SelfTriggeredMinMaxMPC):

@@ -364,7 +364,7 @@ def summary_from_recording(rec: Recording, scn: Scenario, seed: int) -> dict:
                      "shim": sum(links.get(k, {}).get("rejected", 0) for k in ("uplink", "downlink")),
                      "recorder": len(rec.on("recorder/event"))},
         "mode": rec.metadata.get("mode"),
-        "compensate_steps": int(scn.network.get("compensate_steps", 0)),
+        "compensate_steps": scn.net.compensate_steps,
     }
     out["recording_complete"] = rec.complete
     return out

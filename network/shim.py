@@ -10,14 +10,20 @@ Delay semantics: a message sent at virtual time ``vt`` (steps) with delay ``d`` 
 delivered at ``vt + d / (1000 * sampling_period_s)``. A message is *late* when its delay
 exceeds the link's ``deadline_ms`` (default 0: any positive delay makes a message miss the
 sampling instant it was sent in).
+
+The ``[network]`` table itself (its keys, defaults and checks, including the Gilbert–Elliott
+chain given by its mean loss rate) is parsed in :class:`controller.settings.NetworkSettings`.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any, Mapping
 
 import numpy as np
+
+from controller.settings import NetworkSettings
 
 LINK_IDS = {"uplink": 1, "downlink": 2}
 _DELAY, _LOSS, _STATE = 1, 2, 3
@@ -198,58 +204,37 @@ class Link:
         return Verdict(True, d, float(vt_sent) + d / self.step_ms, late, None)
 
 
-def links_from_network(network: dict, seed: int, sampling_period_s: float) -> dict[str, Link]:
-    """Both links from a scenario's ``[network]`` table (flat keys apply to both links).
+def links_from_network(network: NetworkSettings | Mapping[str, Any], seed: int,
+                       sampling_period_s: float) -> dict[str, Link]:
+    """Both links of a scenario's network settings.
 
-    Keys: ``delay_ms``, ``jitter_ms``, ``delays_ms`` (per-message list), ``deadline_ms``,
-    ``loss`` (Bernoulli probability, shorthand), ``loss_model`` (none | bernoulli |
-    gilbert-elliott), ``p_gb``, ``p_bg``, ``loss_good``, ``loss_bad``, ``burst_len``; and sub-tables
-    ``uplink`` / ``downlink`` with the same keys overriding the flat ones for that link.
-    ``fallback``, ``resend_timeout_ms`` and ``compensate_steps`` belong to the plant and the
-    controller (see ``network.nodes``).
+    Parameters
+    ----------
+    network : NetworkSettings or mapping
+        The parsed settings (``Scenario.net``), or a raw ``[network]`` table, which is parsed
+        here (:meth:`controller.settings.NetworkSettings.from_mapping`; e.g. a recording's).
+    seed : int
+        Seed of the delay and loss draws.
+    sampling_period_s : float
+        Converts ms delays to virtual steps.
 
-    Gilbert–Elliott given by its mean loss rate: with ``loss_model = "gilbert-elliott"``,
-    ``loss = p`` and no ``p_gb``, the chain is the Gilbert model (``loss_good = 0``,
-    ``loss_bad = 1``) with mean burst length ``burst_len`` messages (default 4):
-    ``p_bg = 1 / burst_len`` and ``p_gb = p p_bg / (1 - p)``, so that the stationary loss rate
-    ``p_gb / (p_gb + p_bg)`` is p.
+    Returns
+    -------
+    dict
+        ``{"uplink": Link, "downlink": Link}``.
+
+    Raises
+    ------
+    ScenarioError
+        When a raw table does not parse (the message names the key).
     """
-    known = {"delay_ms", "jitter_ms", "delays_ms", "deadline_ms", "loss", "loss_model", "p_gb",
-             "p_bg", "loss_good", "loss_bad", "burst_len"}
-    plant_keys = {"fallback", "resend_timeout_ms", "compensate_steps", "uplink", "downlink"}
-    unknown = set(network) - known - plant_keys
-    if unknown:
-        raise ValueError(f"network: unknown key '{sorted(unknown)[0]}' (known: {', '.join(sorted(known | plant_keys))})")
+    net = network if isinstance(network, NetworkSettings) else NetworkSettings.from_mapping(network)
     out = {}
     for name in LINK_IDS:
-        cfg = {k: v for k, v in network.items() if k in known}
-        sub = network.get(name, {})
-        if not isinstance(sub, dict):
-            raise ValueError(f"network.{name}: must be a table")
-        bad = set(sub) - known
-        if bad:
-            raise ValueError(f"network.{name}: unknown key '{sorted(bad)[0]}' (known: {', '.join(sorted(known))})")
-        cfg.update(sub)
-        p = float(cfg.get("loss", 0.0))
-        kind = cfg.get("loss_model", "bernoulli" if p > 0 else "none")
-        delay = DelayModel(
-            delay_ms=float(cfg.get("delay_ms", 0.0)), jitter_ms=float(cfg.get("jitter_ms", 0.0)),
-            per_message_ms=tuple(float(v) for v in cfg.get("delays_ms", ())),
-            deadline_ms=float(cfg.get("deadline_ms", 0.0)),
-        )
-        p_gb, p_bg = float(cfg.get("p_gb", 0.0)), float(cfg.get("p_bg", 1.0))
-        if kind == "gilbert-elliott" and "p_gb" not in cfg:
-            if not 0.0 < p < 1.0:
-                raise ValueError("network: gilbert-elliott needs its mean loss rate 'loss' in (0, 1) "
-                                 "or its transition probabilities 'p_gb' and 'p_bg'")
-            burst = float(cfg.get("burst_len", 4.0))
-            if burst < 1.0:
-                raise ValueError(f"network burst_len: the mean burst length must be >= 1 message, got {burst}")
-            p_bg = 1.0 / burst
-            p_gb = p * p_bg / (1.0 - p)
-        loss = LossModel(
-            kind=kind, p=p, p_gb=p_gb, p_bg=p_bg,
-            loss_good=float(cfg.get("loss_good", 0.0)), loss_bad=float(cfg.get("loss_bad", 1.0)),
-        )
+        cfg = getattr(net, name)
+        delay = DelayModel(delay_ms=cfg.delay_ms, jitter_ms=cfg.jitter_ms, per_message_ms=cfg.delays_ms,
+                           deadline_ms=cfg.deadline_ms)
+        loss = LossModel(kind=cfg.loss_model, p=cfg.loss, p_gb=cfg.p_gb, p_bg=cfg.p_bg,
+                         loss_good=cfg.loss_good, loss_bad=cfg.loss_bad)
         out[name] = Link(name, delay, loss, seed, sampling_period_s)
     return out

@@ -15,12 +15,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from controller.chen_allgower import DEFAULTS, MU_LAWS, MU_STREAM, chen_allgower_mapping, chen_allgower_step
+from controller.chen_allgower import MU_LAWS, MU_STREAM, chen_allgower_mapping, chen_allgower_step
 from controller.scenario import Scenario, scenario_from_mapping
 
 
 class ChenAllgowerPlant:
     """x(t+1) = x + T f(x, u, mu(t)) + v(t), mu(t) drawn per step (see the module docstring).
+
+    The model's parameters have no defaults here: a scenario's come from
+    :class:`controller.settings.ChenAllgowerSettings` (:func:`plant_from_scenario`), whose
+    defaults are the built-in example's (T = 0.2, see :mod:`controller.chen_allgower`).
 
     Parameters
     ----------
@@ -33,10 +37,15 @@ class ChenAllgowerPlant:
         One of :data:`MU_LAWS`.
     seed : int
         Seed of the mu generator (the run's seed; reseed with :meth:`seed_uncertainty`).
+
+    Raises
+    ------
+    ValueError
+        For an unknown ``mu_law`` or ``mu_lo > mu_hi``.
     """
 
-    def __init__(self, x0: np.ndarray, T: float = 0.1, mu_lo: float = 0.45, mu_hi: float = 0.55,
-                 mu_law: str = "uniform", seed: int = 0) -> None:
+    def __init__(self, x0: np.ndarray, T: float, mu_lo: float, mu_hi: float, mu_law: str,
+                 seed: int = 0) -> None:
         if mu_law not in MU_LAWS:
             raise ValueError(f"mu_law must be one of {', '.join(MU_LAWS)}, got {mu_law!r}")
         if not mu_lo <= mu_hi:
@@ -83,12 +92,20 @@ class ChenAllgowerPlant:
         return self.x.copy()
 
 
-def plant_from_scenario(scn) -> ChenAllgowerPlant:
-    """The plant of the scenarios with ``plant = "chen-allgower"`` (plant/simulation.PLANTS)."""
-    o = scn.options
-    mu0, dmu = float(o.get("mu_nominal", DEFAULTS["mu_nominal"])), float(o.get("mu_delta", DEFAULTS["mu_delta"]))
-    return ChenAllgowerPlant(scn.x0, T=float(o.get("T", DEFAULTS["T"])), mu_lo=mu0 - dmu, mu_hi=mu0 + dmu,
-                             mu_law=str(o.get("mu_law", "uniform")), seed=scn.seed)
+def plant_from_scenario(scn: Scenario) -> ChenAllgowerPlant:
+    """The plant of the scenarios with ``plant = "chen-allgower"`` (plant/simulation.PLANTS).
+
+    Parameters
+    ----------
+    scn : Scenario
+        Its model parameters are ``scn.model`` (parsed with the scenario's options).
+
+    Returns
+    -------
+    ChenAllgowerPlant
+    """
+    m = scn.model
+    return ChenAllgowerPlant(scn.x0, T=m.T, mu_lo=m.mu_lo, mu_hi=m.mu_hi, mu_law=m.mu_law, seed=scn.seed)
 
 
 def chen_allgower_scenario(controller: str, **options) -> Scenario:

@@ -21,7 +21,7 @@ import json
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Optional
+from typing import Any, Callable, Optional
 
 import numpy as np
 import zstandard
@@ -221,9 +221,3 @@ def plant_trajectory(rec: Recording) -> dict:
         "trigger": trig, "source": src, "plan_t": pt,
         "trigger_times": [t for t, r in enumerate(trig) if r is not None],
     }
-
-
-def iter_content(rec: Recording, include_diag: bool = False) -> Iterator[RecordedMessage]:
-    for m in rec.messages:
-        if include_diag or not is_diag(m.topic):
-            yield m

@@ -5,10 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controller.interpolation import (
-    THESIS_P, THESIS_SIGMA, InterpolationMPC, augmented_system, design, lmi_residual, lqr_gain,
-    solve_qp_cvxpy,
-)
+from controller.gains import lmi_residual, lqr_gain
+from controller.interpolation import InterpolationMPC, solve_qp_cvxpy
+from controller.interpolation_design import THESIS_P, THESIS_SIGMA, augmented_system, design
 from controller.polytope import Polytope, Zonotope
 
 

@@ -7,17 +7,12 @@ import itertools
 import numpy as np
 import pytest
 
-from controller.minmax import (
-    HorizonSolution,
-    MinMaxError,
-    MinMaxSettings,
-    SelfTriggeredMinMaxMPC,
-    choose_horizon,
-    cost_of_sequence,
-    solve_all_rows_cvxpy,
-    worst_case_cost,
-)
+from controller.errors import ScenarioError
+from controller.gains import joint_terminal_design, terminal_weight_lmi
+from controller.minmax import SelfTriggeredMinMaxMPC, choose_horizon
+from controller.minmax_qp import HorizonSolution, cost_of_sequence, solve_all_rows_cvxpy, worst_case_cost
 from controller.polytope import Polytope
+from controller.settings import MinMaxSettings
 
 A = np.array([[1.1, 1.0], [0.0, 1.3]])
 B = np.array([[1.0], [1.0]])
@@ -134,18 +129,18 @@ def test_h_rule_threshold_takes_the_largest_h_not_worse_than_h1():
 
 
 def test_unknown_h_rule_is_rejected_with_the_known_ones():
-    with pytest.raises(MinMaxError, match="min, threshold, excess"):
-        SelfTriggeredMinMaxMPC.from_data(A, B, Q, R, X, U, V, N, settings=MinMaxSettings(h_rule="max"))
+    with pytest.raises(ScenarioError, match="min, threshold, excess"):
+        MinMaxSettings(h_rule="max")
 
 
 def test_unknown_qp_backend_is_rejected():
-    with pytest.raises(MinMaxError, match="daqp"):
-        SelfTriggeredMinMaxMPC.from_data(A, B, Q, R, X, U, V, N, settings=MinMaxSettings(qp_backend="cplex"))
+    with pytest.raises(ScenarioError, match="daqp"):
+        MinMaxSettings(qp_backend="cplex")
 
 
 def test_beta_below_one_is_rejected():
-    with pytest.raises(MinMaxError, match="beta"):
-        SelfTriggeredMinMaxMPC.from_data(A, B, Q, R, X, U, V, N, settings=MinMaxSettings(beta=0.5))
+    with pytest.raises(ScenarioError, match="beta"):
+        MinMaxSettings(beta=0.5)
 
 
 def test_plan_carries_h_star_inputs_and_nominal_states(ctrl):
@@ -177,8 +172,6 @@ def test_one_decision_for_all_h_is_fast(ctrl):
 
 
 def test_joint_design_of_k_and_p_gives_no_larger_sigma_and_the_decrease_condition(ctrl):
-    from controller.minmax import joint_terminal_design, terminal_weight_lmi
-
     K, P, sigma = joint_terminal_design(A, B, Q, R)
     assert sigma <= ctrl.sigma + 1e-6
     assert np.max(np.abs(np.linalg.eigvals(A + B @ K))) < 1

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controller.scenario import builtin
-
+from controller.chen_allgower import chen_allgower_step
 from controller.registry import build_controller
-from plant.chen_allgower import ChenAllgowerPlant, chen_allgower_scenario, chen_allgower_step
+from controller.scenario import builtin
+from plant.chen_allgower import ChenAllgowerPlant, chen_allgower_scenario
 from plant.simulation import make_plant, simulate
 from recordings.metrics import summarize
 
@@ -26,20 +26,20 @@ def test_plant_step_is_the_euler_discretisation():
 
 
 def test_mu_sequence_is_reproducible_from_the_seed_and_independent_of_the_inputs():
-    a = ChenAllgowerPlant(np.zeros(2), seed=4)
-    b = ChenAllgowerPlant(np.zeros(2), seed=4)
+    a = ChenAllgowerPlant(np.zeros(2), T=0.2, mu_lo=0.45, mu_hi=0.55, mu_law="uniform", seed=4)
+    b = ChenAllgowerPlant(np.zeros(2), T=0.2, mu_lo=0.45, mu_hi=0.55, mu_law="uniform", seed=4)
     for t in range(20):
         a.step(np.array([0.1 * t]), np.zeros(2))
         b.step(np.array([-1.0]), np.zeros(2))
     assert a.mu_history == b.mu_history
     assert all(0.45 <= m <= 0.55 for m in a.mu_history)
-    c = ChenAllgowerPlant(np.zeros(2), seed=5)
+    c = ChenAllgowerPlant(np.zeros(2), T=0.2, mu_lo=0.45, mu_hi=0.55, mu_law="uniform", seed=5)
     c.step(np.zeros(1), np.zeros(2))
     assert c.mu_history[0] != a.mu_history[0]
 
 
 def test_vertex_law_draws_only_the_interval_ends():
-    p = ChenAllgowerPlant(np.zeros(2), mu_law="vertices", seed=1)
+    p = ChenAllgowerPlant(np.zeros(2), T=0.2, mu_lo=0.45, mu_hi=0.55, mu_law="vertices", seed=1)
     for _ in range(30):
         p.step(np.zeros(1), np.zeros(2))
     assert set(p.mu_history) == {0.45, 0.55}

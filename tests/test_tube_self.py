@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controller.minmax import MinMaxSettings
+from controller.settings import MinMaxSettings
 from controller.scenario import builtin
 from controller.registry import build_controller
 from controller.tube_self import TubeSelfTriggeredMPC

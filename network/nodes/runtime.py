@@ -35,14 +35,14 @@ from controller.errors import RunError
 from controller.delay import compensation_of
 from controller.scenario import Scenario, load_scenario
 from controller.registry import build_controller
+# the fallback's choices and default live with the [network] table (controller/settings.py);
+# re-exported for network.nodes.plant, which reads DEFAULT_FALLBACK from here
+from controller.settings import DEFAULT_FALLBACK, FALLBACKS  # noqa: F401
 from network import messages as wire
 from network.keys import Keys
 from network.messages import MessageError
 from network.session import SessionError, wait_for_peers
-from network.shim import links_from_network
 
-FALLBACKS = ("hold", "zero")
-DEFAULT_FALLBACK = "hold"
 TELEMETRY_BATCH = 100
 EXIT_FAILED = 1
 EXIT_USAGE = 2
@@ -82,7 +82,29 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
 
 
 def resolve_run(args: argparse.Namespace) -> tuple[Scenario, int, int]:
-    """The scenario with the network overrides applied, the seed and the number of steps."""
+    """The scenario with the network overrides applied, the seed and the number of steps.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        ``scenario``, ``seed``, ``steps`` and ``network_json`` (a JSON object merged over the
+        scenario's ``[network]`` table).
+
+    Returns
+    -------
+    scn : Scenario
+        With the merged table, parsed again (``scn.net``).
+    seed : int
+    steps : int
+
+    Raises
+    ------
+    ScenarioError
+        A bad scenario or network table (the merged one included), or compensation asked of
+        a nonlinear plant.
+    ValueError
+        ``--network-json`` that is not a JSON object, or ``--steps`` below 1.
+    """
     scn = load_scenario(args.scenario)
     try:
         overrides = json.loads(args.network_json)
@@ -91,16 +113,12 @@ def resolve_run(args: argparse.Namespace) -> tuple[Scenario, int, int]:
     if not isinstance(overrides, dict):
         raise ValueError("--network-json: must be a JSON object")
     if overrides:
-        scn = scn.replace(network={**scn.network, **overrides})
+        scn = scn.replace(network={**scn.network, **overrides})  # replace() parses the merged table
     seed = scn.seed if args.seed is None else int(args.seed)
     steps = scn.steps if args.steps is None else int(args.steps)
     if steps < 1:
         raise ValueError(f"--steps: must be >= 1, got {steps}")
-    fb = scn.network.get("fallback", DEFAULT_FALLBACK)
-    if fb not in FALLBACKS:
-        raise ValueError(f"network fallback {fb!r}: one of {', '.join(FALLBACKS)}")
-    links_from_network(scn.network, seed, scn.sampling_period_s)  # validates the network table
-    compensation_of(scn)  # compensate_steps: an integer >= 0, and a linear plant when >= 1
+    compensation_of(scn)  # compensate_steps >= 1 needs a linear plant
     return scn, seed, steps
 
 

@@ -21,7 +21,7 @@ def run_shim(args: argparse.Namespace, session: zenoh.Session) -> int:
     scn, seed, steps = resolve_run(args)
     keys = Keys(args.run_id)
     n, m = scn.n, scn.m
-    links = links_from_network(scn.network, seed, scn.sampling_period_s)
+    links = links_from_network(scn.net, seed, scn.sampling_period_s)
     realtime = bool(args.realtime)
     pub = {"uplink": publisher(session, keys.rx_uplink), "downlink": publisher(session, keys.rx_downlink)}
     pub_drop = {"uplink": publisher(session, keys.drop_uplink), "downlink": publisher(session, keys.drop_downlink)}

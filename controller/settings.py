@@ -1,0 +1,516 @@
+"""A scenario's settings: the ``[network]`` table and the ``[options]`` of each controller family.
+
+Each table is parsed once, when the scenario is built (:class:`controller.scenario.Scenario`
+parses both in ``__post_init__``, so a scenario changed with ``replace`` is parsed again), into
+frozen dataclasses with one docstring per field. Every default of these tables is written
+here and only here; precedence is: explicit CLI flag (merged over the table by ``ncs run``) >
+scenario file > the defaults below. A bad value or an unknown key raises
+:class:`~controller.errors.ScenarioError` with one line naming the field.
+
+The scenario keeps the raw tables as well (``Scenario.network``, ``Scenario.options``): they
+are what a recording's metadata holds, byte for byte.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any, Mapping, Union
+
+import numpy as np
+
+from controller.chen_allgower import DEFAULTS as CA_DEFAULTS
+from controller.chen_allgower import MU_LAWS
+from controller.errors import ScenarioError
+
+# -- shared parsing of one value ------------------------------------------------------------
+
+
+def _number(value: Any, where: str, *, lo: float | None = None, hi: float | None = None,
+            lo_open: bool = False, what: str = "") -> float:
+    """A finite real in [lo, hi] (or (lo, hi] with ``lo_open``); booleans are refused."""
+    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+    v = float(value) if ok else math.nan
+    if ok and math.isfinite(v) and (lo is None or (v > lo if lo_open else v >= lo)) and (hi is None or v <= hi):
+        return v
+    if not what:
+        if lo is not None and hi is not None:
+            what = f"a number in {'(' if lo_open else '['}{lo:g}, {hi:g}]"
+        elif lo is not None:
+            what = f"a finite number {'>' if lo_open else '>='} {lo:g}"
+        else:
+            what = "a finite number"
+    raise ScenarioError(f"field '{where}': must be {what}, got {value!r}")
+
+
+def _choice(value: Any, where: str, choices: tuple[str, ...]) -> str:
+    if not isinstance(value, str) or value not in choices:
+        raise ScenarioError(f"field '{where}': one of {', '.join(choices)}, got {value!r}")
+    return value
+
+
+def _reject_unknown(table: Mapping[str, Any], known: tuple[str, ...], family: str) -> None:
+    unknown = [k for k in table if k not in known]
+    if unknown:
+        raise ScenarioError(f"field 'options.{sorted(unknown)[0]}': unknown option for controller '{family}' "
+                            f"(known: {', '.join(known)})")
+
+
+# -- [network] ------------------------------------------------------------------------------
+FALLBACKS = ("hold", "zero")
+DEFAULT_FALLBACK = "hold"
+LOSS_MODELS = ("none", "bernoulli", "gilbert-elliott")
+LINK_NAMES = ("uplink", "downlink")
+LINK_KEYS = ("delay_ms", "jitter_ms", "delays_ms", "deadline_ms", "loss", "loss_model", "p_gb", "p_bg",
+             "loss_good", "loss_bad", "burst_len")
+NODE_KEYS = ("fallback", "resend_timeout_ms", "compensate_steps")
+COMPENSATE_KEY = "compensate_steps"
+
+
+def parse_compensate_steps(value: Any) -> int:
+    """``network.compensate_steps``: an integer >= 0.
+
+    Parameters
+    ----------
+    value : Any
+        The table's value.
+
+    Returns
+    -------
+    int
+
+    Raises
+    ------
+    ScenarioError
+        For anything but an integer >= 0 (booleans and floats are refused: a step count of
+        1.5 has no meaning).
+    """
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+        raise ScenarioError(f"network.{COMPENSATE_KEY}: an integer >= 0 (steps of delay to compensate), "
+                            f"got {value!r}")
+    return int(value)
+
+
+@dataclass(frozen=True)
+class LinkSettings:
+    """The delay and loss of one link, as resolved from the flat keys and the link's sub-table."""
+
+    delay_ms: float = 0.0
+    """Constant part of the delay (ms, >= 0)."""
+    jitter_ms: float = 0.0
+    """Width of a uniform one-sided jitter added to the delay (ms, >= 0)."""
+    delays_ms: tuple[float, ...] = ()
+    """Per-message delays (ms) by sequence number; later messages get ``delay_ms``."""
+    deadline_ms: float = 0.0
+    """A delivered message whose delay exceeds this is counted late (0: any delay is late)."""
+    loss: float = 0.0
+    """Bernoulli loss probability, or the mean loss rate of the Gilbert model."""
+    loss_model: str = "none"
+    """``none``, ``bernoulli`` or ``gilbert-elliott`` (default: bernoulli when ``loss > 0``)."""
+    p_gb: float = 0.0
+    """Gilbert–Elliott: probability good -> bad between two messages (derived from ``loss`` if absent)."""
+    p_bg: float = 1.0
+    """Gilbert–Elliott: probability bad -> good (``1 / burst_len`` when derived from ``loss``)."""
+    loss_good: float = 0.0
+    """Gilbert–Elliott: loss probability in the good state."""
+    loss_bad: float = 1.0
+    """Gilbert–Elliott: loss probability in the bad state."""
+
+    @classmethod
+    def from_mapping(cls, cfg: Mapping[str, Any], where: Mapping[str, str]) -> LinkSettings:
+        """One link's settings from its merged keys.
+
+        Parameters
+        ----------
+        cfg : mapping
+            The flat keys of ``[network]`` updated by the link's sub-table.
+        where : mapping
+            The field name to report for each key (``network.delay_ms`` or
+            ``network.uplink.delay_ms``).
+
+        Returns
+        -------
+        LinkSettings
+
+        Raises
+        ------
+        ScenarioError
+            For a bad value; the message names the field.
+        """
+        def num(key: str, default: float, **kw: Any) -> float:
+            return _number(cfg[key], where[key], **kw) if key in cfg else default
+
+        delay_ms = num("delay_ms", 0.0, lo=0.0)
+        jitter_ms = num("jitter_ms", 0.0, lo=0.0)
+        deadline_ms = num("deadline_ms", 0.0, lo=0.0)
+        raw = cfg.get("delays_ms", ())
+        if not isinstance(raw, (list, tuple)):
+            raise ScenarioError(f"field '{where.get('delays_ms')}': must be a list of delays in ms, got {raw!r}")
+        delays = tuple(_number(v, f"{where['delays_ms']}[{i}]", lo=0.0) for i, v in enumerate(raw))
+        p = num("loss", 0.0, lo=0.0, hi=1.0)
+        kind = _choice(cfg["loss_model"], where["loss_model"], LOSS_MODELS) if "loss_model" in cfg else (
+            "bernoulli" if p > 0 else "none")
+        p_gb = num("p_gb", 0.0, lo=0.0, hi=1.0)
+        p_bg = num("p_bg", 1.0, lo=0.0, hi=1.0)
+        if kind == "gilbert-elliott" and "p_gb" not in cfg:
+            if not 0.0 < p < 1.0:
+                raise ScenarioError("network: gilbert-elliott needs its mean loss rate 'loss' in (0, 1) "
+                                    "or its transition probabilities 'p_gb' and 'p_bg'")
+            burst = num("burst_len", 4.0, lo=1.0, what="a mean burst length >= 1 message")
+            # the Gilbert model with stationary loss rate p_gb / (p_gb + p_bg) = p
+            p_bg = 1.0 / burst
+            p_gb = p * p_bg / (1.0 - p)
+        return cls(delay_ms=delay_ms, jitter_ms=jitter_ms, delays_ms=delays, deadline_ms=deadline_ms, loss=p,
+                   loss_model=kind, p_gb=p_gb, p_bg=p_bg, loss_good=num("loss_good", 0.0, lo=0.0, hi=1.0),
+                   loss_bad=num("loss_bad", 1.0, lo=0.0, hi=1.0))
+
+
+@dataclass(frozen=True)
+class NetworkSettings:
+    """The ``[network]`` table of a scenario, parsed (flat link keys apply to both links).
+
+    Link keys: ``delay_ms``, ``jitter_ms``, ``delays_ms``, ``deadline_ms``, ``loss``,
+    ``loss_model``, ``p_gb``, ``p_bg``, ``loss_good``, ``loss_bad``, ``burst_len`` (see
+    :class:`LinkSettings`); the sub-tables ``uplink`` / ``downlink`` take the same keys and
+    override the flat ones for that link. The other keys belong to the plant and the
+    controller nodes.
+    """
+
+    uplink: LinkSettings = field(default_factory=LinkSettings)
+    """Delay and loss of plant -> controller."""
+    downlink: LinkSettings = field(default_factory=LinkSettings)
+    """Delay and loss of controller -> plant."""
+    fallback: str = DEFAULT_FALLBACK
+    """What the plant applies when no plan covers a step: ``hold`` the last input, or ``zero``."""
+    resend_timeout_ms: float | None = None
+    """After this long without an answer the plant sends a fresh measurement (None: one step)."""
+    compensate_steps: int = 0
+    """Steps of delay the controller compensates (the delay-aware loop, :mod:`controller.delay`)."""
+
+    @classmethod
+    def from_mapping(cls, network: Mapping[str, Any]) -> NetworkSettings:
+        """Parse a ``[network]`` table.
+
+        Parameters
+        ----------
+        network : mapping
+            The table as read from the scenario (with ``ncs run``'s flags merged over it).
+
+        Returns
+        -------
+        NetworkSettings
+
+        Raises
+        ------
+        ScenarioError
+            For an unknown key, a sub-table that is not a table, or a bad value.
+        """
+        if not isinstance(network, Mapping):
+            raise ScenarioError("field 'network': must be a table")
+        known = LINK_KEYS + NODE_KEYS + LINK_NAMES
+        unknown = [k for k in network if k not in known]
+        if unknown:
+            raise ScenarioError(f"network: unknown key '{sorted(unknown)[0]}' (known: {', '.join(sorted(known))})")
+        links = {}
+        for name in LINK_NAMES:
+            sub = network.get(name, {})
+            if not isinstance(sub, Mapping):
+                raise ScenarioError(f"network.{name}: must be a table")
+            bad = [k for k in sub if k not in LINK_KEYS]
+            if bad:
+                raise ScenarioError(f"network.{name}: unknown key '{sorted(bad)[0]}' "
+                                    f"(known: {', '.join(sorted(LINK_KEYS))})")
+            cfg = {k: v for k, v in network.items() if k in LINK_KEYS}
+            cfg.update(sub)
+            where = {k: f"network.{name}.{k}" if k in sub else f"network.{k}" for k in LINK_KEYS}
+            links[name] = LinkSettings.from_mapping(cfg, where)
+        fallback = _choice(network.get("fallback", DEFAULT_FALLBACK), "network.fallback", FALLBACKS)
+        timeout = network.get("resend_timeout_ms")
+        if timeout is not None:
+            timeout = _number(timeout, "network.resend_timeout_ms", lo=0.0)
+        return cls(uplink=links["uplink"], downlink=links["downlink"], fallback=fallback,
+                   resend_timeout_ms=timeout,
+                   compensate_steps=parse_compensate_steps(network.get(COMPENSATE_KEY, 0)))
+
+    def resend_timeout_steps(self, sampling_period_s: float) -> int:
+        """The resend timeout in whole steps (at least 1; one step when not given).
+
+        Parameters
+        ----------
+        sampling_period_s : float
+
+        Returns
+        -------
+        int
+        """
+        step_ms = 1000.0 * sampling_period_s
+        timeout = step_ms if self.resend_timeout_ms is None else self.resend_timeout_ms
+        return max(1, math.ceil(timeout / step_ms - 1e-9))
+
+
+# -- [options] of chapter 2 ----------------------------------------------------------------
+TERMINAL_READINGS = ("x-block", "literal", "none")
+QP_SOLVERS = ("daqp", "osqp")
+P_SOURCES = ("solve", "thesis")
+
+
+@dataclass(frozen=True)
+class InterpolationOptions:
+    """Options of the chapter-2 controllers (``event``, ``periodic``)."""
+
+    terminal_reading: str = "x-block"
+    """Reading of (2.13h): ``x-block`` (default, feasible), ``literal`` or ``none`` (see
+    :mod:`controller.interpolation`)."""
+    P_source: str = "solve"
+    """Terminal weight: ``solve`` the LMI (2.46), or the ``thesis``' printed P (2.45)."""
+    qp_solver: str = "daqp"
+    """Online solver of (2.13): ``daqp`` (dense active set, exact) or ``osqp`` (for comparison)."""
+
+    def __post_init__(self) -> None:
+        _choice(self.terminal_reading, "options.terminal_reading", TERMINAL_READINGS)
+        _choice(self.P_source, "options.P_source", P_SOURCES)
+        _choice(self.qp_solver, "options.qp_solver", QP_SOLVERS)
+
+    @classmethod
+    def from_mapping(cls, options: Mapping[str, Any], family: str) -> InterpolationOptions:
+        """Parse the ``[options]`` of a chapter-2 scenario.
+
+        Parameters
+        ----------
+        options : mapping
+        family : str
+            The controller family (named in the error).
+
+        Returns
+        -------
+        InterpolationOptions
+
+        Raises
+        ------
+        ScenarioError
+            For an unknown key or a bad value.
+        """
+        known = tuple(f.name for f in fields(cls))
+        _reject_unknown(options, known, family)
+        return cls(**{k: options[k] for k in known if k in options})
+
+
+# -- [options] of chapter 3, linear --------------------------------------------------------
+H_RULES = ("min", "threshold", "excess")
+QP_BACKENDS = ("osqp", "daqp")
+K_DESIGNS = ("lqr", "joint")
+
+
+@dataclass(frozen=True)
+class MinMaxSettings:
+    """Settings of the linear self-triggered min-max MPC (frozen once built)."""
+
+    beta: float = 5.0
+    """Relaxation factor beta >= 1 of the first H stage costs (thesis cost J_N^H)."""
+    horizons: tuple[int, ...] = (1, 2, 3, 4, 5)
+    """Candidate H (``(1,)`` is the periodic min-max baseline)."""
+    h_rule: str = "min"
+    """``min`` (default, SPEC), ``threshold`` (largest H with value <= value of H = 1), or
+    ``excess`` (ours: value minus the value at the origin; see :func:`controller.minmax.choose_horizon`)."""
+    tie_tol: float = 1e-9
+    """Relative tolerance under which two optimal values tie (ties go to the larger H)."""
+    worst_case: bool = True
+    """True: min-max cost. False: nominal cost (the tube baseline)."""
+    qp_backend: str = "daqp"
+    """``daqp`` (default: dense dual active set, about 4x faster here) or ``osqp`` (polished
+    ADMM); both are checked against Clarabel on all vertex rows in the tests."""
+
+    def __post_init__(self) -> None:
+        _number(self.beta, "options.beta", lo=1.0, what="a number >= 1 (thesis cost)")
+        _choice(self.h_rule, "options.h_rule", H_RULES)
+        _choice(self.qp_backend, "options.qp_backend", QP_BACKENDS)
+        _number(self.tie_tol, "options.tie_tol", lo=0.0)
+        if not self.horizons or not all(isinstance(H, (int, np.integer)) and not isinstance(H, bool)
+                                        and H >= 1 for H in self.horizons):
+            raise ScenarioError(f"field 'options.horizons': a non-empty list of integers >= 1, got {self.horizons!r}")
+
+
+def _horizons(options: Mapping[str, Any], N: int, periodic: bool) -> tuple[int, ...]:
+    if periodic:
+        return (1,)
+    raw = options.get("horizons", range(1, N + 1))
+    try:
+        hs = tuple(raw)
+    except TypeError:
+        hs = ()
+    if not hs or not all(isinstance(H, (int, np.integer)) and not isinstance(H, bool) and 1 <= H <= N for H in hs):
+        raise ScenarioError(f"field 'options.horizons': a non-empty list of integers in 1..N={N}, got {raw!r}")
+    return tuple(int(H) for H in hs)
+
+
+@dataclass(frozen=True)
+class MinMaxOptions:
+    """Options of the linear chapter-3 controllers (``ch3-self``, ``ch3-periodic``, ``ch3-tube-self``)."""
+
+    settings: MinMaxSettings
+    """``beta``, ``h_rule``, ``horizons`` (forced to ``(1,)`` for ch3-periodic) and ``qp_backend``."""
+    K: str | np.ndarray = "lqr"
+    """The feedback gain after H: ``lqr``, ``joint`` (designed with P by one LMI) or an (m, n) matrix."""
+
+    KEYS = ("beta", "h_rule", "horizons", "K", "qp_backend")
+
+    @classmethod
+    def from_mapping(cls, options: Mapping[str, Any], family: str, N: int, n: int, m: int,
+                     periodic: bool) -> MinMaxOptions:
+        """Parse the ``[options]`` of a linear chapter-3 scenario.
+
+        Parameters
+        ----------
+        options : mapping
+        family : str
+            The controller family (named in the error).
+        N : int
+            Prediction horizon (bounds the candidate H).
+        n, m : int
+            State and input dimensions (the shape of a given K).
+        periodic : bool
+            True for the periodic baseline (H = 1 only).
+
+        Returns
+        -------
+        MinMaxOptions
+
+        Raises
+        ------
+        ScenarioError
+            For an unknown key or a bad value.
+        """
+        _reject_unknown(options, cls.KEYS, family)
+        beta = _number(options.get("beta", 5.0), "options.beta", lo=1.0, what="a number >= 1 (thesis cost)")
+        settings = MinMaxSettings(beta=beta, horizons=_horizons(options, N, periodic),
+                                  h_rule=options.get("h_rule", "min"), qp_backend=options.get("qp_backend", "daqp"))
+        K = options.get("K", "lqr")
+        if isinstance(K, str):
+            _choice(K, "options.K", K_DESIGNS)
+        else:
+            try:
+                K = np.atleast_2d(np.asarray(K, dtype=float))
+            except (TypeError, ValueError):
+                raise ScenarioError(f"field 'options.K': 'lqr', 'joint' or an ({m}, {n}) matrix, got {K!r}") from None
+            if K.shape != (m, n) or not np.all(np.isfinite(K)):
+                raise ScenarioError(f"field 'options.K': 'lqr', 'joint' or a finite ({m}, {n}) matrix, "
+                                    f"got shape {K.shape}")
+        return cls(settings=settings, K=K)
+
+
+# -- the Chen–Allgöwer model and its nonlinear controller -----------------------------------
+@dataclass(frozen=True)
+class ChenAllgowerSettings:
+    """The Euler-discretised Chen–Allgöwer model's parameters (plant and controller share them)."""
+
+    T: float = CA_DEFAULTS["T"]
+    """Euler step (0.2: see :mod:`controller.chen_allgower` for why not 0.1)."""
+    mu_nominal: float = CA_DEFAULTS["mu_nominal"]
+    """Centre of the uncertain parameter's interval (the linearisation's mu)."""
+    mu_delta: float = CA_DEFAULTS["mu_delta"]
+    """Half-width of the interval: mu in [mu_nominal - mu_delta, mu_nominal + mu_delta]."""
+    mu_law: str = "uniform"
+    """How the plant draws mu(t): one of :data:`controller.chen_allgower.MU_LAWS`."""
+
+    KEYS = ("T", "mu_nominal", "mu_delta", "mu_law")
+
+    def __post_init__(self) -> None:
+        _number(self.T, "options.T", lo=0.0, lo_open=True)
+        _number(self.mu_nominal, "options.mu_nominal")
+        _number(self.mu_delta, "options.mu_delta", lo=0.0)
+        _choice(self.mu_law, "options.mu_law", MU_LAWS)
+
+    @property
+    def mu_lo(self) -> float:
+        """Lower end of the mu interval."""
+        return self.mu_nominal - self.mu_delta
+
+    @property
+    def mu_hi(self) -> float:
+        """Upper end of the mu interval."""
+        return self.mu_nominal + self.mu_delta
+
+    @classmethod
+    def from_mapping(cls, options: Mapping[str, Any]) -> ChenAllgowerSettings:
+        """The model's keys of an ``[options]`` table (other keys are ignored here).
+
+        Parameters
+        ----------
+        options : mapping
+
+        Returns
+        -------
+        ChenAllgowerSettings
+
+        Raises
+        ------
+        ScenarioError
+            For a bad value.
+        """
+        kw: dict[str, Any] = {k: _number(options[k], f"options.{k}") for k in ("T", "mu_nominal", "mu_delta")
+                              if k in options}
+        if "mu_law" in options:
+            kw["mu_law"] = options["mu_law"]
+        return cls(**kw)
+
+
+@dataclass(frozen=True)
+class NonlinearMinMaxOptions:
+    """Options of the nonlinear chapter-3 controllers (``ch3-nonlinear-self``, ``-periodic``)."""
+
+    model: ChenAllgowerSettings
+    """The model's parameters (T, mu interval, mu law)."""
+    beta: float = 5.0
+    """Relaxation factor beta >= 1 of the first H stage costs."""
+    horizons: tuple[int, ...] = (1, 2, 3, 4, 5)
+    """Candidate H (``(1,)`` for the periodic baseline)."""
+    h_rule: str = "min"
+    """H* rule, as for the linear controller."""
+    margin: float = 0.02
+    """Back-off of X and U as a fraction of their bounds (absorbs what the scenario set misses)."""
+    omega: float = CA_DEFAULTS["omega"]
+    """Half-width of the box Omega in which X_f is computed (0.08: the built-in example's)."""
+    terminal_scale: float = 1.0
+    """Factor on the LMI's P (> 1 adds margin for the nonlinearity)."""
+
+    KEYS = ("beta", "h_rule", "horizons", "margin", "omega", "terminal_scale")
+
+    def __post_init__(self) -> None:
+        _number(self.beta, "options.beta", lo=1.0, what="a number >= 1 (thesis cost)")
+        _choice(self.h_rule, "options.h_rule", H_RULES)
+        _number(self.margin, "options.margin", lo=0.0, hi=0.99)
+        _number(self.omega, "options.omega", lo=0.0, lo_open=True)
+        _number(self.terminal_scale, "options.terminal_scale", lo=0.0, lo_open=True)
+
+    @classmethod
+    def from_mapping(cls, options: Mapping[str, Any], family: str, N: int, periodic: bool) -> NonlinearMinMaxOptions:
+        """Parse the ``[options]`` of a nonlinear chapter-3 scenario.
+
+        Parameters
+        ----------
+        options : mapping
+        family : str
+            The controller family (named in the error).
+        N : int
+            Prediction horizon (bounds the candidate H).
+        periodic : bool
+            True for the periodic baseline (H = 1 only).
+
+        Returns
+        -------
+        NonlinearMinMaxOptions
+
+        Raises
+        ------
+        ScenarioError
+            For an unknown key or a bad value.
+        """
+        _reject_unknown(options, cls.KEYS + ChenAllgowerSettings.KEYS, family)
+        kw: dict[str, Any] = {k: _number(options[k], f"options.{k}") for k in ("beta", "margin", "omega",
+                                                                               "terminal_scale") if k in options}
+        if "h_rule" in options:
+            kw["h_rule"] = options["h_rule"]
+        return cls(model=ChenAllgowerSettings.from_mapping(options), horizons=_horizons(options, N, periodic), **kw)
+
+
+ControllerOptions = Union[InterpolationOptions, MinMaxOptions, NonlinearMinMaxOptions]
