@@ -409,7 +409,7 @@ def solve_all_rows_cvxpy(tab: HorizonTables, x: np.ndarray, worst_case: bool = T
     """Reference: P_N^H(x) through cvxpy + Clarabel with every vertex row at once.
 
     Slow (rebuilds the problem, tens of milliseconds): for the tests' exactness checks and the
-    benchmark (``controller/bench_minmax.py``), never in the loop.
+    benchmark (``network/bench/minmax.py``), never in the loop.
     """
     d = tab.Hc.shape[0]
     c = cp.Variable(d)

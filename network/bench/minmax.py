@@ -5,7 +5,7 @@ Run ``python -m network.bench.minmax``. Compares, in the same run and on the sam
 * the online solver of :mod:`controller.minmax` (constraint generation on small dense QPs,
   DAQP by default or OSQP with ``--backend osqp``, exact worst case by the split cost), and
 * the same problem through cvxpy + Clarabel with every vertex row at once
-  (:func:`controller.minmax.solve_all_rows_cvxpy`),
+  (:func:`controller.minmax_qp.solve_all_rows_cvxpy`),
 
 and prints the median time per decision, the ratio, and the largest value difference.
 """
@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from controller.minmax import solve_all_rows_cvxpy
+from controller.minmax_qp import solve_all_rows_cvxpy
 from controller.scenario import builtin
 from controller.registry import build_controller
 

@@ -1,0 +1,143 @@
+"""A scenario's settings: parsed once at load, one default each, one-line errors naming the field."""
+
+from __future__ import annotations
+
+import inspect
+
+import numpy as np
+import pytest
+
+from controller.chen_allgower import DEFAULTS
+from controller.errors import ScenarioError
+from controller.nonlinear_minmax import NonlinearMinMaxMPC
+from controller.scenario import (
+    BUILTINS,
+    CH2_FAMILIES,
+    CH3_LINEAR_FAMILIES,
+    CH3_NONLINEAR_FAMILIES,
+    CONTROLLER_FAMILIES,
+    builtin,
+    load_scenario,
+)
+from controller.settings import (
+    DEFAULT_FALLBACK,
+    InterpolationOptions,
+    MinMaxOptions,
+    NetworkSettings,
+    NonlinearMinMaxOptions,
+)
+from network.cli import main
+from network.shim import links_from_network
+from plant.chen_allgower import ChenAllgowerPlant, plant_from_scenario
+
+ONE_PER_FAMILY = {"event": "ch2-event", "periodic": "ch2-periodic", "ch3-self": "ch3-self",
+                  "ch3-periodic": "ch3-periodic", "ch3-tube-self": "ch3-tube-self",
+                  "ch3-nonlinear-self": "ch3-nonlinear-self", "ch3-nonlinear-periodic": "ch3-nonlinear-periodic"}
+
+
+def test_the_families_partition_the_controller_names():
+    assert CH2_FAMILIES + CH3_LINEAR_FAMILIES + CH3_NONLINEAR_FAMILIES == CONTROLLER_FAMILIES
+    assert set(ONE_PER_FAMILY) == set(CONTROLLER_FAMILIES)
+
+
+@pytest.mark.parametrize("name", sorted(BUILTINS))
+def test_every_builtin_carries_its_parsed_settings(name):
+    scn = builtin(name)
+    want = (InterpolationOptions if scn.controller in CH2_FAMILIES else
+            MinMaxOptions if scn.controller in CH3_LINEAR_FAMILIES else NonlinearMinMaxOptions)
+    assert isinstance(scn.opts, want)
+    assert scn.net == NetworkSettings.from_mapping({})
+    assert "net" not in scn.to_dict() and "opts" not in scn.to_dict()
+
+
+@pytest.mark.parametrize("family, name", sorted(ONE_PER_FAMILY.items()))
+def test_an_unknown_option_is_a_scenario_error_for_every_family(family, name):
+    scn = builtin(name)
+    with pytest.raises(ScenarioError, match="options.betta"):
+        scn.replace(options={**scn.options, "betta": 1})
+
+
+@pytest.mark.parametrize("base", ["ch2-event", "ch3-self", "ch3-nonlinear-self"])
+def test_cli_refuses_an_unknown_option_with_one_line_and_exit_2(tmp_path, capsys, base):
+    f = tmp_path / "typo.toml"
+    f.write_text(f'base = "{base}"\n[options]\nbetta = 1\n')
+    assert main(["simulate", str(f)]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "options.betta" in lines[0]
+
+
+def test_the_periodic_min_max_has_only_h_1_whatever_the_options_say():
+    scn = builtin("ch3-periodic")
+    assert scn.replace(options={**scn.options, "horizons": [1, 2, 3]}).opts.settings.horizons == (1,)
+
+
+@pytest.mark.parametrize("bad, field", [
+    ({"horizons": [0, 1]}, "horizons"), ({"horizons": [1, 9]}, "horizons"), ({"beta": 0.5}, "beta"),
+    ({"h_rule": "max"}, "h_rule"), ({"qp_backend": "cplex"}, "qp_backend"), ({"K": [[1.0, 2.0, 3.0]]}, "K"),
+    ({"K": "pole-placement"}, "K"),
+])
+def test_bad_chapter_3_options_name_the_field(bad, field):
+    scn = builtin("ch3-self")
+    with pytest.raises(ScenarioError, match=f"options.{field}"):
+        scn.replace(options={**scn.options, **bad})
+
+
+@pytest.mark.parametrize("bad, field", [({"T": 0.0}, "T"), ({"mu_law": "gaussian"}, "mu_law"),
+                                        ({"omega": -1.0}, "omega"), ({"mu_delta": "wide"}, "mu_delta")])
+def test_bad_nonlinear_options_name_the_field(bad, field):
+    scn = builtin("ch3-nonlinear-self")
+    with pytest.raises(ScenarioError, match=f"options.{field}"):
+        scn.replace(options={**scn.options, **bad})
+
+
+def test_the_network_defaults_are_written_once():
+    net = NetworkSettings.from_mapping({})
+    assert net.fallback == DEFAULT_FALLBACK == "hold"
+    assert net.compensate_steps == 0 and net.resend_timeout_ms is None
+    assert net.resend_timeout_steps(0.01) == 1
+    assert NetworkSettings.from_mapping({"resend_timeout_ms": 25.0}).resend_timeout_steps(0.01) == 3
+
+
+def test_a_replaced_network_table_is_parsed_again():
+    scn = load_scenario("ch2-event")
+    assert scn.replace(network={"delay_ms": 4.0}).net.uplink.delay_ms == 4.0
+    with pytest.raises(ScenarioError, match="network.fallback"):
+        scn.replace(network={"fallback": "freeze"})
+
+
+@pytest.mark.parametrize("net, field", [
+    ({"delay_ms": -1.0}, "network.delay_ms"), ({"downlink": {"jitter_ms": "lots"}}, "network.downlink.jitter_ms"),
+    ({"loss": 1.5}, "network.loss"), ({"delays_ms": [1.0, -2.0]}, "network.delays_ms[1]"),
+    ({"compensate_steps": 1.5}, "compensate_steps"), ({"resend_timeout_ms": -3}, "network.resend_timeout_ms"),
+    ({"uplink": {"fallback": "zero"}}, "network.uplink"), ({"downlink": 3}, "network.downlink"),
+])
+def test_bad_network_values_name_the_key(net, field):
+    with pytest.raises(ScenarioError, match=field.replace("[", r"\[").replace("]", r"\]")):
+        NetworkSettings.from_mapping(net)
+
+
+def test_the_shim_takes_the_parsed_settings_or_a_raw_table_alike():
+    table = {"delay_ms": 2.0, "loss": 0.2, "loss_model": "gilbert-elliott", "downlink": {"delay_ms": 7.0}}
+    a = links_from_network(NetworkSettings.from_mapping(table), 3, 0.01)
+    b = links_from_network(table, 3, 0.01)
+    for name in ("uplink", "downlink"):
+        assert a[name].delay == b[name].delay
+        assert (a[name].loss.p_gb, a[name].loss.p_bg) == (b[name].loss.p_gb, b[name].loss.p_bg)
+    assert a["downlink"].delay.delay_ms == 7.0 and a["uplink"].loss.p_bg == pytest.approx(0.25)
+
+
+def test_the_chen_allgower_model_has_one_set_of_defaults():
+    # constructors take the model's parameters without defaults; the scenario's are DEFAULTS
+    for cls, names in ((ChenAllgowerPlant, ("T", "mu_lo", "mu_hi")), (NonlinearMinMaxMPC, ("T", "omega"))):
+        params = inspect.signature(cls.__init__).parameters
+        assert all(params[p].default is inspect.Parameter.empty for p in names)
+    scn = builtin("ch3-nonlinear-self")
+    plant = plant_from_scenario(scn)
+    assert plant.T == scn.model.T == DEFAULTS["T"] == 0.2
+    assert scn.opts.omega == DEFAULTS["omega"] == 0.08
+    assert (plant.mu_lo, plant.mu_hi) == pytest.approx((0.45, 0.55))
+
+
+def test_a_linear_scenario_on_the_chen_allgower_plant_gets_the_default_model():
+    scn = builtin("ch3-self").replace(plant="chen-allgower")
+    assert scn.model.T == DEFAULTS["T"] and np.isclose(scn.model.mu_lo, 0.45)
