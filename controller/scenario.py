@@ -1,8 +1,9 @@
 """Scenarios: the system, the controller, the run and the network, in one validated object.
 
 A scenario is a plain TOML file or a built-in (the thesis' examples), so the main job runs
-with no file at all. Defaults live here and only here; precedence is: explicit CLI flag >
-scenario file > the defaults below.
+with no file at all. The defaults of the top-level fields live here and only here, those of
+the ``[network]`` and ``[options]`` tables in :mod:`controller.settings`; precedence is:
+explicit CLI flag > scenario file > those defaults.
 
 TOML layout (every key optional except where a built-in base is absent)::
 
