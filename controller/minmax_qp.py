@@ -243,10 +243,30 @@ class EpigraphQP:
     OSQP is set up once with ``max_cuts`` epigraph slots as structurally dense rows; a slot not
     in use gets bounds (-inf, inf). A new cut changes the matrix values (``update(Ax=...)``),
     so OSQP refactors, but the problem stays small (SPEC: never all vertex rows at once).
+
+    Parameters
+    ----------
+    tab : HorizonTables
+        The tables of one H.
+    backend : str
+        ``daqp`` or ``osqp`` (no default here: the scenario's ``qp_backend``,
+        :class:`controller.settings.MinMaxSettings`).
+    worst_case : bool
+        True: the min-max cost; False: the nominal cost (no epigraph rows).
+    max_cuts : int
+        Epigraph slots of the OSQP problem.
+    cg_tol : float
+        Relative gap between the exact worst case and the epigraph variable at which
+        constraint generation stops.
+
+    Raises
+    ------
+    MinMaxError
+        For an unknown backend.
     """
 
-    def __init__(self, tab: HorizonTables, max_cuts: int = 24, cg_tol: float = 1e-8,
-                 worst_case: bool = True, backend: str = "osqp") -> None:
+    def __init__(self, tab: HorizonTables, *, backend: str, worst_case: bool = True, max_cuts: int = 24,
+                 cg_tol: float = 1e-8) -> None:
         if backend not in QP_BACKENDS:
             raise MinMaxError(f"QP backend must be one of {', '.join(QP_BACKENDS)}, got {backend!r}")
         self.tab, self.max_cuts, self.cg_tol, self.worst_case = tab, max_cuts, cg_tol, worst_case
