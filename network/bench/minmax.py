@@ -6,7 +6,7 @@ timed test. Compares, in the same run and on the same states,
 * the online solver of :mod:`controller.minmax` (constraint generation on small dense QPs,
   DAQP by default or OSQP with ``--backend osqp``, exact worst case by the split cost), and
 * the same problem through cvxpy + Clarabel with every vertex row at once
-  (:func:`controller.minmax.solve_all_rows_cvxpy`),
+  (:func:`controller.minmax_qp.solve_all_rows_cvxpy`),
 
 and prints the median time per decision, the ratio, and the largest value difference.
 """
@@ -44,7 +44,7 @@ def bench_minmax(samples: int = 20, seed: int = 0, backend: str = "daqp", echo: 
     RuntimeError
         If the two solvers disagree on feasibility at a state.
     """
-    from controller.minmax import solve_all_rows_cvxpy
+    from controller.minmax_qp import solve_all_rows_cvxpy
     from controller.registry import build_controller
     from controller.scenario import builtin
 
