@@ -33,17 +33,15 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from controller.errors import RunError
-from controller.scenario import Scenario
 from network import messages as wire
 from network.keys import Keys, check_run_id
 from network.messages import MessageError
 from network.nodes.runtime import resolve_run
 from network.session import free_port, open_session, tcp
-from recordings.mcap_io import Recording, plant_trajectory, read_recording
-from recordings.metrics import run_summary
+from recordings.analysis import recorded_summary
+from recordings.mcap_io import read_recording
+from recordings.run_data import run_data_from_recording
 
 ORDER = ("recorder", "shim", "controller", "plant")
 
@@ -206,8 +204,8 @@ def run(cfg: RunConfig) -> dict:
                 p.kill()
                 p.wait(timeout=5)
         session.close()
-    rec = read_recording(recording)
-    summary = summary_from_recording(rec, scn, seed)
+    # the summary is what was recorded: recounted from the recording, as `ncs analyze` does
+    summary = recorded_summary(run_data_from_recording(read_recording(recording)))
     summary["recording"] = str(recording)
     summary["run_id"] = run_id
     summary["pids"] = {"launcher": os.getpid(), **{k: p.pid for k, p in procs.items()}}
@@ -325,46 +323,3 @@ class _Monitor:
                 raise RunFailed(f"{name} did not exit after the run (killed)", name, self.recording) from None
             if code != 0:
                 self._fail(name, f"exited with status {code} after the run", None)
-
-
-def summary_from_recording(rec: Recording, scn: Scenario, seed: int) -> dict:
-    """The run's summary computed from its recording (so the summary is what was recorded).
-
-    ``trigger_times`` are the steps of the measurements delivered to the controller (each one
-    a solve): with a perfect network exactly those of :func:`plant.simulation.simulate`.
-    """
-    traj = plant_trajectory(rec)
-    delivered = sorted((m.data for m in rec.on("rx/uplink/measurement")), key=lambda d: d["seq"])
-    plans = sorted((m.data for m in rec.on("tx/downlink/plan")), key=lambda d: d["seq"])
-    diags = sorted((m.data for m in rec.on("controller/diag")), key=lambda d: d["data"].get("seq", 0))
-    reports = {m.data["node"]: m.data["data"] for m in rec.messages if m.data.get("type") == "report"}
-    T = int(traj["u"].shape[0])
-    x = traj["x"] if T else np.zeros((1, scn.n))
-    u = traj["u"] if T else np.zeros((0, scn.m))
-    ctrl_report = reports.get("controller", {})
-    out = run_summary(
-        scenario=scn.name, controller=scn.controller, seed=seed, x=x, u=u,
-        trigger_times=[int(d["t"]) for d in delivered], Q=scn.Q, R=scn.R, X=scn.X, U=scn.U,
-        lambda_first=[float(v) for v in plans[0]["plan"]["lam"]] if plans and plans[0]["plan"]["lam"] else None,
-        infeasible_solves=sum(1 for p in plans if p["plan"]["status"] != "optimal"),
-        terminal_reading=ctrl_report.get("terminal_reading", scn.options.get("terminal_reading")),
-        solve_times_s=[float(d["data"]["solve_time_s"]) for d in diags],
-        horizons=[p["plan"]["sample_after"] for p in plans] if scn.controller not in ("event", "periodic") else None,
-    ) if T else {"scenario": scn.name, "controller": scn.controller, "seed": seed, "steps": 0}
-    links = reports.get("shim", {}).get("links", {})
-    out["transmissions"] = {
-        link: {k: links.get(link, {}).get(k, 0) for k in ("sent", "delivered", "dropped", "late", "rejected", "bytes")}
-        for link in ("uplink", "downlink")}
-    plant = reports.get("plant", {})
-    out["network"] = {
-        "fallback": plant.get("fallback"),
-        **{k: plant.get(k, 0) for k in ("late_plans", "expired_plans", "fallback_steps", "fallback_events",
-                                        "resends", "losses_seen", "unexpected")},
-        "rejected": {"plant": plant.get("rejected", 0), "controller": ctrl_report.get("rejected", 0),
-                     "shim": sum(links.get(k, {}).get("rejected", 0) for k in ("uplink", "downlink")),
-                     "recorder": len(rec.on("recorder/event"))},
-        "mode": rec.metadata.get("mode"),
-        "compensate_steps": int(scn.network.get("compensate_steps", 0)),
-    }
-    out["recording_complete"] = rec.complete
-    return out

@@ -1,10 +1,11 @@
 """Trigger-timing analysis of recorded runs, from the recording alone.
 
-:func:`analyze` gives, for one :class:`~recordings.run_data.RunData`, the summary of
-:func:`recordings.metrics.run_summary` (the keys ``ncs run --json`` and ``ncs simulate --json``
-print, computed by the same function, so they agree by construction) plus what only a recording
-shows: the inter-event time distribution, transmissions and bytes per link, observed delays,
-drops and recoveries, fallbacks, and whether the recording is intact.
+:func:`recorded_summary` is what ``ncs run --json`` prints for a recorded run (the keys of
+:func:`recordings.metrics.run_summary`, which ``ncs simulate --json`` prints too, and the
+transmissions and network counts recounted from the messages). :func:`analyze` gives, for one
+:class:`~recordings.run_data.RunData`, that summary plus what only a recording shows: the
+inter-event time distribution, transmissions and bytes per link, observed delays, drops and
+recoveries, fallbacks, and whether the recording is intact.
 
 :func:`comparison_table` lays several analyses side by side; :func:`write_plots` draws
 communication against performance and the inter-event histograms (matplotlib, Agg backend).
@@ -18,12 +19,11 @@ from typing import Sequence
 
 import numpy as np
 
-from recordings.metrics import run_summary
+from recordings.metrics import CH2_CONTROLLERS, run_summary
 from recordings.run_data import LINKS, STATUS_DELIVERED, STATUS_DROPPED, STATUS_UNKNOWN, RunData
 
 # The chapter-2 controllers' default reading of (2.13h) (controller/interpolation.py), used
 # when neither the recording's metadata nor the scenario's options name one.
-CH2_CONTROLLERS = ("event", "periodic")
 CH2_DEFAULT_TERMINAL_READING = "x-block"
 
 
@@ -42,27 +42,39 @@ def terminal_reading(run: RunData) -> str | None:
     return None
 
 
-def shared_summary(run: RunData) -> dict:
-    """The keys of ``ncs run --json`` that a recording determines, via :func:`run_summary`."""
-    plans = run.plans
+def recorded_summary(run: RunData) -> dict:
+    """What ``ncs run --json`` prints, less its wall-clock keys, from the run's recording.
+
+    The launcher prints this for the run it recorded, and :func:`analyze` starts from it, so
+    ``ncs run --json`` and ``ncs analyze --json`` agree by construction.
+
+    Parameters
+    ----------
+    run : RunData
+
+    Returns
+    -------
+    dict
+        :func:`recordings.metrics.run_summary` of the intact steps (only ``scenario``,
+        ``controller``, ``seed`` and ``steps`` = 0 when no step is intact), then
+        ``transmissions`` (:func:`transmissions`), ``network`` (:func:`network_summary`) and
+        ``recording_complete``.
+    """
+    scenario = run.scenario.get("name", run.metadata.get("scenario", ""))
     controller = run.scenario.get("controller", run.metadata.get("controller"))
-    return run_summary(
-        scenario=run.scenario.get("name", run.metadata.get("scenario", "")),
-        controller=controller,
-        seed=int(run.metadata.get("seed", run.scenario.get("seed", 0))),
-        x=run.x,
-        u=run.u,
-        trigger_times=run.trigger_times,
-        Q=run.matrix("Q"),
-        R=run.matrix("R"),
-        X=run.polytope("X"),
-        U=run.polytope("U"),
-        lambda_first=[float(v) for v in plans[0].lam] if plans and plans[0].lam.size else None,
-        infeasible_solves=sum(1 for p in plans if p.status != "optimal"),
-        terminal_reading=terminal_reading(run),
-        solve_times_s=[s for s in run.solve_times_s if np.isfinite(s)],
-        horizons=[p.horizon for p in plans] if controller not in CH2_CONTROLLERS else None,
-    )
+    seed = int(run.metadata.get("seed", run.scenario.get("seed", 0)))
+    if run.steps == 0:
+        out = {"scenario": scenario, "controller": controller, "seed": seed, "steps": 0}
+    else:
+        out = run_summary(
+            scenario=scenario, controller=controller, seed=seed, x=run.x, u=run.u,
+            trigger_times=run.trigger_times, plans=run.plans, Q=run.matrix("Q"), R=run.matrix("R"),
+            X=run.polytope("X"), U=run.polytope("U"), terminal_reading=terminal_reading(run),
+            solve_times_s=[s for s in run.solve_times_s if np.isfinite(s)])
+    out["transmissions"] = transmissions(run)
+    out["network"] = network_summary(run)
+    out["recording_complete"] = run.complete
+    return out
 
 
 def _stats(values: Sequence[float]) -> dict:
@@ -167,15 +179,9 @@ def analyze(run: RunData) -> dict:
     (what is damaged or missing). Only the wall-clock keys of ``ncs run`` (``pids``,
     ``wall_s``) are not in a recording.
     """
-    if run.steps == 0:
-        # Nothing of the plant's telemetry is intact: the same minimal summary as ncs run's.
-        out = {"scenario": run.scenario.get("name", run.metadata.get("scenario", "")),
-               "controller": run.scenario.get("controller", run.metadata.get("controller")),
-               "seed": int(run.metadata.get("seed", run.scenario.get("seed", 0))), "steps": 0,
-               "inter_event_times": []}
-    else:
-        out = shared_summary(run)
-    gaps = out["inter_event_times"]
+    out = recorded_summary(run)
+    counted = {k: out.pop(k) for k in ("transmissions", "network", "recording_complete")}
+    gaps = out.setdefault("inter_event_times", [])  # none when no step is intact
     hist = Counter(int(g) for g in gaps)
     out["inter_event"] = {
         "histogram": {str(k): hist[k] for k in sorted(hist)},
@@ -189,9 +195,7 @@ def analyze(run: RunData) -> dict:
     out["recoveries"] = sum(1 for r in run.trigger_reasons if r == "recovery")
     out["fallback_steps"] = len(run.fallback_steps)
     out["events"] = dict(Counter(str(e.get("kind", "?")) for e in run.events))
-    out["transmissions"] = transmissions(run)
-    out["network"] = network_summary(run)
-    out["recording_complete"] = run.complete
+    out.update(counted)
     if "recording" in run.metadata:
         out["recording"] = run.metadata["recording"]
     out["run_id"] = run.metadata.get("run_id")

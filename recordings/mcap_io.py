@@ -23,7 +23,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator, Optional
 
-import numpy as np
 import zstandard
 from mcap.decoder import DecoderFactory
 from mcap.exceptions import McapError
@@ -154,6 +153,18 @@ class Recording:
         """Messages whose topic ends with ``suffix`` (e.g. ``"tx/uplink/measurement"``)."""
         return [m for m in self.messages if m.topic.endswith(suffix)]
 
+    def stream(self) -> list[tuple[str, int, dict, int]]:
+        """``(topic, log_time_ns, message, payload bytes)`` of every message, in file order.
+
+        When the file has no meta message, its ``ncs`` metadata record (the same run metadata)
+        stands in for it, first.
+        """
+        out = [(m.topic, m.log_time_ns, m.data, len(m.raw)) for m in self.messages]
+        if "scenario" in self.metadata and not any(
+                isinstance(m.data, dict) and m.data.get("type") == "meta" for m in self.messages):
+            out.insert(0, (f"ncs/{self.metadata.get('run_id', 'run')}/meta", 0, {"type": "meta", **self.metadata}, 0))
+        return out
+
     def content(self, include_diag: bool = False) -> list[tuple[str, int, bytes]]:
         """(topic, log time, payload) of every message: what two identical runs share."""
         return [(m.topic, m.log_time_ns, m.raw) for m in self.messages
@@ -199,28 +210,28 @@ def read_recording(path: str | Path) -> Recording:
 
 
 def plant_trajectory(rec: Recording) -> dict:
-    """Per-step plant telemetry from a recording, as arrays.
+    """Per-step plant telemetry from a recording, as arrays (:func:`recordings.run_data.telemetry_from_batches`).
+
+    Parameters
+    ----------
+    rec : Recording
 
     Returns
     -------
     dict
         ``x`` (T+1, n), ``u`` (T, m), ``w`` (T, n), ``trigger`` (T,) reason or None,
-        ``source`` (T,) ``"plan"``/``"fallback"``, ``plan_t`` (T,), ``trigger_times`` list.
-        T is the number of steps recorded (fewer than planned if the run failed).
+        ``source`` (T,) ``"plan"``/``"fallback"``, ``plan_t`` (T,), ``trigger_times`` (the
+        steps at which the sensor sent). T is the number of steps intact (fewer than planned
+        if the run failed).
     """
-    batches = sorted((m.data for m in rec.on("plant/telemetry")), key=lambda d: d["t0"])
-    xs, us, ws, trig, src, pt = [], [], [], [], [], []
-    x_next = None
-    for b in batches:
-        xs.extend(b["x"]); us.extend(b["u"]); ws.extend(b["w"])
-        trig.extend(b["trigger"]); src.extend(b["source"]); pt.extend(b["plan_t"])
-        x_next = b["x_next"]
-    x = np.array(xs + ([x_next] if x_next is not None else []), dtype=float)
-    return {
-        "x": x, "u": np.array(us, dtype=float), "w": np.array(ws, dtype=float),
-        "trigger": trig, "source": src, "plan_t": pt,
-        "trigger_times": [t for t, r in enumerate(trig) if r is not None],
-    }
+    from recordings.run_data import telemetry_from_batches
+
+    batches = {int(m.data["t0"]): m.data for m in rec.on("plant/telemetry")}
+    first = batches.get(0, {})
+    n, m = len(first.get("x_next", ())), len(first["u"][0]) if first.get("u") else 0
+    tel = telemetry_from_batches(batches, n, m)
+    return {"x": tel.x, "u": tel.u, "w": tel.w, "trigger": tel.trigger, "source": tel.source,
+            "plan_t": tel.plan_t, "trigger_times": [t for t, r in enumerate(tel.trigger) if r is not None]}
 
 
 def iter_content(rec: Recording, include_diag: bool = False) -> Iterator[RecordedMessage]:

@@ -1,13 +1,17 @@
-"""What every run reports (SPEC, "What every run reports"), computed from a trajectory.
+"""What every run reports (SPEC, "What every run reports"): the one run summary.
 
-Pure functions: the single-process simulation, ``ncs run`` and ``ncs analyze`` all call
-:func:`run_summary`, so the three agree by construction on the quantities they share.
+Pure functions. :func:`run_summary` is the summary; :func:`summarize` feeds it a single-process
+simulation (``ncs simulate``), :func:`recordings.analysis.recorded_summary` a recording (``ncs
+run`` and ``ncs analyze``), so the three agree by construction on the quantities they share.
 """
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import numpy as np
 
+from controller.plan import Plan
 from controller.polytope import Polytope
 from controller.scenario import Scenario
 from plant.simulation import Trajectory
@@ -40,6 +44,10 @@ def percentile_us(samples_s: list[float] | np.ndarray) -> dict:
     return {"median": float(np.median(s) * 1e6), "p99": float(np.percentile(s, 99) * 1e6)}
 
 
+# The chapter-2 controllers decide no horizon of their own: a summary lists H only for the others.
+CH2_CONTROLLERS = ("event", "periodic")
+
+
 def run_summary(
     *,
     scenario: str,
@@ -48,23 +56,53 @@ def run_summary(
     x: np.ndarray,
     u: np.ndarray,
     trigger_times: list[int],
+    plans: Sequence[Plan],
     Q: np.ndarray,
     R: np.ndarray,
     X: Polytope,
     U: Polytope,
-    lambda_first: list[float] | None,
-    infeasible_solves: int,
     terminal_reading: str | None,
     solve_times_s: list[float],
-    horizons: list[int] | None = None,
 ) -> dict:
     """The summary printed by ``ncs simulate --json`` (and shared by ``run`` and ``analyze``).
 
-    ``trigger_times`` are the steps at which a measurement was solved on (t = 0 included);
-    the average sampling period is T_sim / number of solves (SPEC, Table 2.1).
+    Parameters
+    ----------
+    scenario, controller : str
+        The scenario's name and its controller's.
+    seed : int
+    x : ndarray, shape (T + 1, n) or (T, n)
+        States; x(T) is not weighed (see :func:`performance_index`).
+    u : ndarray, shape (T, m)
+        Applied inputs.
+    trigger_times : list of int
+        Steps at which a measurement was solved on (t = 0 included); the average sampling
+        period is T_sim / number of solves (SPEC, Table 2.1).
+    plans : sequence of Plan
+        The plans of those solves, in order: ``lambda_first`` is the first plan's λ,
+        ``infeasible_solves`` counts those not ``optimal``, and ``H`` (not for the
+        chapter-2 controllers, :data:`CH2_CONTROLLERS`) lists every plan's horizon.
+    Q, R : ndarray
+        Stage-cost weights of Jp.
+    X, U : Polytope
+        State and input constraints (``constraint_violations``).
+    terminal_reading : str or None
+        Which reading of (2.13h) the controller used.
+    solve_times_s : list of float
+        Wall-clock solve times in seconds (``solve_time_us``: median and p99).
+
+    Returns
+    -------
+    dict
+        ``scenario``, ``controller``, ``seed``, ``steps``, ``Jp``, ``solves``,
+        ``avg_sampling_period``, ``triggers_first_30``, ``trigger_times``,
+        ``inter_event_times``, ``lambda_first``, ``constraint_violations``,
+        ``infeasible_solves``, ``terminal_reading``, ``solve_time_us`` and, for the
+        chapter-3 controllers, ``H``.
     """
     T = int(u.shape[0])
     times = [int(t) for t in trigger_times]
+    first = plans[0] if plans else None
     out = {
         "scenario": scenario,
         "controller": controller,
@@ -76,20 +114,35 @@ def run_summary(
         "triggers_first_30": sum(1 for t in times if t < 30),
         "trigger_times": times,
         "inter_event_times": [b - a for a, b in zip(times, times[1:])],
-        "lambda_first": lambda_first,
+        "lambda_first": [float(v) for v in first.lam] if first is not None and first.lam.size else None,
         "constraint_violations": constraint_violations(x, u, X, U),
-        "infeasible_solves": int(infeasible_solves),
+        "infeasible_solves": sum(1 for p in plans if p.status != "optimal"),
         "terminal_reading": terminal_reading,
         "solve_time_us": percentile_us(solve_times_s),
     }
-    if horizons is not None:
-        out["H"] = [int(h) for h in horizons]
+    if controller not in CH2_CONTROLLERS:
+        out["H"] = [p.horizon for p in plans]
     return out
 
 
 def summarize(scn: Scenario, traj: Trajectory, seed: int, controller=None) -> dict:
-    """The keys of ``ncs simulate --json`` for one run."""
-    plans = traj.plans
+    """The keys of ``ncs simulate --json`` for one run of the single-process simulation.
+
+    Parameters
+    ----------
+    scn : Scenario
+    traj : Trajectory
+        What :func:`plant.simulation.simulate` returned.
+    seed : int
+    controller : object, optional
+        The controller that ran; its ``terminal_reading`` (if any) is reported, else the
+        scenario's option.
+
+    Returns
+    -------
+    dict
+        :func:`run_summary` of the trajectory.
+    """
     return run_summary(
         scenario=scn.name,
         controller=scn.controller,
@@ -97,13 +150,11 @@ def summarize(scn: Scenario, traj: Trajectory, seed: int, controller=None) -> di
         x=traj.x,
         u=traj.u,
         trigger_times=traj.trigger_times,
+        plans=traj.plans,
         Q=scn.Q,
         R=scn.R,
         X=scn.X,
         U=scn.U,
-        lambda_first=[float(v) for v in plans[0].lam] if plans and plans[0].lam.size else None,
-        infeasible_solves=sum(1 for p in plans if p.status != "optimal"),
         terminal_reading=getattr(controller, "terminal_reading", scn.options.get("terminal_reading")),
         solve_times_s=traj.solve_times_s,
-        horizons=[p.horizon for p in plans] if scn.controller not in ("event", "periodic") else None,
     )

@@ -20,13 +20,16 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
-from typing import Any, Iterable
+from typing import TYPE_CHECKING, Any, Iterable
 
 import numpy as np
 
 from controller.plan import TRIGGER_EVENT, Plan
 from controller.polytope import Polytope
 from network.messages import plan_from_wire
+
+if TYPE_CHECKING:
+    from recordings.mcap_io import Recording
 
 LINKS = ("uplink", "downlink")
 
@@ -194,7 +197,6 @@ class RunData:
         return np.atleast_2d(np.asarray(self.scenario[name], float))
 
 
-
 # -- from a recording's messages ----------------------------------------------------------------
 def topic_parts(topic: str) -> tuple[str, list[str]]:
     """Split ``ncs/<run>/<rest...>`` into (run, rest); raises ValueError for foreign topics."""
@@ -209,223 +211,318 @@ def wire_size(msg: dict) -> int:
     return len(json.dumps(msg, separators=(",", ":"), allow_nan=False))
 
 
-class _Builder:
-    """Accumulates the messages of one run (network/keys.py layout); :meth:`finish` builds it.
+class RunMessages:
+    """The messages of one run sorted by role (network/keys.py layout), as recorded.
 
-    * ``meta``: the scenario as resolved, seed, steps;
-    * ``plant/telemetry``: per-step x, u, w in batches ``[t0, t1)`` (the plant's ground truth);
-    * ``tx/<link>/...`` and ``rx/<link>/...``: both hops of every message; ``shim/<link>/drop``:
-      the shim's drop notices;
-    * ``<node>/diag``: wall-clock diagnostics (solve times); ``<node>/event``, ``<node>/report``.
+    The one reading of a recording's messages: :class:`RunData` (analysis, replay, the run's
+    summary) is built from it, and :mod:`recordings.verify` checks it field by field, so it
+    keeps each message as decoded, with its topic and log time (all of them, in memory).
+
+    Parameters
+    ----------
+    messages : iterable of (str, int, dict) or (str, int, dict, int)
+        ``(topic, log_time_ns, message)`` in file order; an optional fourth item is the
+        payload's size in bytes as recorded.
+
+    Attributes
+    ----------
+    runs : list of str
+        Run ids in the topics, in order of appearance (one for a sound recording).
+    meta, meta_topic : dict or None, str
+        The run metadata message and its topic.
+    tx, rx, drops : dict
+        Per link, ``{seq: (topic, log_time_ns, message)}`` of the sends, the shim's deliveries
+        and its drop notices; ``rx_order`` per link the delivered seqs in file order, and
+        ``tx_size`` the recorded payload size of the sends.
+    telemetry, telemetry_topic : dict, str
+        The plant's telemetry batches by first step ``t0``, and their topic.
+    diags, events, reports, summary
+        ``<node>/diag`` and ``<node>/event`` messages, ``{node: (topic, data)}`` of the final
+        reports, a run summary when the recording carries one.
+    log_times, duplicates
+        ``{topic: [log_time_ns, ...]}`` of every message; ``(topic, seq, log_time_ns)`` of each
+        send or delivery whose seq was already recorded (the last one is kept).
+    foreign, unknown_topics, problems
+        Messages outside ``ncs/<run>/`` (ignored), of no known role, or not readable at all.
     """
 
-    def __init__(self) -> None:
-        self.run: str | None = None
+    def __init__(self, messages: Iterable[tuple] = ()) -> None:
+        self.runs: list[str] = []
         self.meta: dict | None = None
-        self.batches: dict[int, dict] = {}
-        self.tx: dict[str, dict[int, dict]] = {link: {} for link in LINKS}
+        self.meta_topic = ""
+        self.tx: dict[str, dict[int, tuple[str, int, dict]]] = {link: {} for link in LINKS}
+        self.rx: dict[str, dict[int, tuple[str, int, dict]]] = {link: {} for link in LINKS}
+        self.drops: dict[str, dict[int, tuple[str, int, dict]]] = {link: {} for link in LINKS}
+        self.rx_order: dict[str, list[int]] = {link: [] for link in LINKS}
         self.tx_size: dict[str, dict[int, int]] = {link: {} for link in LINKS}
-        self.rx: dict[str, dict[int, dict]] = {link: {} for link in LINKS}
-        self.drops: dict[str, dict[int, dict]] = {link: {} for link in LINKS}
+        self.telemetry: dict[int, dict] = {}
+        self.telemetry_topic = ""
         self.diags: list[dict] = []
         self.events: list[dict] = []
-        self.reports: dict[str, dict] = {}
+        self.reports: dict[str, tuple[str, dict]] = {}
         self.summary: dict | None = None
-        self.problems: list[str] = []
+        self.log_times: dict[str, list[int]] = {}
+        self.duplicates: list[tuple[str, int, int]] = []
         self.foreign = 0
         self.unknown_topics: dict[str, int] = {}
+        self.problems: list[str] = []
+        for item in messages:
+            self.add(*item)
 
     def add(self, topic: str, log_time_ns: int, msg: Any, nbytes: int | None = None) -> None:
+        """Sort one message in (see the class docstring for the parameters)."""
+        log_ns = int(log_time_ns)
+        self.log_times.setdefault(topic, []).append(log_ns)
         try:
             run, rest = topic_parts(topic)
         except ValueError:
             self.foreign += 1
             return
-        if self.run is None:
-            self.run = run
-        elif run != self.run:
-            raise ValueError(f"the recording mixes runs {self.run!r} and {run!r}; analyse one run at a time")
+        if run not in self.runs:
+            self.runs.append(run)
         if not isinstance(msg, dict):
-            self.problems.append(f"{topic}: message logged at {log_time_ns} ns is not a JSON object; skipped")
+            self.problems.append(f"{topic}: message logged at {log_ns} ns is not a JSON object; skipped")
             return
         kind = msg.get("type")
         head = rest[0]
         if kind == "meta" or rest == ["meta"]:
-            self.meta = msg
+            self.meta, self.meta_topic = msg, topic
         elif kind == "telemetry":
-            self.batches[int(msg["t0"])] = msg
-        elif head in ("tx", "rx") and len(rest) > 1 and rest[1] in LINKS:
-            (self.tx if head == "tx" else self.rx)[rest[1]][int(msg["seq"])] = msg
-            if head == "tx" and nbytes is not None:
-                self.tx_size[rest[1]][int(msg["seq"])] = int(nbytes)
-        elif kind == "drop":
-            self.drops[msg["link"]][int(msg["seq"])] = msg
+            self.telemetry[int(msg["t0"])] = msg
+            self.telemetry_topic = topic
+        elif head in ("tx", "rx") and len(rest) > 1 and rest[1] in LINKS and "seq" in msg:
+            link, seq = rest[1], int(msg["seq"])
+            table = self.tx if head == "tx" else self.rx
+            if seq in table[link]:
+                self.duplicates.append((topic, seq, log_ns))
+            table[link][seq] = (topic, log_ns, msg)
+            if head == "rx":
+                self.rx_order[link].append(seq)
+            elif nbytes is not None:
+                self.tx_size[link][seq] = int(nbytes)
+        elif kind == "drop" and msg.get("link") in LINKS:
+            self.drops[msg["link"]][int(msg["seq"])] = (topic, log_ns, msg)
         elif kind == "diag":
             self.diags.append(msg)
         elif kind == "event":
             self.events.append(msg)
         elif kind == "report":
-            self.reports[str(msg.get("node", rest[0]))] = msg.get("data", {})
+            self.reports[str(msg.get("node", head))] = (topic, msg.get("data", {}))
         elif kind == "summary" or rest == ["summary"]:
             self.summary = msg.get("data", msg)
         else:
             key = "/".join(rest)
             self.unknown_topics[key] = self.unknown_topics.get(key, 0) + 1
 
-    # -- assembling ------------------------------------------------------------------------
-    def _telemetry(self, n: int, m: int, expected: int, problems: list[str]) -> tuple:
-        xs, us, ws, trig, src = [], [], [], [], []
-        T = 0
-        x_next = None
-        while T in self.batches:
-            b = self.batches[T]
-            t1 = int(b["t1"])
-            xs.extend(b["x"]); us.extend(b["u"]); ws.extend(b["w"])
-            trig.extend(b["trigger"]); src.extend(b["source"])
-            x_next = b["x_next"]
-            T = t1
-        if expected and T == 0:
-            problems.append(f"no plant telemetry is intact (0 of {expected} steps): the recording is "
-                            "truncated or damaged before its first batch; nothing per step to analyse")
-        elif expected and T < expected:
-            problems.append(
-                f"plant telemetry is intact for steps 0..{T - 1} of {expected} ({expected - T} missing:"
-                " the recording is truncated or damaged); analysed the intact prefix")
-        later = sorted(t0 for t0 in self.batches if t0 > T)
-        if later:
-            problems.append(f"{len(later)} telemetry batch(es) after the first gap (step {T}) were ignored")
-        x = np.array(xs, float).reshape(T, n)
-        if x_next is not None:
-            x = np.vstack([x, np.asarray(x_next, float).reshape(1, n)])
-        u = np.array(us, float).reshape(T, m)
-        w = np.array(ws, float).reshape(T, n)
-        fallback = [k for k, s in enumerate(src) if s == "fallback"]
-        return T, x, u, w, fallback
 
-    def _links(self, dt: float, problems: list[str]) -> dict[str, list[LinkMessage]]:
-        out: dict[str, list[LinkMessage]] = {}
-        for link in LINKS:
-            msgs = []
-            for seq in sorted(self.tx[link]):
-                tx = self.tx[link][seq]
-                rx = self.rx[link].get(seq)
-                step = int(tx["t"]) if link == "uplink" else int(tx["plan"]["t"])
-                sent = float(tx["vt"]) * dt
-                size = self.tx_size[link].get(seq)
-                if size is None:
-                    size = wire_size(tx)
-                if rx is not None:
-                    hop = rx["hop"]
-                    msgs.append(LinkMessage(link, seq, step, sent, float(hop["vt_delivered"]) * dt,
-                                            STATUS_DELIVERED, size, float(hop["delay_ms"]),
-                                            bool(hop["late"]), int(tx.get("answers", -1)), tx.get("reason", "")))
-                else:
-                    status = STATUS_DROPPED if seq in self.drops[link] else STATUS_UNKNOWN
-                    msgs.append(LinkMessage(link, seq, step, sent, None, status, size, None, False,
-                                            int(tx.get("answers", -1)), tx.get("reason", "")))
-            unknown = sum(1 for msg in msgs if msg.status == STATUS_UNKNOWN)
-            if unknown:
-                problems.append(f"{link}: {unknown} message(s) sent with neither delivery nor drop recorded")
-            orphans = (set(self.rx[link]) | set(self.drops[link])) - set(self.tx[link])
-            if orphans:
-                problems.append(f"{link}: {len(orphans)} delivery/drop record(s) for messages never recorded as sent")
-            out[link] = msgs
-        return out
+@dataclass
+class Telemetry:
+    """The plant's record of every step: its telemetry batches from step 0 up to the first gap.
 
-    def _solve_times(self) -> dict[int, float]:
-        """Solve time (s) by the downlink sequence number of the plan it produced (controller diag)."""
-        out: dict[int, float] = {}
-        for d in self.diags:
-            data = d.get("data", {})
-            if d.get("node", "controller") != "controller" or "solve_time_s" not in data or "seq" not in data:
-                continue
-            out[int(data["seq"])] = float(data["solve_time_s"])
-        return out
+    Parameters
+    ----------
+    x, u, w : ndarray, shapes (T + 1, n), (T, m), (T, n)
+        States (``x[T]`` after the last input; (0, n) when no batch is intact), inputs, disturbances.
+    trigger, source, plan_t : list
+        Per step: why the sensor sent (None: it did not), where the input came from (``"plan"``
+        or ``"fallback"``), the step of that plan (-1 for the fallback).
+    ignored : int
+        Batches after the first gap, left out.
+    """
 
-    def finish(self, label: str | None) -> RunData:
-        problems = list(self.problems)
-        if self.meta is None or not isinstance(self.meta.get("scenario"), dict):
-            raise ValueError(
-                "the recording has no run metadata (ncs/<run>/meta with the scenario): it cannot be "
-                "analysed. Was it written by `ncs run`, and is its beginning intact?")
-        meta = {k: v for k, v in self.meta.items() if k not in ("type", "scenario")}
-        scenario = self.meta["scenario"]
-        dt = float(scenario.get("sampling_period_s", 0.01))
-        n, m = len(scenario["A"]), len(scenario["B"][0])
-        expected = int(self.meta.get("steps", scenario.get("steps", 0)))
-        T, x, u, w, fallback = self._telemetry(n, m, expected, problems)
-        links = self._links(dt, problems)
-        # A trigger instant is one measurement delivered to the controller (each one a solve)
-        # and the plan it sends back (SPEC, "What every run reports"); as in the launcher's
-        # own summary (network/launcher.py), instants are the delivered measurements in
-        # sequence order, and plans are all plans sent, in sequence order.
-        delivered = [msg for msg in links["uplink"] if msg.status == STATUS_DELIVERED and 0 <= msg.step < T]
-        times = [msg.step for msg in delivered]
-        why = [msg.reason for msg in delivered]
-        solve_times = self._solve_times()
-        # A plan belongs to the run when the measurement it answers does: with the delay-aware
-        # loop (network.compensate_steps) a plan starts after its measurement, possibly at T.
-        measured_at = {msg.seq: msg.step for msg in links["uplink"]}
+    x: np.ndarray
+    u: np.ndarray
+    w: np.ndarray
+    trigger: list
+    source: list
+    plan_t: list
+    ignored: int = 0
 
-        def answered_step(tx: dict) -> int:
-            return measured_at.get(int(tx["answers"]), int(tx["plan"]["t"]))
-
-        plans, st = [], []
-        for seq in sorted(self.tx["downlink"]):
-            tx = self.tx["downlink"][seq]
-            if answered_step(tx) >= T:
-                continue
-            plans.append(plan_from_wire(tx["plan"], n, m))
-            st.append(solve_times.get(seq, math.nan))
-        beyond = sum(1 for msg in links["uplink"] if msg.step >= T) + \
-            sum(1 for tx in self.tx["downlink"].values() if answered_step(tx) >= T)
-        if beyond:
-            problems.append(f"{beyond} measurement(s) and plan(s) after the intact prefix were left out")
-        answered = {int(tx["answers"]) for tx in self.tx["downlink"].values()}
-        unanswered = [msg.seq for msg in delivered if msg.seq not in answered]
-        if unanswered:
-            problems.append(f"{len(unanswered)} delivered measurement(s) have no plan in the recording "
-                            f"(first: uplink seq {unanswered[0]})")
-        if plans and all(math.isnan(s) for s in st):
-            problems.append("no solve times in the recording (controller diagnostics missing)")
-        elif any(math.isnan(s) for s in st):
-            problems.append(f"solve times missing for {sum(1 for s in st if math.isnan(s))} plan(s)")
-        if self.foreign:
-            problems.append(f"{self.foreign} message(s) on topics outside ncs/<run>/ were ignored")
-        run = self.run or str(self.meta.get("run_id", "run"))
-        meta.setdefault("run_id", run)
-        meta["scenario"] = scenario.get("name")
-        meta["controller"] = scenario.get("controller")
-        meta["source"] = "mcap"
-        return RunData(
-            label=label or run, metadata=meta, scenario=scenario, t=np.arange(T), x=x, u=u, w=w,
-            trigger_times=times, trigger_reasons=why, plans=plans, solve_times_s=st,
-            uplink=links["uplink"], downlink=links["downlink"], fallback_steps=fallback,
-            events=self.events, reports=self.reports, problems=problems, summary=self.summary,
-        )
+    @property
+    def steps(self) -> int:
+        """T, the steps intact."""
+        return int(self.u.shape[0])
 
 
-def run_data_from_messages(messages: Iterable[tuple], *, label: str | None = None) -> RunData:
+def telemetry_from_batches(batches: dict[int, dict], n: int, m: int) -> Telemetry:
+    """The plant's telemetry batches ``[t0, t1)`` joined from step 0 to the first gap.
+
+    Parameters
+    ----------
+    batches : dict
+        ``{t0: telemetry message}``.
+    n, m : int
+        State and input dimensions (the shapes of empty arrays).
+
+    Returns
+    -------
+    Telemetry
+    """
+    xs, us, ws, trig, src, plan_t = [], [], [], [], [], []
+    T, x_next = 0, None
+    while T in batches:
+        b = batches[T]
+        xs.extend(b["x"]); us.extend(b["u"]); ws.extend(b["w"])
+        trig.extend(b["trigger"]); src.extend(b["source"]); plan_t.extend(b["plan_t"])
+        x_next = b["x_next"]
+        T = int(b["t1"])
+    x = np.array(xs, float).reshape(T, n)
+    if x_next is not None:
+        x = np.vstack([x, np.asarray(x_next, float).reshape(1, n)])
+    return Telemetry(x=x, u=np.array(us, float).reshape(T, m), w=np.array(ws, float).reshape(T, n),
+                     trigger=trig, source=src, plan_t=plan_t, ignored=sum(1 for t0 in batches if t0 > T))
+
+
+def _links(rm: RunMessages, dt: float, problems: list[str]) -> dict[str, list[LinkMessage]]:
+    out: dict[str, list[LinkMessage]] = {}
+    for link in LINKS:
+        msgs = []
+        for seq in sorted(rm.tx[link]):
+            tx = rm.tx[link][seq][2]
+            hop = rm.rx[link][seq][2]["hop"] if seq in rm.rx[link] else None
+            status = STATUS_DELIVERED if hop else STATUS_DROPPED if seq in rm.drops[link] else STATUS_UNKNOWN
+            msgs.append(LinkMessage(
+                link, seq, int(tx["t"]) if link == "uplink" else int(tx["plan"]["t"]), float(tx["vt"]) * dt,
+                float(hop["vt_delivered"]) * dt if hop else None, status,
+                rm.tx_size[link][seq] if seq in rm.tx_size[link] else wire_size(tx),
+                float(hop["delay_ms"]) if hop else None, bool(hop and hop["late"]),
+                int(tx.get("answers", -1)), tx.get("reason", "")))
+        unknown = sum(1 for msg in msgs if msg.status == STATUS_UNKNOWN)
+        if unknown:
+            problems.append(f"{link}: {unknown} message(s) sent with neither delivery nor drop recorded")
+        orphans = (set(rm.rx[link]) | set(rm.drops[link])) - set(rm.tx[link])
+        if orphans:
+            problems.append(f"{link}: {len(orphans)} delivery/drop record(s) for messages never recorded as sent")
+        out[link] = msgs
+    return out
+
+
+def run_data_from_messages(messages: Iterable[tuple] | RunMessages, *, label: str | None = None) -> RunData:
     """Build a :class:`RunData` from a recording's ``(topic, log_time_ns, message)`` stream.
 
     Parameters
     ----------
-    messages : iterable of (str, int, dict) or (str, int, dict, int)
+    messages : iterable of (str, int, dict) or (str, int, dict, int), or RunMessages
         Decoded messages in any order (everything is keyed by step and sequence number); an
         optional fourth item is the payload's size in bytes as recorded (otherwise the size
         of its compact JSON is computed, which is what the shim counts).
     label : str, optional
         Defaults to the run id in the topics.
 
+    Returns
+    -------
+    RunData
+        What is intact, with every gap found listed in ``problems``.
+
     Raises
     ------
     ValueError
         When the stream holds no run metadata, or messages of more than one run.
     """
-    b = _Builder()
-    for item in messages:
-        b.add(*item)
-    return b.finish(label)
+    rm = messages if isinstance(messages, RunMessages) else RunMessages(messages)
+    if len(rm.runs) > 1:
+        raise ValueError(f"the recording mixes runs {rm.runs[0]!r} and {rm.runs[1]!r}; analyse one run at a time")
+    problems = list(rm.problems)
+    if rm.meta is None or not isinstance(rm.meta.get("scenario"), dict):
+        raise ValueError(
+            "the recording has no run metadata (ncs/<run>/meta with the scenario): it cannot be "
+            "analysed. Was it written by `ncs run`, and is its beginning intact?")
+    meta = {k: v for k, v in rm.meta.items() if k not in ("type", "scenario")}
+    scenario = rm.meta["scenario"]
+    dt = float(scenario.get("sampling_period_s", 0.01))
+    n, m = len(scenario["A"]), len(scenario["B"][0])
+    expected = int(rm.meta.get("steps", scenario.get("steps", 0)))
+    tel = telemetry_from_batches(rm.telemetry, n, m)
+    T = tel.steps
+    if expected and T == 0:
+        problems.append(f"no plant telemetry is intact (0 of {expected} steps): the recording is "
+                        "truncated or damaged before its first batch; nothing per step to analyse")
+    elif expected and T < expected:
+        problems.append(
+            f"plant telemetry is intact for steps 0..{T - 1} of {expected} ({expected - T} missing:"
+            " the recording is truncated or damaged); analysed the intact prefix")
+    if tel.ignored:
+        problems.append(f"{tel.ignored} telemetry batch(es) after the first gap (step {T}) were ignored")
+    links = _links(rm, dt, problems)
+    # A trigger instant is one measurement delivered to the controller (each one a solve)
+    # and the plan it sends back (SPEC, "What every run reports"): instants are the delivered
+    # measurements in sequence order, and plans are all plans sent, in sequence order.
+    delivered = [msg for msg in links["uplink"] if msg.status == STATUS_DELIVERED and 0 <= msg.step < T]
+    # solve time (s) by the downlink seq of the plan it produced (the controller's diagnostics)
+    solve_times = {int(d["data"]["seq"]): float(d["data"]["solve_time_s"]) for d in rm.diags
+                   if d.get("node", "controller") == "controller" and {"solve_time_s", "seq"} <= set(d.get("data", {}))}
+    sent_plans = {seq: item[2] for seq, item in rm.tx["downlink"].items()}
+    # A plan belongs to the run when the measurement it answers does: with the delay-aware
+    # loop (network.compensate_steps) a plan starts after its measurement, possibly at T.
+    measured_at = {msg.seq: msg.step for msg in links["uplink"]}
+
+    def answered_step(tx: dict) -> int:
+        return measured_at.get(int(tx["answers"]), int(tx["plan"]["t"]))
+
+    plans, st = [], []
+    for seq in sorted(sent_plans):
+        tx = sent_plans[seq]
+        if answered_step(tx) >= T:
+            continue
+        plans.append(plan_from_wire(tx["plan"], n, m))
+        st.append(solve_times.get(seq, math.nan))
+    beyond = sum(1 for msg in links["uplink"] if msg.step >= T) + \
+        sum(1 for tx in sent_plans.values() if answered_step(tx) >= T)
+    if beyond:
+        problems.append(f"{beyond} measurement(s) and plan(s) after the intact prefix were left out")
+    answered = {int(tx["answers"]) for tx in sent_plans.values()}
+    unanswered = [msg.seq for msg in delivered if msg.seq not in answered]
+    if unanswered:
+        problems.append(f"{len(unanswered)} delivered measurement(s) have no plan in the recording "
+                        f"(first: uplink seq {unanswered[0]})")
+    if plans and all(math.isnan(s) for s in st):
+        problems.append("no solve times in the recording (controller diagnostics missing)")
+    elif any(math.isnan(s) for s in st):
+        problems.append(f"solve times missing for {sum(1 for s in st if math.isnan(s))} plan(s)")
+    if rm.foreign:
+        problems.append(f"{rm.foreign} message(s) on topics outside ncs/<run>/ were ignored")
+    run = rm.runs[0] if rm.runs else str(rm.meta.get("run_id", "run"))
+    meta.setdefault("run_id", run)
+    meta["scenario"] = scenario.get("name")
+    meta["controller"] = scenario.get("controller")
+    meta["source"] = "mcap"
+    return RunData(
+        label=label or run, metadata=meta, scenario=scenario, t=np.arange(T), x=tel.x, u=tel.u, w=tel.w,
+        trigger_times=[msg.step for msg in delivered], trigger_reasons=[msg.reason for msg in delivered],
+        plans=plans, solve_times_s=st, uplink=links["uplink"], downlink=links["downlink"],
+        fallback_steps=[k for k, s in enumerate(tel.source) if s == "fallback"], events=rm.events,
+        reports={node: data for node, (_topic, data) in rm.reports.items()}, problems=problems,
+        summary=rm.summary,
+    )
+
+
+def run_data_from_recording(rec: Recording, *, label: str | None = None) -> RunData:
+    """A recording read back (:func:`recordings.mcap_io.read_recording`) as :class:`RunData`.
+
+    Parameters
+    ----------
+    rec : recordings.mcap_io.Recording
+    label : str, optional
+        Defaults to the run id in the topics.
+
+    Returns
+    -------
+    RunData
+        With ``complete`` as the file reader found it, ``metadata["recording"]`` the file's
+        path, and a truncated file's damage as its first problem.
+
+    Raises
+    ------
+    ValueError, KeyError, TypeError
+        When the messages hold no run metadata, mix runs, or are malformed.
+    """
+    run = run_data_from_messages(rec.stream(), label=label)
+    run.complete = rec.complete
+    run.metadata["recording"] = str(rec.path)
+    if not rec.complete:
+        run.problems.insert(0, f"the file is truncated or damaged ({rec.error}); "
+                               f"{len(rec.messages)} messages read up to the damage")
+    return run
 
 
 # -- from the single-process simulation -------------------------------------------------------

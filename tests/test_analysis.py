@@ -14,9 +14,8 @@ from controller.registry import build_controller
 from network import messages as wire
 from network.keys import Keys
 from plant.simulation import simulate
-from recordings.metrics import summarize
 from recordings.analysis import analyze, comparison_table, write_plots
-from recordings.metrics import run_summary
+from recordings.metrics import run_summary, summarize
 from recordings.run_data import messages_from_trajectory, run_data_from_messages
 
 STEPS = 60
@@ -110,7 +109,7 @@ def test_a_truncated_recording_is_analysed_up_to_the_damage_and_says_so(event_ca
     # measurements whose delivery is not in the file are not counted as solved on
     ref = run_summary(scenario=scn.name, controller=scn.controller, seed=0, x=traj.x[: cut + 1], u=traj.u[:cut],
                       trigger_times=[t for t in traj.trigger_times if t < cut - 5], Q=scn.Q, R=scn.R, X=scn.X, U=scn.U,
-                      lambda_first=None, infeasible_solves=0, terminal_reading=None, solve_times_s=[])
+                      plans=[], terminal_reading=None, solve_times_s=[])
     assert a["Jp"] == ref["Jp"] and a["trigger_times"] == ref["trigger_times"]
     assert a["links"]["uplink"]["unknown"] > 0
 

@@ -20,11 +20,23 @@ import sys
 from pathlib import Path
 
 from controller.errors import UsageError
-from recordings.run_data import RunData, run_data_from_messages
+from recordings.run_data import RunData, run_data_from_recording
 
 
 def load_run(path: str | Path, label: str | None = None) -> RunData:
     """A recording file as :class:`RunData` (what is intact of it, with its problems listed).
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.mcap`` file.
+    label : str, optional
+        Default: the file name without its suffix.
+
+    Returns
+    -------
+    RunData
+        :func:`recordings.run_data.run_data_from_recording` of the file.
 
     Raises
     ------
@@ -42,21 +54,10 @@ def load_run(path: str | Path, label: str | None = None) -> RunData:
         raise UsageError(f"{path}: cannot read: {exc.strerror or exc}") from None
     if not recording.messages and recording.error:
         raise UsageError(f"{path}: not a readable MCAP recording ({recording.error})")
-    messages = [(m.topic, m.log_time_ns, m.data, len(m.raw)) for m in recording.messages]
-    if not any(m[2].get("type") == "meta" for m in messages) and "scenario" in recording.metadata:
-        # The file's metadata record carries the same run metadata as the meta message.
-        run_id = recording.metadata.get("run_id", "run")
-        messages.insert(0, (f"ncs/{run_id}/meta", 0, {"type": "meta", **recording.metadata}))
     try:
-        run = run_data_from_messages(messages, label=label or path.stem)
+        return run_data_from_recording(recording, label=label or path.stem)
     except (ValueError, KeyError, TypeError) as exc:
         raise UsageError(f"{path}: {exc}") from None
-    run.complete = recording.complete
-    run.metadata["recording"] = str(path)
-    if not recording.complete:
-        run.problems.insert(0, f"the file is truncated or damaged ({recording.error}); "
-                               f"{len(recording.messages)} messages read up to the damage")
-    return run
 
 
 def _labels(paths: list[str]) -> list[str]:
