@@ -36,6 +36,7 @@ from controller.scenario import Scenario, ScenarioError, scenario_from_mapping
 from controller.registry import build_controller
 from network.messages import FORMAT_VERSION, plan_to_wire
 from network.shim import links_from_network
+from recordings.run_data import LINKS, RunMessages, telemetry_from_batches
 
 # Recording format versions this verifier understands (docs/recording-format.md). A recording
 # without a version is from before versioning (format 0) and is refused.
@@ -46,7 +47,6 @@ SUPPORTED_FORMAT_VERSIONS = (FORMAT_VERSION,)
 DEFAULT_FALLBACK = "hold"
 
 CHECKS = ("recording", "network", "controller", "plant")
-LINKS = ("uplink", "downlink")
 
 
 class RecordingError(InputError):
@@ -203,48 +203,9 @@ def _array_difference(rec: np.ndarray, rep: np.ndarray, tol: float) -> tuple[tup
 
 
 # -- the recording, sorted out ---------------------------------------------------------------------
-class _Recording:
-    """The messages of one run, by role (network/keys.py layout)."""
-
-    def __init__(self, messages: Iterable[tuple[str, int, Any]]) -> None:
-        self.meta: dict | None = None
-        self.meta_topic = ""
-        self.tx: dict[str, dict[int, tuple[str, int, dict]]] = {k: {} for k in LINKS}
-        self.rx: dict[str, dict[int, tuple[str, int, dict]]] = {k: {} for k in LINKS}
-        self.rx_order: dict[str, list[int]] = {k: [] for k in LINKS}
-        self.drops: dict[str, dict[int, tuple[str, int, dict]]] = {k: {} for k in LINKS}
-        self.telemetry: dict[int, dict] = {}
-        self.telemetry_topic = ""
-        self.reports: dict[str, tuple[str, dict]] = {}
-        self.events: list[dict] = []
-        self.log_times: dict[str, list[int]] = {}
-        self.duplicates: list[tuple[str, int, int]] = []
-        for topic, log_ns, msg in messages:
-            self.log_times.setdefault(topic, []).append(int(log_ns))
-            if not isinstance(msg, dict):
-                continue
-            parts = topic.strip("/").split("/")
-            rest = parts[2:] if len(parts) >= 3 and parts[0] == "ncs" else []
-            kind = msg.get("type")
-            if kind == "meta":
-                self.meta, self.meta_topic = msg, topic
-            elif kind == "telemetry":
-                self.telemetry[int(msg["t0"])] = msg
-                self.telemetry_topic = topic
-            elif len(rest) > 1 and rest[0] in ("tx", "rx") and rest[1] in LINKS and "seq" in msg:
-                table = self.tx if rest[0] == "tx" else self.rx
-                seq = int(msg["seq"])
-                if seq in table[rest[1]]:
-                    self.duplicates.append((topic, seq, int(log_ns)))
-                table[rest[1]][seq] = (topic, int(log_ns), msg)
-                if rest[0] == "rx":
-                    self.rx_order[rest[1]].append(seq)
-            elif kind == "drop" and msg.get("link") in LINKS:
-                self.drops[msg["link"]][int(msg["seq"])] = (topic, int(log_ns), msg)
-            elif kind == "report":
-                self.reports[str(msg.get("node", ""))] = (topic, msg.get("data", {}))
-            elif kind == "event":
-                self.events.append(msg)
+# The messages of one run by role, as decoded (the one reading of a recording's messages, which
+# analysis and replay build on too); the checks below compare them field by field.
+_Recording = RunMessages
 
 
 def _check_schemas(schemas: dict[str, dict]) -> None:
@@ -443,19 +404,9 @@ def _check_controller(rec: _Recording, scn: Scenario, tol: float, incomplete: bo
 
 
 def _telemetry(rec: _Recording, n: int, m: int) -> dict[str, Any]:
-    xs, us, ws, src, plan_t = [], [], [], [], []
-    T, x_next = 0, None
-    while T in rec.telemetry:
-        b = rec.telemetry[T]
-        xs.extend(b["x"]); us.extend(b["u"]); ws.extend(b["w"])
-        src.extend(b["source"]); plan_t.extend(b["plan_t"])
-        x_next = b["x_next"]
-        T = int(b["t1"])
-    x = np.array(xs, float).reshape(T, n)
-    if x_next is not None:
-        x = np.vstack([x, np.asarray(x_next, float).reshape(1, n)])
-    return {"T": T, "x": x, "u": np.array(us, float).reshape(T, m), "w": np.array(ws, float).reshape(T, n),
-            "source": src, "plan_t": plan_t}
+    """The intact prefix of the plant's telemetry (:func:`recordings.run_data.telemetry_from_batches`)."""
+    tel = telemetry_from_batches(rec.telemetry, n, m)
+    return {"T": tel.steps, "x": tel.x, "u": tel.u, "w": tel.w, "source": tel.source, "plan_t": tel.plan_t}
 
 
 def _check_plant(rec: _Recording, scn: Scenario, seed: int, network: dict, tel: dict, tol: float,
@@ -563,7 +514,7 @@ def verify_messages(
     """
     if not (isinstance(tolerance, (int, float)) and math.isfinite(tolerance) and tolerance >= 0):
         raise ValueError(f"tolerance must be a finite number >= 0, got {tolerance!r}")
-    rec = _Recording(messages)
+    rec = RunMessages(messages)
     if rec.meta is None or not isinstance(rec.meta.get("scenario"), dict):
         raise RecordingError("the recording has no run metadata (ncs/<run>/meta with the scenario): "
                              "was it written by `ncs run`, and is its beginning intact?")
