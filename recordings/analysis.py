@@ -96,7 +96,7 @@ def link_summary(run: RunData, link: str) -> dict:
     """
     msgs = run.messages(link)
     delivered = [m for m in msgs if m.status == STATUS_DELIVERED]
-    delays = [m.delay_ms if m.delay_ms is not None else m.delay_s * 1e3 for m in delivered]
+    delays = [m.measured_delay_ms for m in delivered]
     return {
         "sent": len(msgs),
         "delivered": len(delivered),

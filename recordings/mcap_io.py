@@ -21,7 +21,7 @@ import json
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Optional
+from typing import Any, Callable, Optional
 
 import zstandard
 from mcap.decoder import DecoderFactory
@@ -232,9 +232,3 @@ def plant_trajectory(rec: Recording) -> dict:
     tel = telemetry_from_batches(batches, n, m)
     return {"x": tel.x, "u": tel.u, "w": tel.w, "trigger": tel.trigger, "source": tel.source,
             "plan_t": tel.plan_t, "trigger_times": [t for t, r in enumerate(tel.trigger) if r is not None]}
-
-
-def iter_content(rec: Recording, include_diag: bool = False) -> Iterator[RecordedMessage]:
-    for m in rec.messages:
-        if include_diag or not is_diag(m.topic):
-            yield m

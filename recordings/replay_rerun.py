@@ -43,7 +43,7 @@ from scipy.spatial import ConvexHull, HalfspaceIntersection, QhullError
 
 from controller.errors import RunError
 from controller.polytope import Polytope, SetError
-from recordings.run_data import LINKS, STATUS_DELIVERED, STATUS_DROPPED, LinkMessage, RunData, is_event_plan
+from recordings.run_data import LINKS, STATUS_DELIVERED, STATUS_DROPPED, RunData, is_event_plan
 
 APPLICATION_ID = "ncs-replay"
 
@@ -97,11 +97,6 @@ def entity_prefix(label: str) -> str:
 
 def _path(prefix: str, rest: str) -> str:
     return f"{prefix}/{rest}" if prefix else rest
-
-
-def _delay_ms(msg: LinkMessage) -> float:
-    """The shim's own delay figure when recorded, else delivered minus sent."""
-    return float(msg.delay_ms) if msg.delay_ms is not None else float(msg.delay_s) * 1e3
 
 
 def threshold_polygon(G: np.ndarray, g: np.ndarray) -> np.ndarray:
@@ -237,7 +232,7 @@ class _Logger:
                 d_k = self.step_of(d_s)
                 self.scalars(f"network/{link}/delivered", d_k, np.arange(1, len(deliv) + 1),
                              f"{link} delivered", color=color, sim_s=d_s)
-                self.scalars(f"network/{link}/delay_ms", d_k, np.array([_delay_ms(m) for m in deliv]),
+                self.scalars(f"network/{link}/delay_ms", d_k, np.array([m.measured_delay_ms for m in deliv], float),
                              f"{link} delay (ms)", color=color, points=True, sim_s=d_s)
             drops = [m for m in msgs if m.status == STATUS_DROPPED]
             if drops:

@@ -90,6 +90,13 @@ class LinkMessage:
             return None
         return self.delivered_s - self.sent_s
 
+    @property
+    def measured_delay_ms(self) -> float | None:
+        """The delay in ms: the shim's own figure when recorded, else delivered minus sent."""
+        if self.delay_ms is not None:
+            return float(self.delay_ms)
+        return None if self.delivered_s is None else (self.delivered_s - self.sent_s) * 1e3
+
 
 @dataclass
 class RunData:
@@ -131,8 +138,6 @@ class RunData:
         Each node's final report (counters), by node name.
     problems : list of str
         What is not intact (empty for a complete recording).
-    summary : dict or None
-        The run's own summary when the recording carries one.
     complete : bool
         False when the file itself is truncated or damaged (set by the file reader).
     """
@@ -154,7 +159,6 @@ class RunData:
     events: list[dict] = field(default_factory=list)
     reports: dict = field(default_factory=dict)
     problems: list[str] = field(default_factory=list)
-    summary: dict | None = None
     complete: bool = True
 
     @property
@@ -236,9 +240,9 @@ class RunMessages:
         ``tx_size`` the recorded payload size of the sends.
     telemetry, telemetry_topic : dict, str
         The plant's telemetry batches by first step ``t0``, and their topic.
-    diags, events, reports, summary
-        ``<node>/diag`` and ``<node>/event`` messages, ``{node: (topic, data)}`` of the final
-        reports, a run summary when the recording carries one.
+    diags, events, reports
+        ``<node>/diag`` and ``<node>/event`` messages, and ``{node: (topic, data)}`` of the
+        nodes' final reports.
     log_times, duplicates
         ``{topic: [log_time_ns, ...]}`` of every message; ``(topic, seq, log_time_ns)`` of each
         send or delivery whose seq was already recorded (the last one is kept).
@@ -260,7 +264,6 @@ class RunMessages:
         self.diags: list[dict] = []
         self.events: list[dict] = []
         self.reports: dict[str, tuple[str, dict]] = {}
-        self.summary: dict | None = None
         self.log_times: dict[str, list[int]] = {}
         self.duplicates: list[tuple[str, int, int]] = []
         self.foreign = 0
@@ -308,8 +311,6 @@ class RunMessages:
             self.events.append(msg)
         elif kind == "report":
             self.reports[str(msg.get("node", head))] = (topic, msg.get("data", {}))
-        elif kind == "summary" or rest == ["summary"]:
-            self.summary = msg.get("data", msg)
         else:
             key = "/".join(rest)
             self.unknown_topics[key] = self.unknown_topics.get(key, 0) + 1
@@ -491,9 +492,7 @@ def run_data_from_messages(messages: Iterable[tuple] | RunMessages, *, label: st
         trigger_times=[msg.step for msg in delivered], trigger_reasons=[msg.reason for msg in delivered],
         plans=plans, solve_times_s=st, uplink=links["uplink"], downlink=links["downlink"],
         fallback_steps=[k for k, s in enumerate(tel.source) if s == "fallback"], events=rm.events,
-        reports={node: data for node, (_topic, data) in rm.reports.items()}, problems=problems,
-        summary=rm.summary,
-    )
+        reports={node: data for node, (_topic, data) in rm.reports.items()}, problems=problems)
 
 
 def run_data_from_recording(rec: Recording, *, label: str | None = None) -> RunData:
