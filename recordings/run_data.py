@@ -1,10 +1,15 @@
 """A run as analysed and replayed: per-step arrays, per-message link records, plans, diagnostics.
 
-:class:`RunData` is the in-memory form that the Rerun export (:mod:`recordings.replay_rerun`)
-and the trigger-timing analysis (:mod:`recordings.analysis`) read. It is built either
+The one decoder of a recording's messages. :class:`RunMessages` sorts the messages of one run
+by role, as decoded (what :mod:`recordings.verify` checks field by field);
+:func:`telemetry_from_batches` joins the plant's telemetry batches; :class:`RunData`, built from
+both, is the typed form that the Rerun export (:mod:`recordings.replay_rerun`), the
+trigger-timing analysis and the run's own summary (:mod:`recordings.analysis`) read. It is
+built either
 
-* from the messages of a recording, :func:`run_data_from_messages`, an iterable of
-  ``(topic, log_time_ns, message)`` as the MCAP reader yields them; or
+* from the messages of a recording: :func:`run_data_from_recording` for a file read back by
+  :func:`recordings.mcap_io.read_recording`, :func:`run_data_from_messages` for an iterable of
+  ``(topic, log_time_ns, message)``; or
 * from a single-process simulation, :func:`run_data_from_trajectory`, which is what a run over
   a perfect network (no delay, no loss) records.
 

@@ -70,3 +70,19 @@ def test_plant_trajectory_concatenates_telemetry_batches(tmp_path):
     assert tr["x"].shape == (5, 2) and tr["u"].shape == (4, 1)
     assert tr["x"][:, 0].tolist() == [0, 1, 2, 3, 4]
     assert tr["trigger_times"] == [0]
+
+
+def test_plant_trajectory_stops_at_the_first_gap_in_the_telemetry(tmp_path):
+    """The same reading as analysis and verify (recordings.run_data.telemetry_from_batches):
+    steps after a missing batch are not glued onto the ones before it."""
+    w = RecordingWriter(tmp_path / "t.mcap", {})
+    for t0 in (0, 4):
+        b = {"type": "telemetry", "t0": t0, "t1": t0 + 2, "x": [[t0, 0.0], [t0 + 1, 0.0]],
+             "x_next": [t0 + 2, 0.0], "u": [[0.0], [1.0]], "w": [[0.0, 0.0]] * 2,
+             "trigger": [None, None], "source": ["plan", "fallback"], "plan_t": [0, -1],
+             "meas_sent": 0, "answers": 0}
+        w.add("ncs/r/plant/telemetry", "telemetry", json.dumps(b).encode(), vt_to_ns(t0, 0.01))
+    w.close()
+    tr = plant_trajectory(read_recording(tmp_path / "t.mcap"))
+    assert tr["x"][:, 0].tolist() == [0, 1, 2] and tr["u"].shape == (2, 1)
+    assert tr["source"] == ["plan", "fallback"] and tr["plan_t"] == [0, -1]
