@@ -154,10 +154,15 @@ class Recording:
         return [m for m in self.messages if m.topic.endswith(suffix)]
 
     def stream(self) -> list[tuple[str, int, dict, int]]:
-        """``(topic, log_time_ns, message, payload bytes)`` of every message, in file order.
+        """Every message as :class:`recordings.run_data.RunMessages` reads them, in file order.
 
         When the file has no meta message, its ``ncs`` metadata record (the same run metadata)
         stands in for it, first.
+
+        Returns
+        -------
+        list of (str, int, dict, int)
+            ``(topic, log_time_ns, message, payload bytes)``.
         """
         out = [(m.topic, m.log_time_ns, m.data, len(m.raw)) for m in self.messages]
         if "scenario" in self.metadata and not any(

@@ -1,23 +1,21 @@
 """A run as analysed and replayed: per-step arrays, per-message link records, plans, diagnostics.
 
-The one decoder of a recording's messages. :class:`RunMessages` sorts the messages of one run
-by role, as decoded (what :mod:`recordings.verify` checks field by field);
-:func:`telemetry_from_batches` joins the plant's telemetry batches; :class:`RunData`, built from
-both, is the typed form that the Rerun export (:mod:`recordings.replay_rerun`), the
-trigger-timing analysis and the run's own summary (:mod:`recordings.analysis`) read. It is
-built either
+The one decoder of a recording's messages: :class:`RunMessages` sorts them by role, as decoded
+(what :mod:`recordings.verify` checks field by field), :func:`telemetry_from_batches` joins
+the plant's telemetry, and :class:`RunData`, built from both, is the typed form that the Rerun
+export (:mod:`recordings.replay_rerun`), the trigger-timing analysis and the run's own summary
+(:mod:`recordings.analysis`) read. A :class:`RunData` is built either
 
-* from the messages of a recording: :func:`run_data_from_recording` for a file read back by
-  :func:`recordings.mcap_io.read_recording`, :func:`run_data_from_messages` for an iterable of
-  ``(topic, log_time_ns, message)``; or
+* from a recording: :func:`run_data_from_recording` (a file read back by
+  :func:`recordings.mcap_io.read_recording`), :func:`run_data_from_messages` (``(topic,
+  log_time_ns, message)``); or
 * from a single-process simulation, :func:`run_data_from_trajectory`, which is what a run over
   a perfect network (no delay, no loss) records.
 
 A damaged recording gives a :class:`RunData` of what is intact: per-step arrays are cut to the
 longest prefix of steps that is complete, and every gap found is listed in
-:attr:`RunData.problems` in words a user can act on.
-
-Shapes: ``T`` steps, ``n`` states, ``m`` inputs, ``v`` interpolation weights.
+:attr:`RunData.problems` in words a user can act on. Shapes: ``T`` steps, ``n`` states, ``m``
+inputs, ``v`` interpolation weights.
 """
 
 from __future__ import annotations
@@ -251,8 +249,9 @@ class RunMessages:
     log_times, duplicates
         ``{topic: [log_time_ns, ...]}`` of every message; ``(topic, seq, log_time_ns)`` of each
         send or delivery whose seq was already recorded (the last one is kept).
-    foreign, unknown_topics, problems
-        Messages outside ``ncs/<run>/`` (ignored), of no known role, or not readable at all.
+    foreign, problems
+        Messages outside ``ncs/<run>/`` (ignored); messages not readable at all. Messages of
+        no known role are ignored.
     """
 
     def __init__(self, messages: Iterable[tuple] = ()) -> None:
@@ -272,13 +271,21 @@ class RunMessages:
         self.log_times: dict[str, list[int]] = {}
         self.duplicates: list[tuple[str, int, int]] = []
         self.foreign = 0
-        self.unknown_topics: dict[str, int] = {}
         self.problems: list[str] = []
         for item in messages:
             self.add(*item)
 
     def add(self, topic: str, log_time_ns: int, msg: Any, nbytes: int | None = None) -> None:
-        """Sort one message in (see the class docstring for the parameters)."""
+        """Sort one message in.
+
+        Parameters
+        ----------
+        topic : str
+        log_time_ns : int
+        msg : dict
+            As decoded (anything else is listed under ``problems``).
+        nbytes : int, optional
+        """
         log_ns = int(log_time_ns)
         self.log_times.setdefault(topic, []).append(log_ns)
         try:
@@ -316,9 +323,6 @@ class RunMessages:
             self.events.append(msg)
         elif kind == "report":
             self.reports[str(msg.get("node", head))] = (topic, msg.get("data", {}))
-        else:
-            key = "/".join(rest)
-            self.unknown_topics[key] = self.unknown_topics.get(key, 0) + 1
 
 
 @dataclass
