@@ -42,7 +42,7 @@ from network.nodes.runtime import resolve_run
 from network.session import free_port, open_session, tcp
 from recordings.analysis import recorded_summary
 from recordings.mcap_io import read_recording
-from recordings.run_data import run_data_from_recording
+from recordings.mcap_io import run_data_from_recording
 
 ORDER = ("recorder", "shim", "controller", "plant")
 

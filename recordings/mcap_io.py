@@ -32,6 +32,7 @@ from mcap.writer import CompressionType, Writer
 
 from network.keys import is_diag
 from network.messages import SCHEMAS
+from recordings.run_data import RunData, run_data_from_messages, telemetry_from_batches
 
 PROFILE = "ncs-cosim"
 
@@ -233,11 +234,38 @@ def plant_trajectory(rec: Recording) -> dict:
         steps at which the sensor sent). T is the number of steps intact (fewer than planned
         if the run failed).
     """
-    from recordings.run_data import telemetry_from_batches
-
     batches = {int(m.data["t0"]): m.data for m in rec.on("plant/telemetry")}
     first = batches.get(0, {})
     n, m = len(first.get("x_next", ())), len(first["u"][0]) if first.get("u") else 0
     tel = telemetry_from_batches(batches, n, m)
     return {"x": tel.x, "u": tel.u, "w": tel.w, "trigger": tel.trigger, "source": tel.source,
             "plan_t": tel.plan_t, "trigger_times": [t for t, r in enumerate(tel.trigger) if r is not None]}
+
+
+def run_data_from_recording(rec: Recording, *, label: str | None = None) -> RunData:
+    """A recording read back (:func:`read_recording`) as :class:`RunData`.
+
+    Parameters
+    ----------
+    rec : Recording
+    label : str, optional
+        Defaults to the run id in the topics.
+
+    Returns
+    -------
+    RunData
+        With ``complete`` as the file reader found it, ``metadata["recording"]`` the file's
+        path, and a truncated file's damage as its first problem.
+
+    Raises
+    ------
+    ValueError, KeyError, TypeError
+        When the messages hold no run metadata, mix runs, or are malformed.
+    """
+    run = run_data_from_messages(rec.stream(), label=label)
+    run.complete = rec.complete
+    run.metadata["recording"] = str(rec.path)
+    if not rec.complete:
+        run.problems.insert(0, f"the file is truncated or damaged ({rec.error}); "
+                               f"{len(rec.messages)} messages read up to the damage")
+    return run

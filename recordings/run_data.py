@@ -6,7 +6,7 @@ the plant's telemetry, and :class:`RunData`, built from both, is the typed form 
 export (:mod:`recordings.replay_rerun`), the trigger-timing analysis and the run's own summary
 (:mod:`recordings.analysis`) read. A :class:`RunData` is built either
 
-* from a recording: :func:`run_data_from_recording` (a file read back by
+* from a recording: :func:`recordings.mcap_io.run_data_from_recording` (a file read back by
   :func:`recordings.mcap_io.read_recording`), :func:`run_data_from_messages` (``(topic,
   log_time_ns, message)``); or
 * from a single-process simulation, :func:`run_data_from_trajectory`, which is what a run over
@@ -23,16 +23,13 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Iterable
+from typing import Any, Iterable
 
 import numpy as np
 
 from controller.plan import TRIGGER_EVENT, Plan
 from controller.polytope import Polytope
 from network.messages import plan_from_wire
-
-if TYPE_CHECKING:
-    from recordings.mcap_io import Recording
 
 LINKS = ("uplink", "downlink")
 
@@ -507,35 +504,6 @@ def run_data_from_messages(messages: Iterable[tuple] | RunMessages, *, label: st
         plans=plans, solve_times_s=st, uplink=links["uplink"], downlink=links["downlink"],
         fallback_steps=[k for k, s in enumerate(tel.source) if s == "fallback"], events=rm.events,
         reports={node: data for node, (_topic, data) in rm.reports.items()}, problems=problems)
-
-
-def run_data_from_recording(rec: Recording, *, label: str | None = None) -> RunData:
-    """A recording read back (:func:`recordings.mcap_io.read_recording`) as :class:`RunData`.
-
-    Parameters
-    ----------
-    rec : recordings.mcap_io.Recording
-    label : str, optional
-        Defaults to the run id in the topics.
-
-    Returns
-    -------
-    RunData
-        With ``complete`` as the file reader found it, ``metadata["recording"]`` the file's
-        path, and a truncated file's damage as its first problem.
-
-    Raises
-    ------
-    ValueError, KeyError, TypeError
-        When the messages hold no run metadata, mix runs, or are malformed.
-    """
-    run = run_data_from_messages(rec.stream(), label=label)
-    run.complete = rec.complete
-    run.metadata["recording"] = str(rec.path)
-    if not rec.complete:
-        run.problems.insert(0, f"the file is truncated or damaged ({rec.error}); "
-                               f"{len(rec.messages)} messages read up to the damage")
-    return run
 
 
 # -- from the single-process simulation -------------------------------------------------------

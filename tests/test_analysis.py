@@ -14,7 +14,8 @@ from controller.registry import build_controller
 from network import messages as wire
 from network.keys import Keys
 from plant.simulation import simulate
-from recordings.analysis import analyze, comparison_table, write_plots
+from recordings.analysis import analyze, comparison_table
+from recordings.analysis_plots import write_plots
 from recordings.metrics import run_summary, summarize
 from recordings.run_data import messages_from_trajectory, run_data_from_messages
 

@@ -20,7 +20,8 @@ import sys
 from pathlib import Path
 
 from controller.errors import UsageError
-from recordings.run_data import RunData, run_data_from_recording
+from recordings.mcap_io import run_data_from_recording
+from recordings.run_data import RunData
 
 
 def load_run(path: str | Path, label: str | None = None) -> RunData:
@@ -36,7 +37,7 @@ def load_run(path: str | Path, label: str | None = None) -> RunData:
     Returns
     -------
     RunData
-        :func:`recordings.run_data.run_data_from_recording` of the file.
+        :func:`recordings.mcap_io.run_data_from_recording` of the file.
 
     Raises
     ------
@@ -113,7 +114,8 @@ def _json_default(o):
 
 
 def cmd_analyze(args: argparse.Namespace) -> int:
-    from recordings.analysis import analyze, comparison_table, write_plots
+    from recordings.analysis import analyze, comparison_table
+    from recordings.analysis_plots import write_plots
 
     runs = [load_run(p, label) for p, label in zip(args.recordings, _labels(args.recordings))]
     _warn("analyze", runs)
