@@ -26,6 +26,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from controller.plan import Decision
+from controller.protocols import Controller
 from controller.scenario import Scenario, ScenarioError
 
 COMPENSATE_KEY = "compensate_steps"
@@ -75,8 +76,9 @@ class DelayCompensated:
 
     Parameters
     ----------
-    inner : controller
-        Any controller with ``step(t, x) -> Decision``.
+    inner : Controller
+        Any controller (:class:`controller.protocols.Controller`); it is called as
+        ``inner.step(t, x)``.
     A : ndarray, shape (n, n)
     B : ndarray, shape (n, m)
         The nominal linear model used for the prediction.
@@ -91,7 +93,7 @@ class DelayCompensated:
     docstring): measured, not proved.
     """
 
-    def __init__(self, inner: Any, A: np.ndarray, B: np.ndarray, d: int) -> None:
+    def __init__(self, inner: Controller, A: np.ndarray, B: np.ndarray, d: int) -> None:
         if isinstance(d, bool) or not isinstance(d, int) or d < 1:
             raise ValueError(f"DelayCompensated needs d >= 1 steps, got {d!r}")
         self.inner = inner
@@ -102,9 +104,13 @@ class DelayCompensated:
     @property
     def terminal_reading(self) -> str | None:
         """The inner controller's terminal reading (reported by the controller node)."""
-        return getattr(self.inner, "terminal_reading", None)
+        return self.inner.terminal_reading
 
-    def step(self, t: int, x: np.ndarray, u_ahead: np.ndarray | list) -> Decision:
+    def reset(self) -> None:
+        """Reset the inner controller (the wrapper itself keeps no state between decisions)."""
+        self.inner.reset()
+
+    def step(self, t: int, x: np.ndarray, u_ahead: np.ndarray | list | None = None) -> Decision:
         """The plan answering the measurement ``(t, x, u_ahead)``.
 
         Parameters
@@ -112,8 +118,8 @@ class DelayCompensated:
         t : int
             Step of the measurement.
         x : ndarray, shape (n,)
-        u_ahead : array_like, shape (d, m)
-            Inputs the plant applies at t .. t+d-1 (ignored at t = 0).
+        u_ahead : array_like, shape (d, m), optional
+            Inputs the plant applies at t .. t+d-1 (ignored at t = 0; required after).
 
         Returns
         -------
@@ -124,12 +130,12 @@ class DelayCompensated:
         Raises
         ------
         ValueError
-            When ``u_ahead`` is not of shape (d, m).
+            When ``u_ahead`` is not of shape (d, m) at t > 0.
         """
         x = np.asarray(x, dtype=float)
         if t == 0:
             return self.inner.step(0, x)
-        u = np.asarray(u_ahead, dtype=float).reshape(-1, self.B.shape[1])
+        u = np.asarray(() if u_ahead is None else u_ahead, dtype=float).reshape(-1, self.B.shape[1])
         if u.shape[0] != self.d:
             raise ValueError(f"u_ahead: expected {self.d} inputs (compensate_steps), got {u.shape[0]}")
         return self.inner.step(t + self.d, predict_state(self.A, self.B, x, u))
@@ -151,8 +157,18 @@ def compensation_of(scn: Scenario) -> int:
     return d
 
 
-def compensated(scn: Scenario, inner: Any) -> Any:
+def compensated(scn: Scenario, inner: Controller) -> Controller:
     """``inner`` itself when the scenario's ``compensate_steps`` is 0, else it wrapped.
+
+    Parameters
+    ----------
+    scn : Scenario
+    inner : Controller
+
+    Returns
+    -------
+    Controller
+        ``inner``, or :class:`DelayCompensated` around it.
 
     Raises
     ------

@@ -57,6 +57,7 @@ from controller.errors import DesignError
 from controller.invariant import maximal_rpi, spectral_radius
 from controller.plan import TRIGGER_EVENT, TRIGGER_SCHEDULED, Decision, Plan
 from controller.polytope import Polytope, SetError, Zonotope, box_as_zonotope, cartesian_power
+from controller.protocols import refuse_u_ahead
 from controller.scenario import Scenario, ScenarioError
 
 TERMINAL_READINGS = ("x-block", "literal", "none")
@@ -557,8 +558,27 @@ class InterpolationMPC:
         us = np.einsum("p,pjab,b->ja", weights, self._KPhi_pow, x)
         return us, xs
 
-    def step(self, t: int, x: np.ndarray) -> Decision:
-        """One decision: measurement x(t) in, plan out."""
+    def step(self, t: int, x: np.ndarray, u_ahead: np.ndarray | None = None) -> Decision:
+        """One decision: measurement x(t) in, plan out.
+
+        Parameters
+        ----------
+        t : int
+            Step of the measurement.
+        x : ndarray, shape (n,)
+        u_ahead : ndarray, shape (d, m), optional
+            Must be empty: this controller does not compensate delay (refused otherwise).
+
+        Returns
+        -------
+        Decision
+
+        Raises
+        ------
+        InputError
+            For a non-empty ``u_ahead`` (:func:`controller.protocols.refuse_u_ahead`).
+        """
+        refuse_u_ahead(u_ahead, self)
         start = time.perf_counter()
         x = np.asarray(x, dtype=float)
         qp = self._template.at(x)

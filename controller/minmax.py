@@ -61,6 +61,7 @@ from controller.errors import RunError
 from controller.invariant import maximal_rpi
 from controller.plan import TRIGGER_SCHEDULED, Decision, Plan
 from controller.polytope import Polytope
+from controller.protocols import refuse_u_ahead
 
 H_RULES = ("min", "threshold", "excess")
 QP_BACKENDS = ("osqp", "daqp")
@@ -641,6 +642,7 @@ class SelfTriggeredMinMaxMPC:
     """
 
     family = "ch3-minmax"
+    terminal_reading: str | None = None  # the chapter 2 reading of (2.13h); none here
 
     def __init__(self, A, B, Q, R, X, U, V, N, K, P, sigma, Xf, settings: MinMaxSettings) -> None:
         if settings.beta < 1.0:
@@ -719,8 +721,32 @@ class SelfTriggeredMinMaxMPC:
         n = self.A.shape[0]
         return (tab.Sx @ x + tab.Su @ c).reshape(self.N + 1, n)
 
-    def step(self, t: int, x: np.ndarray) -> Decision:
-        """Solve at sampling instant t; the plan's horizon is H* (inputs u*_0..u*_{H*-1})."""
+    def reset(self) -> None:
+        """Forget the warm starts (active sets) of earlier decisions, as at the start of a run."""
+        self._warm.clear()
+        self.last_solutions = []
+
+    def step(self, t: int, x: np.ndarray, u_ahead: np.ndarray | None = None) -> Decision:
+        """Solve at sampling instant t; the plan's horizon is H* (inputs u*_0..u*_{H*-1}).
+
+        Parameters
+        ----------
+        t : int
+            Step of the measurement.
+        x : ndarray, shape (n,)
+        u_ahead : ndarray, shape (d, m), optional
+            Must be empty: this controller does not compensate delay (refused otherwise).
+
+        Returns
+        -------
+        Decision
+
+        Raises
+        ------
+        InputError
+            For a non-empty ``u_ahead`` (:func:`controller.protocols.refuse_u_ahead`).
+        """
+        refuse_u_ahead(u_ahead, self)
         x = np.asarray(x, float)
         m = self.B.shape[1]
         t0 = time.perf_counter()

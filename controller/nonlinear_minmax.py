@@ -54,6 +54,7 @@ from controller.minmax import (
 )
 from controller.plan import TRIGGER_SCHEDULED, Decision, Plan
 from controller.polytope import Polytope
+from controller.protocols import refuse_u_ahead
 from controller.chen_allgower import DEFAULTS, chen_allgower_step, linearisation
 
 
@@ -100,6 +101,7 @@ class NonlinearMinMaxMPC:
     """
 
     family = "ch3-nonlinear-minmax"
+    terminal_reading: str | None = None  # the chapter 2 reading of (2.13h); none here
 
     def __init__(self, T, mu_lo, mu_hi, mu_nominal, V, X, U, Q, R, N, beta=5.0,
                  horizons=(1, 2, 3, 4, 5), h_rule="min", margin=0.02, omega=0.3,
@@ -284,7 +286,32 @@ class NonlinearMinMaxMPC:
             sol.status = "infeasible"
         return sol
 
-    def step(self, t: int, x: np.ndarray) -> Decision:
+    def reset(self) -> None:
+        """Forget the warm starts of earlier decisions (``_warm``), as at the start of a run."""
+        self._warm.clear()
+        self.last_solutions = []
+
+    def step(self, t: int, x: np.ndarray, u_ahead: np.ndarray | None = None) -> Decision:
+        """Solve at sampling instant t over the scenario set; the plan's horizon is H*.
+
+        Parameters
+        ----------
+        t : int
+            Step of the measurement.
+        x : ndarray, shape (n,)
+        u_ahead : ndarray, shape (d, m), optional
+            Must be empty: this controller does not compensate delay (refused otherwise).
+
+        Returns
+        -------
+        Decision
+
+        Raises
+        ------
+        InputError
+            For a non-empty ``u_ahead`` (:func:`controller.protocols.refuse_u_ahead`).
+        """
+        refuse_u_ahead(u_ahead, self)
         x = np.asarray(x, float)
         t0 = time.perf_counter()
         sols = []

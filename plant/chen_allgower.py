@@ -48,19 +48,40 @@ class ChenAllgowerPlant:
         self.seed_uncertainty(seed)
 
     def seed_uncertainty(self, seed: int) -> None:
-        """Restart the mu generator from ``seed`` (the simulation calls this with the run's seed)."""
+        """Restart the mu generator from ``seed`` (:meth:`reset` with a seed does this).
+
+        Parameters
+        ----------
+        seed : int
+        """
         self.seed = int(seed)
         self._rng = np.random.default_rng(np.random.SeedSequence([self.seed, MU_STREAM]))
         self.mu_history = []
 
-    def reset(self, x0: np.ndarray | None = None) -> np.ndarray:
-        if x0 is not None:
-            self.x0 = np.asarray(x0, float).copy()
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        """Back to x(0), with the mu stream restarted (from ``seed`` when given).
+
+        Parameters
+        ----------
+        seed : int, optional
+            The run's seed; the current one when None.
+
+        Returns
+        -------
+        ndarray, shape (2,)
+            x(0).
+        """
         self.x = self.x0.copy()
-        self.seed_uncertainty(self.seed)
+        self.seed_uncertainty(self.seed if seed is None else seed)
         return self.x.copy()
 
     def draw_mu(self) -> float:
+        """The next mu of the stream (advances it by one step).
+
+        Returns
+        -------
+        float
+        """
         # One uniform draw per step whatever the law, so the stream stays aligned across laws.
         r = float(self._rng.uniform())
         if self.mu_law == "uniform":
@@ -73,13 +94,38 @@ class ChenAllgowerPlant:
             return self.mu_hi
         return 0.5 * (self.mu_lo + self.mu_hi)
 
-    def next_state(self, x: np.ndarray, u: np.ndarray, w: np.ndarray, mu: float) -> np.ndarray:
+    def transition(self, x: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """The successor of an arbitrary ``x`` under the next mu of the stream (drawn and kept).
+
+        Parameters
+        ----------
+        x : ndarray, shape (2,)
+        u : ndarray, shape (1,)
+        w : ndarray, shape (2,)
+            The additive disturbance v(t).
+
+        Returns
+        -------
+        ndarray, shape (2,)
+        """
+        mu = self.draw_mu()
+        self.mu_history.append(mu)
         return chen_allgower_step(x, u, mu, self.T) + np.asarray(w, float)
 
     def step(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
-        mu = self.draw_mu()
-        self.mu_history.append(mu)
-        self.x = self.next_state(self.x, u, w, mu)
+        """Apply ``u`` under disturbance ``w``.
+
+        Parameters
+        ----------
+        u : ndarray, shape (1,)
+        w : ndarray, shape (2,)
+
+        Returns
+        -------
+        ndarray, shape (2,)
+            The new state.
+        """
+        self.x = self.transition(self.x, u, w)
         return self.x.copy()
 
 

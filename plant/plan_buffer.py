@@ -59,26 +59,6 @@ class PlanBuffer:
         """A plan has been received that is not in force yet (no measurement is due then)."""
         return self.next_plan is not None
 
-    def inputs_ahead(self, t: int, d: int, last_u: np.ndarray, fallback: str) -> np.ndarray:
-        """The d inputs the actuator will apply at t .. t+d-1 from the plan in force.
-
-        Where the plan does not cover a step, the declared fallback: ``"hold"`` repeats the
-        input before it (``last_u`` before step t), ``"zero"`` applies zeros.
-
-        Returns
-        -------
-        ndarray, shape (d, m)
-        """
-        prev = np.asarray(last_u, dtype=float)
-        out = []
-        for k in range(d):
-            u = self.input_at(t + k)
-            if u is None:
-                u = prev if fallback == "hold" else np.zeros_like(prev)
-            prev = np.asarray(u, dtype=float)
-            out.append(prev)
-        return np.array(out, dtype=float).reshape(d, prev.shape[0])
-
     def trigger_reason(self, t: int, x: np.ndarray) -> str | None:
         """Why the plant must send a measurement at step ``t`` with state ``x`` (None: it need not).
 

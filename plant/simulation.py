@@ -29,8 +29,9 @@ from controller.plan import Decision, Plan
 from controller.scenario import Scenario
 from controller.registry import build_controller
 from plant.disturbance import Disturbance
+from controller.protocols import Controller, Plant
+from plant.loop import DEFAULT_FALLBACK, PlantLoop
 from plant.models import LinearPlant
-from plant.plan_buffer import PlanBuffer
 
 
 @dataclass
@@ -61,16 +62,25 @@ PLANTS = {
 }
 
 
-def make_plant(scn: Scenario, seed: int | None = None):
-    """The plant model named by the scenario's ``plant`` field.
+def make_plant(scn: Scenario, seed: int | None = None) -> Plant:
+    """The plant model named by the scenario's ``plant`` field, reset with the run's seed.
 
-    A plant with parametric uncertainty (plant/chen_allgower.py) draws it from ``seed``, the
-    run's seed, so that every place that builds the plant (simulation, plant node, verify)
-    gets the same realisation.
+    A plant with parametric uncertainty (plant/chen_allgower.py) draws it from ``seed``, so
+    that every place that builds the plant (simulation, plant node, verify) gets the same
+    realisation.
+
+    Parameters
+    ----------
+    scn : Scenario
+    seed : int, optional
+        The run's seed; the scenario's by default.
+
+    Returns
+    -------
+    Plant
     """
     plant = PLANTS[scn.plant](scn)
-    if hasattr(plant, "seed_uncertainty"):
-        plant.seed_uncertainty(scn.seed if seed is None else seed)
+    plant.reset(seed=scn.seed if seed is None else seed)
     return plant
 
 
@@ -83,54 +93,58 @@ def simulate(
     scn: Scenario,
     seed: int | None = None,
     steps: int | None = None,
-    controller=None,
+    controller: Controller | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> Trajectory:
     """Run the closed loop for ``steps`` steps with the disturbance of ``seed``.
 
-    ``controller`` is the plain controller (``step(t, x)``); with ``compensate_steps >= 1`` in
-    the scenario's network table it is wrapped here (:func:`controller.delay.compensated`).
+    The plant's side is :class:`plant.loop.PlantLoop` over a perfect in-process network: each
+    measurement is answered at once, at its own step.
+
+    Parameters
+    ----------
+    scn : Scenario
+    seed : int, optional
+        The run's seed (disturbance and parametric uncertainty); the scenario's by default.
+    steps : int, optional
+        Run length T; the scenario's by default.
+    controller : Controller, optional
+        The plain controller (the scenario's by default); with ``compensate_steps >= 1`` in
+        the scenario's network table it is wrapped here (:func:`controller.delay.compensated`).
+    progress : callable, optional
+        Called with each step t once it is done.
+
+    Returns
+    -------
+    Trajectory
     """
-    from controller.delay import DelayCompensated, compensated, compensate_steps
+    from controller.delay import compensated, compensate_steps
 
     seed = scn.seed if seed is None else seed
     steps = scn.steps if steps is None else steps
-    d = compensate_steps(scn.network)
     ctrl = compensated(scn, build_controller(scn) if controller is None else controller)
-    fallback = scn.network.get("fallback", "hold")
+    loop = PlantLoop(scn.m, fallback=scn.network.get("fallback", DEFAULT_FALLBACK),
+                     lead=compensate_steps(scn.network))
     plant = make_plant(scn, seed)
     w = disturbance_sequence(scn, seed, steps)
     x = np.zeros((steps + 1, scn.n))
     u = np.zeros((steps, scn.m))
     x[0] = plant.reset()
-    buffer = PlanBuffer(lead=d)
     traj = Trajectory(x=x, u=u, w=w)
-    last_u = np.zeros(scn.m)
     for t in range(steps):
-        buffer.advance(t)
-        # while an answer waits for its start step no measurement is sent (d >= 1 only)
-        reason = None if buffer.waiting else buffer.trigger_reason(t, x[t])
-        if reason is not None:
-            if isinstance(ctrl, DelayCompensated):
-                ahead = (np.zeros((0, scn.m)) if t == 0
-                         else buffer.inputs_ahead(t, d, last_u, fallback))
-                decision: Decision = ctrl.step(t, x[t], ahead)
-                traj.u_ahead.append(ahead)
-            else:
-                decision = ctrl.step(t, x[t])
-            buffer.install(decision.plan, t)
+        loop.begin_step(t)
+        meas = loop.measure(t, x[t])
+        if meas is not None:
+            decision: Decision = ctrl.step(t, x[t], meas.u_ahead)
+            loop.deliver_plan(t, meas.seq, decision.plan)
+            traj.u_ahead.append(meas.u_ahead)
             traj.trigger_times.append(t)
-            traj.trigger_reasons.append(reason)
+            traj.trigger_reasons.append(meas.reason)
             traj.plans.append(decision.plan)
             traj.solve_times_s.append(decision.solve_time_s)
-        ut = buffer.input_at(t)
-        if ut is None:
-            # only with d >= 1 (a plan with fewer inputs than its due step + d): as the plant node
-            ut = last_u if fallback == "hold" else np.zeros(scn.m)
-            traj.fallback_steps += 1
-        u[t] = ut
-        last_u = u[t].copy()
+        u[t] = loop.actuate(t).u
         x[t + 1] = plant.step(u[t], w[t])
         if progress is not None:
             progress(t)
+    traj.fallback_steps = loop.counts["fallback_steps"]
     return traj

@@ -103,7 +103,7 @@ def summarize(scn: Scenario, traj: Trajectory, seed: int, controller=None) -> di
         U=scn.U,
         lambda_first=[float(v) for v in plans[0].lam] if plans and plans[0].lam.size else None,
         infeasible_solves=sum(1 for p in plans if p.status != "optimal"),
-        terminal_reading=getattr(controller, "terminal_reading", scn.options.get("terminal_reading")),
+        terminal_reading=scn.options.get("terminal_reading") if controller is None else controller.terminal_reading,
         solve_times_s=traj.solve_times_s,
         horizons=[p.horizon for p in plans] if scn.controller not in ("event", "periodic") else None,
     )

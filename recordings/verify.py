@@ -36,14 +36,11 @@ from controller.scenario import Scenario, ScenarioError, scenario_from_mapping
 from controller.registry import build_controller
 from network.messages import FORMAT_VERSION, plan_to_wire
 from network.shim import links_from_network
+from plant.loop import DEFAULT_FALLBACK, fallback_input
 
 # Recording format versions this verifier understands (docs/recording-format.md). A recording
 # without a version is from before versioning (format 0) and is refused.
 SUPPORTED_FORMAT_VERSIONS = (FORMAT_VERSION,)
-
-# The plant's fallback when no plan covers a step (network.nodes.DEFAULT_FALLBACK; not imported
-# from there so that verifying needs no Zenoh).
-DEFAULT_FALLBACK = "hold"
 
 CHECKS = ("recording", "network", "controller", "plant")
 LINKS = ("uplink", "downlink")
@@ -393,11 +390,11 @@ def _check_controller(rec: _Recording, scn: Scenario, tol: float, incomplete: bo
                       res: VerifyResult) -> Divergence | None:
     """Feed the delivered measurements to a fresh controller; compare its plans with tx/downlink.
 
-    With ``compensate_steps >= 1`` the controller is wrapped as in the controller node
-    (:func:`controller.delay.compensated`) and each measurement's recorded ``u_ahead`` is fed
-    with it.
+    The controller is called as in the controller node, ``ctrl.step(t, x, u_ahead)`` with the
+    recorded ``u_ahead`` (wrapped as there when ``compensate_steps >= 1``,
+    :func:`controller.delay.compensated`).
     """
-    from controller.delay import DelayCompensated, compensated
+    from controller.delay import compensated
 
     try:
         ctrl = compensated(scn, build_controller(scn))
@@ -415,11 +412,8 @@ def _check_controller(rec: _Recording, scn: Scenario, tol: float, incomplete: bo
         sent = sent_by_answer.get(seq)
         if sent is None and incomplete and pos > last_answered:
             break  # the recording ends before the controller's answer
-        if isinstance(ctrl, DelayCompensated):
-            decision = ctrl.step(int(meas["t"]), np.asarray(meas["x"], dtype=float),
-                                 np.asarray(meas["u_ahead"], dtype=float).reshape(-1, scn.m))
-        else:
-            decision = ctrl.step(int(meas["t"]), np.asarray(meas["x"], dtype=float))
+        decision = ctrl.step(int(meas["t"]), np.asarray(meas["x"], dtype=float),
+                             np.asarray(meas["u_ahead"], dtype=float).reshape(-1, scn.m))
         if sent is None:
             plan_topic = topic.replace("/rx/uplink/", "/tx/downlink/").replace("/measurement", "/plan")
             return Divergence("controller", when, plan_topic, f"answers={seq}", "no plan", "a plan",
@@ -460,7 +454,11 @@ def _telemetry(rec: _Recording, n: int, m: int) -> dict[str, Any]:
 
 def _check_plant(rec: _Recording, scn: Scenario, seed: int, network: dict, tel: dict, tol: float,
                  res: VerifyResult) -> Divergence | None:
-    """Re-simulate the plant from the recorded x(0), u and w; check w, u and measurements."""
+    """Re-simulate the plant from the recorded x(0), u and w; check w, u and measurements.
+
+    The states with the plant's own :meth:`~controller.protocols.Plant.transition`; the
+    fallback steps with the loop's rule, :func:`plant.loop.fallback_input`.
+    """
     from plant.simulation import disturbance_sequence, make_plant
 
     T, x, u, w = tel["T"], tel["x"], tel["u"], tel["w"]
@@ -478,10 +476,7 @@ def _check_plant(rec: _Recording, scn: Scenario, seed: int, network: dict, tel: 
                           f"disturbance is not the realisation of seed {seed}")
     plant = make_plant(scn, seed)
     for t in range(min(T, x.shape[0] - 1)):
-        if hasattr(plant, "draw_mu"):
-            nxt = plant.next_state(x[t], u[t], w[t], plant.draw_mu())
-        else:
-            nxt = plant.next_state(x[t], u[t], w[t])
+        nxt = plant.transition(x[t], u[t], w[t])
         d = _array_difference(x[t + 1], np.asarray(nxt, float), tol)
         if d:
             return Divergence("plant", t + 1, topic, f"x[{t + 1}][{d[0][0]}]", d[1], d[2],
@@ -492,8 +487,8 @@ def _check_plant(rec: _Recording, scn: Scenario, seed: int, network: dict, tel: 
     for t in range(T):
         if tel["source"][t] != "plan":
             fallbacks += 1
-            # the plant's declared fallback (network.nodes.run_plant): hold the last input, or zero
-            held = u[t - 1] if rule == "hold" and t > 0 else np.zeros(scn.m)
+            # the plant's declared fallback, as plant.loop.PlantLoop applies it
+            held = fallback_input(rule, u[t - 1] if t > 0 else np.zeros(scn.m))
             d = _array_difference(u[t], held, tol)
             if d:
                 return Divergence("plant", t, topic, f"u[{t}][{d[0][0]}]", d[1], d[2],

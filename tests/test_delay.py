@@ -123,14 +123,6 @@ def test_the_due_measurement_comes_lead_steps_before_h():
     assert periodic.trigger_reason(4, np.zeros(1)) == "scheduled"  # at its start: next answer starts at H
 
 
-def test_inputs_ahead_follow_the_plan_then_the_declared_fallback():
-    b = PlanBuffer()
-    b.install(scheduled(0, L=3, H=3), 0)
-    assert b.inputs_ahead(1, 4, np.array([9.0]), "hold")[:, 0].tolist() == [1.0, 2.0, 2.0, 2.0]
-    assert b.inputs_ahead(1, 4, np.array([9.0]), "zero")[:, 0].tolist() == [1.0, 2.0, 0.0, 0.0]
-    assert PlanBuffer().inputs_ahead(0, 2, np.array([7.0]), "hold")[:, 0].tolist() == [7.0, 7.0]
-
-
 # -- single-process reference --------------------------------------------------------------------------
 def test_simulation_applies_the_first_plan_from_step_zero_and_later_plans_from_t_plus_d():
     scn = with_compensation("ch2-event", 1)

@@ -35,11 +35,15 @@ class FixedGain:
     """u = sat(K x) over a 3-step open-loop plan (a scheduled, self-triggered plan)."""
 
     K = np.array([[-0.4991, -0.9546]])
+    terminal_reading = None
 
     def __init__(self, scn) -> None:
         self.A, self.B = scn.A, scn.B
 
-    def step(self, t: int, x: np.ndarray) -> Decision:
+    def reset(self) -> None:
+        pass
+
+    def step(self, t: int, x: np.ndarray, u_ahead: np.ndarray | None = None) -> Decision:
         H = 3
         xs, us = [np.asarray(x, float)], []
         for _ in range(H):

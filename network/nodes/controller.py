@@ -10,7 +10,8 @@ import time
 import numpy as np
 import zenoh
 
-from controller.delay import DelayCompensated, compensated
+from controller.delay import compensated
+from controller.protocols import check_controller
 from network import messages as wire
 from network.keys import Keys
 from network.messages import MessageError
@@ -20,12 +21,25 @@ from network.session import publisher
 
 # -- controller ------------------------------------------------------------------------------------
 def run_controller(args: argparse.Namespace, session: zenoh.Session) -> int:
-    """The controller process: a measurement in, ``ctrl.step(t, x)``, a plan out."""
+    """The controller process: a measurement in, ``ctrl.step(t, x, u_ahead)``, a plan out.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        The node's command line (:mod:`network.nodes.runtime`).
+    session : zenoh.Session
+
+    Returns
+    -------
+    int
+        The exit status (0 when stopped, :data:`EXIT_FAILED` after an injected hang).
+    """
     scn, seed, steps = resolve_run(args)
     keys = Keys(args.run_id)
     n, m = scn.n, scn.m
     injections = parse_injections(args.inject)
-    ctrl = compensated(scn, load_factory(args.controller_factory)(scn))
+    origin = f"--controller-factory {args.controller_factory}" if args.controller_factory else scn.controller
+    ctrl = compensated(scn, check_controller(load_factory(args.controller_factory)(scn), origin))
     pub_plan = publisher(session, keys.tx_downlink)
     pub_diag = publisher(session, keys.diag("controller"))
     pub_event = publisher(session, keys.event("controller"))
@@ -58,11 +72,8 @@ def run_controller(args: argparse.Namespace, session: zenoh.Session) -> int:
         if "hang" in faults:
             time.sleep(args.idle_timeout_s + 5.0)
             return EXIT_FAILED
-        if isinstance(ctrl, DelayCompensated):
-            decision = ctrl.step(int(msg["t"]), np.array(msg["x"], dtype=float),
-                                 np.array(msg["u_ahead"], dtype=float).reshape(-1, m))
-        else:
-            decision = ctrl.step(int(msg["t"]), np.array(msg["x"], dtype=float))
+        decision = ctrl.step(int(msg["t"]), np.array(msg["x"], dtype=float),
+                             np.array(msg["u_ahead"], dtype=float).reshape(-1, m))
         inbox.touch()
         plan = decision.plan
         pub_plan.put(wire.encode(wire.plan_message(seq, msg["seq"], vt, plan)))
@@ -78,7 +89,7 @@ def run_controller(args: argparse.Namespace, session: zenoh.Session) -> int:
             lam_first = [float(v) for v in plan.lam]
     report = {"solves": solves, "plans_sent": seq, "rejected": rejected, "infeasible_solves": infeasible,
               "lambda_first": lam_first, "controller_class": type(ctrl).__name__,
-              "terminal_reading": getattr(ctrl, "terminal_reading", scn.options.get("terminal_reading"))}
+              "terminal_reading": ctrl.terminal_reading}
     publisher(session, keys.report("controller")).put(
         wire.encode(wire.report("controller", last_vt, report)))
     if stop_reason == "stop":
