@@ -32,7 +32,7 @@ class ChenAllgowerPlant:
     mu_law : str
         One of :data:`MU_LAWS`.
     seed : int
-        Seed of the mu generator (the run's seed; reseed with :meth:`seed_uncertainty`).
+        Seed of the mu generator (the run's seed; reseed with :meth:`reset`).
     """
 
     def __init__(self, x0: np.ndarray, T: float = 0.1, mu_lo: float = 0.45, mu_hi: float = 0.55,

@@ -41,6 +41,12 @@ class PlanBuffer:
         With ``t`` None, or ``plan.t <= t`` (a plan for now, or a late one applied from its
         middle), it is in force at once; otherwise it replaces any waiting plan and takes
         force at step ``plan.t``.
+
+        Parameters
+        ----------
+        plan : Plan
+        t : int, optional
+            The step at which it is received.
         """
         if t is not None:
             self.advance(t)
@@ -50,7 +56,12 @@ class PlanBuffer:
             self.next_plan = plan
 
     def advance(self, t: int) -> None:
-        """Put the waiting plan in force when step ``t`` reaches its start."""
+        """Put the waiting plan in force when step ``t`` reaches its start.
+
+        Parameters
+        ----------
+        t : int
+        """
         if self.next_plan is not None and self.next_plan.t <= t:
             self.plan, self.next_plan = self.next_plan, None
 
@@ -66,6 +77,17 @@ class PlanBuffer:
         nominal prediction leaves {e : G_i e <= g_i}; at i = H the plan is exhausted
         (T_N = empty set), or, for a self-triggered plan, the scheduled instant has come
         (``lead`` steps earlier with delay compensation: ours, not the thesis).
+
+        Parameters
+        ----------
+        t : int
+        x : ndarray, shape (n,)
+            The measured state x(t).
+
+        Returns
+        -------
+        str or None
+            ``initial``, ``exhausted``, ``scheduled``, ``threshold``, or None.
         """
         if self.plan is None:
             return REASON_INITIAL
@@ -81,6 +103,14 @@ class PlanBuffer:
 
         Steps past H are covered too (up to the plan's length L): they are reached only while
         the answer to a measurement is delayed or lost.
+
+        Parameters
+        ----------
+        t : int
+
+        Returns
+        -------
+        ndarray, shape (m,), or None
         """
         if self.plan is None:
             return None

@@ -7,15 +7,12 @@ Timing convention (2.14)-(2.18): at step t the sensor measures x(t); if the plan
 measurement is due (threshold left, plan exhausted, scheduled, or no plan yet) the
 controller solves on x(t) and the new plan's input ``inputs[0]`` is applied at t itself.
 
-Delay-aware loop (``network.compensate_steps = d >= 1``, :mod:`controller.delay`): the
-measurement of step t > 0 carries the d inputs the plant will apply at t .. t+d-1, and its
-answer starts at t + d: the plant keeps the plan in force until then and sends no measurement
-while the answer waits; a plan's due measurement (exhausted, scheduled) is sent d steps before
-its step H, so that the answer takes over at H (:class:`plant.plan_buffer.PlanBuffer`). The
-answer to the measurement of step 0 is applied from step 0 (the loop is closed before the
-plant starts moving). This reference has zero network delay; where
-no plan covers a step the network's declared fallback (``hold`` or ``zero``) applies, as in
-the plant node. With d = 0 the loop is exactly the one above.
+The plant's side is :class:`plant.loop.PlantLoop`, the loop the plant node drives too, here
+over a perfect network: every measurement is answered at once. So the delay-aware loop
+(``network.compensate_steps = d >= 1``, :mod:`controller.delay`) behaves here as in the node
+with zero delay: measurements after step 0 carry the d inputs ahead, answers start at t + d
+and wait in the buffer until then, and where no plan covers a step the declared fallback
+(``hold`` or ``zero``) applies. With d = 0 the loop is exactly the one above.
 """
 
 from __future__ import annotations
@@ -26,17 +23,22 @@ from typing import Callable
 import numpy as np
 
 from controller.plan import Decision, Plan
-from controller.scenario import Scenario
-from controller.registry import build_controller
-from plant.disturbance import Disturbance
 from controller.protocols import Controller, Plant
+from controller.registry import build_controller
+from controller.scenario import Scenario
+from plant.disturbance import Disturbance
 from plant.loop import DEFAULT_FALLBACK, PlantLoop
 from plant.models import LinearPlant
 
 
 @dataclass
 class Trajectory:
-    """A closed-loop run. Shapes: x (T+1, n), u (T, m), w (T, n)."""
+    """A closed-loop run. Shapes: x (T+1, n), u (T, m), w (T, n).
+
+    ``trigger_times``, ``trigger_reasons``, ``plans``, ``solve_times_s`` and ``u_ahead``
+    (each shape (d, m), empty when d = 0) have one entry per measurement; ``fallback_steps``
+    counts the steps no plan covered.
+    """
 
     x: np.ndarray
     u: np.ndarray
