@@ -12,10 +12,10 @@ from controller.delay import compensation_of
 from network import messages as wire
 from network.keys import Keys
 from network.messages import MessageError
-from network.nodes.runtime import (DEFAULT_FALLBACK, EXIT_FAILED, MALFORMED, TELEMETRY_BATCH, Inbox, announce_ready,
+from network.nodes.runtime import (EXIT_FAILED, MALFORMED, TELEMETRY_BATCH, Inbox, announce_ready,
                                    control_verb, malformed, parse_injections, resolve_run, wait_alive, wait_exit)
 from network.session import publisher
-from plant.loop import PlantLoop, resend_timeout_steps
+from plant.loop import DEFAULT_FALLBACK, PlantLoop, resend_timeout_steps
 from plant.simulation import disturbance_sequence, make_plant
 from recordings.metrics import percentile_us
 
