@@ -55,6 +55,7 @@ from scipy.optimize import linprog
 
 from controller.interpolation_design import Design, design
 from controller.plan import TRIGGER_EVENT, TRIGGER_SCHEDULED, Decision, Plan
+from controller.protocols import refuse_u_ahead
 from controller.scenario import CH2_FAMILIES, Scenario
 
 
@@ -116,9 +117,11 @@ class QPTemplate:
 
     @property
     def rows(self) -> int:
+        """The number of inequality rows of (2.13)."""
         return self.h.size
 
     def at(self, x: np.ndarray) -> QPData:
+        """The QP (2.13) at the state ``x``, shape (n,)."""
         v, Pb = self.v, self.Pb
         A_in = np.einsum("prn,n->rp", self.dM, x) + self.ds
         b_in = self.h - self.M0 @ x - self.s0
@@ -186,6 +189,7 @@ class InterpolationMPC:
 
     @classmethod
     def from_scenario(cls, scn: Scenario) -> InterpolationMPC:
+        """The controller of a chapter-2 scenario (its design computed here)."""
         return cls(design(scn), scn.controller)
 
     def reset(self) -> None:
@@ -233,7 +237,6 @@ class InterpolationMPC:
 
     def _solve_osqp(self, qp: QPData) -> tuple[str, np.ndarray | None, float | None, int]:
         """OSQP on the prebuilt problem, updating values only (kept for comparison; see module doc)."""
-        v = self.design.v
         # CSC stores column-major: the values in the pattern's order are A_full' flattened.
         self._A_full[: self._rows] = qp.A_in
         self._u_full[: self._rows] = qp.b_in
@@ -279,8 +282,27 @@ class InterpolationMPC:
         us = np.einsum("p,pjab,b->ja", weights, self._KPhi_pow, x)
         return us, xs
 
-    def step(self, t: int, x: np.ndarray) -> Decision:
-        """One decision: measurement x(t) in, plan out."""
+    def step(self, t: int, x: np.ndarray, u_ahead: np.ndarray | None = None) -> Decision:
+        """One decision: measurement x(t) in, plan out.
+
+        Parameters
+        ----------
+        t : int
+            Step of the measurement.
+        x : ndarray, shape (n,)
+        u_ahead : ndarray, shape (d, m), optional
+            Must be empty: this controller does not compensate delay (refused otherwise).
+
+        Returns
+        -------
+        Decision
+
+        Raises
+        ------
+        InputError
+            For a non-empty ``u_ahead`` (:func:`controller.protocols.refuse_u_ahead`).
+        """
+        refuse_u_ahead(u_ahead, self)
         start = time.perf_counter()
         x = np.asarray(x, dtype=float)
         qp = self._template.at(x)

@@ -130,14 +130,17 @@ class Design:
 
     @property
     def n(self) -> int:
+        """The number of states."""
         return self.A.shape[0]
 
     @property
     def m(self) -> int:
+        """The number of inputs."""
         return self.B.shape[1]
 
     @property
     def v(self) -> int:
+        """The number of low gains K_1..K_v."""
         return len(self.K) - 1
 
 

@@ -36,6 +36,7 @@ from controller.invariant import maximal_rpi
 from controller.minmax_qp import EpigraphQP, HorizonSolution, MinMaxError, horizon_tables, vertex_sequences
 from controller.plan import TRIGGER_SCHEDULED, Decision, Plan
 from controller.polytope import Polytope
+from controller.protocols import refuse_u_ahead
 from controller.scenario import Scenario
 from controller.settings import H_RULES, MinMaxOptions, MinMaxSettings
 
@@ -104,6 +105,7 @@ class SelfTriggeredMinMaxMPC:
     """
 
     family = "ch3-minmax"
+    terminal_reading: str | None = None  # the chapter 2 reading of (2.13h); none here
 
     def __init__(self, A, B, Q, R, X, U, V, N, K, P, sigma, Xf, settings: MinMaxSettings) -> None:
         # beta, h_rule and the backend are checked by MinMaxSettings itself; H needs N
@@ -204,12 +206,37 @@ class SelfTriggeredMinMaxMPC:
         return out
 
     def nominal_states(self, H: int, x: np.ndarray, c: np.ndarray) -> np.ndarray:
+        """The disturbance-free predicted states x_0..x_N of horizon ``H`` from ``x`` under the offsets ``c``."""
         tab = self.tables[H]
         n = self.A.shape[0]
         return (tab.Sx @ x + tab.Su @ c).reshape(self.N + 1, n)
 
-    def step(self, t: int, x: np.ndarray) -> Decision:
-        """Solve at sampling instant t; the plan's horizon is H* (inputs u*_0..u*_{H*-1})."""
+    def reset(self) -> None:
+        """Forget the warm starts (active sets) of earlier decisions, as at the start of a run."""
+        self._warm.clear()
+        self.last_solutions = []
+
+    def step(self, t: int, x: np.ndarray, u_ahead: np.ndarray | None = None) -> Decision:
+        """Solve at sampling instant t; the plan's horizon is H* (inputs u*_0..u*_{H*-1}).
+
+        Parameters
+        ----------
+        t : int
+            Step of the measurement.
+        x : ndarray, shape (n,)
+        u_ahead : ndarray, shape (d, m), optional
+            Must be empty: this controller does not compensate delay (refused otherwise).
+
+        Returns
+        -------
+        Decision
+
+        Raises
+        ------
+        InputError
+            For a non-empty ``u_ahead`` (:func:`controller.protocols.refuse_u_ahead`).
+        """
+        refuse_u_ahead(u_ahead, self)
         x = np.asarray(x, float)
         m = self.B.shape[1]
         t0 = time.perf_counter()

@@ -118,7 +118,6 @@ def horizon_tables(A: np.ndarray, B: np.ndarray, K: np.ndarray, Q: np.ndarray, R
     """
     n, m = B.shape
     d = N * m
-    AK = A + B @ K
     Sx = np.zeros(((N + 1) * n, n))
     Su = np.zeros(((N + 1) * n, d))
     Ev = np.zeros(((N + 1) * n, N * n))
@@ -313,6 +312,7 @@ class EpigraphQP:
         self.active: list[int] = []
 
     def solve(self, x: np.ndarray, warm_cuts: list[int] | None = None) -> HorizonSolution:
+        """The exact worst-case solution at ``x``, starting from the vertex sequences ``warm_cuts``."""
         tab, d, r = self.tab, self.d, self.r
         q = np.zeros(d + 1)
         q[:d] = tab.Fc @ x

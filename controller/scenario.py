@@ -170,10 +170,12 @@ class Scenario:
 
     @property
     def n(self) -> int:
+        """The number of states."""
         return self.A.shape[0]
 
     @property
     def m(self) -> int:
+        """The number of inputs."""
         return self.B.shape[1]
 
     def replace(self, **changes: Any) -> Scenario:
@@ -427,10 +429,12 @@ BUILTINS: dict[str, tuple[str, Callable[[], Scenario]]] = {}
 
 
 def register_builtin(name: str, description: str, make: Callable[[], Scenario]) -> None:
+    """Make ``make()`` the built-in scenario ``name`` (listed by ``ncs scenarios`` with ``description``)."""
     BUILTINS[name] = (description, make)
 
 
 def builtin(name: str) -> Scenario:
+    """The built-in scenario ``name``; a :class:`ScenarioError` naming the known ones otherwise."""
     if name not in BUILTINS:
         raise ScenarioError(f"no built-in scenario '{name}' (known: {', '.join(sorted(BUILTINS))})")
     return BUILTINS[name][1]()

@@ -78,6 +78,7 @@ def open_session(listen: list[str], connect: list[str], mode: str = "peer",
 
 
 def session_from_args(args: argparse.Namespace) -> zenoh.Session:
+    """A Zenoh session opened with the connection options of :func:`add_session_args`."""
     return open_session(args.listen, args.connect, args.mode, args.cfg)
 
 
@@ -105,6 +106,7 @@ def free_port(host: str = LOOPBACK) -> int:
 
 
 def tcp(port: int, host: str = LOOPBACK) -> str:
+    """The Zenoh TCP endpoint ``tcp/HOST:PORT`` (loopback by default)."""
     return f"tcp/{host}:{port}"
 
 

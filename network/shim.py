@@ -97,7 +97,7 @@ class LossModel:
     p_bg: float = 1.0
     loss_good: float = 0.0
     loss_bad: float = 1.0
-    _states: list[bool] = field(default_factory=list, repr=False)  # memo: True = bad
+    _states: list[bool] = field(default_factory=list, repr=False, init=False)  # memo: True = bad
 
     def __post_init__(self) -> None:
         if self.kind not in ("none", "bernoulli", "gilbert-elliott"):
@@ -146,6 +146,7 @@ class LinkCounters:
     delay_ms_total: float = 0.0
 
     def as_dict(self) -> dict:
+        """The counters as a JSON-ready dict."""
         return {
             "sent": self.sent, "delivered": self.delivered, "dropped": self.dropped,
             "late": self.late, "rejected": self.rejected, "bytes": self.bytes,

@@ -31,6 +31,7 @@ class Disturbance:
         self.reset(seed)
 
     def reset(self, seed: int | None = None) -> None:
+        """Restart the stream (from ``seed`` when given)."""
         if seed is not None:
             self.seed = seed
         self._rng = np.random.default_rng(self.seed)

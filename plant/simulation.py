@@ -7,15 +7,12 @@ Timing convention (2.14)-(2.18): at step t the sensor measures x(t); if the plan
 measurement is due (threshold left, plan exhausted, scheduled, or no plan yet) the
 controller solves on x(t) and the new plan's input ``inputs[0]`` is applied at t itself.
 
-Delay-aware loop (``network.compensate_steps = d >= 1``, :mod:`controller.delay`): the
-measurement of step t > 0 carries the d inputs the plant will apply at t .. t+d-1, and its
-answer starts at t + d: the plant keeps the plan in force until then and sends no measurement
-while the answer waits; a plan's due measurement (exhausted, scheduled) is sent d steps before
-its step H, so that the answer takes over at H (:class:`plant.plan_buffer.PlanBuffer`). The
-answer to the measurement of step 0 is applied from step 0 (the loop is closed before the
-plant starts moving). This reference has zero network delay; where
-no plan covers a step the network's declared fallback (``hold`` or ``zero``) applies, as in
-the plant node. With d = 0 the loop is exactly the one above.
+The plant's side is :class:`plant.loop.PlantLoop`, the loop the plant node drives too, here
+over a perfect network: every measurement is answered at once. So the delay-aware loop
+(``network.compensate_steps = d >= 1``, :mod:`controller.delay`) behaves here as in the node
+with zero delay: measurements after step 0 carry the d inputs ahead, answers start at t + d
+and wait in the buffer until then, and where no plan covers a step the declared fallback
+(``hold`` or ``zero``) applies. With d = 0 the loop is exactly the one above.
 """
 
 from __future__ import annotations
@@ -26,16 +23,22 @@ from typing import Callable
 import numpy as np
 
 from controller.plan import Decision, Plan
-from controller.scenario import Scenario
+from controller.protocols import Controller, Plant
 from controller.registry import build_controller
+from controller.scenario import Scenario
 from plant.disturbance import Disturbance
+from plant.loop import PlantLoop
 from plant.models import LinearPlant
-from plant.plan_buffer import PlanBuffer
 
 
 @dataclass
 class Trajectory:
-    """A closed-loop run. Shapes: x (T+1, n), u (T, m), w (T, n)."""
+    """A closed-loop run. Shapes: x (T+1, n), u (T, m), w (T, n).
+
+    ``trigger_times``, ``trigger_reasons``, ``plans``, ``solve_times_s`` and ``u_ahead``
+    (each shape (d, m), empty when d = 0) have one entry per measurement; ``fallback_steps``
+    counts the steps no plan covered.
+    """
 
     x: np.ndarray
     u: np.ndarray
@@ -61,16 +64,25 @@ PLANTS = {
 }
 
 
-def make_plant(scn: Scenario, seed: int | None = None):
-    """The plant model named by the scenario's ``plant`` field.
+def make_plant(scn: Scenario, seed: int | None = None) -> Plant:
+    """The plant model named by the scenario's ``plant`` field, reset with the run's seed.
 
-    A plant with parametric uncertainty (plant/chen_allgower.py) draws it from ``seed``, the
-    run's seed, so that every place that builds the plant (simulation, plant node, verify)
-    gets the same realisation.
+    A plant with parametric uncertainty (plant/chen_allgower.py) draws it from ``seed``, so
+    that every place that builds the plant (simulation, plant node, verify) gets the same
+    realisation.
+
+    Parameters
+    ----------
+    scn : Scenario
+    seed : int, optional
+        The run's seed; the scenario's by default.
+
+    Returns
+    -------
+    Plant
     """
     plant = PLANTS[scn.plant](scn)
-    if hasattr(plant, "seed_uncertainty"):
-        plant.seed_uncertainty(scn.seed if seed is None else seed)
+    plant.reset(seed=scn.seed if seed is None else seed)
     return plant
 
 
@@ -83,54 +95,57 @@ def simulate(
     scn: Scenario,
     seed: int | None = None,
     steps: int | None = None,
-    controller=None,
+    controller: Controller | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> Trajectory:
     """Run the closed loop for ``steps`` steps with the disturbance of ``seed``.
 
-    ``controller`` is the plain controller (``step(t, x)``); with ``compensate_steps >= 1`` in
-    the scenario's network table it is wrapped here (:func:`controller.delay.compensated`).
+    The plant's side is :class:`plant.loop.PlantLoop` over a perfect in-process network: each
+    measurement is answered at once, at its own step.
+
+    Parameters
+    ----------
+    scn : Scenario
+    seed : int, optional
+        The run's seed (disturbance and parametric uncertainty); the scenario's by default.
+    steps : int, optional
+        Run length T; the scenario's by default.
+    controller : Controller, optional
+        The plain controller (the scenario's by default); with ``compensate_steps >= 1`` in
+        the scenario's network table it is wrapped here (:func:`controller.delay.compensated`).
+    progress : callable, optional
+        Called with each step t once it is done.
+
+    Returns
+    -------
+    Trajectory
     """
-    from controller.delay import DelayCompensated, compensated, compensate_steps
+    from controller.delay import compensated
 
     seed = scn.seed if seed is None else seed
     steps = scn.steps if steps is None else steps
-    d = compensate_steps(scn.network)
     ctrl = compensated(scn, build_controller(scn) if controller is None else controller)
-    fallback = scn.network.get("fallback", "hold")
+    loop = PlantLoop(scn.m, fallback=scn.net.fallback, lead=scn.net.compensate_steps)
     plant = make_plant(scn, seed)
     w = disturbance_sequence(scn, seed, steps)
     x = np.zeros((steps + 1, scn.n))
     u = np.zeros((steps, scn.m))
     x[0] = plant.reset()
-    buffer = PlanBuffer(lead=d)
     traj = Trajectory(x=x, u=u, w=w)
-    last_u = np.zeros(scn.m)
     for t in range(steps):
-        buffer.advance(t)
-        # while an answer waits for its start step no measurement is sent (d >= 1 only)
-        reason = None if buffer.waiting else buffer.trigger_reason(t, x[t])
-        if reason is not None:
-            if isinstance(ctrl, DelayCompensated):
-                ahead = (np.zeros((0, scn.m)) if t == 0
-                         else buffer.inputs_ahead(t, d, last_u, fallback))
-                decision: Decision = ctrl.step(t, x[t], ahead)
-                traj.u_ahead.append(ahead)
-            else:
-                decision = ctrl.step(t, x[t])
-            buffer.install(decision.plan, t)
+        loop.begin_step(t)
+        meas = loop.measure(t, x[t])
+        if meas is not None:
+            decision: Decision = ctrl.step(t, x[t], meas.u_ahead)
+            loop.deliver_plan(t, meas.seq, decision.plan)
+            traj.u_ahead.append(meas.u_ahead)
             traj.trigger_times.append(t)
-            traj.trigger_reasons.append(reason)
+            traj.trigger_reasons.append(meas.reason)
             traj.plans.append(decision.plan)
             traj.solve_times_s.append(decision.solve_time_s)
-        ut = buffer.input_at(t)
-        if ut is None:
-            # only with d >= 1 (a plan with fewer inputs than its due step + d): as the plant node
-            ut = last_u if fallback == "hold" else np.zeros(scn.m)
-            traj.fallback_steps += 1
-        u[t] = ut
-        last_u = u[t].copy()
+        u[t] = loop.actuate(t).u
         x[t + 1] = plant.step(u[t], w[t])
         if progress is not None:
             progress(t)
+    traj.fallback_steps = loop.counts["fallback_steps"]
     return traj

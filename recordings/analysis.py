@@ -18,7 +18,8 @@ from typing import Sequence
 
 import numpy as np
 
-from recordings.metrics import CH2_CONTROLLERS, run_summary
+from controller.scenario import CH2_FAMILIES
+from recordings.metrics import run_summary
 from recordings.run_data import LINKS, STATUS_DELIVERED, STATUS_DROPPED, STATUS_UNKNOWN, RunData
 
 # The chapter-2 controllers' default reading of (2.13h) (controller/interpolation.py), used
@@ -36,7 +37,7 @@ def terminal_reading(run: RunData) -> str | None:
     opts = run.scenario.get("options", {}) or {}
     if "terminal_reading" in opts:
         return opts["terminal_reading"]
-    if run.scenario.get("controller") in CH2_CONTROLLERS:
+    if run.scenario.get("controller") in CH2_FAMILIES:
         return CH2_DEFAULT_TERMINAL_READING
     return None
 

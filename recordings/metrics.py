@@ -13,7 +13,7 @@ import numpy as np
 
 from controller.plan import Plan
 from controller.polytope import Polytope
-from controller.scenario import Scenario
+from controller.scenario import CH2_FAMILIES, Scenario
 from plant.simulation import Trajectory
 
 
@@ -45,7 +45,6 @@ def percentile_us(samples_s: list[float] | np.ndarray) -> dict:
 
 
 # The chapter-2 controllers decide no horizon of their own: a summary lists H only for the others.
-CH2_CONTROLLERS = ("event", "periodic")
 
 
 def run_summary(
@@ -81,7 +80,7 @@ def run_summary(
     plans : sequence of Plan
         The plans of those solves, in order: ``lambda_first`` is the first plan's λ,
         ``infeasible_solves`` counts those not ``optimal``, and ``H`` (not for the
-        chapter-2 controllers, :data:`CH2_CONTROLLERS`) lists every plan's horizon.
+        chapter-2 controllers, :data:`controller.scenario.CH2_FAMILIES`) lists every plan's horizon.
     Q, R : ndarray
         Stage-cost weights of Jp.
     X, U : Polytope
@@ -120,7 +119,7 @@ def run_summary(
         "terminal_reading": terminal_reading,
         "solve_time_us": percentile_us(solve_times_s),
     }
-    if controller not in CH2_CONTROLLERS:
+    if controller not in CH2_FAMILIES:
         out["H"] = [p.horizon for p in plans]
     return out
 
@@ -155,6 +154,6 @@ def summarize(scn: Scenario, traj: Trajectory, seed: int, controller=None) -> di
         R=scn.R,
         X=scn.X,
         U=scn.U,
-        terminal_reading=getattr(controller, "terminal_reading", scn.options.get("terminal_reading")),
+        terminal_reading=scn.options.get("terminal_reading") if controller is None else controller.terminal_reading,
         solve_times_s=traj.solve_times_s,
     )

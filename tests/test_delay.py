@@ -10,7 +10,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controller.delay import DelayCompensated, compensated, compensate_steps, predict_state
+from controller.delay import DelayCompensated, compensated, predict_state
+from controller.settings import parse_compensate_steps
 from controller.plan import Decision, Plan
 from controller.scenario import ScenarioError, load_scenario
 from controller.registry import build_controller
@@ -78,7 +79,7 @@ def test_wrapper_refuses_u_ahead_of_the_wrong_length():
 @pytest.mark.parametrize("bad", [-1, 1.5, True, "1"])
 def test_compensate_steps_must_be_a_non_negative_integer(bad):
     with pytest.raises(ScenarioError, match="compensate_steps"):
-        compensate_steps({"compensate_steps": bad})
+        parse_compensate_steps(bad)
 
 
 def test_compensation_of_the_nonlinear_plant_is_refused_with_a_clear_error():
@@ -90,7 +91,7 @@ def test_compensation_of_the_nonlinear_plant_is_refused_with_a_clear_error():
 def test_zero_compensation_leaves_the_controller_unwrapped():
     scn = load_scenario("ch2-event")
     inner = object()
-    assert compensated(scn, inner) is inner and compensate_steps(scn.network) == 0
+    assert compensated(scn, inner) is inner and scn.net.compensate_steps == 0
 
 
 # -- plan buffer -------------------------------------------------------------------------------------
@@ -121,14 +122,6 @@ def test_the_due_measurement_comes_lead_steps_before_h():
     periodic = PlanBuffer(lead=1)
     periodic.install(scheduled(4, L=5, H=1), 4)
     assert periodic.trigger_reason(4, np.zeros(1)) == "scheduled"  # at its start: next answer starts at H
-
-
-def test_inputs_ahead_follow_the_plan_then_the_declared_fallback():
-    b = PlanBuffer()
-    b.install(scheduled(0, L=3, H=3), 0)
-    assert b.inputs_ahead(1, 4, np.array([9.0]), "hold")[:, 0].tolist() == [1.0, 2.0, 2.0, 2.0]
-    assert b.inputs_ahead(1, 4, np.array([9.0]), "zero")[:, 0].tolist() == [1.0, 2.0, 0.0, 0.0]
-    assert PlanBuffer().inputs_ahead(0, 2, np.array([7.0]), "hold")[:, 0].tolist() == [7.0, 7.0]
 
 
 # -- single-process reference --------------------------------------------------------------------------

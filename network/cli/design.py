@@ -13,12 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
-CH2 = ("event", "periodic")
 
 
 def _report_module(scn):
     """The report module of a scenario's controller family (chapter 2 or chapter 3)."""
-    if scn.controller in CH2:
+    if scn.is_ch2:
         from recordings import report_ch2 as ch2_report
 
         return ch2_report
@@ -60,7 +59,7 @@ def _design(args: argparse.Namespace) -> int:
 
     scn = _scenario(args)
     ctrl = build_controller(scn)
-    if scn.controller in CH2:
+    if scn.is_ch2:
         from recordings import report_ch2
 
         report = report_ch2.design_report(ctrl.design)

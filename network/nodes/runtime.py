@@ -36,8 +36,6 @@ from controller.delay import compensation_of
 from controller.scenario import Scenario, load_scenario
 from controller.registry import build_controller
 # the fallback's choices and default live with the [network] table (controller/settings.py);
-# re-exported for network.nodes.plant, which reads DEFAULT_FALLBACK from here
-from controller.settings import DEFAULT_FALLBACK, FALLBACKS  # noqa: F401
 from network import messages as wire
 from network.keys import Keys
 from network.messages import MessageError
