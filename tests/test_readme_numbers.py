@@ -1,0 +1,109 @@
+"""Every table README (and docs/chapter3.md) prints is recomputed here and compared with the text.
+
+The routes are the commands the tables name: ``ncs reproduce ch2 --seeds 0-9``,
+``ncs reproduce ch3 --seeds 0-4 --betas ... ``, and ``ncs run`` over real processes. A row is
+compared as printed, so the tolerance is the printing's: half a unit of the last digit shown
+(4 decimals for Table 2.1 and the chapter-3 table, 3 or 4 significant digits for Jp in the
+network table). These are slow (real runs over 10 seeds, real processes).
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+README = (ROOT / "README.md").read_text()
+CHAPTER3 = (ROOT / "docs" / "chapter3.md").read_text()
+
+pytestmark = pytest.mark.slow
+
+
+def table_rows(text: str, first_cell: str) -> list[str]:
+    """The markdown table rows of ``text`` whose first cell is ``first_cell``, stripped."""
+    return [line.strip() for line in text.splitlines()
+            if line.startswith("|") and line.split("|")[1].strip() == first_cell]
+
+
+def test_readme_table_2_1_is_what_reproduce_ch2_computes():
+    """Route: ``reproduce_ch2`` over seeds 0-9 (what ``ncs reproduce ch2 --seeds 0-9`` prints).
+
+    Both rows must appear verbatim: the means, minima and maxima agree to the 4 decimals
+    printed (±5e-5), the trigger counts to 0.1, violations and infeasible solves exactly.
+    The per-seed difference line is checked to its 3 printed decimals.
+    """
+    from controller.scenario import builtin
+    from recordings.report_ch2 import reproduce_ch2
+
+    out = reproduce_ch2(builtin("ch2-event"), list(range(10)))
+    md = out["table_markdown"]
+    for name in ("periodic", "event"):
+        readme = table_rows(README, name)
+        assert readme, f"README has no Table 2.1 row {name!r}"
+        assert readme[0] in md.splitlines(), f"README's {name} row is not what reproduce computes:\n{md}"
+    diffs = out["jp_event_minus_periodic"]
+    m = re.search(r"per seed: mean \+([0-9.]+), min \+([0-9.]+), max \+([0-9.]+)", README)
+    assert m, "README lost its Jp(event) - Jp(periodic) line"
+    got = (sum(diffs) / len(diffs), min(diffs), max(diffs))
+    for printed, value in zip(m.groups(), got):
+        assert value == pytest.approx(float(printed), abs=5e-4)
+    assert all(d > 0 for d in diffs)  # README: "above the periodic one on all 10 seeds"
+
+
+def test_chapter3_table_rows_at_beta_5_are_what_reproduce_ch3_computes():
+    """Route: ``reproduce_ch3`` over seeds 0-4 at beta = 5 (one row block of docs/chapter3.md's
+    table, made by ``ncs reproduce ch3 --seeds 0-4 --betas 1,2,5,20,100``). Rows as printed:
+    4 decimals (±5e-5) for periods and Jp, one decimal for the solve counts."""
+    from recordings.report_ch3 import reproduce_ch3
+
+    out = reproduce_ch3(list(range(5)), [5.0])
+    for row in out["table_markdown"].splitlines():
+        if row.startswith("| ") and not row.startswith("| controller") and "| 5 |" in row:
+            assert row in CHAPTER3, f"docs/chapter3.md does not print this row: {row}"
+
+
+def _network_row(scenario: str, network: str) -> list[str]:
+    for line in README.splitlines():
+        cells = [c.strip() for c in line.split("|")[1:-1]]
+        if len(cells) == 11 and cells[0] == f"`{scenario}`" and cells[1] == network:
+            return cells
+    raise AssertionError(f"README's network table has no row {scenario} / {network}")
+
+
+@pytest.mark.parametrize("network, flags", [
+    ("perfect", {}),
+    ("`--loss 0.1`", {"loss": 0.1}),
+])
+def test_readme_network_table_rows_are_what_ncs_run_gives(tmp_path, network, flags):
+    """Route: ``ncs run ch2-event --steps 1000 --seed 0`` over real processes. Jp to the 4
+    significant digits printed; counts exactly (the run is deterministic in virtual time)."""
+    from network.launcher import RunConfig, run
+
+    cells = _network_row("ch2-event", network)
+    got = run(RunConfig(scenario="ch2-event", seed=0, steps=1000, out=str(tmp_path), network=flags,
+                        watchdog_s=60.0))
+    jp, solves, period, dropped, resends, late, fallback, violations, infeasible = cells[2:]
+    assert f"{got['Jp']:.4g}" == jp
+    assert got["solves"] == int(solves)
+    assert f"{got['avg_sampling_period']:.3f}" == period
+    assert got["transmissions"]["uplink"]["dropped"] + got["transmissions"]["downlink"]["dropped"] == int(dropped)
+    assert got["network"]["resends"] == int(resends)
+    assert got["network"]["late_plans"] == int(late)
+    assert got["network"]["fallback_steps"] == int(fallback)
+    assert got["constraint_violations"] == int(violations)
+    assert got["infeasible_solves"] == int(infeasible)
+
+
+def test_readme_delay_aware_figure_is_what_ncs_run_gives(tmp_path):
+    """Route: ``ncs run ch2-event --delay-ms 4 --loss 0.05 --compensate-steps 1`` (README, "What
+    the network does": "ch2-event Jp 4.09 ... without violations"); Jp to the 2 decimals printed."""
+    from network.launcher import RunConfig, run
+
+    m = re.search(r"At 4 ms per link with 5 % loss and D = 1: ch2-event Jp ([0-9.]+)", README.replace("\n", " "))
+    assert m, "README lost its delay-aware figure"
+    got = run(RunConfig(scenario="ch2-event", seed=0, steps=1000, out=str(tmp_path),
+                        network={"delay_ms": 4.0, "loss": 0.05, "compensate_steps": 1}, watchdog_s=60.0))
+    assert got["Jp"] == pytest.approx(float(m.group(1)), abs=0.005)
+    assert got["constraint_violations"] == 0
