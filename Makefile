@@ -10,7 +10,7 @@ endif
 VENV := .venv
 STAMP := $(VENV)/.installed
 
-.PHONY: setup main test test-fast bench
+.PHONY: setup main test test-fast bench mutate
 
 $(STAMP): pyproject.toml
 	@test -x $(VENV)/bin/python || test -n "$(PY)" || { echo "make: no Python 3.11-3.13 found (tried $(PY_CANDIDATES)); install one or pass PY=/path/to/python3.x" >&2; exit 1; }
@@ -47,3 +47,8 @@ bench: $(STAMP)
 	$(VENV)/bin/ncs bench minmax
 	$(VENV)/bin/ncs bench run
 	$(VENV)/bin/ncs bench replay
+
+# Mutation testing: a fixed list of planted bugs in the core (tests/mutate.py), each run
+# against the fast suite; prints the score and names the survivors (about 10-20 minutes).
+mutate: $(STAMP)
+	$(VENV)/bin/python tests/mutate.py
