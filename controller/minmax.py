@@ -34,6 +34,7 @@ from scipy.optimize import linprog
 from controller.gains import joint_terminal_design, lqr_gain, terminal_weight_lmi
 from controller.invariant import maximal_rpi
 from controller.minmax_qp import EpigraphQP, HorizonSolution, MinMaxError, horizon_tables, vertex_sequences
+from controller.minmax_worst import BoundWorstCase, BranchBoundWorstCase, check_size, count_vertex_sequences
 from controller.plan import TRIGGER_SCHEDULED, Decision, Plan
 from controller.polytope import Polytope
 from controller.protocols import refuse_u_ahead
@@ -115,11 +116,24 @@ class SelfTriggeredMinMaxMPC:
         self.X, self.U, self.V, self.N = X, U, V, int(N)
         self.K, self.P, self.sigma, self.Xf = np.asarray(K, float), np.asarray(P, float), float(sigma), Xf
         self.settings = settings
-        Vseq = vertex_sequences(V, N) if settings.worst_case else None
+        # The size of the exact worst case is estimated (and refused over the limit) before any
+        # table is built: never a MemoryError (ours).
+        exact = settings.worst_case and settings.worst_case_method == "exact"
+        self.vertex_sequences = count_vertex_sequences(V, self.N)
+        if exact:
+            check_size(V, self.N, settings.max_vertex_sequences)
+        enumerate_rows = exact and self.vertex_sequences <= settings.enumerate_up_to
+        self.worst_case_route = ("nominal cost" if not settings.worst_case else "bound (S-procedure)"
+                                 if not exact else "enumerated" if enumerate_rows else "branch and bound")
+        Vseq = vertex_sequences(V, N) if enumerate_rows else None
         self.tables = {H: horizon_tables(self.A, self.B, self.K, self.Q, self.R, self.P, X, U, Xf, V,
                                          self.N, H, settings.beta, Vseq, settings.worst_case)
                        for H in settings.horizons}
-        self.qps = {H: EpigraphQP(tab, worst_case=settings.worst_case, backend=settings.qp_backend)
+        oracle = (None if not settings.worst_case or enumerate_rows else
+                  BranchBoundWorstCase if exact else BoundWorstCase)
+        self.oracles = {H: oracle(tab, V) for H, tab in self.tables.items()} if oracle else {}
+        self.qps = {H: EpigraphQP(tab, worst_case=settings.worst_case, backend=settings.qp_backend,
+                                  oracle=self.oracles.get(H))
                     for H, tab in self.tables.items()}
         self._warm: dict[int, list[int]] = {}
         self.last_solutions: list[HorizonSolution] = []

@@ -41,7 +41,8 @@ import scipy.sparse as sp
 from scipy.optimize import linprog
 
 from controller.errors import RunError
-from controller.polytope import Polytope
+from controller.minmax_worst import EnumeratedWorstCase, stage_vertices
+from controller.polytope import Polytope, Zonotope
 from controller.settings import QP_BACKENDS
 
 
@@ -49,9 +50,14 @@ class MinMaxError(RunError):
     """The min-max design or an online solve failed; the message says what to change."""
 
 
-def vertex_sequences(V: Polytope, N: int) -> np.ndarray:
-    """All vertex sequences of V^N stacked as rows (v_0, ..., v_{N-1}), shape (|vert V|^N, N n)."""
-    Vv = V.vertices()
+def vertex_sequences(V: Polytope | Zonotope, N: int) -> np.ndarray:
+    """All vertex sequences of V^N stacked as rows (v_0, ..., v_{N-1}), shape (|T|^N, N n).
+
+    Only for the small cases that :class:`~controller.minmax_worst.EnumeratedWorstCase` tabulates
+    (``MinMaxSettings.enumerate_up_to``); a zonotope's stage points are its generators' sign
+    corners (:func:`controller.minmax_worst.stage_vertices`).
+    """
+    Vv = stage_vertices(V)
     return np.array([np.concatenate(s) for s in itertools.product(Vv, repeat=N)])
 
 
@@ -75,8 +81,14 @@ class HorizonTables:
     Hc, Fc : ndarray, shapes (d, d), (d, n)
         ``Jnom(c) = c'Hc c/2 + (Fc x)'c + x'Cx x``.
     Cx : ndarray, shape (n, n)
-    VGc, VGx, qv : ndarray, shapes (k, d), (k, n), (k,)
-        Vertex rows: ``a_k = VGc[k]``, ``b_k = VGx[k] @ x + qv[k]``.
+    Gc, Gx : ndarray, shapes (N n, d), (N n, n)
+        The disturbance's linear coefficient in the cost, ``g = Gc c + Gx x``.
+    Psi : ndarray, shape (N n, N n)
+        The pure-disturbance part of the cost, ``v'Psi v``.
+    VGc, VGx, qv : ndarray or None, shapes (k, d), (k, n), (k,)
+        Vertex rows, when the k sequences are tabulated: ``a_k = VGc[k]``,
+        ``b_k = VGx[k] @ x + qv[k]``; None otherwise (branch and bound or bound,
+        :mod:`controller.minmax_worst`).
     Ac, Ax, bc : ndarray, shapes (r, d), (r, n), (r,)
         Tightened constraints ``Ac c <= bc - Ax x`` (exact, by support tables).
     weights : ndarray, shape (N,)
@@ -93,9 +105,12 @@ class HorizonTables:
     Hc: np.ndarray
     Fc: np.ndarray
     Cx: np.ndarray
-    VGc: np.ndarray
-    VGx: np.ndarray
-    qv: np.ndarray
+    Gc: np.ndarray
+    Gx: np.ndarray
+    Psi: np.ndarray
+    VGc: np.ndarray | None
+    VGx: np.ndarray | None
+    qv: np.ndarray | None
     Ac: np.ndarray
     Ax: np.ndarray
     bc: np.ndarray
@@ -107,14 +122,40 @@ def support_at_vertices(Vverts: np.ndarray, a: np.ndarray) -> np.ndarray:
     return np.max(np.atleast_2d(a) @ Vverts.T, axis=1)
 
 
+def disturbance_support(V: Polytope | Zonotope, Vverts: np.ndarray | None, a: np.ndarray) -> np.ndarray:
+    """h_V(a) for rows of ``a``: closed form for a zonotope (flat ones too), by vertices otherwise."""
+    if isinstance(V, Zonotope):
+        return np.asarray(V.support(np.atleast_2d(a)), float)
+    return support_at_vertices(Vverts, a)
+
+
 def horizon_tables(A: np.ndarray, B: np.ndarray, K: np.ndarray, Q: np.ndarray, R: np.ndarray,
-                   P: np.ndarray, X: Polytope, U: Polytope, Xf: Polytope, V: Polytope,
+                   P: np.ndarray, X: Polytope, U: Polytope, Xf: Polytope, V: Polytope | Zonotope,
                    N: int, H: int, beta: float, Vseq: np.ndarray | None = None,
                    cost_disturbance: bool = True) -> HorizonTables:
     """Offline tables of P_N^H for one H (see :class:`HorizonTables`).
 
-    ``cost_disturbance=False`` drops the disturbance from the cost (nominal cost: the tube
-    baseline), keeping the same exactly tightened constraints.
+    Parameters
+    ----------
+    A, B, K, Q, R, P : ndarray
+        System, gain after H, weights and terminal weight.
+    X, U, Xf : Polytope
+        State, input and terminal sets.
+    V : Polytope or Zonotope
+        Disturbance set in R^n (a zonotope may be flat: E W, or W without interior).
+    N, H : int
+        Horizon and open-loop phase.
+    beta : float
+        Relaxation of the first H stages.
+    Vseq : ndarray, shape (k, N n), optional
+        Vertex sequences to tabulate (:func:`vertex_sequences`); None: no vertex rows.
+    cost_disturbance : bool
+        False drops the disturbance from the cost (nominal cost: the tube baseline), keeping
+        the same exactly tightened constraints.
+
+    Returns
+    -------
+    HorizonTables
     """
     n, m = B.shape
     d = N * m
@@ -144,18 +185,18 @@ def horizon_tables(A: np.ndarray, B: np.ndarray, K: np.ndarray, Q: np.ndarray, R
     Hc = 2 * (Su.T @ Qbar @ Su + Uu.T @ Rbar @ Uu)
     Fc = 2 * (Su.T @ Qbar @ Sx + Uu.T @ Rbar @ Ux)
     Cx = Sx.T @ Qbar @ Sx + Ux.T @ Rbar @ Ux
-    Vverts = V.vertices()
-    if Vseq is None:
-        Vseq = vertex_sequences(V, N)
-    if cost_disturbance:
-        # g(c, x) = Gc c + Gx x, the coefficient of v in J; Psi the pure-disturbance part.
-        Gc = 2 * (Ev.T @ Qbar @ Su + Eu.T @ Rbar @ Uu)
-        Gx = 2 * (Ev.T @ Qbar @ Sx + Eu.T @ Rbar @ Ux)
-        Psi = Ev.T @ Qbar @ Ev + Eu.T @ Rbar @ Eu
+    Vverts = None if isinstance(V, Zonotope) else V.vertices()
+    # g(c, x) = Gc c + Gx x, the coefficient of v in J; Psi the pure-disturbance part.
+    Gc = 2 * (Ev.T @ Qbar @ Su + Eu.T @ Rbar @ Uu)
+    Gx = 2 * (Ev.T @ Qbar @ Sx + Eu.T @ Rbar @ Ux)
+    Psi = Ev.T @ Qbar @ Ev + Eu.T @ Rbar @ Eu
+    if not cost_disturbance:
+        VGc, VGx, qv = np.zeros((1, d)), np.zeros((1, n)), np.zeros(1)
+    elif Vseq is not None:
         VGc, VGx = Vseq @ Gc, Vseq @ Gx
         qv = np.einsum("ki,ij,kj->k", Vseq, Psi, Vseq)
     else:
-        VGc, VGx, qv = np.zeros((1, d)), np.zeros((1, n)), np.zeros(1)
+        VGc = VGx = qv = None
     # Exact tightening: row r of a constraint on x_j is tightened by sum_i h_V(M_{j,i}' a_r).
     rows_c, rows_x, rhs = [], [], []
     for j in range(N + 1):
@@ -168,15 +209,15 @@ def horizon_tables(A: np.ndarray, B: np.ndarray, K: np.ndarray, Q: np.ndarray, R
         else:
             S = None
         if S is not None:
-            tight = sum(support_at_vertices(Vverts, Hs @ Ej[:, i * n:(i + 1) * n]) for i in range(N))
+            tight = sum(disturbance_support(V, Vverts, Hs @ Ej[:, i * n:(i + 1) * n]) for i in range(N))
             rows_c.append(Hs @ Su[xs]); rows_x.append(Hs @ S); rhs.append(hs - tight)
         if j < N:
             us = slice(j * m, (j + 1) * m)
             Euj = Eu[us]
-            tight = sum(support_at_vertices(Vverts, U.H @ Euj[:, i * n:(i + 1) * n]) for i in range(N))
+            tight = sum(disturbance_support(V, Vverts, U.H @ Euj[:, i * n:(i + 1) * n]) for i in range(N))
             rows_c.append(U.H @ Uu[us]); rows_x.append(U.H @ Ux[us]); rhs.append(U.h - tight)
     return HorizonTables(H=H, Sx=Sx, Su=Su, Ux=Ux, Uu=Uu, Ev=Ev, Eu=Eu, Hc=Hc, Fc=Fc, Cx=Cx,
-                         VGc=VGc, VGx=VGx, qv=qv, Ac=np.vstack(rows_c), Ax=np.vstack(rows_x),
+                         Gc=Gc, Gx=Gx, Psi=Psi, VGc=VGc, VGx=VGx, qv=qv, Ac=np.vstack(rows_c), Ax=np.vstack(rows_x),
                          bc=np.concatenate(rhs), weights=weights)
 
 
@@ -257,6 +298,10 @@ class EpigraphQP:
     cg_tol : float
         Relative gap between the exact worst case and the epigraph variable at which
         constraint generation stops.
+    oracle : object, optional
+        The most violating vertex sequence for a decision (:mod:`controller.minmax_worst`:
+        enumerated rows, branch and bound, or the ``"bound"`` route's upper bound); default:
+        the tables' enumerated vertex rows.
 
     Raises
     ------
@@ -265,10 +310,17 @@ class EpigraphQP:
     """
 
     def __init__(self, tab: HorizonTables, *, backend: str, worst_case: bool = True, max_cuts: int = 24,
-                 cg_tol: float = 1e-8) -> None:
+                 cg_tol: float = 1e-8, oracle=None) -> None:
         if backend not in QP_BACKENDS:
             raise MinMaxError(f"QP backend must be one of {', '.join(QP_BACKENDS)}, got {backend!r}")
         self.tab, self.max_cuts, self.cg_tol, self.worst_case = tab, max_cuts, cg_tol, worst_case
+        if oracle is None and worst_case:
+            if tab.VGc is None:
+                raise MinMaxError("the tables hold no vertex rows: pass a worst-case oracle "
+                                  "(controller.minmax_worst)")
+            oracle = EnumeratedWorstCase(tab)
+        self.oracle = oracle
+        self.enumerated = isinstance(oracle, EnumeratedWorstCase)
         self.backend = backend
         d = tab.Hc.shape[0]
         self.d = d
@@ -319,12 +371,13 @@ class EpigraphQP:
         q[d] = 1.0 if self.worst_case else 0.0
         u = self.u.copy()
         u[:r] = tab.bc - tab.Ax @ x
-        b = tab.VGx @ x + tab.qv
-        cuts: list[int] = []
+        self._b = tab.VGx @ x + tab.qv if self.enumerated else None
+        b = self._b
+        cuts: list = []
         if self.worst_case:
             seeds = list(warm_cuts or [])
             if not seeds:
-                seeds = [int(np.argmax(b))]
+                seeds = [int(np.argmax(b))] if self.enumerated else [self.oracle.maximise(np.zeros(d), x)[1]]
             cuts = list(dict.fromkeys(seeds))[: self.nslots]
         data = self.A.data.copy()
         sol = HorizonSolution(H=tab.H, feasible=False)
@@ -339,9 +392,10 @@ class EpigraphQP:
                 sol.value = sol.lower_bound = nominal_cost(tab, x, c)
                 return sol
         while True:
+            Acut, bcut = self._cut_rows(cuts, x)
             for s, k in enumerate(cuts):
-                data[self._slot_index[s, :d]] = tab.VGc[k]
-                u[r + s] = -b[k]
+                data[self._slot_index[s, :d]] = Acut[s]
+                u[r + s] = -bcut[s]
             if self.worst_case:
                 self.solver.update(q=q, u=u, Ax=data)
             else:
@@ -374,7 +428,7 @@ class EpigraphQP:
                 sol.value = sol.lower_bound = nominal_cost(tab, x, c)
                 return sol
             tau = res.x[d]
-            value, k = worst_case_cost(tab, x, c)
+            value, k = self._worst(x, c, cuts, Acut, bcut)
             lb = nominal_cost(tab, x, c) + tau
             if value - lb <= self.cg_tol * max(1.0, abs(value)) or k in cuts:
                 sol.feasible, sol.c, sol.value, sol.lower_bound = True, c, value, lb
@@ -394,8 +448,9 @@ class EpigraphQP:
         Hm[:d, :d] = tab.Hc
         base = np.hstack([tab.Ac, np.zeros((self.r, 1))])
         while True:
-            A = np.vstack([base, np.hstack([tab.VGc[cuts], -np.ones((len(cuts), 1))])])
-            bu = np.concatenate([rhs, -b[cuts]])
+            Acut, bcut = self._cut_rows(cuts, x)
+            A = np.vstack([base, np.hstack([Acut, -np.ones((len(cuts), 1))])])
+            bu = np.concatenate([rhs, -bcut])
             bl = np.full(bu.size, -1e30)
             z, _, flag, info = daqp.solve(Hm, q.copy(), A, bu, bl, np.zeros(bu.size, dtype=np.int32),
                                           eps_prox=-1.0)
@@ -410,7 +465,7 @@ class EpigraphQP:
                 raise MinMaxError(f"DAQP exit flag {flag} for H={tab.H}")
             z = np.asarray(z)
             c, tau = z[:d], z[d]
-            value, k = worst_case_cost(tab, x, c)
+            value, k = self._worst(x, c, cuts, Acut, bcut)
             lb = nominal_cost(tab, x, c) + tau
             if value - lb <= self.cg_tol * max(1.0, abs(value)) or k in cuts:
                 sol.feasible, sol.c, sol.value, sol.lower_bound = True, c, value, lb
@@ -418,6 +473,23 @@ class EpigraphQP:
                 self.active = list(cuts)
                 return sol
             cuts = cuts + [k]
+
+    def _cut_rows(self, cuts: list, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The epigraph rows ``a_k`` and offsets ``b_k(x)`` of the cuts (enumerated: table rows)."""
+        if self.enumerated:
+            return self.tab.VGc[cuts], self._b[cuts]
+        rows = [self.oracle.row(k) for k in cuts]
+        return (np.array([rw.a for rw in rows]).reshape(len(cuts), self.d),
+                np.array([rw.gx @ x + rw.q for rw in rows]))
+
+    def _worst(self, x: np.ndarray, c: np.ndarray, cuts: list, Acut: np.ndarray,
+               bcut: np.ndarray) -> tuple[float, object]:
+        """The worst case (exact, or the bound) of decision c and its sequence key."""
+        if self.enumerated:
+            return worst_case_cost(self.tab, x, c)
+        warm = cuts[int(np.argmax(Acut @ c + bcut))] if cuts else None
+        val, k = self.oracle.maximise(c, x, warm)
+        return nominal_cost(self.tab, x, c) + val, k
 
     def _linear_rows_feasible(self, rhs: np.ndarray) -> bool:
         res = linprog(np.zeros(self.d), A_ub=self.tab.Ac, b_ub=rhs,

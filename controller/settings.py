@@ -299,6 +299,7 @@ class InterpolationOptions:
 H_RULES = ("min", "threshold", "excess")
 QP_BACKENDS = ("osqp", "daqp")
 K_DESIGNS = ("lqr", "joint")
+WORST_CASE_METHODS = ("exact", "bound")
 
 
 @dataclass(frozen=True)
@@ -319,11 +320,26 @@ class MinMaxSettings:
     qp_backend: str = "daqp"
     """``daqp`` (default: dense dual active set, about 4x faster here) or ``osqp`` (polished
     ADMM); both are checked against Clarabel on all vertex rows in the tests."""
+    worst_case_method: str = "exact"
+    """Option ``worst_case``: ``exact`` (default: the exact max over the vertex sequences of
+    V^N) or ``bound`` (ours: an upper bound, exact linear part and an S-procedure bound of the
+    quadratic part; :class:`controller.minmax_worst.BoundWorstCase`)."""
+    max_vertex_sequences: int = 2 ** 20
+    """Limit of the exact route: above this many vertex sequences per horizon (``|T|^N``) the
+    design is refused before any table is built (:func:`controller.minmax_worst.check_size`)."""
+    enumerate_up_to: int = 4096
+    """The exact route tabulates every vertex sequence (one product per cut search, fastest)
+    up to this many, and runs branch and bound above; 0 forces branch and bound."""
 
     def __post_init__(self) -> None:
         _number(self.beta, "options.beta", lo=1.0, what="a number >= 1 (thesis cost)")
         _choice(self.h_rule, "options.h_rule", H_RULES)
         _choice(self.qp_backend, "options.qp_backend", QP_BACKENDS)
+        _choice(self.worst_case_method, "options.worst_case", WORST_CASE_METHODS)
+        for name in ("max_vertex_sequences", "enumerate_up_to"):
+            val = getattr(self, name)
+            if not isinstance(val, (int, np.integer)) or isinstance(val, bool) or val < 0:
+                raise ScenarioError(f"field 'options.{name}': an integer >= 0, got {val!r}")
         _number(self.tie_tol, "options.tie_tol", lo=0.0)
         if not self.horizons or not all(isinstance(H, (int, np.integer)) and not isinstance(H, bool)
                                         and H >= 1 for H in self.horizons):
@@ -348,11 +364,12 @@ class MinMaxOptions:
     """Options of the linear chapter-3 controllers (``ch3-self``, ``ch3-periodic``, ``ch3-tube-self``)."""
 
     settings: MinMaxSettings
-    """``beta``, ``h_rule``, ``horizons`` (forced to ``(1,)`` for ch3-periodic) and ``qp_backend``."""
+    """``beta``, ``h_rule``, ``horizons`` (forced to ``(1,)`` for ch3-periodic), ``qp_backend``,
+    ``worst_case`` (``exact`` | ``bound``) and ``max_vertex_sequences``."""
     K: str | np.ndarray = "lqr"
     """The feedback gain after H: ``lqr``, ``joint`` (designed with P by one LMI) or an (m, n) matrix."""
 
-    KEYS = ("beta", "h_rule", "horizons", "K", "qp_backend")
+    KEYS = ("beta", "h_rule", "horizons", "K", "qp_backend", "worst_case", "max_vertex_sequences")
 
     @classmethod
     def from_mapping(cls, options: Mapping[str, Any], family: str, N: int, n: int, m: int,
@@ -383,7 +400,9 @@ class MinMaxOptions:
         _reject_unknown(options, cls.KEYS, family)
         beta = _number(options.get("beta", 5.0), "options.beta", lo=1.0, what="a number >= 1 (thesis cost)")
         settings = MinMaxSettings(beta=beta, horizons=_horizons(options, N, periodic),
-                                  h_rule=options.get("h_rule", "min"), qp_backend=options.get("qp_backend", "daqp"))
+                                  h_rule=options.get("h_rule", "min"), qp_backend=options.get("qp_backend", "daqp"),
+                                  worst_case_method=options.get("worst_case", "exact"),
+                                  max_vertex_sequences=options.get("max_vertex_sequences", 2 ** 20))
         K = options.get("K", "lqr")
         if isinstance(K, str):
             _choice(K, "options.K", K_DESIGNS)
