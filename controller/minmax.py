@@ -1,7 +1,7 @@
 """Self-triggered min-max MPC, linear case (thesis chapter 3, section 3.5).
 
 System (3.4) specialised to x+ = A x + B u + v, v in V (a polytope, the box W of the chapter 2
-example). At a sampling instant t_k the controller solves, for every H in {1..N}, the min-max
+example, or a zonotope: E W, or a W without interior). At a sampling instant t_k the controller solves, for every H in {1..N}, the min-max
 problem P_N^H(x) and sends u*_0..u*_{H*-1}; the plant measures again after H* steps
 (control law (3.5)-(3.6)).
 
@@ -17,7 +17,10 @@ section 3.5 is complete; SPEC records the completion we use):
   ``"min"``); alternative rule ``"threshold"``: the largest H whose value does not exceed the
   value of H = 1.
 
-The worst-case QP behind each P_N^H is :mod:`controller.minmax_qp`.
+The worst-case QP behind each P_N^H is :mod:`controller.minmax_qp`; its cut oracle (the
+vertex sequences tabulated when few, branch and bound above, or the ``"bound"`` route's
+upper bound) is :mod:`controller.minmax_worst`. The size of the exact route is estimated
+before any table is built and refused over ``options.max_vertex_sequences``.
 
 Terminal ingredients **(reconstructed)**: P and sigma from the chapter 3 terminal LMI for a given
 K (:func:`controller.gains.terminal_weight_lmi`), i.e. ``F(A_K x + v) - F(x) <= -L(x, Kx) +
@@ -36,14 +39,15 @@ from controller.invariant import maximal_rpi
 from controller.minmax_qp import EpigraphQP, HorizonSolution, MinMaxError, horizon_tables, vertex_sequences
 from controller.minmax_worst import BoundWorstCase, BranchBoundWorstCase, check_size, count_vertex_sequences
 from controller.plan import TRIGGER_SCHEDULED, Decision, Plan
-from controller.polytope import Polytope
+from controller.polytope import Polytope, Zonotope
+from controller.errors import ScenarioError
 from controller.protocols import refuse_u_ahead
 from controller.scenario import Scenario
 from controller.settings import H_RULES, MinMaxOptions, MinMaxSettings
 
 
 def terminal_set(A: np.ndarray, B: np.ndarray, K: np.ndarray, X: Polytope, U: Polytope,
-                 V: Polytope) -> Polytope:
+                 V: Polytope | Zonotope) -> Polytope:
     """X_f: the maximal RPI set of x+ = (A + BK) x + v in {x in X : Kx in U} **(reconstructed)**.
 
     SPEC: an ellipsoidal sublevel set of x'Px is not RPI under persistent v, so the terminal set
@@ -96,7 +100,9 @@ class SelfTriggeredMinMaxMPC:
     ----------
     A, B : ndarray, shapes (n, n), (n, m)
     Q, R : ndarray
-    X, U, V : Polytope
+    X, U : Polytope
+    V : Polytope or Zonotope
+        Disturbance set in R^n (a zonotope may be flat: E W, or a W without interior).
     N : int
     K : ndarray, shape (m, n)
     P : ndarray, shape (n, n)
@@ -107,6 +113,7 @@ class SelfTriggeredMinMaxMPC:
 
     family = "ch3-minmax"
     terminal_reading: str | None = None  # the chapter 2 reading of (2.13h); none here
+    x0_feasible_horizons: list[int] | None = None  # set by from_scenario (design-time check of x0)
 
     def __init__(self, A, B, Q, R, X, U, V, N, K, P, sigma, Xf, settings: MinMaxSettings) -> None:
         # beta, h_rule and the backend are checked by MinMaxSettings itself; H needs N
@@ -153,8 +160,11 @@ class SelfTriggeredMinMaxMPC:
         ----------
         A, B : ndarray, shapes (n, n), (n, m)
         Q, R : ndarray
-        X, U, V : Polytope
-            State, input and disturbance sets.
+        X, U : Polytope
+            State and input sets.
+        V : Polytope or Zonotope
+            Disturbance set in R^n (vertex sequences of a zonotope are sign sequences over its
+            generators).
         N : int
         K : ndarray of shape (m, n), ``"joint"`` or None
             None: the LQR gain; ``"joint"``: K and P from one LMI
@@ -204,7 +214,14 @@ class SelfTriggeredMinMaxMPC:
         opts = scn.opts if isinstance(scn.opts, MinMaxOptions) else MinMaxOptions.from_mapping(
             scn.options, scn.controller, scn.N, scn.n, scn.m, scn.is_periodic)
         K = None if isinstance(opts.K, str) and opts.K == "lqr" else opts.K
-        return cls.from_data(scn.A, scn.B, scn.Q, scn.R, scn.X, scn.U, scn.W, scn.N, K, opts.settings)
+        ctrl = cls.from_data(scn.A, scn.B, scn.Q, scn.R, scn.X, scn.U, scn.W, scn.N, K, opts.settings)
+        x0 = np.asarray(scn.x0, float)
+        ctrl.x0_feasible_horizons = ctrl.feasible_horizons(x0)
+        if not ctrl.x0_feasible_horizons:
+            # found at design time rather than as fallback steps in the run (issue 10, bad input)
+            raise ScenarioError(f"field 'x0': {np.round(x0, 6).tolist()} is outside the feasible region: "
+                                f"P_N^H is infeasible for every H in {list(opts.settings.horizons)}")
+        return ctrl
 
     # -- online ----------------------------------------------------------------------------
     def solve_all(self, x: np.ndarray) -> list[HorizonSolution]:
@@ -282,13 +299,54 @@ class SelfTriggeredMinMaxMPC:
                         extra={"values": values, "H": H, "qp_solves": sum(s.qp_solves for s in sols)})
 
     # -- design report ---------------------------------------------------------------------
+    def feasible_horizons(self, x: np.ndarray) -> list[int]:
+        """The candidate H whose P_N^H is feasible at ``x`` (one LP each; any n).
+
+        Parameters
+        ----------
+        x : ndarray, shape (n,)
+
+        Returns
+        -------
+        list of int
+        """
+        x = np.asarray(x, float)
+        out = []
+        for H in self.settings.horizons:
+            tab = self.tables[H]
+            res = linprog(np.zeros(tab.Ac.shape[1]), A_ub=tab.Ac, b_ub=tab.bc - tab.Ax @ x,
+                          bounds=[(None, None)] * tab.Ac.shape[1], method="highs")
+            if res.status == 0 and bool(np.all(self.X.contains(x, tol=1e-9))):
+                out.append(int(H))
+        return out
+
     def feasible_set(self, H: int, directions: int = 180) -> Polytope | None:
         """Projection onto x of {(x, c) : P_N^H feasible}, 2-D, by support LPs (inner hull of
-        the support points; exact up to the direction grid). None if empty."""
+        the support points; exact up to the direction grid). None if empty.
+
+        For n > 2 the region is not computed (its facets would need a projection in n
+        dimensions); :meth:`feasible_horizons` answers membership of one state instead.
+
+        Parameters
+        ----------
+        H : int
+        directions : int
+            Support directions on the circle.
+
+        Returns
+        -------
+        Polytope or None
+
+        Raises
+        ------
+        MinMaxError
+            For n != 2, or when an LP fails.
+        """
         tab = self.tables[H]
         n, d = self.A.shape[0], tab.Ac.shape[1]
         if n != 2:
-            raise MinMaxError("feasible_set() is for 2-D systems")
+            raise MinMaxError(f"feasible_set() computes 2-D regions; this system has n = {n} "
+                              "(use feasible_horizons(x))")
         # variables (x, c): Ax x + Ac c <= bc, and x in X
         A_ub = np.vstack([np.hstack([tab.Ax, tab.Ac]), np.hstack([self.X.H, np.zeros((len(self.X.h), d))])])
         b_ub = np.concatenate([tab.bc, self.X.h])

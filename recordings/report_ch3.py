@@ -4,7 +4,7 @@ Everything in the chapter 3 example is ours (SPEC: the thesis' section 3.6 is mi
 copy): the system is the chapter 2 one with V = W, Q = I, R = 1, N = 5, x(0) = [-10, 4].
 
 * :func:`design_report` — K, P, sigma, X_f facets, and ``region_of_attraction_areas`` with
-  ``minmax_self`` (union over H of the feasible sets of P_N^H), ``tube_self`` (the
+  ``minmax_self`` (union over the configured H of the feasible sets of P_N^H; n = 2 only), ``tube_self`` (the
   constraint-tightening tube baseline), ``minmax_periodic`` (H = 1 only) and
   ``tube_mayne_self`` (the Mayne-type variant with a fixed tube, ours: region only).
 * :func:`design_figures` — Fig. 3.1 (regions of attraction), PNG.
@@ -56,6 +56,8 @@ def mayne_tube(ctrl, alpha: float = 0.05, max_terms: int = 200):
     """
     from controller.polytope import Zonotope
 
+    if not isinstance(ctrl.V, Polytope):
+        raise SetError("the Mayne-type tube needs a box V")
     n = ctrl.A.shape[0]
     hi = np.asarray(ctrl.V.support(np.eye(n)), float)
     lo = -np.asarray(ctrl.V.support(-np.eye(n)), float)
@@ -125,39 +127,49 @@ def mayne_feasible_set(ctrl, H: int, Z, directions: int = 180) -> Polytope | Non
     return Polytope.from_vertices(pts) if len(pts) >= 3 else None
 
 
-def region_of_attraction_areas(ctrl) -> dict:
-    """Areas of the regions of attraction of the min-max (self, periodic) and tube schemes.
+def _comparison_controllers(ctrl):
+    """The min-max and tube controllers over the configured horizons, sharing K, P and X_f.
 
     The min-max and tube constraint tables are the same for the same K and X_f (the cost does
-    not enter feasibility), so the tube's sets are recomputed from its own tables to measure
-    SPEC's statement that they coincide rather than assume it.
+    not enter feasibility), so each scheme's sets come from its own tables, to measure SPEC's
+    statement that they coincide rather than assume it.
     """
-    from controller.minmax import MinMaxSettings
+    from dataclasses import replace
+
+    from controller.minmax import SelfTriggeredMinMaxMPC
     from controller.tube_self import TubeSelfTriggeredMPC
 
-    horizons = tuple(range(1, ctrl.N + 1))
-    mm = ctrl if tuple(ctrl.settings.horizons) == horizons and ctrl.settings.worst_case else None
-    if mm is None:
-        from controller.minmax import SelfTriggeredMinMaxMPC
+    shared = (ctrl.A, ctrl.B, ctrl.Q, ctrl.R, ctrl.X, ctrl.U, ctrl.V, ctrl.N, ctrl.K, ctrl.P, ctrl.sigma, ctrl.Xf)
+    mm = ctrl if ctrl.settings.worst_case else SelfTriggeredMinMaxMPC(*shared, replace(ctrl.settings, worst_case=True))
+    tube = ctrl if isinstance(ctrl, TubeSelfTriggeredMPC) else TubeSelfTriggeredMPC(*shared, ctrl.settings)
+    return mm, tube
 
-        mm = SelfTriggeredMinMaxMPC(ctrl.A, ctrl.B, ctrl.Q, ctrl.R, ctrl.X, ctrl.U, ctrl.V, ctrl.N,
-                                    ctrl.K, ctrl.P, ctrl.sigma, ctrl.Xf,
-                                    MinMaxSettings(beta=ctrl.settings.beta, horizons=horizons))
-    tube = TubeSelfTriggeredMPC(ctrl.A, ctrl.B, ctrl.Q, ctrl.R, ctrl.X, ctrl.U, ctrl.V, ctrl.N,
-                                ctrl.K, ctrl.P, ctrl.sigma, ctrl.Xf,
-                                MinMaxSettings(beta=ctrl.settings.beta, horizons=horizons,
-                                               worst_case=False))
+
+def region_of_attraction_areas(ctrl) -> dict:
+    """Areas of the regions of attraction (n = 2) over the controller's configured ``horizons``.
+
+    ``minmax_self`` is the union over the configured H of the feasible sets of P_N^H (the
+    periodic scheme, horizons (1,), gets its H = 1 set), ``tube_self`` the same for the tube
+    baseline, ``minmax_periodic`` the H = 1 set when 1 is configured, ``tube_mayne_self`` the
+    Mayne-type variant (ours; None when its tube is not defined: V not a box).
+    """
+    horizons = tuple(ctrl.settings.horizons)
+    mm, tube = _comparison_controllers(ctrl)
     F_mm = feasible_sets(mm, horizons)
     F_tube = feasible_sets(tube, horizons)
     per_h = {str(H): (S.volume() if S is not None else 0.0) for H, S in F_mm.items()}
-    Z = mayne_tube(mm)
-    F_mayne = {H: mayne_feasible_set(mm, H, Z) for H in horizons}
+    try:
+        Z = mayne_tube(mm)
+    except SetError:
+        Z = None
+    F_mayne = {H: mayne_feasible_set(mm, H, Z) for H in horizons} if Z is not None else {}
     return {
+        "horizons": list(horizons),
         "minmax_self": union_area(list(F_mm.values())),
         "tube_self": union_area(list(F_tube.values())),
-        "minmax_periodic": per_h["1"],
+        "minmax_periodic": per_h.get("1"),
         "minmax_per_H": per_h,
-        "tube_mayne_self": union_area(list(F_mayne.values())),
+        "tube_mayne_self": union_area(list(F_mayne.values())) if Z is not None else None,
         "tube_mayne_per_H": {str(H): (S.volume() if S is not None else 0.0) for H, S in F_mayne.items()},
         "terminal_set": ctrl.Xf.volume(),
         "state_set": ctrl.X.volume(),
@@ -165,21 +177,36 @@ def region_of_attraction_areas(ctrl) -> dict:
     }
 
 
+NOT_DEFINED_ABOVE_2D = ("region-of-attraction areas, their nesting in H and Fig. 3.1 are computed for n = 2 "
+                        "only (each region is a projection onto x); reported instead: the terminal "
+                        "ingredients, X_f's facets and the horizons feasible from x0")
+
+
 def design_report(ctrl) -> dict:
-    """``ncs design ch3-* --json``: terminal ingredients and region-of-attraction areas."""
+    """``ncs design ch3-* --json``: terminal ingredients, the worst-case route and, for n = 2, areas.
+
+    For any n: K, P, sigma, X_f's facets (and their count), the worst-case route with its size
+    estimate (vertex sequences per horizon) and the horizons feasible from the scenario's x0
+    (when the controller was built from a scenario). For n = 2 also the region-of-attraction
+    areas over the configured horizons; for n > 2 ``not_defined`` says what is left out.
+
+    Parameters
+    ----------
+    ctrl : SelfTriggeredMinMaxMPC or NonlinearMinMaxMPC
+        The controller built from the scenario.
+
+    Returns
+    -------
+    dict
+    """
     if ctrl.family.startswith("ch3-nonlinear"):
         return nonlinear_design_report(ctrl)
-    areas = region_of_attraction_areas(ctrl)
-    sets = areas.pop("_sets")
-    nested = all(
-        sets["minmax"][H] is None or sets["minmax"][H + 1] is None
-        or np.all(sets["minmax"][H + 1].contains(sets["minmax"][H].vertices(), tol=1e-6))
-        for H in range(1, ctrl.N)
-    )
-    return {
+    n = ctrl.A.shape[0]
+    out = {
         "family": ctrl.family,
         "reconstructed": ("policy u_j = c_j (j < H), K x_j + c_j (j >= H); H* rule; terminal LMI "
                           "and X_f (SPEC chapter 3, reconstructed); the example is ours"),
+        "n": n,
         "beta": ctrl.settings.beta,
         "h_rule": ctrl.settings.h_rule,
         "horizons": list(ctrl.settings.horizons),
@@ -188,17 +215,34 @@ def design_report(ctrl) -> dict:
         "P": ctrl.P.tolist(),
         "sigma": ctrl.sigma,
         "xf_facets": {"H": ctrl.Xf.H.tolist(), "h": ctrl.Xf.h.tolist()},
+        "xf_facets_count": int(len(ctrl.Xf.h)),
         "xf_vertices": ctrl.Xf.polygon().tolist() if ctrl.Xf.dim == 2 else None,
-        "region_of_attraction_areas": areas,
-        "feasible_sets_nested_in_H": bool(nested),
-        "vertex_sequences": int(ctrl.tables[ctrl.settings.horizons[0]].VGc.shape[0]),
+        "worst_case": ctrl.worst_case_route,
+        "vertex_sequences": int(ctrl.vertex_sequences),
+        "max_vertex_sequences": int(ctrl.settings.max_vertex_sequences),
+        "x0_feasible_horizons": ctrl.x0_feasible_horizons,
     }
+    if n != 2:
+        out.update(region_of_attraction_areas=None, feasible_sets_nested_in_H=None, not_defined=NOT_DEFINED_ABOVE_2D)
+        return out
+    areas = region_of_attraction_areas(ctrl)
+    sets = areas.pop("_sets")
+    hs = list(ctrl.settings.horizons)
+    nested = all(
+        sets["minmax"][H] is None or sets["minmax"][H2] is None
+        or np.all(sets["minmax"][H2].contains(sets["minmax"][H].vertices(), tol=1e-6))
+        for H, H2 in zip(hs, hs[1:])
+    )
+    out.update(region_of_attraction_areas=areas, feasible_sets_nested_in_H=bool(nested))
+    return out
 
 
 def design_figures(ctrl, out_dir) -> list[Path]:
-    """Fig. 3.1: regions of attraction of the min-max (union over H), tube and periodic schemes."""
+    """Fig. 3.1: regions of attraction of the min-max (union over H), tube and periodic schemes (n = 2)."""
     if ctrl.family.startswith("ch3-nonlinear"):
         return nonlinear_design_figures(ctrl, out_dir)
+    if ctrl.A.shape[0] != 2:
+        return []  # no picture above 2-D (design_report's not_defined says so)
     import matplotlib
 
     matplotlib.use("Agg")
@@ -228,9 +272,12 @@ def design_figures(ctrl, out_dir) -> list[Path]:
     draw(ctrl.Xf, color="tab:orange", lw=2, label="X_f")
     ax.set_xlabel("x1")
     ax.set_ylabel("x2")
-    ax.set_title(f"Fig. 3.1 (ours): regions of attraction; areas: min-max {areas['minmax_self']:.1f}, "
-                 f"tube {areas['tube_self']:.1f}, periodic {areas['minmax_periodic']:.1f}, "
-                 f"Mayne-type tube {areas['tube_mayne_self']:.1f}", fontsize=9)
+    def fmt(a):
+        return "-" if a is None else f"{a:.1f}"
+
+    ax.set_title(f"Fig. 3.1 (ours): regions of attraction; areas: min-max {fmt(areas['minmax_self'])}, "
+                 f"tube {fmt(areas['tube_self'])}, periodic {fmt(areas['minmax_periodic'])}, "
+                 f"Mayne-type tube {fmt(areas['tube_mayne_self'])}", fontsize=9)
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     path = out / "fig3_1_regions_of_attraction.png"
     fig.tight_layout()
