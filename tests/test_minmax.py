@@ -184,3 +184,133 @@ def test_joint_design_of_k_and_p_gives_no_larger_sigma_and_the_decrease_conditio
         lhs = (AK @ x + v) @ P @ (AK @ x + v) - x @ P @ x
         rhs = -(x @ Q @ x + (K @ x) @ R @ (K @ x)) + sigma * v @ v
         assert lhs <= rhs + 1e-5 * (1 + abs(rhs))
+
+
+# -- the worst case without materialising V^N (branch and bound, bound, zonotopes) -------------
+# Brute force is the independent route: every vertex (or sign) sequence simulated by
+# cost_of_sequence, with no tables and no split of the cost.
+TRIPLE_A = np.array([[1, .1, .005], [0, 1, .1], [0, 0, 1]])
+TRIPLE_B = np.array([[.0001667], [.005], [.1]])
+
+
+def _brute_force(ctrl, H, x, c, points):
+    seqs = itertools.product(points, repeat=ctrl.N)
+    return max(cost_of_sequence(ctrl.A, ctrl.B, ctrl.K, ctrl.Q, ctrl.R, ctrl.P, ctrl.N, H, ctrl.settings.beta,
+                                x, c, np.array(v)) for v in seqs)
+
+
+def _triple(V, N, **kw):
+    X3 = Polytope.box([-5, -5, -5], [5, 5, 5])
+    U3 = Polytope.box([-2], [2])
+    return SelfTriggeredMinMaxMPC.from_data(TRIPLE_A, TRIPLE_B, np.eye(3), np.eye(1), X3, U3, V, N,
+                                            settings=MinMaxSettings(beta=5.0, horizons=tuple(range(1, N + 1)), **kw))
+
+
+def test_branch_and_bound_worst_case_equals_brute_force_in_2d(ctrl):
+    bb = SelfTriggeredMinMaxMPC(A, B, Q, R, X, U, V, N, ctrl.K, ctrl.P, ctrl.sigma, ctrl.Xf,
+                                MinMaxSettings(beta=5.0, enumerate_up_to=0))
+    assert bb.worst_case_route == "branch and bound" and bb.tables[1].VGc is None
+    rng = np.random.default_rng(10)
+    for _ in range(3):
+        x = rng.uniform([-12, -5], [12, 5]) * rng.choice([1.0, 0.02])
+        for H in (1, 3, 5):
+            c = rng.normal(scale=2.0, size=N) * rng.choice([1.0, 0.01])
+            value, key = bb.oracles[H].maximise(c, x)
+            exact = nominal(bb, H, x, c) + value
+            assert exact == pytest.approx(_brute_force(bb, H, x, c, V.vertices()), rel=1e-10, abs=1e-9)
+
+
+def nominal(ctrl, H, x, c):
+    from controller.minmax_qp import nominal_cost
+
+    return nominal_cost(ctrl.tables[H], x, c)
+
+
+def test_branch_and_bound_worst_case_equals_brute_force_in_3d():
+    V3 = Polytope.box([-0.01] * 3, [0.01] * 3)
+    c3 = _triple(V3, 4, enumerate_up_to=0)
+    rng = np.random.default_rng(11)
+    for _ in range(2):
+        x = rng.uniform(-1, 1, 3)
+        for H in (1, 2, 4):
+            c = rng.normal(scale=0.5, size=4)
+            value, _ = c3.oracles[H].maximise(c, x)
+            brute = _brute_force(c3, H, x, c, V3.vertices())
+            assert nominal(c3, H, x, c) + value == pytest.approx(brute, rel=1e-10, abs=1e-12)
+
+
+def test_bound_is_above_the_exact_worst_case_and_its_gap_is_reported(ctrl, capsys):
+    bd = SelfTriggeredMinMaxMPC(A, B, Q, R, X, U, V, N, ctrl.K, ctrl.P, ctrl.sigma, ctrl.Xf,
+                                MinMaxSettings(beta=5.0, worst_case_method="bound"))
+    rng = np.random.default_rng(12)
+    gaps = []
+    for _ in range(20):
+        x = rng.uniform([-12, -5], [12, 5]) * rng.choice([1.0, 0.05])
+        for H in range(1, N + 1):
+            c = rng.normal(scale=1.0, size=N) * rng.choice([1.0, 0.05])
+            exact = worst_case_cost(ctrl.tables[H], x, c)[0]
+            bound = nominal(bd, H, x, c) + bd.oracles[H].maximise(c, x)[0]
+            assert bound >= exact - 1e-9 * max(1.0, abs(exact))
+            gaps.append((bound - exact) / abs(exact))
+    with capsys.disabled():
+        print(f"\n  bound vs exact worst case (n=2, N=5): relative gap median {np.median(gaps):.2e}, max {max(gaps):.2e}")
+
+
+def test_bound_route_keeps_the_exact_constraint_tightening(ctrl):
+    bd = SelfTriggeredMinMaxMPC(A, B, Q, R, X, U, V, N, ctrl.K, ctrl.P, ctrl.sigma, ctrl.Xf,
+                                MinMaxSettings(beta=5.0, worst_case_method="bound"))
+    for H in range(1, N + 1):
+        np.testing.assert_array_equal(bd.tables[H].bc, ctrl.tables[H].bc)
+    dec = bd.step(0, np.array([-10.0, 4.0]))
+    assert dec.plan.status == "optimal"
+    # the reported value is the bound of the returned decision, never below its exact worst case
+    H = dec.plan.horizon
+    best = next(s for s in bd.last_solutions if s.H == H)
+    assert best.value >= worst_case_cost(ctrl.tables[H], np.array([-10.0, 4.0]), best.c)[0] - 1e-9
+
+
+def test_flat_zonotope_disturbance_worst_case_and_tightening_equal_brute_force(ctrl):
+    from controller.polytope import Zonotope
+
+    Vz = Zonotope(np.array([[0.2], [0.1]]), np.zeros(2))  # no interior: a segment
+    zc = SelfTriggeredMinMaxMPC(A, B, Q, R, X, U, Vz, N, ctrl.K, ctrl.P, ctrl.sigma, ctrl.Xf,
+                                MinMaxSettings(beta=5.0, enumerate_up_to=0))
+    assert zc.vertex_sequences == 2 ** N
+    corners = np.array([[0.2, 0.1], [-0.2, -0.1]])
+    rng = np.random.default_rng(13)
+    x = np.array([-8.0, 3.0])
+    for H in (1, 3, 5):
+        c = rng.normal(size=N)
+        value, _ = zc.oracles[H].maximise(c, x)
+        assert nominal(zc, H, x, c) + value == pytest.approx(_brute_force(zc, H, x, c, corners), rel=1e-10)
+        # tightening: the worst constraint value over the sign sequences, simulated
+        tab = zc.tables[H]
+        worst = np.full(tab.bc.size, -np.inf)
+        for v in itertools.product(corners, repeat=N):
+            xj, rows = x.copy(), []
+            for j in range(N):
+                uj = c[j] if j < H else float((zc.K @ xj)[0]) + c[j]
+                if j >= 1:
+                    rows.append(X.H @ xj - X.h)
+                rows.append(U.H @ [uj] - U.h)
+                xj = A @ xj + B[:, 0] * uj + v[j]
+            rows.append(zc.Xf.H @ xj - zc.Xf.h)
+            worst = np.maximum(worst, np.concatenate(rows))
+        np.testing.assert_allclose(tab.Ac @ c + tab.Ax @ x - tab.bc, worst, atol=1e-9)
+
+
+def test_mapped_disturbance_e_w_as_a_zonotope_in_3d_is_exact_and_decides():
+    from controller.polytope import Zonotope
+
+    E = np.array([[0.0, 0.01], [0.0, 0.0], [0.02, 0.0]])  # E W, W a box in R^2: flat in R^3
+    Vz = Zonotope(E, np.zeros(3))
+    c3 = _triple(Vz, 4, enumerate_up_to=0)
+    corners = np.array([E @ s for s in itertools.product((-1.0, 1.0), repeat=2)])
+    x = np.array([0.5, -0.3, 0.2])
+    rng = np.random.default_rng(14)
+    for H in (1, 4):
+        c = rng.normal(scale=0.5, size=4)
+        value, _ = c3.oracles[H].maximise(c, x)
+        assert nominal(c3, H, x, c) + value == pytest.approx(_brute_force(c3, H, x, c, corners), rel=1e-10)
+    dec = c3.step(0, x)
+    assert dec.plan.status == "optimal"
