@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import time
-from math import factorial
 
 import numpy as np
 import pytest
@@ -21,17 +20,8 @@ from controller.minmax import SelfTriggeredMinMaxMPC
 from controller.minmax_qp import nominal_cost
 from controller.polytope import Polytope
 from controller.settings import MinMaxSettings
+from network.bench.minmax import chain_integrator as chain
 from network.cli import main
-
-
-def chain(n: int, dt: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
-    """The n-fold integrator sampled with a zero-order hold (n = 3: the triple integrator)."""
-    A, B = np.eye(n), np.zeros((n, 1))
-    for i in range(n):
-        for j in range(i + 1, n):
-            A[i, j] = dt ** (j - i) / factorial(j - i)
-        B[i, 0] = dt ** (n - i) / factorial(n - i)
-    return A, B
 
 
 def write_scenario(path, n: int, N: int, x0, **options) -> str:
