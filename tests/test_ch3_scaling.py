@@ -131,3 +131,19 @@ def test_a_decision_at_n4_n10_completes_with_the_bound(capsys):
         print(f"\n  n=4, N=10, bound: design {build:.1f} s, decision (H = 1..10) {1e3 * np.median(times):.1f} ms")
     with pytest.raises(ScenarioError, match="16\\^10"):
         _chain_ctrl(4, 10, "exact")
+
+
+def test_branch_and_bound_gives_the_built_in_closed_loop_of_the_tabulated_route():
+    from controller.registry import build_controller
+    from controller.scenario import builtin
+    from plant.simulation import simulate
+
+    scn = builtin("ch3-self")
+    tab = build_controller(scn)
+    bb = SelfTriggeredMinMaxMPC(tab.A, tab.B, tab.Q, tab.R, tab.X, tab.U, tab.V, tab.N, tab.K, tab.P, tab.sigma,
+                                tab.Xf, MinMaxSettings(beta=scn.opts.settings.beta, enumerate_up_to=0))
+    assert tab.worst_case_route == "enumerated" and bb.worst_case_route == "branch and bound"
+    a = simulate(scn, seed=0, steps=150, controller=tab)
+    b = simulate(scn, seed=0, steps=150, controller=bb)
+    assert list(a.trigger_times) == list(b.trigger_times)  # the same H* at every sampling instant
+    np.testing.assert_allclose(b.u, a.u, rtol=0, atol=1e-9)
