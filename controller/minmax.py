@@ -40,7 +40,7 @@ from controller.minmax_qp import EpigraphQP, HorizonSolution, MinMaxError, horiz
 from controller.minmax_worst import BoundWorstCase, BranchBoundWorstCase, check_size, count_vertex_sequences
 from controller.plan import TRIGGER_SCHEDULED, Decision, Plan
 from controller.polytope import Polytope, Zonotope
-from controller.errors import ScenarioError
+from controller.errors import ScenarioError, SetError
 from controller.protocols import refuse_u_ahead
 from controller.scenario import Scenario
 from controller.settings import H_RULES, MinMaxOptions, MinMaxSettings
@@ -54,7 +54,40 @@ def terminal_set(A: np.ndarray, B: np.ndarray, K: np.ndarray, X: Polytope, U: Po
     is this polytope (its facets are sent to the QP as linear constraints).
     """
     Y = X.intersect(U.preimage(K))
-    return maximal_rpi(A + B @ K, Y, V)
+    try:
+        return maximal_rpi(A + B @ K, Y, V)
+    except SetError as exc:
+        n = A.shape[0]
+        half = np.asarray(V.support(np.eye(n)), float)
+        raise SetError(f"X_f (the maximal RPI set of A + BK in {{x in X : Kx in U}}): {exc}; "
+                       f"the disturbance's half-widths are {np.round(half, 6).tolist()}") from None
+
+
+def check_stabilisable(A: np.ndarray, B: np.ndarray, tol: float = 1e-9) -> None:
+    """Refuse a pair (A, B) with an uncontrollable mode on or outside the unit circle (PBH test).
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, n)
+    B : ndarray, shape (n, m)
+    tol : float
+        Relative rank tolerance.
+
+    Raises
+    ------
+    ScenarioError
+        Naming the eigenvalue and the rank of [A - lambda I, B].
+    """
+    n = A.shape[0]
+    for lam in np.linalg.eigvals(A):
+        if abs(lam) < 1.0 - 1e-12:
+            continue
+        sv = np.linalg.svd(np.hstack([A - lam * np.eye(n), B]), compute_uv=False)
+        rank = int(np.sum(sv > tol * max(1.0, sv[0])))
+        if rank < n:
+            raise ScenarioError(f"fields 'A', 'B': the pair is not stabilisable: the mode at eigenvalue "
+                                f"{complex(lam).real:.4g}{complex(lam).imag:+.4g}j is uncontrollable "
+                                f"(rank [A - lambda I, B] = {rank} < n = {n})")
 
 
 def choose_horizon(solutions: list[HorizonSolution], rule: str, tie_tol: float,
@@ -182,13 +215,22 @@ class SelfTriggeredMinMaxMPC:
 
         Raises
         ------
+        ScenarioError
+            When (A, B) is not stabilisable (LQR or joint design), K does not stabilise, or the
+            size of the exact worst case is over the limit.
         DesignError
             When the terminal LMI has no solution.
         """
         A, B = np.asarray(A, float), np.asarray(B, float)
+        if K is None or isinstance(K, str):
+            check_stabilisable(A, B)
         if isinstance(K, str) and K == "joint":
             K, P, sigma = joint_terminal_design(A, B, np.asarray(Q, float), np.asarray(R, float))
         K = lqr_gain(A, B, Q, R) if K is None else np.asarray(K, float)
+        rho = float(np.max(np.abs(np.linalg.eigvals(A + B @ K))))
+        if rho >= 1.0:
+            raise ScenarioError(f"field 'options.K': the gain does not stabilise, spectral radius of "
+                                f"A + BK = {rho:.4g} >= 1")
         if P is None:
             P, sigma = terminal_weight_lmi(A, B, K, Q, R)
         Xf = terminal_set(A, B, K, X, U, V)
@@ -219,6 +261,10 @@ class SelfTriggeredMinMaxMPC:
         ctrl.x0_feasible_horizons = ctrl.feasible_horizons(x0)
         if not ctrl.x0_feasible_horizons:
             # found at design time rather than as fallback steps in the run (issue 10, bad input)
+            if not any(ctrl._some_state_feasible(H) for H in opts.settings.horizons):
+                raise ScenarioError(f"field 'W': too large for X: the tightened constraints of P_N^H are empty "
+                                    f"for every H in {list(opts.settings.horizons)} (disturbance half-widths "
+                                    f"{np.round(np.asarray(scn.W.support(np.eye(scn.n)), float), 6).tolist()})")
             raise ScenarioError(f"field 'x0': {np.round(x0, 6).tolist()} is outside the feasible region: "
                                 f"P_N^H is infeasible for every H in {list(opts.settings.horizons)}")
         return ctrl
@@ -319,6 +365,15 @@ class SelfTriggeredMinMaxMPC:
             if res.status == 0 and bool(np.all(self.X.contains(x, tol=1e-9))):
                 out.append(int(H))
         return out
+
+    def _some_state_feasible(self, H: int) -> bool:
+        """Whether P_N^H is feasible at some x in X (one LP over (x, c))."""
+        tab = self.tables[H]
+        n, d = self.A.shape[0], tab.Ac.shape[1]
+        A_ub = np.vstack([np.hstack([tab.Ax, tab.Ac]), np.hstack([self.X.H, np.zeros((len(self.X.h), d))])])
+        res = linprog(np.zeros(n + d), A_ub=A_ub, b_ub=np.concatenate([tab.bc, self.X.h]),
+                      bounds=[(None, None)] * (n + d), method="highs")
+        return res.status == 0
 
     def feasible_set(self, H: int, directions: int = 180) -> Polytope | None:
         """Projection onto x of {(x, c) : P_N^H feasible}, 2-D, by support LPs (inner hull of

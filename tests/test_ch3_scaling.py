@@ -147,3 +147,18 @@ def test_branch_and_bound_gives_the_built_in_closed_loop_of_the_tabulated_route(
     b = simulate(scn, seed=0, steps=150, controller=bb)
     assert list(a.trigger_times) == list(b.trigger_times)  # the same H* at every sampling instant
     np.testing.assert_allclose(b.u, a.u, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("body, words", [
+    ('A = [[1.1, 0.0], [0.0, 1.3]]\nB = [[1.0], [0.0]]\n', ["not stabilisable", "1.3", "rank"]),
+    ('[options]\nK = [[0.1, 0.1]]\n', ["options.K", "does not stabilise", "1.646"]),
+    ('W = { lower = [-3, -3], upper = [3, 3] }\n', ["X_f", "empty", "[3.0, 3.0]"]),
+])
+def test_bad_ch3_input_exits_2_with_one_line_naming_cause_and_number(tmp_path, capsys, body, words):
+    path = tmp_path / "bad.toml"
+    path.write_text('base = "ch3-self"\n' + body)
+    assert main(["design", str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    for w in words:
+        assert w in err
