@@ -43,6 +43,9 @@ import numpy as np
 from controller.errors import ScenarioError
 from controller.polytope import Polytope, Zonotope
 
+MAX_GENERATORS = 16
+"""Generators of a disturbance zonotope the stage points are built for (2^16 per stage)."""
+
 def stage_points(V: Polytope | Zonotope) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The stage parameterisation ``v = v0 + G t``, t in conv(T), of a disturbance set.
 
@@ -60,6 +63,9 @@ def stage_points(V: Polytope | Zonotope) -> tuple[np.ndarray, np.ndarray, np.nda
     """
     if isinstance(V, Zonotope):
         q = V.G.shape[1]
+        if q > MAX_GENERATORS:
+            raise ScenarioError(f"field 'W': the disturbance zonotope has {q} generators; the ch3 worst case "
+                                f"takes at most {MAX_GENERATORS} per stage (2^q stage points)")
         T = np.array(list(itertools.product((-1.0, 1.0), repeat=q))).reshape(-1, q)
         return V.c.copy(), V.G.copy(), T
     Vv = V.vertices()
@@ -75,9 +81,14 @@ def stage_vertices(V: Polytope | Zonotope) -> np.ndarray:
     return T
 
 
+def stage_count(V: Polytope | Zonotope) -> int:
+    """``|T|``: the stage points of V (``2^q`` for a zonotope, counted without building them)."""
+    return 2 ** V.G.shape[1] if isinstance(V, Zonotope) else len(V.vertices())
+
+
 def count_vertex_sequences(V: Polytope | Zonotope, N: int) -> int:
     """``|T|^N``: the vertex sequences of one horizon (an exact Python integer, never materialised)."""
-    return len(stage_points(V)[2]) ** int(N)
+    return stage_count(V) ** int(N)
 
 
 def check_size(V: Polytope | Zonotope, N: int, limit: int) -> int:
@@ -100,7 +111,7 @@ def check_size(V: Polytope | Zonotope, N: int, limit: int) -> int:
     ScenarioError
         When the estimate exceeds the limit (one line naming both).
     """
-    k = len(stage_points(V)[2])
+    k = stage_count(V)
     count = k ** int(N)
     if count > limit:
         raise ScenarioError(f"field 'options.max_vertex_sequences': the exact ch3 worst case needs up to "

@@ -314,3 +314,28 @@ def test_mapped_disturbance_e_w_as_a_zonotope_in_3d_is_exact_and_decides():
         assert nominal(c3, H, x, c) + value == pytest.approx(_brute_force(c3, H, x, c, corners), rel=1e-10)
     dec = c3.step(0, x)
     assert dec.plan.status == "optimal"
+
+
+@pytest.mark.parametrize("backend", ["daqp", "osqp"])
+def test_branch_and_bound_route_optimum_matches_clarabel_on_all_vertex_rows(ctrl, backend):
+    bb = SelfTriggeredMinMaxMPC(A, B, Q, R, X, U, V, N, ctrl.K, ctrl.P, ctrl.sigma, ctrl.Xf,
+                                MinMaxSettings(beta=5.0, qp_backend=backend, enumerate_up_to=0))
+    rng = np.random.default_rng(15)
+    for _ in range(3):
+        x = rng.uniform([-15, -6], [15, 6])
+        for sol in bb.solve_all(x):
+            ref = solve_all_rows_cvxpy(ctrl.tables[sol.H], x)
+            assert sol.feasible == ref.feasible
+            if sol.feasible:
+                assert sol.value == pytest.approx(ref.value, rel=1e-6, abs=1e-6)
+
+
+def test_worst_case_option_is_parsed_once_and_checked():
+    from controller.settings import MinMaxOptions
+
+    opts = MinMaxOptions.from_mapping({"worst_case": "bound", "max_vertex_sequences": 5000}, "ch3-self", 5, 2, 1, False)
+    assert opts.settings.worst_case_method == "bound" and opts.settings.max_vertex_sequences == 5000
+    with pytest.raises(ScenarioError, match="options.worst_case"):
+        MinMaxOptions.from_mapping({"worst_case": "sampled"}, "ch3-self", 5, 2, 1, False)
+    with pytest.raises(ScenarioError, match="options.max_vertex_sequences"):
+        MinMaxSettings(max_vertex_sequences=1.5)
