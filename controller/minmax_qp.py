@@ -12,15 +12,19 @@ With the policy fixed, x_j = xbar_j(c) + e_j(v) where the error e obeys e_{j+1} 
   computed offline: ``h_V`` at the vertices of V);
 * the cost splits as ``J(c, v) = Jnom(c) + g(c)'v + v'Psi v`` with g affine in (c, x) and
   Psi >= 0 independent of everything online. J is convex in v, so the max over V^N is at one of
-  the |vert V|^N vertex sequences (4^5 = 1024 here): ``max_k a_k'c + b_k(x)`` with
+  the |vert V|^N vertex sequences (4^5 = 1024 here; sign sequences over the generators for a
+  zonotope V): ``max_k a_k'c + b_k(x)`` with
   ``a_k = G_c' v_k`` and ``b_k = v_k'(G_x x) + v_k'Psi v_k``.
 
 The worst case is therefore ``min Jnom(c) + tau  s.t.  tau >= a_k'c + b_k  (all k), linear
 constraints on c`` — an epigraph QP in N*m + 1 variables. It is solved by constraint
 generation: a small QP (DAQP, a dense active-set solver, by default; or OSQP, polished) on
 the vertex rows found so far, then the exact
-maximum over all k by one matrix-vector product, adding the most violated row, until the
-exact worst case at the QP's solution matches its epigraph variable. The reported value is
+maximum over all k (by one matrix-vector product when the rows are tabulated, by branch and
+bound over the vertex sequences otherwise: :mod:`controller.minmax_worst`), adding the most
+violated row, until the exact worst case at the QP's solution matches its epigraph variable.
+With ``worst_case = "bound"`` the same loop minimises an upper bound of the worst case
+(:class:`controller.minmax_worst.BoundWorstCase`), and the value reported is that bound. Otherwise it is
 the exact worst case of the returned decision (an upper bound that the loop brings within
 ``cg_tol`` of the lower bound). SPEC records that OSQP on all 1024 nearly parallel rows at
 once returns wrong values: we never give it more than ``max_cuts`` rows.

@@ -43,6 +43,8 @@ import numpy as np
 from controller.errors import ScenarioError
 from controller.polytope import Polytope, Zonotope
 
+ROW_CACHE = 4096
+"""Cut rows kept per horizon between decisions."""
 MAX_GENERATORS = 16
 """Generators of a disturbance zonotope the stage points are built for (2^16 per stage)."""
 
@@ -167,8 +169,13 @@ class _SequenceOracle:
         if r is None:
             v = self.sequence(key)
             r = SequenceRow(a=v @ self.tab.Gc, gx=v @ self.tab.Gx, q=self._quad(key))
-            self._rows[key] = r
+            self._remember(key, r)
         return r
+
+    def _remember(self, key: tuple, r: SequenceRow) -> None:
+        if len(self._rows) >= ROW_CACHE:
+            self._rows.clear()  # a long run meets many sequences; the cache only saves rebuilding rows
+        self._rows[key] = r
 
     def _linear(self, c: np.ndarray, x: np.ndarray) -> tuple[float, np.ndarray]:
         g = self.tab.Gc @ c + self.tab.Gx @ x
@@ -295,7 +302,7 @@ class BoundWorstCase(_SequenceOracle):
             t = self.T[list(key)].reshape(-1)
             r = SequenceRow(a=v @ self.tab.Gc, gx=v @ self.tab.Gx,
                             q=float(v @ self.tab.Psi @ v - t @ self.Mt @ t + self.kappa))
-            self._rows[key] = r
+            self._remember(key, r)
         return r
 
     def maximise(self, c: np.ndarray, x: np.ndarray, warm: tuple | None = None) -> tuple[float, tuple]:
