@@ -39,7 +39,7 @@ from controller.invariant import maximal_rpi
 from controller.minmax_qp import EpigraphQP, HorizonSolution, MinMaxError, horizon_tables, vertex_sequences
 from controller.minmax_worst import BoundWorstCase, BranchBoundWorstCase, check_size, count_vertex_sequences
 from controller.plan import TRIGGER_SCHEDULED, Decision, Plan
-from controller.polytope import Polytope, Zonotope
+from controller.polytope import Polytope, Zonotope, box_as_zonotope
 from controller.errors import ScenarioError, SetError
 from controller.protocols import refuse_u_ahead
 from controller.scenario import Scenario
@@ -61,6 +61,37 @@ def terminal_set(A: np.ndarray, B: np.ndarray, K: np.ndarray, X: Polytope, U: Po
         half = np.asarray(V.support(np.eye(n)), float)
         raise SetError(f"X_f (the maximal RPI set of A + BK in {{x in X : Kx in U}}): {exc}; "
                        f"the disturbance's half-widths are {np.round(half, 6).tolist()}") from None
+
+
+def disturbance_set(scn: Scenario) -> Polytope | Zonotope:
+    """The additive disturbance set V in R^n of a scenario: W, or E W when the scenario has E.
+
+    E W with W a box is the zonotope with generators ``E diag(half-widths)`` (flat when E has
+    fewer columns than rows); a zonotope W is mapped as it is. W is taken as it is when the
+    scenario has no ``E``, when E is the identity, or when W's dimension is not E's number of
+    columns (W already in R^n).
+
+    Parameters
+    ----------
+    scn : Scenario
+
+    Returns
+    -------
+    Polytope or Zonotope
+
+    Raises
+    ------
+    ScenarioError
+        For an E with a W that is neither a box nor a zonotope.
+    """
+    W = scn.W
+    E = getattr(scn, "E", None)  # the disturbance input matrix, when scenarios carry one
+    if E is None or W.dim != np.shape(E)[1] or (np.shape(E)[0] == np.shape(E)[1] and np.allclose(E, np.eye(W.dim))):
+        return W  # no E, or W already given in R^n
+    Wz = W if isinstance(W, Zonotope) else box_as_zonotope(W)
+    if Wz is None:
+        raise ScenarioError("field 'E': chapter 3 maps W through E only for a box or zonotope W")
+    return Wz.linear_map(np.asarray(E, float))
 
 
 def check_stabilisable(A: np.ndarray, B: np.ndarray, tol: float = 1e-9) -> None:
@@ -256,7 +287,8 @@ class SelfTriggeredMinMaxMPC:
         opts = scn.opts if isinstance(scn.opts, MinMaxOptions) else MinMaxOptions.from_mapping(
             scn.options, scn.controller, scn.N, scn.n, scn.m, scn.is_periodic)
         K = None if isinstance(opts.K, str) and opts.K == "lqr" else opts.K
-        ctrl = cls.from_data(scn.A, scn.B, scn.Q, scn.R, scn.X, scn.U, scn.W, scn.N, K, opts.settings)
+        ctrl = cls.from_data(scn.A, scn.B, scn.Q, scn.R, scn.X, scn.U, disturbance_set(scn), scn.N, K,
+                             opts.settings)
         x0 = np.asarray(scn.x0, float)
         ctrl.x0_feasible_horizons = ctrl.feasible_horizons(x0)
         if not ctrl.x0_feasible_horizons:
@@ -264,7 +296,7 @@ class SelfTriggeredMinMaxMPC:
             if not any(ctrl._some_state_feasible(H) for H in opts.settings.horizons):
                 raise ScenarioError(f"field 'W': too large for X: the tightened constraints of P_N^H are empty "
                                     f"for every H in {list(opts.settings.horizons)} (disturbance half-widths "
-                                    f"{np.round(np.asarray(scn.W.support(np.eye(scn.n)), float), 6).tolist()})")
+                                    f"{np.round(np.asarray(ctrl.V.support(np.eye(scn.n)), float), 6).tolist()})")
             raise ScenarioError(f"field 'x0': {np.round(x0, 6).tolist()} is outside the feasible region: "
                                 f"P_N^H is infeasible for every H in {list(opts.settings.horizons)}")
         return ctrl

@@ -339,3 +339,17 @@ def test_worst_case_option_is_parsed_once_and_checked():
         MinMaxOptions.from_mapping({"worst_case": "sampled"}, "ch3-self", 5, 2, 1, False)
     with pytest.raises(ScenarioError, match="options.max_vertex_sequences"):
         MinMaxSettings(max_vertex_sequences=1.5)
+
+
+def test_a_box_w_through_e_is_the_zonotope_with_generators_e_diag_half_widths():
+    from types import SimpleNamespace
+
+    from controller.minmax import disturbance_set
+    from controller.polytope import Zonotope
+
+    E = np.array([[1.0], [0.5]])
+    Vz = disturbance_set(SimpleNamespace(W=Polytope.box([-0.1], [0.3]), E=E))
+    assert isinstance(Vz, Zonotope)
+    np.testing.assert_allclose(Vz.G, [[0.2], [0.1]])
+    np.testing.assert_allclose(Vz.c, [0.1, 0.05])
+    assert disturbance_set(SimpleNamespace(W=V)) is V
