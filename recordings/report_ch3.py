@@ -140,7 +140,10 @@ def _comparison_controllers(ctrl):
     from controller.tube_self import TubeSelfTriggeredMPC
 
     shared = (ctrl.A, ctrl.B, ctrl.Q, ctrl.R, ctrl.X, ctrl.U, ctrl.V, ctrl.N, ctrl.K, ctrl.P, ctrl.sigma, ctrl.Xf)
-    mm = ctrl if ctrl.settings.worst_case else SelfTriggeredMinMaxMPC(*shared, replace(ctrl.settings, worst_case=True))
+    # only its constraint tables are used here, so the exact route's size limit does not apply
+    mm = ctrl if ctrl.settings.worst_case else SelfTriggeredMinMaxMPC(
+        *shared, replace(ctrl.settings, worst_case=True,
+                         max_vertex_sequences=max(ctrl.settings.max_vertex_sequences, ctrl.vertex_sequences)))
     tube = ctrl if isinstance(ctrl, TubeSelfTriggeredMPC) else TubeSelfTriggeredMPC(*shared, ctrl.settings)
     return mm, tube
 
