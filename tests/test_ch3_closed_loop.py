@@ -107,5 +107,7 @@ def test_excess_rule_variant_samples_less_near_the_origin_and_keeps_constraints(
     """Ours: H* by value_H(x) - value_H(0) discounts the pure-disturbance level of each H."""
     scn = builtin("ch3-self").replace(x0=np.array([0.3, -0.2]), disturbance="vertices")
     r = summarize(scn, simulate(scn, seed=0, steps=100, controller=_like(design, beta=5.0, h_rule="excess")), 0)
-    assert r["avg_sampling_period"] > 4.0
+    # measured: 5.0 (H* = N = 5 at every decision) on seeds 0-5 and in docs/chapter3.md's
+    # table (5.0000 +- 0.0000 at beta = 5): the rule takes the longest horizon near the origin
+    assert r["avg_sampling_period"] == 5.0
     assert r["constraint_violations"] == 0 and r["infeasible_solves"] == 0

@@ -24,7 +24,9 @@ def test_no_constraint_violation_over_seeds(ch2_scenario, ch2_design, law, mode)
 def test_event_trigger_samples_less_than_periodic_on_the_same_disturbance(ch2_scenario, ch2_design):
     ev = InterpolationMPC(ch2_design, "event")
     s = summarize(ch2_scenario, simulate(ch2_scenario, seed=0, controller=ev), 0, ev)
-    assert s["avg_sampling_period"] > 1.05
+    # README Table 2.1: over seeds 0-9 (1000 steps) the average period spans [1.2255, 1.3004];
+    # a change that moves seed 0 out of that spread changed the trigger rule, not the noise
+    assert 1.2255 <= s["avg_sampling_period"] <= 1.3004
     assert s["trigger_times"][0] == 0 and s["solves"] == len(s["trigger_times"])
     # at most N steps between triggers (T_N = empty set)
     assert max(s["inter_event_times"]) <= ch2_design.N

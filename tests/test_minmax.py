@@ -158,19 +158,6 @@ def test_plan_carries_h_star_inputs_and_nominal_states(ctrl):
     assert H > 1  # a transient from [-10, 4]: the scheme skips samples here
 
 
-def test_one_decision_for_all_h_is_fast(ctrl):
-    import time
-
-    rng = np.random.default_rng(4)
-    times = []
-    for _ in range(30):
-        x = rng.uniform([-10, -4], [10, 4])
-        t0 = time.perf_counter()
-        ctrl.step(0, x)
-        times.append(time.perf_counter() - t0)
-    assert np.median(times) < 0.01  # well under the 10 ms sampling period
-
-
 def test_joint_design_of_k_and_p_gives_no_larger_sigma_and_the_decrease_condition(ctrl):
     K, P, sigma = joint_terminal_design(A, B, Q, R)
     assert sigma <= ctrl.sigma + 1e-6

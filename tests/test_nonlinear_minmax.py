@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controller.chen_allgower import chen_allgower_step
+from controller.chen_allgower import MU_STREAM, chen_allgower_step
 from controller.registry import build_controller
 from controller.scenario import builtin
 from plant.chen_allgower import ChenAllgowerPlant, chen_allgower_scenario
@@ -46,9 +46,17 @@ def test_vertex_law_draws_only_the_interval_ends():
 
 
 def test_simulation_reseeds_mu_with_the_run_seed():
+    """Route: the mu stream of a seed drawn with numpy's generator directly (module docstring of
+    plant/chen_allgower.py: one uniform per step from SeedSequence([seed, MU_STREAM]))."""
     scn = builtin("ch3-nonlinear-periodic")
-    plant = make_plant(scn)
-    assert isinstance(plant, ChenAllgowerPlant)
+    lo, hi = 0.5 - 0.05, 0.5 + 0.05
+    for seed in (0, 3):
+        plant = make_plant(scn, seed)
+        assert isinstance(plant, ChenAllgowerPlant)
+        for _ in range(20):
+            plant.step(np.zeros(1), np.zeros(2))
+        rng = np.random.default_rng(np.random.SeedSequence([seed, MU_STREAM]))
+        np.testing.assert_allclose(plant.mu_history, lo + rng.uniform(size=20) * (hi - lo), rtol=0, atol=1e-15)
     assert scn.plant == "chen-allgower" and scn.to_dict()["plant"] == "chen-allgower"
 
 
