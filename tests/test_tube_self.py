@@ -21,14 +21,19 @@ def pair():
     return mm, tube
 
 
-def test_tube_uses_the_same_exact_tightening_as_min_max(pair):
+def test_plumbing_tube_and_min_max_are_built_on_the_same_constraint_tables(pair):
+    """Plumbing, not an oracle: both classes build their tables with the same constructor.
+    The tables themselves are checked by brute force in tests/test_minmax.py and the tube's
+    region from its own definition in tests/test_tube_baseline_oracle.py."""
     mm, tube = pair
     for H in range(1, mm.N + 1):
         np.testing.assert_allclose(tube.tables[H].bc, mm.tables[H].bc)
         np.testing.assert_allclose(tube.tables[H].Ac, mm.tables[H].Ac)
 
 
-def test_feasible_sets_of_min_max_and_tube_coincide_for_the_same_k_and_xf(pair):
+def test_plumbing_feasible_sets_of_min_max_and_tube_coincide_for_the_same_k_and_xf(pair):
+    """Plumbing (same tables, so the same sets; SPEC records that they coincide): the oracle of
+    the tube's region is tests/test_tube_baseline_oracle.py."""
     mm, tube = pair
     for H in (1, 3, 5):
         a, b = mm.feasible_set(H, directions=90), tube.feasible_set(H, directions=90)
