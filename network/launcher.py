@@ -5,8 +5,16 @@ Topology: peer-to-peer on loopback, no router. Every session listens on its own 
 recorder, shim, controller, plant (a full mesh, so no message takes two hops); multicast and
 gossip scouting are off (:mod:`network.session`).
 
+Paths (the scenario file, ``out``, a ``FILE.py`` controller factory) are the caller's: they are
+made absolute against the launcher's working directory before any node is started, since the
+nodes run in another directory.
+
 Start: each node declares its subscribers, waits for its four peers, says ``ready``; when all
-four are ready the launcher tells the plant ``go``.
+four are ready the launcher tells the plant ``go``. The controller designs itself before it
+says ready, which for a user's system can take minutes: the others wait (no idle watchdog
+applies before the run begins, :mod:`network.nodes.startup`), each node says what it is doing
+on ``control/status``, the launcher shows it on a terminal (``controller designing ... 12 s``)
+and, after ``startup_s``, fails naming the node that is not ready and what it was doing.
 
 Ordered shutdown (tested): the plant finishes its steps, publishes its last telemetry and its
 report; the launcher then sends ``stop`` to the controller and the shim, which publish their
@@ -23,6 +31,7 @@ naming the node.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import queue
@@ -38,7 +47,8 @@ from controller.errors import RunError
 from network import messages as wire
 from network.keys import Keys, check_run_id
 from network.messages import MessageError
-from network.nodes.runtime import resolve_run
+from network.nodes.runtime import caller_factory, caller_path, caller_scenario, resolve_run
+from network.nodes.startup import startup_progress
 from network.session import free_port, open_session, tcp
 from recordings.analysis import recorded_summary
 from recordings.mcap_io import read_recording
@@ -62,14 +72,16 @@ class RunConfig:
     Parameters
     ----------
     scenario : str
-        Built-in name or TOML path (each node loads it itself).
+        Built-in name or TOML path (each node loads it itself), relative to the caller's
+        working directory.
     seed, steps : int or None
         Overrides of the scenario's.
     run_id : str or None
         Default ``<scenario name>-s<seed>``: the same scenario and seed give the same key space
         and hence the same recording.
     out : str
-        Directory of the recording ``<out>/<run_id>.mcap``.
+        Directory of the recording ``<out>/<run_id>.mcap`` (relative: to the caller's working
+        directory).
     network : dict
         Merged over the scenario's ``[network]`` table (delay_ms, jitter_ms, loss, ...).
     realtime : bool
@@ -78,11 +90,17 @@ class RunConfig:
     controller_factory : str or None
         ``MODULE:CALLABLE`` / ``FILE.py:CALLABLE`` (tests, plug-ins); default the scenario's.
     watchdog_s : float
-        No progress for this long = a hung node.
+        Once the run has begun: no progress for this long = a hung node.
     startup_s : float
-        Time allowed for all nodes to become ready (the controller designs itself first).
+        Time allowed for all nodes to become ready (the controller designs itself first);
+        ``ncs run --startup-timeout-s``.
+    idle_timeout_s : float or None
+        The nodes' own idle watchdog once the run has begun (``--idle-timeout-s`` of each
+        node); default ``max(30, watchdog_s + 10)``.
     progress : bool
-        A progress bar on stderr.
+        Progress on stderr: the start-up (``controller designing ... 12 s``), then a bar.
+    node_args : dict
+        Extra command-line flags per node (tests: fault injection).
     """
 
     scenario: str
@@ -95,7 +113,8 @@ class RunConfig:
     period_ms: float | None = None
     controller_factory: str | None = None
     watchdog_s: float = 20.0
-    startup_s: float = 120.0
+    startup_s: float = 600.0
+    idle_timeout_s: float | None = None
     progress: bool = False
     node_args: dict = field(default_factory=dict)  # extra CLI flags per node (tests: fault injection)
 
@@ -108,14 +127,26 @@ class _Args:
         self.network_json = json.dumps(cfg.network)
 
 
+# start-up phases that wait on something else: a node in any other phase (designing) is the slow one
+_IDLE_PHASES = ("starting", None, "waiting for peers")
+STARTUP_MARGIN_S = 15.0  # the nodes' own start-up limit is later: the launcher's names the slow node
+
+
+def caller_config(cfg: RunConfig) -> RunConfig:
+    """``cfg`` with its paths made absolute against the caller's working directory."""
+    return dataclasses.replace(cfg, scenario=caller_scenario(cfg.scenario), out=caller_path(cfg.out),
+                               controller_factory=caller_factory(cfg.controller_factory))
+
+
 def _node_cmd(name: str, cfg: RunConfig, run_id: str, seed: int, steps: int, ports: dict, recording: Path) -> list[str]:
     names = ("launcher", *ORDER)
     earlier = names[: names.index(name)]
+    idle = cfg.idle_timeout_s if cfg.idle_timeout_s is not None else max(30.0, cfg.watchdog_s + 10.0)
     cmd = [sys.executable, "-m", "network.nodes", name, "--run-id", run_id, "--scenario", cfg.scenario,
            "--seed", str(seed), "--steps", str(steps), "--network-json", json.dumps(cfg.network),
            "--listen", tcp(ports[name]), "--peers", str(len(names) - 1),
-           "--idle-timeout-s", str(max(30.0, cfg.watchdog_s + 10.0)),
-           "--recording", str(recording)]
+           "--idle-timeout-s", str(idle), "--startup-timeout-s", str(cfg.startup_s + STARTUP_MARGIN_S),
+           "--parent-pid", str(os.getpid()), "--recording", str(recording)]
     for other in earlier:
         cmd += ["--connect", tcp(ports[other])]
     if cfg.realtime:
@@ -146,8 +177,10 @@ def run(cfg: RunConfig) -> dict:
     SessionError
         The launcher's own session cannot open (exit status 2).
     RunFailed
-        A node died or hung (exit status 1); the recording is readable up to the failure.
+        A node died, hung or was not ready within ``cfg.startup_s`` (exit status 1); the
+        recording is readable up to the failure.
     """
+    cfg = caller_config(cfg)
     scn, seed, steps = resolve_run(_Args(cfg))
     run_id = check_run_id(cfg.run_id or f"{scn.name}-s{seed}")
     keys = Keys(run_id)
@@ -157,7 +190,8 @@ def run(cfg: RunConfig) -> dict:
     session = open_session([tcp(ports["launcher"])], [])
     q: queue.Queue = queue.Queue()
     subs = [session.declare_subscriber(k, lambda s: q.put((str(s.key_expr), s.payload.to_bytes())))
-            for k in (keys.root + "/control/ready", keys.root + "/*/report", keys.telemetry)]
+            for k in (keys.root + "/control/ready", keys.root + "/control/status", keys.root + "/*/report",
+                      keys.telemetry)]
     # the link hops only to know who holds an outstanding transmission when a run hangs:
     # counted in the callback, never parsed (plans are several KB)
     hop_counts = {"tx_up": 0, "rx_up": 0, "drop_up": 0, "tx_down": 0, "rx_down": 0, "drop_down": 0}
@@ -184,7 +218,7 @@ def run(cfg: RunConfig) -> dict:
                                            cwd=Path(__file__).resolve().parent.parent)
             err.close()
         state = _Monitor(keys, procs, logdir, recording, hop_counts)
-        state.wait_ready(q, cfg.startup_s)
+        state.wait_ready(q, cfg.startup_s, cfg.progress)
         if cfg.progress:
             from tqdm import tqdm
 
@@ -226,6 +260,7 @@ class _Monitor:
     def __init__(self, keys: Keys, procs: dict, logdir: Path, recording: Path, hops: dict) -> None:
         self.keys, self.procs, self.logdir, self.recording = keys, procs, logdir, recording
         self.ready: set[str] = set()
+        self.doing: dict[str, str] = {}  # what each node last said it was doing (start-up)
         self.reports: dict[str, dict] = {}
         self.step = 0
         self.hops = hops  # messages seen per hop, counted by the launcher's subscribers
@@ -260,6 +295,8 @@ class _Monitor:
             return
         if rel == "control/ready":
             self.ready.add(str(msg.get("node")))
+        elif rel == "control/status":
+            self.doing[str(msg.get("node"))] = str(msg.get("data", {}).get("doing", ""))
         elif rel.endswith("/report"):
             self.reports[str(msg.get("node"))] = msg.get("data", {})
         elif rel == "plant/telemetry":
@@ -279,22 +316,45 @@ class _Monitor:
             return "shim"
         return "plant"
 
-    def wait_ready(self, q: queue.Queue, timeout_s: float) -> None:
-        deadline = time.monotonic() + timeout_s
-        while not set(ORDER) <= self.ready:
-            try:
-                self._take(*q.get(timeout=0.05), None)
-            except queue.Empty:
-                pass
-            for name, p in self.procs.items():
-                code = p.poll()
-                if code is not None:
-                    detail = _last_line(self.logdir / f"{name}.err")
-                    raise RunFailed(f"{name} exited during start-up (exit status {code})"
-                                    + (f": {detail}" if detail else ""), name, None)
-            if time.monotonic() > deadline:
-                missing = sorted(set(ORDER) - self.ready)
-                raise RunFailed(f"{', '.join(missing)} not ready after {timeout_s:g} s", missing[0], None)
+    def pending(self) -> dict[str, str | None]:
+        """The nodes not ready yet, in start order, and what each last said it was doing."""
+        return {n: self.doing.get(n) for n in ORDER if n not in self.ready}
+
+    def wait_ready(self, q: queue.Queue, timeout_s: float, progress: bool = False) -> None:
+        """Until every node is ready; progress on stderr if asked; :class:`RunFailed` on time-out.
+
+        The time-out names the nodes not ready and what they last said they were doing (the
+        slow one first: a node doing something before one merely waiting for its peers).
+        """
+        t0 = time.monotonic()
+        shown = 0.0
+        try:
+            while not set(ORDER) <= self.ready:
+                try:
+                    self._take(*q.get(timeout=0.05), None)
+                except queue.Empty:
+                    pass
+                for name, p in self.procs.items():
+                    code = p.poll()
+                    if code is not None:
+                        detail = _last_line(self.logdir / f"{name}.err")
+                        raise RunFailed(f"{name} exited during start-up (exit status {code})"
+                                        + (f": {detail}" if detail else ""), name, None)
+                now = time.monotonic()
+                if now - t0 > timeout_s:
+                    pending = self.pending()
+                    slow = sorted(pending, key=lambda n: _IDLE_PHASES.index(pending[n])
+                                  if pending[n] in _IDLE_PHASES else -1)
+                    what = ", ".join(f"{n} ({pending[n] or 'no word from it'})" for n in slow)
+                    raise RunFailed(f"start-up timed out after {timeout_s:g} s (--startup-timeout-s): "
+                                    f"not ready: {what}", slow[0], None)
+                if progress and now - t0 >= 1.0 and now - shown >= 1.0:
+                    shown = now
+                    print(f"\rncs run: {startup_progress(self.pending(), now - t0)}\x1b[K", end="",
+                          file=sys.stderr, flush=True)
+        finally:
+            if shown:
+                print("\r\x1b[K", end="", file=sys.stderr, flush=True)
 
     def follow(self, q: queue.Queue, session, watchdog_s: float, bar) -> None:
         last = time.monotonic()

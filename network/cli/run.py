@@ -36,7 +36,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     cfg = RunConfig(scenario=args.scenario, seed=args.seed, steps=args.steps, run_id=args.run_id,
                     out=args.out, network=_network_overrides(args), realtime=args.realtime,
                     period_ms=args.period_ms, controller_factory=args.controller_factory,
-                    watchdog_s=args.watchdog_s, progress=not args.json and sys.stderr.isatty())
+                    watchdog_s=args.watchdog_s, startup_s=args.startup_timeout_s,
+                    progress=not args.json and sys.stderr.isatty())
     try:
         summary = run(cfg)
     except (ValueError, SessionError) as exc:
@@ -70,8 +71,10 @@ def _cmd_node(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from network.nodes.startup import STARTUP_TIMEOUT_S
+
     p = sub.add_parser("run", help="co-simulate over Zenoh: plant, controller, shim, recorder as processes")
-    p.add_argument("scenario", help="built-in scenario name or TOML file")
+    p.add_argument("scenario", help="built-in scenario name or TOML file (paths: from the current directory)")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--run-id", default=None, help="default <scenario>-s<seed>")
@@ -91,7 +94,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--network-json", default=None, help="JSON object merged over the scenario's [network]")
     p.add_argument("--realtime", action="store_true", help="run against the wall clock")
     p.add_argument("--period-ms", type=float, default=None, help="real-time step period")
-    p.add_argument("--watchdog-s", type=float, default=20.0, help="no progress for this long = a hung node")
+    p.add_argument("--watchdog-s", type=float, default=20.0,
+                   help="once the run has begun: no progress for this long = a hung node")
+    p.add_argument("--startup-timeout-s", type=float, default=STARTUP_TIMEOUT_S, metavar="S",
+                   help="time for every node to be ready, the controller's design included; "
+                        f"after it the run fails naming the slow node (default {STARTUP_TIMEOUT_S:g})")
     p.add_argument("--controller-factory", default=None, help=argparse.SUPPRESS)
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=_cmd_run)

@@ -24,8 +24,9 @@ from controller.errors import NcsError
 from network.nodes.controller import run_controller
 from network.nodes.plant import run_plant
 from network.nodes.recorder import run_recorder
-from network.nodes.runtime import EXIT_USAGE, add_run_args, resolve_run
+from network.nodes.runtime import EXIT_USAGE, STARTUP, absolute_node_paths, add_run_args, resolve_run, start_status
 from network.nodes.shim import run_shim
+from network.keys import Keys
 from network.session import add_session_args, session_from_args
 
 # -- entry point -----------------------------------------------------------------------------------
@@ -43,13 +44,22 @@ def build_node_parser(parser: argparse.ArgumentParser | None = None) -> argparse
 
 
 def node_main(args: argparse.Namespace) -> int:
-    """Run one node; one-line errors: exit 2 for bad input or endpoints, 1 for a failed run."""
+    """Run one node; one-line errors: exit 2 for bad input or endpoints, 1 for a failed run.
+
+    Paths on the command line are the caller's (relative to its working directory): they are
+    made absolute first. From the session's opening until the node is ready it says what it is
+    doing on ``control/status`` (:mod:`network.nodes.startup`).
+    """
+    absolute_node_paths(args)
+    STARTUP.configure(args.startup_timeout_s, args.parent_pid)
     try:
         resolve_run(args)  # bad scenario or network table: fail before touching the network
+        keys = Keys(args.run_id)
         session = session_from_args(args)
     except (NcsError, ValueError) as exc:
         print(f"ncs node {args.node}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    start_status(session, keys, args.node)
     try:
         return NODE_MAINS[args.node](args, session)
     except NcsError as exc:

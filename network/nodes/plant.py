@@ -66,7 +66,7 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
     if args.start_after:
         # started by hand: begin when the named nodes are up (their subscribers are declared
         # before their liveliness tokens)
-        wait_alive(session, keys, [n for n in args.start_after.split(",") if n], args.idle_timeout_s)
+        wait_alive(session, keys, [n for n in args.start_after.split(",") if n])  # --startup-timeout-s
     else:
         # wait for the launcher's go: every other node has declared its subscribers by then
         while True:

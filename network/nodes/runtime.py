@@ -8,9 +8,14 @@ thin drivers of the pure core on this runtime. Every node:
   trip between two processes, against about 110 us through a Python callback and a queue);
   control messages and drop notices that arrive on other keys are re-put into the inbox with
   ``Locality.SESSION_LOCAL``, so they never go on the wire again and never reach the recording;
-* stops by itself: an idle watchdog closes the session when nothing arrives for
-  ``--idle-timeout-s`` seconds, which makes the blocked ``recv()`` raise (closing is the one
-  safe way to interrupt ``recv()``, ECOSYSTEM.md);
+* starts when the others are up, however long that takes: during start-up (the controller
+  designs itself before it says ready, which can take minutes for a user's system) no idle
+  watchdog applies; the start-up is bounded by ``--startup-timeout-s`` instead (and, for a
+  node started by the launcher, by the launcher being alive), and the node tells what it is
+  doing on ``control/status`` about once a second (:mod:`network.nodes.startup`);
+* stops by itself once the run has begun: an idle watchdog closes the session when nothing
+  arrives for ``--idle-timeout-s`` seconds, which makes the blocked ``recv()`` raise (closing
+  is the one safe way to interrupt ``recv()``, ECOSYSTEM.md);
 * publishes a final ``report`` (its counters) and then waits for the recorder's ``exit``
   before closing, so the report is recorded.
 """
@@ -18,6 +23,7 @@ thin drivers of the pure core on this runtime. Every node:
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib
 import importlib.util
 import json
@@ -33,16 +39,18 @@ import zenoh
 
 from controller.errors import RunError
 from controller.delay import compensation_of
-from controller.scenario import Scenario, load_scenario
+from controller.scenario import BUILTINS, Scenario, load_scenario
 from controller.registry import build_controller
 # the fallback's choices and default live with the [network] table (controller/settings.py);
 from network import messages as wire
 from network.keys import Keys
 from network.messages import MessageError
-from network.session import SessionError, wait_for_peers
+# the start-up (handshake, waits, status) lives in network.nodes.startup; the node programs
+# import it from here with the rest of the runtime
+from network.nodes.startup import (EXIT_FAILED, STARTUP, STARTUP_TIMEOUT_S, announce_ready,  # noqa: F401
+                                   start_status, wait_alive)
 
 TELEMETRY_BATCH = 100
-EXIT_FAILED = 1
 EXIT_USAGE = 2
 
 
@@ -64,7 +72,13 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--peers", type=int, default=0,
                    help="wait until this many zenoh peers are connected before declaring ready")
     p.add_argument("--idle-timeout-s", type=float, default=30.0,
-                   help="give up when nothing arrives for this long (the node never hangs)")
+                   help="once the run has begun: give up when nothing arrives for this long "
+                        "(the node never hangs)")
+    p.add_argument("--startup-timeout-s", type=float, default=STARTUP_TIMEOUT_S,
+                   help="give up when the run has not begun after this long: the controller's "
+                        f"design, the other nodes, the launcher's go (default {STARTUP_TIMEOUT_S:g})")
+    p.add_argument("--parent-pid", type=int, default=None, help=argparse.SUPPRESS)
+    # set by the launcher: during start-up a node whose parent is no longer this PID gives up
     p.add_argument("--controller-factory", default=None,
                    help="MODULE:CALLABLE or FILE.py:CALLABLE building the controller from the scenario "
                         "(default: controller.scenario.build_controller)")
@@ -120,10 +134,57 @@ def resolve_run(args: argparse.Namespace) -> tuple[Scenario, int, int]:
     return scn, seed, steps
 
 
-def load_factory(spec: str | None) -> Callable[[Scenario], Any]:
-    """The controller builder named by ``MODULE:CALLABLE`` or ``FILE.py:CALLABLE``."""
+# -- paths: resolved against the caller's working directory ---------------------------------------
+def caller_path(path: str) -> str:
+    """``path`` made absolute against this process's working directory (the caller's).
+
+    The launcher starts the nodes in another directory, so every path is made absolute
+    before it is handed to a child process; a node started by hand does the same.
+    """
+    return os.path.abspath(os.path.expanduser(path))
+
+
+def caller_scenario(spec: str) -> str:
+    """A scenario argument with a file path made absolute; a built-in name is left as it is.
+
+    A name is a built-in one first, as in :func:`controller.scenario.load_scenario`.
+    """
+    if spec in BUILTINS:
+        return spec
+    return caller_path(spec)
+
+
+def caller_factory(spec: str | None) -> str | None:
+    """``FILE.py:CALLABLE`` with the file made absolute (``MODULE:CALLABLE`` unchanged)."""
     if spec is None:
-        return build_controller
+        return None
+    target, sep, name = spec.rpartition(":")
+    if sep and target.endswith(".py"):
+        return f"{caller_path(target)}:{name}"
+    return spec
+
+
+def absolute_node_paths(args: argparse.Namespace) -> None:
+    """Make the path flags of a node's command line absolute, in place.
+
+    ``--scenario`` (when a file), ``--controller-factory FILE.py:CALLABLE``, ``--out`` and
+    ``--recording``, against the working directory of the caller.
+    """
+    args.scenario = caller_scenario(args.scenario)
+    args.controller_factory = caller_factory(args.controller_factory)
+    args.out = caller_path(args.out)
+    if args.recording:
+        args.recording = caller_path(args.recording)
+
+
+def load_factory(spec: str | None) -> Callable[[Scenario], Any]:
+    """The controller builder named by ``MODULE:CALLABLE`` or ``FILE.py:CALLABLE``.
+
+    The builder returned marks the node's start-up as ``designing`` while it runs
+    (:data:`STARTUP`), which the launcher shows and names if the start-up times out.
+    """
+    if spec is None:
+        return _designing(build_controller)
     target, sep, name = spec.rpartition(":")
     if not sep or not target or not name:
         raise ValueError(f"--controller-factory {spec!r}: expected MODULE:CALLABLE or FILE.py:CALLABLE")
@@ -139,7 +200,19 @@ def load_factory(spec: str | None) -> Callable[[Scenario], Any]:
     factory = getattr(module, name, None)
     if not callable(factory):
         raise ValueError(f"--controller-factory: {target} has no callable {name!r}")
-    return factory
+    return _designing(factory)
+
+
+def _designing(factory: Callable[[Scenario], Any]) -> Callable[[Scenario], Any]:
+    @functools.wraps(factory)
+    def build(scn: Scenario) -> Any:
+        before = STARTUP.phase
+        STARTUP.phase = "designing"
+        try:
+            return factory(scn)
+        finally:
+            STARTUP.phase = before
+    return build
 
 
 def package_versions() -> dict:
@@ -178,8 +251,16 @@ class Inbox:
     node : str
         This node's name (control messages name their target node or ``*``).
     idle_timeout_s : float
+        Once the run has begun: nothing received for this long closes the session. Before,
+        the start-up's limits apply (:data:`STARTUP`), however long the others take to be
+        ready. The run begins with the first message that is not a start-up control message
+        (a measurement, a plan, telemetry; the launcher's ``go``) or with :meth:`touch`.
     side_keys : list of str
         Further keys whose messages are folded into the inbox (e.g. drop notices).
+    fold_control : bool
+        Fold the control messages addressed to this node (or ``*``) into the inbox.
+    capacity : int or None
+        Size of the subscriber's FIFO (None: Zenoh's default).
     """
 
     def __init__(self, session: zenoh.Session, key: str, wake_key: str, keys: Keys, node: str,
@@ -188,7 +269,10 @@ class Inbox:
         self.session, self.wake_key, self.node = session, wake_key, node
         self.idle_timeout_s = idle_timeout_s
         self.last = time.monotonic()
+        self.running = False  # the run has begun: the idle watchdog counts from then on
+        self._startup_ctl = (keys.root + "/control/ready", keys.root + "/control/status")
         self.timed_out = False
+        self.gave_up: str | None = None
         self._stop = False
         if capacity is None:
             self.sub = session.declare_subscriber(key)
@@ -222,35 +306,53 @@ class Inbox:
     def _watchdog(self) -> None:
         while not self._stop:
             time.sleep(0.05)
-            if time.monotonic() - self.last > self.idle_timeout_s and not self._stop:
+            if self._stop:
+                return
+            if not self.running:
+                self.gave_up = STARTUP.given_up()
+                if self.gave_up is not None:
+                    self.session.close()
+                    return
+            elif time.monotonic() - self.last > self.idle_timeout_s:
                 self.timed_out = True
                 self.session.close()
                 return
+
+    def _arrived(self, key: str) -> None:
+        self.last = time.monotonic()
+        if not self.running and key not in self._startup_ctl:
+            self.running = True
+
+    def _closed(self) -> NodeError:
+        if self.gave_up is not None:
+            return NodeError(f"{self.node}: {self.gave_up}; giving up")
+        if self.timed_out:
+            return NodeError(f"{self.node}: nothing received for {self.idle_timeout_s:g} s "
+                             "(a peer died or hung); giving up")
+        return NodeError(f"{self.node}: zenoh session closed")
 
     def recv(self) -> tuple[str, bytes]:
         """(key, payload) of the next message; side messages come with their original key."""
         try:
             sample = self.sub.recv()
         except zenoh.ZError:
-            if self.timed_out:
-                raise NodeError(f"{self.node}: nothing received for {self.idle_timeout_s:g} s "
-                                "(a peer died or hung); giving up") from None
-            raise NodeError(f"{self.node}: zenoh session closed") from None
-        self.last = time.monotonic()
+            raise self._closed() from None
         att = sample.attachment
         key = att.to_bytes().decode() if att is not None else str(sample.key_expr)
+        self._arrived(key)
         return key, sample.payload.to_bytes()
 
     def try_recv(self) -> tuple[str, bytes] | None:
+        """(key, payload) of the next message if one is there, else None (never blocks)."""
         try:
             sample = self.sub.try_recv()
         except zenoh.ZError:
-            raise NodeError(f"{self.node}: zenoh session closed") from None
+            raise self._closed() from None
         if sample is None:
             return None
-        self.last = time.monotonic()
         att = sample.attachment
         key = att.to_bytes().decode() if att is not None else str(sample.key_expr)
+        self._arrived(key)
         return key, sample.payload.to_bytes()
 
     def wake(self, payload: bytes) -> None:
@@ -258,8 +360,12 @@ class Inbox:
         self._local(self.wake_key, payload)
 
     def touch(self) -> None:
-        """Tell the idle watchdog the node is busy (long local work is not a hang)."""
+        """Tell the idle watchdog the node is busy (long local work is not a hang).
+
+        Touching also marks the run as begun (the plant touches at every step).
+        """
         self.last = time.monotonic()
+        self.running = True
 
     def close(self) -> None:
         self._stop = True
@@ -269,41 +375,6 @@ def control_verb(payload: bytes) -> tuple[str, dict]:
     msg = wire.parse(payload)
     data = msg.get("data", {})
     return str(data.get("verb", "")), data
-
-
-_TOKENS: list = []  # liveliness tokens live as long as the node's session
-
-
-def announce_ready(session: zenoh.Session, keys: Keys, node: str, args: argparse.Namespace) -> None:
-    """Say ``ready`` (to the launcher) and hold a liveliness token (for nodes started by hand)."""
-    if args.peers:
-        wait_for_peers(session, args.peers, 10.0, node)
-    _TOKENS.append(session.liveliness().declare_token(f"{keys.root}/alive/{node}"))
-    session.put(keys.control_ready, wire.encode(wire.control(node, verb="ready", pid=os.getpid())))
-
-
-def wait_alive(session: zenoh.Session, keys: Keys, nodes: list[str], timeout_s: float) -> None:
-    """Block until every node in ``nodes`` holds its liveliness token (already or later)."""
-    seen: set[str] = set()
-    cond = threading.Condition()
-
-    def on_token(sample: zenoh.Sample) -> None:
-        if sample.kind == zenoh.SampleKind.PUT:
-            with cond:
-                seen.add(str(sample.key_expr).rsplit("/", 1)[-1])
-                cond.notify_all()
-
-    sub = session.liveliness().declare_subscriber(f"{keys.root}/alive/*", on_token, history=True)
-    deadline = time.monotonic() + timeout_s
-    with cond:
-        while not set(nodes) <= seen:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                missing = ", ".join(sorted(set(nodes) - seen))
-                raise SessionError(f"plant: {missing} not reachable after {timeout_s:g} s "
-                                   "(start them first, or check --connect endpoints and --run-id)")
-            cond.wait(min(left, 0.1))
-    sub.undeclare()
 
 
 def wait_exit(inbox: Inbox, node: str, timeout_s: float = 10.0) -> None:

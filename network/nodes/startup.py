@@ -1,0 +1,209 @@
+"""A node's start-up: what it is doing, the ready handshake, the wait for the others.
+
+From a node process' start until its run begins, no idle watchdog applies (the controller
+designs itself before it says ready, which can take minutes for a user's system); the start-up
+is bounded by ``--startup-timeout-s`` instead and, for a node started by the launcher, by the
+launcher being alive. Meanwhile each node says what it is doing on ``control/status`` about once
+a second, which the launcher shows on its terminal (``controller designing ... 12 s``) and names
+when the start-up times out. Control messages are not recorded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import threading
+import time
+
+import zenoh
+
+from network import messages as wire
+from network.keys import Keys
+from network.messages import MessageError
+from network.session import SessionError, wait_for_peers
+
+EXIT_FAILED = 1
+STARTUP_TIMEOUT_S = 600.0
+PEERS_TIMEOUT_S = 10.0  # --peers: an endpoint check (exit 2 fast), not the start-up wait
+STATUS_PERIOD_S = 1.0
+
+
+class StartUp:
+    """A node's start-up: from the process' start until the run begins.
+
+    One per node process (:data:`STARTUP`). ``phase`` says what the node is doing
+    (``starting``, ``designing``, ``waiting for peers``, ``ready``); the launcher hears it on
+    ``control/status`` (:func:`start_status`), shows it and names it when the start-up times
+    out. Until the run begins no idle watchdog applies: the start-up is bounded by
+    ``timeout_s`` and, when ``parent_pid`` is set (the launcher's PID), by that parent being
+    alive.
+
+    Parameters
+    ----------
+    timeout_s : float
+        ``--startup-timeout-s``.
+    parent_pid : int or None
+        ``--parent-pid`` (set by the launcher).
+    """
+
+    def __init__(self, timeout_s: float = STARTUP_TIMEOUT_S, parent_pid: int | None = None) -> None:
+        self.t0 = time.monotonic()
+        self.timeout_s, self.parent_pid = float(timeout_s), parent_pid
+        self.phase = "starting"
+        self.ready = False
+
+    def configure(self, timeout_s: float, parent_pid: int | None = None) -> None:
+        """Set the limits from the node's command line (the clock keeps running from the start)."""
+        self.timeout_s, self.parent_pid = float(timeout_s), parent_pid
+
+    def elapsed_s(self) -> float:
+        """Seconds since the node process began its start-up."""
+        return time.monotonic() - self.t0
+
+    def remaining_s(self) -> float:
+        """Seconds left before the start-up times out (at least 0)."""
+        return max(0.0, self.timeout_s - self.elapsed_s())
+
+    def given_up(self) -> str | None:
+        """Why the start-up must end now (time-out, launcher gone), or None."""
+        if self.parent_pid is not None and os.getppid() != self.parent_pid:
+            return f"the launcher (PID {self.parent_pid}) is gone during start-up"
+        if self.elapsed_s() > self.timeout_s:
+            return (f"the run did not begin within {self.timeout_s:g} s "
+                    f"(--startup-timeout-s; {self.phase} when it ran out)")
+        return None
+
+
+STARTUP = StartUp()
+
+
+def status_message(node: str) -> bytes:
+    """The ``control/status`` message: what ``node`` is doing and for how long it has."""
+    return wire.encode(wire.control(node, verb="status", doing=STARTUP.phase,
+                                    for_s=round(STARTUP.elapsed_s(), 1), pid=os.getpid()))
+
+
+def start_status(session: zenoh.Session, keys: Keys, node: str) -> threading.Thread:
+    """Until the node is ready: say what it is doing about once a second; end a stuck start-up.
+
+    A node that has not said ready when its start-up gives up (:meth:`StartUp.given_up`)
+    prints one line and exits with :data:`EXIT_FAILED` (its main thread may be deep in a
+    design that cannot be interrupted; it holds nothing that needs closing yet).
+    """
+    def beat() -> None:
+        while not STARTUP.ready:
+            reason = STARTUP.given_up()
+            if reason is not None:
+                print(f"ncs node {node}: error: {reason}", file=sys.stderr, flush=True)
+                os._exit(EXIT_FAILED)
+            try:
+                session.put(keys.root + "/control/status", status_message(node))
+            except zenoh.ZError:
+                return  # the session is closed: the node is ending anyway
+            for _ in range(int(STATUS_PERIOD_S / 0.05)):
+                if STARTUP.ready:
+                    return
+                time.sleep(0.05)
+
+    thread = threading.Thread(target=beat, name=f"{node}-status", daemon=True)
+    thread.start()
+    return thread
+
+
+def startup_progress(pending: dict[str, str | None], elapsed_s: float) -> str:
+    """The launcher's start-up progress line, e.g. ``controller designing ... 12 s``.
+
+    Parameters
+    ----------
+    pending : dict of str to str or None
+        The nodes not ready yet and what each last said it was doing (None: not heard yet).
+    elapsed_s : float
+        Seconds since the start-up began.
+    """
+    what = ", ".join(f"{node} {doing or 'starting'}" for node, doing in pending.items())
+    return f"{what} ... {elapsed_s:.0f} s"
+
+
+_TOKENS: list = []  # liveliness tokens live as long as the node's session
+
+
+def announce_ready(session: zenoh.Session, keys: Keys, node: str, args: argparse.Namespace) -> None:
+    """Say ``ready`` (to the launcher) and hold a liveliness token (for nodes started by hand).
+
+    ``--peers K`` first waits for K connected peers, up to :data:`PEERS_TIMEOUT_S` (a check of
+    the endpoints: the peers' sessions open at their start, before any design).
+    """
+    if args.peers:
+        STARTUP.phase = "waiting for peers"
+        wait_for_peers(session, args.peers, PEERS_TIMEOUT_S, node)
+    _TOKENS.append(session.liveliness().declare_token(f"{keys.root}/alive/{node}"))
+    session.put(keys.control_ready, wire.encode(wire.control(node, verb="ready", pid=os.getpid())))
+    STARTUP.phase, STARTUP.ready = "ready", True
+
+
+def wait_alive(session: zenoh.Session, keys: Keys, nodes: list[str], timeout_s: float | None = None,
+               node: str = "plant") -> None:
+    """Block until every node in ``nodes`` holds its liveliness token (already or later).
+
+    Parameters
+    ----------
+    session : zenoh.Session
+    keys : Keys
+    nodes : list of str
+        The nodes to wait for (``--start-after``).
+    timeout_s : float or None
+        Default: what is left of the start-up time-out (``--startup-timeout-s``), since the
+        controller says it is alive only once it has designed itself.
+    node : str
+        The waiting node, for the messages.
+
+    Raises
+    ------
+    SessionError
+        A node not up in time; the message says what it was doing when last heard of
+        (its ``control/status``), or that it was never heard of.
+    """
+    limit_s = STARTUP.timeout_s if timeout_s is None else timeout_s  # as the user set it
+    timeout_s = STARTUP.remaining_s() if timeout_s is None else timeout_s
+    seen: set[str] = set()
+    doing: dict[str, str] = {}
+    cond = threading.Condition()
+
+    def on_token(sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            with cond:
+                seen.add(str(sample.key_expr).rsplit("/", 1)[-1])
+                cond.notify_all()
+
+    def on_status(sample: zenoh.Sample) -> None:
+        try:
+            msg = wire.parse(sample.payload.to_bytes())
+        except MessageError:
+            return
+        doing[str(msg.get("node"))] = str(msg.get("data", {}).get("doing", ""))
+
+    sub = session.liveliness().declare_subscriber(f"{keys.root}/alive/*", on_token, history=True)
+    sub_status = session.declare_subscriber(keys.root + "/control/status", on_status)
+    t0 = time.monotonic()
+    deadline = t0 + timeout_s
+    show = sys.stderr.isatty()
+    shown = 0.0
+    with cond:
+        while not set(nodes) <= seen:
+            now = time.monotonic()
+            missing = sorted(set(nodes) - seen)
+            if now >= deadline:
+                what = ", ".join(f"{n} ({doing[n]})" if n in doing else f"{n} (never heard of)" for n in missing)
+                raise SessionError(f"{node}: {what} not up after {limit_s:g} s "
+                                   "(--startup-timeout-s; start them first, or check --connect endpoints "
+                                   "and --run-id)")
+            if show and now - shown >= 1.0 and now - t0 >= 1.0:
+                shown = now
+                line = startup_progress({n: doing.get(n) for n in missing}, now - t0)
+                print(f"\r{node}: waiting for {line}\x1b[K", end="", file=sys.stderr, flush=True)
+            cond.wait(min(deadline - now, 0.1))
+    if show and shown:
+        print("\r\x1b[K", end="", file=sys.stderr, flush=True)
+    sub_status.undeclare()
+    sub.undeclare()

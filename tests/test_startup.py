@@ -1,0 +1,148 @@
+"""Start-up of ``ncs run`` and ``ncs node``: the caller's paths, a slow design, the time-out.
+
+The slow designs are controller factories of this module, loaded by the controller process
+through ``--controller-factory FILE.py:CALLABLE``: one sleeps longer than the nodes' idle
+timeout and then builds the scenario's own controller (so ``ncs verify`` re-drives it), one
+never finishes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from controller.registry import build_controller
+from network.launcher import RunConfig, run
+from network.nodes.runtime import absolute_node_paths, caller_factory, caller_scenario
+from network.nodes.startup import startup_progress
+
+HERE = Path(__file__).resolve()
+REPO = HERE.parent.parent
+SLOW_DESIGN_S = 4.0  # longer than the idle timeout of the test below
+
+
+def slow_thesis_design(scn):
+    """The scenario's controller, after a design that takes :data:`SLOW_DESIGN_S` longer."""
+    time.sleep(SLOW_DESIGN_S)
+    return build_controller(scn)
+
+
+def endless_design(scn):
+    """A design that does not end within any test's start-up time-out."""
+    time.sleep(300.0)
+    raise AssertionError("the start-up time-out should have ended this process")
+
+
+def _env() -> dict:
+    # the child processes import this worktree's code whatever their working directory
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+
+
+def _ncs(*args: str, cwd: Path, timeout: float) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "network.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=cwd, env=_env())
+
+
+# -- fast: the pieces --------------------------------------------------------------------------------
+def test_the_progress_line_names_what_the_slow_node_is_doing_and_for_how_long():
+    assert startup_progress({"controller": "designing"}, 12.4) == "controller designing ... 12 s"
+    assert startup_progress({"controller": "designing", "plant": None}, 3.0) == \
+        "controller designing, plant starting ... 3 s"
+
+
+def test_a_relative_scenario_file_is_made_absolute_and_a_built_in_name_is_kept(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert caller_scenario("ch2-event") == "ch2-event"
+    assert caller_scenario("my.toml") == str(tmp_path / "my.toml")
+    assert caller_scenario("sub/../my.toml") == str(tmp_path / "my.toml")
+
+
+def test_a_file_controller_factory_is_made_absolute_and_a_module_one_is_kept(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert caller_factory("f.py:make") == f"{tmp_path / 'f.py'}:make"
+    assert caller_factory("package.module:make") == "package.module:make"
+    assert caller_factory(None) is None
+
+
+def test_a_node_started_by_hand_makes_its_path_flags_absolute(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    args = argparse.Namespace(scenario="my.toml", controller_factory="f.py:make", out="runs",
+                              recording="r/x.mcap")
+    absolute_node_paths(args)
+    assert (args.scenario, args.controller_factory, args.out, args.recording) == (
+        str(tmp_path / "my.toml"), f"{tmp_path / 'f.py'}:make", str(tmp_path / "runs"),
+        str(tmp_path / "r" / "x.mcap"))
+
+
+# -- slow: real processes ----------------------------------------------------------------------------
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_a_run_from_another_directory_with_relative_paths_lands_where_the_caller_expects(tmp_path):
+    (tmp_path / "my.toml").write_text('base = "ch2-event"\nname = "mine"\nx0 = [-10, 4]\nsteps = 30\n')
+    factory = f"{os.path.relpath(HERE.parent / 'test_run_multiprocess.py', tmp_path)}:fixed_gain"
+    out = _ncs("run", "my.toml", "--out", "out", "--controller-factory", factory, "--json",
+               cwd=tmp_path, timeout=100)
+    assert out.returncode == 0, out.stderr
+    assert (tmp_path / "out" / "mine-s0.mcap").is_file()
+    assert not (REPO / "out").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(150)
+def test_a_design_slower_than_the_idle_timeout_completes_and_verifies(tmp_path):
+    got = run(RunConfig(scenario="ch2-event", steps=60, out=str(tmp_path), watchdog_s=10.0,
+                        controller_factory=f"{HERE}:slow_thesis_design", idle_timeout_s=SLOW_DESIGN_S / 2))
+    assert got["steps"] == 60 and got["recording_complete"]
+    verify = _ncs("verify", got["recording"], cwd=tmp_path, timeout=100)
+    assert verify.returncode == 0, verify.stdout + verify.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_a_start_up_timeout_shorter_than_the_design_fails_in_one_line_naming_the_controller(tmp_path):
+    # 20 s: on two loaded cores a node's imports alone took 10 s, and the line must say "designing"
+    out = _ncs("run", "ch2-event", "--steps", "20", "--out", "runs", "--startup-timeout-s", "20",
+               "--controller-factory", f"{HERE}:endless_design", cwd=tmp_path, timeout=100)
+    assert out.returncode == 1, out.stderr
+    assert out.stderr.count("\n") == 1, out.stderr
+    assert "start-up timed out after 20 s" in out.stderr and "not ready: controller (designing)" in out.stderr
+    assert "node logs kept in" in out.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(60)
+def test_a_node_started_by_hand_waits_past_its_idle_timeout_and_gives_up_at_the_start_up_timeout(tmp_path):
+    t0 = time.monotonic()
+    out = _ncs("node", "shim", "--run-id", "alone", "--scenario", "ch2-event", "--idle-timeout-s", "1",
+               "--startup-timeout-s", "5", cwd=tmp_path, timeout=50)
+    waited = time.monotonic() - t0
+    assert out.returncode == 1 and out.stderr.count("\n") == 1, out.stderr
+    assert "did not begin within 5 s" in out.stderr
+    assert waited >= 5.0
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(60)
+def test_a_controller_started_by_hand_that_designs_past_the_start_up_timeout_says_so(tmp_path):
+    out = _ncs("node", "controller", "--run-id", "alone", "--scenario", "ch2-event",
+               "--controller-factory", f"{HERE}:endless_design", "--startup-timeout-s", "15",
+               cwd=tmp_path, timeout=50)
+    assert out.returncode == 1 and out.stderr.count("\n") == 1, out.stderr
+    assert "did not begin within 15 s" in out.stderr and "designing when it ran out" in out.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(60)
+def test_a_plant_started_by_hand_waits_for_the_others_up_to_the_start_up_timeout(tmp_path):
+    t0 = time.monotonic()
+    out = _ncs("node", "plant", "--run-id", "alone", "--scenario", "ch2-event", "--idle-timeout-s", "1",
+               "--start-after", "controller", "--startup-timeout-s", "12", cwd=tmp_path, timeout=50)
+    assert out.returncode != 0 and out.stderr.count("\n") == 1, out.stderr
+    assert "controller (never heard of) not up after 12 s" in out.stderr
+    assert time.monotonic() - t0 >= 12.0
