@@ -146,3 +146,45 @@ def test_a_plant_started_by_hand_waits_for_the_others_up_to_the_start_up_timeout
     assert out.returncode != 0 and out.stderr.count("\n") == 1, out.stderr
     assert "controller (never heard of) not up after 12 s" in out.stderr
     assert time.monotonic() - t0 >= 12.0
+
+
+def _group(pgid: int) -> list[int]:
+    """Live (not zombie) processes of process group ``pgid``, from /proc."""
+    pids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            pids.append(int(stat.parent.name))
+    return pids
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc")
+def test_nodes_waiting_for_a_design_end_when_their_launcher_is_gone(tmp_path):
+    launcher = subprocess.Popen([sys.executable, "-m", "network.cli", "run", "ch2-event", "--out", "runs",
+                                 "--controller-factory", f"{HERE}:endless_design"],
+                                cwd=tmp_path, env=_env(), start_new_session=True,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    nodes: list[int] = []
+    try:
+        deadline = time.monotonic() + 60
+        while len(nodes) < 4 and time.monotonic() < deadline:
+            nodes = [pid for pid in _group(launcher.pid) if pid != launcher.pid]
+            time.sleep(0.2)
+        assert len(nodes) == 4
+        time.sleep(3.0)
+        launcher.kill()
+        launcher.wait(timeout=10)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and set(_group(launcher.pid)) & set(nodes):
+            time.sleep(0.2)
+        assert not set(_group(launcher.pid)) & set(nodes)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+        for pid in set(_group(launcher.pid)) & set(nodes):
+            os.kill(pid, 9)

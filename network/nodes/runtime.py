@@ -206,12 +206,8 @@ def load_factory(spec: str | None) -> Callable[[Scenario], Any]:
 def _designing(factory: Callable[[Scenario], Any]) -> Callable[[Scenario], Any]:
     @functools.wraps(factory)
     def build(scn: Scenario) -> Any:
-        before = STARTUP.phase
-        STARTUP.phase = "designing"
-        try:
+        with STARTUP.doing("designing"):
             return factory(scn)
-        finally:
-            STARTUP.phase = before
     return build
 
 

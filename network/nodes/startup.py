@@ -11,10 +11,12 @@ when the start-up times out. Control messages are not recorded.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import threading
 import time
+from typing import Iterator
 
 import zenoh
 
@@ -56,6 +58,15 @@ class StartUp:
     def configure(self, timeout_s: float, parent_pid: int | None = None) -> None:
         """Set the limits from the node's command line (the clock keeps running from the start)."""
         self.timeout_s, self.parent_pid = float(timeout_s), parent_pid
+
+    @contextlib.contextmanager
+    def doing(self, phase: str) -> Iterator[None]:
+        """Say ``phase`` (e.g. ``designing``) while the block runs, then what was said before."""
+        before, self.phase = self.phase, phase
+        try:
+            yield
+        finally:
+            self.phase = before
 
     def elapsed_s(self) -> float:
         """Seconds since the node process began its start-up."""
