@@ -350,8 +350,9 @@ class _Monitor:
                                     f"not ready: {what}", slow[0], None)
                 if progress and now - t0 >= 1.0 and now - shown >= 1.0:
                     shown = now
-                    print(f"\rncs run: {startup_progress(self.pending(), now - t0)}\x1b[K", end="",
-                          file=sys.stderr, flush=True)
+                    line = f"ncs run: {startup_progress(self.pending(), now - t0)}"
+                    width = shutil.get_terminal_size().columns - 1  # one line, or \r cannot redraw it
+                    print(f"\r{line[:width]}\x1b[K", end="", file=sys.stderr, flush=True)
         finally:
             if shown:
                 print("\r\x1b[K", end="", file=sys.stderr, flush=True)

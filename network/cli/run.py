@@ -33,6 +33,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from network.launcher import RunConfig, RunFailed, run
     from network.session import SessionError
 
+    if not args.startup_timeout_s > 0:
+        raise UsageError(f"--startup-timeout-s: must be > 0, got {args.startup_timeout_s:g}")
     cfg = RunConfig(scenario=args.scenario, seed=args.seed, steps=args.steps, run_id=args.run_id,
                     out=args.out, network=_network_overrides(args), realtime=args.realtime,
                     period_ms=args.period_ms, controller_factory=args.controller_factory,

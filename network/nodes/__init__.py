@@ -53,6 +53,8 @@ def node_main(args: argparse.Namespace) -> int:
     absolute_node_paths(args)
     STARTUP.configure(args.startup_timeout_s, args.parent_pid)
     try:
+        if not args.startup_timeout_s > 0:
+            raise ValueError(f"--startup-timeout-s: must be > 0, got {args.startup_timeout_s:g}")
         resolve_run(args)  # bad scenario or network table: fail before touching the network
         keys = Keys(args.run_id)
         session = session_from_args(args)
