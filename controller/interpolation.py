@@ -7,8 +7,9 @@ directions of the trigger sets (2.17).
 Online (:class:`InterpolationMPC`, this module): the QP (2.13) in the v interpolation weights
 Lambda, assembled per state from a template built once per scenario (:class:`QPTemplate`) and
 solved by DAQP, a dense dual active-set solver (exact up to round-off, no state between
-solves); OSQP is selectable (``options.qp_solver = "osqp"``) for comparison. Then the plan
-with its trigger half-spaces.
+solves); OSQP is selectable (``options.qp_solver = "osqp"``) for comparison. Then the plan:
+an event plan carries λ* and the design's trigger tables (:mod:`controller.trigger_sets`),
+from which the plant rebuilds its threshold sets.
 
 Readings chosen where the thesis is ambiguous (SPEC, "What we know from working the
 example"):
@@ -57,6 +58,7 @@ from controller.interpolation_design import Design, design
 from controller.plan import TRIGGER_EVENT, TRIGGER_SCHEDULED, Decision, Plan
 from controller.protocols import refuse_u_ahead
 from controller.scenario import CH2_FAMILIES, Scenario
+from controller.trigger_sets import TriggerTables
 
 
 @dataclass(frozen=True)
@@ -167,7 +169,6 @@ class InterpolationMPC:
         self._template = QPTemplate(d)
         self._Phi_pow = np.array([[np.linalg.matrix_power(P, j) for j in range(d.N + 1)] for P in d.Phi_p])
         self._KPhi_pow = np.array([[d.K[p] @ self._Phi_pow[p, j] for j in range(d.N)] for p in range(d.v + 1)])
-        self._trigger_G: dict[tuple[int, ...], tuple[np.ndarray, ...]] = {}
         rows = self._template.rows
         self._rows = rows
         # Dense sparsity patterns kept fixed, so per-solve updates change values only.
@@ -257,23 +258,33 @@ class InterpolationMPC:
         val = float(0.5 * lam @ qp.H @ lam + qp.q @ lam + qp.c)
         return "optimal", lam, val, int(res.info.iter)
 
+    def trigger_tables(self) -> TriggerTables | None:
+        """The design's trigger tables (2.17), sent to the plant once; None for the periodic mode.
+
+        Returns
+        -------
+        TriggerTables or None
+        """
+        return self.design.trigger if self.mode == "event" else None
+
     def trigger_halfspaces(self, lam: np.ndarray) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]]:
-        """(2.17) as half-spaces G_i e <= g_i on the deviation e, for i = 1..N-1.
+        """(2.17) as half-spaces G_i e <= g_i on the deviation e, for i = 1..N-1 (facet route).
 
         Rows: ``N_i A e <= Σ_p λ_p h_{Φ_p F^p_i}(N_i)`` (x-block), then for each p >= 1 with
         λ_p > 0 the p-block rows ``N^p_i A e <= h_{Φ_p F^p_i}(N^p_i)``; a p with λ_p = 0 has a
-        vacuous block (0 ∈ 0·T) and contributes no rows.
+        vacuous block (0 ∈ 0·T) and contributes no rows. Rebuilt from the trigger tables
+        (:meth:`controller.trigger_sets.TriggerSets.halfspaces`), as the plant rebuilds them.
+
+        Parameters
+        ----------
+        lam : ndarray, shape (v,)
+
+        Returns
+        -------
+        tuple
+            ``(G, g)``.
         """
-        d = self.design
-        weights = np.concatenate([[1.0 - lam.sum()], lam])
-        active = tuple(p for p in range(1, d.v + 1) if lam[p - 1] > 1e-12)
-        G = self._trigger_G.get(active)
-        if G is None:
-            G = tuple(np.vstack([d.trig_NA[i]] + [d.trig_NpA[i][p - 1] for p in active]) for i in range(d.N - 1))
-            self._trigger_G[active] = G
-        g = tuple(np.concatenate([weights @ d.trig_S[i]] + [d.trig_Sp[i][p - 1] for p in active])
-                  for i in range(d.N - 1))
-        return G, g
+        return self.design.trigger.sets_of(lam).halfspaces()
 
     def nominal(self, x: np.ndarray, lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nominal inputs u*(j), j < N, and states x*(j), j <= N, of (2.13c-e)."""
@@ -321,8 +332,8 @@ class InterpolationMPC:
         else:
             us, xs = self.nominal(x, lam)
             if self.mode == "event":
-                G, g = self.trigger_halfspaces(lam)
-                plan = Plan(t=t, inputs=us, nominal=xs, kind=TRIGGER_EVENT, G=G, g=g, lam=lam, cost=val,
+                # the sets travel as λ* alone: the plant rebuilds them from the trigger tables
+                plan = Plan(t=t, inputs=us, nominal=xs, kind=TRIGGER_EVENT, trigger=d.trigger, lam=lam, cost=val,
                             status="optimal", iterations=iters, note=f"reading={d.terminal_reading}")
             else:
                 # periodic: measure again after one step; the rest of the prediction rides along

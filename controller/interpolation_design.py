@@ -21,6 +21,7 @@ from controller.invariant import maximal_rpi, spectral_radius
 from controller.polytope import Polytope, SetError, Zonotope, box_as_zonotope, cartesian_power
 from controller.scenario import Scenario, ScenarioError
 from controller.settings import InterpolationOptions
+from controller.trigger_sets import ROUTE_FACETS, TriggerTables, trigger_tables
 
 # The thesis' printed terminal weight (2.45) and sigma, for the option P_source = "thesis".
 THESIS_P = np.array([
@@ -98,6 +99,9 @@ class Design:
         (one row per p).
     trig_NpA, trig_Sp : list
         For i = 1..N-1 and p >= 1: normals (times A) and supports of Φ_p F^p_i (the p-block test).
+        The four ``trig_*`` lists are empty on the generator route.
+    trigger : TriggerTables
+        The trigger tables the plans and the plant use (:mod:`controller.trigger_sets`).
     """
 
     A: np.ndarray
@@ -127,6 +131,7 @@ class Design:
     trig_S: list = field(default_factory=list)
     trig_NpA: list = field(default_factory=list)
     trig_Sp: list = field(default_factory=list)
+    trigger: TriggerTables | None = None
 
     @property
     def n(self) -> int:
@@ -244,24 +249,16 @@ def design(scn: Scenario) -> Design:
     hZp = np.array([_support_sum(Wset, powers[p][:N], Hf[:, p * n:(p + 1) * n]) if p else np.zeros(Hf.shape[0])
                     for p in range(v + 1)])
 
-    # (2.17) trigger directions, i = 1..N-1.
-    trig_NA, trig_S, trig_NpA, trig_Sp = [], [], [], []
-    for i in range(1, N):
-        sets = [_tube_sets(Phi_p[p], Wset, i) for p in range(v + 1)]
-        Ni = _normals_of_sum(sets)
-        trig_NA.append(Ni @ A)
-        trig_S.append(np.array([np.asarray(S.support(Ni)) for S in sets]))
-        NpA, Sp = [], []
-        for p in range(1, v + 1):
-            Np = _normals_of_sum([sets[p]])
-            NpA.append(Np @ A)
-            Sp.append(np.asarray(sets[p].support(Np)))
-        trig_NpA.append(NpA)
-        trig_Sp.append(Sp)
+    # (2.17) trigger directions, i = 1..N-1: facet tables where they are small, else the
+    # generators (controller/trigger_sets.py says which route, and why).
+    trigger = trigger_tables(A, Phi_p, Wset, N)
+    facets = trigger.route == ROUTE_FACETS
+    trig_NA, trig_S = (list(trigger.NA), list(trigger.S)) if facets else ([], [])
+    trig_NpA, trig_Sp = ([list(a) for a in trigger.NpA], [list(a) for a in trigger.Sp]) if facets else ([], [])
 
     return Design(
         A=A, B=B, K=K, Phi_p=Phi_p, Phi=Phi, P=P, sigma=sigma, Zf=Zf, X=scn.X, U=scn.U, W=scn.W,
         Wset=Wset, N=N, Gamma=scn.Gamma, Q=scn.Q, R=scn.R, terminal_reading=reading,
         P_source=source, qp_solver=solver, hX=hX, hU=hU, hZ0=hZ0, hZp=hZp, trig_NA=trig_NA, trig_S=trig_S,
-        trig_NpA=trig_NpA, trig_Sp=trig_Sp,
+        trig_NpA=trig_NpA, trig_Sp=trig_Sp, trigger=trigger,
     )

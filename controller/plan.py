@@ -5,11 +5,14 @@ A plan answers one measurement taken at virtual step ``t``. It holds the inputs 
 
 * event-triggered (chapter 2): for each step i = 1..H-1 of the plan a polytope
   ``{e : G_i e <= g_i}`` on the deviation ``e = x(t+i) - nominal[i]``; the plant sends when
-  the measured deviation leaves it, and at the latest at i = H (the plan is exhausted);
+  the measured deviation leaves it, and at the latest at i = H (the plan is exhausted). The
+  sets are not carried as half-spaces: they are fixed by the design's trigger tables
+  (:class:`controller.trigger_sets.TriggerTables`, sent to the plant once) and the plan's
+  λ* (``lam``), so an event plan holds ``trigger`` (the tables) and ``lam``;
 * self-triggered (chapter 3): "send again after H steps" (no half-spaces);
 * periodic: H = 1.
 
-The plant needs no MPC code: it applies inputs, measures, and tests half-spaces.
+The plant needs no MPC code: it applies inputs, measures, and tests the rebuilt sets.
 
 ``inputs`` may run past H (``sample_after``): the whole predicted input sequence travels with
 the plan, so that when the network delays a plan the plant can apply it "from where it should
@@ -23,8 +26,11 @@ diagnostics (solve times) travel separately (:class:`Decision`).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
+
+from controller.trigger_sets import TriggerSets, TriggerTables
 
 TRIGGER_EVENT = "event"
 TRIGGER_SCHEDULED = "scheduled"
@@ -44,9 +50,9 @@ class Plan:
         Nominal predicted states; ``nominal[0]`` is the measurement itself.
     kind : str
         ``"event"`` or ``"scheduled"``.
-    G : tuple of ndarray, each shape (r_i, n)
-        Event plans only: ``G[i-1]`` and ``g[i-1]`` bound the deviation at step i = 1..H-1.
-    g : tuple of ndarray, each shape (r_i,)
+    trigger : TriggerTables or None
+        Event plans only: the design's trigger tables; with ``lam`` they fix the threshold
+        set of every step i = 1..H-1 (:attr:`sets`).
     lam : ndarray, shape (v,)
         Interpolation weights lambda* (chapter 2); empty otherwise.
     cost : float
@@ -67,8 +73,7 @@ class Plan:
     inputs: np.ndarray
     nominal: np.ndarray
     kind: str = TRIGGER_SCHEDULED
-    G: tuple[np.ndarray, ...] = ()
-    g: tuple[np.ndarray, ...] = ()
+    trigger: TriggerTables | None = field(default=None, compare=False)
     lam: np.ndarray = field(default_factory=lambda: np.zeros(0))
     cost: float = 0.0
     status: str = "optimal"
@@ -82,8 +87,13 @@ class Plan:
             raise ValueError(f"a plan needs L >= 1 inputs and L + 1 nominal states, got {L} and {self.nominal.shape[0]}")
         if self.sample_after is not None and not 1 <= self.sample_after <= L:
             raise ValueError(f"sample_after must be in 1..{L}, got {self.sample_after}")
-        if self.kind == TRIGGER_EVENT and len(self.G) != self.horizon - 1:
-            raise ValueError(f"an event plan needs H - 1 = {self.horizon - 1} threshold sets, got {len(self.G)}")
+        if self.kind == TRIGGER_EVENT:
+            if self.trigger is None:
+                raise ValueError("an event plan needs the design's trigger tables (trigger=)")
+            if self.trigger.steps < self.horizon - 1 or np.asarray(self.lam).size != self.trigger.v:
+                raise ValueError(f"an event plan needs H - 1 = {self.horizon - 1} threshold sets and "
+                                 f"{self.trigger.v} weights; its tables have {self.trigger.steps} sets and "
+                                 f"lam has {np.asarray(self.lam).size}")
 
     @property
     def horizon(self) -> int:
@@ -95,12 +105,44 @@ class Plan:
         """L: steps for which the plan holds an input (L >= H)."""
         return int(self.inputs.shape[0])
 
+    @cached_property
+    def sets(self) -> TriggerSets | None:
+        """The threshold sets of an event plan, rebuilt from its tables and λ* (None otherwise)."""
+        if self.kind != TRIGGER_EVENT or self.trigger is None:
+            return None
+        return self.trigger.sets_of(self.lam)
+
+    @property
+    def G(self) -> tuple[np.ndarray, ...]:
+        """Half-space normals ``G[i-1]``, shape (r_i, n), of steps i = 1..N-1 (facet route; () otherwise)."""
+        return self._halfspaces()[0]
+
+    @property
+    def g(self) -> tuple[np.ndarray, ...]:
+        """Half-space offsets ``g[i-1]``, shape (r_i,), of steps i = 1..N-1 (facet route; () otherwise)."""
+        return self._halfspaces()[1]
+
+    def _halfspaces(self) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]]:
+        sets = self.sets
+        if sets is None or sets.tables.route != "facets":
+            return (), ()
+        return sets.halfspaces()
+
     def deviation_inside(self, i: int, e: np.ndarray) -> bool:
-        """Whether deviation ``e`` at plan step ``i`` (1 <= i < H) is inside the threshold set."""
-        if self.kind != TRIGGER_EVENT:
-            return True
-        Gi, gi = self.G[i - 1], self.g[i - 1]
-        return bool(np.all(Gi @ e <= gi + 1e-12))
+        """Whether deviation ``e`` at plan step ``i`` (1 <= i < H) is inside the threshold set.
+
+        Parameters
+        ----------
+        i : int
+        e : ndarray, shape (n,)
+
+        Returns
+        -------
+        bool
+            True for plans without threshold sets.
+        """
+        sets = self.sets
+        return True if sets is None else sets.contains(i, e)
 
 
 @dataclass(frozen=True)

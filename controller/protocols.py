@@ -15,11 +15,19 @@ import numpy as np
 
 from controller.errors import InputError
 from controller.plan import Decision
+from controller.trigger_sets import TriggerTables
 
 
 @runtime_checkable
 class Controller(Protocol):
     """What the loop needs of a controller.
+
+    A controller whose event plans carry trigger sets may also have a method
+    ``trigger_tables() -> controller.trigger_sets.TriggerTables | None``: the offline tables
+    from which the plant rebuilds those sets out of a plan's λ*. The controller node
+    publishes them once at start-up (the ``design`` message); in process the plans carry
+    them (:attr:`controller.plan.Plan.trigger`). It is optional: :func:`trigger_tables_of`
+    gives None for controllers without it.
 
     Attributes
     ----------
@@ -102,6 +110,29 @@ class Plant(Protocol):
         ndarray, shape (n,)
         """
         ...
+
+
+def trigger_tables_of(controller: object) -> TriggerTables | None:
+    """The trigger tables a controller's event plans are rebuilt from, or None (the default).
+
+    Looks through wrappers that keep the wrapped controller as ``inner`` (delay compensation).
+
+    Parameters
+    ----------
+    controller : object
+
+    Returns
+    -------
+    TriggerTables or None
+    """
+    seen = 0
+    while controller is not None and seen < 8:
+        method = getattr(controller, "trigger_tables", None)
+        if callable(method):
+            return method()
+        controller = getattr(controller, "inner", None)
+        seen += 1
+    return None
 
 
 def refuse_u_ahead(u_ahead: np.ndarray | list | None, controller: object) -> None:

@@ -48,6 +48,9 @@ class Keys:
         # drop notices of the shim (in virtual time they stand for the sender's timeout)
         self.drop_uplink = f"{root}/shim/uplink/drop"
         self.drop_downlink = f"{root}/shim/downlink/drop"
+        # the controller's trigger tables (the design message), once, just before its first plan:
+        # not through the shim (it is not a plan), recorded like everything else
+        self.design = f"{root}/controller/design"
         # per-step plant telemetry, in batches (what `ncs analyze` reads)
         self.telemetry = f"{root}/plant/telemetry"
         # run metadata (scenario as resolved, seed, versions, commit), written by the recorder

@@ -23,12 +23,14 @@ import orjson
 
 from controller.errors import InputError
 from controller.plan import Plan
+from controller.trigger_sets import TriggerTables, tables_from_dict, tables_to_dict
 
 
 # The recording format (docs/recording-format.md): any change to a schema below is a format
 # change. 2: plans carry ``sample_after`` (H) and their whole prediction. 3: measurements carry
-# ``u_ahead`` (the delay-aware loop, controller/delay.py).
-FORMAT_VERSION = 3
+# ``u_ahead`` (the delay-aware loop, controller/delay.py). 4: event plans carry λ* and no
+# half-spaces; the trigger tables travel once, in the ``design`` message.
+FORMAT_VERSION = 4
 
 
 class MessageError(InputError):
@@ -84,15 +86,14 @@ _PLAN_BODY = {
         "sample_after": {"type": "integer", "minimum": 1,
                          "description": "H: the next measurement is due at step t+H at the latest"},
         "kind": {"enum": ["event", "scheduled"]},
-        "G": {"type": "array", "items": _MAT, "description": "H-1 matrices (r_i, n)"},
-        "g": {"type": "array", "items": _VEC, "description": "H-1 vectors (r_i,)"},
-        "lam": _VEC,
+        "lam": {**_VEC, "description": "λ* (v,); with the design message's tables it fixes an event "
+                                       "plan's threshold sets"},
         "cost": _NUM,
         "status": {"type": "string"},
         "iterations": {"type": "integer"},
         "note": {"type": "string"},
     },
-    "required": ["t", "inputs", "nominal", "sample_after", "kind", "G", "g", "lam", "cost", "status",
+    "required": ["t", "inputs", "nominal", "sample_after", "kind", "lam", "cost", "status",
                  "iterations", "note"],
     "additionalProperties": False,
 }
@@ -101,6 +102,33 @@ _PLAN_PROPS = {
     "answers": {"type": "integer", "minimum": 0, "description": "uplink seq of the measurement"},
     "vt": {"type": "number", "minimum": 0, "description": "virtual send time (steps)"},
     "plan": _PLAN_BODY,
+}
+
+_FACET_STEP = {
+    "type": "object",
+    "description": "one plan step i: x-block normals N_i A (r_i, n), supports S (v+1, r_i), and per "
+                   "p >= 1 the p-block normals NpA[p-1] (r_pi, n) and supports Sp[p-1] (r_pi,)",
+    "properties": {"NA": _MAT, "S": _MAT, "NpA": {"type": "array", "items": _MAT},
+                   "Sp": {"type": "array", "items": _VEC}},
+    "required": ["NA", "S", "NpA", "Sp"],
+    "additionalProperties": False,
+}
+_TABLES = {
+    "type": "object",
+    "description": "controller.trigger_sets.TriggerTables: the trigger sets (2.17) of any λ*",
+    "properties": {
+        "route": {"enum": ["facets", "generators"]},
+        "n": {"type": "integer", "minimum": 1},
+        "v": {"type": "integer", "minimum": 0},
+        "N": {"type": "integer", "minimum": 1},
+        "facets": {"type": "array", "items": _FACET_STEP, "description": "route facets: N-1 steps"},
+        "A": {**_MAT, "description": "route generators: A (n, n)"},
+        "gens": {"type": "array", "items": _MAT,
+                 "description": "route generators: per p, [Φ_p G_W, ..., Φ_p^(N-1) G_W] (n, (N-1) k_w)"},
+        "k_w": {"type": "integer", "minimum": 0, "description": "route generators: generators of W"},
+    },
+    "required": ["route", "n", "v", "N"],
+    "additionalProperties": False,
 }
 
 SCHEMAS: dict[str, dict] = {
@@ -116,6 +144,13 @@ SCHEMAS: dict[str, dict] = {
     "plan_rx": _obj(
         "plan_rx", "A plan as the shim delivered it to the plant.",
         {**_PLAN_PROPS, "hop": _HOP}, ["seq", "answers", "vt", "plan", "hop"]),
+    "design": _obj(
+        "design", "Controller -> plant, once at start-up (and recorded): the trigger tables from which "
+        "the plant rebuilds every event plan's threshold sets out of its λ*; null for controllers "
+        "without them.",
+        {"node": {"type": "string"}, "vt": {"type": "number", "minimum": 0},
+         "tables": {**_TABLES, "type": ["object", "null"]}},
+        ["node", "vt", "tables"]),
     "drop": _obj(
         "drop", "The shim's loss model dropped a message (stands for the sender's timeout).",
         {
@@ -418,27 +453,17 @@ def _check_plan_dims(p: dict, n: int, m: int) -> None:
     _check_rows(p["inputs"], m, "plan.inputs")
     _check_len(p["nominal"], L + 1, "plan.nominal (L+1 rows)")
     _check_rows(p["nominal"], n, "plan.nominal")
-    if p["kind"] == "event":
-        _check_len(p["G"], H - 1, "plan.G (H-1 matrices)")
-        _check_len(p["g"], H - 1, "plan.g (H-1 vectors)")
-    if len(p["G"]) != len(p["g"]):
-        raise MessageError("fields plan.G and plan.g: must have the same length")
-    for i, (Gi, gi) in enumerate(zip(p["G"], p["g"])):
-        _check_len(Gi, len(gi), f"plan.G[{i}] (one row per entry of plan.g[{i}])")
-        _check_rows(Gi, n, f"plan.G[{i}]")
 
 
 # -- Plan <-> wire ---------------------------------------------------------------------------
 def plan_to_wire(plan: Plan) -> dict:
-    """The ``plan`` body of a plan message (exact floats)."""
+    """The ``plan`` body of a plan message (exact floats; an event plan's sets travel as ``lam``)."""
     return {
         "t": int(plan.t),
         "inputs": np.asarray(plan.inputs, dtype=float).tolist(),
         "nominal": np.asarray(plan.nominal, dtype=float).tolist(),
         "sample_after": int(plan.horizon),
         "kind": plan.kind,
-        "G": [np.asarray(G, dtype=float).tolist() for G in plan.G],
-        "g": [np.asarray(g, dtype=float).reshape(-1).tolist() for g in plan.g],
         "lam": np.asarray(plan.lam, dtype=float).reshape(-1).tolist(),
         "cost": float(plan.cost),
         "status": str(plan.status),
@@ -447,23 +472,91 @@ def plan_to_wire(plan: Plan) -> dict:
     }
 
 
-def plan_from_wire(body: dict, n: int, m: int) -> Plan:
-    """A :class:`Plan` from a validated ``plan`` body; shapes (L, m), (L+1, n), (r_i, n)."""
+def plan_from_wire(body: dict, n: int, m: int, tables: TriggerTables | None = None) -> Plan:
+    """A :class:`Plan` from a validated ``plan`` body; shapes (L, m), (L+1, n).
+
+    Parameters
+    ----------
+    body : dict
+    n, m : int
+    tables : TriggerTables, optional
+        The trigger tables of the ``design`` message: an event plan needs them.
+
+    Returns
+    -------
+    Plan
+
+    Raises
+    ------
+    MessageError
+        For an event plan without tables, or one that does not fit them.
+    """
     L = len(body["inputs"])
-    return Plan(
-        t=int(body["t"]),
-        inputs=np.array(body["inputs"], dtype=float).reshape(L, m),
-        nominal=np.array(body["nominal"], dtype=float).reshape(L + 1, n),
-        sample_after=int(body["sample_after"]),
-        kind=body["kind"],
-        G=tuple(np.array(G, dtype=float).reshape(len(G), n) for G in body["G"]),
-        g=tuple(np.array(g, dtype=float) for g in body["g"]),
-        lam=np.array(body["lam"], dtype=float),
-        cost=float(body["cost"]),
-        status=body["status"],
-        iterations=int(body["iterations"]),
-        note=body["note"],
-    )
+    if body["kind"] == "event" and tables is None:
+        raise MessageError("an event plan arrived but no design message (trigger tables) did: the plant "
+                           "cannot rebuild its threshold sets")
+    try:
+        return Plan(
+            t=int(body["t"]),
+            inputs=np.array(body["inputs"], dtype=float).reshape(L, m),
+            nominal=np.array(body["nominal"], dtype=float).reshape(L + 1, n),
+            sample_after=int(body["sample_after"]),
+            kind=body["kind"],
+            trigger=tables if body["kind"] == "event" else None,
+            lam=np.array(body["lam"], dtype=float),
+            cost=float(body["cost"]),
+            status=body["status"],
+            iterations=int(body["iterations"]),
+            note=body["note"],
+        )
+    except ValueError as exc:
+        raise MessageError(f"plan message: {exc}") from None
+
+
+def design_message(node: str, tables: TriggerTables | None, vt: float = 0.0) -> dict:
+    """The ``design`` message: the trigger tables (or None), sent once at start-up.
+
+    Parameters
+    ----------
+    node : str
+    tables : TriggerTables or None
+    vt : float
+
+    Returns
+    -------
+    dict
+    """
+    return {"type": "design", "node": node, "vt": float(vt),
+            "tables": None if tables is None else tables_to_dict(tables)}
+
+
+def tables_from_design(msg: dict, n: int | None = None) -> TriggerTables | None:
+    """The trigger tables of a validated ``design`` message (None when it holds none).
+
+    Parameters
+    ----------
+    msg : dict
+    n : int, optional
+        The state dimension they must have.
+
+    Returns
+    -------
+    TriggerTables or None
+
+    Raises
+    ------
+    MessageError
+        When the tables do not fit together or do not have n states.
+    """
+    if msg.get("tables") is None:
+        return None
+    try:
+        tables = tables_from_dict(msg["tables"])
+    except (ValueError, KeyError, TypeError) as exc:
+        raise MessageError(f"design message, field tables: {exc}") from None
+    if n is not None and tables.n != n:
+        raise MessageError(f"design message, field tables.n: expected {n}, got {tables.n}")
+    return tables
 
 
 def measurement(seq: int, t: int, vt: float, x: np.ndarray, reason: str, resend: int = 0,

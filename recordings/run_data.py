@@ -29,7 +29,7 @@ import numpy as np
 
 from controller.plan import TRIGGER_EVENT, Plan
 from controller.polytope import Polytope
-from network.messages import plan_from_wire
+from network.messages import MessageError, plan_from_wire, tables_from_design
 
 LINKS = ("uplink", "downlink")
 
@@ -239,6 +239,8 @@ class RunMessages:
         Run ids in the topics, in order of appearance (one for a sound recording).
     meta, meta_topic : dict or None, str
         The run metadata message and its topic.
+    design, design_topic : dict or None, str
+        The controller's ``design`` message (the trigger tables of its event plans) and its topic.
     tx, rx, drops : dict
         Per link, ``{seq: (topic, log_time_ns, message)}`` of the sends, the shim's deliveries
         and its drop notices; ``rx_order`` per link the delivered seqs in file order, and
@@ -260,6 +262,8 @@ class RunMessages:
         self.runs: list[str] = []
         self.meta: dict | None = None
         self.meta_topic = ""
+        self.design: dict | None = None
+        self.design_topic = ""
         self.tx: dict[str, dict[int, tuple[str, int, dict]]] = {link: {} for link in LINKS}
         self.rx: dict[str, dict[int, tuple[str, int, dict]]] = {link: {} for link in LINKS}
         self.drops: dict[str, dict[int, tuple[str, int, dict]]] = {link: {} for link in LINKS}
@@ -304,6 +308,8 @@ class RunMessages:
         head = rest[0]
         if kind == "meta" or rest == ["meta"]:
             self.meta, self.meta_topic = msg, topic
+        elif kind == "design":
+            self.design, self.design_topic = msg, topic
         elif kind == "telemetry":
             self.telemetry[int(msg["t0"])] = msg
             self.telemetry_topic = topic
@@ -471,12 +477,19 @@ def run_data_from_messages(messages: Iterable[tuple] | RunMessages, *, label: st
     def answered_step(tx: dict) -> int:
         return measured_at.get(int(tx["answers"]), int(tx["plan"]["t"]))
 
+    try:
+        tables = None if rm.design is None else tables_from_design(rm.design, n)
+    except MessageError as exc:
+        raise ValueError(f"the recording's design message does not load: {exc}") from None
     plans, st = [], []
     for seq in sorted(sent_plans):
         tx = sent_plans[seq]
         if answered_step(tx) >= T:
             continue
-        plans.append(plan_from_wire(tx["plan"], n, m))
+        if tx["plan"]["kind"] == TRIGGER_EVENT and tables is None:
+            raise ValueError("the recording holds event plans but no design message (ncs/<run>/controller/design, "
+                             "the trigger tables their sets are rebuilt from): re-record it with this ncs")
+        plans.append(plan_from_wire(tx["plan"], n, m, tables))
         st.append(solve_times.get(seq, math.nan))
     beyond = sum(1 for msg in links["uplink"] if msg.step >= T) + \
         sum(1 for tx in sent_plans.values() if answered_step(tx) >= T)
@@ -535,6 +548,11 @@ def messages_from_trajectory(
     out: list[tuple[str, int, dict]] = [(keys.meta, 0, {
         "type": "meta", "run_id": run_id, "scenario": scn, "seed": int(seed), "steps": T,
         "network": scn.get("network", {}), "mode": "virtual", "versions": {}, "git_commit": None})]
+    # the controller's trigger tables, once before its first plan (as the controller node sends them)
+    tables = next((p.trigger for p in traj.plans if p.trigger is not None), None)
+    if traj.plans:
+        t_first = int(traj.trigger_times[0])
+        out.append((keys.design, t_first * dt_ns, wire.design_message("controller", tables, float(t_first))))
     reasons: list[str | None] = [None] * T
     for k, r in zip(traj.trigger_times, traj.trigger_reasons):
         reasons[k] = r
@@ -569,5 +587,5 @@ def run_data_from_trajectory(scenario: Any, traj: Any, seed: int, *, label: str 
 
 
 def is_event_plan(plan: Plan) -> bool:
-    """Whether a plan carries threshold sets (an event-triggered plan)."""
-    return plan.kind == TRIGGER_EVENT and len(plan.G) > 0
+    """Whether a plan carries threshold sets (an event-triggered plan with at least one)."""
+    return plan.kind == TRIGGER_EVENT and plan.trigger is not None and plan.horizon > 1

@@ -34,7 +34,7 @@ import numpy as np
 from controller.errors import InputError
 from controller.scenario import Scenario, ScenarioError, scenario_from_mapping
 from controller.registry import build_controller
-from network.messages import FORMAT_VERSION, plan_to_wire
+from network.messages import FORMAT_VERSION, design_message, plan_to_wire
 from network.shim import links_from_network
 from recordings.run_data import LINKS, RunMessages, telemetry_from_batches
 from controller.settings import NetworkSettings
@@ -362,6 +362,9 @@ def _check_controller(rec: _Recording, scn: Scenario, tol: float, incomplete: bo
         ctrl = compensated(scn, build_controller(scn))
     except ScenarioError as exc:
         raise RecordingError(f"the recorded scenario does not load: {exc}") from None
+    d = _check_design(rec, ctrl, tol)
+    if d is not None:
+        return d
     sent_by_answer: dict[int, tuple[str, int, dict]] = {}
     for seq, item in rec.tx["downlink"].items():
         sent_by_answer.setdefault(int(item[2]["answers"]), item)
@@ -395,6 +398,24 @@ def _check_controller(rec: _Recording, scn: Scenario, tol: float, incomplete: bo
             return Divergence("controller", float(plan_msg["vt"]), topic, f"seq={seq}.answers",
                               plan_msg["answers"], "no delivered measurement",
                               "a plan answers a measurement the controller never received")
+    return None
+
+
+def _check_design(rec: _Recording, ctrl: Any, tol: float) -> Divergence | None:
+    """The recorded trigger tables (the design message) are the fresh controller's, field by field."""
+    from controller.protocols import trigger_tables_of
+
+    replayed = design_message("controller", trigger_tables_of(ctrl))["tables"]
+    if rec.design is None:
+        if not rec.tx["downlink"]:
+            return None  # no plan was sent: neither was the design
+        topic = f"ncs/{rec.runs[0]}/controller/design" if rec.runs else "controller/design"
+        return Divergence("controller", 0.0, topic, "tables", "<absent>", "the trigger tables" if replayed else None,
+                          "no design message: the plans' trigger sets cannot be rebuilt")
+    d = first_difference(rec.design.get("tables"), replayed, "tables", tol)
+    if d:
+        return Divergence("controller", float(rec.design.get("vt", 0.0)), rec.design_topic, d[0], d[1], d[2],
+                          "the trigger tables of the design message")
     return None
 
 

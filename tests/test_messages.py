@@ -8,26 +8,65 @@ import numpy as np
 import pytest
 
 from controller.plan import Plan
+from controller.polytope import Zonotope
+from controller.trigger_sets import trigger_tables
 from network import messages as wire
 from network.messages import MessageError
+
+# small hand-made trigger tables (2-D, v = 1, N = 4): a facet route
+_TABLES = trigger_tables(np.array([[1.1, 1.0], [0.0, 1.3]]),
+                         [np.array([[0.6, 0.5], [-0.5, 0.3]]), np.array([[0.9, 0.6], [-0.1, 0.8]])],
+                         Zonotope(np.diag([0.2, 0.1]), np.zeros(2)), 4)
 
 
 def _plan() -> Plan:
     rng = np.random.default_rng(0)
     H = 4
     return Plan(t=7, inputs=rng.normal(size=(H, 1)), nominal=rng.normal(size=(H + 1, 2)), kind="event",
-                G=tuple(rng.normal(size=(6, 2)) for _ in range(H - 1)),
-                g=tuple(rng.random(6) for _ in range(H - 1)), lam=np.array([0.25]), cost=1.5,
-                status="optimal", iterations=12, note="x-block")
+                trigger=_TABLES, lam=np.array([0.25]), cost=1.5, status="optimal", iterations=12, note="x-block")
+
+
+def _tables_back() -> object:
+    msg = wire.decode("design", wire.encode(wire.design_message("controller", _TABLES)))
+    return wire.tables_from_design(msg, 2)
 
 
 def test_plan_round_trips_bit_for_bit():
     p = _plan()
     msg = wire.decode("plan", wire.encode(wire.plan_message(3, 2, 7.0, p)), 2, 1)
-    q = wire.plan_from_wire(msg["plan"], 2, 1)
+    q = wire.plan_from_wire(msg["plan"], 2, 1, _tables_back())
     assert np.array_equal(q.inputs, p.inputs) and np.array_equal(q.nominal, p.nominal)
+    assert np.array_equal(q.lam, p.lam)
     assert all(np.array_equal(a, b) for a, b in zip(q.G, p.G)) and all(np.array_equal(a, b) for a, b in zip(q.g, p.g))
+    assert len(q.G) == 3
     assert (q.t, q.kind, q.cost, q.status, q.iterations, q.note) == (p.t, p.kind, p.cost, p.status, p.iterations, p.note)
+
+
+def test_event_plan_carries_no_halfspaces():
+    body = wire.plan_message(3, 2, 7.0, _plan())["plan"]
+    assert "G" not in body and "g" not in body and body["lam"] == [0.25]
+
+
+def test_design_message_round_trips_the_tables_exactly():
+    T = _tables_back()
+    assert T.route == _TABLES.route and T.floats == _TABLES.floats
+    for a, b in zip(T.NA + T.S, _TABLES.NA + _TABLES.S):
+        assert np.array_equal(a, b)
+    wire.validate_strict("design", wire.design_message("controller", _TABLES))
+    wire.validate_strict("design", wire.design_message("controller", None))
+    assert wire.tables_from_design(wire.design_message("controller", None)) is None
+
+
+def test_event_plan_without_tables_is_refused():
+    body = wire.plan_message(3, 2, 7.0, _plan())["plan"]
+    with pytest.raises(MessageError, match="design"):
+        wire.plan_from_wire(body, 2, 1, None)
+
+
+def test_design_of_another_dimension_is_refused():
+    msg = wire.decode("design", wire.encode(wire.design_message("controller", _TABLES)))
+    with pytest.raises(MessageError, match="tables.n"):
+        wire.tables_from_design(msg, 3)
 
 
 def test_forwarded_bytes_equal_reencoding():
@@ -51,8 +90,21 @@ def _bad_variants():
     bad["plan"]["inputs"] = []
     yield "plan", bad
     bad = json.loads(json.dumps(plan))
-    bad["plan"]["G"][0][0] = [1.0, None]
+    bad["plan"]["lam"] = [1.0, None]
     yield "plan", bad
+    bad = json.loads(json.dumps(plan))
+    bad["plan"]["G"] = []
+    yield "plan", bad
+    design = wire.design_message("controller", _TABLES)
+    bad = json.loads(json.dumps(design))
+    bad["tables"]["route"] = "vertices"
+    yield "design", bad
+    bad = json.loads(json.dumps(design))
+    bad["tables"]["facets"][0]["NA"][0] = [1.0, "x"]
+    yield "design", bad
+    bad = json.loads(json.dumps(design))
+    del bad["tables"]["N"]
+    yield "design", bad
 
 
 @pytest.mark.parametrize("kind,msg", list(_bad_variants()))
@@ -66,6 +118,7 @@ def test_fast_checker_refuses_what_jsonschema_refuses(kind, msg):
 def test_fast_checker_accepts_what_jsonschema_accepts():
     for kind, msg in (("measurement", wire.measurement(0, 0, 0.0, np.array([1.0, 2.0]), "initial")),
                       ("plan", wire.plan_message(0, 0, 0.0, _plan())),
+                      ("design", wire.design_message("controller", _TABLES)),
                       ("event", wire.event("plant", 1.0, "fallback", rule="hold")),
                       ("drop", {"type": "drop", "link": "uplink", "seq": 1, "answers": 1, "vt": 2.0, "model": "x"})):
         wire.validate_strict(kind, msg)

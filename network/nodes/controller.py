@@ -11,7 +11,7 @@ import numpy as np
 import zenoh
 
 from controller.delay import compensated
-from controller.protocols import check_controller
+from controller.protocols import check_controller, trigger_tables_of
 from network import messages as wire
 from network.keys import Keys
 from network.messages import MessageError
@@ -40,6 +40,10 @@ def run_controller(args: argparse.Namespace, session: zenoh.Session) -> int:
     injections = parse_injections(args.inject)
     origin = f"--controller-factory {args.controller_factory}" if args.controller_factory else scn.controller
     ctrl = compensated(scn, check_controller(load_factory(args.controller_factory)(scn), origin))
+    # the trigger tables go out once, just before the first plan: by then the plant has sent a
+    # measurement, so it and the recorder (ready before the plant's go) are subscribed
+    tables = trigger_tables_of(ctrl)
+    design_sent = False
     pub_plan = publisher(session, keys.tx_downlink)
     pub_diag = publisher(session, keys.diag("controller"))
     pub_event = publisher(session, keys.event("controller"))
@@ -76,6 +80,9 @@ def run_controller(args: argparse.Namespace, session: zenoh.Session) -> int:
                              np.array(msg["u_ahead"], dtype=float).reshape(-1, m))
         inbox.touch()
         plan = decision.plan
+        if not design_sent:
+            session.put(keys.design, wire.encode(wire.design_message("controller", tables, vt)))
+            design_sent = True
         pub_plan.put(wire.encode(wire.plan_message(seq, msg["seq"], vt, plan)))
         pub_diag.put(wire.encode(wire.diag("controller", vt, {
             "t": int(msg["t"]), "seq": seq, "answers": msg["seq"], "solve_time_s": float(decision.solve_time_s),

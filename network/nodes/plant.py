@@ -61,7 +61,7 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
     pub_tel = publisher(session, keys.telemetry)
     pub_event = publisher(session, keys.event("plant"))
     inbox = Inbox(session, keys.root + "/rx/downlink/**", keys.root + "/rx/downlink/local", keys, "plant",
-                  args.idle_timeout_s, side_keys=(keys.drop_uplink, keys.drop_downlink))
+                  args.idle_timeout_s, side_keys=(keys.drop_uplink, keys.drop_downlink, keys.design))
     announce_ready(session, keys, "plant", args)
     if args.start_after:
         # started by hand: begin when the named nodes are up (their subscribers are declared
@@ -86,8 +86,15 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
         for ev in loop.take_events():
             pub_event.put(wire.encode(wire.event("plant", ev.t, ev.kind, **ev.detail)))
 
+    design: dict = {"tables": None, "received": False, "early": []}
+
     def handle(key: str, payload: bytes, t: int) -> None:
-        """One received message, handed to the loop (decoded) or, for control, noted here."""
+        """One received message, handed to the loop (decoded) or, for control, noted here.
+
+        The trigger tables come once, in the controller's design message, just before its
+        first plan (over another path than the shim's): a plan that overtakes them waits here
+        for them.
+        """
         nonlocal aborted
         if "/control/" in key:
             verb, data = control_verb(payload)
@@ -95,18 +102,29 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
                 aborted = data.get("reason", "aborted by the launcher")
             return
         try:
+            if key == keys.design:
+                design["tables"] = wire.tables_from_design(wire.decode("design", payload), n)
+                design["received"] = True
+                early, design["early"] = design["early"], []
+                for item in early:
+                    handle(*item, t)
+                return
             if key.endswith("/drop"):
                 msg = wire.decode("drop", payload)
             else:
                 msg = wire.decode("plan_rx", payload, n, m)
+                if not design["received"]:
+                    design["early"].append((key, payload))
+                    return
+                plan = wire.plan_from_wire(msg["plan"], n, m, design["tables"])
         except MessageError as exc:
             loop.reject(t, key, str(exc))
         else:
             if msg["type"] == "drop":
                 loop.deliver_drop(t, msg["answers"], msg["link"], msg["seq"], key=key)
             else:
-                loop.deliver_plan(t, msg["answers"], wire.plan_from_wire(msg["plan"], n, m),
-                                  None if realtime else msg["hop"]["vt_delivered"], key=key)
+                loop.deliver_plan(t, msg["answers"], plan, None if realtime else msg["hop"]["vt_delivered"],
+                                  key=key)
         publish_events()
 
     def take_until(deadline: float | None, t: int) -> None:

@@ -21,7 +21,7 @@ from recordings.mcap_io import RecordingWriter, vt_to_ns
 _TYPE_OF = {"tx/uplink/measurement": "measurement", "rx/uplink/measurement": "measurement_rx",
             "tx/downlink/plan": "plan", "rx/downlink/plan": "plan_rx",
             "shim/uplink/drop": "drop", "shim/downlink/drop": "drop", "plant/telemetry": "telemetry",
-            "meta": "meta"}
+            "meta": "meta", "controller/design": "design"}
 
 
 def message_vt(msg: dict) -> float:
