@@ -293,7 +293,7 @@ def candidate_facets(n: int, k: int) -> int:
 
 
 def trigger_tables(A: np.ndarray, Phi_p: list[np.ndarray], Wset: Polytope | Zonotope, N: int,
-                   facet_limit: int = FACET_LIMIT) -> TriggerTables:
+                   facet_limit: int = FACET_LIMIT, route: str | None = None) -> TriggerTables:
     """The tables of the trigger sets (2.17) of a design, on the route its size calls for.
 
     Parameters
@@ -307,17 +307,29 @@ def trigger_tables(A: np.ndarray, Phi_p: list[np.ndarray], Wset: Polytope | Zono
         Horizon.
     facet_limit : int
         Largest 2·C(k, n-1) kept on the facet route (:data:`FACET_LIMIT`).
+    route : str, optional
+        Force ``"facets"`` or ``"generators"`` (tests compare the two); by default the facet
+        route in 2-D, for a W that is not a zonotope, and up to ``facet_limit``.
 
     Returns
     -------
     TriggerTables
+
+    Raises
+    ------
+    ValueError
+        For an unknown route, or the generator route with a W that is not a zonotope.
     """
     A = np.asarray(A, dtype=float)
     n, v = A.shape[0], len(Phi_p) - 1
-    if isinstance(Wset, Zonotope):
+    if route is not None and route not in ROUTES:
+        raise ValueError(f"trigger tables: route must be one of {ROUTES}, got {route!r}")
+    if route == ROUTE_GENERATORS and not isinstance(Wset, Zonotope):
+        raise ValueError("trigger tables: the generator route needs W as a zonotope")
+    if isinstance(Wset, Zonotope) and route != ROUTE_FACETS:
         Gw = Wset.G[:, np.linalg.norm(Wset.G, axis=0) > 0.0]
         k_last = (v + 1) * (N - 1) * Gw.shape[1]
-        if n > 2 and candidate_facets(n, k_last) > facet_limit:
+        if route == ROUTE_GENERATORS or (n > 2 and candidate_facets(n, k_last) > facet_limit):
             gens = tuple(np.hstack([np.linalg.matrix_power(Ph, l) @ Gw for l in range(1, N)])
                          if N > 1 else np.zeros((n, 0)) for Ph in Phi_p)
             return TriggerTables(route=ROUTE_GENERATORS, n=n, v=v, N=N, A=A.copy(), gens=gens, k_w=Gw.shape[1])
