@@ -279,3 +279,21 @@ def test_a_recording_with_no_intact_step_gives_the_minimal_summary(event_case, t
     assert code == 0, err
     assert "no plant telemetry is intact (0 of 60 steps)" in err
     assert out.splitlines()[2].split()[:3] == ["start-1", "event", "0"]
+
+
+def test_a_recording_of_event_plans_without_its_design_message_is_refused_with_what_to_do():
+    scn = builtin("ch2-event").replace(steps=30)
+    msgs = [item for item in messages_from_trajectory(scn, simulate(scn), scn.seed) if item[2]["type"] != "design"]
+    with pytest.raises(ValueError, match="no design message.*re-record"):
+        run_data_from_messages(msgs)
+
+
+def test_the_golden_event_recording_analyses_with_its_plans_rebuilt():
+    from recordings.make_golden import GOLDEN_DIR
+    from recordings.mcap_io import read_recording, run_data_from_recording
+
+    run = run_data_from_recording(read_recording(GOLDEN_DIR / "ch2-event.mcap"))
+    assert run.plans and all(p.trigger is not None for p in run.plans if p.kind == "event")
+    out = analyze(run)
+    assert out["intact"], out["problems"]
+    assert out["transmissions"]["downlink"]["sent"] == len(run.plans)

@@ -319,7 +319,8 @@ def test_replay_of_a_truncated_file_shows_the_intact_part_and_warns(tmp_path, ca
 
     cut = tmp_path / "cut.mcap"
     data = GOLDEN_EVENT.read_bytes()
-    cut.write_bytes(data[: len(data) // 3])
+    # half the file: format 4's plans are small, so a third no longer holds a telemetry batch
+    cut.write_bytes(data[: len(data) // 2])
     out = tmp_path / "cut.rrd"
     assert main(["replay", str(cut), "--rrd", str(out)]) == 0
     err = capsys.readouterr().err
@@ -329,3 +330,21 @@ def test_replay_of_a_truncated_file_shows_the_intact_part_and_warns(tmp_path, ca
     assert 0 < len(steps) < 300 and steps == list(range(len(steps)))
     res = subprocess.run([str(RERUN), "rrd", "verify", str(out)], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
+
+
+def test_threshold_sets_of_a_recording_are_rebuilt_from_its_design_message(ch2_design):
+    """Format 4: the plans of a real `ncs run` recording carry λ*; their sets (what the phase
+    plane draws) come from the recording's design message, bit for bit the controller's."""
+    from controller.interpolation import InterpolationMPC
+    from recordings.make_golden import GOLDEN_DIR
+    from recordings.mcap_io import read_recording, run_data_from_recording
+    from recordings.run_data import is_event_plan
+
+    run = run_data_from_recording(read_recording(GOLDEN_DIR / "ch2-event.mcap"))
+    ctrl = InterpolationMPC(ch2_design, "event")
+    plans = [p for p in run.plans if is_event_plan(p)][:20]
+    assert len(plans) == 20
+    for p in plans:
+        q = ctrl.step(p.t, run.x[p.t]).plan  # the measurement (nominal[0] is Σ w_p x, not x bit for bit)
+        assert len(p.G) == ch2_design.N - 1
+        assert all(np.array_equal(a, b) for a, b in zip(p.G + p.g, q.G + q.g))

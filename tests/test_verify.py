@@ -193,3 +193,27 @@ def test_first_difference_is_exact_by_default_and_names_the_path():
     assert first_difference({"a": [1.0, 2.0]}, {"a": [1.0, np.nextafter(2.0, 3.0)]}, "m", 0.0)[0] == "m.a[1]"
     assert first_difference({"a": "x"}, {"a": "y"}, "m", 1.0) == ("m.a", "x", "y")
     assert first_difference([1, 2], [1], "m", 0.0) == ("m (length)", 2, 1)
+
+
+def test_a_recording_of_format_3_is_refused_with_what_to_do(ch2_event):
+    with pytest.raises(RecordingError, match="format version 3.*re-record"):
+        verify_messages(ch2_event, format_version=3)
+
+
+def test_an_altered_trigger_table_fails_the_controller_check_and_names_the_field(ch2_event):
+    msgs = copy.deepcopy(ch2_event)
+    design = next(m for _t, _n, m in msgs if m["type"] == "design")
+    design["tables"]["facets"][2]["S"][1][3] += 1e-12
+    d = next(d for d in verify_messages(msgs, format_version=FORMAT_VERSION).divergences if d.check == "controller")
+    assert d.topic == "ncs/t/controller/design" and d.field == "tables.facets[2].S[1][3]"
+
+
+def test_a_recording_without_its_design_message_fails_the_controller_check(ch2_event):
+    msgs = [item for item in copy.deepcopy(ch2_event) if item[2]["type"] != "design"]
+    d = next(d for d in verify_messages(msgs, format_version=FORMAT_VERSION).divergences if d.check == "controller")
+    assert d.field == "tables" and "design message" in d.detail
+
+
+def test_event_plans_carry_lambda_and_no_halfspaces(ch2_event):
+    plans = [m["plan"] for t, _n, m in ch2_event if "/tx/downlink/" in t and m["plan"]["kind"] == "event"]
+    assert plans and all("G" not in p and len(p["lam"]) == 1 for p in plans)
