@@ -23,9 +23,10 @@ Two routes, chosen per design and recorded in :attr:`TriggerTables.route`:
 * ``"generators"``: beyond that size the facets are not enumerated at all. The tables hold
   the generators Φ_p^l G_W (l = 1..N-1) and A, and membership is **exact** (up to the LP's
   tolerance): ``y ∈ ⊕_p w_p Z_p`` iff ``min {t : [w_0 Z_0, w_1 Z_1, ...] ξ = y, |ξ|_∞ <= t}``
-  is at most 1 (+1e-9). Cheap certificates decide most steps without the LP: inside when the
-  minimum-norm solution ξ = Z⁺ y already has |ξ|_∞ <= 1; outside when the support in the
-  direction y is below |y|² (a separating direction). Otherwise HiGHS solves the LP.
+  is at most 1 (+1e-9). Cheap certificates decide most steps without the LP: alternating
+  projections between {ξ : Z ξ = y} and the box, starting from the minimum-norm solution
+  Z⁺ y; inside when an iterate satisfies both, outside when a residual direction r has
+  h_Z(r) < r'y (a separating hyperplane). Only an undecided point goes to HiGHS.
 
 The facet route's tolerance is that of format 3 (``G e <= g + 1e-12``). Neither route is
 conservative or liberal beyond its tolerance: both are the exact rule of (2.17).
@@ -55,6 +56,8 @@ FACET_LIMIT = 512
 FACET_TOL = 1e-12
 # Generator route: inside when the LP's min |ξ|_∞ is at most 1 + LP_TOL.
 LP_TOL = 1e-9
+# Generator route: rounds of the cheap certificates before the LP decides.
+CERTIFICATE_ROUNDS = 30
 
 
 @dataclass(frozen=True)
@@ -234,12 +237,18 @@ def zonotope_contains(Z: np.ndarray, pinv: np.ndarray, y: np.ndarray) -> bool:
     -------
     bool
     """
+    # Alternating projections between the affine set {ξ : Z ξ = y} and the box: each iterate
+    # on the affine set inside the box proves y ∈ Z; each residual r = y - Z clip(ξ) is a
+    # candidate direction, and h_Z(r) < r'y proves y ∉ Z. Undecided after a few rounds: the LP.
     xi = pinv @ y
-    if np.max(np.abs(xi), initial=0.0) <= 1.0 and np.allclose(Z @ xi, y, rtol=1e-12, atol=1e-15):
-        return True  # a feasible ξ: min |ξ|_∞ <= 1
-    yy = float(y @ y)
-    if np.abs(y @ Z).sum() < yy * (1.0 - 1e-8):
-        return False  # y separates, h_Z(y) < y'y: min |ξ|_∞ > 1 + 1e-8 (beyond the LP's tolerance)
+    for _ in range(CERTIFICATE_ROUNDS):
+        if np.max(np.abs(xi), initial=0.0) <= 1.0 and np.allclose(Z @ xi, y, rtol=1e-12, atol=1e-15):
+            return True  # a feasible ξ: min |ξ|_∞ <= 1
+        clipped = np.clip(xi, -1.0, 1.0)
+        r = y - Z @ clipped
+        if np.abs(r @ Z).sum() < float(r @ y) * (1.0 - 1e-8):
+            return False  # r separates, h_Z(r) < r'y: min |ξ|_∞ > 1 + 1e-8 (beyond the LP's tolerance)
+        xi = clipped + pinv @ r
     n, k = Z.shape
     # min t  s.t.  Z ξ = y,  -t <= ξ_j <= t
     c = np.zeros(k + 1)
