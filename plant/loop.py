@@ -20,6 +20,10 @@ One step ``t`` of a driver::
     act = loop.actuate(t)               # the input of step t (plan or declared fallback)
     events = loop.take_events()         # late_plan, loss, recovery, fallback, unexpected, rejected
 
+Event plans arrive as λ* with the trigger tables attached (:class:`controller.plan.Plan`'s
+``trigger``): in process from the controller's own plans, in the plant node from the
+controller's ``design`` message, received once; the loop tests the sets they rebuild.
+
 What the network adds to the thesis' loop (2.14)-(2.18):
 
 * one measurement outstanding at a time: while it is unanswered the trigger is not tested

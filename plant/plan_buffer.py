@@ -1,4 +1,9 @@
-"""The actuator's plan buffer and the sensor-side trigger test (no MPC code here)."""
+"""The actuator's plan buffer and the sensor-side trigger test (no MPC code here).
+
+An event plan's threshold sets are rebuilt from its λ* and the design's trigger tables
+(:mod:`controller.trigger_sets`: half-spaces where they are few, an exact test on the
+generators beyond), not received as half-spaces.
+"""
 
 from __future__ import annotations
 
@@ -74,7 +79,8 @@ class PlanBuffer:
         """Why the plant must send a measurement at step ``t`` with state ``x`` (None: it need not).
 
         (2.14): at plan step i = t - t_k >= 1 the sensor sends when the deviation from the
-        nominal prediction leaves {e : G_i e <= g_i}; at i = H the plan is exhausted
+        nominal prediction leaves the threshold set T_i (:meth:`controller.plan.Plan.deviation_inside`,
+        the sets rebuilt from λ* and the trigger tables); at i = H the plan is exhausted
         (T_N = empty set), or, for a self-triggered plan, the scheduled instant has come
         (``lead`` steps earlier with delay compensation: ours, not the thesis).
 

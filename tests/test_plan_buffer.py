@@ -58,3 +58,35 @@ def test_infeasible_state_gets_a_fallback_plan_with_inputs_inside_u(ch2_design):
     assert np.all(ch2_design.U.contains(plan.inputs))
     # the fallback pushes x2 back towards X (x2+ = 1.3 x2 + u): the first input is negative
     assert plan.inputs[0, 0] < 0
+
+
+def test_event_plan_decoded_from_lambda_and_tables_triggers_as_the_controllers(ch2_design, ch2_scenario):
+    """The plant's plan (λ* on the wire, the sets rebuilt from the design message's tables)
+    says exactly what the controller's plan says, at every step and deviation tried."""
+    from network import messages as wire
+
+    plan = InterpolationMPC(ch2_design).step(0, ch2_scenario.x0).plan
+    tables = wire.tables_from_design(wire.decode("design", wire.encode(wire.design_message("c", ch2_design.trigger))))
+    body = wire.decode("plan", wire.encode(wire.plan_message(0, 0, 0.0, plan)), 2, 1)["plan"]
+    theirs = wire.plan_from_wire(body, 2, 1, tables)
+    ours, plant = PlanBuffer(), PlanBuffer()
+    ours.install(plan)
+    plant.install(theirs)
+    rng = np.random.default_rng(4)
+    for t in range(1, plan.horizon + 1):
+        for e in rng.normal(scale=0.5, size=(50, 2)):
+            x = plan.nominal[t] + e
+            assert plant.trigger_reason(t, x) == ours.trigger_reason(t, x)
+
+
+def test_a_generator_route_event_plan_triggers_like_the_facet_route(ch2_design, ch2_scenario):
+    from controller.trigger_sets import ROUTE_GENERATORS, trigger_tables
+
+    d = ch2_design
+    plan = InterpolationMPC(d).step(0, ch2_scenario.x0).plan
+    gen = Plan(t=0, inputs=plan.inputs, nominal=plan.nominal, kind="event", lam=plan.lam,
+               trigger=trigger_tables(d.A, d.Phi_p, d.Wset, d.N, route=ROUTE_GENERATORS))
+    rng = np.random.default_rng(5)
+    for i in range(1, plan.horizon):
+        for e in rng.normal(scale=0.3, size=(40, 2)):
+            assert gen.deviation_inside(i, e) == plan.deviation_inside(i, e)
