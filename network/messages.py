@@ -514,40 +514,14 @@ def plan_from_wire(body: dict, n: int, m: int, tables: TriggerTables | None = No
 
 
 def design_message(node: str, tables: TriggerTables | None, vt: float = 0.0) -> dict:
-    """The ``design`` message: the trigger tables (or None), sent once at start-up.
-
-    Parameters
-    ----------
-    node : str
-    tables : TriggerTables or None
-    vt : float
-
-    Returns
-    -------
-    dict
-    """
+    """The ``design`` message: the trigger tables (None: a controller without them), sent once."""
     return {"type": "design", "node": node, "vt": float(vt),
             "tables": None if tables is None else tables_to_dict(tables)}
 
 
 def tables_from_design(msg: dict, n: int | None = None) -> TriggerTables | None:
-    """The trigger tables of a validated ``design`` message (None when it holds none).
-
-    Parameters
-    ----------
-    msg : dict
-    n : int, optional
-        The state dimension they must have.
-
-    Returns
-    -------
-    TriggerTables or None
-
-    Raises
-    ------
-    MessageError
-        When the tables do not fit together or do not have n states.
-    """
+    """The trigger tables of a validated ``design`` message, or None; :class:`MessageError` when
+    they do not fit together or do not have ``n`` states."""
     if msg.get("tables") is None:
         return None
     try:

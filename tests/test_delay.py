@@ -152,7 +152,7 @@ def test_simulation_with_compensation_keeps_the_thesis_start_inside_the_constrai
 
 # -- wire ----------------------------------------------------------------------------------------------
 def test_measurements_carry_u_ahead_and_the_format_is_version_3():
-    assert wire.FORMAT_VERSION == 3
+    assert wire.FORMAT_VERSION >= 3  # u_ahead since format 3 (format 4: compact event plans)
     msg = wire.measurement(0, 5, 5.0, np.ones(2), "threshold", 0, np.array([[0.5], [1.0]]))
     assert wire.decode("measurement", wire.encode(msg), 2, 1)["u_ahead"] == [[0.5], [1.0]]
     wire.validate_strict("measurement", msg)
