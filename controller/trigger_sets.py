@@ -21,15 +21,17 @@ Two routes, chosen per design and recorded in :attr:`TriggerTables.route`:
   :data:`FACET_LIMIT` candidate facets (2·C(k, n-1) for k generators: always in 2-D, where
   the facets are 2k).
 * ``"generators"``: beyond that size the facets are not enumerated at all. The tables hold
-  the generators Φ_p^l G_W (l = 1..N-1) and A, and membership is **exact** (up to the LP's
-  tolerance): ``y ∈ ⊕_p w_p Z_p`` iff ``min {t : [w_0 Z_0, w_1 Z_1, ...] ξ = y, |ξ|_∞ <= t}``
-  is at most 1 (+1e-9). Cheap certificates decide most steps without the LP: alternating
-  projections between {ξ : Z ξ = y} and the box, starting from the minimum-norm solution
-  Z⁺ y; inside when an iterate satisfies both, outside when a residual direction r has
-  h_Z(r) < r'y (a separating hyperplane). Only an undecided point goes to HiGHS.
+  the generators Φ_p^l G_W (l = 1..N-1) and A, and membership is **exact** (up to round-off):
+  ``y ∈ ⊕_p w_p Z_p`` iff ``{ξ : [w_0 Z_0, w_1 Z_1, ...] ξ = y, |ξ|_∞ <= 1}`` is not empty.
+  Cheap certificates decide most steps: alternating projections between {ξ : Z ξ = y} and
+  the box, from the minimum-norm solution Z⁺ y; inside when an iterate is in both, outside
+  when a residual direction r has h_Z(r) < r'y (a separating hyperplane). An undecided point
+  gets the distance from y to Z by bounded-variable least squares (an active-set method,
+  exact at termination): inside iff it is 0 (:data:`DIST_TOL`).
 
 The facet route's tolerance is that of format 3 (``G e <= g + 1e-12``). Neither route is
-conservative or liberal beyond its tolerance: both are the exact rule of (2.17).
+conservative or liberal beyond its tolerance: both are the exact rule of (2.17)
+(tests/test_trigger_sets.py checks both against vertex enumeration and an LP in 2-D and 3-D).
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import linprog
+from scipy.optimize import lsq_linear
 
 from controller.polytope import Polytope, Zonotope
 
@@ -54,9 +56,10 @@ FACET_LIMIT = 512
 
 # Facet route: the tolerance of format 3's half-space test.
 FACET_TOL = 1e-12
-# Generator route: inside when the LP's min |ξ|_∞ is at most 1 + LP_TOL.
-LP_TOL = 1e-9
-# Generator route: rounds of the cheap certificates before the LP decides.
+# Generator route: inside when the distance from y to Z is at most DIST_TOL times the
+# zonotope's size (the sum of its generators' absolute entries).
+DIST_TOL = 1e-10
+# Generator route: rounds of the cheap certificates before the least-squares test decides.
 CERTIFICATE_ROUNDS = 30
 
 
@@ -110,6 +113,25 @@ class TriggerTables:
         if self.route == ROUTE_GENERATORS and (len(self.gens) != self.v + 1 or self.A.shape != (self.n, self.n)):
             raise ValueError(f"trigger tables: the generator route needs A ({self.n}x{self.n}) and v+1 = "
                              f"{self.v + 1} generator matrices")
+
+    def block(self, p: int, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Generator route: the generators of S_{p,i} and their pseudo-inverse (kept once computed).
+
+        Parameters
+        ----------
+        p, i : int
+
+        Returns
+        -------
+        tuple of ndarray
+            Shapes (n, i k_w) and (i k_w, n).
+        """
+        cache = self.__dict__.setdefault("_blocks", {})
+        got = cache.get((p, i))
+        if got is None:
+            Z = self.gens[p][:, :i * self.k_w]
+            got = cache[(p, i)] = (Z, _min_norm_map(Z))
+        return got
 
     @property
     def steps(self) -> int:
@@ -216,21 +238,29 @@ class TriggerSets:
             cols = i * T.k_w
             x_block = np.hstack([self.weights[p] * T.gens[p][:, :cols] for p in range(T.v + 1)
                                  if self.weights[p] > 0.0])
-            mats = [x_block] + [T.gens[p][:, :cols] for p in self.active]
-            got = [(Z, np.linalg.pinv(Z)) for Z in mats]
+            got = [(x_block, _min_norm_map(x_block))] + [T.block(p, i) for p in self.active]
             self._gen_cache[i] = got
         return got
 
 
+def _min_norm_map(Z: np.ndarray) -> np.ndarray:
+    """Z⁺ (k, n): Z'(ZZ')⁻¹ when ZZ' is well conditioned (an n x n solve), else the SVD's pinv."""
+    ZZ = Z @ Z.T
+    ev = np.linalg.eigvalsh(ZZ)
+    if ev[0] > 1e-10 * ev[-1] > 0.0:
+        return np.linalg.solve(ZZ, Z).T
+    return np.linalg.pinv(Z)
+
+
 def zonotope_contains(Z: np.ndarray, pinv: np.ndarray, y: np.ndarray) -> bool:
-    """Exact membership of ``y`` in the zonotope ``{Z ξ : |ξ|_∞ <= 1}`` (up to :data:`LP_TOL`).
+    """Exact membership of ``y`` in the zonotope ``{Z ξ : |ξ|_∞ <= 1}`` (up to :data:`DIST_TOL`).
 
     Parameters
     ----------
     Z : ndarray, shape (n, k)
         Generators as columns.
     pinv : ndarray, shape (k, n)
-        Its pseudo-inverse (the minimum-norm solution, a cheap inside certificate).
+        Its pseudo-inverse (the minimum-norm solution, where the certificates start).
     y : ndarray, shape (n,)
 
     Returns
@@ -239,29 +269,23 @@ def zonotope_contains(Z: np.ndarray, pinv: np.ndarray, y: np.ndarray) -> bool:
     """
     # Alternating projections between the affine set {ξ : Z ξ = y} and the box: each iterate
     # on the affine set inside the box proves y ∈ Z; each residual r = y - Z clip(ξ) is a
-    # candidate direction, and h_Z(r) < r'y proves y ∉ Z. Undecided after a few rounds: the LP.
+    # candidate direction, and h_Z(r) < r'y proves y ∉ Z. Undecided after a few rounds: the distance.
     xi = pinv @ y
+    scale = max(float(np.max(np.abs(y), initial=0.0)), 1e-300)
     for _ in range(CERTIFICATE_ROUNDS):
-        if np.max(np.abs(xi), initial=0.0) <= 1.0 and np.allclose(Z @ xi, y, rtol=1e-12, atol=1e-15):
-            return True  # a feasible ξ: min |ξ|_∞ <= 1
+        if np.max(np.abs(xi), initial=0.0) <= 1.0 and np.max(np.abs(Z @ xi - y)) <= 1e-12 * scale:
+            return True  # a feasible ξ (up to round-off): min |ξ|_∞ <= 1
         clipped = np.clip(xi, -1.0, 1.0)
         r = y - Z @ clipped
         if np.abs(r @ Z).sum() < float(r @ y) * (1.0 - 1e-8):
-            return False  # r separates, h_Z(r) < r'y: min |ξ|_∞ > 1 + 1e-8 (beyond the LP's tolerance)
+            return False  # r separates, h_Z(r) < r'y (by more than round-off)
         xi = clipped + pinv @ r
-    n, k = Z.shape
-    # min t  s.t.  Z ξ = y,  -t <= ξ_j <= t
-    c = np.zeros(k + 1)
-    c[-1] = 1.0
-    eye = np.eye(k)
-    A_ub = np.vstack([np.hstack([eye, -np.ones((k, 1))]), np.hstack([-eye, -np.ones((k, 1))])])
-    res = linprog(c, A_ub=A_ub, b_ub=np.zeros(2 * k), A_eq=np.hstack([Z, np.zeros((n, 1))]), b_eq=y,
-                  bounds=[(None, None)] * k + [(0, None)], method="highs")
-    if res.status == 2:
-        return False  # y is not in the span of the generators (a flat set)
-    if res.status != 0:
-        raise RuntimeError(f"trigger test: the membership LP failed ({res.message})")
-    return bool(res.fun <= 1.0 + LP_TOL)
+    # the nearest point of Z to y: min |Z ξ - y|² over the box, by bounded-variable least
+    # squares (an active-set method, exact at termination); y ∈ Z iff that distance is 0
+    res = lsq_linear(Z, y, bounds=(-1.0, 1.0), method="bvls")
+    if not res.success:
+        raise RuntimeError(f"trigger test: the membership problem failed ({res.message})")
+    return bool(np.linalg.norm(Z @ res.x - y) <= DIST_TOL * max(1.0, float(np.abs(Z).sum())))
 
 
 # -- offline ---------------------------------------------------------------------------------

@@ -7,7 +7,7 @@ them, and what format 3 sent: the same plans with their half-spaces ``G``, ``g``
 downlink totals and their ratios, the one-off ``design`` message, and the plant's trigger
 test per step: the plans decoded as the plant decodes them (λ* and the tables), the sets
 rebuilt on first use, each step's deviation tested. The same test on the generator route
-(the exact LP route used beyond the facet limit) runs on the same states for comparison.
+(the exact test on the generators, used beyond the facet limit) runs on the same states for comparison.
 Bytes are deterministic; times depend on the (shared) machine.
 """
 
@@ -124,7 +124,7 @@ def bench_wire(steps: int = 1000, seed: int = 0) -> dict:
         f"design message, once: {out['design_bytes']} bytes ({out['table_floats']} floats, route {out['route']})",
         f"plant trigger test per step: median {out['test_us']['median']:.1f} us, p99 {out['test_us']['p99']:.1f} us; "
         f"first test of a plan (rebuilding its sets): median {out['first_test_us']['median']:.1f} us",
-        f"  same states on the generator route (exact LP, used beyond the facet limit): median "
+        f"  same states on the generator route (exact test on the generators, used beyond the facet limit): median "
         f"{out['generator_test_us']['median']:.1f} us, p99 {out['generator_test_us']['p99']:.1f} us",
     ]
     return out
