@@ -37,7 +37,9 @@ class Trajectory:
 
     ``trigger_times``, ``trigger_reasons``, ``plans``, ``solve_times_s`` and ``u_ahead``
     (each shape (d, m), empty when d = 0) have one entry per measurement; ``fallback_steps``
-    counts the steps no plan covered.
+    counts the steps no plan covered; ``sources`` and ``plan_t`` have one entry per step: what
+    the actuator applied (``"plan"`` or ``"fallback"``) and the step of the plan it came from
+    (-1 for the fallback), as the plant node's telemetry records them.
     """
 
     x: np.ndarray
@@ -49,6 +51,8 @@ class Trajectory:
     solve_times_s: list[float] = field(default_factory=list)
     u_ahead: list[np.ndarray] = field(default_factory=list)
     fallback_steps: int = 0
+    sources: list[str] = field(default_factory=list)
+    plan_t: list[int] = field(default_factory=list)
 
 
 def _chen_allgower(scn: Scenario):
@@ -143,7 +147,10 @@ def simulate(
             traj.trigger_reasons.append(meas.reason)
             traj.plans.append(decision.plan)
             traj.solve_times_s.append(decision.solve_time_s)
-        u[t] = loop.actuate(t).u
+        act = loop.actuate(t)
+        u[t] = act.u
+        traj.sources.append(act.source)
+        traj.plan_t.append(act.plan_t)
         x[t + 1] = plant.step(u[t], w[t])
         if progress is not None:
             progress(t)

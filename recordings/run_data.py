@@ -575,8 +575,8 @@ def messages_from_trajectory(
         out.append((keys.telemetry, t1 * dt_ns, {
             "type": "telemetry", "t0": t0, "t1": t1, "x": traj.x[t0:t1].tolist(),
             "x_next": traj.x[t1].tolist(), "u": traj.u[t0:t1].tolist(), "w": traj.w[t0:t1].tolist(),
-            "trigger": reasons[t0:t1], "source": ["plan"] * (t1 - t0),
-            "plan_t": [0] * (t1 - t0), "meas_sent": 0, "answers": 0}))
+            "trigger": reasons[t0:t1], "source": list(traj.sources[t0:t1]),
+            "plan_t": [int(p) for p in traj.plan_t[t0:t1]], "meas_sent": 0, "answers": 0}))
     out.sort(key=lambda item: item[1])
     return out
 

@@ -37,6 +37,7 @@ from controller.registry import build_controller
 from network.messages import FORMAT_VERSION, design_message, plan_to_wire
 from network.shim import links_from_network
 from recordings.run_data import LINKS, RunMessages, telemetry_from_batches
+from recordings.verify_triggers import check_trigger_instants
 from controller.settings import NetworkSettings
 from plant.loop import fallback_input
 
@@ -44,7 +45,7 @@ from plant.loop import fallback_input
 # without a version is from before versioning (format 0) and is refused.
 SUPPORTED_FORMAT_VERSIONS = (FORMAT_VERSION,)
 
-CHECKS = ("recording", "network", "controller", "plant")
+CHECKS = ("recording", "network", "controller", "plant", "trigger")
 
 
 class RecordingError(InputError):
@@ -552,6 +553,7 @@ def verify_messages(
         _check_network(rec, scn, seed, network, tolerance, not res.incomplete, res),
         _check_controller(rec, scn, tolerance, res.incomplete, res),
         _check_plant(rec, scn, seed, network, tel, tolerance, res),
+        check_trigger_instants(rec, scn, network, tel, lambda *a: Divergence("trigger", *a)),
     ]
     res.divergences = [d for d in found if d is not None]
     return res

@@ -38,7 +38,8 @@ def _recording(name: str, steps: int = 60) -> list[tuple[str, int, dict]]:
         plan_t.append(last)
     for _topic, _ns, m in msgs:
         if m["type"] == "telemetry":
-            m["plan_t"] = plan_t[m["t0"]:m["t1"]]
+            # perfect network: the plan in force is that of the last trigger (by hand, above)
+            assert m["plan_t"] == plan_t[m["t0"]:m["t1"]]
     counts = {}
     for link, kind in (("uplink", "measurement"), ("downlink", "plan")):
         sent = [m for _t, _n, m in msgs if m["type"] == kind]
