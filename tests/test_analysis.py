@@ -16,7 +16,7 @@ from network.keys import Keys
 from plant.simulation import simulate
 from recordings.analysis import analyze, comparison_table
 from recordings.analysis_plots import write_plots
-from recordings.metrics import run_summary, summarize
+from recordings.metrics import summarize
 from recordings.run_data import messages_from_trajectory, run_data_from_messages
 
 STEPS = 60
@@ -46,13 +46,16 @@ def _json_roundtrip(messages):
     return [(t, ts, json.loads(wire.encode(m))) for t, ts, m in messages]
 
 
-def test_analysis_of_a_recording_equals_the_runs_own_summary(event_case):
+def test_plumbing_analysis_of_a_recording_equals_the_runs_own_summary(event_case):
+    """Plumbing: both sides end in recordings.metrics.run_summary; what it checks is that the
+    recording carries everything the summary needs (Jp's oracle: tests/test_oracles_ch2.py)."""
     _, _, own, msgs = event_case
     a = analyze(run_data_from_messages(_json_roundtrip(msgs)))
     assert {k: a[k] for k in own} == own
 
 
-def test_analysis_of_a_self_triggered_recording_reports_its_horizons(self_case):
+def test_plumbing_analysis_of_a_self_triggered_recording_reports_its_horizons(self_case):
+    """Plumbing, as above: the horizons travel with the recorded plans."""
     _, _, own, msgs = self_case
     a = analyze(run_data_from_messages(_json_roundtrip(msgs)))
     assert "H" in own
@@ -107,11 +110,12 @@ def test_a_truncated_recording_is_analysed_up_to_the_damage_and_says_so(event_ca
     assert a["steps"] == cut and not a["intact"]
     assert any("intact for steps 0..29 of 60" in p for p in a["problems"])
     assert any("uplink" in p and "neither delivery nor drop" in p for p in a["problems"])
-    # measurements whose delivery is not in the file are not counted as solved on
-    ref = run_summary(scenario=scn.name, controller=scn.controller, seed=0, x=traj.x[: cut + 1], u=traj.u[:cut],
-                      trigger_times=[t for t in traj.trigger_times if t < cut - 5], Q=scn.Q, R=scn.R, X=scn.X, U=scn.U,
-                      plans=[], terminal_reading=None, solve_times_s=[])
-    assert a["Jp"] == ref["Jp"] and a["trigger_times"] == ref["trigger_times"]
+    # measurements whose delivery is not in the file are not counted as solved on; Jp over the
+    # intact steps by its definition (1/T) sum x'Qx + u'Ru, written out here
+    x, u = traj.x[:cut], traj.u[:cut]
+    jp = sum(float(x[t] @ scn.Q @ x[t] + u[t] @ scn.R @ u[t]) for t in range(cut)) / cut
+    assert a["Jp"] == pytest.approx(jp, rel=1e-12)
+    assert a["trigger_times"] == [t for t in traj.trigger_times if t < cut - 5]
     assert a["links"]["uplink"]["unknown"] > 0
 
 

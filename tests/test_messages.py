@@ -108,14 +108,16 @@ def _bad_variants():
 
 
 @pytest.mark.parametrize("kind,msg", list(_bad_variants()))
-def test_fast_checker_refuses_what_jsonschema_refuses(kind, msg):
+def test_fast_checker_refuses_what_jsonschema_refuses_on_hand_picked_messages(kind, msg):
+    """Hand-picked corruptions; the property-based comparison is tests/test_validator_oracle.py."""
     with pytest.raises(MessageError):
         wire.validate_strict(kind, msg)
     with pytest.raises(MessageError):
         wire.validate(kind, msg)
 
 
-def test_fast_checker_accepts_what_jsonschema_accepts():
+def test_fast_checker_accepts_what_jsonschema_accepts_on_hand_picked_messages():
+    """Hand-picked valid messages; real runs' messages are in tests/test_validator_oracle.py."""
     for kind, msg in (("measurement", wire.measurement(0, 0, 0.0, np.array([1.0, 2.0]), "initial")),
                       ("plan", wire.plan_message(0, 0, 0.0, _plan())),
                       ("design", wire.design_message("controller", _TABLES)),
