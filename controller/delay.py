@@ -25,6 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from controller.plan import Decision
+from controller.trigger_sets import TriggerTables
 from controller.protocols import Controller
 from controller.scenario import Scenario, ScenarioError
 
@@ -89,6 +90,10 @@ class DelayCompensated:
     def terminal_reading(self) -> str | None:
         """The inner controller's terminal reading (reported by the controller node)."""
         return self.inner.terminal_reading
+
+    def trigger_tables(self) -> TriggerTables | None:
+        """The inner controller's trigger tables (the wrapper does not change the sets)."""
+        return self.inner.trigger_tables()
 
     def reset(self) -> None:
         """Reset the inner controller (the wrapper itself keeps no state between decisions)."""

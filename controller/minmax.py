@@ -320,6 +320,10 @@ class SelfTriggeredMinMaxMPC:
         n = self.A.shape[0]
         return (tab.Sx @ x + tab.Su @ c).reshape(self.N + 1, n)
 
+    def trigger_tables(self) -> None:
+        """None: self-triggered plans carry no trigger sets (:class:`controller.protocols.Controller`)."""
+        return None
+
     def reset(self) -> None:
         """Forget the warm starts (active sets) of earlier decisions, as at the start of a run."""
         self._warm.clear()

@@ -273,6 +273,10 @@ class NonlinearMinMaxMPC:
             sol.status = "infeasible"
         return sol
 
+    def trigger_tables(self) -> None:
+        """None: self-triggered plans carry no trigger sets (:class:`controller.protocols.Controller`)."""
+        return None
+
     def reset(self) -> None:
         """Forget the warm starts of earlier decisions (``_warm``), as at the start of a run."""
         self._warm.clear()

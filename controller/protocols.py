@@ -22,13 +22,6 @@ from controller.trigger_sets import TriggerTables
 class Controller(Protocol):
     """What the loop needs of a controller.
 
-    A controller whose event plans carry trigger sets may also have a method
-    ``trigger_tables() -> controller.trigger_sets.TriggerTables | None``: the offline tables
-    from which the plant rebuilds those sets out of a plan's λ*. The controller node
-    publishes them once at start-up (the ``design`` message); in process the plans carry
-    them (:attr:`controller.plan.Plan.trigger`). It is optional: :func:`trigger_tables_of`
-    gives None for controllers without it.
-
     Attributes
     ----------
     terminal_reading : str or None
@@ -58,6 +51,20 @@ class Controller(Protocol):
         Returns
         -------
         Decision
+        """
+        ...
+
+    def trigger_tables(self) -> TriggerTables | None:
+        """The offline tables from which the plant rebuilds event plans' trigger sets, or None.
+
+        The sets (2.17) of an event plan follow from its λ* and these tables; the controller
+        node publishes them once, before its first plan (the recorded ``design`` message), and
+        in process the plans carry them (:attr:`controller.plan.Plan.trigger`). None for
+        controllers whose plans have no trigger sets (periodic and self-triggered ones).
+
+        Returns
+        -------
+        TriggerTables or None
         """
         ...
 
@@ -112,29 +119,6 @@ class Plant(Protocol):
         ...
 
 
-def trigger_tables_of(controller: object) -> TriggerTables | None:
-    """The trigger tables a controller's event plans are rebuilt from, or None (the default).
-
-    Looks through wrappers that keep the wrapped controller as ``inner`` (delay compensation).
-
-    Parameters
-    ----------
-    controller : object
-
-    Returns
-    -------
-    TriggerTables or None
-    """
-    seen = 0
-    while controller is not None and seen < 8:
-        method = getattr(controller, "trigger_tables", None)
-        if callable(method):
-            return method()
-        controller = getattr(controller, "inner", None)
-        seen += 1
-    return None
-
-
 def refuse_u_ahead(u_ahead: np.ndarray | list | None, controller: object) -> None:
     """Refuse inputs ahead given to a controller that does not compensate delay.
 
@@ -174,10 +158,10 @@ def check_controller(obj: object, origin: str) -> Controller:
     Raises
     ------
     InputError
-        When ``obj`` lacks ``terminal_reading``, ``reset`` or ``step``.
+        When ``obj`` lacks ``terminal_reading``, ``reset``, ``step`` or ``trigger_tables``.
     """
     if not isinstance(obj, Controller):
-        missing = [a for a in ("terminal_reading", "reset", "step") if not hasattr(obj, a)]
+        missing = [a for a in ("terminal_reading", "reset", "step", "trigger_tables") if not hasattr(obj, a)]
         raise InputError(f"{origin}: {type(obj).__name__} is not a controller (controller.protocols.Controller): "
                          f"it lacks {', '.join(missing)}")
     return obj

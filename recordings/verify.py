@@ -404,9 +404,8 @@ def _check_controller(rec: _Recording, scn: Scenario, tol: float, incomplete: bo
 
 def _check_design(rec: _Recording, ctrl: Any, tol: float) -> Divergence | None:
     """The recorded trigger tables (the design message) are the fresh controller's, field by field."""
-    from controller.protocols import trigger_tables_of
 
-    replayed = design_message("controller", trigger_tables_of(ctrl))["tables"]
+    replayed = design_message("controller", ctrl.trigger_tables())["tables"]
     if rec.design is None:
         if not rec.tx["downlink"]:
             return None  # no plan was sent: neither was the design

@@ -43,6 +43,9 @@ class FixedGain:
     def reset(self) -> None:
         pass
 
+    def trigger_tables(self) -> None:
+        return None
+
     def step(self, t: int, x: np.ndarray, u_ahead: np.ndarray | None = None) -> Decision:
         H = 3
         xs, us = [np.asarray(x, float)], []

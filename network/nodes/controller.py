@@ -11,7 +11,7 @@ import numpy as np
 import zenoh
 
 from controller.delay import compensated
-from controller.protocols import check_controller, trigger_tables_of
+from controller.protocols import check_controller
 from network import messages as wire
 from network.keys import Keys
 from network.messages import MessageError
@@ -42,7 +42,7 @@ def run_controller(args: argparse.Namespace, session: zenoh.Session) -> int:
     ctrl = compensated(scn, check_controller(load_factory(args.controller_factory)(scn), origin))
     # the trigger tables go out once, just before the first plan: by then the plant has sent a
     # measurement, so it and the recorder (ready before the plant's go) are subscribed
-    tables = trigger_tables_of(ctrl)
+    tables = ctrl.trigger_tables()
     design_sent = False
     pub_plan = publisher(session, keys.tx_downlink)
     pub_diag = publisher(session, keys.diag("controller"))
