@@ -21,7 +21,7 @@ def maximal_rpi(
     constraints: Polytope,
     disturbance: Polytope | Zonotope,
     E: np.ndarray | None = None,
-    max_iter: int = 200,
+    max_iter: int = 1000,
     tol: float = 1e-9,
 ) -> Polytope:
     """Maximal robust positively invariant set of ``z+ = Phi z + E d``, ``d in D``, inside ``Y``.
@@ -69,24 +69,28 @@ def maximal_rpi(
         tightening = tightening + np.asarray(disturbance.support(Hk @ E))
         Hk = Hk @ Phi
         hk = h0 - tightening
+        if np.any(hk < -tol):
+            # 0 is in every RPI set of a disturbance set containing 0: a negative bound is empty
+            raise InvariantSetError(f"maximal RPI set is empty: the disturbance is too large for the "
+                                    f"constraints (a bound turns negative after {k} steps)")
         H_cur = np.vstack(H_all)
         h_cur = np.concatenate(h_all)
         redundant = True
         for r in range(Hk.shape[0]):
             try:
                 val = _lp_max(Hk[r], H_cur, h_cur)
-            except SetError as exc:
-                raise InvariantSetError(f"invariant set recursion failed at k={k}: {exc}") from exc
+            except SetError:
+                raise InvariantSetError(f"maximal RPI set is empty: the disturbance is too large for the "
+                                        f"constraints (empty after {k} steps)") from None
             if val > hk[r] + tol:
                 redundant = False
                 break
         if redundant:
             O = Polytope(H_cur, h_cur)
             if O.is_empty():
-                raise InvariantSetError("maximal RPI set is empty")
+                raise InvariantSetError("maximal RPI set is empty: the disturbance is too large for the constraints")
             return O.minimal()
         H_all.append(Hk.copy())
         h_all.append(hk)
-        if Polytope(np.vstack(H_all), np.concatenate(h_all)).is_empty():
-            raise InvariantSetError("maximal RPI set is empty: disturbance too large for constraints")
-    raise InvariantSetError(f"maximal RPI recursion did not terminate within {max_iter} steps")
+    raise InvariantSetError(f"maximal RPI recursion did not converge within {max_iter} steps (spectral radius "
+                            f"{rho:.4f}; raise options.rpi_max_iter or use a faster low gain)")

@@ -43,6 +43,58 @@ def _lp_max(c: np.ndarray, H: np.ndarray, h: np.ndarray) -> float:
     return float(-res.fun)
 
 
+class _WarmLP:
+    """max c'x s.t. H x <= h, one HiGHS model re-solved from its last basis (cost changes only).
+
+    ``relax`` lifts one row's bound by 1 for a solve (the redundancy test of :meth:`Polytope.minimal`);
+    ``drop`` frees a row for good. An unbounded or infeasible solve returns +inf.
+    """
+
+    def __init__(self, H: np.ndarray, h: np.ndarray) -> None:
+        # HiGHS through scipy's own binding (the one linprog uses): the same solver, pinned
+        # with scipy, and silent (the standalone highspy prints a banner on stdout)
+        from scipy.optimize._highspy import _core as highspy
+
+        r, n = H.shape
+        self._inf = highspy.kHighsInf
+        self._ok = highspy.HighsModelStatus.kOptimal
+        hs = highspy._Highs()
+        hs.setOptionValue("output_flag", False)
+        lp = highspy.HighsLp()
+        lp.num_col_, lp.num_row_ = n, r
+        lp.col_cost_ = np.zeros(n)
+        lp.col_lower_ = np.full(n, -self._inf)
+        lp.col_upper_ = np.full(n, self._inf)
+        lp.row_lower_ = np.full(r, -self._inf)
+        lp.row_upper_ = np.asarray(h, dtype=float)
+        lp.a_matrix_.format_ = highspy.MatrixFormat.kRowwise
+        lp.a_matrix_.start_ = np.arange(0, r * n + 1, n, dtype=np.int32)
+        lp.a_matrix_.index_ = np.tile(np.arange(n, dtype=np.int32), r)
+        lp.a_matrix_.value_ = np.ascontiguousarray(H, dtype=float).reshape(-1)
+        lp.a_matrix_.num_col_, lp.a_matrix_.num_row_ = n, r
+        lp.sense_ = highspy.ObjSense.kMaximize
+        hs.passModel(lp)
+        self._hs, self._h, self._cols = hs, np.asarray(h, dtype=float).copy(), np.arange(n, dtype=np.int32)
+
+    def max(self, c: np.ndarray, relax: int | None = None) -> float:
+        """The maximum of c'x (row ``relax`` lifted by 1 during this solve)."""
+        hs = self._hs
+        hs.changeColsCost(len(self._cols), self._cols, np.asarray(c, dtype=float))
+        if relax is not None:
+            hs.changeRowBounds(relax, -self._inf, self._h[relax] + 1.0)
+        hs.run()
+        ok = hs.getModelStatus() == self._ok
+        val = hs.getInfo().objective_function_value if ok else np.inf
+        if relax is not None:
+            hs.changeRowBounds(relax, -self._inf, self._h[relax])
+        return float(val)
+
+    def drop(self, row: int) -> None:
+        """Free row ``row`` for the remaining solves."""
+        self._h[row] = self._inf
+        self._hs.changeRowBounds(row, -self._inf, self._inf)
+
+
 @dataclass(frozen=True)
 class Polytope:
     """The polytope ``{x : H x <= h}``.
@@ -179,30 +231,94 @@ class Polytope:
         return Polytope(self.H[keep] / norms[keep, None], self.h[keep] / norms[keep])
 
     def without_duplicate_rows(self, tol: float = 1e-9) -> Polytope:
-        """The same set with rows equal up to ``tol`` (after normalisation) kept once."""
+        """The same set with rows equal up to ``tol`` (after normalisation) kept once.
+
+        Row i is dropped when an earlier kept row j has ``|d_i - d_j| <= tol + 1e-5 |d_j|``
+        entrywise (numpy's ``allclose`` rule, ``d = [H, h]``), the first of each group kept.
+        Candidate pairs come from a vectorised comparison of each block of rows against all
+        earlier rows; only rows with an earlier near-equal row enter the greedy pass.
+        """
         P = self.normalized()
         data = np.hstack([P.H, P.h[:, None]])
-        keep: list[int] = []
-        for i, row in enumerate(data):
-            if not any(np.allclose(row, data[j], atol=tol) for j in keep):
-                keep.append(i)
+        r = data.shape[0]
+        close_to: dict[int, np.ndarray] = {}
+        block = max(1, 2_000_000 // max(1, r * data.shape[1]))
+        for start in range(1, r, block):
+            stop = min(r, start + block)
+            diff = np.abs(data[start:stop, None, :] - data[None, :stop, :])
+            close = np.all(diff <= tol + 1e-5 * np.abs(data[None, :stop, :]), axis=2)
+            for off in np.flatnonzero(close.any(axis=1)):
+                i = start + off
+                earlier = np.flatnonzero(close[off, :i])
+                if earlier.size:
+                    close_to[i] = earlier
+        keep = np.ones(r, dtype=bool)
+        for i in sorted(close_to):
+            if np.any(keep[close_to[i]]):
+                keep[i] = False
         return Polytope(P.H[keep], P.h[keep])
 
     def minimal(self, tol: float = 1e-9) -> Polytope:
-        """Remove redundant rows, one LP per row (a row is redundant if relaxing it changes nothing)."""
+        """Remove redundant rows (a row is redundant if relaxing it changes nothing).
+
+        Rows hit first by rays from an interior point (random directions and each row's own
+        normal) bound the set in a direction of positive measure, hence are kept without an
+        LP; every other row gets the exact test, one LP per row. The result is that of one LP
+        per row: the rays only save LPs on rows that are certainly facets.
+        """
         P = self.without_duplicate_rows()
         H, h = P.H, P.h
-        keep = np.ones(len(h), dtype=bool)
-        for i in range(len(h)):
-            keep[i] = False
-            Hi = np.vstack([H[keep], H[i]])
-            hi = np.concatenate([h[keep], [h[i] + 1.0]])
-            try:
-                val = _lp_max(H[i], Hi, hi)
-            except SetError:
-                val = np.inf
-            keep[i] = val > h[i] + tol
+        r = len(h)
+        known = self._ray_facets(H, h, tol)
+        keep = np.ones(r, dtype=bool)
+        if r > 8 * H.shape[1] and not self.is_empty():
+            # rows strictly outside the bounding box's reach cannot touch the set: redundant
+            n = H.shape[1]
+            hi = np.array([_lp_max(e, H, h) for e in np.eye(n)])
+            lo = -np.array([_lp_max(-e, H, h) for e in np.eye(n)])
+            reach = H @ ((hi + lo) / 2) + np.abs(H) @ ((hi - lo) / 2)
+            keep &= ~(~known & (reach < h - 1e-9 * np.maximum(1.0, np.abs(h))))
+        todo = [i for i in range(r) if keep[i] and not known[i]]
+        if todo:
+            lp = _WarmLP(H[keep], h[keep])
+            pos = np.cumsum(keep) - 1
+            for i in todo:
+                # row i relaxed by 1; rows found redundant before are switched off
+                val = lp.max(H[i], relax=int(pos[i]))
+                keep[i] = val > h[i] + tol
+                if not keep[i]:
+                    lp.drop(int(pos[i]))
         return Polytope(H[keep], h[keep])
+
+    @staticmethod
+    def _ray_facets(H: np.ndarray, h: np.ndarray, tol: float, rays: int = 4000) -> np.ndarray:
+        """Rows certainly non-redundant: the unique first hit of a ray from an interior point."""
+        r, n = H.shape
+        found = np.zeros(r, dtype=bool)
+        try:
+            c, rad = Polytope(H, h).chebyshev_center()
+        except SetError:
+            return found
+        if rad <= 1e-9:
+            return found
+        slack = h - H @ c
+        rng = np.random.default_rng(0)
+        D = np.vstack([H, rng.standard_normal((rays, n))])
+        for start in range(0, D.shape[0], 2048):
+            Ad = D[start:start + 2048] @ H.T                     # (rays, r)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = np.where(Ad > 1e-12, slack[None, :] / Ad, np.inf)
+            order = np.argpartition(t, 1, axis=1)[:, :2] if r > 1 else np.zeros((len(t), 1), int)
+            rows = np.arange(len(t))
+            first = t[rows, order[:, 0]]
+            second = t[rows, order[:, 1]] if r > 1 else np.full(len(t), np.inf)
+            swap = second < first
+            best = np.where(swap, order[:, 1], order[:, 0])
+            t1, t2 = np.minimum(first, second), np.maximum(first, second)
+            # a clear margin to the second hit: the facet has positive measure around the hit
+            clear = np.isfinite(t1) & (t2 > t1 * (1 + 1e-6) + 1e-9)
+            found[best[clear]] = True
+        return found
 
     def vertices(self) -> np.ndarray:
         """Vertices (shape (k, n)) through qhull's half-space intersection."""
