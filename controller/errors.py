@@ -54,3 +54,10 @@ class SetError(InputError):
 
 class DesignError(RunError):
     """The offline design failed (gain not stabilising, LMI infeasible, no invariant set)."""
+
+
+class DesignInputError(InputError):
+    """Well-formed input whose data admit no design (exit status 2): W too large for X and U
+    (an empty invariant or tightened set), an uncontrollable pair, a gain that does not
+    stabilise, an invariant-set recursion that does not converge within its cap, or x(0)
+    outside the feasible region. The message names the cause and the number."""

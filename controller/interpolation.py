@@ -53,7 +53,9 @@ import osqp
 import scipy.sparse as sp
 from scipy.optimize import linprog
 
+from controller.errors import DesignInputError
 from controller.interpolation_design import Design, design
+from controller.interpolation_design import design as _design
 from controller.plan import TRIGGER_EVENT, TRIGGER_SCHEDULED, Decision, Plan
 from controller.protocols import refuse_u_ahead
 from controller.scenario import CH2_FAMILIES, Scenario
@@ -188,9 +190,34 @@ class InterpolationMPC:
                       np.array([j for j in range(v) for i in range(j + 1)]))
 
     @classmethod
-    def from_scenario(cls, scn: Scenario) -> InterpolationMPC:
-        """The controller of a chapter-2 scenario (its design computed here)."""
-        return cls(design(scn), scn.controller)
+    def from_scenario(cls, scn: Scenario, design: Design | None = None) -> InterpolationMPC:
+        """The controller of a chapter-2 scenario, refused when x(0) is not feasible.
+
+        Parameters
+        ----------
+        scn : Scenario
+        design : Design, optional
+            The scenario's design when it is already at hand (a cache); computed here otherwise.
+
+        Returns
+        -------
+        InterpolationMPC
+
+        Raises
+        ------
+        DesignInputError
+            When (2.13) is infeasible at x(0) (except under the ``literal`` reading, whose
+            infeasibility at the thesis' x(0) is the documented finding: its runs start on
+            the fallback).
+        """
+        ctrl = cls(_design(scn) if design is None else design, scn.controller)
+        if ctrl.terminal_reading != "literal":
+            status, lam, _, _ = ctrl.solve(scn.x0)
+            if lam is None:
+                x0 = ", ".join(f"{v:.4g}" for v in scn.x0)
+                raise DesignInputError(f"field 'x0': [{x0}] is outside the feasible region of (2.13) "
+                                       f"with N = {scn.N} (the QP at x(0) is {status})")
+        return ctrl
 
     def reset(self) -> None:
         """The controller keeps no state between decisions (each plan depends on x only)."""

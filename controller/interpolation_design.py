@@ -15,10 +15,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from controller.errors import DesignError
-from controller.gains import lqr_gain, terminal_weight
+from controller.errors import DesignError, DesignInputError
+from controller.gains import check_stabilisable, lqr_gain, terminal_weight
 from controller.invariant import maximal_rpi, spectral_radius
-from controller.polytope import Polytope, SetError, Zonotope, box_as_zonotope, cartesian_power
+from controller.polytope import Polytope, SetError, Zonotope, cartesian_power
 from controller.scenario import Scenario, ScenarioError
 from controller.settings import InterpolationOptions
 
@@ -71,10 +71,13 @@ class Design:
         Its sigma (2.46).
     Zf : Polytope
         Terminal set (2.9), in R^nz.
-    X, U, W : Polytope
-        State, input and disturbance sets.
+    X, U : Polytope
+        State and input sets.
+    W : Polytope or Zonotope
+        The scenario's disturbance set as given (in R^q with E).
     Wset : Polytope or Zonotope
-        W as a zonotope when it is a box (exact Minkowski sums), else W.
+        The set in R^n the design uses (:func:`design_disturbance`): E·W as a zonotope when W
+        is a box or a zonotope (exact Minkowski sums), else W.
     N : int
         Horizon.
     Gamma : ndarray, shape (v, v)
@@ -110,7 +113,7 @@ class Design:
     Zf: Polytope
     X: Polytope
     U: Polytope
-    W: Polytope
+    W: Polytope | Zonotope
     Wset: Polytope | Zonotope
     N: int
     Gamma: np.ndarray
@@ -167,6 +170,47 @@ def _normals_of_sum(sets: list[Polytope | Zonotope]) -> np.ndarray:
     return total.normalized().H
 
 
+def design_disturbance(scn: Scenario, margin: float) -> Polytope | Zonotope:
+    """The disturbance set of the chapter-2 design: E·W, inflated when it has no interior.
+
+    A full-dimensional E·W (every built-in) is used as it is, so today's numbers stay. When
+    E·W is flat (``E`` with q < n, or a W with lower == upper somewhere) the exact design is
+    sound but its trigger is useless: the tubes F^p_i = ⊕_{l<i} Φ_p^l E W lie in the Krylov
+    subspaces of (Φ_p, E), while the open-loop deviation e(i) = Σ_l A^{i-1-l} E w(l) of
+    (2.18) leaves them as soon as B K_p E ≠ 0, so the test A e ∈ ⊕_p λ_p Φ_p F^p_i of (2.17)
+    fails at i = 1 and the trigger fires every step (a W of half-width 1e-6 in one axis
+    gives an average period of 1.01). The thesis' guarantee is that the deviation stays
+    inside the tubes the constraints were tightened for; it cannot hold in a flat tube.
+
+    Our reading (ours, not the thesis'): design for ``W~ = E·W ⊕ δ B_inf`` with
+    δ = ``margin`` × the largest half-width of E·W, a box in every state. W~ contains E·W, so
+    every guarantee the thesis proves for W~ (constraint satisfaction, recursive
+    feasibility, the trigger's guarantee) holds for the true disturbance; the price is a
+    tighter constraint set, in proportion to δ. The trigger sets become full-dimensional
+    and the test keeps its meaning. ``margin = 0`` gives the exact flat sets.
+
+    Parameters
+    ----------
+    scn : Scenario
+    margin : float
+        ``options.flat_w_margin``.
+
+    Returns
+    -------
+    Polytope or Zonotope
+        In R^n.
+    """
+    D = scn.disturbance_set
+    n = scn.n
+    if not isinstance(D, Zonotope) or margin <= 0:
+        return D
+    if D.G.shape[1] and np.linalg.matrix_rank(D.G) == n:
+        return D
+    half = np.abs(D.G).sum(axis=1)
+    delta = margin * float(half.max()) if half.size and half.max() > 0 else margin
+    return Zonotope(np.hstack([D.G, delta * np.eye(n)]), D.c)
+
+
 def design(scn: Scenario) -> Design:
     """The offline design of a chapter-2 scenario (gains, Z_f, P, σ, tube and trigger tables).
 
@@ -184,14 +228,18 @@ def design(scn: Scenario) -> Design:
     ScenarioError
         Fewer than two gains, a gain that is not stabilising, or the thesis' P for a system it
         does not fit.
+    DesignInputError
+        An unstabilisable pair (A, B), or no terminal set: W too large for X and U, or the
+        recursion not converging within ``options.rpi_max_iter``.
     DesignError
-        No terminal set or no terminal weight for these gains.
+        No terminal weight for these gains.
     """
     opts = scn.opts if isinstance(scn.opts, InterpolationOptions) else InterpolationOptions.from_mapping(
         scn.options, scn.controller)
     reading, source, solver = opts.terminal_reading, opts.P_source, opts.qp_solver
     A, B, N = scn.A, scn.B, scn.N
     n = A.shape[0]
+    check_stabilisable(A, B)
     K = [lqr_gain(A, B, scn.Q, scn.R) if isinstance(g, str) else np.asarray(g, float) for g in scn.gains]
     if len(K) < 2:
         raise ScenarioError("field 'gains': interpolation needs K_0 and at least one low gain K_1")
@@ -202,8 +250,7 @@ def design(scn: Scenario) -> Design:
             raise ScenarioError(f"field 'gains[{p}]': A + B K_{p} is not Schur (spectral radius {rho:.4f})")
     v = len(K) - 1
     Phi = augmented_system(A, B, K)
-    Wz = box_as_zonotope(scn.W)
-    Wset: Polytope | Zonotope = Wz if Wz is not None else scn.W
+    Wset = design_disturbance(scn, opts.flat_w_margin)
 
     # (2.9) Z_f: maximal RPI of z+ = Φ z + d, d ∈ W^{v+1}, under x ∈ X, K_0 x + K̄ x̄ ∈ U.
     Kbar = np.hstack([Kp - K[0] for Kp in K[1:]])
@@ -213,9 +260,9 @@ def design(scn: Scenario) -> Design:
     ])
     Y = Polytope(Hy, np.concatenate([scn.X.h, scn.U.h]))
     try:
-        Zf = maximal_rpi(Phi, Y, cartesian_power(Wset, v + 1))
+        Zf = maximal_rpi(Phi, Y, cartesian_power(Wset, v + 1), max_iter=opts.rpi_max_iter)
     except SetError as exc:
-        raise DesignError(f"terminal set (2.9): {exc}") from None
+        raise DesignInputError(f"terminal set (2.9): {exc}") from None
 
     # (2.11) terminal weight.
     Sx = np.hstack([np.eye(n), np.zeros((n, n * v))])

@@ -26,10 +26,22 @@ TOML layout (every key optional except where a built-in base is absent)::
     seed = 0
     sampling_period_s = 0.01
     disturbance = "uniform"       # uniform | vertices | zero
+    E = [[0], [1]]                # optional disturbance input: x+ = A x + B u + E w, w in W ⊂ R^q
     [options]                     # controller-specific (controller/settings.py)
     terminal_reading = "x-block"
     [network]                     # delay, loss, fallback (controller/settings.py)
     delay_ms = 0.0
+
+Disturbances. Without ``E`` the plant is (2.1), x+ = A x + B u + w with w ∈ W ⊂ R^n. With
+``E`` (shape (n, q)) it is x+ = A x + B u + E w with w ∈ W ⊂ R^q: the plant adds the n-vector
+E w, so the disturbance stream, the wire, the telemetry and verify stay in R^n, and the
+designs work with the set E·W ⊂ R^n (:attr:`Scenario.disturbance_set`). W may have no
+interior: a box with ``lower == upper`` in some coordinate (also as an axis-aligned
+``{H, h}``), or a zonotope ``W = { generators = [[...], ...], center = [...] }`` in which each
+inner list is one generator g_k ∈ R^q (W = {c + Σ_k t_k g_k : |t_k| <= 1}; ``center``
+defaults to 0). A W given as a general ``{H, h}`` polytope must have an interior and no E. The
+flat case is read by the chapter-2 design as described in
+:func:`controller.interpolation_design.design_disturbance`.
 
 The ``[network]`` and ``[options]`` tables are parsed when the scenario is built
 (:mod:`controller.settings`, ``Scenario.net`` and ``Scenario.opts``); the scenario keeps the
@@ -48,7 +60,7 @@ import numpy as np
 
 from controller.chen_allgower import chen_allgower_mapping
 from controller.errors import ScenarioError
-from controller.polytope import Polytope, SetError
+from controller.polytope import Polytope, SetError, Zonotope, box_as_zonotope
 from controller.settings import (
     ChenAllgowerSettings,
     ControllerOptions,
@@ -80,8 +92,10 @@ class Scenario:
     controller : str
         Controller family (a name of :data:`CONTROLLER_FAMILIES`).
     A, B : ndarray, shapes (n, n), (n, m)
-    X, U, W : Polytope
-        State, input and disturbance sets.
+    X, U : Polytope
+        State and input sets.
+    W : Polytope or Zonotope
+        The disturbance set as given, in R^q (q = n without ``E``); may have no interior.
     gains : tuple
         ``"lqr"`` or an (m, n) array per gain; the first is K_0.
     N : int
@@ -106,6 +120,8 @@ class Scenario:
     plant : str
         The plant model (a name of :data:`PLANT_MODELS`): ``linear`` is (2.1) with A, B;
         ``chen-allgower`` the nonlinear chapter 3 example (A, B are then its linearisation).
+    E : ndarray, shape (n, q), optional
+        Disturbance input matrix (x+ = A x + B u + E w); None means the identity (2.1).
 
     Attributes
     ----------
@@ -129,7 +145,7 @@ class Scenario:
     B: np.ndarray
     X: Polytope
     U: Polytope
-    W: Polytope
+    W: Polytope | Zonotope
     gains: tuple
     N: int
     Gamma: np.ndarray
@@ -143,6 +159,7 @@ class Scenario:
     options: dict = field(default_factory=dict)
     network: dict = field(default_factory=dict)
     plant: str = "linear"
+    E: np.ndarray | None = None
     net: NetworkSettings = field(init=False, repr=False, compare=False)
     opts: ControllerOptions = field(init=False, repr=False, compare=False)
 
@@ -167,6 +184,24 @@ class Scenario:
         if isinstance(self.opts, NonlinearMinMaxOptions):
             return self.opts.model
         return ChenAllgowerSettings()
+
+    @property
+    def disturbance_set(self) -> Polytope | Zonotope:
+        """E·W ⊂ R^n, the set the plant's additive disturbance E w lies in.
+
+        A :class:`Zonotope` when W is a box (generators E·diag(half-widths)) or a zonotope, so
+        its support function is closed-form; otherwise (a full-dimensional W given as
+        {H, h}, no E) the :class:`Polytope` W itself.
+        """
+        W = self.W
+        if isinstance(W, Polytope):
+            Wz = box_as_zonotope(W)
+            if Wz is None:
+                return W
+            W = Wz
+        if self.E is None:
+            return W
+        return Zonotope(self.E @ W.G, self.E @ W.c)
 
     @property
     def n(self) -> int:
@@ -202,7 +237,9 @@ class Scenario:
         def arr(a: np.ndarray) -> list:
             return np.asarray(a, dtype=float).tolist()
 
-        def poly(P: Polytope) -> dict:
+        def poly(P: Polytope | Zonotope) -> dict:
+            if isinstance(P, Zonotope):
+                return {"generators": arr(P.G.T), "center": arr(P.c)}
             return {"H": arr(P.H), "h": arr(P.h)}
 
         return {
@@ -214,6 +251,7 @@ class Scenario:
             "sampling_period_s": self.sampling_period_s, "disturbance": self.disturbance,
             "options": _jsonable(self.options), "network": _jsonable(self.network),
             "plant": self.plant,
+            **({} if self.E is None else {"E": arr(self.E)}),
         }
 
 
@@ -320,9 +358,63 @@ def _polytope(value: Any, field_name: str, dim: int) -> Polytope:
     return P
 
 
+def _disturbance_set(value: Any, dim: int, with_E: bool) -> Polytope | Zonotope:
+    """W: a box or {H, h} (as X and U, but it may be flat), or {generators, center}."""
+    if isinstance(value, Zonotope) or (isinstance(value, dict) and "generators" in value):
+        if isinstance(value, Zonotope):
+            Z = value
+        else:
+            extra = set(value) - {"generators", "center"}
+            if extra:
+                raise ScenarioError(f"field 'W.{sorted(extra)[0]}': a zonotope has 'generators' and 'center'")
+            G = _matrix(value["generators"], "W.generators", (None, dim)).T
+            c = _vector(value.get("center", np.zeros(dim)), "W.center", dim)
+            Z = Zonotope(G, c)
+        if Z.dim != dim:
+            raise ScenarioError(f"field 'W': expected a set in R^{dim}, got R^{Z.dim}")
+        # 0 in Z: some |t| <= 1 with G t = -c
+        from scipy.optimize import linprog
+
+        k = Z.G.shape[1]
+        res = linprog(np.zeros(k), A_eq=Z.G if k else np.zeros((dim, 1)), b_eq=-Z.c,
+                      bounds=[(-1, 1)] * max(k, 1), method="highs")
+        if res.status != 0:
+            raise ScenarioError("field 'W': the set must contain the origin")
+        return Z
+    if isinstance(value, dict) and {"lower", "upper"} <= value.keys():
+        lo = _vector(value["lower"], "W.lower", dim)
+        up = _vector(value["upper"], "W.upper", dim)
+        if np.any(lo > up):
+            raise ScenarioError("field 'W': lower must not exceed upper")
+        if np.any(lo > 0) or np.any(up < 0):
+            raise ScenarioError("field 'W': the set must contain the origin")
+        return Polytope.box(lo, up)
+    if isinstance(value, dict) and {"H", "h"} <= value.keys() and not isinstance(value, Polytope):
+        H = _matrix(value["H"], "W.H", (None, dim))
+        P = Polytope(H, _vector(value["h"], "W.h", H.shape[0]))
+    elif isinstance(value, Polytope):
+        P = value
+    else:
+        return _polytope(value, "W", dim)
+    if box_as_zonotope(P) is not None:
+        if not P.contains(np.zeros(dim)):
+            raise ScenarioError("field 'W': the set must contain the origin")
+        return P
+    if with_E:
+        raise ScenarioError("field 'W': with E, give W as a box ({lower, upper}) or a zonotope "
+                            "({generators, center})")
+    try:
+        return _polytope(P, "W", dim)
+    except ScenarioError as exc:
+        if "interior" in str(exc):
+            raise ScenarioError("field 'W': a W without interior must be a box or a zonotope "
+                                "({generators, center})") from None
+        raise
+
+
 KNOWN_KEYS = {
     "base", "name", "controller", "A", "B", "X", "U", "W", "gains", "N", "Gamma", "Q", "R",
-    "x0", "steps", "seed", "sampling_period_s", "disturbance", "options", "network", "plant",
+    "x0", "steps", "seed", "sampling_period_s", "disturbance", "options", "network", "plant", "E",
 }
 
 
@@ -345,7 +437,9 @@ def scenario_from_mapping(data: dict, base: Scenario | None = None) -> Scenario:
     m = B.shape[1]
     X = _polytope(get("X"), "X", n)
     U = _polytope(get("U"), "U", m)
-    W = _polytope(get("W"), "W", n)
+    E_raw = get("E")
+    E = None if E_raw is None else _matrix(E_raw, "E", (n, None))
+    W = _disturbance_set(get("W"), n if E is None else E.shape[1], E is not None)
     gains_raw = get("gains", ("lqr",))
     if isinstance(gains_raw, (str, np.ndarray)):
         gains_raw = [gains_raw]
@@ -404,7 +498,7 @@ def scenario_from_mapping(data: dict, base: Scenario | None = None) -> Scenario:
         name=str(get("name", "custom")), controller=controller, A=A, B=B, X=X, U=U, W=W,
         gains=tuple(gains), N=int(N), Gamma=Gamma, Q=Q, R=R, x0=x0, steps=int(steps),
         seed=int(seed), sampling_period_s=float(dt), disturbance=dist, options=options,
-        network=network, plant=str(plant),
+        network=network, plant=str(plant), E=E,
     )
 
 

@@ -265,11 +265,22 @@ class InterpolationOptions:
     """Terminal weight: ``solve`` the LMI (2.46), or the ``thesis``' printed P (2.45)."""
     qp_solver: str = "daqp"
     """Online solver of (2.13): ``daqp`` (dense active set, exact) or ``osqp`` (for comparison)."""
+    rpi_max_iter: int = 1000
+    """Cap on the steps of the maximal-RPI recursion of Z_f (2.9); a slow low gain
+    (spectral radius near 1) needs many."""
+    flat_w_margin: float = 0.1
+    """When E·W has no interior in R^n: the tubes and trigger sets use E·W plus a box of this
+    relative half-width (times the largest half-width of E·W) in every state; see
+    :func:`controller.interpolation_design.design_disturbance`. Unused for a full-dimensional W."""
 
     def __post_init__(self) -> None:
         _choice(self.terminal_reading, "options.terminal_reading", TERMINAL_READINGS)
         _choice(self.P_source, "options.P_source", P_SOURCES)
         _choice(self.qp_solver, "options.qp_solver", QP_SOLVERS)
+        if not isinstance(self.rpi_max_iter, (int, np.integer)) or isinstance(self.rpi_max_iter, bool) \
+                or self.rpi_max_iter < 1:
+            raise ScenarioError(f"field 'options.rpi_max_iter': a positive integer, got {self.rpi_max_iter!r}")
+        _number(self.flat_w_margin, "options.flat_w_margin", lo=0.0)
 
     @classmethod
     def from_mapping(cls, options: Mapping[str, Any], family: str) -> InterpolationOptions:

@@ -87,8 +87,12 @@ def make_plant(scn: Scenario, seed: int | None = None) -> Plant:
 
 
 def disturbance_sequence(scn: Scenario, seed: int, steps: int) -> np.ndarray:
-    """The disturbance realisation of a seed: shared by every controller run on that seed."""
-    return Disturbance(scn.W, scn.disturbance, seed).sequence(steps)
+    """The disturbance realisation of a seed, shape (steps, n): E w(t) (w(t) without E).
+
+    Shared by every controller run on that seed; the draws are those of W alone, so a
+    scenario without E keeps its stream bit for bit.
+    """
+    return Disturbance(scn.W, scn.disturbance, seed, scn.E).sequence(steps)
 
 
 def simulate(
