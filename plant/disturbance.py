@@ -35,6 +35,7 @@ class Disturbance:
         self._out_dim = n if self.E is None else self.E.shape[0]
         self._hi = np.asarray(W.support(np.eye(n)), dtype=float)
         self._lo = -np.asarray(W.support(-np.eye(n)), dtype=float)
+        self._hi = np.maximum(self._hi, self._lo)  # a flat axis: the LP's round-off may cross
         self._vertices = None
         if law == "vertices" and isinstance(W, Polytope):
             flat = np.any(self._hi - self._lo <= 1e-12)

@@ -1,0 +1,168 @@
+"""A user's own linear system: the six scenario files of tests/systems, E and flat W, bad input.
+
+Expected values come by routes other than the code's: invariance of Z_f by random samples of
+Z_f pushed through the augmented dynamics with corner disturbances (the design uses the
+Kolmanovsky-Gilbert LP recursion); constraints by checking the simulated trajectory against
+X and U directly; the disturbance stream against numpy's generator called by hand; the
+average period of the flat-W trigger measured on the closed loop.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller.errors import DesignInputError, ScenarioError
+from controller.interpolation import InterpolationMPC
+from controller.interpolation_design import design
+from controller.polytope import Polytope, Zonotope, cartesian_power
+from controller.scenario import THESIS_CH2, load_scenario, scenario_from_mapping
+from network.cli import main
+from plant.simulation import disturbance_sequence, simulate
+
+SYSTEMS = Path(__file__).resolve().parent / "systems"
+FAST = ["double-integrator", "triple-integrator", "two-carts", "stable-2d"]
+SLOW = ["cart-pole", "mass-chain"]
+
+
+def _closed_loop_ok(name: str, steps: int = 120) -> None:
+    scn = load_scenario(str(SYSTEMS / f"{name}.toml")).replace(steps=steps)
+    ctrl = InterpolationMPC.from_scenario(scn)
+    tr = simulate(scn, controller=ctrl)
+    assert tr.fallback_steps == 0, "no infeasible solve"
+    assert np.all(scn.X.contains(tr.x[:steps], tol=1e-7)), "x(t) in X"
+    assert np.all(scn.U.contains(tr.u, tol=1e-7)), "u(t) in U"
+    Jp = np.mean(np.einsum("ti,ij,tj->t", tr.x[:steps], scn.Q, tr.x[:steps])
+                 + np.einsum("ti,ij,tj->t", tr.u, scn.R, tr.u))
+    assert np.isfinite(Jp)
+    assert np.linalg.norm(tr.x[steps]) < np.linalg.norm(scn.x0), "the state is regulated"
+
+
+@pytest.mark.parametrize("name", FAST)
+def test_user_system_designs_and_simulates_within_constraints(name):
+    _closed_loop_ok(name)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", SLOW)
+def test_large_user_system_designs_and_simulates_within_constraints(name):
+    _closed_loop_ok(name, steps=60)
+
+
+def _samples_in(P: Polytope, k: int, rng: np.random.Generator) -> np.ndarray:
+    """Points of P by rejection from its bounding box (the box by support LPs)."""
+    n = P.dim
+    hi = np.asarray(P.support(np.eye(n)))
+    lo = -np.asarray(P.support(-np.eye(n)))
+    out = []
+    while sum(len(o) for o in out) < k:
+        Z = rng.uniform(lo, hi, size=(20000, n))
+        out.append(Z[P.contains(Z)])
+    return np.vstack(out)[:k]
+
+
+@pytest.mark.parametrize("name", ["double-integrator", "triple-integrator", "stable-2d"])
+def test_terminal_set_is_robustly_invariant_on_samples(name):
+    d = design(load_scenario(str(SYSTEMS / f"{name}.toml")))
+    rng = np.random.default_rng(1)
+    Z = _samples_in(d.Zf, 400, rng)
+    D = cartesian_power(d.Wset, d.v + 1)
+    # corners of the disturbance generators: the extreme points of D
+    T = rng.choice([-1.0, 1.0], size=(len(Z), D.G.shape[1]))
+    Znext = Z @ d.Phi.T + D.c + T @ D.G.T
+    assert np.all(d.Zf.contains(Znext, tol=1e-7))
+    # and the constraints: x in X, K_0 x + sum (K_p - K_0) x_p in U
+    n = d.n
+    assert np.all(d.X.contains(Z[:, :n], tol=1e-7))
+    KK = np.hstack([d.K[0]] + [d.K[p] - d.K[0] for p in range(1, d.v + 1)])
+    assert np.all(d.U.contains(Z @ KK.T, tol=1e-7))
+
+
+def test_the_builtin_disturbance_stream_is_unchanged():
+    # numpy's generator called by hand: one uniform draw per step on the box W
+    scn = load_scenario("ch2-event")
+    rng = np.random.default_rng(3)
+    expected = np.array([rng.uniform([-0.2, -0.2], [0.2, 0.2]) for _ in range(50)])
+    assert np.array_equal(disturbance_sequence(scn, 3, 50), expected)
+
+
+def test_E_maps_the_disturbance_into_the_state():
+    scn = load_scenario(str(SYSTEMS / "triple-integrator.toml"))
+    assert scn.E.shape == (3, 1) and scn.W.dim == 1
+    seq = disturbance_sequence(scn, 0, 40)
+    rng = np.random.default_rng(0)
+    w = np.array([rng.uniform([-0.02], [0.02]) for _ in range(40)])
+    assert seq.shape == (40, 3)
+    assert np.array_equal(seq, w @ scn.E.T)
+    D = scn.disturbance_set
+    assert isinstance(D, Zonotope) and np.allclose(D.G, scn.E * 0.02)
+
+
+def test_flat_W_in_both_forms_and_as_a_zonotope_give_the_same_set():
+    base = {**THESIS_CH2, "controller": "event"}
+    box = scenario_from_mapping({**base, "W": {"lower": [0.0, -0.2], "upper": [0.0, 0.2]}})
+    hform = scenario_from_mapping({**base, "W": {"H": [[1, 0], [-1, 0], [0, 1], [0, -1]], "h": [0, 0, 0.2, 0.2]}})
+    zono = scenario_from_mapping({**base, "W": {"generators": [[0.0, 0.2]]}})
+    dirs = np.random.default_rng(0).standard_normal((20, 2))
+    for scn in (box, hform, zono):
+        assert np.allclose(scn.disturbance_set.support(dirs), 0.2 * np.abs(dirs[:, 1]))
+
+
+def test_a_W_that_misses_the_origin_is_refused():
+    with pytest.raises(ScenarioError, match="origin"):
+        scenario_from_mapping({**THESIS_CH2, "controller": "event",
+                               "W": {"generators": [[0.1, 0.0]], "center": [0.5, 0.0]}})
+
+
+def test_flat_W_keeps_the_trigger_meaningful():
+    # measured: the exact flat sets fire every step; the inflated design (default margin) samples
+    # about every 5 steps (N = 5) with no infeasible solve
+    scn = load_scenario(str(SYSTEMS / "stable-2d.toml")).replace(steps=200)
+    exact = scn.replace(options={"flat_w_margin": 0.0})
+    tr0 = simulate(exact, controller=InterpolationMPC.from_scenario(exact))
+    tr1 = simulate(scn, controller=InterpolationMPC.from_scenario(scn))
+    assert 200 / len(tr0.trigger_times) < 1.05
+    assert 200 / len(tr1.trigger_times) > 3.0
+    assert tr1.fallback_steps == 0
+
+
+def test_inflated_design_set_contains_E_W():
+    scn = load_scenario(str(SYSTEMS / "triple-integrator.toml"))
+    d = design(scn)
+    dirs = np.random.default_rng(0).standard_normal((50, 3))
+    assert np.all(np.asarray(d.Wset.support(dirs)) >= np.asarray(scn.disturbance_set.support(dirs)) - 1e-12)
+
+
+# -- bad input: exit 2, one line, the cause and the number ---------------------------------
+def _write(tmp_path: Path, text: str) -> str:
+    p = tmp_path / "s.toml"
+    p.write_text('base = "ch2-event"\n' + text)
+    return str(p)
+
+
+BAD = {
+    "W too large": ('W = { lower = [-3, -3], upper = [3, 3] }\n', "empty"),
+    "uncontrollable": ('A = [[1.2, 0.0], [0.0, 0.5]]\nB = [[0.0], [1.0]]\n', "uncontrollable pair"),
+    "gain not stabilising": ('gains = ["lqr", [[0.0, 0.0]]]\n', "not Schur"),
+    "recursion cap": ('[options]\nrpi_max_iter = 3\n', "within 3 steps"),
+    "x0 infeasible": ('x0 = [-30, 10]\nN = 1\n', "x0"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_bad_input_exits_2_with_one_line(case, tmp_path, capsys):
+    text, needle = BAD[case]
+    status = main(["design", _write(tmp_path, text)])
+    err = capsys.readouterr().err.strip()
+    assert status == 2, err
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert needle in err
+    assert any(ch.isdigit() for ch in err.split(":", 2)[-1]), "the message names the number"
+
+
+def test_bad_design_input_is_an_input_error():
+    scn = scenario_from_mapping({**THESIS_CH2, "controller": "event", "options": {"rpi_max_iter": 2}})
+    with pytest.raises(DesignInputError):
+        design(scn)
