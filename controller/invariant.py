@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from controller.polytope import Polytope, SetError, Zonotope, _lp_max
+from controller.polytope import Polytope, SetError, Zonotope, _WarmLP
 
 
 class InvariantSetError(SetError):
@@ -64,6 +64,7 @@ def maximal_rpi(
     h_all = [h0]
     Hk = H0.copy()
     tightening = np.zeros_like(h0)
+    lp = _WarmLP(H0, h0)  # the set built so far, re-solved from its last basis as rows arrive
     for k in range(1, max_iter + 1):
         # tightening accumulates h_D(E' (Phi^{k-1})' H_r) over k
         tightening = tightening + np.asarray(disturbance.support(Hk @ E))
@@ -73,12 +74,10 @@ def maximal_rpi(
             # 0 is in every RPI set of a disturbance set containing 0: a negative bound is empty
             raise InvariantSetError(f"maximal RPI set is empty: the disturbance is too large for the "
                                     f"constraints (a bound turns negative after {k} steps)")
-        H_cur = np.vstack(H_all)
-        h_cur = np.concatenate(h_all)
         redundant = True
         for r in range(Hk.shape[0]):
             try:
-                val = _lp_max(Hk[r], H_cur, h_cur)
+                val, _ = lp.argmax(Hk[r])
             except SetError:
                 raise InvariantSetError(f"maximal RPI set is empty: the disturbance is too large for the "
                                         f"constraints (empty after {k} steps)") from None
@@ -86,11 +85,13 @@ def maximal_rpi(
                 redundant = False
                 break
         if redundant:
-            O = Polytope(H_cur, h_cur)
+            O = Polytope(np.vstack(H_all), np.concatenate(h_all))
             if O.is_empty():
                 raise InvariantSetError("maximal RPI set is empty: the disturbance is too large for the constraints")
             return O.minimal()
         H_all.append(Hk.copy())
         h_all.append(hk)
+        for a, b in zip(Hk, hk):
+            lp.add_row(a, b)
     raise InvariantSetError(f"maximal RPI recursion did not converge within {max_iter} steps (spectral radius "
                             f"{rho:.4f}; raise options.rpi_max_iter or use a faster low gain)")

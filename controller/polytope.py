@@ -94,6 +94,28 @@ class _WarmLP:
         self._h[row] = self._inf
         self._hs.changeRowBounds(row, -self._inf, self._inf)
 
+    def add_row(self, a: np.ndarray, b: float) -> None:
+        """Append the row ``a'x <= b``."""
+        a = np.asarray(a, dtype=float)
+        self._hs.addRows(1, np.array([-self._inf]), np.array([float(b)]), a.size,
+                         np.array([0], dtype=np.int32), self._cols, a)
+        self._h = np.append(self._h, float(b))
+
+    def set_bound(self, row: int, b: float) -> None:
+        """Set the bound of row ``row`` (``inf`` frees it)."""
+        self._h[row] = b
+        self._hs.changeRowBounds(row, -self._inf, self._inf if not np.isfinite(b) else float(b))
+
+    def argmax(self, c: np.ndarray) -> tuple[float, np.ndarray]:
+        """The maximum of c'x and a maximiser (raises SetError unless optimal)."""
+        hs = self._hs
+        hs.changeColsCost(len(self._cols), self._cols, np.asarray(c, dtype=float))
+        hs.run()
+        if hs.getModelStatus() != self._ok:
+            raise SetError(f"redundancy LP not optimal: {hs.modelStatusToString(hs.getModelStatus())}")
+        x = np.asarray(hs.getSolution().col_value, dtype=float)
+        return float(hs.getInfo().objective_function_value), x
+
 
 @dataclass(frozen=True)
 class Polytope:
@@ -261,33 +283,73 @@ class Polytope:
     def minimal(self, tol: float = 1e-9) -> Polytope:
         """Remove redundant rows (a row is redundant if relaxing it changes nothing).
 
-        Rows hit first by rays from an interior point (random directions and each row's own
-        normal) bound the set in a direction of positive measure, hence are kept without an
-        LP; every other row gets the exact test, one LP per row. The result is that of one LP
-        per row: the rays only save LPs on rows that are certainly facets.
+        The rule is that of one LP per row (row i is kept when the maximum of its left side
+        over the other rows exceeds its bound by more than ``tol``), computed in Clarkson's
+        manner: each row is tested against a growing subset I of the rows (plus the bounding
+        box), which contains the set, so a row redundant for I is redundant; a row whose
+        maximiser over I violates another row adds the first row hit on the segment from an
+        interior point to that maximiser, and is tested again. Rows that rays from an
+        interior point hit first with a clear margin are facets and need no LP.
         """
         P = self.without_duplicate_rows()
         H, h = P.H, P.h
-        r = len(h)
+        r, n = H.shape
         known = self._ray_facets(H, h, tol)
+        if known.all():
+            return P
+        if self.is_empty():
+            raise SetError("polytope is empty")
+        c, rad = P.chebyshev_center()
+        hi = np.array([_lp_max(e, H, h) for e in np.eye(n)])
+        lo = -np.array([_lp_max(-e, H, h) for e in np.eye(n)])
+        width = np.maximum(hi - lo, 1e-9)
+        box = Polytope.box(lo - width, hi + width)  # contains the set: a bounded start for the LPs
+        lp = _WarmLP(box.H, box.h)
+        pos = np.full(r, -1)  # row of i in the LP model (-1: not in I)
+        in_model = 0
+
+        def add(i: int) -> None:
+            nonlocal in_model
+            lp.add_row(H[i], h[i])
+            pos[i] = 2 * n + in_model
+            in_model += 1
+
+        for i in np.flatnonzero(known):
+            add(int(i))
         keep = np.ones(r, dtype=bool)
-        if r > 8 * H.shape[1] and not self.is_empty():
-            # rows strictly outside the bounding box's reach cannot touch the set: redundant
-            n = H.shape[1]
-            hi = np.array([_lp_max(e, H, h) for e in np.eye(n)])
-            lo = -np.array([_lp_max(-e, H, h) for e in np.eye(n)])
-            reach = H @ ((hi + lo) / 2) + np.abs(H) @ ((hi - lo) / 2)
-            keep &= ~(~known & (reach < h - 1e-9 * np.maximum(1.0, np.abs(h))))
-        todo = [i for i in range(r) if keep[i] and not known[i]]
-        if todo:
-            lp = _WarmLP(H[keep], h[keep])
-            pos = np.cumsum(keep) - 1
-            for i in todo:
-                # row i relaxed by 1; rows found redundant before are switched off
-                val = lp.max(H[i], relax=int(pos[i]))
-                keep[i] = val > h[i] + tol
-                if not keep[i]:
-                    lp.drop(int(pos[i]))
+        slack_c = h - H @ c
+        for i in range(r):
+            if known[i]:
+                continue
+            while True:
+                if pos[i] >= 0:
+                    lp.set_bound(int(pos[i]), np.inf)
+                val, x = lp.argmax(H[i])
+                if pos[i] >= 0:
+                    lp.set_bound(int(pos[i]), h[i] if keep[i] else np.inf)
+                if not val > h[i] + tol:
+                    keep[i] = False
+                    if pos[i] >= 0:
+                        lp.set_bound(int(pos[i]), np.inf)
+                    break
+                viol = H @ x - h
+                viol[i] = -np.inf
+                viol[pos >= 0] = -np.inf  # rows of I hold at x (or were dropped as redundant)
+                if np.all(viol <= tol):
+                    if pos[i] < 0:
+                        add(i)
+                    break
+                # first row (other than i) hit on the segment c -> x: a row that cuts x off
+                d = x - c
+                Ad = H @ d
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    t = np.where(Ad > 1e-15, slack_c / Ad, np.inf)
+                t[i] = np.inf
+                t[pos >= 0] = np.inf
+                k = int(np.argmin(t))
+                if not np.isfinite(t[k]) or viol[k] == -np.inf:
+                    k = int(np.argmax(viol))
+                add(k)
         return Polytope(H[keep], h[keep])
 
     @staticmethod
