@@ -13,5 +13,6 @@ BENCHMARKS = {
     "minmax": "one chapter-3 self-triggered min-max decision (all H) vs cvxpy + Clarabel",
     "run": "a step of `ncs run` vs a step of `simulate` vs a raw Zenoh round trip",
     "replay": "write, read, analyse and export to Rerun recordings of 10^3..10^5 steps",
+    "design": "chapter-2 design time, QP rows, decision, plan bytes, trigger test over user systems and N",
 }
 DEFAULT = "decision"
