@@ -58,18 +58,24 @@ def _design(args: argparse.Namespace) -> int:
     from controller.registry import build_controller
 
     scn = _scenario(args)
-    ctrl = build_controller(scn)
+    extra = {}
     if scn.is_ch2:
+        from controller.interpolation import InterpolationMPC
+        from network.design_cache import cached_design
         from recordings import report_ch2
 
+        d, key, hit = cached_design(scn)
+        ctrl = InterpolationMPC.from_scenario(scn, design=d)
+        extra = {"design_hash": key, "design_cached": hit}
         report = report_ch2.design_report(ctrl.design)
         figures = (lambda out: report_ch2.design_figures(ctrl.design, out))
     else:
         from recordings import report_ch3
 
+        ctrl = build_controller(scn)
         report = report_ch3.design_report(ctrl)
         figures = (lambda out: report_ch3.design_figures(ctrl, out))
-    report = {"scenario": scn.name, "controller": scn.controller, **report}
+    report = {"scenario": scn.name, "controller": scn.controller, **extra, **report}
     if args.out:
         report["figures"] = [str(p) for p in figures(Path(args.out))]
     if args.json:
@@ -83,14 +89,14 @@ def _design(args: argparse.Namespace) -> int:
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    from controller.registry import build_controller
     from network.cli import parse_seeds
+    from network.design_cache import cached_controller
     from plant.simulation import simulate
     from recordings.metrics import summarize
 
     scn = _scenario(args)
     seeds = parse_seeds(args.seeds) if args.seeds else [scn.seed if args.seed is None else args.seed]
-    ctrl = build_controller(scn)
+    ctrl = cached_controller(scn)
     runs = []
     with _progress(len(seeds) * scn.steps, f"simulate {scn.name}") as bar:
         for seed in seeds:
