@@ -44,10 +44,12 @@ def _lp_max(c: np.ndarray, H: np.ndarray, h: np.ndarray) -> float:
 
 
 class _WarmLP:
-    """max c'x s.t. H x <= h, one HiGHS model re-solved from its last basis (cost changes only).
+    """max c'x s.t. H x <= h, re-solved from the last basis; solved as its dual.
 
-    ``relax`` lifts one row's bound by 1 for a solve (the redundancy test of :meth:`Polytope.minimal`);
-    ``drop`` frees a row for good. An unbounded or infeasible solve returns +inf.
+    The dual, min h'y s.t. H'y = c, y >= 0, has n rows (a basis of size n instead of the
+    number of rows of H), so each re-solve is a few cheap pivots; the maximiser x is the
+    dual's row duals. ``relax`` lifts one row's bound by 1 for a solve (the redundancy test
+    of :meth:`Polytope.minimal`); ``drop`` removes a row for good (its y fixed at 0).
     """
 
     def __init__(self, H: np.ndarray, h: np.ndarray) -> None:
@@ -61,60 +63,73 @@ class _WarmLP:
         hs = highspy._Highs()
         hs.setOptionValue("output_flag", False)
         lp = highspy.HighsLp()
-        lp.num_col_, lp.num_row_ = n, r
-        lp.col_cost_ = np.zeros(n)
-        lp.col_lower_ = np.full(n, -self._inf)
-        lp.col_upper_ = np.full(n, self._inf)
-        lp.row_lower_ = np.full(r, -self._inf)
-        lp.row_upper_ = np.asarray(h, dtype=float)
-        lp.a_matrix_.format_ = highspy.MatrixFormat.kRowwise
+        lp.num_col_, lp.num_row_ = r, n
+        lp.col_cost_ = np.asarray(h, dtype=float)
+        lp.col_lower_ = np.zeros(r)
+        lp.col_upper_ = np.full(r, self._inf)
+        lp.row_lower_ = np.zeros(n)
+        lp.row_upper_ = np.zeros(n)
+        lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
         lp.a_matrix_.start_ = np.arange(0, r * n + 1, n, dtype=np.int32)
         lp.a_matrix_.index_ = np.tile(np.arange(n, dtype=np.int32), r)
         lp.a_matrix_.value_ = np.ascontiguousarray(H, dtype=float).reshape(-1)
-        lp.a_matrix_.num_col_, lp.a_matrix_.num_row_ = n, r
-        lp.sense_ = highspy.ObjSense.kMaximize
+        lp.a_matrix_.num_col_, lp.a_matrix_.num_row_ = r, n
+        lp.sense_ = highspy.ObjSense.kMinimize
         hs.passModel(lp)
-        self._hs, self._h, self._cols = hs, np.asarray(h, dtype=float).copy(), np.arange(n, dtype=np.int32)
+        self._hs, self._h, self._n = hs, np.asarray(h, dtype=float).copy(), n
+        self._rows = np.arange(n, dtype=np.int32)
+        self._c = None
+
+    def _objective(self, c: np.ndarray) -> None:
+        c = np.asarray(c, dtype=float)
+        if self._c is None or not np.array_equal(c, self._c):
+            for k in range(self._n):
+                self._hs.changeRowBounds(k, c[k], c[k])
+            self._c = c.copy()
+
+    def _solve(self, c: np.ndarray, relax: int | None) -> bool:
+        hs = self._hs
+        self._objective(c)
+        if relax is not None:
+            hs.changeColCost(relax, self._h[relax] + 1.0)
+        hs.run()
+        if relax is not None:
+            hs.changeColCost(relax, self._h[relax])
+        return hs.getModelStatus() == self._ok
 
     def max(self, c: np.ndarray, relax: int | None = None) -> float:
-        """The maximum of c'x (row ``relax`` lifted by 1 during this solve)."""
-        hs = self._hs
-        hs.changeColsCost(len(self._cols), self._cols, np.asarray(c, dtype=float))
-        if relax is not None:
-            hs.changeRowBounds(relax, -self._inf, self._h[relax] + 1.0)
-        hs.run()
-        ok = hs.getModelStatus() == self._ok
-        val = hs.getInfo().objective_function_value if ok else np.inf
-        if relax is not None:
-            hs.changeRowBounds(relax, -self._inf, self._h[relax])
-        return float(val)
+        """The maximum of c'x (row ``relax`` lifted by 1 during this solve); +inf unless optimal."""
+        if not self._solve(c, relax):
+            return float(np.inf)
+        return float(self._hs.getInfo().objective_function_value)
 
     def drop(self, row: int) -> None:
-        """Free row ``row`` for the remaining solves."""
-        self._h[row] = self._inf
-        self._hs.changeRowBounds(row, -self._inf, self._inf)
+        """Remove row ``row`` for the remaining solves."""
+        self._hs.changeColBounds(row, 0.0, 0.0)
 
     def add_row(self, a: np.ndarray, b: float) -> None:
         """Append the row ``a'x <= b``."""
         a = np.asarray(a, dtype=float)
-        self._hs.addRows(1, np.array([-self._inf]), np.array([float(b)]), a.size,
-                         np.array([0], dtype=np.int32), self._cols, a)
+        self._hs.addCols(1, np.array([float(b)]), np.array([0.0]), np.array([self._inf]), a.size,
+                         np.array([0], dtype=np.int32), self._rows, a)
         self._h = np.append(self._h, float(b))
 
     def set_bound(self, row: int, b: float) -> None:
-        """Set the bound of row ``row`` (``inf`` frees it)."""
-        self._h[row] = b
-        self._hs.changeRowBounds(row, -self._inf, self._inf if not np.isfinite(b) else float(b))
+        """Set the bound of row ``row`` (``inf`` removes the row)."""
+        if np.isfinite(b):
+            self._h[row] = float(b)
+            self._hs.changeColCost(row, float(b))
+            self._hs.changeColBounds(row, 0.0, self._inf)
+        else:
+            self._hs.changeColBounds(row, 0.0, 0.0)
 
     def argmax(self, c: np.ndarray) -> tuple[float, np.ndarray]:
         """The maximum of c'x and a maximiser (raises SetError unless optimal)."""
-        hs = self._hs
-        hs.changeColsCost(len(self._cols), self._cols, np.asarray(c, dtype=float))
-        hs.run()
-        if hs.getModelStatus() != self._ok:
-            raise SetError(f"redundancy LP not optimal: {hs.modelStatusToString(hs.getModelStatus())}")
-        x = np.asarray(hs.getSolution().col_value, dtype=float)
-        return float(hs.getInfo().objective_function_value), x
+        if not self._solve(c, None):
+            hs = self._hs
+            raise SetError(f"support LP not optimal: {hs.modelStatusToString(hs.getModelStatus())}")
+        x = np.asarray(self._hs.getSolution().row_dual, dtype=float)
+        return float(self._hs.getInfo().objective_function_value), x
 
 
 @dataclass(frozen=True)

@@ -166,3 +166,27 @@ def test_bad_design_input_is_an_input_error():
     scn = scenario_from_mapping({**THESIS_CH2, "controller": "event", "options": {"rpi_max_iter": 2}})
     with pytest.raises(DesignInputError):
         design(scn)
+
+
+# -- files everywhere ------------------------------------------------------------------------
+def test_bench_decision_takes_a_scenario_file(capsys):
+    assert main(["bench", "decision", str(SYSTEMS / "stable-2d.toml"), "--repeats", "20", "--json"]) == 0
+    import json
+
+    r = json.loads(capsys.readouterr().out)
+    assert r["ncs_daqp_us"] > 0
+
+
+def test_reproduce_ch2_takes_a_scenario_file(capsys):
+    spec = str(SYSTEMS / "stable-2d.toml")
+    assert main(["reproduce", "ch2", "--scenario", spec, "--seeds", "0-1", "--json"]) == 0
+    import json
+
+    r = json.loads(capsys.readouterr().out)
+    assert "table_markdown" in r
+
+
+def test_bench_design_prints_a_row_per_horizon(capsys):
+    assert main(["bench", "design", "ch2-event", "--horizons", "5,10", "--repeats", "20"]) == 0
+    out = capsys.readouterr().out
+    assert "ch2-event" in out and "failed: field 'x0'" in out  # N = 10: x(0) is infeasible

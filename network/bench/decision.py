@@ -1,6 +1,7 @@
 """One chapter-2 controller decision (QP (2.13) + trigger half-spaces (2.17)) against cvxpy.
 
-``ncs bench decision [--repeats N] [--json]`` (also plain ``ncs bench``). Compares, in one
+``ncs bench decision [SCENARIO] [--repeats N] [--json]`` (also plain ``ncs bench``; SCENARIO
+is a chapter-2 built-in or TOML file, ``ch2-event`` by default). Compares, in one
 process and on the same states (taken from a closed-loop run), the controller's own path (QP
 template + DAQP, and the OSQP option) with the same problem through cvxpy with Parameters
 (solver Clarabel), and prints medians and ratios. A ratio, not
@@ -26,13 +27,15 @@ def _median_us(fn, states: list[np.ndarray]) -> float:
     return float(np.median(times) * 1e6)
 
 
-def bench_decision(repeats: int = 300) -> dict:
+def bench_decision(repeats: int = 300, scenario: str = "ch2-event") -> dict:
     """Median decision time of the controller's paths and of cvxpy, on ``repeats`` states.
 
     Parameters
     ----------
     repeats : int
-        Number of closed-loop states (of ``ch2-event``, seed 0) each path decides on.
+        Number of closed-loop states (of the scenario, seed 0) each path decides on.
+    scenario : str, optional
+        A chapter-2 built-in name or TOML file.
 
     Returns
     -------
@@ -46,7 +49,12 @@ def bench_decision(repeats: int = 300) -> dict:
     from controller.scenario import load_scenario
     from plant.simulation import simulate
 
-    scn = load_scenario("ch2-event")
+    scn = load_scenario(scenario)
+    if not scn.is_ch2:
+        from controller.errors import UsageError
+
+        raise UsageError(f"bench decision: {scenario} is a {scn.controller} scenario; it times the "
+                         "chapter-2 decision (see `ncs bench minmax` for chapter 3)")
     d = design(scn)
     ctrl = InterpolationMPC(d, "event")
     traj = simulate(scn, seed=0, steps=max(repeats, 30), controller=ctrl)
@@ -98,13 +106,15 @@ def bench_decision(repeats: int = 300) -> dict:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``ncs bench decision``."""
+    parser.add_argument("scenario", nargs="?", default="ch2-event",
+                        help="chapter-2 built-in name or TOML file (default ch2-event)")
     parser.add_argument("--repeats", type=int, default=300, help="closed-loop states decided on (default 300)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
 def main(args: argparse.Namespace) -> int:
     """Run the benchmark with the parsed options and print its report; exit status 0."""
-    result = bench_decision(repeats=args.repeats)
+    result = bench_decision(repeats=args.repeats, scenario=getattr(args, "scenario", "ch2-event"))
     if args.json:
         print(json.dumps(result))
     else:

@@ -129,11 +129,17 @@ def _reproduce(args: argparse.Namespace) -> int:
     if args.chapter == "ch2":
         from recordings.report_ch2 import reproduce_ch2
 
-        scn = load_scenario("ch2-event")
+        scn = load_scenario(args.scenario or "ch2-event")
+        if not scn.is_ch2:
+            raise UsageError(f"--scenario: {args.scenario} is a {scn.controller} scenario; ch2 compares "
+                             "the chapter-2 event-triggered and periodic controllers")
         with _progress(2 * len(seeds), "Table 2.1") as bar:
             result = reproduce_ch2(scn, seeds, progress=bar.update)
     elif args.chapter == "ch3":
         from recordings.report_ch3 import reproduce_ch3
+
+        if args.scenario:
+            raise UsageError("--scenario: only `ncs reproduce ch2` takes a scenario file so far")
 
         betas = [float(b) for b in args.betas.split(",")] if args.betas else [1.0, 2.0, 5.0, 10.0]
         with _progress(0, "chapter 3") as bar:
@@ -144,7 +150,8 @@ def _reproduce(args: argparse.Namespace) -> int:
         print(json.dumps(result, default=_json_default))
     else:
         print(result["table_markdown"])
-        print(f"\nCommand: ncs reproduce {args.chapter} --seeds {args.seeds}")
+        scenario = f" --scenario {args.scenario}" if args.scenario else ""
+        print(f"\nCommand: ncs reproduce {args.chapter} --seeds {args.seeds}{scenario}")
     return 0
 
 
@@ -206,6 +213,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("chapter", choices=["ch2", "ch3"])
     p.add_argument("--seeds", default="0-9", metavar="A-B")
     p.add_argument("--betas", help="ch3: comma-separated beta values")
+    p.add_argument("--scenario", metavar="FILE", help="ch2: compare event vs periodic on this scenario "
+                   "(built-in name or TOML file; default ch2-event)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_reproduce)
 
