@@ -43,6 +43,28 @@ def _lp_max(c: np.ndarray, H: np.ndarray, h: np.ndarray) -> float:
     return float(-res.fun)
 
 
+def _chain_order(H: np.ndarray, rows: np.ndarray) -> list[int]:
+    """``rows`` ordered so that each normal is close to the previous one (greedy chain).
+
+    Consecutive LPs of :meth:`Polytope.minimal` then have similar objectives, so each
+    re-solve starts near its optimum. The order does not change which rows are kept.
+    """
+    if rows.size <= 2:
+        return [int(i) for i in rows]
+    N = H[rows] / np.maximum(np.linalg.norm(H[rows], axis=1), 1e-300)[:, None]
+    left = np.ones(rows.size, dtype=bool)
+    cur, order = 0, []
+    for _ in range(rows.size):
+        order.append(int(rows[cur]))
+        left[cur] = False
+        if not left.any():
+            break
+        sim = N @ N[cur]
+        sim[~left] = -np.inf
+        cur = int(np.argmax(sim))
+    return order
+
+
 class _WarmLP:
     """max c'x s.t. H x <= h, re-solved from the last basis; solved as its dual.
 
@@ -333,9 +355,7 @@ class Polytope:
             add(int(i))
         keep = np.ones(r, dtype=bool)
         slack_c = h - H @ c
-        for i in range(r):
-            if known[i]:
-                continue
+        for i in _chain_order(H, np.flatnonzero(~known)):
             while True:
                 if pos[i] >= 0:
                     lp.set_bound(int(pos[i]), np.inf)
