@@ -95,3 +95,44 @@ def test_vertices_and_volume_of_a_triangle():
     T = Polytope.from_vertices(np.array([[0, 0], [2, 0], [0, 1]]))
     assert np.isclose(T.volume(), 1.0)
     assert len(T.vertices()) == 3
+
+
+def _duplicates_by_loop(P: Polytope, tol: float = 1e-9) -> Polytope:
+    """The former O(r²) loop of np.allclose: the reference for the vectorised version."""
+    Q = P.normalized()
+    data = np.hstack([Q.H, Q.h[:, None]])
+    keep: list[int] = []
+    for i, row in enumerate(data):
+        if not any(np.allclose(row, data[j], atol=tol) for j in keep):
+            keep.append(i)
+    return Polytope(Q.H[keep], Q.h[keep])
+
+
+def test_vectorised_duplicate_removal_equals_the_loop():
+    rng = np.random.default_rng(5)
+    H = rng.standard_normal((60, 3))
+    H = np.vstack([H, H[:20] * 2.0, H[5:9] + 1e-12])  # scaled and nearly equal copies
+    P = Polytope(H, np.ones(len(H)) * np.concatenate([np.ones(60), 2 * np.ones(20), np.ones(4)]))
+    a, b = P.without_duplicate_rows(), _duplicates_by_loop(P)
+    assert np.array_equal(a.H, b.H) and np.array_equal(a.h, b.h)
+
+
+def test_minimal_equals_one_lp_per_row():
+    # reference: scipy's linprog on every row with that row relaxed (the textbook test)
+    from scipy.optimize import linprog
+
+    rng = np.random.default_rng(7)
+    for n in (2, 3, 5):
+        H = rng.standard_normal((80, n))
+        h = rng.uniform(0.5, 2.0, 80)
+        P = Polytope(H, h).without_duplicate_rows()
+        keep = []
+        for i in range(len(P.h)):
+            hi = P.h.copy()
+            hi[i] += 1.0
+            res = linprog(-P.H[i], A_ub=P.H, b_ub=hi, bounds=[(None, None)] * n, method="highs")
+            keep.append(res.status != 0 or -res.fun > P.h[i] + 1e-9)
+        M = P.minimal()
+        # minimal() normalises the rows once more: equal up to the last bit of that division
+        assert M.H.shape == P.H[keep].shape
+        assert np.allclose(M.H, P.H[keep], rtol=0, atol=1e-14) and np.allclose(M.h, P.h[keep], rtol=0, atol=1e-14)
