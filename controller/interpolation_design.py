@@ -173,7 +173,8 @@ def _normals_of_sum(sets: list[Polytope | Zonotope]) -> np.ndarray:
 def design_disturbance(scn: Scenario, margin: float) -> Polytope | Zonotope:
     """The disturbance set of the chapter-2 design: E·W, inflated when it has no interior.
 
-    A full-dimensional E·W (every built-in) is used as it is, so today's numbers stay. When
+    A full-dimensional E·W that is not thin (every built-in) is used as it is, so today's
+    numbers stay. When
     E·W is flat (``E`` with q < n, or a W with lower == upper somewhere) the exact design is
     sound but its trigger is useless: the tubes F^p_i = ⊕_{l<i} Φ_p^l E W lie in the Krylov
     subspaces of (Φ_p, E), while the open-loop deviation e(i) = Σ_l A^{i-1-l} E w(l) of
@@ -182,7 +183,10 @@ def design_disturbance(scn: Scenario, margin: float) -> Polytope | Zonotope:
     gives an average period of 1.01). The thesis' guarantee is that the deviation stays
     inside the tubes the constraints were tightened for; it cannot hold in a flat tube.
 
-    Our reading (ours, not the thesis'): design for ``W~ = E·W ⊕ δ B_inf`` with
+    A thin E·W (smallest singular value of its generators below ``margin`` times the largest)
+    behaves alike: its tubes are nearly flat, and the trigger fires nearly every step.
+
+    Our reading (ours, not the thesis'), for a flat or thin E·W: design for ``W~ = E·W ⊕ δ B_inf`` with
     δ = ``margin`` × the largest half-width of E·W, a box in every state. W~ contains E·W, so
     every guarantee the thesis proves for W~ (constraint satisfaction, recursive
     feasibility, the trigger's guarantee) holds for the true disturbance; the price is a
@@ -204,8 +208,9 @@ def design_disturbance(scn: Scenario, margin: float) -> Polytope | Zonotope:
     n = scn.n
     if not isinstance(D, Zonotope) or margin <= 0:
         return D
-    if D.G.shape[1] and np.linalg.matrix_rank(D.G) == n:
-        return D
+    sv = np.linalg.svd(D.G, compute_uv=False) if D.G.shape[1] else np.zeros(0)
+    if sv.size >= n and sv[n - 1] >= margin * sv[0]:
+        return D  # full-dimensional and not thin: the exact set
     half = np.abs(D.G).sum(axis=1)
     delta = margin * float(half.max()) if half.size and half.max() > 0 else margin
     return Zonotope(np.hstack([D.G, delta * np.eye(n)]), D.c)

@@ -269,9 +269,10 @@ class InterpolationOptions:
     """Cap on the steps of the maximal-RPI recursion of Z_f (2.9); a slow low gain
     (spectral radius near 1) needs many."""
     flat_w_margin: float = 0.1
-    """When E·W has no interior in R^n: the tubes and trigger sets use E·W plus a box of this
+    """When E·W has no interior in R^n, or is thin (smallest singular value of its generators
+    below this fraction of the largest): the tubes and trigger sets use E·W plus a box of this
     relative half-width (times the largest half-width of E·W) in every state; see
-    :func:`controller.interpolation_design.design_disturbance`. Unused for a full-dimensional W."""
+    :func:`controller.interpolation_design.design_disturbance`. 0 keeps the exact set."""
 
     def __post_init__(self) -> None:
         _choice(self.terminal_reading, "options.terminal_reading", TERMINAL_READINGS)

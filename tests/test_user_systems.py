@@ -190,3 +190,23 @@ def test_bench_design_prints_a_row_per_horizon(capsys):
     assert main(["bench", "design", "ch2-event", "--horizons", "5,10", "--repeats", "20"]) == 0
     out = capsys.readouterr().out
     assert "ch2-event" in out and "failed: field 'x0'" in out  # N = 10: x(0) is infeasible
+
+
+def test_a_thin_W_is_inflated_and_the_trigger_samples_less_often():
+    # measured on the thesis' system with W = [-1e-6, 1e-6] x [-0.2, 0.2], seed 0, 300 steps:
+    # exact sets 1.00, inflated (default margin 0.1) 1.12 (the full box W gives 1.2 in the thesis)
+    def period(margin: float) -> float:
+        scn = scenario_from_mapping({**THESIS_CH2, "controller": "event", "steps": 300,
+                                     "W": {"lower": [-1e-6, -0.2], "upper": [1e-6, 0.2]},
+                                     "options": {"flat_w_margin": margin}})
+        tr = simulate(scn, controller=InterpolationMPC.from_scenario(scn))
+        assert tr.fallback_steps == 0
+        return 300 / len(tr.trigger_times)
+
+    assert period(0.0) < 1.02
+    assert period(0.1) > 1.08
+
+
+def test_the_thesis_W_is_not_inflated():
+    d = design(load_scenario("ch2-event"))
+    assert isinstance(d.Wset, Zonotope) and np.array_equal(d.Wset.G, np.diag([0.2, 0.2]))
