@@ -210,3 +210,16 @@ def test_a_thin_W_is_inflated_and_the_trigger_samples_less_often():
 def test_the_thesis_W_is_not_inflated():
     d = design(load_scenario("ch2-event"))
     assert isinstance(d.Wset, Zonotope) and np.array_equal(d.Wset.G, np.diag([0.2, 0.2]))
+
+
+@pytest.mark.parametrize("W", [{"generators": [[0.0, 0.2], [0.1, 0.1]]}, {"lower": [0.0, -0.2], "upper": [0.0, 0.2]}])
+def test_E_and_flat_W_round_trip_through_a_recording_s_metadata(W):
+    # the route verify takes: Scenario.to_dict -> recordings.verify.scenario_from_dict
+    from recordings.verify import scenario_from_dict
+
+    for scn in (scenario_from_mapping({**THESIS_CH2, "controller": "event", "W": W}),
+                load_scenario(str(SYSTEMS / "triple-integrator.toml"))):
+        back = scenario_from_dict(scn.to_dict())
+        dirs = np.random.default_rng(0).standard_normal((10, scn.n))
+        assert np.array_equal(back.disturbance_set.support(dirs), scn.disturbance_set.support(dirs))
+        assert np.array_equal(disturbance_sequence(back, 1, 20), disturbance_sequence(scn, 1, 20))
