@@ -30,13 +30,13 @@ def test_each_name_runs_its_module(name):
 def test_bench_alone_runs_decision_with_its_defaults(monkeypatch, capsys):
     seen = {}
 
-    def fake(repeats):
-        seen["repeats"] = repeats
+    def fake(repeats, scenario):
+        seen["repeats"], seen["scenario"] = repeats, scenario
         return {"lines": ["decision ran"]}
 
     monkeypatch.setattr("network.bench.decision.bench_decision", fake)
     assert main(["bench"]) == 0
-    assert seen == {"repeats": 300} and capsys.readouterr().out == "decision ran\n"
+    assert seen == {"repeats": 300, "scenario": "ch2-event"} and capsys.readouterr().out == "decision ran\n"
 
 
 def test_options_reach_the_benchmark():
