@@ -73,7 +73,7 @@ def maximal_rpi(
         if np.any(hk < -tol):
             # 0 is in every RPI set of a disturbance set containing 0: a negative bound is empty
             raise InvariantSetError(f"maximal RPI set is empty: the disturbance is too large for the "
-                                    f"constraints (a bound turns negative after {k} steps)")
+                                    f"constraints (a tightened bound turns negative after {k} step{'s' if k > 1 else ''})")
         redundant = True
         for r in range(Hk.shape[0]):
             try:
