@@ -43,6 +43,117 @@ def _lp_max(c: np.ndarray, H: np.ndarray, h: np.ndarray) -> float:
     return float(-res.fun)
 
 
+def _chain_order(H: np.ndarray, rows: np.ndarray) -> list[int]:
+    """``rows`` ordered so that each normal is close to the previous one (greedy chain).
+
+    Consecutive LPs of :meth:`Polytope.minimal` then have similar objectives, so each
+    re-solve starts near its optimum. The order does not change which rows are kept.
+    """
+    if rows.size <= 2:
+        return [int(i) for i in rows]
+    N = H[rows] / np.maximum(np.linalg.norm(H[rows], axis=1), 1e-300)[:, None]
+    left = np.ones(rows.size, dtype=bool)
+    cur, order = 0, []
+    for _ in range(rows.size):
+        order.append(int(rows[cur]))
+        left[cur] = False
+        if not left.any():
+            break
+        sim = N @ N[cur]
+        sim[~left] = -np.inf
+        cur = int(np.argmax(sim))
+    return order
+
+
+class _WarmLP:
+    """max c'x s.t. H x <= h, re-solved from the last basis; solved as its dual.
+
+    The dual, min h'y s.t. H'y = c, y >= 0, has n rows (a basis of size n instead of the
+    number of rows of H), so each re-solve is a few cheap pivots; the maximiser x is the
+    dual's row duals. ``relax`` lifts one row's bound by 1 for a solve (the redundancy test
+    of :meth:`Polytope.minimal`); ``drop`` removes a row for good (its y fixed at 0).
+    """
+
+    def __init__(self, H: np.ndarray, h: np.ndarray) -> None:
+        # HiGHS through scipy's own binding (the one linprog uses): the same solver, pinned
+        # with scipy, and silent (the standalone highspy prints a banner on stdout)
+        from scipy.optimize._highspy import _core as highspy
+
+        r, n = H.shape
+        self._inf = highspy.kHighsInf
+        self._ok = highspy.HighsModelStatus.kOptimal
+        hs = highspy._Highs()
+        hs.setOptionValue("output_flag", False)
+        lp = highspy.HighsLp()
+        lp.num_col_, lp.num_row_ = r, n
+        lp.col_cost_ = np.asarray(h, dtype=float)
+        lp.col_lower_ = np.zeros(r)
+        lp.col_upper_ = np.full(r, self._inf)
+        lp.row_lower_ = np.zeros(n)
+        lp.row_upper_ = np.zeros(n)
+        lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
+        lp.a_matrix_.start_ = np.arange(0, r * n + 1, n, dtype=np.int32)
+        lp.a_matrix_.index_ = np.tile(np.arange(n, dtype=np.int32), r)
+        lp.a_matrix_.value_ = np.ascontiguousarray(H, dtype=float).reshape(-1)
+        lp.a_matrix_.num_col_, lp.a_matrix_.num_row_ = r, n
+        lp.sense_ = highspy.ObjSense.kMinimize
+        hs.passModel(lp)
+        self._hs, self._h, self._n = hs, np.asarray(h, dtype=float).copy(), n
+        self._rows = np.arange(n, dtype=np.int32)
+        self._c = None
+
+    def _objective(self, c: np.ndarray) -> None:
+        c = np.asarray(c, dtype=float)
+        if self._c is None or not np.array_equal(c, self._c):
+            for k in range(self._n):
+                self._hs.changeRowBounds(k, c[k], c[k])
+            self._c = c.copy()
+
+    def _solve(self, c: np.ndarray, relax: int | None) -> bool:
+        hs = self._hs
+        self._objective(c)
+        if relax is not None:
+            hs.changeColCost(relax, self._h[relax] + 1.0)
+        hs.run()
+        if relax is not None:
+            hs.changeColCost(relax, self._h[relax])
+        return hs.getModelStatus() == self._ok
+
+    def max(self, c: np.ndarray, relax: int | None = None) -> float:
+        """The maximum of c'x (row ``relax`` lifted by 1 during this solve); +inf unless optimal."""
+        if not self._solve(c, relax):
+            return float(np.inf)
+        return float(self._hs.getInfo().objective_function_value)
+
+    def drop(self, row: int) -> None:
+        """Remove row ``row`` for the remaining solves."""
+        self._hs.changeColBounds(row, 0.0, 0.0)
+
+    def add_row(self, a: np.ndarray, b: float) -> None:
+        """Append the row ``a'x <= b``."""
+        a = np.asarray(a, dtype=float)
+        self._hs.addCols(1, np.array([float(b)]), np.array([0.0]), np.array([self._inf]), a.size,
+                         np.array([0], dtype=np.int32), self._rows, a)
+        self._h = np.append(self._h, float(b))
+
+    def set_bound(self, row: int, b: float) -> None:
+        """Set the bound of row ``row`` (``inf`` removes the row)."""
+        if np.isfinite(b):
+            self._h[row] = float(b)
+            self._hs.changeColCost(row, float(b))
+            self._hs.changeColBounds(row, 0.0, self._inf)
+        else:
+            self._hs.changeColBounds(row, 0.0, 0.0)
+
+    def argmax(self, c: np.ndarray) -> tuple[float, np.ndarray]:
+        """The maximum of c'x and a maximiser (raises SetError unless optimal)."""
+        if not self._solve(c, None):
+            hs = self._hs
+            raise SetError(f"support LP not optimal: {hs.modelStatusToString(hs.getModelStatus())}")
+        x = np.asarray(self._hs.getSolution().row_dual, dtype=float)
+        return float(self._hs.getInfo().objective_function_value), x
+
+
 @dataclass(frozen=True)
 class Polytope:
     """The polytope ``{x : H x <= h}``.
@@ -179,30 +290,132 @@ class Polytope:
         return Polytope(self.H[keep] / norms[keep, None], self.h[keep] / norms[keep])
 
     def without_duplicate_rows(self, tol: float = 1e-9) -> Polytope:
-        """The same set with rows equal up to ``tol`` (after normalisation) kept once."""
+        """The same set with rows equal up to ``tol`` (after normalisation) kept once.
+
+        Row i is dropped when an earlier kept row j has ``|d_i - d_j| <= tol + 1e-5 |d_j|``
+        entrywise (numpy's ``allclose`` rule, ``d = [H, h]``), the first of each group kept.
+        Candidate pairs come from a vectorised comparison of each block of rows against all
+        earlier rows; only rows with an earlier near-equal row enter the greedy pass.
+        """
         P = self.normalized()
         data = np.hstack([P.H, P.h[:, None]])
-        keep: list[int] = []
-        for i, row in enumerate(data):
-            if not any(np.allclose(row, data[j], atol=tol) for j in keep):
-                keep.append(i)
+        r = data.shape[0]
+        close_to: dict[int, np.ndarray] = {}
+        block = max(1, 2_000_000 // max(1, r * data.shape[1]))
+        for start in range(1, r, block):
+            stop = min(r, start + block)
+            diff = np.abs(data[start:stop, None, :] - data[None, :stop, :])
+            close = np.all(diff <= tol + 1e-5 * np.abs(data[None, :stop, :]), axis=2)
+            for off in np.flatnonzero(close.any(axis=1)):
+                i = start + off
+                earlier = np.flatnonzero(close[off, :i])
+                if earlier.size:
+                    close_to[i] = earlier
+        keep = np.ones(r, dtype=bool)
+        for i in sorted(close_to):
+            if np.any(keep[close_to[i]]):
+                keep[i] = False
         return Polytope(P.H[keep], P.h[keep])
 
     def minimal(self, tol: float = 1e-9) -> Polytope:
-        """Remove redundant rows, one LP per row (a row is redundant if relaxing it changes nothing)."""
+        """Remove redundant rows (a row is redundant if relaxing it changes nothing).
+
+        The rule is that of one LP per row (row i is kept when the maximum of its left side
+        over the other rows exceeds its bound by more than ``tol``), computed in Clarkson's
+        manner: each row is tested against a growing subset I of the rows (plus the bounding
+        box), which contains the set, so a row redundant for I is redundant; a row whose
+        maximiser over I violates another row adds the first row hit on the segment from an
+        interior point to that maximiser, and is tested again. Rows that rays from an
+        interior point hit first with a clear margin are facets and need no LP.
+        """
         P = self.without_duplicate_rows()
         H, h = P.H, P.h
-        keep = np.ones(len(h), dtype=bool)
-        for i in range(len(h)):
-            keep[i] = False
-            Hi = np.vstack([H[keep], H[i]])
-            hi = np.concatenate([h[keep], [h[i] + 1.0]])
-            try:
-                val = _lp_max(H[i], Hi, hi)
-            except SetError:
-                val = np.inf
-            keep[i] = val > h[i] + tol
+        r, n = H.shape
+        known = self._ray_facets(H, h, tol)
+        if known.all():
+            return P
+        if self.is_empty():
+            raise SetError("polytope is empty")
+        c, rad = P.chebyshev_center()
+        hi = np.array([_lp_max(e, H, h) for e in np.eye(n)])
+        lo = -np.array([_lp_max(-e, H, h) for e in np.eye(n)])
+        width = np.maximum(hi - lo, 1e-9)
+        box = Polytope.box(lo - width, hi + width)  # contains the set: a bounded start for the LPs
+        lp = _WarmLP(box.H, box.h)
+        pos = np.full(r, -1)  # row of i in the LP model (-1: not in I)
+        in_model = 0
+
+        def add(i: int) -> None:
+            nonlocal in_model
+            lp.add_row(H[i], h[i])
+            pos[i] = 2 * n + in_model
+            in_model += 1
+
+        for i in np.flatnonzero(known):
+            add(int(i))
+        keep = np.ones(r, dtype=bool)
+        slack_c = h - H @ c
+        for i in _chain_order(H, np.flatnonzero(~known)):
+            while True:
+                if pos[i] >= 0:
+                    lp.set_bound(int(pos[i]), np.inf)
+                val, x = lp.argmax(H[i])
+                if pos[i] >= 0:
+                    lp.set_bound(int(pos[i]), h[i] if keep[i] else np.inf)
+                if not val > h[i] + tol:
+                    keep[i] = False
+                    if pos[i] >= 0:
+                        lp.set_bound(int(pos[i]), np.inf)
+                    break
+                viol = H @ x - h
+                viol[i] = -np.inf
+                viol[pos >= 0] = -np.inf  # rows of I hold at x (or were dropped as redundant)
+                if np.all(viol <= tol):
+                    if pos[i] < 0:
+                        add(i)
+                    break
+                # first row (other than i) hit on the segment c -> x: a row that cuts x off
+                d = x - c
+                Ad = H @ d
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    t = np.where(Ad > 1e-15, slack_c / Ad, np.inf)
+                t[i] = np.inf
+                t[pos >= 0] = np.inf
+                k = int(np.argmin(t))
+                if not np.isfinite(t[k]) or viol[k] == -np.inf:
+                    k = int(np.argmax(viol))
+                add(k)
         return Polytope(H[keep], h[keep])
+
+    @staticmethod
+    def _ray_facets(H: np.ndarray, h: np.ndarray, tol: float, rays: int = 4000) -> np.ndarray:
+        """Rows certainly non-redundant: the unique first hit of a ray from an interior point."""
+        r, n = H.shape
+        found = np.zeros(r, dtype=bool)
+        try:
+            c, rad = Polytope(H, h).chebyshev_center()
+        except SetError:
+            return found
+        if rad <= 1e-9:
+            return found
+        slack = h - H @ c
+        rng = np.random.default_rng(0)
+        D = np.vstack([H, rng.standard_normal((rays, n))])
+        for start in range(0, D.shape[0], 2048):
+            Ad = D[start:start + 2048] @ H.T                     # (rays, r)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = np.where(Ad > 1e-12, slack[None, :] / Ad, np.inf)
+            order = np.argpartition(t, 1, axis=1)[:, :2] if r > 1 else np.zeros((len(t), 1), int)
+            rows = np.arange(len(t))
+            first = t[rows, order[:, 0]]
+            second = t[rows, order[:, 1]] if r > 1 else np.full(len(t), np.inf)
+            swap = second < first
+            best = np.where(swap, order[:, 1], order[:, 0])
+            t1, t2 = np.minimum(first, second), np.maximum(first, second)
+            # a clear margin to the second hit: the facet has positive measure around the hit
+            clear = np.isfinite(t1) & (t2 > t1 * (1 + 1e-6) + 1e-9)
+            found[best[clear]] = True
+        return found
 
     def vertices(self) -> np.ndarray:
         """Vertices (shape (k, n)) through qhull's half-space intersection."""

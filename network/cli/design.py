@@ -58,18 +58,24 @@ def _design(args: argparse.Namespace) -> int:
     from controller.registry import build_controller
 
     scn = _scenario(args)
-    ctrl = build_controller(scn)
+    extra = {}
     if scn.is_ch2:
+        from controller.interpolation import InterpolationMPC
+        from network.design_cache import cached_design
         from recordings import report_ch2
 
+        d, key, hit = cached_design(scn)
+        ctrl = InterpolationMPC.from_scenario(scn, design=d)
+        extra = {"design_hash": key, "design_cached": hit}
         report = report_ch2.design_report(ctrl.design)
         figures = (lambda out: report_ch2.design_figures(ctrl.design, out))
     else:
         from recordings import report_ch3
 
+        ctrl = build_controller(scn)
         report = report_ch3.design_report(ctrl)
         figures = (lambda out: report_ch3.design_figures(ctrl, out))
-    report = {"scenario": scn.name, "controller": scn.controller, **report}
+    report = {"scenario": scn.name, "controller": scn.controller, **extra, **report}
     if args.out:
         report["figures"] = [str(p) for p in figures(Path(args.out))]
     if args.json:
@@ -83,14 +89,14 @@ def _design(args: argparse.Namespace) -> int:
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    from controller.registry import build_controller
     from network.cli import parse_seeds
+    from network.design_cache import cached_controller
     from plant.simulation import simulate
     from recordings.metrics import summarize
 
     scn = _scenario(args)
     seeds = parse_seeds(args.seeds) if args.seeds else [scn.seed if args.seed is None else args.seed]
-    ctrl = build_controller(scn)
+    ctrl = cached_controller(scn)
     runs = []
     with _progress(len(seeds) * scn.steps, f"simulate {scn.name}") as bar:
         for seed in seeds:
@@ -123,11 +129,17 @@ def _reproduce(args: argparse.Namespace) -> int:
     if args.chapter == "ch2":
         from recordings.report_ch2 import reproduce_ch2
 
-        scn = load_scenario("ch2-event")
+        scn = load_scenario(args.scenario or "ch2-event")
+        if not scn.is_ch2:
+            raise UsageError(f"--scenario: {args.scenario} is a {scn.controller} scenario; ch2 compares "
+                             "the chapter-2 event-triggered and periodic controllers")
         with _progress(2 * len(seeds), "Table 2.1") as bar:
             result = reproduce_ch2(scn, seeds, progress=bar.update)
     elif args.chapter == "ch3":
         from recordings.report_ch3 import reproduce_ch3
+
+        if args.scenario:
+            raise UsageError("--scenario: only `ncs reproduce ch2` takes a scenario file so far")
 
         betas = [float(b) for b in args.betas.split(",")] if args.betas else [1.0, 2.0, 5.0, 10.0]
         with _progress(0, "chapter 3") as bar:
@@ -138,7 +150,8 @@ def _reproduce(args: argparse.Namespace) -> int:
         print(json.dumps(result, default=_json_default))
     else:
         print(result["table_markdown"])
-        print(f"\nCommand: ncs reproduce {args.chapter} --seeds {args.seeds}")
+        scenario = f" --scenario {args.scenario}" if args.scenario else ""
+        print(f"\nCommand: ncs reproduce {args.chapter} --seeds {args.seeds}{scenario}")
     return 0
 
 
@@ -200,6 +213,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("chapter", choices=["ch2", "ch3"])
     p.add_argument("--seeds", default="0-9", metavar="A-B")
     p.add_argument("--betas", help="ch3: comma-separated beta values")
+    p.add_argument("--scenario", metavar="FILE", help="ch2: compare event vs periodic on this scenario "
+                   "(built-in name or TOML file; default ch2-event)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_reproduce)
 
