@@ -55,7 +55,7 @@ import scipy.sparse as sp
 from scipy.optimize import linprog
 
 from controller.errors import DesignInputError
-from controller.interpolation_design import Design, design
+from controller.interpolation_design import Design
 from controller.interpolation_design import design as _design
 from controller.plan import TRIGGER_EVENT, TRIGGER_SCHEDULED, Decision, Plan
 from controller.protocols import refuse_u_ahead

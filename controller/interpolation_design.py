@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from controller.errors import DesignError, DesignInputError
+from controller.errors import DesignInputError
 from controller.gains import check_stabilisable, lqr_gain, terminal_weight
 from controller.invariant import maximal_rpi, spectral_radius
 from controller.polytope import Polytope, SetError, Zonotope, cartesian_power
@@ -150,29 +150,6 @@ class Design:
     def v(self) -> int:
         """The number of low gains K_1..K_v."""
         return len(self.K) - 1
-
-
-def _tube_sets(Phi_p: np.ndarray, Wset: Polytope | Zonotope, i: int) -> Polytope | Zonotope:
-    """Φ_p F^p_i = ⊕_{l=1..i} Φ_p^l W (exact: zonotope generators, or vertex sums)."""
-    mats = [np.linalg.matrix_power(Phi_p, l) for l in range(1, i + 1)]
-    if isinstance(Wset, Zonotope):
-        G = np.hstack([M @ Wset.G for M in mats])
-        return Zonotope(G, np.zeros(Wset.dim))
-    S = Wset.linear_map(mats[0])
-    for M in mats[1:]:
-        S = S.minkowski_sum(Wset.linear_map(M))
-    return S
-
-
-def _normals_of_sum(sets: list[Polytope | Zonotope]) -> np.ndarray:
-    """Facet normals of ⊕ sets; valid for every positive scaling of the summands (same fan)."""
-    if all(isinstance(S, Zonotope) for S in sets):
-        G = np.hstack([S.G for S in sets])
-        return Zonotope(G, np.zeros(G.shape[0])).facet_normals()
-    total = sets[0] if isinstance(sets[0], Polytope) else sets[0].to_polytope()
-    for S in sets[1:]:
-        total = total.minkowski_sum(S if isinstance(S, Polytope) else S.to_polytope())
-    return total.normalized().H
 
 
 def design_disturbance(scn: Scenario, margin: float) -> Polytope | Zonotope:

@@ -29,8 +29,9 @@ import numpy as np
 from controller.interpolation_design import Design, design
 from controller.polytope import Polytope, Zonotope
 from controller.scenario import Scenario
+from controller.trigger_sets import TriggerTables, tables_from_dict, tables_to_dict
 
-CACHE_FORMAT = 1
+CACHE_FORMAT = 2  # 2: the (2.17) trigger tables (Design.trigger) are kept too
 PACKAGES = ("numpy", "scipy", "cvxpy", "clarabel", "daqp", "ncs-cosim")
 
 
@@ -87,7 +88,10 @@ def _to_arrays(d: Design) -> dict[str, np.ndarray]:
     out: dict[str, np.ndarray] = {}
     for f in dataclasses.fields(d):
         v = getattr(d, f.name)
-        if isinstance(v, (Polytope, Zonotope)):
+        if isinstance(v, TriggerTables) or (v is None and f.name == "trigger"):
+            # exact: JSON writes each float as the shortest repr that reads back to it
+            out[f"{f.name}.json"] = np.array(json.dumps(None if v is None else tables_to_dict(v)))
+        elif isinstance(v, (Polytope, Zonotope)):
             kind = "Z" if isinstance(v, Zonotope) else "P"
             out[f"{f.name}.kind"] = np.array(kind)
             out[f"{f.name}.a"], out[f"{f.name}.b"] = (v.G, v.c) if kind == "Z" else (v.H, v.h)
@@ -109,7 +113,10 @@ def _from_arrays(a: dict[str, np.ndarray]) -> Design:
     kw: dict[str, Any] = {}
     for f in dataclasses.fields(Design):
         name = f.name
-        if f"{name}.kind" in a:
+        if f"{name}.json" in a:
+            body = json.loads(str(a[f"{name}.json"]))
+            kw[name] = None if body is None else tables_from_dict(body)
+        elif f"{name}.kind" in a:
             cls = Zonotope if str(a[f"{name}.kind"]) == "Z" else Polytope
             kw[name] = cls(a[f"{name}.a"], a[f"{name}.b"])
         elif f"{name}.len" in a:

@@ -13,7 +13,8 @@ import numpy as np
 from scipy.optimize import linprog
 from scipy.spatial import ConvexHull
 
-from controller.interpolation import Design, InterpolationMPC, design
+from controller.interpolation import InterpolationMPC
+from controller.interpolation_design import Design, design
 from controller.invariant import maximal_rpi
 from controller.polytope import Polytope
 from controller.scenario import Scenario

@@ -27,7 +27,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 
@@ -350,7 +350,7 @@ def _check_network(rec: _Recording, scn: Scenario, seed: int, network: dict, tol
 
 
 def _check_controller(rec: _Recording, scn: Scenario, tol: float, incomplete: bool,
-                      res: VerifyResult) -> Divergence | None:
+                      res: VerifyResult, build: Callable[[Scenario], Any]) -> Divergence | None:
     """Feed the delivered measurements to a fresh controller; compare its plans with tx/downlink.
 
     The controller is called as in the controller node, ``ctrl.step(t, x, u_ahead)`` with the
@@ -360,7 +360,7 @@ def _check_controller(rec: _Recording, scn: Scenario, tol: float, incomplete: bo
     from controller.delay import compensated
 
     try:
-        ctrl = compensated(scn, build_controller(scn))
+        ctrl = compensated(scn, build(scn))
     except ScenarioError as exc:
         raise RecordingError(f"the recorded scenario does not load: {exc}") from None
     d = _check_design(rec, ctrl, tol)
@@ -505,13 +505,15 @@ def verify_messages(
     truncated: bool = False,
     format_version: int | None = None,
     schemas: dict[str, dict] | None = None,
+    build: Callable[[Scenario], Any] = build_controller,
 ) -> VerifyResult:
     """Verify one recording's messages (see the module docstring for what is checked).
 
     Parameters
     ----------
-    messages : iterable of (str, int, dict)
-        ``(topic, log_time_ns, decoded message)`` in the order they are in the file.
+    messages : iterable of (str, int, dict) or (str, int, dict, int)
+        ``(topic, log_time_ns, decoded message[, payload bytes])`` in the order they are in
+        the file (:meth:`recordings.mcap_io.Recording.stream`).
     tolerance : float
         Absolute tolerance on floats; 0.0 (the default) means exact equality.
     truncated : bool
@@ -522,6 +524,10 @@ def verify_messages(
         The JSON schemas embedded in the file, by message type: each must equal today's
         declaration (:data:`network.messages.SCHEMAS`), else the recording is of another
         format. An unversioned recording is accepted only with its schemas.
+    build : callable, optional
+        Builds the fresh controller from the recorded scenario (the registry's
+        :func:`~controller.registry.build_controller` by default; the CLI passes one that
+        reuses the design cache).
 
     Raises
     ------
@@ -550,7 +556,7 @@ def verify_messages(
     found = [
         _check_recording(rec, res),
         _check_network(rec, scn, seed, network, tolerance, not res.incomplete, res),
-        _check_controller(rec, scn, tolerance, res.incomplete, res),
+        _check_controller(rec, scn, tolerance, res.incomplete, res, build),
         _check_plant(rec, scn, seed, network, tel, tolerance, res),
         check_trigger_instants(rec, scn, network, tel, lambda *a: Divergence("trigger", *a)),
     ]

@@ -1,11 +1,27 @@
-"""Shared fixtures: the thesis' chapter-2 design is computed once per test session."""
+"""Shared fixtures: the thesis' chapter-2 design is computed once per test session.
+
+The design cache (:mod:`network.design_cache`) of the whole session, node processes
+included, lives in a folder of its own that is removed at the end: tests neither read a
+user's cache nor leave one behind.
+"""
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
+
 import pytest
 
-from controller.interpolation import design
+from controller.interpolation_design import design
 from controller.scenario import load_scenario
+
+_CACHE = tempfile.mkdtemp(prefix="ncs-test-cache-")
+os.environ["NCS_CACHE_DIR"] = _CACHE
+
+
+def pytest_sessionfinish(session, exitstatus):
+    shutil.rmtree(_CACHE, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")

@@ -43,6 +43,10 @@ def test_cached_and_recomputed_designs_give_the_same_plans(spec, cache):
     rng = np.random.default_rng(0)
     states = [scn.x0] + [scn.x0 * s for s in rng.uniform(0.1, 0.9, size=5)]
     assert _plans(cached, states) == _plans(fresh, states)
+    # the plant rebuilds the trigger sets from these tables: they must survive the cache exactly
+    from controller.trigger_sets import tables_to_dict
+
+    assert tables_to_dict(cached.trigger_tables()) == tables_to_dict(fresh.trigger_tables())
 
 
 def test_a_corrupt_cache_file_is_recomputed(cache):

@@ -45,7 +45,8 @@ def bench_decision(repeats: int = 300, scenario: str = "ch2-event") -> dict:
     """
     import cvxpy as cp
 
-    from controller.interpolation import InterpolationMPC, design
+    from controller.interpolation import InterpolationMPC
+    from controller.interpolation_design import design
     from controller.scenario import load_scenario
     from plant.simulation import simulate
 

@@ -8,17 +8,15 @@ bytes of the plan at x(0) on the wire (:func:`network.messages.encode`) and the 
 plant's trigger test (:meth:`plant.plan_buffer.PlanBuffer.trigger_reason`). A row that fails
 says why.
 
-The trigger tables (2.17) enumerate the facet normals of a sum of zonotopes, 2·C(k, n−1) of
-them for k generators. Above ``--facet-limit`` candidates the design is timed without them
-(marked ``*``; the decision then builds no trigger rows) and the plan and trigger columns
-say ``n/a``: that enumeration is what the compact trigger sets replace.
+The trigger sets (2.17) travel as λ* (wire format 4); the plant rebuilds them from tables,
+by facets where those are few (the thesis' 2-D example) and from the generators beyond, so
+no facet is enumerated for n >= 3 (:mod:`controller.trigger_sets`; the ``route`` column).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from pathlib import Path
 
@@ -27,21 +25,7 @@ import numpy as np
 SYSTEMS_DIR = Path(__file__).resolve().parents[2] / "tests" / "systems"
 
 
-def _facet_candidates(d_or_scn, N: int) -> int:
-    """2·C(k, n−1) at i = N−1: the normals the (2.17) tables enumerate for the largest sum."""
-    from controller.interpolation_design import design_disturbance
-    from controller.polytope import Zonotope
-
-    scn = d_or_scn
-    Wset = design_disturbance(scn, scn.opts.flat_w_margin)
-    if not isinstance(Wset, Zonotope):
-        return 0
-    v = len(scn.gains) - 1
-    k = (v + 1) * max(N - 1, 1) * Wset.G.shape[1]
-    return 2 * math.comb(k, scn.n - 1)
-
-
-def bench_system(scn, repeats: int, facet_limit: int) -> dict:
+def bench_system(scn, repeats: int) -> dict:
     """One row: design, QP rows, decision median/p99, plan bytes, trigger-test time.
 
     Parameters
@@ -50,8 +34,6 @@ def bench_system(scn, repeats: int, facet_limit: int) -> dict:
         A chapter-2 scenario (event-triggered).
     repeats : int
         Closed-loop states decided on.
-    facet_limit : int
-        Largest number of (2.17) facet candidates enumerated (else the tables are skipped).
 
     Returns
     -------
@@ -64,20 +46,13 @@ def bench_system(scn, repeats: int, facet_limit: int) -> dict:
     from plant.simulation import simulate
 
     row = {"system": scn.name, "n": scn.n, "m": scn.m, "N": scn.N}
-    cand = _facet_candidates(scn, scn.N)
-    skipped = cand > facet_limit
-    orig = idesign._normals_of_sum
-    if skipped:
-        # the (2.17) enumeration is left out of this row (see the module docstring)
-        idesign._normals_of_sum = lambda sets: np.zeros((0, sets[0].dim))
-    try:
-        t0 = time.perf_counter()
-        d = idesign.design(scn)
-        row["design_s"] = time.perf_counter() - t0
-        ctrl = InterpolationMPC.from_scenario(scn, design=d)
-    finally:
-        idesign._normals_of_sum = orig
-    row["design_note"] = f"* (2.17) tables skipped: {cand:.3g} facet candidates" if skipped else ""
+    t0 = time.perf_counter()
+    d = idesign.design(scn)
+    row["design_s"] = time.perf_counter() - t0
+    ctrl = InterpolationMPC.from_scenario(scn, design=d)
+    # the (2.17) sets travel as λ* and are rebuilt by the plant: by facet tables where those
+    # are small, by the generators beyond (controller/trigger_sets.py)
+    row["route"] = d.trigger.route if d.trigger is not None else "-"
     row["qp_rows"] = int(ctrl._template.rows)
     row["zf_facets"] = int(d.Zf.H.shape[0])
     traj = simulate(scn.replace(steps=max(repeats, 30)), controller=ctrl)
@@ -90,10 +65,6 @@ def bench_system(scn, repeats: int, facet_limit: int) -> dict:
     row["decision_median_us"] = float(np.median(times) * 1e6)
     row["decision_p99_us"] = float(np.percentile(times, 99) * 1e6)
     row["fallbacks"] = int(traj.fallback_steps)
-    if skipped:
-        row["plan_bytes"] = None
-        row["trigger_test_us"] = None
-        return row
     plan = ctrl.step(0, scn.x0).plan
     row["plan_bytes"] = len(encode(plan_message(0, 0, 0.0, plan)))
     buf = PlanBuffer()
@@ -108,8 +79,7 @@ def bench_system(scn, repeats: int, facet_limit: int) -> dict:
     return row
 
 
-def bench_design(specs: list[str], horizons: list[int], repeats: int = 300, facet_limit: int = 200_000,
-                 progress=None) -> dict:
+def bench_design(specs: list[str], horizons: list[int], repeats: int = 300, progress=None) -> dict:
     """The table of ``ncs bench design``.
 
     Parameters
@@ -118,7 +88,6 @@ def bench_design(specs: list[str], horizons: list[int], repeats: int = 300, face
         Built-in names or scenario files.
     horizons : list of int
     repeats : int, optional
-    facet_limit : int, optional
     progress : callable, optional
         Called with a short label before each row.
 
@@ -139,24 +108,19 @@ def bench_design(specs: list[str], horizons: list[int], repeats: int = 300, face
             try:
                 scn = load_scenario(spec)
                 scn = scn.replace(N=N, controller="event")
-                rows.append(bench_system(scn, repeats, facet_limit))
+                rows.append(bench_system(scn, repeats))
             except NcsError as exc:
                 rows.append({"system": Path(spec).stem, "N": N, "error": str(exc)})
     head = (f"{'system':18s} {'n':>2s} {'m':>2s} {'N':>3s} {'design s':>9s} {'QP rows':>8s} "
-            f"{'dec med us':>10s} {'dec p99 us':>10s} {'plan B':>8s} {'trig us':>8s}")
+            f"{'dec med us':>10s} {'dec p99 us':>10s} {'plan B':>8s} {'trig us':>8s} {'route':>10s}")
     lines = ["chapter-2 design and decision (one run on a shared machine: read ratios, not digits)", head]
     for r in rows:
         if "error" in r:
             lines.append(f"{r['system']:18s} {'':>2s} {'':>2s} {r['N']:3d}  failed: {r['error']}")
             continue
-        star = "*" if r["design_note"] else " "
-        pb = "n/a" if r["plan_bytes"] is None else f"{r['plan_bytes']:d}"
-        tt = "n/a" if r["trigger_test_us"] is None else f"{r['trigger_test_us']:.1f}"
-        lines.append(f"{r['system']:18s} {r['n']:2d} {r['m']:2d} {r['N']:3d} {r['design_s']:8.2f}{star} "
+        lines.append(f"{r['system']:18s} {r['n']:2d} {r['m']:2d} {r['N']:3d} {r['design_s']:9.2f} "
                      f"{r['qp_rows']:8d} {r['decision_median_us']:10.0f} {r['decision_p99_us']:10.0f} "
-                     f"{pb:>8s} {tt:>8s}")
-    if any(r.get("design_note") for r in rows):
-        lines.append("* design timed without the (2.17) facet tables (2·C(k, n−1) candidates over the limit)")
+                     f"{r['plan_bytes']:8d} {r['trigger_test_us']:8.1f} {r['route']:>10s}")
     return {"rows": rows, "lines": lines}
 
 
@@ -166,8 +130,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(default: ch2-event and tests/systems/*.toml)")
     parser.add_argument("--horizons", default="5,10,20", help="comma-separated N (default 5,10,20)")
     parser.add_argument("--repeats", type=int, default=300, help="closed-loop states decided on (default 300)")
-    parser.add_argument("--facet-limit", type=int, default=200_000,
-                        help="largest number of (2.17) facet candidates enumerated (default 2e5)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -184,7 +146,7 @@ def main(args: argparse.Namespace) -> int:
     if args.repeats < 1 or any(h < 1 for h in horizons):
         raise UsageError("--repeats and --horizons must be positive")
     specs = args.scenarios or ["ch2-event"] + [str(p) for p in sorted(SYSTEMS_DIR.glob("*.toml"))]
-    result = bench_design(specs, horizons, args.repeats, args.facet_limit,
+    result = bench_design(specs, horizons, args.repeats,
                           progress=lambda label: print(f"bench design: {label}", file=sys.stderr))
     if args.json:
         print(json.dumps(result))

@@ -70,7 +70,8 @@ def bench_wire(steps: int = 1000, seed: int = 0) -> dict:
         in µs (``test_us``, ``first_test_us`` with the rebuild, ``generator_test_us``), and
         ``lines``, the printed report.
     """
-    from controller.interpolation import InterpolationMPC, design
+    from controller.interpolation import InterpolationMPC
+    from controller.interpolation_design import design
     from controller.scenario import load_scenario
     from controller.trigger_sets import ROUTE_GENERATORS, trigger_tables
     from network import messages as wire

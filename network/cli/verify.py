@@ -39,15 +39,12 @@ def verify_file(path: str | Path, tolerance: float = 0.0) -> VerifyResult:
         recording = mcap_io.read_recording(path)
     except (OSError, ValueError) as exc:
         raise UsageError(f"{path}: cannot read the recording: {exc}") from None
-    messages = [(m.topic, m.log_time_ns, m.data) for m in recording.messages]
-    if not any(m.data.get("type") == "meta" for m in recording.messages) and "scenario" in recording.metadata:
-        # the file's `ncs` metadata record carries the same run metadata as the meta message
-        messages.insert(0, (f"ncs/{recording.metadata.get('run_id', 'run')}/meta", 0,
-                            {"type": "meta", **recording.metadata}))
+    from network.design_cache import cached_controller
+
     try:
-        result = verify_messages(messages, tolerance=tolerance, truncated=not recording.complete,
+        result = verify_messages(recording.stream(), tolerance=tolerance, truncated=not recording.complete,
                                  format_version=recording_format_version(recording.metadata),
-                                 schemas=recording.schemas)
+                                 schemas=recording.schemas, build=cached_controller)
     except RecordingError as exc:
         raise UsageError(f"{path}: {exc}") from None
     if recording.error:

@@ -40,7 +40,7 @@ import zenoh
 from controller.errors import RunError
 from controller.delay import compensation_of
 from controller.scenario import BUILTINS, Scenario, load_scenario
-from controller.registry import build_controller
+from network.design_cache import cached_controller
 # the fallback's choices and default live with the [network] table (controller/settings.py);
 from network import messages as wire
 from network.keys import Keys
@@ -81,7 +81,7 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
     # set by the launcher: during start-up a node whose parent is no longer this PID gives up
     p.add_argument("--controller-factory", default=None,
                    help="MODULE:CALLABLE or FILE.py:CALLABLE building the controller from the scenario "
-                        "(default: controller.scenario.build_controller)")
+                        "(default: the registry's controller on the cached design, network.design_cache)")
     p.add_argument("--start-after", default="", metavar="NODES",
                    help="plant started by hand: start when these nodes are up, e.g. recorder,shim,controller "
                         "(without it the plant waits for the launcher's go)")
@@ -184,7 +184,7 @@ def load_factory(spec: str | None) -> Callable[[Scenario], Any]:
     (:data:`STARTUP`), which the launcher shows and names if the start-up times out.
     """
     if spec is None:
-        return _designing(build_controller)
+        return _designing(cached_controller)
     target, sep, name = spec.rpartition(":")
     if not sep or not target or not name:
         raise ValueError(f"--controller-factory {spec!r}: expected MODULE:CALLABLE or FILE.py:CALLABLE")
