@@ -5,17 +5,27 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controller.gains import lmi_residual, lqr_gain
+from controller.gains import lmi_residual
 from controller.interpolation import InterpolationMPC, solve_qp_cvxpy
 from controller.interpolation_design import THESIS_P, THESIS_SIGMA, augmented_system, design
 from controller.polytope import Polytope, Zonotope
 
 
 def test_k0_is_the_lqr_gain_printed_in_the_thesis(ch2_design, ch2_scenario):
-    # (2.44): K_0 = [-0.4991, -0.9546], printed to 4 decimals -> tolerance 5e-5.
+    """Routes: the thesis' printed K_0 (2.44), to its 4 decimals (tolerance 5e-5); and the
+    Riccati difference equation iterated to its fixed point in plain numpy (not scipy's
+    solve_discrete_are, which lqr_gain uses), to 1e-9."""
     assert np.allclose(ch2_design.K[0], [[-0.4991, -0.9546]], atol=5e-5)
     s = ch2_scenario
-    assert np.allclose(ch2_design.K[0], lqr_gain(s.A, s.B, s.Q, s.R))
+    A, B, Q, R = s.A, s.B, s.Q, s.R
+    P = Q.copy()
+    for _ in range(10_000):
+        K = -np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+        P_next = Q + A.T @ P @ A + A.T @ P @ B @ K
+        if np.max(np.abs(P_next - P)) < 1e-13 * np.max(np.abs(P)):
+            break
+        P = P_next
+    assert np.allclose(ch2_design.K[0], K, atol=1e-9)
 
 
 def test_sigma_reproduces_the_thesis(ch2_design):
@@ -51,7 +61,9 @@ def random_states(design_, count, seed):
 
 
 @pytest.mark.parametrize("solver", ["daqp", "osqp"])
-def test_qp_solution_equals_cvxpy_on_random_feasible_states(ch2_scenario, solver):
+def test_plumbing_qp_solution_equals_cvxpy_on_random_feasible_states(ch2_scenario, solver):
+    """Plumbing: cvxpy is fed the same QP data, so this checks the solvers, not the formula;
+    the formula's tables are checked by brute force in tests/test_oracles_ch2.py."""
     d = design(ch2_scenario.replace(options={"qp_solver": solver}))
     ctrl = InterpolationMPC(d)
     compared = 0
