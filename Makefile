@@ -47,6 +47,8 @@ bench: $(STAMP)
 	$(VENV)/bin/ncs bench minmax
 	$(VENV)/bin/ncs bench run
 	$(VENV)/bin/ncs bench replay
+	$(VENV)/bin/ncs bench wire
+	$(VENV)/bin/ncs bench design
 
 # Mutation testing: a fixed list of planted bugs in the core (tests/mutate.py), each run
 # against the fast suite; prints the score and names the survivors (about 10-20 minutes).

@@ -14,5 +14,6 @@ BENCHMARKS = {
     "run": "a step of `ncs run` vs a step of `simulate` vs a raw Zenoh round trip",
     "replay": "write, read, analyse and export to Rerun recordings of 10^3..10^5 steps",
     "design": "chapter-2 design time, QP rows, decision, plan bytes, trigger test over user systems and N",
+    "wire": "bytes per plan and downlink totals of ch2-event vs ch2-periodic, the plant's trigger-test time",
 }
 DEFAULT = "decision"

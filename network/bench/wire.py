@@ -1,7 +1,6 @@
 """What an event-triggered run sends on the downlink, and what the plant's trigger test costs.
 
-``python -m network.bench.wire [--steps 1000] [--seed 0] [--json]`` (``ncs bench wire`` once
-registered in :data:`network.bench.BENCHMARKS`). On ``ch2-event`` and ``ch2-periodic`` with
+``ncs bench wire [--steps 1000] [--seed 0] [--json]``. On ``ch2-event`` and ``ch2-periodic`` with
 the same seed it prints the plan messages' bytes (format 4, as the controller node encodes
 them, and what format 3 sent: the same plans with their half-spaces ``G``, ``g``), the
 downlink totals and their ratios, the one-off ``design`` message, and the plant's trigger
@@ -148,8 +147,3 @@ def main(args: argparse.Namespace) -> int:
             print(line)
     return 0
 
-
-if __name__ == "__main__":
-    p = argparse.ArgumentParser(prog="python -m network.bench.wire", description=__doc__.splitlines()[0])
-    add_arguments(p)
-    raise SystemExit(main(p.parse_args()))
