@@ -88,7 +88,9 @@ def run_mutant(mutant: Mutant, pytest_args: list[str]) -> tuple[bool, float, str
         t0 = time.monotonic()
         proc = subprocess.run([sys.executable, "-m", "pytest", "-m", "not slow", "-x", "-q", "-p", "no:cacheprovider",
                                *pytest_args], cwd=tmp, env=env, capture_output=True, text=True, timeout=1800)
-        failed = next((line.split(" ")[1] for line in proc.stdout.splitlines() if line.startswith("FAILED ")), "")
+        failed = next((line.split(" ")[1] + (" (error)" if line.startswith("ERROR ") else "")
+                       for line in proc.stdout.splitlines() if line.startswith(("FAILED ", "ERROR "))),
+                      "the suite's exit status")
         return proc.returncode != 0, time.monotonic() - t0, failed
 
 
