@@ -186,6 +186,15 @@ THESIS_TABLE_2_1 = {
 }
 
 
+def is_thesis_system(scn: Scenario) -> bool:
+    """Whether ``scn`` is the thesis' example (2.44) in every field that Table 2.1 depends on."""
+    from controller.scenario import builtin
+
+    ref, got = builtin("ch2-event").to_dict(), scn.to_dict()
+    keys = ("A", "B", "X", "U", "W", "gains", "N", "Gamma", "Q", "R", "x0", "steps", "disturbance", "plant")
+    return all(ref.get(k) == got.get(k) for k in keys)
+
+
 def reproduce_ch2(
     scn: Scenario, seeds: list[int], progress: Callable[[int], None] | None = None
 ) -> dict:
@@ -214,27 +223,31 @@ def reproduce_ch2(
         for mode in rows
     }
     jp_diff = np.array([e["Jp"] - p["Jp"] for e, p in zip(rows["event"], rows["periodic"])])
+    thesis = is_thesis_system(scn)  # the thesis' columns only beside the thesis' own example
     lines = [
-        f"Table 2.1 ({scn.name} system, T_sim = {scn.steps}, seeds {seeds[0]}-{seeds[-1]}, "
-        f"uniform disturbance, terminal reading {d.terminal_reading}, P {d.P_source}, sigma {d.sigma:.1f})",
+        f"{'Table 2.1' if thesis else 'Event vs periodic'} ({scn.name} system, T_sim = {scn.steps}, "
+        f"seeds {seeds[0]}-{seeds[-1]}, {scn.disturbance} disturbance, terminal reading {d.terminal_reading}, "
+        f"P {d.P_source}, sigma {d.sigma:.1f})",
         "",
-        "| controller | thesis avg period | ours avg period mean [min, max] | thesis Jp | ours Jp mean [min, max] | triggers t<30 mean [min, max] | violations | infeasible |",
-        "|---|---|---|---|---|---|---|---|",
+        ("| controller | thesis avg period | ours avg period mean [min, max] | thesis Jp | ours Jp mean [min, max] | "
+         "triggers t<30 mean [min, max] | violations | infeasible |") if thesis else
+        "| controller | avg period mean [min, max] | Jp mean [min, max] | triggers t<30 mean [min, max] | violations | infeasible |",
+        "|---|---|---|---|---|---|---|---|" if thesis else "|---|---|---|---|---|---|",
     ]
     for mode in ("periodic", "event"):
         t = table[mode]
         th = THESIS_TABLE_2_1[mode]
         f = lambda s, k=3: f"{s['mean']:.{k}f} [{s['min']:.{k}f}, {s['max']:.{k}f}]"  # noqa: E731
-        lines.append(
-            f"| {mode} | {th['avg_sampling_period']:.4f} | {f(t['avg_sampling_period'], 4)} | {th['Jp']:.4f} | "
-            f"{f(t['Jp'], 4)} | {f(t['triggers_first_30'], 1)} | {int(t['constraint_violations']['max'])} | "
-            f"{int(t['infeasible_solves']['max'])} |"
-        )
+        ours = (f"{f(t['Jp'], 4)} | {f(t['triggers_first_30'], 1)} | {int(t['constraint_violations']['max'])} | "
+                f"{int(t['infeasible_solves']['max'])} |")
+        lines.append(f"| {mode} | {th['avg_sampling_period']:.4f} | {f(t['avg_sampling_period'], 4)} | {th['Jp']:.4f} | "
+                     + ours if thesis else f"| {mode} | {f(t['avg_sampling_period'], 4)} | " + ours)
     lines += [
         "",
         f"Jp(event) - Jp(periodic) per seed: mean {jp_diff.mean():+.4f}, min {jp_diff.min():+.4f}, "
         f"max {jp_diff.max():+.4f}; event below periodic on {int(np.sum(jp_diff < 0))} of {len(seeds)} seeds.",
-        "Thesis: 17 triggers in the first 30 steps (event-triggered).",
     ]
+    if thesis:
+        lines.append("Thesis: 17 triggers in the first 30 steps (event-triggered).")
     return {"table": table, "runs": rows, "jp_event_minus_periodic": jp_diff.tolist(),
             "table_markdown": "\n".join(lines), "thesis": THESIS_TABLE_2_1}
