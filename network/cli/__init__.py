@@ -21,6 +21,7 @@ VERB_MODULES = [
     "network.cli.verify",
     "network.cli.replay",
     "network.cli.run",
+    "network.cli.play",
 ]
 
 
