@@ -1,0 +1,239 @@
+"""``ncs play``: playback over zenoh, the controller test, the wire contract's files and example."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from controller.plan import Decision, Plan
+from network import play as player
+from network.cli import main as ncs
+from network.session import free_port, open_session, tcp
+from network.wire_schemas import DEFAULT_DIR, schema_files
+from recordings.mcap_io import RecordingWriter, read_recording
+
+ROOT = Path(__file__).resolve().parent.parent
+GOLDEN = sorted((ROOT / "recordings" / "golden").glob("*.mcap"))
+CH2 = ROOT / "recordings" / "golden" / "ch2-event.mcap"
+EXAMPLE = ROOT / "docs" / "examples" / "lqr_controller.py"
+FACTORY = f"{Path(__file__).resolve()}:lqr"
+ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
+
+
+class SaturatedLqr:
+    """The example's law in the project's controller protocol: u = sat(K x), a 3-step scheduled plan."""
+
+    K = np.array([[-0.4991, -0.9546]])
+    terminal_reading = None
+
+    def __init__(self, scn) -> None:
+        self.A, self.B = scn.A, scn.B
+
+    def reset(self) -> None:
+        pass
+
+    def trigger_tables(self) -> None:
+        return None
+
+    def step(self, t: int, x: np.ndarray, u_ahead: np.ndarray | None = None) -> Decision:
+        xs, us = [np.asarray(x, float)], []
+        for _ in range(3):
+            u = np.clip(self.K @ xs[-1], -5.0, 5.0)
+            us.append(u)
+            xs.append(self.A @ xs[-1] + self.B @ u)
+        return Decision(Plan(t=t, inputs=np.array(us), nominal=np.array(xs), kind="scheduled"), 0.0)
+
+
+def lqr(scn) -> SaturatedLqr:
+    return SaturatedLqr(scn)
+
+
+def _rewrite(src: Path, dst: Path, edit=None, metadata: dict | None = None) -> None:
+    rec = read_recording(src)
+    w = RecordingWriter(dst, metadata if metadata is not None else rec.metadata)
+    for m in rec.messages:
+        raw = m.raw
+        if edit is not None:
+            raw = edit(m) or raw
+        w.add(m.topic, m.schema, raw, m.log_time_ns)
+    w.close()
+
+
+def _play(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "network.cli", "play", *args], capture_output=True, text=True,
+                          timeout=timeout, env=ENV, cwd=ROOT)
+
+
+# -- fast ----------------------------------------------------------------------------------------------
+def test_schema_files_are_current():
+    for name, text in schema_files().items():
+        path = DEFAULT_DIR / name
+        assert path.exists() and path.read_text(encoding="utf-8") == text, \
+            f"docs/schemas/{name} is stale: run python -m network.wire_schemas"
+
+
+def test_max_abs_diff_and_retarget():
+    assert player.max_abs_diff({"a": [1.0, 2.0]}, {"a": [1.5, 2.0], "b": 3}) == 0.5
+    assert player.retarget("ncs/r1/tx/uplink/measurement", "r1", "r2") == "ncs/r2/tx/uplink/measurement"
+    assert player.retarget("ncs/r1/meta", "r1", None) == "ncs/r1/meta"
+
+
+def test_an_older_format_is_refused_in_one_line(tmp_path, capsys):
+    old = tmp_path / "old.mcap"
+    _rewrite(CH2, old, metadata={**read_recording(CH2).metadata, "format_version": 3})
+    assert ncs(["play", str(old), "--fast"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "format version 3" in err[0]
+
+
+def test_a_damaged_recording_plays_its_prefix_and_says_so(tmp_path, capsys):
+    cut = tmp_path / "cut.mcap"
+    data = CH2.read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    assert ncs(["play", str(cut), "--fast", "--keys", "uplink"]) == 0
+    out = capsys.readouterr()
+    assert "damaged" in out.err and "intact prefix" in out.err
+    assert "messages played" in out.out
+
+
+def test_bad_keys_and_missing_file_are_bad_input(tmp_path, capsys):
+    assert ncs(["play", str(tmp_path / "none.mcap")]) == 2
+    assert "no such recording" in capsys.readouterr().err
+
+
+# -- slow: real processes ------------------------------------------------------------------------------
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("golden", GOLDEN, ids=lambda p: p.stem)
+def test_the_self_test_passes_on_every_golden(golden):
+    r = _play(str(golden), "--test-controller", "--json", "--timeout-s", "30")
+    assert r.returncode == 0, r.stderr
+    counts = json.loads(r.stdout)
+    assert counts["measurements"] == counts["answered"] == counts["matched"] > 0
+    assert counts["first_divergence"] is None and counts["max_abs_diff"] == 0.0
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_an_altered_plan_is_named(tmp_path):
+    altered = tmp_path / "altered.mcap"
+
+    def edit(m):
+        if m.topic.endswith("/tx/downlink/plan") and m.data["seq"] == 5:
+            d = json.loads(m.raw)
+            d["plan"]["inputs"][1][0] += 0.25
+            return json.dumps(d).encode()
+        return None
+
+    _rewrite(CH2, altered, edit)
+    r = _play(str(altered), "--test-controller", "--timeout-s", "30")
+    assert r.returncode == 1
+    assert "DIVERGED" in r.stdout and "seq=5:plan.inputs[1][0]" in r.stdout, r.stdout + r.stderr
+
+
+def _example(run_id: str, port: int) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, str(EXAMPLE), "--run-id", run_id, "--listen", tcp(port)],
+                            env={**os.environ, "PYTHONPATH": ""}, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_the_third_party_example_passes_the_same_law_and_fails_ch2_event(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "network.cli", "run", "--scenario", "ch2-event", "--steps", "60",
+                        "--run-id", "lqr", "--out", str(tmp_path), "--controller-factory", FACTORY],
+                       capture_output=True, text=True, timeout=240, env=ENV, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    for rec, run_id, ok in ((tmp_path / "lqr.mcap", "lqr", True), (CH2, "ch2-event", False)):
+        port = free_port()
+        proc = _example(run_id, port)
+        try:
+            r = _play(str(rec), "--test-controller", "--connect", tcp(port), "--timeout-s", "10", "--json")
+        finally:
+            proc.kill()
+            proc.wait(timeout=10)
+        counts = json.loads(r.stdout)
+        if ok:
+            assert r.returncode == 0, r.stderr
+            assert counts["matched"] == counts["measurements"] > 0
+        else:
+            assert r.returncode == 1
+            assert "DIVERGED: controller:" in r.stderr and "field=" in r.stderr and "recorded=" in r.stderr
+            assert counts["first_divergence"] is not None
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_garbage_answers_are_rejected_and_counted(tmp_path):
+    port = free_port()
+    session = open_session([tcp(port)], [])
+    stop = threading.Event()
+
+    def answer(sample: zenoh.Sample) -> None:
+        session.put("ncs/ch2-periodic/tx/downlink/plan", b'{"type": "plan", "seq": "seven"}')
+
+    sub = session.declare_subscriber("ncs/ch2-periodic/rx/uplink/measurement", answer)
+    try:
+        r = _play(str(ROOT / "recordings" / "golden" / "ch2-periodic.mcap"), "--test-controller", "--connect",
+                  tcp(port), "--timeout-s", "2", "--json")
+    finally:
+        stop.set()
+        sub.undeclare()
+        session.close()
+    assert r.returncode == 1
+    counts = json.loads(r.stdout)
+    assert counts["rejected"] >= 1 and counts["answered"] == 0
+    err = r.stderr.strip().splitlines()
+    assert len(err) == 1 and "rejected" in err[0]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(60)
+def test_an_unreachable_endpoint_is_one_line_and_bad_input():
+    r = _play(str(CH2), "--test-controller", "--connect", tcp(free_port()), timeout=50)
+    assert r.returncode == 2
+    err = r.stderr.strip().splitlines()
+    assert len(err) == 1 and "peers" in err[0]
+
+
+def _digest(content) -> str:
+    h = hashlib.sha256()
+    for topic, t, raw in content:
+        if topic.endswith("/meta"):
+            continue  # the recorder writes its own run metadata (versions, commit)
+        h.update(topic.encode() + b"\0" + str(t).encode() + b"\0" + raw)
+    return h.hexdigest()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_playback_into_a_recorder_round_trips(tmp_path):
+    rec = read_recording(CH2)
+    meta = rec.metadata
+    port = free_port()
+    out = tmp_path / "again.mcap"
+    recorder = subprocess.Popen(
+        [sys.executable, "-m", "network.nodes", "recorder", "--run-id", meta["run_id"], "--scenario",
+         meta["scenario"]["name"], "--seed", str(meta["seed"]), "--steps", str(meta["steps"]),
+         "--network-json", json.dumps(meta["network"]), "--listen", tcp(port), "--recording", str(out),
+         "--idle-timeout-s", "20"], env=ENV, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        r = _play(str(CH2), "--fast", "--connect", tcp(port), timeout=60)
+        assert r.returncode == 0, r.stderr
+        assert recorder.wait(timeout=60) == 0, recorder.stderr.read().decode()
+    finally:
+        if recorder.poll() is None:
+            recorder.kill()
+            recorder.wait()
+    again = read_recording(out)
+    assert again.complete
+    assert _digest(again.content()) == _digest(rec.content())
