@@ -123,6 +123,8 @@ def play(loaded: Loaded, session: Any, *, run_id: str | None = None, keys: str =
     if not fast and not (rate > 0 and math.isfinite(rate)):
         raise InputError(f"--rate: must be a positive number, got {rate}")
     msgs = [m for m in loaded.rec.messages if _selected(m.topic, keys) and (include_diag or "/diag" not in m.topic)]
+    # the nodes' final reports last: a recorder stops once it holds them (a recorder orders by log time)
+    msgs = [m for m in msgs if not m.topic.endswith("/report")] + [m for m in msgs if m.topic.endswith("/report")]
     pubs: dict[str, Any] = {}
     put = 0
     while True:

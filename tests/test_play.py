@@ -149,7 +149,7 @@ def _example(run_id: str, port: int) -> subprocess.Popen:
 @pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_the_third_party_example_passes_the_same_law_and_fails_ch2_event(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "network.cli", "run", "--scenario", "ch2-event", "--steps", "60",
+    r = subprocess.run([sys.executable, "-m", "network.cli", "run", "ch2-event", "--steps", "60",
                         "--run-id", "lqr", "--out", str(tmp_path), "--controller-factory", FACTORY],
                        capture_output=True, text=True, timeout=240, env=ENV, cwd=ROOT)
     assert r.returncode == 0, r.stderr
@@ -207,7 +207,7 @@ def test_an_unreachable_endpoint_is_one_line_and_bad_input():
 
 def _digest(content) -> str:
     h = hashlib.sha256()
-    for topic, t, raw in content:
+    for topic, t, raw in sorted(content):  # the order within one log time follows the recorder's flushes
         if topic.endswith("/meta"):
             continue  # the recorder writes its own run metadata (versions, commit)
         h.update(topic.encode() + b"\0" + str(t).encode() + b"\0" + raw)
