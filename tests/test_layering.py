@@ -25,7 +25,7 @@ PACKAGES = ("controller", "plant", "network", "recordings")
 
 # The application shell: may import anything (the one place that imports recordings).
 SHELL_PACKAGES = ("network.cli", "network.nodes", "network.bench")
-SHELL_MODULES = ("network.launcher",)
+SHELL_MODULES = ("network.launcher", "network.play")
 
 # Layer -> the layers it may import. "network" is network's protocol modules.
 ALLOWED = {

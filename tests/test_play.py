@@ -227,7 +227,7 @@ def test_playback_into_a_recorder_round_trips(tmp_path):
          "--network-json", json.dumps(meta["network"]), "--listen", tcp(port), "--recording", str(out),
          "--idle-timeout-s", "20"], env=ENV, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
-        r = _play(str(CH2), "--fast", "--connect", tcp(port), timeout=60)
+        r = _play(str(CH2), "--fast", "--connect", tcp(port), "--wait-for", "recorder", timeout=60)
         assert r.returncode == 0, r.stderr
         assert recorder.wait(timeout=60) == 0, recorder.stderr.read().decode()
     finally:

@@ -28,6 +28,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--loop", action="store_true", help="start over at the end until Ctrl-C")
     p.add_argument("--wait-peers", type=int, default=None, metavar="K",
                    help="wait for K zenoh peers before playing (default: 1 with --connect, else 0)")
+    p.add_argument("--wait-for", default="", metavar="NODES",
+                   help="wait until these nodes of the run are up (their liveliness tokens), e.g. recorder")
     p.add_argument("--test-controller", action="store_true",
                    help="send the recorded deliveries to a live controller and compare its plans")
     p.add_argument("--tolerance", type=float, default=0.0, help="absolute tolerance on floats (default 0: exact)")
@@ -72,6 +74,12 @@ def cmd_play(args: argparse.Namespace) -> int:
             wait_for_peers(session, peers, player.PEER_TIMEOUT_S, "ncs play")
             import time
             time.sleep(player.SUBSCRIBE_GRACE_S)
+        if args.wait_for:
+            from network.keys import Keys
+            from network.nodes.startup import wait_alive
+
+            wait_alive(session, Keys(args.run_id or loaded.run_id),
+                       [n for n in args.wait_for.split(",") if n], player.PEER_TIMEOUT_S * 3, node="play")
         tty = sys.stderr.isatty()
 
         def progress(done: int, total: int) -> None:
