@@ -32,6 +32,7 @@ from recordings.verify import Divergence, _check_format, first_difference
 
 KEY_SETS = ("uplink", "downlink", "all")
 PEER_TIMEOUT_S = 10.0
+REPORT_PAUSE_S = 0.3  # between the last message of the run and the nodes' reports
 SUBSCRIBE_GRACE_S = 0.5  # after the peer connects: its subscriptions reach this session
 
 
@@ -125,6 +126,7 @@ def play(loaded: Loaded, session: Any, *, run_id: str | None = None, keys: str =
     msgs = [m for m in loaded.rec.messages if _selected(m.topic, keys) and (include_diag or "/diag" not in m.topic)]
     # the nodes' final reports last: a recorder stops once it holds them (a recorder orders by log time)
     msgs = [m for m in msgs if not m.topic.endswith("/report")] + [m for m in msgs if m.topic.endswith("/report")]
+    first_report = next((i for i, m in enumerate(msgs) if m.topic.endswith("/report")), len(msgs))
     pubs: dict[str, Any] = {}
     put = 0
     while True:
@@ -136,6 +138,8 @@ def play(loaded: Loaded, session: Any, *, run_id: str | None = None, keys: str =
                 wait = due - time.monotonic()
                 if wait > 0:
                     time.sleep(wait)
+            if i == first_report and i:
+                time.sleep(REPORT_PAUSE_S)  # the run's messages are in before the reports end a recorder
             topic = retarget(m.topic, loaded.run_id, run_id)
             pub = pubs.get(topic)
             if pub is None:

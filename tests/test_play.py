@@ -236,4 +236,7 @@ def test_playback_into_a_recorder_round_trips(tmp_path):
             recorder.wait()
     again = read_recording(out)
     assert again.complete
-    assert _digest(again.content()) == _digest(rec.content())
+    a = sorted(c for c in again.content() if not c[0].endswith("/meta"))
+    b = sorted(c for c in rec.content() if not c[0].endswith("/meta"))
+    assert _digest(again.content()) == _digest(rec.content()), (
+        [(c[0], c[1], c[2][:120]) for c in a if c not in b][:3], [(c[0], c[1], c[2][:120]) for c in b if c not in a][:3])
