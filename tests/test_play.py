@@ -240,3 +240,21 @@ def test_playback_into_a_recorder_round_trips(tmp_path):
     b = sorted(c for c in rec.content() if not c[0].endswith("/meta"))
     assert _digest(again.content()) == _digest(rec.content()), (
         [(c[0], c[1], c[2][:120]) for c in a if c not in b][:3], [(c[0], c[1], c[2][:120]) for c in b if c not in a][:3])
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(60)
+def test_ctrl_c_stops_a_looping_play_with_130():
+    import signal
+
+    proc = subprocess.Popen([sys.executable, "-m", "network.cli", "play", str(CH2), "--loop", "--rate", "10"],
+                            env=ENV, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        time.sleep(3.0)
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=20) == 130
+        assert "interrupted" in proc.stderr.read().decode()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
