@@ -41,7 +41,7 @@ from controller.minmax_worst import BoundWorstCase, BranchBoundWorstCase, check_
 from controller.plan import TRIGGER_SCHEDULED, Decision, Plan
 from controller.polytope import Polytope, Zonotope, box_as_zonotope
 from controller.errors import ScenarioError, SetError
-from controller.protocols import refuse_u_ahead
+from controller.protocols import SelfTriggeredBase, refuse_u_ahead
 from controller.scenario import Scenario
 from controller.settings import H_RULES, MinMaxOptions, MinMaxSettings
 
@@ -153,7 +153,7 @@ def choose_horizon(solutions: list[HorizonSolution], rule: str, tie_tol: float,
     raise MinMaxError(f"unknown H rule {rule!r} (one of {', '.join(H_RULES)})")
 
 
-class SelfTriggeredMinMaxMPC:
+class SelfTriggeredMinMaxMPC(SelfTriggeredBase):
     """Self-triggered min-max MPC for x+ = Ax + Bu + v (chapter 3, linear case).
 
     Build with :meth:`from_scenario` or :meth:`from_data`. ``step(t, x)`` solves P_N^H(x) for
@@ -176,7 +176,6 @@ class SelfTriggeredMinMaxMPC:
     """
 
     family = "ch3-minmax"
-    terminal_reading: str | None = None  # the chapter 2 reading of (2.13h); none here
     x0_feasible_horizons: list[int] | None = None  # set by from_scenario (design-time check of x0)
 
     def __init__(self, A, B, Q, R, X, U, V, N, K, P, sigma, Xf, settings: MinMaxSettings) -> None:
@@ -319,15 +318,6 @@ class SelfTriggeredMinMaxMPC:
         tab = self.tables[H]
         n = self.A.shape[0]
         return (tab.Sx @ x + tab.Su @ c).reshape(self.N + 1, n)
-
-    def trigger_tables(self) -> None:
-        """None: self-triggered plans carry no trigger sets (:class:`controller.protocols.Controller`)."""
-        return None
-
-    def reset(self) -> None:
-        """Forget the warm starts (active sets) of earlier decisions, as at the start of a run."""
-        self._warm.clear()
-        self.last_solutions = []
 
     def step(self, t: int, x: np.ndarray, u_ahead: np.ndarray | None = None) -> Decision:
         """Solve at sampling instant t; the plan's horizon is H* (inputs u*_0..u*_{H*-1}).

@@ -50,12 +50,12 @@ from controller.minmax import choose_horizon
 from controller.minmax_qp import HorizonSolution, MinMaxError
 from controller.plan import TRIGGER_SCHEDULED, Decision, Plan
 from controller.polytope import Polytope
-from controller.protocols import refuse_u_ahead
+from controller.protocols import SelfTriggeredBase, refuse_u_ahead
 from controller.scenario import Scenario
 from controller.settings import NonlinearMinMaxOptions
 
 
-class NonlinearMinMaxMPC:
+class NonlinearMinMaxMPC(SelfTriggeredBase):
     """Scenario-based self-triggered min-max MPC for the Chen–Allgöwer system (see module doc).
 
     The settings have no defaults here: they are those of
@@ -87,7 +87,6 @@ class NonlinearMinMaxMPC:
     """
 
     family = "ch3-nonlinear-minmax"
-    terminal_reading: str | None = None  # the chapter 2 reading of (2.13h); none here
 
     def __init__(self, T, mu_lo, mu_hi, mu_nominal, V, X, U, Q, R, N, *, beta, horizons, h_rule, margin,
                  omega, terminal_scale, max_sqp_iter=12) -> None:
@@ -272,15 +271,6 @@ class NonlinearMinMaxMPC:
         elif not sol.status:
             sol.status = "infeasible"
         return sol
-
-    def trigger_tables(self) -> None:
-        """None: self-triggered plans carry no trigger sets (:class:`controller.protocols.Controller`)."""
-        return None
-
-    def reset(self) -> None:
-        """Forget the warm starts of earlier decisions (``_warm``), as at the start of a run."""
-        self._warm.clear()
-        self.last_solutions = []
 
     def step(self, t: int, x: np.ndarray, u_ahead: np.ndarray | None = None) -> Decision:
         """Solve at sampling instant t over the scenario set; the plan's horizon is H*.

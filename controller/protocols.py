@@ -119,6 +119,25 @@ class Plant(Protocol):
         ...
 
 
+class SelfTriggeredBase:
+    """What the chapter-3 controllers share: no (2.13h) reading, no trigger sets, warm starts.
+
+    Subclasses keep their warm starts in ``_warm`` and the last decision's per-horizon
+    solutions in ``last_solutions``; :meth:`reset` forgets both.
+    """
+
+    terminal_reading: str | None = None  # the chapter 2 reading of (2.13h); none here
+
+    def trigger_tables(self) -> None:
+        """None: self-triggered plans carry no trigger sets (:class:`Controller`)."""
+        return None
+
+    def reset(self) -> None:
+        """Forget the warm starts of earlier decisions, as at the start of a run."""
+        self._warm.clear()
+        self.last_solutions = []
+
+
 def refuse_u_ahead(u_ahead: np.ndarray | list | None, controller: object) -> None:
     """Refuse inputs ahead given to a controller that does not compensate delay.
 

@@ -11,11 +11,9 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 import zenoh
 
-from controller.plan import Decision, Plan
 from network import play as player
 from network.cli import main as ncs
 from network.session import free_port, open_session, tcp
@@ -26,36 +24,9 @@ ROOT = Path(__file__).resolve().parent.parent
 GOLDEN = sorted((ROOT / "recordings" / "golden").glob("*.mcap"))
 CH2 = ROOT / "recordings" / "golden" / "ch2-event.mcap"
 EXAMPLE = ROOT / "docs" / "examples" / "lqr_controller.py"
-FACTORY = f"{Path(__file__).resolve()}:lqr"
+# the example's law, u = sat(K x) in 3-step scheduled plans, as the multi-process tests' controller
+FACTORY = f"{Path(__file__).resolve().parent / 'test_run_multiprocess.py'}:fixed_gain"
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
-
-
-class SaturatedLqr:
-    """The example's law in the project's controller protocol: u = sat(K x), a 3-step scheduled plan."""
-
-    K = np.array([[-0.4991, -0.9546]])
-    terminal_reading = None
-
-    def __init__(self, scn) -> None:
-        self.A, self.B = scn.A, scn.B
-
-    def reset(self) -> None:
-        pass
-
-    def trigger_tables(self) -> None:
-        return None
-
-    def step(self, t: int, x: np.ndarray, u_ahead: np.ndarray | None = None) -> Decision:
-        xs, us = [np.asarray(x, float)], []
-        for _ in range(3):
-            u = np.clip(self.K @ xs[-1], -5.0, 5.0)
-            us.append(u)
-            xs.append(self.A @ xs[-1] + self.B @ u)
-        return Decision(Plan(t=t, inputs=np.array(us), nominal=np.array(xs), kind="scheduled"), 0.0)
-
-
-def lqr(scn) -> SaturatedLqr:
-    return SaturatedLqr(scn)
 
 
 def _rewrite(src: Path, dst: Path, edit=None, metadata: dict | None = None) -> None:
