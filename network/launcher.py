@@ -49,7 +49,7 @@ from network.keys import Keys, check_run_id
 from network.messages import MessageError
 from network.nodes.runtime import caller_factory, caller_path, caller_scenario, resolve_run
 from network.nodes.startup import startup_progress
-from network.session import free_port, open_session, tcp
+from network.session import SessionError, free_port, open_session, tcp
 from recordings.analysis import recorded_summary
 from recordings.mcap_io import read_recording
 from recordings.mcap_io import run_data_from_recording
@@ -167,8 +167,54 @@ def _last_line(path: Path) -> str:
     return lines[-1].strip() if lines else ""
 
 
+PORT_ATTEMPTS = 3
+
+
+class _PortTaken(Exception):
+    """A node (or the launcher) could not bind the loopback port picked for it."""
+
+
+def _port_taken(logdir: Path) -> bool:
+    """Whether a node's log says its listening port was taken before it could bind it."""
+    return any("Address already in use" in f.read_text(errors="replace") for f in logdir.glob("*.err"))
+
+
 def run(cfg: RunConfig) -> dict:
     """Run the co-simulation; the summary dict (keys of ``ncs simulate --json`` and more).
+
+    The loopback ports are picked free just before the nodes bind them; another process can
+    take one in between (a client connection's ephemeral source port, say). A start-up that
+    fails that way, before the run begins, is started again on fresh ports, up to
+    :data:`PORT_ATTEMPTS` times.
+
+    Parameters
+    ----------
+    cfg : RunConfig
+
+    Returns
+    -------
+    dict
+
+    Raises
+    ------
+    ScenarioError, ValueError
+        Bad scenario, network table or run id (exit status 2 at the CLI).
+    SessionError
+        The launcher's own session cannot open (exit status 2).
+    RunFailed
+        A node died, hung or was not ready within ``cfg.startup_s`` (exit status 1); the
+        recording is readable up to the failure.
+    """
+    for attempt in range(1, PORT_ATTEMPTS + 1):
+        try:
+            return _run_once(cfg, last_attempt=attempt == PORT_ATTEMPTS)
+        except _PortTaken:
+            continue
+    raise AssertionError("unreachable: the last attempt raises")
+
+
+def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
+    """One start of the co-simulation (see :func:`run`).
 
     Raises
     ------
@@ -187,7 +233,12 @@ def run(cfg: RunConfig) -> dict:
     recording = Path(cfg.out) / f"{run_id}.mcap"
     recording.parent.mkdir(parents=True, exist_ok=True)
     ports = {name: free_port() for name in ("launcher", *ORDER)}
-    session = open_session([tcp(ports["launcher"])], [])
+    try:
+        session = open_session([tcp(ports["launcher"])], [])
+    except SessionError as exc:
+        if "Address already in use" in str(exc) and not last_attempt:
+            raise _PortTaken() from exc
+        raise
     q: queue.Queue = queue.Queue()
     subs = [session.declare_subscriber(k, lambda s: q.put((str(s.key_expr), s.payload.to_bytes())))
             for k in (keys.root + "/control/ready", keys.root + "/control/status", keys.root + "/*/report",
@@ -210,6 +261,7 @@ def run(cfg: RunConfig) -> dict:
     procs: dict[str, subprocess.Popen] = {}
     t_wall = time.monotonic()
     bar = None
+    started = False
     try:
         for name in ORDER:
             err = open(logdir / f"{name}.err", "wb")
@@ -223,12 +275,16 @@ def run(cfg: RunConfig) -> dict:
             from tqdm import tqdm
 
             bar = tqdm(total=steps, desc=f"ncs run {run_id}", unit="step", file=sys.stderr, leave=False)
+        started = True
         session.put(keys.control_go, wire.encode(wire.control("plant", verb="go")))
         t_go = time.monotonic()
         state.follow(q, session, cfg.watchdog_s, bar)
         wall_run = time.monotonic() - t_go
         state.wait_exits(10.0)
     except RunFailed as exc:
+        if not started and not last_attempt and _port_taken(logdir):
+            shutil.rmtree(logdir, ignore_errors=True)
+            raise _PortTaken() from exc
         raise RunFailed(f"{exc}; node logs kept in {logdir}", exc.node, exc.recording, exc.summary) from exc
     except BaseException as exc:
         exc.add_note(f"node logs kept in {logdir}")
