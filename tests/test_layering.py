@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("controller", "plant", "network", "recordings")
 
 # The application shell: may import anything (the one place that imports recordings).
-SHELL_PACKAGES = ("network.cli", "network.nodes", "network.bench")
+SHELL_PACKAGES = ("network.cli", "network.nodes", "network.bench", "network.sweep")
 SHELL_MODULES = ("network.launcher", "network.play")
 
 # Layer -> the layers it may import. "network" is network's protocol modules.

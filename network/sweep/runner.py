@@ -1,0 +1,490 @@
+"""Running a sweep: a worker pool or Ray, a journal written as runs finish, ``results.parquet``.
+
+Each configuration is an independent, deterministic job (:func:`execute`): in process by
+default (:func:`recordings.virtual_run.in_process_summary`), or as a real ``ncs run`` over Zenoh
+with ``processes=True`` (:func:`network.launcher.run`). Jobs go to a local process pool of K
+workers, or to a Ray cluster (an existing one by address, or one started here with ``"local"``).
+
+Results: every finished job is appended to ``DIR/journal.jsonl`` at once (one JSON line,
+flushed and fsynced), and ``DIR/results.parquet`` is rewritten from the journal every few
+seconds and at the end, in the spec's order. A sweep that is killed and run again reads the
+journal, skips every ``config_hash`` it holds (a failed one too: runs are deterministic) and
+computes only the rest; a line cut short by the kill is ignored. A job that fails (its design
+is infeasible, say) is journalled with ``status = "failed"`` and its error, and the sweep goes on.
+
+The table (:func:`results_table`): one row per configuration, columns the grid keys (null where
+the sweep did not set the key: the scenario's own value applies), ``scenario``, ``seed``,
+``config_hash``, ``status``, ``error``, ``run_id``, ``recording``, then every key of the run's
+summary under its own name. Nested summary blocks (``transmissions``, ``network``) are Arrow
+struct columns, not flattened: the summary's names stay exactly as ``ncs run --json`` prints
+them, and the grid key ``network.compensate_steps`` cannot collide with the summary's own
+``network`` block (Arrow, DuckDB and Polars address ``transmissions.uplink.sent`` directly).
+Wall-clock keys (``wall_s``, ``pids``, ``solve_time_us``) are left out, so the same sweep gives
+the same table; per-run wall time stays in the journal.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import socket
+import sys
+import tempfile
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator
+
+from controller.errors import RunError, UsageError
+from network.sweep.spec import Config
+
+JOURNAL = "journal.jsonl"
+RESULTS = "results.parquet"
+RECORDINGS = "recordings"
+# keys of a run's summary that depend on the wall clock or the host: not in the table
+WALL_CLOCK_KEYS = ("wall_s", "pids", "solve_time_us")
+# keys the sweep fills itself (the same in both modes)
+OWN_KEYS = ("recording", "run_id")
+PARQUET_EVERY_S = 5.0
+MODES = ("in-process", "processes")
+
+
+@dataclass(frozen=True)
+class Job:
+    """What a worker needs for one configuration (plain data: it crosses to other processes).
+
+    Parameters
+    ----------
+    config_hash, run_id : str
+    scenario_dict : dict
+        The resolved scenario (:meth:`controller.scenario.Scenario.to_dict` form).
+    seed, steps : int
+    mode : str
+        ``in-process`` or ``processes`` (a real ``ncs run``).
+    record_dir : str or None
+        Where to keep the run's MCAP (``<record_dir>/<run_id>.mcap``); None keeps none.
+    """
+
+    config_hash: str
+    run_id: str
+    scenario_dict: dict
+    seed: int
+    steps: int
+    mode: str = "in-process"
+    record_dir: str | None = None
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0] if text else ''}".rstrip(": ")
+
+
+def toml_text(d: dict) -> str:
+    """A scenario's dict form as TOML (inline tables), for the nodes of a real ``ncs run``.
+
+    Parameters
+    ----------
+    d : dict
+        JSON-like: str, bool, int, float, lists and dicts; None values are left out.
+
+    Returns
+    -------
+    str
+    """
+    def value(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, int):
+            return str(v)
+        if isinstance(v, float):
+            return "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf") if math.isinf(v) else repr(v)
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        if isinstance(v, dict):
+            return "{" + ", ".join(f"{json.dumps(str(k))} = {value(x)}" for k, x in v.items() if x is not None) + "}"
+        raise TypeError(f"cannot write {type(v).__name__} as TOML")
+
+    return "".join(f"{json.dumps(str(k))} = {value(v)}\n" for k, v in d.items() if v is not None)
+
+
+def _summary_in_process(job: Job) -> dict:
+    from controller.scenario import scenario_from_mapping
+    from recordings.virtual_run import in_process_summary
+
+    scn = scenario_from_mapping(job.scenario_dict)
+    record = None if job.record_dir is None else Path(job.record_dir) / f"{job.run_id}.mcap"
+    if record is not None:
+        record.parent.mkdir(parents=True, exist_ok=True)
+    summary = dict(in_process_summary(scn, job.seed, job.steps, run_id=job.run_id, record=record))
+    summary["recording"] = None if record is None else str(record)
+    return summary
+
+
+def _summary_processes(job: Job) -> dict:
+    from network.launcher import RunConfig, run
+
+    tmp = Path(tempfile.mkdtemp(prefix=f"ncs-sweep-{job.run_id}-"))
+    try:
+        scenario = tmp / "scenario.toml"
+        scenario.write_text(toml_text(job.scenario_dict))
+        out = job.record_dir if job.record_dir is not None else str(tmp)
+        summary = run(RunConfig(scenario=str(scenario), seed=job.seed, steps=job.steps, run_id=job.run_id, out=out))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    if job.record_dir is None:
+        summary["recording"] = None
+    return summary
+
+
+def execute(job: Job) -> dict:
+    """Run one configuration; its journal line (never raises for a failed run).
+
+    Parameters
+    ----------
+    job : Job
+
+    Returns
+    -------
+    dict
+        ``config_hash``, ``status`` (``ok`` or ``failed``), ``error`` (one line or None),
+        ``summary`` (the run's summary without its wall-clock keys, or None), ``wall_s`` and
+        ``pid`` of the worker.
+    """
+    t0 = time.perf_counter()
+    try:
+        summary = _summary_in_process(job) if job.mode == "in-process" else _summary_processes(job)
+        for key in WALL_CLOCK_KEYS:
+            summary.pop(key, None)
+        summary["run_id"] = job.run_id
+        status, error = "ok", None
+    except Exception as exc:  # a failed configuration is a result, not the end of the sweep
+        summary, status, error = None, "failed", _one_line(exc)
+    return {"config_hash": job.config_hash, "status": status, "error": error, "summary": summary,
+            "wall_s": time.perf_counter() - t0, "pid": os.getpid()}
+
+
+# -- the journal -----------------------------------------------------------------------------
+def read_journal(path: Path) -> dict[str, dict]:
+    """config_hash -> its journal line, for every whole line of ``path`` (missing file: empty).
+
+    Parameters
+    ----------
+    path : Path
+
+    Returns
+    -------
+    dict
+    """
+    out: dict[str, dict] = {}
+    if not path.exists():
+        return out
+    for line in path.read_text().splitlines():
+        try:
+            entry = json.loads(line)
+        except json.JSONDecodeError:
+            continue  # the line a kill cut short: that run is computed again
+        if isinstance(entry, dict) and "config_hash" in entry:
+            out.setdefault(entry["config_hash"], entry)
+    return out
+
+
+class Journal:
+    """Append-only ``journal.jsonl``: one line per finished run, on disk before the next.
+
+    Parameters
+    ----------
+    path : Path
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        # a kill can leave a last line without its newline: start on a fresh line
+        if path.exists() and path.stat().st_size and not path.read_bytes().endswith(b"\n"):
+            with open(path, "ab") as f:
+                f.write(b"\n")
+        self._f = open(path, "a", encoding="utf-8")
+
+    def append(self, entry: dict) -> None:
+        """Write one line and fsync it."""
+        self._f.write(json.dumps(entry, allow_nan=True) + "\n")
+        self._f.flush()
+        os.fsync(self._f.fileno())
+
+    def close(self) -> None:
+        """Close the file."""
+        self._f.close()
+
+
+# -- the table -------------------------------------------------------------------------------
+def table_rows(configs: list[Config], keys: list[str], done: dict[str, dict]) -> list[dict]:
+    """One row per configuration that has a journal line, in the spec's order.
+
+    Parameters
+    ----------
+    configs : list of Config
+    keys : list of str
+        The grid keys (one column each).
+    done : dict
+        config_hash -> journal line (:func:`read_journal`).
+
+    Returns
+    -------
+    list of dict
+    """
+    rows = []
+    for c in configs:
+        entry = done.get(c.config_hash)
+        if entry is None:
+            continue
+        row = {k: c.values.get(k) for k in keys}
+        summary = dict(entry.get("summary") or {})
+        row.update({"scenario": c.scenario, "seed": c.seed, "config_hash": c.config_hash,
+                    "status": entry["status"], "error": entry.get("error"),
+                    "run_id": summary.pop("run_id", c.run_id), "recording": summary.pop("recording", None)})
+        for k, v in summary.items():
+            if k not in ("scenario", "seed"):  # the same as the configuration's, by construction
+                row[k] = v
+        rows.append(row)
+    return rows
+
+
+def results_table(rows: list[dict]):
+    """The rows as a :class:`pyarrow.Table` (columns: the union of the rows' keys, in order).
+
+    Parameters
+    ----------
+    rows : list of dict
+
+    Returns
+    -------
+    pyarrow.Table
+    """
+    import pyarrow as pa
+
+    names: list[str] = []
+    for r in rows:
+        names += [k for k in r if k not in names]
+    columns = {}
+    for k in names:
+        values = [r.get(k) for r in rows]
+        try:
+            columns[k] = pa.array(values)
+        except (pa.ArrowInvalid, pa.ArrowTypeError):
+            # mixed shapes across scenarios (a list here, a number there): kept as JSON text
+            columns[k] = pa.array([None if v is None else json.dumps(v) for v in values], pa.string())
+    return pa.table(columns)
+
+
+def write_results(rows: list[dict], path: Path) -> None:
+    """Write ``results.parquet`` atomically (a temporary file renamed into place).
+
+    Parameters
+    ----------
+    rows : list of dict
+    path : Path
+    """
+    import pyarrow.parquet as pq
+
+    tmp = path.with_name(path.name + ".tmp")
+    pq.write_table(results_table(rows), tmp)
+    os.replace(tmp, path)
+
+
+# -- executors -------------------------------------------------------------------------------
+def _local_pool(jobs: list[Job], workers: int) -> Iterator[dict]:
+    import multiprocessing as mp
+
+    import recordings.virtual_run  # noqa: F401  imported once here, inherited by forked workers
+
+    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+    try:
+        pending = {pool.submit(execute, job) for job in jobs}
+        while pending:
+            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in finished:
+                try:
+                    yield fut.result()
+                except BrokenProcessPool as exc:
+                    raise RunError(f"a sweep worker process died ({exc}); run the sweep again to resume") from None
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def check_ray_address(address: str, timeout_s: float = 3.0) -> None:
+    """A :class:`UsageError` unless ``HOST:PORT`` (or ``ray://HOST:PORT``) accepts a TCP connection.
+
+    Parameters
+    ----------
+    address : str
+    timeout_s : float
+    """
+    if address == "auto":
+        return
+    hostport = address.split("://", 1)[-1]
+    host, _, port = hostport.rpartition(":")
+    if not host or not port.isdigit():
+        raise UsageError(f"--ray: expected HOST:PORT, ray://HOST:PORT, auto or local, got {address!r}")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as exc:
+        raise UsageError(f"--ray: cannot reach a Ray cluster at {hostport} ({exc.strerror or exc})") from None
+
+
+def _ray(jobs: list[Job], address: str, workers: int | None) -> Iterator[dict]:
+    try:
+        import ray
+    except ImportError:
+        raise UsageError("--ray: Ray is not installed (pip install 'ncs-cosim[ray]')") from None
+    root = str(Path(__file__).resolve().parents[2])
+    if address == "local":
+        env = {"PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)}
+        kwargs = {"num_cpus": workers, "runtime_env": {"env_vars": env}}
+    else:
+        check_ray_address(address)
+        kwargs = {"address": address}
+    started = ray.is_initialized()
+    if not started:
+        try:
+            ray.init(include_dashboard=False, log_to_driver=False, logging_level="ERROR", **kwargs)
+        except (ConnectionError, RuntimeError, ValueError) as exc:
+            raise UsageError(f"--ray {address}: {_one_line(exc)}") from None
+    try:
+        remote = ray.remote(num_cpus=1, max_retries=0)(execute)
+        refs = [remote.remote(job) for job in jobs]
+        while refs:
+            finished, refs = ray.wait(refs, num_returns=1)
+            for ref in finished:
+                yield ray.get(ref)
+    finally:
+        if not started:
+            ray.shutdown()
+
+
+# -- the sweep -------------------------------------------------------------------------------
+@dataclass
+class SweepResult:
+    """What :func:`run_sweep` did.
+
+    Parameters
+    ----------
+    rows : list of dict
+        The table's rows (:func:`table_rows`), every configuration.
+    computed : int
+        Runs computed by this invocation (the others came from the journal).
+    results : Path
+        ``results.parquet``.
+    wall_s : float
+    run_wall_s : list of float
+        Each computed run's own wall time (in its worker).
+    """
+
+    rows: list[dict]
+    computed: int
+    results: Path
+    wall_s: float
+    run_wall_s: list[float] = field(default_factory=list)
+
+    @property
+    def failed(self) -> int:
+        """Rows with ``status = "failed"``."""
+        return sum(1 for r in self.rows if r["status"] != "ok")
+
+
+def run_sweep(
+    configs: list[Config],
+    keys: list[str],
+    out: str | Path,
+    *,
+    workers: int | None = None,
+    ray: str | None = None,
+    processes: bool = False,
+    record: bool = False,
+    progress: bool = False,
+    on_result: Callable[[dict], None] | None = None,
+) -> SweepResult:
+    """Run every configuration not yet in ``out``'s journal; write ``results.parquet``.
+
+    Parameters
+    ----------
+    configs : list of Config
+        From :func:`network.sweep.spec.expand`.
+    keys : list of str
+        The grid keys (columns).
+    out : str or Path
+        The sweep's folder (created).
+    workers : int, optional
+        Local worker processes (default ``os.cpu_count()``); with ``ray="local"``, the CPUs of
+        the Ray cluster started here.
+    ray : str, optional
+        ``"local"`` (start a Ray cluster here) or the address of an existing one.
+    processes : bool
+        Each configuration as a real ``ncs run`` (four processes over Zenoh).
+    record : bool
+        Keep one MCAP per run under ``out/recordings``.
+    progress : bool
+        A progress bar (count and ETA) on stderr.
+    on_result : callable, optional
+        Called with each journal line as it is written.
+
+    Returns
+    -------
+    SweepResult
+
+    Raises
+    ------
+    UsageError
+        Bad ``workers``, Ray not installed or its address unreachable.
+    RunError
+        A worker process died (the journal keeps what finished).
+    """
+    t0 = time.perf_counter()
+    if workers is not None and workers < 1:
+        raise UsageError(f"--workers: must be >= 1, got {workers}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    journal_path, results = out / JOURNAL, out / RESULTS
+    done = read_journal(journal_path)
+    todo = [c for c in configs if c.config_hash not in done]
+    mode = "processes" if processes else "in-process"
+    record_dir = str((out / RECORDINGS).resolve()) if record else None
+    jobs = [Job(c.config_hash, c.run_id, c.scenario_dict, c.seed, c.steps, mode, record_dir) for c in todo]
+    run_wall: list[float] = []
+    if jobs:
+        if ray is not None:
+            stream: Iterable[dict] = _ray(jobs, ray, workers)
+        else:
+            stream = _local_pool(jobs, workers or os.cpu_count() or 1)
+        from tqdm import tqdm
+
+        journal = Journal(journal_path)
+        bar = tqdm(total=len(configs), initial=len(configs) - len(todo), desc="ncs sweep", unit="run",
+                   file=sys.stderr, disable=not progress, smoothing=0.1)
+        last_write = time.monotonic()
+        try:
+            for entry in stream:
+                journal.append(entry)
+                done[entry["config_hash"]] = entry
+                run_wall.append(entry["wall_s"])
+                bar.update(1)
+                if on_result is not None:
+                    on_result(entry)
+                if time.monotonic() - last_write > PARQUET_EVERY_S:
+                    write_results(table_rows(configs, keys, done), results)
+                    last_write = time.monotonic()
+        finally:
+            bar.close()
+            journal.close()
+            if hasattr(stream, "close"):
+                stream.close()
+            write_results(table_rows(configs, keys, done), results)  # also after an interrupt
+    rows = table_rows(configs, keys, done)
+    write_results(rows, results)
+    return SweepResult(rows=rows, computed=len(run_wall), results=results,
+                       wall_s=time.perf_counter() - t0, run_wall_s=run_wall)

@@ -1,0 +1,175 @@
+"""Pictures of a sweep's fronts: PNG per metric and one self-contained HTML page.
+
+Kept apart from :mod:`recordings.fronts` (pure) because it draws with matplotlib (Agg).
+Each figure has one panel per network condition; in each, every controller's points (its
+settings of the sweep's other keys) with error bars over the 90 % interval of both axes, the
+points on that condition's Pareto front ringed. The HTML page embeds the PNGs as base64 and
+lists every point in a table, so it opens from anywhere with nothing beside it.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import math
+from pathlib import Path
+from typing import Sequence
+
+from recordings.fronts import METRICS, conditions
+
+LABELS = {"tx_per_step": "transmissions per step (uplink + downlink)",
+          "bytes_per_step": "bytes per step (uplink + downlink)"}
+FILES = {"tx_per_step": "fronts_transmissions.png", "bytes_per_step": "fronts_bytes.png"}
+
+
+def _errors(pts: Sequence[dict], name: str) -> list[list[float]]:
+    # clipped at 0: with every seed equal, mean - lo can be -1e-16 and matplotlib refuses it
+    return [[max(p[name]["mean"] - p[name]["lo"], 0.0) for p in pts],
+            [max(p[name]["hi"] - p[name]["mean"], 0.0) for p in pts]]
+
+
+def write_front_pngs(points: Sequence[dict], out_dir: str | Path, title: str = "") -> list[Path]:
+    """One PNG per metric (:data:`FILES`), Jp on a log x axis against the metric.
+
+    Parameters
+    ----------
+    points : sequence of dict
+        :func:`recordings.fronts.front_points`.
+    out_dir : str or Path
+    title : str
+        A line over the panels (the spec, say).
+
+    Returns
+    -------
+    list of Path
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    conds = conditions(points)
+    scenarios = list(dict.fromkeys(p["scenario"] for p in points))
+    colors = {s: plt.get_cmap("tab10")(i % 10) for i, s in enumerate(scenarios)}
+    ncols = min(4, max(len(conds), 1))
+    nrows = math.ceil(max(len(conds), 1) / ncols)
+    paths = []
+    for metric in METRICS:
+        fig, axes = plt.subplots(nrows, ncols, figsize=(3.6 * ncols, 3.0 * nrows + 0.8), dpi=100,
+                                 sharex=True, sharey=True, squeeze=False)
+        for ax in axes.flat[len(conds):]:
+            ax.set_visible(False)
+        for ax, cond in zip(axes.flat, conds):
+            for s in scenarios:
+                pts = sorted((p for p in points if p["scenario"] == s and p["condition_label"] == cond
+                              and p["Jp"] is not None), key=lambda p: p["Jp"]["mean"])
+                if not pts:
+                    continue
+                x = [p["Jp"]["mean"] for p in pts]
+                y = [p[metric]["mean"] for p in pts]
+                xerr = _errors(pts, "Jp")
+                yerr = _errors(pts, metric)
+                ax.errorbar(x, y, xerr=xerr, yerr=yerr, fmt="o-", ms=4, lw=1, capsize=2, color=colors[s],
+                            label=s)
+                front = [p for p in pts if p["front"].get(metric)]
+                ax.scatter([p["Jp"]["mean"] for p in front], [p[metric]["mean"] for p in front], s=90,
+                           facecolors="none", edgecolors="black", linewidths=0.8, zorder=4)
+            ax.set_title(cond, fontsize=8)
+            ax.set_xscale("log")
+            ax.grid(True, which="both", alpha=0.3)
+        for ax in axes[-1]:
+            ax.set_xlabel("Jp (mean, 90 % interval over seeds)", fontsize=8)
+        for ax in axes[:, 0]:
+            ax.set_ylabel(LABELS[metric], fontsize=8)
+        legend = {}
+        for ax in axes.flat:
+            for h, label in zip(*ax.get_legend_handles_labels()):
+                legend.setdefault(label, h)
+        if legend:
+            fig.legend(list(legend.values()), list(legend), loc="upper center", ncol=min(len(legend), 4),
+                       fontsize=8, bbox_to_anchor=(0.5, 1.0))
+        fig.suptitle(title + ("\n" if title else "") + "ringed: on the condition's Pareto front", fontsize=9,
+                     y=0.96 - 0.02 * nrows)
+        fig.tight_layout(rect=(0, 0, 1, 0.92 - 0.01 * nrows))
+        path = out / FILES[metric]
+        fig.savefig(path)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def _cell(s: dict | None, digits: int) -> str:
+    if s is None:
+        return "&ndash;"
+    return f"{s['mean']:.{digits}f} [{s['lo']:.{digits}f}, {s['hi']:.{digits}f}]"
+
+
+def write_front_html(points: Sequence[dict], pngs: Sequence[Path], path: str | Path, title: str = "") -> Path:
+    """One HTML page: the PNGs embedded as base64, then a table of every point.
+
+    Parameters
+    ----------
+    points : sequence of dict
+    pngs : sequence of Path
+        Written by :func:`write_front_pngs`.
+    path : str or Path
+        The page to write.
+    title : str
+
+    Returns
+    -------
+    Path
+    """
+    path = Path(path)
+    images = "\n".join(
+        f'<figure><img alt="{html.escape(p.name)}" src="data:image/png;base64,'
+        f'{base64.b64encode(p.read_bytes()).decode()}"><figcaption>{html.escape(p.name)}</figcaption></figure>'
+        for p in pngs)
+    head = ("<tr><th>controller</th><th>network</th><th>other keys</th><th>seeds</th><th>failed</th>"
+            "<th>Jp mean [5 %, 95 %]</th><th>transmissions / step</th><th>bytes / step</th>"
+            "<th>front (tx, bytes)</th></tr>")
+    body = "\n".join(
+        f"<tr><td>{html.escape(p['scenario'])}</td><td>{html.escape(p['condition_label'])}</td>"
+        f"<td>{html.escape(p['params_label'])}</td><td>{len(p['seeds'])}</td><td>{p['failed']}</td>"
+        f"<td>{_cell(p['Jp'], 4)}</td><td>{_cell(p['tx_per_step'], 3)}</td><td>{_cell(p['bytes_per_step'], 1)}</td>"
+        f"<td>{'yes' if p['front'].get('tx_per_step') else 'no'}, {'yes' if p['front'].get('bytes_per_step') else 'no'}"
+        f"</td></tr>"
+        for p in points)
+    page = f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>{html.escape(title or 'ncs sweep fronts')}</title>
+<style>
+body {{ font-family: sans-serif; margin: 1.5em; }}
+img {{ max-width: 100%; }}
+table {{ border-collapse: collapse; font-size: 0.85em; }}
+td, th {{ border: 1px solid #ccc; padding: 2px 6px; text-align: left; }}
+</style></head><body>
+<h1>{html.escape(title or 'ncs sweep fronts')}</h1>
+<p>Per controller and network condition: mean and 90 % interval (5th to 95th percentile) over
+seeds. Transmissions and bytes count both links (uplink + downlink) per step.</p>
+{images}
+<h2>Points</h2>
+<table>{head}
+{body}
+</table></body></html>
+"""
+    path.write_text(page, encoding="utf-8")
+    return path
+
+
+def write_fronts(points: Sequence[dict], out_dir: str | Path, title: str = "") -> list[Path]:
+    """The PNGs and ``fronts.html`` in ``out_dir``; the paths written.
+
+    Parameters
+    ----------
+    points : sequence of dict
+    out_dir : str or Path
+    title : str
+
+    Returns
+    -------
+    list of Path
+    """
+    pngs = write_front_pngs(points, out_dir, title)
+    return [*pngs, write_front_html(points, pngs, Path(out_dir) / "fronts.html", title)]
