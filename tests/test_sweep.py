@@ -1,0 +1,288 @@
+"""``ncs sweep``: the spec's errors, failed configurations, resume after a kill, the two engines,
+the fronts, recordings, Table 2.1 and a two-node Ray cluster.
+
+Kept lean: a few configurations of a few steps each. The independent routes are named in each
+test: the scenario loader's and the design's own errors, an uninterrupted sweep, real
+``ncs run`` processes, numpy over the parquet file, ``ncs verify``, ``reproduce_ch2``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from network.cli import main, parse_seeds
+from network.sweep.runner import JOURNAL, read_journal, run_sweep
+from network.sweep.spec import expand, load_spec
+
+ROOT = Path(__file__).resolve().parent.parent
+SPECS = ROOT / "docs" / "sweeps"
+
+
+def _spec(tmp_path: Path, text: str, name: str = "spec.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def _read(path: Path) -> list[dict]:
+    import pyarrow.parquet as pq
+
+    return pq.read_table(path).to_pylist()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# -- the spec's errors -------------------------------------------------------------------------
+BAD_SPECS = {
+    "not TOML": ("scenarios = [", "not valid TOML"),
+    "an unknown spec field": ('scenarios = ["ch2-event"]\nseed = 3\n', "unknown field 'seed'"),
+    "an unknown key": ('scenarios = ["ch2-event"]\n[grid]\n"foo.bar" = [1]\n', "unknown key 'foo.bar'"),
+    "an unknown option": ('scenarios = ["ch2-event"]\n[grid]\n"options.beta" = [1, 2]\n',
+                          "'options.beta' does not apply to scenario 'ch2-event'"),
+    "an unknown network key": ('scenarios = ["ch2-event"]\n[grid]\n"network.lossy" = [0.1]\n',
+                               "'network.lossy' does not apply"),
+    "an empty grid": ('scenarios = ["ch2-event"]\n[grid]\n', "grid: empty"),
+    "a key with no values": ('scenarios = ["ch2-event"]\n[grid]\n"N" = []\n', "non-empty list"),
+    "a missing scenario file": ('scenarios = ["nowhere.toml"]\n', "no built-in scenario or file named 'nowhere.toml'"),
+    "a value the loader rejects": ('scenarios = ["ch2-event"]\n[grid]\n"network.loss" = [1.5]\n', "network.loss"),
+    "bad seeds": ('scenarios = ["ch2-event"]\nseeds = "9-3"\n', "seeds"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_SPECS))
+def test_a_bad_spec_exits_2_with_one_line(case, tmp_path, capsys):
+    """Route: each message is the one the spec reader or the scenario loader raises (exit 2)."""
+    text, expected = BAD_SPECS[case]
+    status = main(["sweep", str(_spec(tmp_path, text)), "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert status == 2
+    assert len(err.strip().splitlines()) == 1, err
+    assert expected in err
+    assert not (tmp_path / "out" / JOURNAL).exists()  # nothing ran
+
+
+def test_a_missing_spec_and_an_unreachable_ray_address_exit_2_with_one_line(tmp_path, capsys):
+    """Route: a port nobody listens on (bound, then closed) refuses the connection."""
+    assert main(["sweep", str(tmp_path / "none.toml")]) == 2
+    assert "no such sweep spec" in capsys.readouterr().err
+    spec = _spec(tmp_path, 'scenarios = ["ch2-event"]\nsteps = 5\n')
+    assert main(["sweep", str(spec), "--out", str(tmp_path / "o"), "--ray", f"127.0.0.1:{_free_port()}"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "cannot reach a Ray cluster" in err
+
+
+def test_an_optional_key_is_skipped_where_it_does_not_apply(tmp_path):
+    """Route: ch2-event has no ``beta`` (the loader rejects it); ch3-self takes both values."""
+    spec = load_spec(_spec(tmp_path, 'scenarios = ["ch2-event", "ch3-self"]\nseeds = "0-1"\nsteps = 5\n'
+                                     'optional = ["options.beta"]\n[grid]\n"options.beta" = [2, 5]\n'))
+    configs = expand(spec)
+    by = {(c.scenario, c.values["options.beta"]) for c in configs}
+    assert by == {("ch2-event", None), ("ch3-self", 2), ("ch3-self", 5)}
+    assert len(configs) == 6 and len({c.config_hash for c in configs}) == 6
+    assert [c.scenario_dict["options"]["beta"] for c in configs if c.scenario == "ch3-self"] == [2, 2, 5, 5]
+
+
+# -- a failed configuration --------------------------------------------------------------------
+def test_a_failed_configuration_is_recorded_with_its_error_and_the_others_finish(tmp_path):
+    """Route: the chapter-2 controller itself refuses N = 3 for x(0) = [-30, 10] (the same message)."""
+    from controller.errors import NcsError
+    from controller.interpolation import InterpolationMPC
+    from controller.scenario import builtin
+
+    with pytest.raises(NcsError) as exc:
+        InterpolationMPC.from_scenario(builtin("ch2-event").replace(N=3))
+    spec = _spec(tmp_path, 'scenarios = ["ch2-event"]\nseeds = "0"\nsteps = 8\n[grid]\n"N" = [3, 5]\n')
+    out = tmp_path / "out"
+    assert main(["sweep", str(spec), "--out", str(out), "--workers", "1"]) == 0
+    rows = {r["N"]: r for r in _read(out / "results.parquet")}
+    assert rows[3]["status"] == "failed" and str(exc.value) in rows[3]["error"]
+    assert rows[3]["Jp"] is None
+    assert rows[5]["status"] == "ok" and rows[5]["error"] is None and rows[5]["steps"] == 8
+
+
+# -- resume after a kill -----------------------------------------------------------------------
+RESUME_SPEC = 'scenarios = ["ch2-periodic", "ch2-event"]\nseeds = "0-3"\nsteps = 6\n'
+
+
+@pytest.fixture(scope="module")
+def reference_sweep(tmp_path_factory):
+    """One uninterrupted sweep of :data:`RESUME_SPEC` on the local pool (2 workers)."""
+    d = tmp_path_factory.mktemp("reference")
+    spec = load_spec(_spec(d, RESUME_SPEC))
+    result = run_sweep(expand(spec), spec.keys, d / "out", workers=2)
+    return spec, result
+
+
+def _comparable(rows: list[dict]) -> list[dict]:
+    return [{k: v for k, v in r.items() if k != "recording"} for r in rows]
+
+
+def test_a_killed_sweep_resumes_and_computes_no_configuration_twice(tmp_path, reference_sweep):
+    """Route: an uninterrupted sweep's table; the journal shows which run computed what."""
+    spec_path = _spec(tmp_path, RESUME_SPEC)
+    out = tmp_path / "out"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.Popen([sys.executable, "-m", "network.cli", "sweep", str(spec_path), "--out", str(out),
+                             "--workers", "1"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    journal = out / JOURNAL
+    deadline = time.monotonic() + 120
+    try:
+        while time.monotonic() < deadline and proc.poll() is None:
+            if journal.exists() and len(journal.read_text().splitlines()) >= 2:
+                break
+            time.sleep(0.01)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # the sweep and its worker
+        proc.wait()
+    first = read_journal(journal)
+    total = len(expand(load_spec(spec_path)))
+    assert 2 <= len(first) < total, "the sweep was not killed midway"
+    result = run_sweep(expand(load_spec(spec_path)), [], out, workers=1)
+    lines = [json.loads(line) for line in journal.read_text().splitlines() if line.strip()]
+    hashes = [e["config_hash"] for e in lines]
+    assert len(hashes) == len(set(hashes)) == total  # each configuration computed once
+    assert result.computed == total - len(first)
+    assert _comparable(result.rows) == _comparable(reference_sweep[1].rows)
+    assert _comparable(_read(out / "results.parquet")) == _comparable(_read(reference_sweep[1].results))
+
+
+# -- in process equals real processes ----------------------------------------------------------
+@pytest.mark.slow
+def test_in_process_equals_processes_on_tiny_configurations(tmp_path):
+    """Route: each configuration also as a real ``ncs run`` (four processes over Zenoh)."""
+    spec = load_spec(_spec(tmp_path, 'scenarios = ["ch2-event", "ch3-self"]\nseeds = "1"\nsteps = 12\n'))
+    configs = expand(spec)
+    a = run_sweep(configs, spec.keys, tmp_path / "a", workers=2)
+    b = run_sweep(configs, spec.keys, tmp_path / "b", workers=2, processes=True)
+    assert [r["status"] for r in b.rows] == ["ok", "ok"], [r["error"] for r in b.rows]
+    assert _comparable(a.rows) == _comparable(b.rows)
+
+
+# -- the fronts --------------------------------------------------------------------------------
+def test_the_fronts_mean_and_interval_are_numpys_over_the_parquet(reference_sweep):
+    """Route: numpy's mean and 5th/95th percentiles of the columns read back from the parquet."""
+    from recordings.fronts import front_points
+
+    spec, result = reference_sweep
+    rows = _read(result.results)
+    points = {p["scenario"]: p for p in front_points(rows, spec.keys)}
+    assert set(points) == {"ch2-event", "ch2-periodic"}
+    for name, p in points.items():
+        mine = [r for r in rows if r["scenario"] == name]
+        jp = np.array([r["Jp"] for r in mine])
+        tx = np.array([(r["transmissions"]["uplink"]["sent"] + r["transmissions"]["downlink"]["sent"]) / r["steps"]
+                       for r in mine])
+        by = np.array([(r["transmissions"]["uplink"]["bytes"] + r["transmissions"]["downlink"]["bytes"]) / r["steps"]
+                       for r in mine])
+        for key, v in (("Jp", jp), ("tx_per_step", tx), ("bytes_per_step", by)):
+            assert p[key]["mean"] == pytest.approx(v.mean(), rel=1e-12)
+            assert p[key]["lo"] == pytest.approx(np.percentile(v, 5), rel=1e-12)
+            assert p[key]["hi"] == pytest.approx(np.percentile(v, 95), rel=1e-12)
+        assert p["seeds"] == list(range(4))
+    # periodic: one uplink and one downlink message at every step
+    assert points["ch2-periodic"]["tx_per_step"]["mean"] == 2.0
+
+
+def test_the_fronts_page_embeds_its_pictures(reference_sweep, tmp_path):
+    """Route: the HTML holds each PNG's bytes as base64 and one table row per point."""
+    import base64
+
+    from recordings.fronts import front_points
+    from recordings.fronts_plots import write_fronts
+
+    spec, result = reference_sweep
+    points = front_points(result.rows, spec.keys)
+    files = write_fronts(points, tmp_path)
+    page = (tmp_path / "fronts.html").read_text()
+    for png in files[:-1]:
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert base64.b64encode(png.read_bytes()).decode() in page
+    assert page.count("<tr><td>") == len(points)
+
+
+# -- recordings --------------------------------------------------------------------------------
+def test_record_leaves_mcaps_that_ncs_verify_accepts(tmp_path, capsys):
+    """Route: ``ncs verify`` re-drives a fresh controller and plant from each recording."""
+    spec = _spec(tmp_path, 'scenarios = ["ch2-event"]\nseeds = "0-1"\nsteps = 10\n')
+    out = tmp_path / "out"
+    assert main(["sweep", str(spec), "--out", str(out), "--workers", "1", "--record", "--json"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert set(printed) == {"runs", "failed", "results", "fronts", "wall_s"}
+    rows = _read(out / "results.parquet")
+    paths = [r["recording"] for r in rows]
+    assert len(paths) == 2 and all(Path(p).exists() for p in paths)
+    assert main(["verify", *paths]) == 0
+
+
+# -- Table 2.1 ---------------------------------------------------------------------------------
+def test_table21_spec_is_what_reproduce_ch2_computes(tmp_path):
+    """Route: ``reproduce_ch2`` (``ncs reproduce ch2``) on the same seeds and steps.
+
+    The shipped spec holds reproduce's default seeds and the built-in's steps; the sweep runs
+    on two seeds and 40 steps here (cheap), and the table's means, minima and maxima are equal.
+    """
+    from controller.scenario import builtin
+    from recordings.report_ch2 import reproduce_ch2
+
+    spec = load_spec(SPECS / "table21.toml")
+    assert spec.seeds == parse_seeds("0-9") and spec.steps == builtin("ch2-event").steps
+    assert sorted(spec.scenarios) == ["ch2-event", "ch2-periodic"] and not spec.grid
+    small = dataclasses.replace(spec, seeds=[0, 1], steps=40)
+    rows = run_sweep(expand(small), small.keys, tmp_path / "out", workers=2).rows
+    ref = reproduce_ch2(builtin("ch2-event").replace(steps=40), [0, 1])
+    for mode in ("periodic", "event"):
+        mine = [r for r in rows if r["scenario"] == f"ch2-{mode}"]
+        for key, stat in ref["table"][mode].items():
+            v = np.array([r[key] for r in mine], dtype=float)
+            assert {"mean": float(v.mean()), "min": float(v.min()), "max": float(v.max())} == stat, key
+
+
+def test_study_spec_expands_to_the_readme_study():
+    """Route: the study README describes: 5 controllers x 4 losses x 2 delays x 2 x 10 seeds."""
+    spec = load_spec(SPECS / "study.toml")
+    assert spec.grid == {"network.loss": [0, 0.05, 0.1, 0.2], "network.delay_ms": [0, 4],
+                         "network.compensate_steps": [0, 1]}
+    assert len(expand(spec)) == 5 * 4 * 2 * 2 * 10
+
+
+# -- Ray ---------------------------------------------------------------------------------------
+@pytest.mark.slow
+def test_a_two_node_ray_cluster_gives_the_local_pools_table(reference_sweep):
+    """Route: the local pool's table of the same configurations (reference sweep)."""
+    ray = pytest.importorskip("ray", reason="Ray is an extra: pip install 'ncs-cosim[ray]'")
+    from ray.cluster_utils import Cluster
+
+    spec, local = reference_sweep
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
+    try:
+        cluster.add_node(num_cpus=1)
+        ray.init(address=cluster.address, logging_level="ERROR", log_to_driver=False,
+                 runtime_env={"env_vars": {"PYTHONPATH": str(ROOT)}})
+        cluster.wait_for_nodes()
+        assert len([n for n in ray.nodes() if n["Alive"]]) == 2
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as d:
+            result = run_sweep(expand(spec), spec.keys, d, ray=cluster.address)
+            pids = {e["pid"] for e in read_journal(Path(d) / JOURNAL).values()}
+        assert _comparable(result.rows) == _comparable(local.rows)
+        assert len(pids) >= 2  # the work was spread over more than one worker
+    finally:
+        ray.shutdown()
+        cluster.shutdown()
