@@ -13,7 +13,7 @@ def test_bench_help_lists_every_benchmark(capsys):
         build_parser().parse_args(["bench", "--help"])
     assert exc.value.code == 0
     out = capsys.readouterr().out
-    assert set(bench.BENCHMARKS) == {"decision", "minmax", "run", "replay", "design", "wire"}
+    assert set(bench.BENCHMARKS) == {"decision", "minmax", "run", "replay", "design", "wire", "sweep"}
     assert all(name in out for name in bench.BENCHMARKS)
     assert "`ncs bench` alone runs `ncs bench decision`" in " ".join(out.split())
 

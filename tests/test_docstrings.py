@@ -52,6 +52,12 @@ MODULES = [
     "plant.disturbance",
     "network.shim",
     "network.session",
+    "network.sweep.spec",
+    "network.sweep.runner",
+    "network.sweep.cli",
+    "network.bench.sweep",
+    "recordings.fronts",
+    "recordings.fronts_plots",
 ]
 
 _SECTION = re.compile(r"^\s*(\S.*?)\s*\n\s*-{3,}\s*$", re.MULTILINE)

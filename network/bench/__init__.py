@@ -15,5 +15,6 @@ BENCHMARKS = {
     "replay": "write, read, analyse and export to Rerun recordings of 10^3..10^5 steps",
     "design": "chapter-2 design time, QP rows, decision, plan bytes, trigger test over user systems and N",
     "wire": "bytes per plan and downlink totals of ch2-event vs ch2-periodic, the plant's trigger-test time",
+    "sweep": "runs per second of `ncs sweep` at 1 and 2 workers and on Ray vs the same runs one by one",
 }
 DEFAULT = "decision"
