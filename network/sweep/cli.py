@@ -34,12 +34,14 @@ def sweep(spec_path: str | Path, out: str | Path | None = None, *, workers: int 
     UsageError, ScenarioError
         A bad spec (exit status 2).
     """
-    from network.sweep.runner import run_sweep
+    from network.sweep.runner import check_ray_address, run_sweep
     from network.sweep.spec import expand, load_spec
     from recordings.fronts import front_points
     from recordings.fronts_plots import write_fronts
 
     spec = load_spec(spec_path)
+    if ray is not None and ray != "local":
+        check_ray_address(ray)  # before the scenarios load: a bad address is a one-line error at once
     configs = expand(spec)
     out = Path(out) if out is not None else Path("sweeps") / Path(spec_path).stem
     result = run_sweep(configs, spec.keys, out, workers=workers, ray=ray, processes=processes,

@@ -338,6 +338,8 @@ def check_ray_address(address: str, timeout_s: float = 3.0) -> None:
 
 
 def _ray(jobs: list[Job], address: str, workers: int | None) -> Iterator[dict]:
+    if address != "local":
+        check_ray_address(address)
     try:
         import ray
     except ImportError:
@@ -347,7 +349,6 @@ def _ray(jobs: list[Job], address: str, workers: int | None) -> Iterator[dict]:
         env = {"PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)}
         kwargs = {"num_cpus": workers, "runtime_env": {"env_vars": env}}
     else:
-        check_ray_address(address)
         kwargs = {"address": address}
     started = ray.is_initialized()
     if not started:
