@@ -3,7 +3,8 @@
 Kept apart from :mod:`recordings.fronts` (pure) because it draws with matplotlib (Agg).
 Each figure has one panel per network condition; in each, every controller's points (its
 settings of the sweep's other keys) with error bars over the 90 % interval of both axes, the
-points on that condition's Pareto front ringed. The HTML page embeds the PNGs as base64 and
+points on that condition's Pareto front ringed. A point whose Jp interval reaches past
+:data:`JP_DRAWN_MAX` (a loop that diverged) is left off the picture, and the panel says so. The HTML page embeds the PNGs as base64 and
 lists every point in a table, so it opens from anywhere with nothing beside it.
 """
 
@@ -19,7 +20,16 @@ from recordings.fronts import METRICS, conditions
 
 LABELS = {"tx_per_step": "transmissions per step (uplink + downlink)",
           "bytes_per_step": "bytes per step (uplink + downlink)"}
+# a loop that diverged has a Jp of 1e60 and more: it is listed in the table, not drawn, so that
+# the other points keep a readable scale (the panel says how many were left off)
+JP_DRAWN_MAX = 1e6
 FILES = {"tx_per_step": "fronts_transmissions.png", "bytes_per_step": "fronts_bytes.png"}
+
+
+def _drawable(p: dict, metric: str) -> bool:
+    """Whether a point goes on the picture: finite, its Jp's 95 % bound within :data:`JP_DRAWN_MAX`."""
+    values = [p["Jp"][k] for k in ("mean", "lo", "hi")] + [p[metric][k] for k in ("mean", "lo", "hi")]
+    return all(math.isfinite(v) for v in values) and p["Jp"]["hi"] <= JP_DRAWN_MAX
 
 
 def _errors(pts: Sequence[dict], name: str) -> list[list[float]]:
@@ -47,6 +57,7 @@ def write_front_pngs(points: Sequence[dict], out_dir: str | Path, title: str = "
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -57,14 +68,18 @@ def write_front_pngs(points: Sequence[dict], out_dir: str | Path, title: str = "
     nrows = math.ceil(max(len(conds), 1) / ncols)
     paths = []
     for metric in METRICS:
-        fig, axes = plt.subplots(nrows, ncols, figsize=(3.6 * ncols, 3.0 * nrows + 0.8), dpi=100,
-                                 sharex=True, sharey=True, squeeze=False)
+        fig, axes = plt.subplots(nrows, ncols, figsize=(3.6 * ncols, 3.0 * nrows + 0.9), dpi=100,
+                                 sharex=True, sharey=True, squeeze=False, layout="constrained")
         for ax in axes.flat[len(conds):]:
             ax.set_visible(False)
+        if not conds:
+            axes.flat[0].set_visible(False)
         for ax, cond in zip(axes.flat, conds):
+            hidden = 0
             for s in scenarios:
-                pts = sorted((p for p in points if p["scenario"] == s and p["condition_label"] == cond
-                              and p["Jp"] is not None), key=lambda p: p["Jp"]["mean"])
+                here = [p for p in points if p["scenario"] == s and p["condition_label"] == cond and p["Jp"] is not None]
+                pts = sorted((p for p in here if _drawable(p, metric)), key=lambda p: p["Jp"]["mean"])
+                hidden += len(here) - len(pts)
                 if not pts:
                     continue
                 x = [p["Jp"]["mean"] for p in pts]
@@ -76,8 +91,14 @@ def write_front_pngs(points: Sequence[dict], out_dir: str | Path, title: str = "
                 front = [p for p in pts if p["front"].get(metric)]
                 ax.scatter([p["Jp"]["mean"] for p in front], [p[metric]["mean"] for p in front], s=90,
                            facecolors="none", edgecolors="black", linewidths=0.8, zorder=4)
+            if hidden:
+                ax.text(0.02, 0.02, f"{hidden} point(s) not drawn: Jp > {JP_DRAWN_MAX:.0e} (a seed diverged)",
+                        transform=ax.transAxes, fontsize=7, color="firebrick")
             ax.set_title(cond, fontsize=8)
             ax.set_xscale("log")
+            ax.xaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+            ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+            ax.xaxis.set_minor_formatter(NullFormatter())
             ax.grid(True, which="both", alpha=0.3)
         for ax in axes[-1]:
             ax.set_xlabel("Jp (mean, 90 % interval over seeds)", fontsize=8)
@@ -87,12 +108,11 @@ def write_front_pngs(points: Sequence[dict], out_dir: str | Path, title: str = "
         for ax in axes.flat:
             for h, label in zip(*ax.get_legend_handles_labels()):
                 legend.setdefault(label, h)
+        fig.suptitle((title + ": " if title else "") + "mean and 90 % interval over seeds; ringed: on the "
+                     "condition's Pareto front", fontsize=9)
         if legend:
-            fig.legend(list(legend.values()), list(legend), loc="upper center", ncol=min(len(legend), 4),
-                       fontsize=8, bbox_to_anchor=(0.5, 1.0))
-        fig.suptitle(title + ("\n" if title else "") + "ringed: on the condition's Pareto front", fontsize=9,
-                     y=0.96 - 0.02 * nrows)
-        fig.tight_layout(rect=(0, 0, 1, 0.92 - 0.01 * nrows))
+            fig.legend(list(legend.values()), list(legend), loc="outside lower center", ncol=min(len(legend), 5),
+                       fontsize=8)
         path = out / FILES[metric]
         fig.savefig(path)
         plt.close(fig)

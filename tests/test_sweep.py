@@ -164,13 +164,16 @@ def test_a_killed_sweep_resumes_and_computes_no_configuration_twice(tmp_path, re
 
 # -- in process equals real processes ----------------------------------------------------------
 @pytest.mark.slow
-def test_in_process_equals_processes_on_tiny_configurations(tmp_path):
-    """Route: each configuration also as a real ``ncs run`` (four processes over Zenoh)."""
-    spec = load_spec(_spec(tmp_path, 'scenarios = ["ch2-event", "ch3-self"]\nseeds = "1"\nsteps = 12\n'))
+def test_in_process_equals_processes_on_a_lossy_delayed_configuration(tmp_path):
+    """Route: the configuration also as a real ``ncs run`` (four processes over Zenoh), its
+    scenario written as TOML for the nodes. (The engine's own test covers more networks.)"""
+    spec = load_spec(_spec(tmp_path, 'scenarios = ["ch2-event"]\nseeds = "1"\nsteps = 12\n'
+                                     '[grid]\n"network.loss" = [0.3]\n"network.delay_ms" = [4]\n'))
     configs = expand(spec)
-    a = run_sweep(configs, spec.keys, tmp_path / "a", workers=2)
-    b = run_sweep(configs, spec.keys, tmp_path / "b", workers=2, processes=True)
-    assert [r["status"] for r in b.rows] == ["ok", "ok"], [r["error"] for r in b.rows]
+    a = run_sweep(configs, spec.keys, tmp_path / "a", workers=1)
+    b = run_sweep(configs, spec.keys, tmp_path / "b", workers=1, processes=True)
+    assert [r["status"] for r in b.rows] == ["ok"], [r["error"] for r in b.rows]
+    assert b.rows[0]["transmissions"]["uplink"]["dropped"] > 0  # the lossy network reached the shim
     assert _comparable(a.rows) == _comparable(b.rows)
 
 
