@@ -52,6 +52,8 @@ MODULES = [
     "plant.disturbance",
     "network.shim",
     "network.session",
+    "network.virtual",
+    "recordings.virtual_run",
 ]
 
 _SECTION = re.compile(r"^\s*(\S.*?)\s*\n\s*-{3,}\s*$", re.MULTILINE)

@@ -39,7 +39,7 @@ ALLOWED = {
 # The pure core: no I/O libraries, directly or through another module of the project.
 CORE_PACKAGES = ("controller", "plant")
 CORE_MODULES = (
-    "network.messages", "network.keys", "network.shim",
+    "network.messages", "network.keys", "network.shim", "network.virtual",
     "recordings.metrics", "recordings.analysis", "recordings.run_data", "recordings.verify",
 )
 FORBIDDEN_IN_CORE = ("matplotlib", "zenoh", "mcap", "rerun", "tqdm")
