@@ -52,6 +52,8 @@ MODULES = [
     "plant.disturbance",
     "network.shim",
     "network.session",
+    "network.virtual",
+    "recordings.virtual_run",
     "network.sweep.spec",
     "network.sweep.runner",
     "network.sweep.cli",
