@@ -11,8 +11,9 @@ network condition, summarised over its seeds: the mean and the 90 % interval (th
 
 The network condition of a row is the values of its ``network.*`` grid keys; its remaining
 grid keys (``options.beta``, ``N``, ...) tell the points of one controller apart. Within a
-condition a point is on the *front* for a metric when no other point has both a lower mean
-Jp and a lower mean of that metric (Pareto, both minimised). Failed runs are counted, not
+condition and a system (the row's ``system``: the same plant, sets, weights, x(0) and T, so
+that Jp is on one scale) a point is on the *front* for a metric when no other point has both
+a lower mean Jp and a lower mean of that metric (Pareto, both minimised). Failed runs are counted, not
 averaged. Drawn by :mod:`recordings.fronts_plots`.
 """
 
@@ -89,9 +90,9 @@ def front_points(rows: Sequence[dict], keys: Sequence[str]) -> list[dict]:
     list of dict
         In first-seen order. Each: ``scenario``, ``controller``, ``condition`` (network key ->
         value), ``condition_label``, ``params`` (other key -> value), ``params_label``,
-        ``seeds`` (of the runs that finished), ``failed`` (count), ``Jp``, ``tx_per_step``,
-        ``bytes_per_step`` (each ``{"mean", "lo", "hi"}``; None without a finished run) and
-        ``front`` (metric -> on the Pareto front of its condition).
+        ``system``, ``seeds`` (of the runs that finished), ``failed`` (count), ``Jp``,
+        ``tx_per_step``, ``bytes_per_step`` (each ``{"mean", "lo", "hi"}``; None without a
+        finished run) and ``front`` (metric -> on the Pareto front of its condition and system).
     """
     net_keys = [k for k in keys if k.startswith(NETWORK_PREFIX)]
     other_keys = [k for k in keys if not k.startswith(NETWORK_PREFIX)]
@@ -101,6 +102,7 @@ def front_points(rows: Sequence[dict], keys: Sequence[str]) -> list[dict]:
         params = {k: row.get(k) for k in other_keys}
         gk = (row["scenario"], repr(sorted(params.items())), repr(sorted(condition.items())))
         g = groups.setdefault(gk, {"scenario": row["scenario"], "controller": row.get("controller"),
+                                   "system": row.get("system"),
                                    "condition": condition, "params": params, "ok": [], "failed": 0})
         if row["status"] == "ok":
             g["ok"].append(row)
@@ -110,16 +112,17 @@ def front_points(rows: Sequence[dict], keys: Sequence[str]) -> list[dict]:
     points = []
     for g in groups.values():
         ms = [row_metrics(r) for r in g["ok"]]
-        p = {"scenario": g["scenario"], "controller": g["controller"], "condition": g["condition"],
+        p = {"scenario": g["scenario"], "controller": g["controller"], "system": g["system"],
+             "condition": g["condition"],
              "condition_label": condition_label(g["condition"]), "params": g["params"],
              "params_label": params_label(g["params"]), "seeds": [int(r["seed"]) for r in g["ok"]],
              "failed": g["failed"], "front": {}}
         for name in ("Jp",) + METRICS:
             p[name] = _stat([m[name] for m in ms]) if ms else None
         points.append(p)
-    by_condition: dict[str, list[dict]] = {}
+    by_condition: dict[tuple, list[dict]] = {}
     for p in points:
-        by_condition.setdefault(p["condition_label"], []).append(p)
+        by_condition.setdefault((p["condition_label"], p["system"]), []).append(p)
     for group in by_condition.values():
         finished = [p for p in group if p["Jp"] is not None]
         for metric in METRICS:

@@ -3,7 +3,7 @@
 Kept apart from :mod:`recordings.fronts` (pure) because it draws with matplotlib (Agg).
 Each figure has one panel per network condition; in each, every controller's points (its
 settings of the sweep's other keys) with error bars over the 90 % interval of both axes, the
-points on that condition's Pareto front ringed. A point whose Jp interval reaches past
+points on the Pareto front of that condition and system ringed. A point whose Jp interval reaches past
 :data:`JP_DRAWN_MAX` (a loop that diverged) is left off the picture, and the panel says so. The HTML page embeds the PNGs as base64 and
 lists every point in a table, so it opens from anywhere with nothing beside it.
 """
@@ -109,7 +109,7 @@ def write_front_pngs(points: Sequence[dict], out_dir: str | Path, title: str = "
             for h, label in zip(*ax.get_legend_handles_labels()):
                 legend.setdefault(label, h)
         fig.suptitle((title + ": " if title else "") + "mean and 90 % interval over seeds; ringed: on the "
-                     "condition's Pareto front", fontsize=9)
+                     "Pareto front of its condition among controllers of the same system (plant, x(0), weights)", fontsize=9)
         if legend:
             fig.legend(list(legend.values()), list(legend), loc="outside lower center", ncol=min(len(legend), 5),
                        fontsize=8)
@@ -147,11 +147,12 @@ def write_front_html(points: Sequence[dict], pngs: Sequence[Path], path: str | P
         f'<figure><img alt="{html.escape(p.name)}" src="data:image/png;base64,'
         f'{base64.b64encode(p.read_bytes()).decode()}"><figcaption>{html.escape(p.name)}</figcaption></figure>'
         for p in pngs)
-    head = ("<tr><th>controller</th><th>network</th><th>other keys</th><th>seeds</th><th>failed</th>"
+    head = ("<tr><th>controller</th><th>system</th><th>network</th><th>other keys</th><th>seeds</th><th>failed</th>"
             "<th>Jp mean [5 %, 95 %]</th><th>transmissions / step</th><th>bytes / step</th>"
             "<th>front (tx, bytes)</th></tr>")
     body = "\n".join(
-        f"<tr><td>{html.escape(p['scenario'])}</td><td>{html.escape(p['condition_label'])}</td>"
+        f"<tr><td>{html.escape(p['scenario'])}</td><td>{html.escape(str(p.get('system') or ''))}</td>"
+        f"<td>{html.escape(p['condition_label'])}</td>"
         f"<td>{html.escape(p['params_label'])}</td><td>{len(p['seeds'])}</td><td>{p['failed']}</td>"
         f"<td>{_cell(p['Jp'], 4)}</td><td>{_cell(p['tx_per_step'], 3)}</td><td>{_cell(p['bytes_per_step'], 1)}</td>"
         f"<td>{'yes' if p['front'].get('tx_per_step') else 'no'}, {'yes' if p['front'].get('bytes_per_step') else 'no'}"

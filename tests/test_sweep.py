@@ -99,20 +99,20 @@ def test_an_optional_key_is_skipped_where_it_does_not_apply(tmp_path):
 
 # -- a failed configuration --------------------------------------------------------------------
 def test_a_failed_configuration_is_recorded_with_its_error_and_the_others_finish(tmp_path):
-    """Route: the chapter-2 controller itself refuses N = 3 for x(0) = [-30, 10] (the same message)."""
+    """Route: the chapter-2 controller itself refuses x(0) = [30, 10] (the same message)."""
     from controller.errors import NcsError
     from controller.interpolation import InterpolationMPC
     from controller.scenario import builtin
 
     with pytest.raises(NcsError) as exc:
-        InterpolationMPC.from_scenario(builtin("ch2-event").replace(N=3))
-    spec = _spec(tmp_path, 'scenarios = ["ch2-event"]\nseeds = "0"\nsteps = 8\n[grid]\n"N" = [3, 5]\n')
+        InterpolationMPC.from_scenario(builtin("ch2-event").replace(x0=np.array([30.0, 10.0])))
+    spec = _spec(tmp_path, 'scenarios = ["ch2-event"]\nseeds = "0"\nsteps = 8\n[grid]\n"x0" = [[30, 10], [-30, 10]]\n')
     out = tmp_path / "out"
     assert main(["sweep", str(spec), "--out", str(out), "--workers", "1"]) == 0
-    rows = {r["N"]: r for r in _read(out / "results.parquet")}
-    assert rows[3]["status"] == "failed" and str(exc.value) in rows[3]["error"]
-    assert rows[3]["Jp"] is None
-    assert rows[5]["status"] == "ok" and rows[5]["error"] is None and rows[5]["steps"] == 8
+    rows = {tuple(r["x0"]): r for r in _read(out / "results.parquet")}
+    assert rows[(30, 10)]["status"] == "failed" and str(exc.value) in rows[(30, 10)]["error"]
+    assert rows[(30, 10)]["Jp"] is None
+    assert rows[(-30, 10)]["status"] == "ok" and rows[(-30, 10)]["error"] is None and rows[(-30, 10)]["steps"] == 8
 
 
 # -- resume after a kill -----------------------------------------------------------------------

@@ -11,8 +11,10 @@ the issue's size; ``--runs`` makes it smaller), perfect network:
 * ``ncs sweep`` of them (:func:`network.sweep.runner.run_sweep`, a fresh folder each time, the
   journal and ``results.parquet`` written as in a real sweep) at 1 worker, at 2 workers and
   with ``--ray local`` (2 CPUs; the cluster's start-up is timed and printed apart);
-* the overhead: the 1-worker sweep's wall time over the baseline (aim: <= 1.2x); the scaling:
-  the 1-worker wall time over the 2-worker one (at most 2 on 2 free cores).
+* the overhead: the 1-worker sweep's wall time over the baseline (aim: <= 1.2x), and over the
+  sum of its runs' own wall times in the worker (measured at the same moment, so a change in
+  the machine's load between the baseline and the sweep does not enter); the scaling: the
+  1-worker wall time over the 2-worker one (at most 2 on 2 free cores).
 
 The three tables are compared with each other (they must be equal: the runs are deterministic).
 """
@@ -44,7 +46,8 @@ def bench_sweep(scenario: str = "ch2-event", runs: int = 1000, steps: int = 1000
     -------
     dict
         ``runs``, ``steps``, ``scenario``, ``baseline_s``, ``modes`` (name -> ``wall_s``,
-        ``runs_per_s``), ``overhead_1_worker``, ``scaling_1_to_2``, ``tables_equal`` and the
+        ``runs_per_s``, ``startup_s``, ``runs_own_s``), ``overhead_1_worker``,
+        ``overhead_1_worker_same_time``, ``scaling_1_to_2``, ``tables_equal`` and the
         printed ``lines``.
     """
     from controller.scenario import scenario_from_mapping
@@ -93,11 +96,14 @@ def bench_sweep(scenario: str = "ch2-event", runs: int = 1000, steps: int = 1000
             if startup is not None:
                 ray.shutdown()
         modes[name] = {"wall_s": result.wall_s, "runs_per_s": runs / result.wall_s,
-                       "failed": result.failed, "startup_s": startup}
+                       "failed": result.failed, "startup_s": startup, "runs_own_s": sum(result.run_wall_s)}
         tables[name] = [{k: v for k, v in r.items() if k != "recording"} for r in result.rows]
     first = next(iter(tables.values()))
     equal = all(t == first for t in tables.values())
     overhead = modes["1 worker"]["wall_s"] / baseline
+    # the same ratio against the runs' own times in the worker, measured at the same moment:
+    # immune to the machine's load changing between the baseline and the sweep
+    overhead_same_time = modes["1 worker"]["wall_s"] / modes["1 worker"]["runs_own_s"]
     scaling = modes["1 worker"]["wall_s"] / modes["2 workers"]["wall_s"]
     lines = [
         f"ncs bench sweep: {runs} runs of {scenario}, {steps} steps each (seeds 0-{runs - 1}, perfect network)",
@@ -110,12 +116,14 @@ def bench_sweep(scenario: str = "ch2-event", runs: int = 1000, steps: int = 1000
     if ray_note:
         lines.append("  " + ray_note)
     lines += [
-        f"  overhead at 1 worker: {overhead:.2f}x the baseline (aim <= 1.2x)",
+        f"  overhead at 1 worker: {overhead:.2f}x the baseline (aim <= 1.2x); "
+        f"{overhead_same_time:.2f}x the sum of its runs' own times in the worker",
         f"  scaling 1 -> 2 workers: {scaling:.2f}x",
         f"  tables equal across modes: {'yes' if equal else 'NO'}",
     ]
     return {"scenario": scenario, "runs": runs, "steps": steps, "baseline_s": baseline, "modes": modes,
-            "overhead_1_worker": overhead, "scaling_1_to_2": scaling, "tables_equal": equal, "lines": lines}
+            "overhead_1_worker": overhead, "overhead_1_worker_same_time": overhead_same_time,
+            "scaling_1_to_2": scaling, "tables_equal": equal, "lines": lines}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

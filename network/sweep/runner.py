@@ -14,7 +14,7 @@ is infeasible, say) is journalled with ``status = "failed"`` and its error, and 
 
 The table (:func:`results_table`): one row per configuration, columns the grid keys (null where
 the sweep did not set the key: the scenario's own value applies), ``scenario``, ``seed``,
-``config_hash``, ``status``, ``error``, ``run_id``, ``recording``, then every key of the run's
+``config_hash``, ``system`` (:attr:`Config.system`: runs with the same one have Jp on one scale), ``status``, ``error``, ``run_id``, ``recording``, then every key of the run's
 summary under its own name. Nested summary blocks (``transmissions``, ``network``) are Arrow
 struct columns, not flattened: the summary's names stay exactly as ``ncs run --json`` prints
 them, and the grid key ``network.compensate_steps`` cannot collide with the summary's own
@@ -244,7 +244,7 @@ def table_rows(configs: list[Config], keys: list[str], done: dict[str, dict]) ->
             continue
         row = {k: c.values.get(k) for k in keys}
         summary = dict(entry.get("summary") or {})
-        row.update({"scenario": c.scenario, "seed": c.seed, "config_hash": c.config_hash,
+        row.update({"scenario": c.scenario, "seed": c.seed, "config_hash": c.config_hash, "system": c.system,
                     "status": entry["status"], "error": entry.get("error"),
                     "run_id": summary.pop("run_id", c.run_id), "recording": summary.pop("recording", None)})
         for k, v in summary.items():

@@ -46,6 +46,8 @@ SPEC_KEYS = ("scenarios", "seeds", "steps", "grid", "cases", "optional")
 # scenario fields a grid may not set: the sweep's own axes, and the identity of a scenario
 RESERVED_FIELDS = {"seed": "seeds", "steps": "steps", "base": "scenarios", "name": "scenarios"}
 HASH_LENGTH = 16
+# the fields that make two runs' Jp comparable: the plant, its sets, the weights, x(0), T
+SYSTEM_FIELDS = ("plant", "A", "B", "E", "W", "X", "U", "Q", "R", "x0", "sampling_period_s", "disturbance", "steps")
 
 
 @dataclass(frozen=True)
@@ -72,6 +74,12 @@ class Config:
     values: dict
     scenario_dict: dict = field(repr=False)
     config_hash: str = ""
+
+    @property
+    def system(self) -> str:
+        """A short hash of :data:`SYSTEM_FIELDS`: runs with the same one have Jp on one scale."""
+        d = {k: self.scenario_dict.get(k) for k in SYSTEM_FIELDS}
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:8]
 
     @property
     def run_id(self) -> str:
