@@ -61,6 +61,7 @@ import numpy as np
 from controller.chen_allgower import chen_allgower_mapping
 from controller.errors import ScenarioError
 from controller.polytope import Polytope, SetError, Zonotope, box_as_zonotope
+from controller.settings import resolve_trace_path
 from controller.settings import (
     ChenAllgowerSettings,
     ControllerOptions,
@@ -515,6 +516,8 @@ def load_scenario(spec: str) -> Scenario:
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
     except OSError as exc:
         raise ScenarioError(f"{path}: cannot read: {exc.strerror}") from None
+    if isinstance(data.get("network"), dict):
+        data["network"] = resolve_trace_path(data["network"], path.parent)  # relative to the file
     return scenario_from_mapping(data)
 
 

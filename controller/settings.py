@@ -13,8 +13,12 @@ are what a recording's metadata holds, byte for byte.
 
 from __future__ import annotations
 
+import bisect
+import csv
+import io
 import math
 from dataclasses import dataclass, field, fields
+from pathlib import Path
 from typing import Any, Mapping, Union
 
 import numpy as np
@@ -63,8 +67,9 @@ LOSS_MODELS = ("none", "bernoulli", "gilbert-elliott")
 LINK_NAMES = ("uplink", "downlink")
 LINK_KEYS = ("delay_ms", "jitter_ms", "delays_ms", "deadline_ms", "loss", "loss_model", "p_gb", "p_bg",
              "loss_good", "loss_bad", "burst_len")
-NODE_KEYS = ("fallback", "resend_timeout_ms", "compensate_steps")
+NODE_KEYS = ("fallback", "resend_timeout_ms", "compensate_steps", "trace")
 COMPENSATE_KEY = "compensate_steps"
+TRACE_KEY = "trace"
 
 
 def parse_compensate_steps(value: Any) -> int:
@@ -164,6 +169,257 @@ class LinkSettings:
                    loss_model=kind, p_gb=p_gb, p_bg=p_bg, loss_good=num("loss_good", 0.0, lo=0.0, hi=1.0),
                    loss_bad=num("loss_bad", 1.0, lo=0.0, hi=1.0))
 
+# -- network.trace: per-message delays and losses replayed from a file (docs/traces.md) -------
+TRACE_INDEXES = ("seq", "t_s")
+TRACE_COLUMNS = ("link", "delay_ms", "lost")
+_TRUE, _FALSE = ("1", "true", "yes"), ("0", "false", "no")
+# the statistical link keys a trace replaces (a traced link may keep its deadline_ms)
+_TRACED_KEYS = ("delay_ms", "jitter_ms", "delays_ms", "loss", "loss_model", "p_gb", "p_bg", "loss_good",
+                "loss_bad", "burst_len")
+
+
+@dataclass(frozen=True)
+class LinkTrace:
+    """One link's rows of a network trace: for each message, its delay and whether it is lost.
+
+    Parameters
+    ----------
+    by : str
+        ``"seq"``: row ``k`` is the fate of the link's message with sequence number ``k``;
+        ``"t_s"``: a row holds for the messages sent from its time ``keys[k]`` (seconds of
+        virtual time) until the next row's.
+    keys : tuple of float
+        ``0, 1, ..., K-1`` (by seq) or the rows' times, strictly increasing (by time).
+    delays_ms : tuple of float
+        Delay of each row's messages, ms >= 0 (a lost row's is not used).
+    lost : tuple of bool
+    source : str
+        The file it was read from (for messages and reports).
+
+    Notes
+    -----
+    Past its end a trace repeats from its first row: by seq, message ``k`` takes row
+    ``k mod K``; by time, the trace lasts from its first time to its last plus the mean
+    spacing of its rows, and repeats with that period. A replayed run usually sends another
+    number of messages than the run a trace was taken from (another controller, another
+    trigger rule), and repeating keeps the trace's delays and losses in their measured
+    proportions, as trace-driven emulators (Mahimahi's packet traces) do; holding the last
+    row would turn a measured network into a constant one, and an error would stop a sweep
+    for a run that merely sends more.
+    """
+
+    by: str
+    keys: tuple[float, ...]
+    delays_ms: tuple[float, ...]
+    lost: tuple[bool, ...]
+    source: str = field(default="", compare=False)
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    @property
+    def period_s(self) -> float:
+        """By time: the length after which the trace repeats (``inf`` for a single row)."""
+        if len(self.keys) < 2:
+            return math.inf
+        span = self.keys[-1] - self.keys[0]
+        return span + span / (len(self.keys) - 1)
+
+    def row(self, seq: int, t_s: float | None = None) -> int:
+        """The index of the row that holds for message ``seq`` sent at ``t_s`` seconds.
+
+        Parameters
+        ----------
+        seq : int
+            The message's sequence number on its link.
+        t_s : float, optional
+            Its virtual send time in seconds (required by a time-indexed trace).
+
+        Returns
+        -------
+        int
+        """
+        if self.by == "seq":
+            return int(seq) % len(self.keys)
+        if t_s is None:
+            raise ValueError(f"{self.source}: a trace by time needs the message's send time")
+        t0, period = self.keys[0], self.period_s
+        t = float(t_s)
+        if t >= t0 + period:
+            t = t0 + math.fmod(t - t0, period)
+        return max(0, bisect.bisect_right(self.keys, t + 1e-12) - 1)
+
+
+@dataclass(frozen=True)
+class NetworkTrace:
+    """A network trace file, parsed: the rows of each link it names.
+
+    Parameters
+    ----------
+    path : str
+        The file (absolute once the scenario is loaded from a file).
+    by : str
+        ``"seq"`` or ``"t_s"`` (one indexing for the whole file).
+    uplink, downlink : LinkTrace or None
+        None for a link the file has no rows for (its table's models apply).
+    """
+
+    path: str
+    by: str
+    uplink: LinkTrace | None = None
+    downlink: LinkTrace | None = None
+
+    def link(self, name: str) -> LinkTrace | None:
+        """The rows of link ``name`` (``"uplink"`` or ``"downlink"``), or None."""
+        return getattr(self, name)
+
+
+def _trace_flag(value: str, where: str) -> bool:
+    v = value.strip().lower()
+    if v in _TRUE:
+        return True
+    if v in _FALSE:
+        return False
+    raise ScenarioError(f"{where}: lost must be 0 or 1 (or true/false), got {value!r}")
+
+
+def parse_trace(text: str, source: str = "trace") -> NetworkTrace:
+    """A network trace from the text of its CSV file (format: docs/traces.md).
+
+    A header row names the columns ``link``, ``delay_ms``, ``lost`` and one of ``seq`` or
+    ``t_s``, in any order; lines starting with ``#`` are comments. ``link`` is ``uplink`` or
+    ``downlink``; ``delay_ms`` a number >= 0 (may be empty on a lost row); ``lost`` 0 or 1.
+
+    Parameters
+    ----------
+    text : str
+    source : str
+        Named in the error messages (and kept as :attr:`NetworkTrace.path`).
+
+    Returns
+    -------
+    NetworkTrace
+
+    Raises
+    ------
+    ScenarioError
+        One line naming the file, the line and what is wrong: a missing or unknown column,
+        a bad value, by seq a sequence number missing or twice, by time times that do not
+        increase, or no row at all.
+    """
+    lines = [(i + 1, ln) for i, ln in enumerate(text.splitlines()) if ln.strip() and not ln.lstrip().startswith("#")]
+    if not lines:
+        raise ScenarioError(f"network.trace {source}: no header and no rows")
+    header_no, header = lines[0]
+    cols = [c.strip() for c in next(csv.reader(io.StringIO(header)))]
+    index = [c for c in cols if c in TRACE_INDEXES]
+    unknown = [c for c in cols if c not in TRACE_COLUMNS + TRACE_INDEXES]
+    missing = [c for c in TRACE_COLUMNS if c not in cols]
+    if unknown or missing or len(index) != 1 or len(set(cols)) != len(cols):
+        what = (f"unknown column '{unknown[0]}'" if unknown else f"no column '{missing[0]}'" if missing
+                else "a column twice" if len(set(cols)) != len(cols) else "exactly one of the columns seq or t_s")
+        raise ScenarioError(f"network.trace {source} line {header_no}: {what} (the header is "
+                            "link,seq,delay_ms,lost or link,t_s,delay_ms,lost)")
+    by = index[0]
+    rows: dict[str, list[tuple[float, float, bool, int]]] = {"uplink": [], "downlink": []}
+    for no, ln in lines[1:]:
+        values = next(csv.reader(io.StringIO(ln)))
+        where = f"network.trace {source} line {no}"
+        if len(values) != len(cols):
+            raise ScenarioError(f"{where}: {len(values)} values for {len(cols)} columns")
+        row = dict(zip(cols, (v.strip() for v in values)))
+        link = row["link"]
+        if link not in rows:
+            raise ScenarioError(f"{where}: link must be uplink or downlink, got {link!r}")
+        lost = _trace_flag(row["lost"], where)
+        try:
+            delay = 0.0 if (lost and row["delay_ms"] == "") else float(row["delay_ms"])
+            key = float(row[by])
+        except ValueError:
+            raise ScenarioError(f"{where}: {by} and delay_ms must be numbers, got {row[by]!r} and "
+                                f"{row['delay_ms']!r}") from None
+        if not (math.isfinite(delay) and delay >= 0):
+            raise ScenarioError(f"{where}: delay_ms must be a finite number >= 0, got {row['delay_ms']!r}")
+        if not (math.isfinite(key) and key >= 0) or (by == "seq" and not key.is_integer()):
+            raise ScenarioError(f"{where}: {by} must be a {'whole ' if by == 'seq' else ''}number >= 0, "
+                                f"got {row[by]!r}")
+        rows[link].append((key, delay, lost, no))
+    links: dict[str, LinkTrace | None] = {}
+    for link, items in rows.items():
+        if not items:
+            links[link] = None
+            continue
+        if by == "seq":
+            items.sort()
+            for k, (key, _d, _l, no) in enumerate(items):
+                if int(key) != k:
+                    problem = "twice" if int(key) < k else f"after seq {k - 1}, seq {k} is missing"
+                    raise ScenarioError(f"network.trace {source} line {no}: {link} seq {int(key)} {problem} "
+                                        "(by seq, each link's rows are seq 0, 1, 2, ...)")
+        else:
+            for (a, *_), (b, _d, _l, no) in zip(items, items[1:]):
+                if b <= a:
+                    raise ScenarioError(f"network.trace {source} line {no}: {link} t_s {b:g} does not come "
+                                        f"after {a:g} (by time, each link's rows go forward in time)")
+        links[link] = LinkTrace(by=by, keys=tuple(i[0] for i in items), delays_ms=tuple(i[1] for i in items),
+                                lost=tuple(i[2] for i in items), source=source)
+    if links["uplink"] is None and links["downlink"] is None:
+        raise ScenarioError(f"network.trace {source}: no rows (a header and at least one row per traced link)")
+    return NetworkTrace(path=source, by=by, uplink=links["uplink"], downlink=links["downlink"])
+
+
+def read_trace(path: str | Path) -> NetworkTrace:
+    """Read and parse a network trace file (:func:`parse_trace`).
+
+    Parameters
+    ----------
+    path : str or Path
+        A relative path is taken from the current directory (a scenario file's relative
+        trace is made absolute against the file's folder when it is loaded).
+
+    Returns
+    -------
+    NetworkTrace
+
+    Raises
+    ------
+    ScenarioError
+        When the file cannot be read, or does not parse.
+    """
+    p = Path(path).expanduser()
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ScenarioError(f"network.trace {path}: cannot read it ({exc.strerror or exc})") from None
+    except UnicodeDecodeError:
+        raise ScenarioError(f"network.trace {path}: not a text (CSV) file") from None
+    return parse_trace(text, str(p))
+
+
+def resolve_trace_path(network: Mapping[str, Any], base: str | Path) -> dict:
+    """A ``[network]`` table with a relative ``trace`` made absolute against ``base``.
+
+    A scenario file's paths are relative to the file (:func:`controller.scenario.load_scenario`
+    calls this with the file's folder), so the recorded table names the file wherever a node
+    or ``ncs verify`` runs.
+
+    Parameters
+    ----------
+    network : mapping
+    base : str or Path
+        The folder relative paths start from.
+
+    Returns
+    -------
+    dict
+        A copy of ``network`` (unchanged when it has no relative ``trace``).
+    """
+    out = dict(network)
+    value = out.get(TRACE_KEY)
+    if isinstance(value, str) and value and not Path(value).expanduser().is_absolute():
+        out[TRACE_KEY] = str((Path(base) / value).resolve())
+    return out
+
 
 @dataclass(frozen=True)
 class NetworkSettings:
@@ -186,6 +442,9 @@ class NetworkSettings:
     """After this long without an answer the plant sends a fresh measurement (None: one step)."""
     compensate_steps: int = 0
     """Steps of delay the controller compensates (the delay-aware loop, :mod:`controller.delay`)."""
+    trace: NetworkTrace | None = None
+    """Per-message delays and losses replayed from a CSV file (``network.trace``, docs/traces.md):
+    they replace the delay and loss models of each link the file names."""
 
     @classmethod
     def from_mapping(cls, network: Mapping[str, Any]) -> NetworkSettings:
@@ -228,9 +487,20 @@ class NetworkSettings:
         timeout = network.get("resend_timeout_ms")
         if timeout is not None:
             timeout = _number(timeout, "network.resend_timeout_ms", lo=0.0)
+        trace = None
+        if TRACE_KEY in network:
+            path = network[TRACE_KEY]
+            if not isinstance(path, str) or not path.strip():
+                raise ScenarioError(f"field 'network.trace': the path of a CSV trace file, got {path!r}")
+            trace = read_trace(path)
+            for name in LINK_NAMES:
+                given = [k for k in _TRACED_KEYS if k in network or k in network.get(name, {})]
+                if trace.link(name) is not None and given:
+                    raise ScenarioError(f"network.{given[0]}: the trace {path} gives the {name}'s delays and "
+                                        f"losses; drop one of the two (a traced link keeps only deadline_ms)")
         return cls(uplink=links["uplink"], downlink=links["downlink"], fallback=fallback,
                    resend_timeout_ms=timeout,
-                   compensate_steps=parse_compensate_steps(network.get(COMPENSATE_KEY, 0)))
+                   compensate_steps=parse_compensate_steps(network.get(COMPENSATE_KEY, 0)), trace=trace)
 
     def resend_timeout_steps(self, sampling_period_s: float) -> int:
         """The resend timeout in whole steps (at least 1; one step when not given).

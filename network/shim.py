@@ -11,6 +11,12 @@ delivered at ``vt + d / (1000 * sampling_period_s)``. A message is *late* when i
 exceeds the link's ``deadline_ms`` (default 0: any positive delay makes a message miss the
 sampling instant it was sent in).
 
+Trace replay: with ``network.trace`` (:class:`controller.settings.NetworkTrace`, a CSV file
+read when the scenario is loaded) each link the file names takes its delay and its loss from
+the file's rows instead, by sequence number or by send time (:class:`TraceModel`); the real
+shim node and the in-process engine (:mod:`network.virtual`) build their links here, so both
+replay it alike. Format and end-of-trace rule: docs/traces.md.
+
 The ``[network]`` table itself (its keys, defaults and checks, including the Gilbert–Elliott
 chain given by its mean loss rate) is parsed in :class:`controller.settings.NetworkSettings`.
 """
@@ -23,7 +29,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from controller.settings import NetworkSettings
+from controller.settings import LinkTrace, NetworkSettings
 
 LINK_IDS = {"uplink": 1, "downlink": 2}
 _DELAY, _LOSS, _STATE = 1, 2, 3
@@ -66,8 +72,8 @@ class DelayModel:
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"network per_message_ms[{i}]: must be a finite number >= 0, got {v!r}")
 
-    def delay(self, seed: int, link: str, seq: int) -> float:
-        """Delay of message ``seq`` on ``link`` in ms."""
+    def delay(self, seed: int, link: str, seq: int, t_s: float | None = None) -> float:
+        """Delay of message ``seq`` on ``link`` in ms (``t_s``, its send time, is not used)."""
         base = self.per_message_ms[seq] if seq < len(self.per_message_ms) else self.delay_ms
         if self.jitter_ms > 0:
             base += self.jitter_ms * keyed_uniform(seed, link, seq, _DELAY)
@@ -119,8 +125,11 @@ class LossModel:
             self._states.append((r >= self.p_bg) if prev else (r < self.p_gb))
         return self._states[seq]
 
-    def lost(self, seed: int, link: str, seq: int) -> str | None:
-        """Why message ``seq`` is lost (``"bernoulli"``, ``"gilbert-elliott/bad"``, ...), or None."""
+    def lost(self, seed: int, link: str, seq: int, t_s: float | None = None) -> str | None:
+        """Why message ``seq`` is lost (``"bernoulli"``, ``"gilbert-elliott/bad"``, ...), or None.
+
+        ``t_s`` (the message's send time) is not used by these models.
+        """
         if self.kind == "none":
             return None
         r = keyed_uniform(seed, link, seq, _LOSS)
@@ -130,6 +139,34 @@ class LossModel:
         if r < (self.loss_bad if bad else self.loss_good):
             return f"gilbert-elliott/{'bad' if bad else 'good'}"
         return None
+
+
+@dataclass(frozen=True)
+class TraceModel:
+    """Delay and loss of one link replayed from a trace: both models of a traced link.
+
+    Parameters
+    ----------
+    trace : LinkTrace
+        The link's rows (:class:`controller.settings.LinkTrace`; past the end it repeats).
+    deadline_ms : float
+        A delivered message whose delay exceeds this is counted late.
+    """
+
+    trace: LinkTrace
+    deadline_ms: float = 0.0
+    kind = "trace"
+
+    def __repr__(self) -> str:
+        return f"TraceModel({self.trace.source!r}, by={self.trace.by}, rows={len(self.trace)})"
+
+    def delay(self, seed: int, link: str, seq: int, t_s: float | None = None) -> float:
+        """The delay in ms of the row that holds for message ``seq`` sent at ``t_s`` s (seed unused)."""
+        return float(self.trace.delays_ms[self.trace.row(seq, t_s)])
+
+    def lost(self, seed: int, link: str, seq: int, t_s: float | None = None) -> str | None:
+        """``"trace"`` when the row that holds for message ``seq`` (sent at ``t_s`` s) is lost, else None."""
+        return "trace" if self.trace.lost[self.trace.row(seq, t_s)] else None
 
 
 @dataclass
@@ -173,14 +210,15 @@ class Link:
     ----------
     name : str
         ``"uplink"`` or ``"downlink"``.
-    delay : DelayModel
-    loss : LossModel
+    delay : DelayModel or TraceModel
+    loss : LossModel or TraceModel
     seed : int
     sampling_period_s : float
         Converts ms delays to virtual steps.
     """
 
-    def __init__(self, name: str, delay: DelayModel, loss: LossModel, seed: int, sampling_period_s: float) -> None:
+    def __init__(self, name: str, delay: DelayModel | TraceModel, loss: LossModel | TraceModel, seed: int,
+                 sampling_period_s: float) -> None:
         if name not in LINK_IDS:
             raise ValueError(f"link {name!r}: one of {', '.join(LINK_IDS)}")
         self.name, self.delay, self.loss, self.seed = name, delay, loss, int(seed)
@@ -192,8 +230,9 @@ class Link:
         c = self.counters
         c.sent += 1
         c.bytes += size
-        why = self.loss.lost(self.seed, self.name, seq)
-        d = self.delay.delay(self.seed, self.name, seq)
+        t_s = float(vt_sent) * self.step_ms / 1000.0  # a trace by time is indexed by the send time
+        why = self.loss.lost(self.seed, self.name, seq, t_s)
+        d = self.delay.delay(self.seed, self.name, seq, t_s)
         if why is not None:
             c.dropped += 1
             return Verdict(False, d, math.inf, False, why)
@@ -233,6 +272,11 @@ def links_from_network(network: NetworkSettings | Mapping[str, Any], seed: int,
     out = {}
     for name in LINK_IDS:
         cfg = getattr(net, name)
+        traced = None if net.trace is None else net.trace.link(name)
+        if traced is not None:
+            model = TraceModel(traced, deadline_ms=cfg.deadline_ms)
+            out[name] = Link(name, model, model, seed, sampling_period_s)
+            continue
         delay = DelayModel(delay_ms=cfg.delay_ms, jitter_ms=cfg.jitter_ms, per_message_ms=cfg.delays_ms,
                            deadline_ms=cfg.deadline_ms)
         loss = LossModel(kind=cfg.loss_model, p=cfg.loss, p_gb=cfg.p_gb, p_bg=cfg.p_bg,
