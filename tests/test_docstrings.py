@@ -54,6 +54,7 @@ MODULES = [
     "network.session",
     "network.virtual",
     "recordings.virtual_run",
+    "network.cli.trace",
 ]
 
 _SECTION = re.compile(r"^\s*(\S.*?)\s*\n\s*-{3,}\s*$", re.MULTILINE)

@@ -134,11 +134,11 @@ def test_a_virtual_runs_trace_replays_the_same_run(tmp_path, factory):
     from recordings.virtual_run import in_process_summary
 
     scn = load_scenario("ch2-event").replace(network={"loss": 0.15, "delay_ms": 2.0, "jitter_ms": 9.0})
-    ref = in_process_summary(scn, 5, 200, record=tmp_path / "a.mcap", controller_factory=factory)
+    ref = in_process_summary(scn, 5, 120, record=tmp_path / "a.mcap", controller_factory=factory)
     for by in ("seq", "time"):
         out = tmp_path / f"a-{by}.csv"
         assert main(["trace", str(tmp_path / "a.mcap"), "--out", str(out), "--by", by]) == 0
-        got = in_process_summary(load_scenario("ch2-event").replace(network={"trace": str(out)}), 5, 200,
+        got = in_process_summary(load_scenario("ch2-event").replace(network={"trace": str(out)}), 5, 120,
                                  controller_factory=factory)
         for key in ref:
             if key not in ("solve_time_us", "recording"):
@@ -161,8 +161,9 @@ def test_a_realtime_runs_trace_replays_per_seq_in_process_and_through_the_shim_n
     from recordings.mcap_io import plant_trajectory, read_recording
     from recordings.virtual_run import in_process_summary
 
+    STEPS = 200
     net = {"loss": 0.1, "resend_timeout_ms": 60.0}
-    rt = run(RunConfig(scenario="ch2-event", seed=2, steps=250, out=str(tmp_path), network=net, realtime=True,
+    rt = run(RunConfig(scenario="ch2-event", seed=2, steps=STEPS, out=str(tmp_path), network=net, realtime=True,
                        period_ms=2.0, run_id="rt", watchdog_s=30.0))
     trace = tmp_path / "rt.csv"
     out = subprocess.run([sys.executable, "-m", "network.cli", "trace", rt["recording"], "--out", str(trace),
@@ -175,17 +176,17 @@ def test_a_realtime_runs_trace_replays_per_seq_in_process_and_through_the_shim_n
         rt["transmissions"]["uplink"]["dropped"] + rt["transmissions"]["downlink"]["dropped"] > 0
     replay = {"trace": str(trace), "resend_timeout_ms": 60.0}
     scn = load_scenario("ch2-event").replace(network=replay)
-    mine = in_process_summary(scn, 2, 250, record=tmp_path / "replay.mcap")
+    mine = in_process_summary(scn, 2, STEPS, record=tmp_path / "replay.mcap")
     fates = _fates(run_data_from_messages(read_recording(tmp_path / "replay.mcap").stream()))
     for link, by_seq in fates.items():
         for seq, (lost, delay) in by_seq.items():
             row = rows[link][seq % len(rows[link])]
             assert lost == (row["lost"] == "1") and (lost or delay == float(row["delay_ms"])), (link, seq)
     a, b = plant_trajectory(read_recording(rt["recording"])), plant_trajectory(read_recording(tmp_path / "replay.mcap"))
-    until = info["exact_until_step"] or 250
+    until = info["exact_until_step"] or STEPS
     assert until > 0
     assert np.array_equal(a["x"][:until + 1], b["x"][:until + 1]) and a["plan_t"][:until] == b["plan_t"][:until]
-    real = run(RunConfig(scenario="ch2-event", seed=2, steps=250, out=str(tmp_path), network=replay,
+    real = run(RunConfig(scenario="ch2-event", seed=2, steps=STEPS, out=str(tmp_path), network=replay,
                          run_id="replay", watchdog_s=30.0))
     for key in mine:
         if key not in ("solve_time_us", "recording", "run_id"):

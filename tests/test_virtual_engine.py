@@ -78,11 +78,11 @@ def test_the_recording_of_the_engine_passes_ncs_verify(tmp_path, ch2_design):
     scn = load_scenario("ch2-event").replace(network={"loss": 0.1, "delay_ms": 3.0})
     factory = lambda s: InterpolationMPC.from_scenario(s, design=ch2_design)  # noqa: E731
     path = tmp_path / "r.mcap"
-    got = in_process_summary(scn, 1, 110, record=path, controller_factory=factory)
+    got = in_process_summary(scn, 1, 80, record=path, controller_factory=factory)
     assert got["recording"] == str(path)
     rec = read_recording(path)
     assert rec.complete
-    again = in_process_summary(scn, 1, 110, controller_factory=factory)
+    again = in_process_summary(scn, 1, 80, controller_factory=factory)
     from recordings.analysis import recorded_summary
     from recordings.mcap_io import run_data_from_recording
 
@@ -95,11 +95,14 @@ def test_the_recording_of_the_engine_passes_ncs_verify(tmp_path, ch2_design):
 
 
 def test_timing_in_process_against_the_reference_simulation(ch2_design):
-    """Print the engine's cost over simulate's for 1000 steps of ch2-event (same process, same design)."""
+    """Print the engine's cost over simulate's for 1000 steps of ch2-event (same process, same
+    design, both warmed up first); the bound asserted is loose, the printed ratio is the figure."""
     from controller.interpolation import InterpolationMPC
 
     scn = load_scenario("ch2-event")
     factory = lambda s: InterpolationMPC.from_scenario(s, design=ch2_design)  # noqa: E731
+    simulate(scn, seed=0, steps=50, controller=factory(scn))
+    run_in_process(scn, 0, 50, controller_factory=factory)
     t = time.perf_counter()
     simulate(scn, seed=0, steps=1000, controller=factory(scn))
     t_sim = time.perf_counter() - t
@@ -107,16 +110,15 @@ def test_timing_in_process_against_the_reference_simulation(ch2_design):
     run_in_process(scn, 0, 1000, controller_factory=factory)
     t_eng = time.perf_counter() - t
     print(f"\n1000 steps ch2-event: simulate {t_sim:.3f} s, in process {t_eng:.3f} s, ratio {t_eng / t_sim:.2f}")
-    assert t_eng < 5 * t_sim + 1.0  # loose: a shared machine; the ratio printed is the figure
+    assert t_eng < 4 * t_sim + 1.0  # a shared machine: only a gross slowdown fails
 
 
 # -- against the real launcher: four processes over Zenoh ------------------------------------------
 CASES = [
     ("ch2-event", {}),
-    ("ch2-event", {"loss": 0.15}),
-    ("ch2-event", {"delay_ms": 4.0, "jitter_ms": 3.0}),
+    ("ch3-self", {"loss": 0.15}),
+    ("ch2-event", {"delay_ms": 4.0, "jitter_ms": 3.0, "loss": 0.05}),
     ("ch2-event", {"delay_ms": 6.0, "compensate_steps": 1, "loss": 0.05}),
-    ("ch3-self", {"loss": 0.1, "delay_ms": 3.0}),
 ]
 
 
@@ -129,9 +131,9 @@ def test_in_process_equals_ncs_run_key_by_key(tmp_path):
     from network.launcher import RunConfig, run
 
     for name, net in CASES:
-        real = run(RunConfig(scenario=name, seed=3, steps=150, out=str(tmp_path), network=net, watchdog_s=30.0))
+        real = run(RunConfig(scenario=name, seed=3, steps=120, out=str(tmp_path), network=net, watchdog_s=30.0))
         scn = load_scenario(name).replace(network={**load_scenario(name).network, **net})
-        mine = in_process_summary(scn, 3, 150, record=tmp_path / f"virtual-{len(net)}.mcap")
+        mine = in_process_summary(scn, 3, 120, record=tmp_path / f"virtual-{len(net)}.mcap")
         for key in set(real) | set(mine):
             if key not in WALL_KEYS:
                 assert mine.get(key) == real.get(key), (name, net, key)

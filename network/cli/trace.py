@@ -172,6 +172,7 @@ def write_trace(path: str | Path, rows: list[dict], info: dict, source: str) -> 
 
 
 def cmd_trace(args: argparse.Namespace) -> int:
+    """``ncs trace``: read the recording, write the trace, say what it holds (exit 0; 2 for bad input)."""
     from recordings.mcap_io import read_recording
 
     src = Path(args.recording)
@@ -201,6 +202,7 @@ def cmd_trace(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``trace`` verb to the ``ncs`` command's sub-parsers."""
     p = sub.add_parser("trace", help="a recording's per-message delays and losses as a trace file (network.trace)",
                        description="Extract the delays and losses a run's network gave each message into a CSV "
                                    "trace that network.trace replays deterministically (docs/traces.md).")
