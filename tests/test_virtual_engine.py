@@ -82,6 +82,12 @@ def test_the_recording_of_the_engine_passes_ncs_verify(tmp_path, ch2_design):
     assert got["recording"] == str(path)
     rec = read_recording(path)
     assert rec.complete
+    # the file holds the engine's messages in the engine's order (the recorder's)
+    vr = run_in_process(scn, 1, 80, controller_factory=factory)
+    assert [(m.topic, m.log_time_ns, m.data) for m in rec.messages if "/diag" not in m.topic] == \
+        [(topic, t, msg) for topic, t, msg, _ in vr.messages if "/diag" not in topic]
+    assert [len(m.raw) for m in rec.messages if "/diag" not in m.topic] == \
+        [nbytes for topic, *_, nbytes in vr.messages if "/diag" not in topic]
     again = in_process_summary(scn, 1, 80, controller_factory=factory)
     from recordings.analysis import recorded_summary
     from recordings.mcap_io import run_data_from_recording
