@@ -146,6 +146,6 @@ def test_in_process_equals_ncs_run_key_by_key(tmp_path):
         a = read_recording(real["recording"]).content()
         b = read_recording(mine["recording"]).content()
         # as a multiset: the real recorder writes a late report in its time's place when it
-        # arrives before the last batch is flushed, which is a race (seen once in ten runs)
+        # arrives before the last batch is flushed, which is a race (seen in one of three runs of the lossy case)
         strip = lambda c: sorted(item for item in c if not item[0].endswith("/meta"))  # noqa: E731
         assert strip(a) == strip(b), (name, net)
