@@ -133,9 +133,15 @@ STARTUP_MARGIN_S = 15.0  # the nodes' own start-up limit is later: the launcher'
 
 
 def caller_config(cfg: RunConfig) -> RunConfig:
-    """``cfg`` with its paths made absolute against the caller's working directory."""
+    """``cfg`` with its paths made absolute against the caller's working directory.
+
+    A ``trace`` in the network overrides is a path too: the nodes run in another directory.
+    """
+    network = dict(cfg.network)
+    if isinstance(network.get("trace"), str):
+        network["trace"] = caller_path(network["trace"])
     return dataclasses.replace(cfg, scenario=caller_scenario(cfg.scenario), out=caller_path(cfg.out),
-                               controller_factory=caller_factory(cfg.controller_factory))
+                               controller_factory=caller_factory(cfg.controller_factory), network=network)
 
 
 def _node_cmd(name: str, cfg: RunConfig, run_id: str, seed: int, steps: int, ports: dict, recording: Path) -> list[str]:

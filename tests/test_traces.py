@@ -192,3 +192,14 @@ def test_a_realtime_runs_trace_replays_per_seq_in_process_and_through_the_shim_n
         if key not in ("solve_time_us", "recording", "run_id"):
             assert real[key] == mine[key], key
     assert not math.isnan(mine["Jp"])
+
+
+def test_launcher_makes_a_relative_trace_override_absolute(tmp_path, monkeypatch):
+    """The nodes run in the project's folder, so ``ncs run --network-json '{"trace": ...}'``
+    with a path relative to the caller must reach them absolute. Expected value: the path
+    joined to the caller's working directory by hand."""
+    from network.launcher import RunConfig, caller_config
+
+    monkeypatch.chdir(tmp_path)
+    cfg = caller_config(RunConfig(scenario="ch2-event", network={"trace": "net/trace.csv", "loss": 0.0}))
+    assert cfg.network == {"trace": str(tmp_path / "net" / "trace.csv"), "loss": 0.0}
