@@ -54,6 +54,7 @@ MODULES = [
     "network.session",
     "network.virtual",
     "recordings.virtual_run",
+    "network.cli.trace",
     "network.sweep.spec",
     "network.sweep.runner",
     "network.sweep.cli",
