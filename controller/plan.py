@@ -10,7 +10,12 @@ A plan answers one measurement taken at virtual step ``t``. It holds the inputs 
   (:class:`controller.trigger_sets.TriggerTables`, sent to the plant once) and the plan's
   λ* (``lam``), so an event plan holds ``trigger`` (the tables) and ``lam``;
 * self-triggered (chapter 3): "send again after H steps" (no half-spaces);
-* periodic: H = 1.
+* periodic: H = 1;
+* relative threshold (the classic event-triggered rule of Tabuada 2007 in the periodic
+  event-triggered form of Heemels, Donkers and Teel 2013, :mod:`controller.classic`): the
+  plan carries ``relative`` = (σ, the norm, the reference state x(t_k)); the plant sends at
+  plan step i >= 1 when ``||x(t_k + i) - x(t_k)|| > σ ||x(t_k + i)||``, and at the latest at
+  i = H (``max_interval``).
 
 The plant needs no MPC code: it applies inputs, measures, and tests the rebuilt sets.
 
@@ -34,6 +39,50 @@ from controller.trigger_sets import TriggerSets, TriggerTables
 
 TRIGGER_EVENT = "event"
 TRIGGER_SCHEDULED = "scheduled"
+TRIGGER_RELATIVE = "relative"
+TRIGGER_KINDS = (TRIGGER_EVENT, TRIGGER_SCHEDULED, TRIGGER_RELATIVE)
+# the norms of the relative rule, as they travel ("1", "2", "inf") -> numpy's ord
+RELATIVE_NORMS = {"1": 1, "2": 2, "inf": np.inf}
+
+
+@dataclass(frozen=True)
+class RelativeRule:
+    """The relative threshold ``||x - ref|| > sigma ||x||`` (Tabuada 2007; Heemels et al. 2013).
+
+    Parameters
+    ----------
+    sigma : float
+        The threshold, > 0.
+    norm : str
+        ``"1"``, ``"2"`` or ``"inf"`` (:data:`RELATIVE_NORMS`).
+    ref : ndarray, shape (n,)
+        The state the rule is relative to: x(t_k), the measurement the plan answers.
+    """
+
+    sigma: float
+    norm: str
+    ref: np.ndarray
+
+    def __post_init__(self) -> None:
+        if self.norm not in RELATIVE_NORMS:
+            raise ValueError(f"relative rule: norm must be one of {', '.join(RELATIVE_NORMS)}, got {self.norm!r}")
+        if not (np.isfinite(self.sigma) and self.sigma > 0):
+            raise ValueError(f"relative rule: sigma must be a finite number > 0, got {self.sigma!r}")
+
+    def fires(self, x: np.ndarray) -> bool:
+        """Whether the sensor must send at state ``x``: ``||x - ref|| > sigma ||x||``.
+
+        Parameters
+        ----------
+        x : ndarray, shape (n,)
+
+        Returns
+        -------
+        bool
+        """
+        ord_ = RELATIVE_NORMS[self.norm]
+        x = np.asarray(x, dtype=float)
+        return bool(np.linalg.norm(x - self.ref, ord=ord_) > self.sigma * np.linalg.norm(x, ord=ord_))
 
 
 @dataclass(frozen=True)
@@ -49,7 +98,7 @@ class Plan:
     nominal : ndarray, shape (L + 1, n)
         Nominal predicted states; ``nominal[0]`` is the measurement itself.
     kind : str
-        ``"event"`` or ``"scheduled"``.
+        ``"event"``, ``"scheduled"`` or ``"relative"`` (:data:`TRIGGER_KINDS`).
     trigger : TriggerTables or None
         Event plans only: the design's trigger tables; with ``lam`` they fix the threshold
         set of every step i = 1..H-1 (:attr:`sets`).
@@ -67,6 +116,8 @@ class Plan:
     sample_after : int or None
         H: the plant sends its next measurement at step ``t + H`` at the latest (plan
         exhausted / scheduled). None means H = L.
+    relative : RelativeRule or None
+        Relative plans only: the rule the plant tests at plan steps 1..H-1.
     """
 
     t: int
@@ -80,6 +131,7 @@ class Plan:
     iterations: int = 0
     note: str = ""
     sample_after: int | None = None
+    relative: RelativeRule | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
         L = self.inputs.shape[0]
@@ -87,6 +139,13 @@ class Plan:
             raise ValueError(f"a plan needs L >= 1 inputs and L + 1 nominal states, got {L} and {self.nominal.shape[0]}")
         if self.sample_after is not None and not 1 <= self.sample_after <= L:
             raise ValueError(f"sample_after must be in 1..{L}, got {self.sample_after}")
+        if self.kind not in TRIGGER_KINDS:
+            raise ValueError(f"plan kind must be one of {', '.join(TRIGGER_KINDS)}, got {self.kind!r}")
+        if (self.kind == TRIGGER_RELATIVE) != (self.relative is not None):
+            raise ValueError("a relative plan needs its rule (relative=), and only a relative plan has one")
+        if self.relative is not None and np.shape(self.relative.ref) != (self.nominal.shape[1],):
+            raise ValueError(f"the relative rule's reference state must have {self.nominal.shape[1]} entries, "
+                             f"got shape {np.shape(self.relative.ref)}")
         if self.kind == TRIGGER_EVENT:
             if self.trigger is None:
                 raise ValueError("an event plan needs the design's trigger tables (trigger=)")

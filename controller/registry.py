@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from typing import Callable
 
+from controller.classic import RelativeTriggeredFeedback, SampledPeriodicMPC
 from controller.interpolation import InterpolationMPC
 from controller.minmax import SelfTriggeredMinMaxMPC
 from controller.nonlinear_minmax import NonlinearMinMaxMPC
@@ -24,6 +25,9 @@ CONTROLLERS: dict[str, Callable[[Scenario], Controller]] = {
     "ch3-tube-self": TubeSelfTriggeredMPC.from_scenario,
     "ch3-nonlinear-self": NonlinearMinMaxMPC.from_scenario,
     "ch3-nonlinear-periodic": NonlinearMinMaxMPC.from_scenario,
+    "etc-relative": RelativeTriggeredFeedback.from_scenario,
+    "stc-lqr": RelativeTriggeredFeedback.from_scenario,
+    "periodic-h": SampledPeriodicMPC.from_scenario,
 }
 
 

@@ -68,6 +68,8 @@ from controller.settings import (
     MinMaxOptions,
     NetworkSettings,
     NonlinearMinMaxOptions,
+    RelativeTriggerOptions,
+    SampledInterpolationOptions,
 )
 
 
@@ -77,7 +79,10 @@ CH2_FAMILIES = ("event", "periodic")  # chapter 2: interpolation MPC (Interpolat
 CH3_LINEAR_FAMILIES = ("ch3-self", "ch3-periodic", "ch3-tube-self")  # MinMaxOptions
 CH3_NONLINEAR_FAMILIES = ("ch3-nonlinear-self", "ch3-nonlinear-periodic")  # NonlinearMinMaxOptions
 PERIODIC_FAMILIES = ("periodic", "ch3-periodic", "ch3-nonlinear-periodic")  # solve every step (H = 1)
-CONTROLLER_FAMILIES = CH2_FAMILIES + CH3_LINEAR_FAMILIES + CH3_NONLINEAR_FAMILIES
+RELATIVE_FAMILIES = ("etc-relative", "stc-lqr")  # classic baselines (RelativeTriggerOptions, controller/classic.py)
+SAMPLED_CH2_FAMILIES = ("periodic-h",)  # the ch. 2 periodic MPC sampled every h steps (SampledInterpolationOptions)
+CLASSIC_FAMILIES = RELATIVE_FAMILIES + SAMPLED_CH2_FAMILIES
+CONTROLLER_FAMILIES = CH2_FAMILIES + CH3_LINEAR_FAMILIES + CH3_NONLINEAR_FAMILIES + CLASSIC_FAMILIES
 # Plant models by name; plant/simulation.py maps each to its constructor (tested to agree).
 PLANT_MODELS = ("linear", "chen-allgower")
 
@@ -284,6 +289,10 @@ def controller_options(controller: str, options: dict, N: int, n: int, m: int) -
         return MinMaxOptions.from_mapping(options, controller, N, n, m, periodic)
     if controller in CH3_NONLINEAR_FAMILIES:
         return NonlinearMinMaxOptions.from_mapping(options, controller, N, periodic)
+    if controller in RELATIVE_FAMILIES:
+        return RelativeTriggerOptions.from_mapping(options, controller)
+    if controller in SAMPLED_CH2_FAMILIES:
+        return SampledInterpolationOptions.from_mapping_with_horizon(options, controller, N)
     raise ScenarioError(f"field 'controller': one of {', '.join(sorted(CONTROLLER_FAMILIES))}, got {controller!r}")
 
 
@@ -590,3 +599,58 @@ register_builtin("ch3-nonlinear-self", "Ch. 3 (ours): self-triggered min-max MPC
                  _ch3_nonlinear("ch3-nonlinear-self"))
 register_builtin("ch3-nonlinear-periodic", "Ch. 3 (ours): periodic min-max MPC, Chen-Allgower system",
                  _ch3_nonlinear("ch3-nonlinear-periodic"))
+
+
+# The classic baselines on the chapter-2 system (controller/classic.py), their parameters as
+# TOML over the built-in ch2-event. K is the thesis' low gain K_1 (2.44), not the LQR gain:
+# from x(0) = [-30, 10] the saturated LQR law u = sat(K_lqr x) leaves X and diverges even when
+# sampled at every step (K_lqr x(0) = 5.43 saturates at 5 and the open loop is unstable),
+# while u = K_1 x(0) = -3.53 is inside U and A + B K_1 is stable. sigma is the largest value
+# of the grid 0.05, 0.10, ..., 0.95 whose simulations (1000 steps, seeds 0-9) leave X at no
+# step and solve no infeasible problem (`recordings.report_baselines.sigma_search`; README,
+# "Classic baselines"); max_interval = 10 steps (0.1 s) caps the wait between measurements.
+CLASSIC_TOML = {
+    "etc-relative": """
+base = "ch2-event"
+name = "etc-relative"
+controller = "etc-relative"
+gains = [[[-0.0333, -0.4527]]]  # K_1 of (2.44): u = K x
+Gamma = 0.0
+[options]
+sigma = 0.95
+norm = 2
+max_interval = 10
+""",
+    "stc-lqr": """
+base = "ch2-event"
+name = "stc-lqr"
+controller = "stc-lqr"
+gains = [[[-0.0333, -0.4527]]]  # K_1 of (2.44): u = K x
+Gamma = 0.0
+[options]
+sigma = 0.95
+norm = 2
+max_interval = 10
+""",
+    "periodic-h2": """
+base = "ch2-periodic"
+name = "periodic-h2"
+controller = "periodic-h"
+[options]
+h = 2
+""",
+}
+
+
+def _classic(name: str) -> Callable[[], Scenario]:
+    def make() -> Scenario:
+        return scenario_from_mapping(tomllib.loads(CLASSIC_TOML[name]))
+    return make
+
+
+register_builtin("etc-relative", "Classic baseline: periodic event-triggered state feedback, relative "
+                 "threshold (Heemels, Donkers, Teel 2013), ch. 2 system", _classic("etc-relative"))
+register_builtin("stc-lqr", "Classic baseline: self-triggered state feedback, the relative rule predicted "
+                 "with w = 0 (Anta, Tabuada 2010), ch. 2 system", _classic("stc-lqr"))
+register_builtin("periodic-h2", "Classic baseline: the ch. 2 periodic MPC sampled every 2 steps",
+                 _classic("periodic-h2"))

@@ -544,4 +544,111 @@ class NonlinearMinMaxOptions:
         return cls(model=ChenAllgowerSettings.from_mapping(options), horizons=_horizons(options, N, periodic), **kw)
 
 
-ControllerOptions = Union[InterpolationOptions, MinMaxOptions, NonlinearMinMaxOptions]
+
+
+# -- [options] of the classic baselines (controller/classic.py) ------------------------------
+RELATIVE_NORM_NAMES = ("1", "2", "inf")  # controller.plan.RELATIVE_NORMS
+
+
+def _relative_norm(value: Any) -> str:
+    """``options.norm``: 1, 2 or "inf" (also "1", "2") -> the plan's name of that norm."""
+    if isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value in (1, 2):
+        return str(int(value))
+    if isinstance(value, str) and value in RELATIVE_NORM_NAMES:
+        return value
+    raise ScenarioError(f"field 'options.norm': one of 1, 2, \"inf\", got {value!r}")
+
+
+def _positive_int(value: Any, where: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ScenarioError(f"field '{where}': an integer >= 1 (steps), got {value!r}")
+    return int(value)
+
+
+@dataclass(frozen=True)
+class RelativeTriggerOptions:
+    """Options of the classic relative-threshold baselines (``etc-relative``, ``stc-lqr``)."""
+
+    sigma: float = 0.1
+    """The relative threshold σ > 0: a measurement is due when ||x - x(t_k)|| > σ ||x||."""
+    norm: str = "2"
+    """The norm of the rule: 1, 2 (default) or "inf" (stored as "1", "2", "inf")."""
+    max_interval: int = 10
+    """Steps after which a measurement is due whatever the rule says (the plan's H), >= 1."""
+
+    KEYS = ("sigma", "norm", "max_interval")
+
+    def __post_init__(self) -> None:
+        _number(self.sigma, "options.sigma", lo=0.0, lo_open=True)
+        _relative_norm(self.norm)
+        _positive_int(self.max_interval, "options.max_interval")
+
+    @classmethod
+    def from_mapping(cls, options: Mapping[str, Any], family: str) -> RelativeTriggerOptions:
+        """Parse the ``[options]`` of an ``etc-relative`` or ``stc-lqr`` scenario.
+
+        Parameters
+        ----------
+        options : mapping
+        family : str
+            The controller family (named in the error).
+
+        Returns
+        -------
+        RelativeTriggerOptions
+
+        Raises
+        ------
+        ScenarioError
+            For an unknown key or a bad value.
+        """
+        _reject_unknown(options, cls.KEYS, family)
+        kw: dict[str, Any] = {}
+        if "sigma" in options:
+            kw["sigma"] = _number(options["sigma"], "options.sigma", lo=0.0, lo_open=True)
+        if "norm" in options:
+            kw["norm"] = _relative_norm(options["norm"])
+        if "max_interval" in options:
+            kw["max_interval"] = _positive_int(options["max_interval"], "options.max_interval")
+        return cls(**kw)
+
+
+@dataclass(frozen=True)
+class SampledInterpolationOptions(InterpolationOptions):
+    """Options of ``periodic-h``: the chapter-2 periodic MPC's options and the sampling interval h."""
+
+    h: int = 2
+    """Steps between two measurements (1 <= h <= N); the plant applies the plan's inputs between."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _positive_int(self.h, "options.h")
+
+    @classmethod
+    def from_mapping_with_horizon(cls, options: Mapping[str, Any], family: str, N: int) -> SampledInterpolationOptions:
+        """Parse the ``[options]`` of a ``periodic-h`` scenario (h must not exceed N).
+
+        Parameters
+        ----------
+        options : mapping
+        family : str
+            The controller family (named in the error).
+        N : int
+            Prediction horizon: a plan holds N inputs, so h <= N.
+
+        Returns
+        -------
+        SampledInterpolationOptions
+
+        Raises
+        ------
+        ScenarioError
+            For an unknown key or a bad value.
+        """
+        opts = cls.from_mapping(options, family)
+        if opts.h > N:
+            raise ScenarioError(f"field 'options.h': at most N = {N} (a plan holds N inputs), got {opts.h}")
+        return opts
+
+
+ControllerOptions = Union[InterpolationOptions, MinMaxOptions, NonlinearMinMaxOptions, RelativeTriggerOptions]

@@ -22,15 +22,17 @@ import numpy as np
 import orjson
 
 from controller.errors import InputError
-from controller.plan import Plan
+from controller.plan import Plan, RelativeRule
 from controller.trigger_sets import TriggerTables, tables_from_dict, tables_to_dict
 
 
 # The recording format (docs/recording-format.md): any change to a schema below is a format
 # change. 2: plans carry ``sample_after`` (H) and their whole prediction. 3: measurements carry
 # ``u_ahead`` (the delay-aware loop, controller/delay.py). 4: event plans carry λ* and no
-# half-spaces; the trigger tables travel once, in the ``design`` message.
-FORMAT_VERSION = 4
+# half-spaces; the trigger tables travel once, in the ``design`` message. 5: plans of kind
+# ``relative`` carry ``relative`` (σ, norm, reference state) and measurements the reason
+# ``relative`` (the classic event-triggered rule, controller/classic.py).
+FORMAT_VERSION = 5
 
 
 class MessageError(InputError):
@@ -51,7 +53,7 @@ _HOP = {
     "required": ["delay_ms", "vt_delivered", "late"],
     "additionalProperties": False,
 }
-REASONS = ["initial", "threshold", "exhausted", "scheduled", "recovery", "periodic"]
+REASONS = ["initial", "threshold", "exhausted", "scheduled", "recovery", "periodic", "relative"]
 
 
 def _obj(title: str, description: str, properties: dict, required: list[str]) -> dict:
@@ -85,7 +87,16 @@ _PLAN_BODY = {
         "nominal": {**_MAT, "description": "shape (L+1, n)"},
         "sample_after": {"type": "integer", "minimum": 1,
                          "description": "H: the next measurement is due at step t+H at the latest"},
-        "kind": {"enum": ["event", "scheduled"]},
+        "kind": {"enum": ["event", "scheduled", "relative"]},
+        "relative": {
+            "type": "object",
+            "description": "kind relative only (controller.plan.RelativeRule): the plant sends at plan step "
+                           "i >= 1 when ||x - ref|| > sigma ||x|| in this norm",
+            "properties": {"sigma": {"type": "number", "minimum": 0}, "norm": {"enum": ["1", "2", "inf"]},
+                           "ref": {**_VEC, "description": "x(t_k), shape (n,)"}},
+            "required": ["sigma", "norm", "ref"],
+            "additionalProperties": False,
+        },
         "lam": {**_VEC, "description": "λ* (v,); with the design message's tables it fixes an event "
                                        "plan's threshold sets"},
         "cost": _NUM,
@@ -469,6 +480,9 @@ def plan_to_wire(plan: Plan) -> dict:
         "status": str(plan.status),
         "iterations": int(plan.iterations),
         "note": str(plan.note),
+        **({} if plan.relative is None else {"relative": {
+            "sigma": float(plan.relative.sigma), "norm": plan.relative.norm,
+            "ref": np.asarray(plan.relative.ref, dtype=float).tolist()}}),
     }
 
 
@@ -508,6 +522,9 @@ def plan_from_wire(body: dict, n: int, m: int, tables: TriggerTables | None = No
             status=body["status"],
             iterations=int(body["iterations"]),
             note=body["note"],
+            relative=None if "relative" not in body else RelativeRule(
+                sigma=float(body["relative"]["sigma"]), norm=body["relative"]["norm"],
+                ref=np.array(body["relative"]["ref"], dtype=float).reshape(n)),
         )
     except ValueError as exc:
         raise MessageError(f"plan message: {exc}") from None

@@ -2,20 +2,23 @@
 
 An event plan's threshold sets are rebuilt from its λ* and the design's trigger tables
 (:mod:`controller.trigger_sets`: half-spaces where they are few, an exact test on the
-generators beyond), not received as half-spaces.
+generators beyond), not received as half-spaces. A relative plan
+(:class:`controller.plan.RelativeRule`, the classic event-triggered rule) carries its
+threshold σ, its norm and its reference state; the test is one comparison of two norms.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from controller.plan import TRIGGER_EVENT, Plan
+from controller.plan import TRIGGER_SCHEDULED, Plan
 
 REASON_INITIAL = "initial"
 REASON_THRESHOLD = "threshold"
 REASON_EXHAUSTED = "exhausted"
 REASON_SCHEDULED = "scheduled"
 REASON_RECOVERY = "recovery"
+REASON_RELATIVE = "relative"
 
 
 class PlanBuffer:
@@ -82,7 +85,9 @@ class PlanBuffer:
         nominal prediction leaves the threshold set T_i (:meth:`controller.plan.Plan.deviation_inside`,
         the sets rebuilt from λ* and the trigger tables); at i = H the plan is exhausted
         (T_N = empty set), or, for a self-triggered plan, the scheduled instant has come
-        (``lead`` steps earlier with delay compensation: ours, not the thesis).
+        (``lead`` steps earlier with delay compensation: ours, not the thesis). A relative
+        plan fires at i >= 1 when ``||x - x(t_k)|| > σ ||x||`` (reason ``relative``) and is
+        exhausted at i = H (its ``max_interval``).
 
         Parameters
         ----------
@@ -93,14 +98,19 @@ class PlanBuffer:
         Returns
         -------
         str or None
-            ``initial``, ``exhausted``, ``scheduled``, ``threshold``, or None.
+            ``initial``, ``exhausted``, ``scheduled``, ``threshold``, ``relative``, or None.
         """
-        if self.plan is None:
+        plan = self.plan
+        if plan is None:
             return REASON_INITIAL
-        i = t - self.plan.t
-        if i >= max(self.plan.horizon - self.lead, 0):
-            return REASON_EXHAUSTED if self.plan.kind == TRIGGER_EVENT else REASON_SCHEDULED
-        if i >= 1 and not self.plan.deviation_inside(i, x - self.plan.nominal[i]):
+        i = t - plan.t
+        if i >= max(plan.horizon - self.lead, 0):
+            return REASON_SCHEDULED if plan.kind == TRIGGER_SCHEDULED else REASON_EXHAUSTED
+        if i < 1:
+            return None
+        if plan.relative is not None:
+            return REASON_RELATIVE if plan.relative.fires(x) else None
+        if not plan.deviation_inside(i, x - plan.nominal[i]):
             return REASON_THRESHOLD
         return None
 

@@ -3,7 +3,8 @@
 The plant loop (:class:`plant.loop.PlantLoop`, the same object the plant node drives) is
 re-driven on the recorded states, with each recorded measurement's recorded fate (the plan
 delivered at its recorded virtual time, or the drop notice). At every step the loop says
-whether a measurement is due and why (initial, threshold, exhausted, scheduled, recovery);
+whether a measurement is due and why (initial, threshold, exhausted, scheduled, relative,
+recovery);
 that must be exactly what the recording holds. A measurement sent although no rule asked
 for it, a missing one, or one sent for another reason is a divergence, named with the step,
 the rule, the state and the trigger set (the plan and its step). Pure: no I/O.
@@ -18,11 +19,12 @@ from typing import Any
 
 import numpy as np
 
+from controller.plan import RELATIVE_NORMS
 from controller.scenario import Scenario
 from controller.settings import NetworkSettings
 from network.messages import MessageError, plan_from_wire, tables_from_design
 from plant.loop import PlantLoop
-from plant.plan_buffer import REASON_THRESHOLD
+from plant.plan_buffer import REASON_RELATIVE, REASON_THRESHOLD
 from recordings.run_data import RunMessages
 
 
@@ -48,6 +50,12 @@ def _where(loop: PlantLoop, t: int, x: np.ndarray) -> str:
     if plan.kind == "event" and 1 <= i < plan.horizon:
         inside = plan.deviation_inside(i, x - plan.nominal[i])
         where += f", deviation {'inside' if inside else 'outside'} its trigger set T_{i}"
+    rule = plan.relative
+    if rule is not None and 1 <= i < plan.horizon:
+        ord_ = RELATIVE_NORMS[rule.norm]
+        gap = float(np.linalg.norm(x - rule.ref, ord=ord_))
+        where += (f", relative rule ||x - x(t_k)|| = {gap:.6g} {'>' if rule.fires(x) else '<='} "
+                  f"sigma ||x|| = {rule.sigma * float(np.linalg.norm(x, ord=ord_)):.6g}")
     return where
 
 
@@ -123,6 +131,7 @@ def check_trigger_instants(rec: RunMessages, scn: Scenario, network: dict, tel: 
             seq, mtopic, meas = recorded[k]
             rule = meas["reason"]
             why = ("its deviation is inside the trigger set" if rule == REASON_THRESHOLD
+                   else "the relative rule does not fire" if rule == REASON_RELATIVE
                    else "no rule asks for a measurement")
             return divergence(t, mtopic, f"seq={seq}.reason", rule, None,
                               f"measurement sent without reason at step {t} ({why}); " + _where(loop, t, x[t]))

@@ -44,6 +44,8 @@ MODULES = [
     "controller.minmax_qp",
     "controller.nonlinear_minmax",
     "controller.tube_self",
+    "controller.classic",
+    "recordings.report_baselines",
     "plant.loop",
     "plant.plan_buffer",
     "plant.simulation",

@@ -144,15 +144,45 @@ def _reproduce(args: argparse.Namespace) -> int:
         betas = [float(b) for b in args.betas.split(",")] if args.betas else [1.0, 2.0, 5.0, 10.0]
         with _progress(0, "chapter 3") as bar:
             result = reproduce_ch3(seeds, betas, progress=bar.update)
+    elif args.chapter == "baselines":
+        result = _reproduce_baselines(args, seeds)
     else:
-        raise UsageError(f"unknown chapter {args.chapter!r} (ch2 or ch3)")
+        raise UsageError(f"unknown chapter {args.chapter!r} (ch2, ch3 or baselines)")
     if args.json:
         print(json.dumps(result, default=_json_default))
     else:
         print(result["table_markdown"])
         scenario = f" --scenario {args.scenario}" if args.scenario else ""
-        print(f"\nCommand: ncs reproduce {args.chapter} --seeds {args.seeds}{scenario}")
+        loss = f" --loss {args.loss:g}" if args.loss else ""
+        print(f"\nCommand: ncs reproduce {args.chapter} --seeds {args.seeds}{scenario}{loss}")
     return 0
+
+
+def _reproduce_baselines(args: argparse.Namespace, seeds: list[int]) -> dict:
+    """``ncs reproduce baselines``: in process on a perfect network, real ``ncs run``s with --loss."""
+    import tempfile
+
+    from controller.errors import UsageError
+    from recordings.report_baselines import BASELINES, baseline_toml, reproduce_baselines
+
+    if args.scenario or args.betas:
+        raise UsageError("--scenario and --betas do not apply to `ncs reproduce baselines`")
+    if not 0.0 <= args.loss < 1.0:
+        raise UsageError(f"--loss: a probability in [0, 1), got {args.loss:g}")
+    if not args.loss:
+        with _progress(len(BASELINES) * len(seeds), "baselines") as bar:
+            return reproduce_baselines(seeds, progress=bar.update)
+    from network.launcher import RunConfig, run
+
+    with tempfile.TemporaryDirectory(prefix="ncs-baselines-") as tmp:
+        def run_one(label: str, seed: int, loss: float) -> dict:
+            path = Path(tmp) / f"{label}.toml"
+            path.write_text(baseline_toml(label))
+            return run(RunConfig(scenario=str(path), seed=seed, out=tmp, run_id=f"{label}-s{seed}",
+                                 network={"loss": loss}, watchdog_s=120.0))
+
+        with _progress(len(BASELINES) * len(seeds), "baselines (real runs)") as bar:
+            return reproduce_baselines(seeds, loss=args.loss, run_one=run_one, progress=bar.update)
 
 
 def _register_bench(sub: argparse._SubParsersAction) -> None:
@@ -210,11 +240,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_simulate)
 
     p = sub.add_parser("reproduce", help="the thesis' comparison tables, ours beside theirs")
-    p.add_argument("chapter", choices=["ch2", "ch3"])
+    p.add_argument("chapter", choices=["ch2", "ch3", "baselines"])
     p.add_argument("--seeds", default="0-9", metavar="A-B")
     p.add_argument("--betas", help="ch3: comma-separated beta values")
     p.add_argument("--scenario", metavar="FILE", help="ch2: compare event vs periodic on this scenario "
                    "(built-in name or TOML file; default ch2-event)")
+    p.add_argument("--loss", type=float, default=0.0, metavar="P",
+                   help="baselines: loss probability per link (real runs over Zenoh; default 0: in process)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_reproduce)
 
