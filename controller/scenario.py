@@ -606,9 +606,11 @@ register_builtin("ch3-nonlinear-periodic", "Ch. 3 (ours): periodic min-max MPC, 
 # from x(0) = [-30, 10] the saturated LQR law u = sat(K_lqr x) leaves X and diverges even when
 # sampled at every step (K_lqr x(0) = 5.43 saturates at 5 and the open loop is unstable),
 # while u = K_1 x(0) = -3.53 is inside U and A + B K_1 is stable. sigma is the largest value
-# of the grid 0.05, 0.10, ..., 0.95 whose simulations (1000 steps, seeds 0-9) leave X at no
-# step and solve no infeasible problem (`recordings.report_baselines.sigma_search`; README,
-# "Classic baselines"); max_interval = 10 steps (0.1 s) caps the wait between measurements.
+# of the grid 0.05, 0.10, ..., 0.95 whose simulations (1000 steps, seeds 0-9, uniform w on W)
+# leave X and U at no step (`recordings.report_baselines.sigma_search`; README, "Classic
+# baselines"): 0.6 for etc-relative (0.65 leaves X on 1888 steps), 0.75 for stc-lqr (0.8: on
+# 1 step). Every smaller grid value has no violation either. max_interval = 10 steps (0.1 s)
+# caps the wait between measurements.
 CLASSIC_TOML = {
     "etc-relative": """
 base = "ch2-event"
@@ -617,7 +619,7 @@ controller = "etc-relative"
 gains = [[[-0.0333, -0.4527]]]  # K_1 of (2.44): u = K x
 Gamma = 0.0
 [options]
-sigma = 0.95
+sigma = 0.6
 norm = 2
 max_interval = 10
 """,
@@ -628,7 +630,7 @@ controller = "stc-lqr"
 gains = [[[-0.0333, -0.4527]]]  # K_1 of (2.44): u = K x
 Gamma = 0.0
 [options]
-sigma = 0.95
+sigma = 0.75
 norm = 2
 max_interval = 10
 """,

@@ -23,6 +23,8 @@ One step ``t`` of a driver::
 Event plans arrive as λ* with the trigger tables attached (:class:`controller.plan.Plan`'s
 ``trigger``): in process from the controller's own plans, in the plant node from the
 controller's ``design`` message, received once; the loop tests the sets they rebuild.
+Relative plans (the classic rule ||x - x(t_k)|| > σ||x||, :mod:`controller.classic`) carry
+their σ, norm and x(t_k) in the plan itself; the buffer tests that rule the same way.
 
 What the network adds to the thesis' loop (2.14)-(2.18):
 

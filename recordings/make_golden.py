@@ -82,6 +82,12 @@ GOLDENS: tuple[Golden, ...] = (
     Golden("ch3-self-loss", "ch3-self", 200, seed=2, loss=0.1),
     Golden("ch3-tube-self", "ch3-tube-self", 200),
     Golden("ch3-nonlinear-self", "ch3-nonlinear-self", 40),
+    # the classic baselines (controller/classic.py): the relative rule tested by the plant,
+    # also under loss (its recoveries), the self-triggered schedule, the sampled periodic MPC
+    Golden("etc-relative", "etc-relative", 200),
+    Golden("etc-relative-loss", "etc-relative", 200, seed=1, loss=0.1),
+    Golden("stc-lqr", "stc-lqr", 200),
+    Golden("periodic-h2", "periodic-h2", 200),
 )
 
 

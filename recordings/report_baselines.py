@@ -21,6 +21,7 @@ from typing import Callable, Iterable
 
 import numpy as np
 
+from controller.classic import SampledPeriodicMPC
 from controller.registry import build_controller
 from controller.scenario import Scenario, builtin, scenario_from_mapping
 from network.messages import encode, measurement, plan_message
@@ -39,6 +40,29 @@ BASELINES: tuple[tuple[str, dict], ...] = (
     ("periodic-h2", {"base": "periodic-h2"}),
 )
 SIGMA_GRID = tuple(round(0.05 * k, 2) for k in range(1, 20))  # 0.05, 0.10, ..., 0.95
+
+
+def design_report(ctrl) -> dict:
+    """What ``ncs design`` prints for a classic baseline: its gain and rule, or the MPC's design.
+
+    Parameters
+    ----------
+    ctrl : RelativeTriggeredFeedback or SampledPeriodicMPC
+
+    Returns
+    -------
+    dict
+        ``K``, the spectral radius of A + B K, ``sigma``, ``norm``, ``max_interval`` and
+        ``self_triggered`` for the relative-threshold controllers; ``h`` and the chapter-2
+        design summary (:func:`recordings.report_ch2.design_report`) for ``periodic-h``.
+    """
+    if isinstance(ctrl, SampledPeriodicMPC):
+        from recordings.report_ch2 import design_report as ch2_report
+
+        return {"h": ctrl.h, **ch2_report(ctrl.design)}
+    rho = float(np.max(np.abs(np.linalg.eigvals(ctrl.A + ctrl.B @ ctrl.K))))
+    return {"K": ctrl.K.tolist(), "spectral_radius_A_BK": rho, "sigma": ctrl.opts.sigma, "norm": ctrl.opts.norm,
+            "max_interval": ctrl.opts.max_interval, "self_triggered": ctrl.self_triggered}
 
 
 def baseline_scenario(label: str) -> Scenario:
@@ -123,7 +147,12 @@ def simulated_row(scn: Scenario, seeds: Iterable[int], steps: int | None = None)
     return out
 
 
-def aggregate(label: str, runs: list[dict]) -> dict:
+def network_label(loss: float) -> str:
+    """The table's network cell: ``perfect``, or the ``ncs run`` flag of the loss."""
+    return "perfect" if not loss else f"`--loss {loss:g}`"
+
+
+def aggregate(label: str, runs: list[dict], loss: float = 0.0) -> dict:
     """One table row from per-seed summaries (``bytes`` = both links' bytes of the run).
 
     Parameters
@@ -132,15 +161,17 @@ def aggregate(label: str, runs: list[dict]) -> dict:
     runs : list of dict
         Summaries with ``steps``, ``avg_sampling_period``, ``Jp``, ``constraint_violations``,
         ``infeasible_solves`` and ``bytes``.
+    loss : float
+        The network's loss probability (the ``network`` cell).
 
     Returns
     -------
     dict
-        ``controller``, ``seeds``, ``avg_period`` and ``Jp`` (means), ``violations`` and
+        ``controller``, ``network``, ``seeds``, ``avg_period`` and ``Jp`` (means), ``violations`` and
         ``infeasible`` (totals), ``bytes_per_step`` (mean of bytes / steps).
     """
     return {
-        "controller": label, "seeds": [int(r["seed"]) for r in runs],
+        "controller": label, "network": network_label(loss), "seeds": [int(r["seed"]) for r in runs],
         "avg_period": float(np.mean([r["avg_sampling_period"] for r in runs])),
         "Jp": float(np.mean([r["Jp"] for r in runs])),
         "violations": int(sum(r["constraint_violations"] for r in runs)),
@@ -151,7 +182,7 @@ def aggregate(label: str, runs: list[dict]) -> dict:
 
 def format_row(row: dict) -> str:
     """A row as README prints it (3 decimals for the period, 4 for Jp, one for bytes per step)."""
-    return (f"| {row['controller']} | {row['avg_period']:.3f} | {row['Jp']:.4f} | {row['violations']} | "
+    return (f"| {row['controller']} | {row['network']} | {row['avg_period']:.3f} | {row['Jp']:.4f} | {row['violations']} | "
             f"{row['infeasible']} | {row['bytes_per_step']:.1f} |")
 
 
@@ -202,9 +233,9 @@ def reproduce_baselines(seeds: list[int], loss: float = 0.0, steps: int | None =
                 runs.append({**s, "bytes": tx["uplink"]["bytes"] + tx["downlink"]["bytes"]})
                 if progress is not None:
                     progress(1)
-        rows.append(aggregate(label, runs))
-    head = ("| controller | average period | Jp | violations | infeasible | bytes per step |\n"
-            "|---|---|---|---|---|---|")
+        rows.append(aggregate(label, runs, loss))
+    head = ("| controller | network | average period | Jp | violations | infeasible | bytes per step |\n"
+            "|---|---|---|---|---|---|---|")
     return {"rows": rows, "loss": loss, "seeds": list(seeds),
             "table_markdown": "\n".join([head, *map(format_row, rows)])}
 

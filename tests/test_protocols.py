@@ -26,7 +26,7 @@ def controllers() -> dict:
 def test_every_builtin_controller_is_a_controller(name, controllers):
     ctrl = controllers[name]
     assert isinstance(ctrl, Controller)
-    expected = "x-block" if name.startswith("ch2") else None  # chapter 3 has no reading of (2.13h)
+    expected = "x-block" if name.startswith("ch2") or name == "periodic-h2" else None  # chapter 3 has no reading of (2.13h)
     assert ctrl.terminal_reading == expected
 
 

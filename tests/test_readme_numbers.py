@@ -107,3 +107,16 @@ def test_readme_delay_aware_figure_is_what_ncs_run_gives(tmp_path):
                         network={"delay_ms": 4.0, "loss": 0.05, "compensate_steps": 1}, watchdog_s=60.0))
     assert got["Jp"] == pytest.approx(float(m.group(1)), abs=0.005)
     assert got["constraint_violations"] == 0
+
+
+def test_readme_baselines_row_of_etc_relative_on_a_perfect_network_is_what_reproduce_computes():
+    """Route: ``reproduce_baselines`` over seeds 0-9 for one controller (what ``ncs reproduce
+    baselines --seeds 0-9`` prints in process), its row compared as printed (3 decimals for the
+    period, 4 for Jp, one for bytes per step; counts exactly)."""
+    from recordings.report_baselines import reproduce_baselines
+
+    out = reproduce_baselines(list(range(10)), labels=["etc-relative"])
+    row = out["table_markdown"].splitlines()[-1]
+    readme = [r for r in table_rows(README, "etc-relative") if "| perfect |" in r]
+    assert readme, "README's baselines table has no etc-relative / perfect row"
+    assert readme[0] == row

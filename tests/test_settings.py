@@ -15,7 +15,9 @@ from controller.scenario import (
     CH2_FAMILIES,
     CH3_LINEAR_FAMILIES,
     CH3_NONLINEAR_FAMILIES,
+    CLASSIC_FAMILIES,
     CONTROLLER_FAMILIES,
+    RELATIVE_FAMILIES,
     builtin,
     load_scenario,
 )
@@ -25,6 +27,8 @@ from controller.settings import (
     MinMaxOptions,
     NetworkSettings,
     NonlinearMinMaxOptions,
+    RelativeTriggerOptions,
+    SampledInterpolationOptions,
 )
 from network.cli import main
 from network.shim import links_from_network
@@ -32,11 +36,12 @@ from plant.chen_allgower import ChenAllgowerPlant, plant_from_scenario
 
 ONE_PER_FAMILY = {"event": "ch2-event", "periodic": "ch2-periodic", "ch3-self": "ch3-self",
                   "ch3-periodic": "ch3-periodic", "ch3-tube-self": "ch3-tube-self",
-                  "ch3-nonlinear-self": "ch3-nonlinear-self", "ch3-nonlinear-periodic": "ch3-nonlinear-periodic"}
+                  "ch3-nonlinear-self": "ch3-nonlinear-self", "ch3-nonlinear-periodic": "ch3-nonlinear-periodic",
+                  "etc-relative": "etc-relative", "stc-lqr": "stc-lqr", "periodic-h": "periodic-h2"}
 
 
 def test_the_families_partition_the_controller_names():
-    assert CH2_FAMILIES + CH3_LINEAR_FAMILIES + CH3_NONLINEAR_FAMILIES == CONTROLLER_FAMILIES
+    assert CH2_FAMILIES + CH3_LINEAR_FAMILIES + CH3_NONLINEAR_FAMILIES + CLASSIC_FAMILIES == CONTROLLER_FAMILIES
     assert set(ONE_PER_FAMILY) == set(CONTROLLER_FAMILIES)
 
 
@@ -44,6 +49,8 @@ def test_the_families_partition_the_controller_names():
 def test_every_builtin_carries_its_parsed_settings(name):
     scn = builtin(name)
     want = (InterpolationOptions if scn.controller in CH2_FAMILIES else
+            RelativeTriggerOptions if scn.controller in RELATIVE_FAMILIES else
+            SampledInterpolationOptions if scn.controller in CLASSIC_FAMILIES else
             MinMaxOptions if scn.controller in CH3_LINEAR_FAMILIES else NonlinearMinMaxOptions)
     assert isinstance(scn.opts, want)
     assert scn.net == NetworkSettings.from_mapping({})

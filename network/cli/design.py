@@ -56,6 +56,7 @@ def _json_default(o):
 
 def _design(args: argparse.Namespace) -> int:
     from controller.registry import build_controller
+    from controller.scenario import CLASSIC_FAMILIES
 
     scn = _scenario(args)
     extra = {}
@@ -69,6 +70,12 @@ def _design(args: argparse.Namespace) -> int:
         extra = {"design_hash": key, "design_cached": hit}
         report = report_ch2.design_report(ctrl.design)
         figures = (lambda out: report_ch2.design_figures(ctrl.design, out))
+    elif scn.controller in CLASSIC_FAMILIES:
+        from recordings import report_baselines
+
+        ctrl = build_controller(scn)
+        report = report_baselines.design_report(ctrl)
+        figures = (lambda out: [])
     else:
         from recordings import report_ch3
 
@@ -172,14 +179,24 @@ def _reproduce_baselines(args: argparse.Namespace, seeds: list[int]) -> dict:
     if not args.loss:
         with _progress(len(BASELINES) * len(seeds), "baselines") as bar:
             return reproduce_baselines(seeds, progress=bar.update)
-    from network.launcher import RunConfig, run
+    from network.launcher import RunConfig, RunFailed, run
 
     with tempfile.TemporaryDirectory(prefix="ncs-baselines-") as tmp:
         def run_one(label: str, seed: int, loss: float) -> dict:
             path = Path(tmp) / f"{label}.toml"
             path.write_text(baseline_toml(label))
-            return run(RunConfig(scenario=str(path), seed=seed, out=tmp, run_id=f"{label}-s{seed}",
-                                 network={"loss": loss}, watchdog_s=120.0))
+            cfg = RunConfig(scenario=str(path), seed=seed, out=tmp, run_id=f"{label}-s{seed}",
+                            network={"loss": loss}, watchdog_s=120.0)
+            for attempt in range(3):
+                try:
+                    return run(cfg)
+                except RunFailed as exc:
+                    # a run is deterministic in virtual time: on a loaded machine a node may miss
+                    # the start-up deadline, and the same run started again gives the same result
+                    if attempt == 2:
+                        raise
+                    print(f"ncs reproduce baselines: {label} seed {seed}: {exc}; starting it again",
+                          file=sys.stderr)
 
         with _progress(len(BASELINES) * len(seeds), "baselines (real runs)") as bar:
             return reproduce_baselines(seeds, loss=args.loss, run_one=run_one, progress=bar.update)
