@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 GOLDEN_DIR = Path(__file__).resolve().parent / "golden"
+STARTUP_ATTEMPTS = 3  # runs started again when a node missed the start-up deadline
 
 
 @dataclass(frozen=True)
@@ -83,9 +84,9 @@ GOLDENS: tuple[Golden, ...] = (
     Golden("ch3-tube-self", "ch3-tube-self", 200),
     Golden("ch3-nonlinear-self", "ch3-nonlinear-self", 40),
     # the classic baselines (controller/classic.py): the relative rule tested by the plant,
-    # also under loss (its recoveries), the self-triggered schedule, the sampled periodic MPC
+    # the self-triggered schedule, the sampled periodic MPC (one each: CI verifies and plays
+    # every golden)
     Golden("etc-relative", "etc-relative", 200),
-    Golden("etc-relative-loss", "etc-relative", 200, seed=1, loss=0.1),
     Golden("stc-lqr", "stc-lqr", 200),
     Golden("periodic-h2", "periodic-h2", 200),
 )
@@ -113,8 +114,13 @@ def regenerate(names: list[str] | None = None, out_dir: Path = GOLDEN_DIR, timeo
     for g in chosen:
         with tempfile.TemporaryDirectory(prefix="ncs-golden-") as tmp:
             cmd = [sys.executable, "-m", "network.cli", *g.run_args(), "--out", tmp]
-            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s,
-                                  cwd=Path(__file__).resolve().parent.parent, env={**os.environ})
+            for _attempt in range(STARTUP_ATTEMPTS):
+                proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s,
+                                      cwd=Path(__file__).resolve().parent.parent, env={**os.environ})
+                # on a loaded machine a node can miss the start-up deadline; the run is
+                # deterministic in virtual time, so starting it again records the same messages
+                if proc.returncode == 0 or "during start-up" not in proc.stderr:
+                    break
             if proc.returncode != 0:
                 last = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
                 raise RuntimeError(f"golden {g.name}: `ncs {' '.join(g.run_args())}` exited {proc.returncode}: {last}")

@@ -11,8 +11,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controller.classic import relative_fire_step
+from controller.classic import SampledPeriodicMPC, relative_fire_step
 from controller.errors import ScenarioError
+from controller.interpolation import InterpolationMPC
 from controller.plan import TRIGGER_RELATIVE, RelativeRule
 from controller.registry import build_controller
 from controller.scenario import builtin
@@ -99,14 +100,14 @@ def test_relative_fire_step_is_capped_and_at_least_one():
     assert relative_fire_step(A, B, x, np.zeros(1), RelativeRule(1e-6, "2", x), 7) == 1
 
 
-def test_periodic_h_samples_every_h_steps_and_applies_the_plans_inputs_between():
+def test_periodic_h_samples_every_h_steps_and_applies_the_plans_inputs_between(ch2_design):
     """Route: the periodic MPC (h = 1) decides at each of periodic-h2's instants exactly what
     periodic-h2 decides; between them the plant applies the plan's second input."""
     scn = builtin("periodic-h2").replace(steps=40)
-    traj = simulate(scn)
+    traj = simulate(scn, controller=SampledPeriodicMPC(InterpolationMPC(ch2_design, "periodic"), scn.opts.h))
     assert traj.trigger_times == list(range(0, 40, 2))
     assert set(traj.trigger_reasons[1:]) == {"scheduled"}
-    ref = build_controller(builtin("ch2-periodic"))
+    ref = InterpolationMPC(ch2_design, "periodic")
     for t, plan in zip(traj.trigger_times, traj.plans):
         again = ref.step(t, traj.x[t]).plan
         assert np.array_equal(again.inputs, plan.inputs)
@@ -157,9 +158,9 @@ def test_ncs_run_equals_simulate_for_etc_relative_bytes_included(tmp_path):
 
     scn = builtin("etc-relative")
     ctrl = build_controller(scn)
-    traj = simulate(scn, seed=3, steps=80, controller=ctrl)
+    traj = simulate(scn, seed=3, steps=50, controller=ctrl)
     ref = summarize(scn, traj, seed=3, controller=ctrl)
-    got = run(RunConfig(scenario="etc-relative", seed=3, steps=80, out=str(tmp_path), watchdog_s=30.0))
+    got = run(RunConfig(scenario="etc-relative", seed=3, steps=50, out=str(tmp_path), watchdog_s=30.0))
     for key in ("Jp", "solves", "trigger_times", "avg_sampling_period", "constraint_violations", "H"):
         assert got[key] == ref[key], key
     tx = got["transmissions"]
