@@ -22,6 +22,7 @@ from typing import Callable, Iterable
 import numpy as np
 
 from controller.classic import SampledPeriodicMPC
+from controller.errors import RunError
 from controller.registry import build_controller
 from controller.scenario import Scenario, builtin, scenario_from_mapping
 from network.messages import encode, measurement, plan_message
@@ -181,7 +182,12 @@ def aggregate(label: str, runs: list[dict], loss: float = 0.0) -> dict:
 
 
 def format_row(row: dict) -> str:
-    """A row as README prints it (3 decimals for the period, 4 for Jp, one for bytes per step)."""
+    """A row as README prints it (3 decimals for the period, 4 for Jp, one for bytes per step).
+
+    A row whose run failed prints a dash in every figure (the failure is in ``row["failed"]``).
+    """
+    if row.get("failed"):
+        return f"| {row['controller']} | {row['network']} | — | — | — | — | — |"
     return (f"| {row['controller']} | {row['network']} | {row['avg_period']:.3f} | {row['Jp']:.4f} | {row['violations']} | "
             f"{row['infeasible']} | {row['bytes_per_step']:.1f} |")
 
@@ -210,7 +216,8 @@ def reproduce_baselines(seeds: list[int], loss: float = 0.0, steps: int | None =
     Returns
     -------
     dict
-        ``rows`` (:func:`aggregate` each), ``loss``, ``seeds`` and ``table_markdown``.
+        ``rows`` (:func:`aggregate` each, or ``controller``, ``network`` and ``failed`` for a
+        row whose run failed: a node died), ``loss``, ``seeds`` and ``table_markdown``.
 
     Raises
     ------
@@ -226,18 +233,29 @@ def reproduce_baselines(seeds: list[int], loss: float = 0.0, steps: int | None =
             if progress is not None:
                 progress(len(runs))
         else:
-            runs = []
+            runs, failed = [], None
             for seed in seeds:
-                s = run_one(label, seed, loss)
+                try:
+                    s = run_one(label, seed, loss)
+                except RunError as exc:
+                    # a node that dies is a result too: the row says so, and its other seeds are skipped
+                    failed = f"seed {seed}: {exc}"
+                    break
+                finally:
+                    if progress is not None:
+                        progress(1)
                 tx = s["transmissions"]
                 runs.append({**s, "bytes": tx["uplink"]["bytes"] + tx["downlink"]["bytes"]})
-                if progress is not None:
-                    progress(1)
+            if failed is not None:
+                rows.append({"controller": label, "network": network_label(loss), "failed": failed})
+                continue
         rows.append(aggregate(label, runs, loss))
+    notes = [f"- {r['controller']} ({r['network']}): no figures, the run failed at {r['failed']}"
+             for r in rows if r.get("failed")]
     head = ("| controller | network | average period | Jp | violations | infeasible | bytes per step |\n"
             "|---|---|---|---|---|---|---|")
     return {"rows": rows, "loss": loss, "seeds": list(seeds),
-            "table_markdown": "\n".join([head, *map(format_row, rows)])}
+            "table_markdown": "\n".join([head, *map(format_row, rows), *([""] + notes if notes else [])])}
 
 
 def sigma_search(name: str, seeds: Iterable[int] = range(10), grid: Iterable[float] = SIGMA_GRID,

@@ -176,9 +176,15 @@ def _reproduce_baselines(args: argparse.Namespace, seeds: list[int]) -> dict:
         raise UsageError("--scenario and --betas do not apply to `ncs reproduce baselines`")
     if not 0.0 <= args.loss < 1.0:
         raise UsageError(f"--loss: a probability in [0, 1), got {args.loss:g}")
+    labels = [b[0] for b in BASELINES]
+    if args.controllers:
+        labels = args.controllers.split(",")
+        unknown = [c for c in labels if c not in dict(BASELINES)]
+        if unknown:
+            raise UsageError(f"--controllers: {unknown[0]!r} is not a row (rows: {', '.join(dict(BASELINES))})")
     if not args.loss:
-        with _progress(len(BASELINES) * len(seeds), "baselines") as bar:
-            return reproduce_baselines(seeds, progress=bar.update)
+        with _progress(len(labels) * len(seeds), "baselines") as bar:
+            return reproduce_baselines(seeds, labels=labels, progress=bar.update)
     from network.launcher import RunConfig, RunFailed, run
 
     with tempfile.TemporaryDirectory(prefix="ncs-baselines-") as tmp:
@@ -193,13 +199,13 @@ def _reproduce_baselines(args: argparse.Namespace, seeds: list[int]) -> dict:
                 except RunFailed as exc:
                     # a run is deterministic in virtual time: on a loaded machine a node may miss
                     # the start-up deadline, and the same run started again gives the same result
-                    if attempt == 2:
+                    if attempt == 2 or "during start-up" not in str(exc):
                         raise
                     print(f"ncs reproduce baselines: {label} seed {seed}: {exc}; starting it again",
                           file=sys.stderr)
 
-        with _progress(len(BASELINES) * len(seeds), "baselines (real runs)") as bar:
-            return reproduce_baselines(seeds, loss=args.loss, run_one=run_one, progress=bar.update)
+        with _progress(len(labels) * len(seeds), "baselines (real runs)") as bar:
+            return reproduce_baselines(seeds, loss=args.loss, run_one=run_one, labels=labels, progress=bar.update)
 
 
 def _register_bench(sub: argparse._SubParsersAction) -> None:
@@ -264,6 +270,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "(built-in name or TOML file; default ch2-event)")
     p.add_argument("--loss", type=float, default=0.0, metavar="P",
                    help="baselines: loss probability per link (real runs over Zenoh; default 0: in process)")
+    p.add_argument("--controllers", metavar="A,B", help="baselines: only these rows (default: all)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_reproduce)
 
