@@ -184,11 +184,14 @@ def aggregate(label: str, runs: list[dict], loss: float = 0.0) -> dict:
 def format_row(row: dict) -> str:
     """A row as README prints it (3 decimals for the period, 4 for Jp, one for bytes per step).
 
+    A Jp of 10^4 or more (a run that diverged) prints in exponent form, 3 significant digits.
+
     A row whose run failed prints a dash in every figure (the failure is in ``row["failed"]``).
     """
     if row.get("failed"):
         return f"| {row['controller']} | {row['network']} | — | — | — | — | — |"
-    return (f"| {row['controller']} | {row['network']} | {row['avg_period']:.3f} | {row['Jp']:.4f} | {row['violations']} | "
+    jp = f"{row['Jp']:.4f}" if row["Jp"] < 1e4 else f"{row['Jp']:.2e}"  # a diverged run: its magnitude
+    return (f"| {row['controller']} | {row['network']} | {row['avg_period']:.3f} | {jp} | {row['violations']} | "
             f"{row['infeasible']} | {row['bytes_per_step']:.1f} |")
 
 
