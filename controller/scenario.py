@@ -466,7 +466,12 @@ def scenario_from_mapping(data: dict, base: Scenario | None = None) -> Scenario:
         raise ScenarioError(f"field 'N': must be a positive integer, got {N!r}")
     v = max(len(gains) - 1, 0)
     Gamma_raw = get("Gamma", 0.0)
-    Gamma = np.atleast_2d(np.array(Gamma_raw, dtype=float)) if np.ndim(Gamma_raw) else float(Gamma_raw) * np.eye(max(v, 1))[:v, :v]
+    if np.ndim(Gamma_raw) and np.size(Gamma_raw) == 0:
+        Gamma = np.zeros((0, 0))  # no low gains: ``to_dict`` writes the 0 x 0 matrix as []
+    elif np.ndim(Gamma_raw):
+        Gamma = np.atleast_2d(np.array(Gamma_raw, dtype=float))
+    else:
+        Gamma = float(Gamma_raw) * np.eye(max(v, 1))[:v, :v]
     if Gamma.shape != (v, v):
         raise ScenarioError(f"field 'Gamma': expected {v}x{v} (one row per low gain), got {Gamma.shape}")
     Q = _matrix(get("Q", np.eye(n)), "Q", (n, n))

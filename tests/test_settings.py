@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import inspect
+import json
 
 import numpy as np
 import pytest
@@ -20,6 +21,7 @@ from controller.scenario import (
     RELATIVE_FAMILIES,
     builtin,
     load_scenario,
+    scenario_from_mapping,
 )
 from controller.settings import (
     DEFAULT_FALLBACK,
@@ -148,3 +150,14 @@ def test_the_chen_allgower_model_has_one_set_of_defaults():
 def test_a_linear_scenario_on_the_chen_allgower_plant_gets_the_default_model():
     scn = builtin("ch3-self").replace(plant="chen-allgower")
     assert scn.model.T == DEFAULTS["T"] and np.isclose(scn.model.mu_lo, 0.45)
+
+
+@pytest.mark.parametrize("name", sorted(BUILTINS))
+def test_every_builtin_reads_back_from_its_dict_form(name):
+    """``scenario_from_mapping(scn.to_dict())`` is the same scenario for every built-in (what a
+    sweep and a recording's metadata rely on). Expected value: the original's own dict form;
+    the chapter-3 built-ins, which have no low gains, once read their 0 x 0 ``Gamma`` back as
+    1 x 0 and were refused."""
+    scn = load_scenario(name)
+    again = scenario_from_mapping(scn.to_dict())
+    assert json.dumps(again.to_dict(), sort_keys=True) == json.dumps(scn.to_dict(), sort_keys=True)

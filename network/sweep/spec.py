@@ -295,15 +295,8 @@ def config_hash(scenario_dict: dict, seed: int, steps: int) -> str:
 
 
 def loader_form(scn: Scenario) -> dict:
-    """``scn.to_dict()`` in a form :func:`scenario_from_mapping` reads back to the same scenario.
-
-    ``to_dict`` writes a 0 x 0 ``Gamma`` (no low gains: the chapter-3 scenarios) as ``[]``,
-    which the loader reads as a 1 x 0 matrix; the loader's own form for it is the scalar 0.
-    """
-    d = scn.to_dict()
-    if d.get("Gamma") == []:
-        d["Gamma"] = 0.0
-    return d
+    """``scn.to_dict()``: the form :func:`scenario_from_mapping` reads back to the same scenario."""
+    return scn.to_dict()
 
 
 def _load(spec: SweepSpec, entry: str) -> Scenario:
