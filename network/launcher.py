@@ -27,6 +27,13 @@ blamed on the node holding the outstanding transmission) makes the launcher send
 the recorder closes the file with everything it has, the others exit, stragglers are killed
 (by PID, only the launcher's own children), and the run returns exit status 1 with one line
 naming the node.
+
+Security (:mod:`network.security`): each run has its own credentials, a random password and
+Zenoh id per role, in a private temporary directory (mode 0700, files 0600) that is removed
+when the run ends; each node gets the directory's path (``--credentials``), never a secret on
+its command line. Every session authenticates as its role and applies the run's access
+control, so a peer without the credentials cannot connect, and a node's put on a key not of
+its role is dropped.
 """
 
 from __future__ import annotations
@@ -49,7 +56,8 @@ from network.keys import Keys, check_run_id
 from network.messages import MessageError
 from network.nodes.runtime import caller_factory, caller_path, caller_scenario, resolve_run
 from network.nodes.startup import startup_progress
-from network.session import SessionError, free_port, open_session, tcp
+from network import security as sec
+from network.session import SessionError, free_port, node_security, open_session, tcp
 from recordings.analysis import recorded_summary
 from recordings.mcap_io import read_recording
 from recordings.mcap_io import run_data_from_recording
@@ -101,6 +109,9 @@ class RunConfig:
         Progress on stderr: the start-up (``controller designing ... 12 s``), then a bar.
     node_args : dict
         Extra command-line flags per node (tests: fault injection).
+    secure : bool
+        Per-run credentials and access control (:mod:`network.security`); False opens the
+        sessions to anyone who reaches the ports, as before (benchmarks of the cost).
     """
 
     scenario: str
@@ -117,6 +128,7 @@ class RunConfig:
     idle_timeout_s: float | None = None
     progress: bool = False
     node_args: dict = field(default_factory=dict)  # extra CLI flags per node (tests: fault injection)
+    secure: bool = True  # per-run credentials and access control (False: open sessions, as before)
 
 
 class _Args:
@@ -138,7 +150,8 @@ def caller_config(cfg: RunConfig) -> RunConfig:
                                controller_factory=caller_factory(cfg.controller_factory))
 
 
-def _node_cmd(name: str, cfg: RunConfig, run_id: str, seed: int, steps: int, ports: dict, recording: Path) -> list[str]:
+def _node_cmd(name: str, cfg: RunConfig, run_id: str, seed: int, steps: int, ports: dict, recording: Path,
+              credentials: Path | None = None) -> list[str]:
     names = ("launcher", *ORDER)
     earlier = names[: names.index(name)]
     idle = cfg.idle_timeout_s if cfg.idle_timeout_s is not None else max(30.0, cfg.watchdog_s + 10.0)
@@ -149,6 +162,8 @@ def _node_cmd(name: str, cfg: RunConfig, run_id: str, seed: int, steps: int, por
            "--parent-pid", str(os.getpid()), "--recording", str(recording)]
     for other in earlier:
         cmd += ["--connect", tcp(ports[other])]
+    if credentials is not None:
+        cmd += ["--credentials", str(credentials)]
     if cfg.realtime:
         cmd.append("--realtime")
     if cfg.period_ms:
@@ -172,6 +187,21 @@ PORT_ATTEMPTS = 3
 
 class _PortTaken(Exception):
     """A node (or the launcher) could not bind the loopback port picked for it."""
+
+
+def write_credentials(run_id: str) -> Path:
+    """Fresh credentials of a run in a new private directory (0700; its files 0600).
+
+    The directory holds :data:`network.security.CREDENTIALS_FILE` and the dictionary file;
+    the caller removes it when the run ends.
+    """
+    creds = sec.new_credentials()
+    d = Path(tempfile.mkdtemp(prefix=f"ncs-{run_id}-cred-"))  # mkdtemp: mode 0700
+    for name, text in ((sec.CREDENTIALS_FILE, creds.to_json()), (sec.DICTIONARY_FILE, creds.dictionary())):
+        fd = os.open(d / name, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+    return d
 
 
 def _port_taken(logdir: Path) -> bool:
@@ -233,9 +263,13 @@ def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
     recording = Path(cfg.out) / f"{run_id}.mcap"
     recording.parent.mkdir(parents=True, exist_ok=True)
     ports = {name: free_port() for name in ("launcher", *ORDER)}
+    creds = write_credentials(run_id) if cfg.secure else None
     try:
-        session = open_session([tcp(ports["launcher"])], [])
+        session = open_session([tcp(ports["launcher"])], [],
+                               security=node_security(run_id, "launcher", str(creds)) if creds else None)
     except SessionError as exc:
+        if creds is not None:
+            shutil.rmtree(creds, ignore_errors=True)
         if "Address already in use" in str(exc) and not last_attempt:
             raise _PortTaken() from exc
         raise
@@ -265,7 +299,7 @@ def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
     try:
         for name in ORDER:
             err = open(logdir / f"{name}.err", "wb")
-            procs[name] = subprocess.Popen(_node_cmd(name, cfg, run_id, seed, steps, ports, recording),
+            procs[name] = subprocess.Popen(_node_cmd(name, cfg, run_id, seed, steps, ports, recording, creds),
                                            stdout=subprocess.DEVNULL, stderr=err, stdin=subprocess.DEVNULL,
                                            cwd=Path(__file__).resolve().parent.parent)
             err.close()
@@ -299,6 +333,8 @@ def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
                 p.kill()
                 p.wait(timeout=5)
         session.close()
+        if creds is not None:
+            shutil.rmtree(creds, ignore_errors=True)
     # the summary is what was recorded: recounted from the recording, as `ncs analyze` does
     summary = recorded_summary(run_data_from_recording(read_recording(recording)))
     summary["recording"] = str(recording)

@@ -5,6 +5,11 @@ endpoints only, multicast and gossip scouting off, ``scouting.delay = 0`` so ``o
 not wait for peers that are not up yet, and a short connect retry so the start order of the
 processes costs milliseconds, not seconds. Precedence: explicit flag > ``--cfg KEY:VALUE`` >
 these defaults.
+
+A session of a secured run (:mod:`network.security`) also carries its role's credentials and
+the run's access control: ``--credentials DIR`` (set by ``ncs run``: the run's private
+directory of passwords) and ``--tls DIR`` (nodes on several hosts: ``ncs certs DIR``). The
+security entries are inserted last: ``--cfg`` cannot loosen them.
 """
 
 from __future__ import annotations
@@ -14,9 +19,13 @@ import json
 import socket
 import time
 
+from pathlib import Path
+
 import zenoh
 
 from controller.errors import InputError
+from network import security as sec
+from network.keys import Keys
 
 LOOPBACK = "127.0.0.1"
 
@@ -38,9 +47,90 @@ def add_session_args(parser: argparse.ArgumentParser) -> None:
                    help="raw zenoh config entry, VALUE in JSON5, e.g. 'transport/unicast/lowlatency:true'")
 
 
+def add_security_args(parser: argparse.ArgumentParser) -> None:
+    """The flags of a node's credentials: --tls DIR, and the launcher's --credentials DIR."""
+    parser.add_argument("--tls", default=None, metavar="DIR",
+                        help="TLS with mutual authentication and access control by role (nodes on "
+                             "several hosts): DIR holds ca.pem, NODE.pem, NODE.key from `ncs certs`; "
+                             "endpoints must be tls/HOST:PORT")
+    parser.add_argument("--credentials", default=None, help=argparse.SUPPRESS)
+    # set by the launcher: the run's private directory (credentials.json, usrpwd.txt)
+
+
+def load_credentials(directory: str | Path) -> tuple[sec.Credentials, str]:
+    """The credentials of a run's directory and the path of its dictionary file.
+
+    Raises
+    ------
+    SessionError
+        The directory does not hold them (one line).
+    """
+    d = Path(directory)
+    try:
+        creds = sec.Credentials.from_json((d / sec.CREDENTIALS_FILE).read_text())
+    except OSError as exc:
+        raise SessionError(f"--credentials {d}: {exc.strerror or exc}") from None
+    except sec.SecurityError as exc:
+        raise SessionError(f"--credentials {d}: {exc}") from None
+    return creds, str(d / sec.DICTIONARY_FILE)
+
+
+def node_security(run_id: str, role: str, credentials: str | None = None,
+                  tls: str | None = None) -> sec.SessionSecurity | None:
+    """The security of a node's session from its flags, or None (an open session, as before).
+
+    Parameters
+    ----------
+    run_id : str
+    role : str
+        The node (its user name and certificate).
+    credentials : str or None
+        ``--credentials DIR``.
+    tls : str or None
+        ``--tls DIR``: its ``ca.pem``, ``<role>.pem`` and ``<role>.key`` must be readable.
+
+    Raises
+    ------
+    SessionError
+        A missing or unreadable file, an unknown role (one line).
+    """
+    if credentials is None and tls is None:
+        return None
+    creds, dictionary = load_credentials(credentials) if credentials is not None else (None, None)
+    if tls is not None:
+        d = Path(tls).expanduser().resolve()
+        for name in (sec.CA_FILE, f"{role}.pem", f"{role}.key"):
+            try:
+                (d / name).read_bytes()
+            except OSError as exc:
+                raise SessionError(f"--tls {tls}: cannot read {name} ({exc.strerror or exc}); "
+                                   "make the directory with `ncs certs DIR`") from None
+        tls = str(d)
+    try:
+        return sec.session_security(Keys(run_id), role, creds, dictionary, tls)
+    except sec.SecurityError as exc:
+        raise SessionError(str(exc)) from None
+
+
 def session_config(listen: list[str], connect: list[str], mode: str = "peer",
-                   extra: list[str] = ()) -> zenoh.Config:
-    """A :class:`zenoh.Config` with explicit endpoints and scouting off."""
+                   extra: list[str] = (), security: sec.SessionSecurity | None = None) -> zenoh.Config:
+    """A :class:`zenoh.Config` with explicit endpoints and scouting off.
+
+    Parameters
+    ----------
+    listen, connect : list of str
+        Endpoints (``tcp/HOST:PORT``; ``tls/HOST:PORT`` with TLS).
+    mode : str
+        ``peer``, ``client`` or ``router``.
+    extra : list of str
+        ``--cfg KEY:VALUE`` entries.
+    security : SessionSecurity or None
+        Credentials and access control (:mod:`network.security`), inserted last.
+    """
+    if security is not None and security.tls:
+        plain = [e for e in (*listen, *connect) if not e.startswith("tls/")]
+        if plain:
+            raise SessionError(f"--tls: every endpoint must be tls/HOST:PORT, got {', '.join(plain)}")
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
@@ -61,13 +151,27 @@ def session_config(listen: list[str], connect: list[str], mode: str = "peer",
             conf.insert_json5(key, value)
         except (zenoh.ZError, ValueError) as exc:
             raise SessionError(f"--cfg {item!r}: {exc}") from None
+    for key, value in (security.entries if security is not None else ()):
+        try:
+            conf.insert_json5(key, json.dumps(value))
+        except (zenoh.ZError, ValueError) as exc:
+            raise SessionError(f"security configuration {key}: {exc}") from None
     return conf
 
 
 def open_session(listen: list[str], connect: list[str], mode: str = "peer",
-                 extra: list[str] = ()) -> zenoh.Session:
-    """An open session; :class:`SessionError` with a one-line reason if it cannot open."""
-    conf = session_config(listen, connect, mode, extra)
+                 extra: list[str] = (), security: sec.SessionSecurity | None = None) -> zenoh.Session:
+    """An open session; :class:`SessionError` with a one-line reason if it cannot open.
+
+    Parameters
+    ----------
+    listen, connect : list of str
+    mode : str
+    extra : list of str
+    security : SessionSecurity or None
+        See :func:`session_config`.
+    """
+    conf = session_config(listen, connect, mode, extra, security)
     try:
         return zenoh.open(conf)
     except zenoh.ZError as exc:
@@ -78,8 +182,15 @@ def open_session(listen: list[str], connect: list[str], mode: str = "peer",
 
 
 def session_from_args(args: argparse.Namespace) -> zenoh.Session:
-    """A Zenoh session opened with the connection options of :func:`add_session_args`."""
-    return open_session(args.listen, args.connect, args.mode, args.cfg)
+    """A Zenoh session opened with the connection options of :func:`add_session_args`.
+
+    A node's (``args.node``) with ``--credentials`` or ``--tls`` (:func:`add_security_args`)
+    is secured as its role.
+    """
+    security = None
+    if getattr(args, "credentials", None) or getattr(args, "tls", None):
+        security = node_security(args.run_id, args.node, args.credentials, args.tls)
+    return open_session(args.listen, args.connect, args.mode, args.cfg, security)
 
 
 def wait_for_peers(session: zenoh.Session, count: int, timeout_s: float, what: str) -> None:

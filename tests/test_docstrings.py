@@ -52,6 +52,7 @@ MODULES = [
     "plant.disturbance",
     "network.shim",
     "network.session",
+    "network.security",
 ]
 
 _SECTION = re.compile(r"^\s*(\S.*?)\s*\n\s*-{3,}\s*$", re.MULTILINE)

@@ -22,6 +22,7 @@ VERB_MODULES = [
     "network.cli.replay",
     "network.cli.run",
     "network.cli.play",
+    "network.cli.certs",
 ]
 
 

@@ -45,6 +45,7 @@ from network.design_cache import cached_controller
 from network import messages as wire
 from network.keys import Keys
 from network.messages import MessageError
+from network.session import add_security_args
 # the start-up (handshake, waits, status) lives in network.nodes.startup; the node programs
 # import it from here with the rest of the runtime
 from network.nodes.startup import (EXIT_FAILED, STARTUP, STARTUP_TIMEOUT_S, announce_ready,  # noqa: F401
@@ -91,6 +92,7 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
     # (SIGKILL) when it receives the measurement of STEP, 'hang' stops answering
     p.add_argument("--out", default="runs", help="recorder: directory of the MCAP file")
     p.add_argument("--recording", default=None, help="recorder: MCAP path (default: OUT/<run-id>.mcap)")
+    add_security_args(p)  # --tls DIR (network.security), the launcher's --credentials DIR
 
 
 def resolve_run(args: argparse.Namespace) -> tuple[Scenario, int, int]:
