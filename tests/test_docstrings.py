@@ -63,6 +63,7 @@ MODULES = [
     "network.bench.sweep",
     "recordings.fronts",
     "recordings.fronts_plots",
+    "network.security",
 ]
 
 _SECTION = re.compile(r"^\s*(\S.*?)\s*\n\s*-{3,}\s*$", re.MULTILINE)

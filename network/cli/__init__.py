@@ -24,6 +24,7 @@ VERB_MODULES = [
     "network.cli.play",
     "network.cli.trace",
     "network.sweep.cli",
+    "network.cli.certs",
 ]
 
 
