@@ -47,7 +47,7 @@ from controller.errors import RunError
 from network import messages as wire
 from network.keys import Keys, check_run_id
 from network.messages import MessageError
-from network.nodes.runtime import caller_factory, caller_path, caller_scenario, resolve_run
+from network.nodes.runtime import WHERE, caller_factory, caller_path, caller_scenario, resolve_run, where_key
 from network.nodes.startup import startup_progress
 from network.session import SessionError, free_port, open_session, tcp
 from recordings.analysis import recorded_summary
@@ -243,19 +243,9 @@ def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
     subs = [session.declare_subscriber(k, lambda s: q.put((str(s.key_expr), s.payload.to_bytes())))
             for k in (keys.root + "/control/ready", keys.root + "/control/status", keys.root + "/*/report",
                       keys.telemetry)]
-    # the link hops only to know who holds an outstanding transmission when a run hangs:
-    # counted in the callback, never parsed (plans are several KB)
-    hop_counts = {"tx_up": 0, "rx_up": 0, "drop_up": 0, "tx_down": 0, "rx_down": 0, "drop_down": 0}
-
-    def _counter(name: str):
-        def count(_sample) -> None:
-            hop_counts[name] += 1
-        return count
-
-    for name, k in (("tx_up", keys.tx_uplink), ("rx_up", keys.rx_uplink), ("drop_up", keys.drop_uplink),
-                    ("tx_down", keys.tx_downlink), ("rx_down", keys.rx_downlink),
-                    ("drop_down", keys.drop_downlink)):
-        subs.append(session.declare_subscriber(k, _counter(name)))
+    # no subscriber on the link keys (each one costs every put of the run): progress comes from
+    # the telemetry, and on a hang the nodes say what they hold (``where``, _Monitor.blame)
+    subs.append(session.declare_subscriber(where_key(keys), lambda s: q.put((str(s.key_expr), s.payload.to_bytes()))))
     # the nodes' stderr: removed after a clean run, kept (and named) after a failed one
     logdir = Path(tempfile.mkdtemp(prefix=f"ncs-{run_id}-"))
     procs: dict[str, subprocess.Popen] = {}
@@ -269,7 +259,7 @@ def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
                                            stdout=subprocess.DEVNULL, stderr=err, stdin=subprocess.DEVNULL,
                                            cwd=Path(__file__).resolve().parent.parent)
             err.close()
-        state = _Monitor(keys, procs, logdir, recording, hop_counts)
+        state = _Monitor(keys, procs, logdir, recording)
         state.wait_ready(q, cfg.startup_s, cfg.progress)
         if cfg.progress:
             from tqdm import tqdm
@@ -313,13 +303,13 @@ def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
 class _Monitor:
     """The launcher's view of a run: readiness, progress, reports, and who to blame."""
 
-    def __init__(self, keys: Keys, procs: dict, logdir: Path, recording: Path, hops: dict) -> None:
+    def __init__(self, keys: Keys, procs: dict, logdir: Path, recording: Path) -> None:
         self.keys, self.procs, self.logdir, self.recording = keys, procs, logdir, recording
         self.ready: set[str] = set()
         self.doing: dict[str, str] = {}  # what each node last said it was doing (start-up)
         self.reports: dict[str, dict] = {}
         self.step = 0
-        self.hops = hops  # messages seen per hop, counted by the launcher's subscribers
+        self.where: dict[str, dict] = {}  # the nodes' hop counters, as they answered ``where``
 
     def _fail(self, node: str, what: str, session=None) -> None:
         if session is not None:
@@ -353,6 +343,9 @@ class _Monitor:
             self.ready.add(str(msg.get("node")))
         elif rel == "control/status":
             self.doing[str(msg.get("node"))] = str(msg.get("data", {}).get("doing", ""))
+        elif rel == "control/where":
+            data = msg.get("data", {})
+            self.where[str(data.get("who"))] = data.get("progress", {})
         elif rel.endswith("/report"):
             self.reports[str(msg.get("node"))] = msg.get("data", {})
         elif rel == "plant/telemetry":
@@ -361,14 +354,32 @@ class _Monitor:
                 bar.update(t1 - self.step)
             self.step = t1
 
-    def blame(self) -> str:
-        """Who holds the outstanding transmission when nothing moves (one is in flight at most)."""
-        h = self.hops
-        if h["tx_up"] > h["rx_up"] + h["drop_up"]:
+    def blame(self, q: queue.Queue, session, timeout_s: float = 2.0) -> str:
+        """Who holds the outstanding transmission when nothing moves (one is in flight at most).
+
+        The launcher is off the link keys: it asks the plant, the shim and the controller for
+        their hop counters (``where``; each answers from its subscriber's thread, so a node whose
+        main loop hangs still answers) and compares them. A node that does not answer within
+        ``timeout_s`` is the one blamed.
+        """
+        self.where = {}
+        session.put(self.keys.control_stop, wire.encode(wire.control("*", verb=WHERE)))
+        deadline = time.monotonic() + timeout_s
+        nodes = ("plant", "shim", "controller")
+        while not set(nodes) <= set(self.where) and time.monotonic() < deadline:
+            try:
+                self._take(*q.get(timeout=0.05), None)
+            except queue.Empty:
+                pass
+        silent = [n for n in nodes if n not in self.where]
+        if silent:
+            return silent[0]
+        plant, shim, ctrl = (self.where[n] for n in nodes)
+        if plant.get("meas_sent", 0) > shim.get("uplink_out", 0):
             return "shim"
-        if h["rx_up"] > h["tx_down"]:
+        if shim.get("uplink_delivered", 0) > ctrl.get("plans_sent", 0):
             return "controller"
-        if h["tx_down"] > h["rx_down"] + h["drop_down"]:
+        if ctrl.get("plans_sent", 0) > shim.get("downlink_out", 0):
             return "shim"
         return "plant"
 
@@ -431,7 +442,7 @@ class _Monitor:
                 last = time.monotonic()
             self._check_procs(session, allowed=set())
             if time.monotonic() - last > watchdog_s:
-                node = self.blame() if not stopping else next(
+                node = self.blame(q, session) if not stopping else next(
                     (n for n in ("controller", "shim", "recorder") if n not in self.reports), "recorder")
                 self._fail(node, f"hung (no progress for {watchdog_s:g} s)", session)
 

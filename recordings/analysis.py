@@ -73,6 +73,8 @@ def recorded_summary(run: RunData) -> dict:
             solve_times_s=[s for s in run.solve_times_s if np.isfinite(s)])
     out["transmissions"] = transmissions(run)
     out["network"] = network_summary(run)
+    if "deadline_misses" in run.reports.get("plant", {}):  # real time: answers after the actuation instant
+        out["deadline_misses"] = run.reports["plant"]["deadline_misses"]
     out["recording_complete"] = run.complete
     return out
 

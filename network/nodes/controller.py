@@ -49,6 +49,7 @@ def run_controller(args: argparse.Namespace, session: zenoh.Session) -> int:
     pub_event = publisher(session, keys.event("controller"))
     inbox = Inbox(session, keys.root + "/rx/uplink/**", keys.root + "/rx/uplink/local", keys, "controller",
                   args.idle_timeout_s)
+    inbox.progress["plans_sent"] = 0
     announce_ready(session, keys, "controller", args)
     seq = solves = rejected = infeasible = 0
     lam_first = None
@@ -90,6 +91,7 @@ def run_controller(args: argparse.Namespace, session: zenoh.Session) -> int:
         for kind in (k for k in faults if k in MALFORMED):
             pub_plan.put(malformed(wire.plan_message(seq, msg["seq"], vt, plan), kind))
         seq += 1
+        inbox.progress["plans_sent"] = seq  # what the launcher asks for on a hang
         solves += 1
         infeasible += int(plan.status != "optimal")
         if lam_first is None:

@@ -77,6 +77,7 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
                 return EXIT_FAILED
 
     counts = loop.counts
+    inbox.progress = counts  # meas_sent, answers: what the launcher asks for on a hang
     rows: dict[str, list] = {k: [] for k in ("x", "u", "w", "trigger", "source", "plan_t")}
     t0 = 0
     aborted = None
@@ -145,6 +146,10 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
         t0 = t1
         rows = {k: [] for k in rows}
 
+    # real time: answers that had not arrived by the actuation instant of the step that needs
+    # them (90 % of the period; for the delay-aware loop, of the step lead steps later)
+    deadline_misses = 0
+    due_at: tuple[int, int] | None = None  # (seq, step) of the answer awaited, not yet judged
     step_wall = {"with": [], "without": []}  # wall time per step, by whether it transmitted
     answer_wall: list[float] = []  # from sending a measurement to knowing its answer
     for t in range(steps):
@@ -171,6 +176,9 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
             take_until(t_start + (t + 0.9) * period_s, t)
             if aborted is not None:
                 break
+        if due_at is not None and t >= due_at[1]:
+            deadline_misses += int(loop.awaiting_answer and loop.next_seq == due_at[0] + 1)
+            due_at = None
         loop.begin_step(t)
         publish_events()
         startup = loop.starting_up
@@ -183,6 +191,11 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
                                                       meas.u_ahead)))
             if realtime:
                 take_until(None if startup else t_start + (t + 0.9) * period_s, t)
+                if not startup:
+                    if loop.lead:
+                        due_at = (loop.next_seq - 1, t + loop.lead)  # judged at that step's instant
+                    else:
+                        deadline_misses += int(loop.awaiting_answer and aborted is None)
             else:
                 t_wait = time.perf_counter()
                 while loop.awaiting_answer and aborted is None:
@@ -211,6 +224,8 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
         publish_telemetry(t_end, x)
     report = {"steps": t_end, "planned_steps": steps, "x_final": x.tolist(), "fallback": fallback,
               "resend_timeout_steps": timeout_steps, "aborted": aborted, **counts}
+    if realtime:
+        report["deadline_misses"] = deadline_misses
     publisher(session, keys.diag("plant")).put(wire.encode(wire.diag(
         "plant", float(t_end), {"wall_s": time.monotonic() - t_start, "steps": t_end,
                                 "step_us": {k: percentile_us(v) for k, v in step_wall.items()},

@@ -14,7 +14,7 @@ from network import messages as wire
 from network.keys import Keys
 from network.messages import MessageError
 from network.nodes.runtime import (EXIT_FAILED, Inbox, NodeError, announce_ready, control_verb, git_commit,
-                                   package_versions, resolve_run)
+                                   hops_key, package_versions, resolve_run, unpack_hops)
 from recordings.mcap_io import RecordingWriter, vt_to_ns
 
 # -- recorder --------------------------------------------------------------------------------------
@@ -37,6 +37,14 @@ def message_vt(msg: dict) -> float:
 def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
     """Everything under ``ncs/<run>/**`` into one MCAP file, in virtual-time order.
 
+    The recorder is off the link keys (an extra subscriber there costs every put of the run):
+    it subscribes to ``ncs/<run>/*/*``, the keys of two chunks (telemetry, design, events,
+    reports, diagnostics, control), and the shim hands it both sides of every hop in one
+    message (:func:`network.nodes.runtime.pack_hops`): the message it received (tx) and what
+    it made of it (rx or drop notice), each recorded on its own key as if it had been heard
+    there. What the shim validated is recorded as it is; what it rejected the recorder checks
+    itself, as it checks every other message.
+
     Messages are kept until the plant's telemetry says every transmission before a time has
     been answered and the recorder holds all hops of them; then they are written up to that
     time (so the file is readable up to a failure, and its order does not depend on arrival).
@@ -55,8 +63,9 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
     # a FIFO large enough never to push back on the run (at about 10 messages per transmission
     # it holds far more than a run produces between two reads); its recv() is the cheapest
     # receive path, and on two shared cores the recorder's CPU is the run's CPU
-    inbox = Inbox(session, keys.all, keys.root + "/recorder/local", keys, "recorder", args.idle_timeout_s,
-                  fold_control=False, capacity=1 << 20)
+    inbox = Inbox(session, keys.root + "/*/*", keys.root + "/recorder/local", keys, "recorder",
+                  args.idle_timeout_s, fold_control=False, capacity=1 << 20)
+    hops = hops_key(keys)
     announce_ready(session, keys, "recorder", args)
     counts = {k: 0 for k in ("tx_up", "rx_up", "tx_down", "rx_down", "drop_up", "drop_down")}
     topic_count = {keys.tx_uplink: "tx_up", keys.rx_uplink: "rx_up", keys.tx_downlink: "tx_down",
@@ -78,6 +87,41 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
                 watermarks.pop(0)
             else:
                 return
+
+    def reject(key: str, payload: bytes, exc: Exception) -> None:
+        nonlocal rejected
+        rejected += 1
+        ev = wire.event("recorder", 0.0, "rejected", key=key, error=str(exc),
+                        payload=payload[:2000].decode("utf-8", "replace"))
+        writer.add(keys.event("recorder"), "event", wire.encode(ev), writer_time_hint(writer))
+
+    def take(key: str, payload: bytes, vt: float | None) -> None:
+        """Record one message; ``vt`` given: a side of a hop the shim accepted (not parsed again)."""
+        rel = key[len(keys.root) + 1:]
+        kind = _TYPE_OF.get(rel)
+        if vt is not None and kind is not None:
+            counts[topic_count[key]] += 1
+            writer.add(key, kind, payload, vt_to_ns(vt, dt))
+            return
+        try:
+            msg = wire.parse(payload)
+            kind = kind or str(msg.get("type"))
+            if msg.get("type") != kind:
+                raise MessageError(f"expected a {kind} message on {rel}, got type {msg.get('type')!r}")
+            # the shim's forwarded copies are built from messages it validated: checking them
+            # again would only cost CPU that the run's processes share
+            if not kind.endswith("_rx"):
+                wire.validate(kind, msg)
+        except MessageError as exc:
+            reject(key, payload, exc)
+            return
+        if key in topic_count:
+            counts[topic_count[key]] += 1
+        writer.add(key, kind, payload, vt_to_ns(message_vt(msg), dt))
+        if kind == "telemetry":
+            watermarks.append((int(msg["t1"]), int(msg["meas_sent"])))
+        if kind == "report":
+            reports.add(str(msg["node"]))
 
     grace = None  # after an abort: a short wait for the plant's last telemetry and report
     while True:
@@ -106,29 +150,16 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
             if awaited <= reports:
                 break
             continue
-        kind = _TYPE_OF.get(rel)
-        try:
-            msg = wire.parse(payload)
-            kind = kind or str(msg.get("type"))
-            if msg.get("type") != kind:
-                raise MessageError(f"expected a {kind} message on {rel}, got type {msg.get('type')!r}")
-            # the shim's forwarded copies are built from messages it validated: checking them
-            # again would only cost CPU that the run's processes share
-            if not kind.endswith("_rx"):
-                wire.validate(kind, msg)
-        except MessageError as exc:
-            rejected += 1
-            ev = wire.event("recorder", 0.0, "rejected", key=key, error=str(exc),
-                            payload=payload[:2000].decode("utf-8", "replace"))
-            writer.add(keys.event("recorder"), "event", wire.encode(ev), writer_time_hint(writer))
-            continue
-        if key in topic_count:
-            counts[topic_count[key]] += 1
-        writer.add(key, kind, payload, vt_to_ns(message_vt(msg), dt))
-        if kind == "telemetry":
-            watermarks.append((int(msg["t1"]), int(msg["meas_sent"])))
-        if kind == "report":
-            reports.add(str(msg["node"]))
+        if key == hops:
+            try:
+                parts = unpack_hops(payload)
+            except MessageError as exc:
+                parts = []
+                reject(key, payload, exc)
+            for part in parts:
+                take(*part)
+        else:
+            take(key, payload, None)
         try_flush()
         if awaited <= reports and grace is None:
             break

@@ -35,6 +35,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
+import orjson
 import zenoh
 
 from controller.errors import RunError
@@ -270,6 +271,10 @@ class Inbox:
         self.timed_out = False
         self.gave_up: str | None = None
         self._stop = False
+        # the node's hop counters, set by its main loop: answered on the launcher's ``where``
+        # (from the callback thread, so a node whose main loop hangs still answers)
+        self.progress: dict = {}
+        self._keys = keys
         if capacity is None:
             self.sub = session.declare_subscriber(key)
         else:
@@ -293,8 +298,15 @@ class Inbox:
             msg = wire.parse(payload)
         except MessageError:
             return
-        if msg.get("node") in (self.node, "*"):
-            self._local(str(sample.key_expr), payload)
+        if msg.get("node") not in (self.node, "*"):
+            return
+        if msg.get("data", {}).get("verb") == WHERE:
+            try:
+                answer_where(self.session, self._keys, self.node, self.progress)
+            except zenoh.ZError:  # closing: nothing to answer for
+                pass
+            return
+        self._local(str(sample.key_expr), payload)
 
     def _on_side(self, sample: zenoh.Sample) -> None:
         self._local(str(sample.key_expr), sample.payload.to_bytes())
@@ -365,6 +377,57 @@ class Inbox:
 
     def close(self) -> None:
         self._stop = True
+
+
+WHERE = "where"
+
+
+def where_key(keys: Keys) -> str:
+    """The key of the nodes' answers to the launcher's ``where`` (their hop counters)."""
+    return keys.root + "/control/where"
+
+
+def answer_where(session: zenoh.Session, keys: Keys, node: str, progress: dict) -> None:
+    """Answer the launcher's ``where``: ``node``'s hop counters (who holds a transmission)."""
+    session.put(where_key(keys), wire.encode(wire.control("launcher", verb="here", who=node,
+                                                          progress=dict(progress))))
+
+
+# -- the shim's hops for the recorder: both sides of a hop in one message ------------------------
+def hops_key(keys: Keys) -> str:
+    """The key on which the shim hands the recorder the sides of its hops (never recorded itself).
+
+    The recorder and the launcher stay off the link keys (every extra subscriber on a link key
+    costs its publisher, ECOSYSTEM.md): the shim, which sees every hop, sends the recorder the
+    message it received (tx) with what it made of it (rx or drop notice) in one message.
+    """
+    return keys.root + "/shim/hops"
+
+
+def pack_hops(parts: list[tuple[str, bytes, float | None]]) -> bytes:
+    """``(key, payload, vt)`` parts in one message: a 4-byte header length, a JSON header, the payloads.
+
+    ``vt`` is the virtual time the part is logged at (None: the shim did not accept it, the
+    recorder checks it itself).
+    """
+    header = orjson.dumps([[k, len(p), vt] for k, p, vt in parts])
+    return b"".join([len(header).to_bytes(4, "little"), header, *(p for _, p, _ in parts)])
+
+
+def unpack_hops(data: bytes) -> list[tuple[str, bytes, float | None]]:
+    """The parts of :func:`pack_hops`; :class:`MessageError` when ``data`` is not in that shape."""
+    try:
+        size = int.from_bytes(data[:4], "little")
+        header = orjson.loads(data[4:4 + size])
+        out, pos = [], 4 + size
+        for key, length, vt in header:
+            out.append((str(key), data[pos:pos + int(length)], None if vt is None else float(vt)))
+            pos += int(length)
+    except (orjson.JSONDecodeError, TypeError, ValueError) as exc:
+        raise MessageError(f"hops message: {exc}") from None
+    if pos != len(data):
+        raise MessageError(f"hops message: {len(data) - pos} bytes after the parts")
+    return out
 
 
 def control_verb(payload: bytes) -> tuple[str, dict]:

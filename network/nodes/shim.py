@@ -11,7 +11,7 @@ import zenoh
 from network import messages as wire
 from network.keys import Keys
 from network.messages import MessageError
-from network.nodes.runtime import Inbox, announce_ready, control_verb, resolve_run, wait_exit
+from network.nodes.runtime import Inbox, announce_ready, control_verb, hops_key, pack_hops, resolve_run, wait_exit
 from network.shim import links_from_network
 from network.session import publisher
 
@@ -26,9 +26,15 @@ def run_shim(args: argparse.Namespace, session: zenoh.Session) -> int:
     pub = {"uplink": publisher(session, keys.rx_uplink), "downlink": publisher(session, keys.rx_downlink)}
     pub_drop = {"uplink": publisher(session, keys.drop_uplink), "downlink": publisher(session, keys.drop_downlink)}
     pub_event = publisher(session, keys.event("shim"))
+    pub_hops = publisher(session, hops_key(keys))  # both sides of each hop, for the recorder alone
     inbox = Inbox(session, keys.root + "/tx/**", keys.root + "/tx/local", keys, "shim", args.idle_timeout_s)
+    # hops passed on (delivered or dropped) per link: the launcher asks for them on a hang
+    progress = inbox.progress
+    progress.update({"uplink_out": 0, "uplink_delivered": 0, "downlink_out": 0, "downlink_delivered": 0})
+    rx_key = {"uplink": keys.rx_uplink, "downlink": keys.rx_downlink}
+    drop_key = {"uplink": keys.drop_uplink, "downlink": keys.drop_downlink}
     announce_ready(session, keys, "shim", args)
-    held: list[tuple[float, int, str, bytes]] = []  # real time: (due wall time, order, link, bytes)
+    held: list[tuple[float, int, str, bytes, list]] = []  # real time: (due wall time, order, link, bytes, hops)
     order = 0
     last_vt = 0.0
     stop_reason = None
@@ -36,8 +42,9 @@ def run_shim(args: argparse.Namespace, session: zenoh.Session) -> int:
     def release_due() -> None:
         now = time.monotonic()
         while held and held[0][0] <= now:
-            _, _, link, data = heapq.heappop(held)
+            _, _, link, data, parts = heapq.heappop(held)
             pub[link].put(data)
+            pub_hops.put(pack_hops(parts))
 
     while True:
         if realtime:
@@ -68,21 +75,30 @@ def run_shim(args: argparse.Namespace, session: zenoh.Session) -> int:
         except MessageError as exc:
             links[link].counters.rejected += 1
             pub_event.put(wire.encode(wire.event("shim", last_vt, "rejected", link=link, key=key, error=str(exc))))
+            pub_hops.put(pack_hops([(key, payload, None)]))  # the recorder checks and records it itself
             continue
-        last_vt = float(msg["vt"])
+        last_vt = vt = float(msg["vt"])
         verdict = links[link].judge(msg["seq"], msg["vt"], len(payload))
         if not verdict.delivered:
-            pub_drop[link].put(wire.encode({"type": "drop", "link": link, "seq": msg["seq"], "answers": answers,
-                                            "vt": float(msg["vt"]), "model": verdict.drop_model}))
+            drop = wire.encode({"type": "drop", "link": link, "seq": msg["seq"], "answers": answers,
+                                "vt": vt, "model": verdict.drop_model})
+            pub_drop[link].put(drop)
+            progress[f"{link}_out"] += 1
+            pub_hops.put(pack_hops([(key, payload, vt), (drop_key[link], drop, vt)]))
             continue
         data = wire.forwarded_bytes(payload, msg, verdict.delay_ms, verdict.vt_delivered, verdict.late)
+        parts = [(key, payload, vt), (rx_key[link], data, float(verdict.vt_delivered))]
         if realtime and verdict.delay_ms > 0:
-            heapq.heappush(held, (time.monotonic() + verdict.delay_ms / 1000.0, order, link, data))
+            heapq.heappush(held, (time.monotonic() + verdict.delay_ms / 1000.0, order, link, data, parts))
             order += 1
         else:
             pub[link].put(data)
-    for _, _, link, data in sorted(held):
+            pub_hops.put(pack_hops(parts))
+        progress[f"{link}_out"] += 1
+        progress[f"{link}_delivered"] += 1
+    for _, _, link, data, parts in sorted(held):
         pub[link].put(data)
+        pub_hops.put(pack_hops(parts))
     report = {"links": {k: v.counters.as_dict() for k, v in links.items()},
               "models": {k: {"delay": repr(v.delay), "loss": v.loss.kind} for k, v in links.items()}}
     publisher(session, keys.report("shim")).put(wire.encode(wire.report("shim", last_vt, report)))

@@ -1,0 +1,110 @@
+"""The transport of ``ncs run``: who hears which hop, and the real-time deadline count.
+
+The recorder and the launcher are off the link keys (network/nodes/recorder.py): the shim hands
+the recorder both sides of every hop in one message. These tests check, with real processes
+and real Zenoh sessions, that the recording still holds both sides of every hop, and that
+``--realtime`` counts the answers that arrive after their actuation instant.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller.plan import Decision, Plan
+from network import messages as wire
+from network.launcher import RunConfig, run
+from network.messages import MessageError
+from network.nodes.runtime import pack_hops, unpack_hops
+from recordings.mcap_io import read_recording
+
+HERE = Path(__file__).resolve()
+SLOW_CALLS = (2, 4)  # the decisions (1-based) the slow controller takes longer than a period over
+PERIOD_MS = 150.0  # long, so that on a loaded machine an ordinary answer is still in time
+SLOW_S = 0.25  # > 0.9 x 150 ms: its answer arrives after the actuation instant, before the 10-step resend
+
+
+class SlowSometimes:
+    """u = sat(K x) over 3-step scheduled plans; decisions number 2 and 4 sleep 250 ms first."""
+
+    K = np.array([[-0.4991, -0.9546]])
+    terminal_reading = None
+
+    def __init__(self, scn) -> None:
+        self.A, self.B = scn.A, scn.B
+        self.calls = 0
+
+    def reset(self) -> None:
+        pass
+
+    def trigger_tables(self) -> None:
+        return None
+
+    def step(self, t: int, x: np.ndarray, u_ahead: np.ndarray | None = None) -> Decision:
+        self.calls += 1
+        if self.calls in SLOW_CALLS:
+            time.sleep(SLOW_S)
+        xs, us = [np.asarray(x, float)], []
+        for _ in range(3):
+            u = np.clip(self.K @ xs[-1], -5.0, 5.0)
+            us.append(u)
+            xs.append(self.A @ xs[-1] + self.B @ u)
+        return Decision(Plan(t=t, inputs=np.array(us), nominal=np.array(xs), kind="scheduled"), 0.0)
+
+
+def slow_sometimes(scn) -> SlowSometimes:
+    return SlowSometimes(scn)
+
+
+def test_hops_pack_and_unpack_to_the_same_parts_and_refuse_a_torn_message():
+    """Route: the parts put in come out unchanged; a truncated message is refused."""
+    parts = [("ncs/r/tx/uplink/measurement", b'{"a":1}', 3.0), ("ncs/r/rx/uplink/measurement", b"xyz" * 50, 3.25),
+             ("ncs/r/tx/downlink/plan", b"", None)]
+    data = pack_hops(parts)
+    assert unpack_hops(data) == parts
+    with pytest.raises(MessageError):
+        unpack_hops(data[:-5])
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_the_recording_holds_both_sides_of_every_hop_under_delay_and_loss(tmp_path):
+    """Route: the shim's own counters (its report) and the forwarded copy rebuilt from each tx.
+
+    Every uplink measurement sent is recorded on tx and, delivered or dropped, on rx or as a
+    drop notice; every plan likewise; each rx payload is the shim's copy of its tx payload.
+    """
+    got = run(RunConfig(scenario="ch2-event", steps=80, out=str(tmp_path), controller_factory=f"{HERE}:slow_sometimes",
+                        network={"delay_ms": 4.0, "jitter_ms": 3.0, "loss": 0.15}, watchdog_s=10.0))
+    rec = read_recording(got["recording"])
+    shim = next(m.data["data"] for m in rec.on("shim/report"))["links"]
+    for link, tx, rx in (("uplink", "tx/uplink/measurement", "rx/uplink/measurement"),
+                         ("downlink", "tx/downlink/plan", "rx/downlink/plan")):
+        sent = {m.data["seq"]: m.data for m in rec.on(tx)}
+        delivered = {m.data["seq"]: m.data for m in rec.on(rx)}
+        dropped = {m.data["seq"] for m in rec.on(f"shim/{link}/drop")}
+        assert len(sent) == shim[link]["sent"] > 0
+        assert len(delivered) == shim[link]["delivered"] and len(dropped) == shim[link]["dropped"]
+        assert set(delivered) | dropped == set(sent) and not set(delivered) & dropped
+        for seq, msg in delivered.items():
+            hop = msg["hop"]
+            assert msg == wire.forwarded(sent[seq], hop["delay_ms"], hop["vt_delivered"], hop["late"])
+    assert shim["uplink"]["dropped"] + shim["downlink"]["dropped"] > 0  # the loss path was exercised
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_realtime_counts_the_answers_that_arrive_after_the_actuation_instant(tmp_path):
+    """Route: by hand -- the controller sleeps 250 ms (over 0.9 of the 150 ms period) in exactly two
+    of its decisions, every other answer takes about a millisecond; the resend timeout
+    (10 steps) is longer than the sleep, so no resend is answered late. Two misses; and the
+    plant's loop counts the same two plans late (its late-plan events, another route)."""
+    got = run(RunConfig(scenario="ch2-event", steps=15, out=str(tmp_path), realtime=True, period_ms=PERIOD_MS,
+                        controller_factory=f"{HERE}:slow_sometimes", network={"resend_timeout_ms": 100.0},
+                        watchdog_s=10.0))
+    assert got["solves"] >= max(SLOW_CALLS)
+    assert got["deadline_misses"] == len(SLOW_CALLS)
+    assert got["network"]["late_plans"] == len(SLOW_CALLS)
