@@ -157,66 +157,154 @@ class NonlinearMinMaxMPC(SelfTriggeredBase):
         return maximal_rpi(AK, Y, Wt), res
 
     # -- prediction ------------------------------------------------------------------------
-    def rollout(self, x: np.ndarray, c: np.ndarray, H: int, mu: np.ndarray, v: np.ndarray):
+    def rollout(self, x: np.ndarray, c: np.ndarray, H, mu: np.ndarray, v: np.ndarray):
         """Scenario predictions and their sensitivities to c.
+
+        The Euler step and its Jacobians (:mod:`controller.chen_allgower`) written out for the two
+        states at once, over every row: a few array operations per step instead of a few dozen
+        (the decision's time was almost all numpy call overhead on arrays of 9 x 8; README,
+        "Benchmarks").
+
+        Parameters
+        ----------
+        x : ndarray, shape (2,)
+        c : ndarray, shape (N,) or (S, N)
+            The offsets, shared or one row per scenario row.
+        H : int or ndarray of int, shape (S,)
+            Inputs before H are the offsets alone (shared or per row).
+        mu : ndarray, shape (S,)
+        v : ndarray, shape (S, 2)
 
         Returns xs (S, N+1, 2), us (S, N), dxs (S, N+1, 2, N), dus (S, N, N).
         """
         S, N, T = len(mu), self.N, self.T
-        xs = np.zeros((S, N + 1, 2))
-        us = np.zeros((S, N))
-        dxs = np.zeros((S, N + 1, 2, N))
-        dus = np.zeros((S, N, N))
-        xs[:, 0] = x
-        k = self.K[0]
+        C = np.broadcast_to(np.asarray(c, float), (S, N)).T  # (N, S)
+        Hs = np.broadcast_to(np.asarray(H), (S,))
+        xs = np.empty((N + 1, 2, S))
+        dxs = np.zeros((N + 1, 2, S, N))
+        us = np.empty((N, S))
+        dus = np.zeros((N, S, N))
+        om = 1.0 - np.asarray(mu, float)
+        omc = np.stack([om, -4.0 * om])  # d(x1+, x2+)/du's state-dependent parts: mu + omc * x
+        vT = np.asarray(v, float).T
+        k0, k1 = self.K[0]
+        X = xs[0]
+        X[:] = np.asarray(x, float)[:, None]
+        D = dxs[0]
+        h_lo, h_hi = int(Hs.min()), int(Hs.max())
         for j in range(N):
-            if j < H:
-                uj = np.full(S, c[j])
-                du = np.zeros((S, N))
+            if j < h_lo:  # shared inputs in every row
+                u = C[j]
             else:
-                uj = xs[:, j] @ k + c[j]
-                du = np.einsum("i,sin->sn", k, dxs[:, j])
-            du[:, j] += 1.0
-            us[:, j] = uj
-            dus[:, j] = du
-            fx, fu = chen_allgower_jacobians(xs[:, j], uj, mu, T)
-            xs[:, j + 1] = chen_allgower_step(xs[:, j], uj, mu, T) + v
-            dxs[:, j + 1] = np.einsum("sab,sbn->san", fx, dxs[:, j]) + fu[:, :, None] * du[:, None, :]
-        return xs, us, dxs, dus
+                u = k0 * X[0] + k1 * X[1] + C[j]
+                dus[j] = k0 * D[0] + k1 * D[1]
+                if j < h_hi:  # rows whose H is past j: the offset alone
+                    shared = j < Hs
+                    u = np.where(shared, C[j], u)
+                    dus[j][shared] = 0.0
+            dus[j, :, j] += 1.0
+            us[j] = u
+            ab = mu + omc * X  # (mu + (1-mu) x1, mu - 4 (1-mu) x2)
+            xs[j + 1] = X + T * (X[::-1] + u * ab) + vT
+            Tu = T * u
+            dxs[j + 1] = ((1.0 + Tu * omc)[:, :, None] * D + T * D[::-1]
+                          + (T * ab)[:, :, None] * dus[j][None])
+            X, D = xs[j + 1], dxs[j + 1]
+        return (xs.transpose(2, 0, 1), us.T, dxs.transpose(2, 0, 1, 3), dus.transpose(1, 0, 2))
 
     def _weights(self, H: int) -> np.ndarray:
         return np.array([1.0 / self.beta if j < H else 1.0 for j in range(self.N)])
 
+    def _input_rows(self, H: int) -> np.ndarray:
+        """Indices of the input-constraint rows kept for H, in the order (step, scenario, facet).
+
+        Inputs before H are shared by every scenario: one scenario's rows suffice.
+        """
+        cache = self.__dict__.setdefault("_input_rows_cache", {})
+        if H not in cache:
+            S, r = len(self.scen_mu), len(self.Ut.h)
+            idx = np.arange(self.N * S * r).reshape(self.N, S, r)
+            cache[H] = np.concatenate([idx[j, :1].ravel() if j < H else idx[j].ravel() for j in range(self.N)])
+        return cache[H]
+
     def _evaluate(self, x, c, H):
         """Scenario costs, cost gradients, GN Hessian (nominal), constraint rows and Jacobians."""
-        xs, us, dxs, dus = self.rollout(x, c, H, self.scen_mu, self.scen_v)
-        w = self._weights(H)
+        return self._evaluate_many(x, [(c, H)])[0]
+
+    def _evaluate_many(self, x, requests):
+        """:meth:`_evaluate` of several ``(c, H)`` at once: one rollout over all their scenarios.
+
+        Constraint rows, per request, in the order: the tightened X at steps 1..N-1, X_f at
+        step N (each by step, scenario, facet), then U by step (one scenario for the shared
+        inputs before H).
+        """
+        S0, N, K = len(self.scen_mu), self.N, len(requests)
+        Hs = np.array([H for _, H in requests])
+        C = np.repeat(np.array([c for c, _ in requests], float), S0, axis=0)
+        xs, us, dxs, dus = self.rollout(x, C, np.repeat(Hs, S0), np.tile(self.scen_mu, K),
+                                        np.tile(self.scen_v, (K, 1)))
+        W = np.where(np.arange(N)[None, :] < np.repeat(Hs, S0)[:, None], 1.0 / self.beta, 1.0)
         Q, R, P = self.Q, self.R[0, 0], self.P
-        J = (np.einsum("j,sji,ik,sjk->s", w, xs[:, :-1], Q, xs[:, :-1]) + R * (us ** 2) @ w
-             + np.einsum("si,ik,sk->s", xs[:, -1], P, xs[:, -1]))
-        gJ = (2 * np.einsum("j,sji,ik,sjkn->sn", w, xs[:, :-1], Q, dxs[:, :-1])
-              + 2 * R * np.einsum("j,sj,sjn->sn", w, us, dus)
-              + 2 * np.einsum("si,ik,skn->sn", xs[:, -1], P, dxs[:, -1]))
-        d0, u0 = dxs[0], dus[0]
-        Hgn = 2 * (np.einsum("j,jin,ik,jkm->nm", w, d0[:-1], Q, d0[:-1]) + R * np.einsum("j,jn,jm->nm", w, u0, u0)
-                   + d0[-1].T @ P @ d0[-1])
-        rows, vals = [], []
-        for j in range(1, self.N):
-            vals.append((xs[:, j] @ self.Xt.H.T - self.Xt.h).reshape(-1))
-            rows.append(np.einsum("ri,sin->srn", self.Xt.H, dxs[:, j]).reshape(-1, self.N))
-        vals.append((xs[:, -1] @ self.Xf.H.T - self.Xf.h).reshape(-1))
-        rows.append(np.einsum("ri,sin->srn", self.Xf.H, dxs[:, -1]).reshape(-1, self.N))
-        for j in range(self.N):
-            sl = slice(0, 1) if j < H else slice(None)  # shared inputs: one scenario suffices
-            vals.append((us[sl, j][:, None] @ self.Ut.H.T - self.Ut.h).reshape(-1))
-            rows.append(np.einsum("r,sn->srn", self.Ut.H[:, 0], dus[sl, j]).reshape(-1, self.N))
-        return J, gJ, Hgn, np.concatenate(vals), np.vstack(rows), xs, us
+        xq = xs[:, :-1] @ Q  # (rows, N, 2)
+        xN = xs[:, -1]
+        xP = xN @ P
+        J = np.einsum("sj,sji,sji->s", W, xq, xs[:, :-1]) + R * np.einsum("sj,sj->s", W, us ** 2) \
+            + np.einsum("si,si->s", xP, xN)
+        gJ = (2 * np.einsum("sj,sji,sjin->sn", W, xq, dxs[:, :-1])
+              + 2 * R * np.einsum("sj,sj,sjn->sn", W, us, dus)
+              + 2 * np.einsum("si,sin->sn", xP, dxs[:, -1]))
+        d0, u0, w0 = dxs[::S0], dus[::S0], W[::S0]  # the nominal scenario of each request
+        wd = d0[:, :-1] * w0[:, :, None, None]
+        Hgn = 2 * (np.einsum("bjin,ik,bjkm->bnm", wd, Q, d0[:, :-1])
+                   + R * np.einsum("bjn,bj,bjm->bnm", u0, w0, u0)
+                   + np.einsum("bin,ij,bjm->bnm", d0[:, -1], P, d0[:, -1]))
+        HX, hX, HF, hF = self.Xt.H, self.Xt.h, self.Xf.H, self.Xf.h
+        rx, rf = len(hX), len(hF)
+        vals_x = (np.einsum("sji,ri->jsr", xs[:, 1:N], HX) - hX).reshape(N - 1, K, S0 * rx)
+        rows_x = np.einsum("ri,sjin->jsrn", HX, dxs[:, 1:N]).reshape(N - 1, K, S0 * rx, N)
+        vals_f = (xN @ HF.T - hF).reshape(K, S0 * rf)
+        rows_f = np.einsum("ri,sin->srn", HF, dxs[:, -1]).reshape(K, S0 * rf, N)
+        hu = self.Ut.H[:, 0]
+        vals_u = (us.T[:, :, None] * hu - self.Ut.h).reshape(N, K, -1)
+        rows_u = (dus.transpose(1, 0, 2)[:, :, None, :] * hu[:, None]).reshape(N, K, -1, N)
+        out = []
+        for k, (_, H) in enumerate(requests):
+            sl = slice(k * S0, (k + 1) * S0)
+            keep = self._input_rows(H)
+            vals = np.concatenate([vals_x[:, k].reshape(-1), vals_f[k], vals_u[:, k].reshape(-1)[keep]])
+            rows = np.vstack([rows_x[:, k].reshape(-1, N), rows_f[k], rows_u[:, k].reshape(-1, N)[keep]])
+            out.append((J[sl], gJ[sl], Hgn[k], vals, rows, xs[sl], us[sl]))
+        return out
 
     def solve_horizon(self, x: np.ndarray, H: int, c0: np.ndarray) -> HorizonSolution:
         """Gauss-Newton SQP for one H (module docstring); feasible iff every scenario is."""
+        return self._solve_horizons(x, {H: c0})[H]
+
+    def _solve_horizons(self, x: np.ndarray, starts: dict[int, np.ndarray]) -> dict[int, HorizonSolution]:
+        """The SQP of every H in ``starts`` (H -> first guess), in lockstep.
+
+        Each H runs its own iterations (:meth:`_sqp`); what they ask to evaluate at the same
+        time is evaluated in one rollout (:meth:`_evaluate_many`), which costs little more
+        than one.
+        """
+        runs = {H: self._sqp(x, H, c0) for H, c0 in starts.items()}
+        asked = {H: next(g) for H, g in runs.items()}
+        sols: dict[int, HorizonSolution] = {}
+        while asked:
+            got = self._evaluate_many(x, [(c, H) for H, c in asked.items()])
+            for (H, _), result in zip(list(asked.items()), got):
+                try:
+                    asked[H] = runs[H].send(result)
+                except StopIteration as done:
+                    sols[H] = done.value
+                    del asked[H]
+        return sols
+
+    def _sqp(self, x: np.ndarray, H: int, c0: np.ndarray):
+        """The SQP of one H as a generator: it yields each c to evaluate and is sent the result."""
         N, rho, radius = self.N, 1e4, 1.0
         c = np.clip(c0.copy(), self.u_lo, self.u_hi)
-        J, gJ, Hgn, g, G, _, _ = self._evaluate(x, c, H)
+        J, gJ, Hgn, g, G, _, _ = yield c
         merit = J.max() + rho * max(0.0, g.max())
         sol = HorizonSolution(H=H, feasible=False)
         for _ in range(self.max_sqp_iter):
@@ -248,7 +336,7 @@ class NonlinearMinMaxMPC(SelfTriggeredBase):
             step, accepted = 1.0, False
             for _ls in range(6):
                 cn = c + step * dc
-                Jn, gJn, Hn, gn, Gn, _, _ = self._evaluate(x, cn, H)
+                Jn, gJn, Hn, gn, Gn, _, _ = yield cn
                 mn = Jn.max() + rho * max(0.0, gn.max())
                 if mn <= merit - 1e-10 * max(1.0, abs(merit)) or np.abs(step * dc).max() < 1e-9:
                     accepted = True
@@ -295,13 +383,9 @@ class NonlinearMinMaxMPC(SelfTriggeredBase):
         refuse_u_ahead(u_ahead, self)
         x = np.asarray(x, float)
         t0 = time.perf_counter()
-        sols = []
-        for H in self.horizons:
-            c0 = self._warm.get(H)
-            if c0 is None:
-                c0 = np.array([float(np.clip(self.K @ x, self.u_lo, self.u_hi)[0])] * self.N)
-            s = self.solve_horizon(x, H, c0)
-            sols.append(s)
+        cold = np.array([float(np.clip(self.K @ x, self.u_lo, self.u_hi)[0])] * self.N)
+        by_h = self._solve_horizons(x, {H: self._warm.get(H, cold) for H in self.horizons})
+        sols = [by_h[H] for H in self.horizons]
         self.last_solutions = sols
         try:
             best = choose_horizon(sols, self.h_rule, 1e-9)

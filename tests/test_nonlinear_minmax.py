@@ -110,3 +110,73 @@ def test_self_triggered_closed_loop_over_seeds_and_initial_states(seed):
         scn = chen_allgower_scenario("ch3-nonlinear-self", mu_law=law).replace(disturbance=law, x0=x0)
         r = summarize(scn, simulate(scn, seed=seed, steps=60), seed)
         assert r["constraint_violations"] == 0, x0
+
+
+def _old_rollout(ctrl, x, c, H, mu, v):
+    """The rollout before the rewrite: the model's own step and Jacobians, einsum per step."""
+    from controller.chen_allgower import chen_allgower_jacobians
+
+    S, N, T = len(mu), ctrl.N, ctrl.T
+    xs, us = np.zeros((S, N + 1, 2)), np.zeros((S, N))
+    dxs, dus = np.zeros((S, N + 1, 2, N)), np.zeros((S, N, N))
+    xs[:, 0] = x
+    k = ctrl.K[0]
+    for j in range(N):
+        if j < H:
+            uj, du = np.full(S, c[j]), np.zeros((S, N))
+        else:
+            uj, du = xs[:, j] @ k + c[j], np.einsum("i,sin->sn", k, dxs[:, j])
+        du[:, j] += 1.0
+        us[:, j], dus[:, j] = uj, du
+        fx, fu = chen_allgower_jacobians(xs[:, j], uj, mu, T)
+        xs[:, j + 1] = chen_allgower_step(xs[:, j], uj, mu, T) + v
+        dxs[:, j + 1] = np.einsum("sab,sbn->san", fx, dxs[:, j]) + fu[:, :, None] * du[:, None, :]
+    return xs, us, dxs, dus
+
+
+def _old_evaluate(ctrl, x, c, H):
+    """The evaluation before the rewrite (one H, loops over the steps for the constraint rows)."""
+    xs, us, dxs, dus = _old_rollout(ctrl, x, c, H, ctrl.scen_mu, ctrl.scen_v)
+    w = ctrl._weights(H)
+    Q, R, P = ctrl.Q, ctrl.R[0, 0], ctrl.P
+    J = (np.einsum("j,sji,ik,sjk->s", w, xs[:, :-1], Q, xs[:, :-1]) + R * (us ** 2) @ w
+         + np.einsum("si,ik,sk->s", xs[:, -1], P, xs[:, -1]))
+    gJ = (2 * np.einsum("j,sji,ik,sjkn->sn", w, xs[:, :-1], Q, dxs[:, :-1])
+          + 2 * R * np.einsum("j,sj,sjn->sn", w, us, dus) + 2 * np.einsum("si,ik,skn->sn", xs[:, -1], P, dxs[:, -1]))
+    d0, u0 = dxs[0], dus[0]
+    Hgn = 2 * (np.einsum("j,jin,ik,jkm->nm", w, d0[:-1], Q, d0[:-1]) + R * np.einsum("j,jn,jm->nm", w, u0, u0)
+               + d0[-1].T @ P @ d0[-1])
+    rows, vals = [], []
+    for j in range(1, ctrl.N):
+        vals.append((xs[:, j] @ ctrl.Xt.H.T - ctrl.Xt.h).reshape(-1))
+        rows.append(np.einsum("ri,sin->srn", ctrl.Xt.H, dxs[:, j]).reshape(-1, ctrl.N))
+    vals.append((xs[:, -1] @ ctrl.Xf.H.T - ctrl.Xf.h).reshape(-1))
+    rows.append(np.einsum("ri,sin->srn", ctrl.Xf.H, dxs[:, -1]).reshape(-1, ctrl.N))
+    for j in range(ctrl.N):
+        sl = slice(0, 1) if j < H else slice(None)
+        vals.append((us[sl, j][:, None] @ ctrl.Ut.H.T - ctrl.Ut.h).reshape(-1))
+        rows.append(np.einsum("r,sn->srn", ctrl.Ut.H[:, 0], dus[sl, j]).reshape(-1, ctrl.N))
+    return J, gJ, Hgn, np.concatenate(vals), np.vstack(rows), xs, us
+
+
+def test_the_fast_decision_equals_the_route_before_the_rewrite():
+    """Route: the code before the speed-up (tests' _old_rollout/_old_evaluate: the model's step
+    and Jacobians per scenario, one H at a time). The batched evaluation of several (c, H)
+    equals it request by request, and whole decisions -- the lockstep SQP on the batched
+    evaluation against the same SQP fed by the old evaluation one request at a time -- agree
+    to solver tolerance (same H*, inputs to 1e-9) on closed-loop states."""
+    scn = builtin("ch3-nonlinear-self")
+    fast, slow = build_controller(scn), build_controller(scn)
+    slow._evaluate_many = lambda x, reqs: [_old_evaluate(slow, x, c, H) for c, H in reqs]
+    rng = np.random.default_rng(3)
+    x = np.array([-0.3, 0.2])
+    reqs = [(rng.normal(scale=0.4, size=fast.N), H) for H in (1, 3, 5)]
+    for got, want in zip(fast._evaluate_many(x, reqs), [_old_evaluate(fast, x, c, H) for c, H in reqs]):
+        for a, b in zip(got, want):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+    traj = simulate(scn, steps=30, controller=build_controller(scn))
+    for t in traj.trigger_times[:6]:
+        a, b = fast.step(int(t), traj.x[t]), slow.step(int(t), traj.x[t])
+        assert a.plan.horizon == b.plan.horizon
+        np.testing.assert_allclose(a.plan.inputs, b.plan.inputs, atol=1e-9)
+        assert abs(a.plan.cost - b.plan.cost) <= 1e-9 * max(1.0, abs(b.plan.cost))
