@@ -250,31 +250,47 @@ class NonlinearMinMaxMPC(SelfTriggeredBase):
         xP = xN @ P
         J = np.einsum("sj,sji,sji->s", W, xq, xs[:, :-1]) + R * np.einsum("sj,sj->s", W, us ** 2) \
             + np.einsum("si,si->s", xP, xN)
-        gJ = (2 * np.einsum("sj,sji,sjin->sn", W, xq, dxs[:, :-1])
+        # contractions over (step, state) as batched matrix products (einsum over four indices
+        # without a path is several times slower at these sizes)
+        rows_n = len(xs)
+        wxq = (W[:, :, None] * xq).reshape(rows_n, 1, -1)
+        gJ = (2 * np.matmul(wxq, dxs[:, :-1].reshape(rows_n, -1, N))[:, 0]
               + 2 * R * np.einsum("sj,sj,sjn->sn", W, us, dus)
-              + 2 * np.einsum("si,sin->sn", xP, dxs[:, -1]))
+              + 2 * np.matmul(xP[:, None, :], dxs[:, -1])[:, 0])
         d0, u0, w0 = dxs[::S0], dus[::S0], W[::S0]  # the nominal scenario of each request
-        wd = d0[:, :-1] * w0[:, :, None, None]
-        Hgn = 2 * (np.einsum("bjin,ik,bjkm->bnm", wd, Q, d0[:, :-1])
-                   + R * np.einsum("bjn,bj,bjm->bnm", u0, w0, u0)
-                   + np.einsum("bin,ij,bjm->bnm", d0[:, -1], P, d0[:, -1]))
+        wd = (d0[:, :-1] * w0[:, :, None, None]).reshape(K, -1, N)
+        d0q = np.matmul(Q, d0[:, :-1]).reshape(K, -1, N)  # Q applied at each step
+        dN = d0[:, -1]
+        Hgn = 2 * (np.matmul(wd.transpose(0, 2, 1), d0q) + R * np.einsum("bjn,bj,bjm->bnm", u0, w0, u0)
+                   + np.matmul(dN.transpose(0, 2, 1), np.matmul(P, dN)))
         HX, hX, HF, hF = self.Xt.H, self.Xt.h, self.Xf.H, self.Xf.h
-        rx, rf = len(hX), len(hF)
-        vals_x = (np.einsum("sji,ri->jsr", xs[:, 1:N], HX) - hX).reshape(N - 1, K, S0 * rx)
-        rows_x = np.einsum("ri,sjin->jsrn", HX, dxs[:, 1:N]).reshape(N - 1, K, S0 * rx, N)
-        vals_f = (xN @ HF.T - hF).reshape(K, S0 * rf)
-        rows_f = np.einsum("ri,sin->srn", HF, dxs[:, -1]).reshape(K, S0 * rf, N)
-        hu = self.Ut.H[:, 0]
-        vals_u = (us.T[:, :, None] * hu - self.Ut.h).reshape(N, K, -1)
-        rows_u = (dus.transpose(1, 0, 2)[:, :, None, :] * hu[:, None]).reshape(N, K, -1, N)
+        hu, rx, rf = self.Ut.H[:, 0], len(hX), len(hF)
+        n_x, n_f = (N - 1) * S0 * rx, S0 * rf
+        # every row of every request in one array, (request, row), then each request's kept rows
+        vals = np.empty((K, n_x + n_f + N * S0 * len(hu)))
+        rows = np.empty((K, vals.shape[1], N))
+        vals[:, :n_x] = (np.einsum("sji,ri->jsr", xs[:, 1:N], HX) - hX).reshape(N - 1, K, -1).transpose(1, 0, 2) \
+            .reshape(K, -1)
+        rows[:, :n_x] = np.einsum("ri,sjin->jsrn", HX, dxs[:, 1:N]).reshape(N - 1, K, -1, N).transpose(1, 0, 2, 3) \
+            .reshape(K, -1, N)
+        vals[:, n_x:n_x + n_f] = (xN @ HF.T - hF).reshape(K, -1)
+        rows[:, n_x:n_x + n_f] = np.einsum("ri,sin->srn", HF, dxs[:, -1]).reshape(K, -1, N)
+        vals[:, n_x + n_f:] = (us.T[:, :, None] * hu - self.Ut.h).reshape(N, K, -1).transpose(1, 0, 2).reshape(K, -1)
+        rows[:, n_x + n_f:] = (dus.transpose(1, 0, 2)[:, :, None, :] * hu[:, None]).reshape(N, K, -1, N) \
+            .transpose(1, 0, 2, 3).reshape(K, -1, N)
         out = []
         for k, (_, H) in enumerate(requests):
             sl = slice(k * S0, (k + 1) * S0)
-            keep = self._input_rows(H)
-            vals = np.concatenate([vals_x[:, k].reshape(-1), vals_f[k], vals_u[:, k].reshape(-1)[keep]])
-            rows = np.vstack([rows_x[:, k].reshape(-1, N), rows_f[k], rows_u[:, k].reshape(-1, N)[keep]])
-            out.append((J[sl], gJ[sl], Hgn[k], vals, rows, xs[sl], us[sl]))
+            keep = self._kept_rows(H, n_x + n_f)
+            out.append((J[sl], gJ[sl], Hgn[k], vals[k, keep], rows[k, keep], xs[sl], us[sl]))
         return out
+
+    def _kept_rows(self, H: int, n_state: int) -> np.ndarray:
+        """Indices of the constraint rows kept for H: every state row, then :meth:`_input_rows`."""
+        cache = self.__dict__.setdefault("_kept_rows_cache", {})
+        if (H, n_state) not in cache:
+            cache[H, n_state] = np.concatenate([np.arange(n_state), n_state + self._input_rows(H)])
+        return cache[H, n_state]
 
     def solve_horizon(self, x: np.ndarray, H: int, c0: np.ndarray) -> HorizonSolution:
         """Gauss-Newton SQP for one H (module docstring); feasible iff every scenario is."""
@@ -307,26 +323,33 @@ class NonlinearMinMaxMPC(SelfTriggeredBase):
         J, gJ, Hgn, g, G, _, _ = yield c
         merit = J.max() + rho * max(0.0, g.max())
         sol = HorizonSolution(H=H, feasible=False)
+        S, r = len(J), len(g)
+        nz = N + 2  # (dc, tau, slack)
+        q = np.zeros(nz)
+        q[N], q[N + 1] = 1.0, rho
+        # the QP's fixed parts, once per H; each iteration fills in the linearisation
+        A = np.zeros((S + r + N + 1, nz))
+        A[:S, N] = -1.0                                    # J_s + gJ_s dc <= tau
+        A[S:S + r, N + 1] = -1.0                           # g + G dc <= slack
+        A[S + r:S + r + N, :N] = np.eye(N)                 # trust region
+        A[-1, N + 1] = 1.0                                 # slack >= 0
+        lo = np.full(S + r + N + 1, -1e30)
+        hi = np.empty(S + r + N + 1)
+        lo[-1], hi[-1] = 0.0, 1e30
+        sense = np.zeros(len(hi), dtype=np.int32)
+        Pm = np.zeros((nz, nz))
         for _ in range(self.max_sqp_iter):
-            S, r = len(J), len(g)
-            nz = N + 2  # (dc, tau, slack)
-            Pm = np.zeros((nz, nz))
             Pm[:N, :N] = Hgn + 1e-6 * np.eye(N)
-            q = np.zeros(nz)
-            q[N], q[N + 1] = 1.0, rho
-            A = np.zeros((S + r + N + 1, nz))
-            A[:S, :N], A[:S, N] = gJ, -1.0                     # J_s + gJ_s dc <= tau
-            A[S:S + r, :N], A[S:S + r, N + 1] = G, -1.0        # g + G dc <= slack
-            A[S + r:S + r + N, :N] = np.eye(N)                 # trust region
-            A[-1, N + 1] = 1.0                                 # slack >= 0
-            lo = np.concatenate([np.full(S + r, -np.inf), np.full(N, -radius), [0.0]])
-            hi = np.concatenate([-J, -g, np.full(N, radius), [np.inf]])
+            A[:S, :N] = gJ
+            A[S:S + r, :N] = G
+            lo[S + r:S + r + N], hi[S + r:S + r + N] = -radius, radius
+            # (the bounds are clipped at +-1e30, as DAQP wants them finite)
+            np.minimum(-J, 1e30, out=hi[:S])
+            np.minimum(-g, 1e30, out=hi[S:S + r])
             # Dense active-set QP (DAQP): small and dense, with a singular Hessian in
             # (tau, slack), so DAQP's automatic proximal regularisation is on.
-            hi, lo = np.minimum(hi, 1e30), np.maximum(lo, -1e30)
-            xq, _, flag, info = daqp.solve(np.ascontiguousarray(Pm), q, np.ascontiguousarray(A), hi, lo,
-                                           np.zeros(len(hi), dtype=np.int32), eps_prox=-1.0,
-                                           iter_limit=2000)
+            xq, _, flag, info = daqp.solve(Pm.copy(), q.copy(), A.copy(), hi.copy(), lo.copy(), sense.copy(),
+                                           eps_prox=-1.0, iter_limit=2000)
             sol.qp_solves += 1
             sol.iterations += int(info["iterations"]) if isinstance(info, dict) and "iterations" in info else 0
             if flag != 1:

@@ -10,6 +10,9 @@ timed test. Compares, in the same run and on the same states,
 
 and prints the median time per decision, the ratio, and the largest value difference.
 
+``ncs bench minmax --nonlinear`` prints the nonlinear chapter 3 decision's time in its closed
+loop (median, CPU, p99) against its 2 ms target.
+
 ``ncs bench minmax --scaling`` prints instead one line per system and horizon (n-fold
 integrators, n = 2, 3, 4; N = 5, 10) with the design time and the decision time of the exact
 worst case (tabulated, or branch and bound) and of the ``"bound"`` route, and the bound's
@@ -92,6 +95,53 @@ def bench_minmax(samples: int = 20, seed: int = 0, backend: str = "daqp", echo: 
           f"sampling period 10 ms")
     return out
 
+
+
+def bench_nonlinear(steps: int = 200, echo: bool = True) -> dict:
+    """Time the nonlinear chapter 3 decision (``ch3-nonlinear-self``) in its closed loop.
+
+    Wall and CPU time per decision (every H), over the decisions of a ``simulate`` run of
+    ``steps`` steps; the target is 2 ms (a fifth of the 10 ms period, so ``--realtime`` holds).
+
+    Parameters
+    ----------
+    steps : int
+        Steps of the closed loop.
+    echo : bool
+        Print the report.
+
+    Returns
+    -------
+    dict
+        ``decisions``, ``median_ms``, ``p99_ms`` (wall), ``cpu_median_ms``.
+    """
+    from controller.registry import build_controller
+    from controller.scenario import builtin
+    from plant.simulation import simulate
+
+    scn = builtin("ch3-nonlinear-self")
+    ctrl = build_controller(scn)
+    decide = ctrl.step
+    cpu: list[float] = []
+
+    def timed(*a, **k):
+        t0 = time.process_time()
+        out = decide(*a, **k)
+        cpu.append(time.process_time() - t0)
+        return out
+
+    ctrl.step = timed
+    traj = simulate(scn, steps=steps, controller=ctrl)
+    wall = np.array(traj.solve_times_s)
+    out = {"decisions": int(wall.size), "median_ms": float(np.median(wall) * 1e3),
+           "p99_ms": float(np.percentile(wall, 99) * 1e3), "cpu_median_ms": float(np.median(cpu) * 1e3),
+           "target_ms": 2.0, "sampling_period_ms": 10.0}
+    if echo:
+        print(f"nonlinear ch. 3 decision (ch3-nonlinear-self, H = 1..{max(ctrl.horizons)}, "
+              f"{len(ctrl.scen_mu)} scenarios), {out['decisions']} decisions of a {steps}-step closed loop")
+        print(f"  median {out['median_ms']:.2f} ms (CPU {out['cpu_median_ms']:.2f} ms), p99 {out['p99_ms']:.2f} ms;"
+              f" target <= 2 ms, period 10 ms")
+    return out
 
 
 def chain_integrator(n: int, dt: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
@@ -208,6 +258,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--scaling", action="store_true",
                         help="exact vs bound worst case on n-fold integrators (n = 2..4, N = 5, 10)")
+    parser.add_argument("--nonlinear", action="store_true",
+                        help="the nonlinear chapter 3 decision in its closed loop (ch3-nonlinear-self)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -216,6 +268,11 @@ def main(args: argparse.Namespace) -> int:
         rows = bench_scaling(min(args.samples, 5), args.seed, echo=not args.json)
         if args.json:
             print(json.dumps(rows))
+        return 0
+    if args.nonlinear:
+        out = bench_nonlinear(echo=not args.json)
+        if args.json:
+            print(json.dumps(out))
         return 0
     out = bench_minmax(args.samples, args.seed, args.backend, echo=not args.json)
     if args.json:
