@@ -175,7 +175,14 @@ class NonlinearMinMaxMPC(SelfTriggeredBase):
         mu : ndarray, shape (S,)
         v : ndarray, shape (S, 2)
 
-        Returns xs (S, N+1, 2), us (S, N), dxs (S, N+1, 2, N), dus (S, N, N).
+        Returns
+        -------
+        xs : ndarray, shape (S, N+1, 2)
+        us : ndarray, shape (S, N)
+        dxs : ndarray, shape (S, N+1, 2, N)
+            d xs / d c.
+        dus : ndarray, shape (S, N, N)
+            d us / d c.
         """
         S, N, T = len(mu), self.N, self.T
         C = np.broadcast_to(np.asarray(c, float), (S, N)).T  # (N, S)

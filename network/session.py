@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import socket
 import time
 
@@ -53,6 +54,7 @@ def session_config(listen: list[str], connect: list[str], mode: str = "peer",
         {"period_init_ms": 20, "period_max_ms": 100, "period_increase_factor": 1.5}))
     # a listen endpoint that cannot be bound (port in use) must fail open(), not retry forever
     conf.insert_json5("listen/exit_on_failure", "true")
+    transport_config(conf)
     for item in extra:
         key, sep, value = item.partition(":")
         if not sep:
@@ -62,6 +64,24 @@ def session_config(listen: list[str], connect: list[str], mode: str = "peer",
         except (zenoh.ZError, ValueError) as exc:
             raise SessionError(f"--cfg {item!r}: {exc}") from None
     return conf
+
+
+LOWLATENCY_ENV = "NCS_ZENOH_LOWLATENCY"
+
+
+def transport_config(conf: zenoh.Config) -> None:
+    """Zenoh's transport settings (a separate hunk from the connection and security settings).
+
+    With ``NCS_ZENOH_LOWLATENCY=1`` in the environment (inherited by the nodes the launcher
+    starts, so every session of a run agrees): the low-latency unicast transport with QoS off
+    (``transport/unicast/lowlatency``). It is not the default: it does not fragment, so a
+    message larger than a batch (64 KiB; a large system's design message can be) cannot be
+    sent, and one bare relay hung once in about ten tries (ECOSYSTEM.md). ``--cfg`` entries
+    come after and override it.
+    """
+    if os.environ.get(LOWLATENCY_ENV, "") not in ("", "0"):
+        conf.insert_json5("transport/unicast/lowlatency", "true")
+        conf.insert_json5("transport/unicast/qos/enabled", "false")
 
 
 def open_session(listen: list[str], connect: list[str], mode: str = "peer",

@@ -9,11 +9,14 @@ the same invocation, on the same machine:
   recording's ``plant/diag``), zero delay and no loss;
 * a raw Zenoh ping-pong between two processes with the session options of ``ncs run``
   (FIFO subscriber, express publisher), for a measurement-sized and a plan-sized payload;
-* the same four hops as a transmission (plant, shim, controller, shim, plant) through two
-  bare relay processes: the floor of a transmission with no node code at all.
+* the floor of a transmission: the same hops as in ``ncs run`` (plant, shim, controller,
+  shim, plant, the shim handing a recorder both sides of each hop), through bare relay
+  processes (four processes, this one the plant), with the payload sizes of the run's
+  recording and the same session options, and no work at all.
 
-The aim (issue 3): a step without a transmission costs about what it costs in ``simulate``;
-a step with one costs no more than three round trips plus the controller's decision.
+The aims (issue 11): a step with a transmission costs at most 3x the floor; a step without
+one at most 2x the same step in ``simulate``; a whole run (start-up and summary included) at
+most 6x ``simulate`` of the same steps (read with ``--steps 100000``).
 
 The ping-pong's far end and the relays are this module run as a child process
 (``python -m network.bench.run --pong PORT`` or ``--relay ROLE PORT0 PORT1``), an internal
@@ -41,9 +44,10 @@ def _pong(port: int) -> int:
     sub = session.declare_subscriber("bench/ping")
     pub = publisher(session, "bench/pong")
     wait_for_peers(session, 1, 10.0, "pong")
-    session.put("bench/ready", b"1")
+    first = _say_ready(session, sub, "bench/ready")
     while True:
-        data = sub.recv().payload.to_bytes()
+        data = (first or sub.recv()).payload.to_bytes()
+        first = None
         pub.put(data)
         if not data:
             break
@@ -52,63 +56,132 @@ def _pong(port: int) -> int:
     return 0
 
 
-def _relay(role: str, port0: int, port1: int) -> int:
-    """A bare relay standing for the shim or the controller: no decoding, no work."""
+def _relay(role: str, port0: int, port1: int, sizes: tuple[int, int, int, int] = (0, 0, 0, 0)) -> int:
+    """A bare relay standing for the shim, the controller or the recorder: no decoding, no work.
+
+    ``sizes`` are the payload sizes of a transmission's four link hops (tx up, rx up, tx down,
+    rx down): the shim answers a tx with an rx of the run's size and hands the recorder both in
+    one message, as the shim node does; the controller answers with a plan-sized payload; the
+    recorder only receives.
+    """
+    from network.nodes.runtime import pack_hops
     from network.session import open_session, publisher, tcp, wait_for_peers
 
+    _, rx_up, tx_down, rx_down = sizes
+    rx_of = {"bench/tx/up": ("bench/rx/up", b"r" * rx_up), "bench/tx/down": ("bench/rx/down", b"r" * rx_down)}
     if role == "shim":
         session = open_session([tcp(port1)], [tcp(port0)])
         sub = session.declare_subscriber("bench/tx/**")
         pubs = {"bench/tx/up": publisher(session, "bench/rx/up"), "bench/tx/down": publisher(session, "bench/rx/down")}
-        peers = 2
-    else:
-        session = open_session([], [tcp(port0), tcp(port1)])
+        hops = publisher(session, "bench/hops")
+        peers = 3
+    elif role == "controller":
+        session = open_session([tcp(port1 + 1)], [tcp(port0), tcp(port1)])
         sub = session.declare_subscriber("bench/rx/up")
         pubs = {"bench/rx/up": publisher(session, "bench/tx/down")}
-        peers = 2
+        plan = b"p" * tx_down
+        peers = 3
+    else:  # recorder
+        session = open_session([], [tcp(port0), tcp(port1), tcp(port1 + 1)])
+        sub = session.declare_subscriber("bench/hops")
+        peers = 3
     wait_for_peers(session, peers, 10.0, role)
-    session.put(f"bench/ready/{role}", b"1")
+    first = _say_ready(session, sub, f"bench/ready/{role}")
     while True:
-        sample = sub.recv()
+        sample, first = first or sub.recv(), None
         data = sample.payload.to_bytes()
-        pubs[str(sample.key_expr)].put(data)
-        if not data and (role == "controller" or str(sample.key_expr) == "bench/tx/down"):
-            break
+        key = str(sample.key_expr)
+        if role == "recorder":
+            if not data:
+                break
+            continue
+        if role == "shim":
+            rx_key, rx = rx_of[key]
+            out = rx if data else b""
+            pubs[key].put(out)
+            hops.put(pack_hops([(key, data, 0.0), (rx_key, out, 0.0)]) if data else b"")
+            if not data and key == "bench/tx/down":
+                break
+        else:
+            pubs[key].put(plan if data else b"")
+            if not data:
+                break
     time.sleep(0.05)
     session.close()
     return 0
 
 
-def relay_loop(size: int = 8192, n: int = 1000) -> dict:
-    """The floor of one transmission: plant -> shim -> controller -> shim -> plant, bare relays.
+def _say_ready(session, sub, key: str, timeout_s: float = 30.0):
+    """Say ready on ``key`` until the first sample arrives on ``sub``; that sample.
+
+    A single ``ready`` put right after the peers connect can be lost (the other side's
+    subscriber is not yet known to this session): under load that hung the benchmark.
+    """
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        session.put(key, b"1")
+        t = time.monotonic() + 0.1
+        while time.monotonic() < t:
+            sample = sub.try_recv()
+            if sample is not None:
+                return sample
+            time.sleep(0.002)
+    raise SystemExit(f"{key}: nothing received after {timeout_s:g} s")
+
+
+def _wait_ready(ready, count: int, timeout_s: float = 30.0) -> None:
+    """Until ``count`` different keys said ready on the subscriber ``ready`` (repeats ignored)."""
+    seen: set[str] = set()
+    deadline = time.monotonic() + timeout_s
+    while len(seen) < count:
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"bench: only {len(seen)} of {count} helper processes ready after {timeout_s:g} s")
+        sample = ready.try_recv()
+        if sample is None:
+            time.sleep(0.002)
+            continue
+        seen.add(str(sample.key_expr))
+
+
+def relay_loop(size: int = 8192, n: int = 1000, sizes: tuple[int, int, int, int] | None = None) -> dict:
+    """The floor of one transmission: the run's hops through bare relays, with the run's payload sizes.
+
+    plant -> shim -> controller -> shim -> plant, the shim handing a recorder both sides of
+    each hop in one message (as in ``ncs run``): four processes (this one is the plant), six
+    puts, the session options of ``ncs run``, and no work (no decoding, no decision, no file).
 
     Parameters
     ----------
     size : int
-        Payload bytes.
+        Payload bytes of every hop when ``sizes`` is not given.
     n : int
         Timed round trips.
+    sizes : tuple of 4 int, optional
+        Bytes of tx up, rx up, tx down, rx down (median sizes in a run's recording).
 
     Returns
     -------
     dict
-        ``median`` and ``p99`` of the loop, microseconds.
+        ``median`` and ``p99`` of the loop, microseconds, and the ``sizes`` used.
     """
     from network.session import free_port, open_session, publisher, tcp
 
+    sizes = tuple(sizes) if sizes is not None else (size,) * 4
     p0, p1 = free_port(), free_port()
+    while p1 + 1 == p0 or not _port_free(p1 + 1):
+        p1 = free_port()
     session = open_session([tcp(p0)], [])
     sub = session.declare_subscriber("bench/rx/down")
     ready = session.declare_subscriber("bench/ready/*")
     pub = publisher(session, "bench/tx/up")
     root = Path(__file__).resolve().parent.parent
-    kids = [subprocess.Popen([sys.executable, "-m", "network.bench.run", "--relay", role, str(p0), str(p1)], cwd=root)
-            for role in ("shim", "controller")]
+    kids = [subprocess.Popen([sys.executable, "-m", "network.bench.run", "--relay", role, str(p0), str(p1),
+                              "--sizes", *map(str, sizes)], cwd=root)
+            for role in ("shim", "controller", "recorder")]
     try:
-        ready.recv()
-        ready.recv()
+        _wait_ready(ready, len(kids))
         time.sleep(0.2)
-        stats = _timed_round_trips(pub, sub, b"x" * size, n)
+        stats = _timed_round_trips(pub, sub, b"x" * sizes[0], n)
         pub.put(b"")
         for k in kids:
             k.wait(timeout=10)
@@ -118,7 +191,18 @@ def relay_loop(size: int = 8192, n: int = 1000) -> dict:
                 k.kill()
                 k.wait(timeout=5)
         session.close()
-    return stats
+    return {**stats, "sizes": list(sizes)}
+
+
+def _port_free(port: int) -> bool:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
 
 
 def _timed_round_trips(pub, sub, payload: bytes, n: int) -> dict:
@@ -160,7 +244,7 @@ def ping_pong(sizes: tuple[int, ...] = (64, 8192), n: int = 2000) -> dict[int, d
     child = subprocess.Popen([sys.executable, "-m", "network.bench.run", "--pong", str(port)],
                              cwd=Path(__file__).resolve().parent.parent)
     try:
-        ready.recv()
+        _wait_ready(ready, 1)
         time.sleep(0.1)
         out = {}
         for size in sizes:
@@ -176,43 +260,70 @@ def ping_pong(sizes: tuple[int, ...] = (64, 8192), n: int = 2000) -> dict[int, d
 
 
 def simulate_steps(scenario: str, steps: int, factory: str | None) -> dict:
-    """Per-step wall time of the single-process loop, with and without a solve."""
+    """Per-step wall time of the single-process loop, with and without a solve, and its total."""
     from controller.scenario import load_scenario
     from network.nodes.runtime import load_factory
     from plant.simulation import simulate
 
+    t0 = time.perf_counter()
     scn = load_scenario(scenario)
     ctrl = load_factory(factory)(scn)
     stamps = [time.perf_counter()]
     traj = simulate(scn, steps=steps, controller=ctrl, progress=lambda t: stamps.append(time.perf_counter()))
+    total = time.perf_counter() - t0
     dts = np.diff(stamps)
     solved = np.zeros(steps, dtype=bool)
     solved[traj.trigger_times] = True
     solve = np.array(traj.solve_times_s)
-    return {"with": float(np.median(dts[solved]) * 1e6), "without": float(np.median(dts[~solved]) * 1e6),
-            "decision": float(np.median(solve) * 1e6) if solve.size else 0.0, "solves": int(solved.sum())}
+    return {"with": float(np.median(dts[solved]) * 1e6) if solved.any() else 0.0,
+            "without": float(np.median(dts[~solved]) * 1e6) if (~solved).any() else 0.0,
+            "decision": float(np.median(solve) * 1e6) if solve.size else 0.0, "solves": int(solved.sum()),
+            "total_s": total}
+
+
+HOP_TOPICS = ("tx/uplink/measurement", "rx/uplink/measurement", "tx/downlink/plan", "rx/downlink/plan")
 
 
 def run_steps(scenario: str, steps: int, factory: str | None) -> dict:
-    """Per-step wall time of the plant process of ``ncs run`` (zero delay, no loss)."""
+    """Per-step wall time of the plant process of ``ncs run`` (zero delay, no loss), and its total.
+
+    ``total_s`` is the launcher's whole :func:`network.launcher.run`: the nodes' start-up (the
+    controller's design from the cache), the run and the summary read from the recording.
+    ``sizes`` are the median payload bytes of the four hops of a transmission, in the recording
+    (its first 2000 of each).
+    """
+    from mcap.reader import make_reader
+
     from network.launcher import RunConfig, run
-    from recordings.mcap_io import read_recording
 
     with tempfile.TemporaryDirectory() as out:
         summary = run(RunConfig(scenario=scenario, steps=steps, out=out, run_id="bench",
                                 controller_factory=factory))
-        rec = read_recording(summary["recording"])
-    diag = next(m.data["data"] for m in rec.on("plant/diag"))
+        # only what is needed, through the file's index (a long run's recording is large)
+        with open(summary["recording"], "rb") as fh:
+            reader = make_reader(fh)
+            root = "ncs/bench/"
+            diag = next(json.loads(m.data)["data"] for _, _, m in reader.iter_messages(topics=[root + "plant/diag"]))
+            sizes = []
+            for topic in HOP_TOPICS:
+                lengths = []
+                for _, _, m in reader.iter_messages(topics=[root + topic]):
+                    lengths.append(len(m.data))
+                    if len(lengths) >= 2000:
+                        break
+                sizes.append(int(np.median(lengths)) if lengths else 0)
     return {"with": diag["step_us"]["with"]["median"], "without": diag["step_us"]["without"]["median"],
             "with_p99": diag["step_us"]["with"]["p99"], "without_p99": diag["step_us"]["without"]["p99"],
             "per_step": summary["wall_s"]["per_step_us"], "solves": summary["solves"],
-            "decision": summary["solve_time_us"]["median"] or 0.0}
+            "decision": summary["solve_time_us"]["median"] or 0.0, "total_s": summary["wall_s"]["total"],
+            "sizes": sizes}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``ncs bench run``."""
     parser.add_argument("scenario", nargs="?", default="ch2-event", help="scenario (default ch2-event)")
-    parser.add_argument("--steps", type=int, default=1000, help="steps of each run (default 1000)")
+    parser.add_argument("--steps", type=int, default=1000,
+                        help="steps of each run (default 1000; the whole-run ratio is read at 100000)")
     parser.add_argument("--controller-factory", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
@@ -222,9 +333,12 @@ def main(args: argparse.Namespace) -> int:
     sim = simulate_steps(args.scenario, args.steps, args.controller_factory)
     net = run_steps(args.scenario, args.steps, args.controller_factory)
     rtt = ping_pong()
-    loop = relay_loop()
+    loop = relay_loop(sizes=net["sizes"])
+    ratios = {"with_tx_vs_floor": net["with"] / max(loop["median"], 1e-9),
+              "without_tx_vs_simulate": net["without"] / max(sim["without"], 1e-9),
+              "whole_run_vs_simulate": net["total_s"] / max(sim["total_s"], 1e-9)}
     out = {"scenario": args.scenario, "steps": args.steps, "simulate_us": sim, "run_us": net, "ping_pong_us": rtt,
-           "relay_loop_us": loop}
+           "relay_loop_us": loop, "ratios": ratios}
     if getattr(args, "json", False):
         print(json.dumps(out))
         return 0
@@ -236,14 +350,15 @@ def main(args: argparse.Namespace) -> int:
           f"   (p99 {net['without_p99']:.1f} / {net['with_p99']:.1f}; whole run {net['per_step']:.1f} per step)")
     print(f"  zenoh ping-pong round trip     64 B {r64:7.1f} (p99 {rtt[64]['p99']:.1f})"
           f"   8 KiB {r8k:7.1f} (p99 {rtt[8192]['p99']:.1f})")
-    print(f"  bare 4-hop loop plant>shim>controller>shim>plant, 3 processes, 8 KiB: {loop['median']:.1f}"
+    a, b, c, d = loop["sizes"]
+    print(f"  floor: the run's 6 puts through bare relays, 4 processes (plant>shim>controller>shim>plant, the shim "
+          f"handing a recorder each hop), payloads {a}/{b}/{c}/{d} B, no work: {loop['median']:.1f}"
           f" (p99 {loop['p99']:.1f})")
-    budget = 3 * r8k + net["decision"]
-    print(f"  target for a step with a tx: 3 round trips (8 KiB) + decision = {budget:.1f}"
-          f" -> {'met' if net['with'] <= budget else 'NOT met'} ({net['with']:.1f})")
-    print(f"  a step without a tx vs simulate: {net['without'] / max(sim['without'], 1e-9):.2f}x")
+    print(f"  a step with a tx vs the floor:     {ratios['with_tx_vs_floor']:.2f}x (target <= 3)")
+    print(f"  a step without a tx vs simulate:   {ratios['without_tx_vs_simulate']:.2f}x (target <= 2)")
+    print(f"  whole run vs simulate, {args.steps} steps: {net['total_s']:.1f} s / {sim['total_s']:.1f} s = "
+          f"{ratios['whole_run_vs_simulate']:.2f}x (start-up and summary included; target <= 6 at 100000 steps)")
     return 0
-
 
 
 def _child_main(argv: list[str] | None = None) -> int:
@@ -253,10 +368,11 @@ def _child_main(argv: list[str] | None = None) -> int:
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--pong", type=int, metavar="PORT")
     g.add_argument("--relay", nargs=3, metavar=("ROLE", "PORT0", "PORT1"))
+    p.add_argument("--sizes", nargs=4, type=int, default=(0, 0, 0, 0))
     args = p.parse_args(argv)
     if args.pong is not None:
         return _pong(args.pong)
-    return _relay(args.relay[0], int(args.relay[1]), int(args.relay[2]))
+    return _relay(args.relay[0], int(args.relay[1]), int(args.relay[2]), tuple(args.sizes))
 
 
 if __name__ == "__main__":
