@@ -37,13 +37,16 @@ def message_vt(msg: dict) -> float:
 def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
     """Everything under ``ncs/<run>/**`` into one MCAP file, in virtual-time order.
 
-    The recorder is off the link keys (an extra subscriber there costs every put of the run):
-    it subscribes to ``ncs/<run>/*/*``, the keys of two chunks (telemetry, design, events,
-    reports, diagnostics, control), and the shim hands it both sides of every hop in one
-    message (:func:`network.nodes.runtime.pack_hops`): the message it received (tx) and what
-    it made of it (rx or drop notice), each recorded on its own key as if it had been heard
-    there. What the shim validated is recorded as it is; what it rejected the recorder checks
-    itself, as it checks every other message.
+    With ``--links-via shim`` (what ``ncs run`` uses) the recorder is off the link keys (an
+    extra subscriber there costs every put of the run): it subscribes to ``ncs/<run>/*/*``,
+    the keys of two chunks (telemetry, design, events, reports, diagnostics, control), and the
+    shim hands it both sides of every hop in one message
+    (:func:`network.nodes.runtime.pack_hops`): the message it received (tx) and what it made
+    of it (rx or drop notice), each recorded on its own key as if it had been heard there.
+    What the shim validated is recorded as it is; what it rejected the recorder checks itself,
+    as it checks every other message. With ``--links-via wire`` (the default: nodes started by
+    hand, ``ncs play`` into a recorder) it hears everything under ``ncs/<run>/**``, the link
+    keys included, and ignores the shim's hops messages.
 
     Messages are kept until the plant's telemetry says every transmission before a time has
     been answered and the recorder holds all hops of them; then they are written up to that
@@ -63,8 +66,9 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
     # a FIFO large enough never to push back on the run (at about 10 messages per transmission
     # it holds far more than a run produces between two reads); its recv() is the cheapest
     # receive path, and on two shared cores the recorder's CPU is the run's CPU
-    inbox = Inbox(session, keys.root + "/*/*", keys.root + "/recorder/local", keys, "recorder",
-                  args.idle_timeout_s, fold_control=False, capacity=1 << 20)
+    via_shim = getattr(args, "links_via", "wire") == "shim"
+    inbox = Inbox(session, keys.root + ("/*/*" if via_shim else "/**"), keys.root + "/recorder/local", keys,
+                  "recorder", args.idle_timeout_s, fold_control=False, capacity=1 << 20)
     hops = hops_key(keys)
     announce_ready(session, keys, "recorder", args)
     counts = {k: 0 for k in ("tx_up", "rx_up", "tx_down", "rx_down", "drop_up", "drop_down")}
@@ -150,6 +154,8 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
             if awaited <= reports:
                 break
             continue
+        if key == hops and not via_shim:
+            continue  # the hops are heard on the link keys themselves
         if key == hops:
             try:
                 parts = unpack_hops(payload)

@@ -90,6 +90,10 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
     # fault injection for tests: plant/controller publish a malformed message (KIND: type, dim,
     # nan, json) on their tx link at virtual step STEP; controller KIND 'die' kills itself
     # (SIGKILL) when it receives the measurement of STEP, 'hang' stops answering
+    p.add_argument("--links-via", choices=("wire", "shim"), default="wire",
+                   help="recorder: hear the link hops on the link keys themselves (wire, the default: "
+                        "nodes by hand, ncs play) or from the shim, both sides of a hop in one message "
+                        "(shim: what ncs run uses; no extra subscriber on the link keys)")
     p.add_argument("--out", default="runs", help="recorder: directory of the MCAP file")
     p.add_argument("--recording", default=None, help="recorder: MCAP path (default: OUT/<run-id>.mcap)")
 
