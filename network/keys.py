@@ -60,6 +60,10 @@ class Keys:
         self.control_go = f"{root}/control/go"
         self.control_stop = f"{root}/control/stop"
         self.control_exit = f"{root}/control/exit"
+        # the nodes' answers to the launcher's ``where`` (their hop counters, on a hang)
+        self.control_where = f"{root}/control/where"
+        # the shim hands the recorder both sides of each hop here (never recorded itself)
+        self.shim_hops = f"{root}/shim/hops"
 
     def event(self, node: str) -> str:
         """Events of a node (fallback applied, late plan, rejected message, ...)."""

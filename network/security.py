@@ -76,20 +76,22 @@ def put_keys(keys: Keys, role: str, launcher: bool = True) -> list[str]:
         Every role may also put its own ``<role>/event``, ``diag`` and ``report`` and say
         ``control/ready`` and ``control/status``. The plant puts the uplink's first hop and
         the telemetry, the controller the downlink's first hop and its design, the shim both
-        second hops and the drop notices, the recorder ``control/exit``, the launcher all of
-        ``control/**``. Nobody puts ``meta`` (the recorder writes it into the file only).
+        second hops, the drop notices and the recorder's copy of each hop (``shim/hops``), the
+        recorder ``control/exit``, the launcher all of ``control/**``; the plant, the shim and
+        the controller answer the launcher's ``where`` on ``control/where``. Nobody puts ``meta`` (the recorder writes it into the file only).
     """
     check_role(role)
     r = keys.root
     own = {
         "plant": [f"{r}/tx/uplink/**", keys.telemetry] + ([] if launcher else [keys.control_stop]),
         "controller": [f"{r}/tx/downlink/**", keys.design],
-        "shim": [f"{r}/rx/**", keys.drop_uplink, keys.drop_downlink],
+        "shim": [f"{r}/rx/**", keys.drop_uplink, keys.drop_downlink, keys.shim_hops],
         "recorder": [keys.control_exit],
         "launcher": [f"{r}/control/**"],
     }[role]
-    return own + [keys.event(role), keys.diag(role), keys.report(role), keys.control_ready,
-                  f"{r}/control/status"]
+    where = [keys.control_where] if role in ("plant", "controller", "shim") else []
+    return own + where + [keys.event(role), keys.diag(role), keys.report(role), keys.control_ready,
+                          f"{r}/control/status"]
 
 
 def subscribe_keys(keys: Keys, role: str) -> list[str]:

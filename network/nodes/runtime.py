@@ -390,7 +390,7 @@ WHERE = "where"
 
 def where_key(keys: Keys) -> str:
     """The key of the nodes' answers to the launcher's ``where`` (their hop counters)."""
-    return keys.root + "/control/where"
+    return keys.control_where
 
 
 def answer_where(session: zenoh.Session, keys: Keys, node: str, progress: dict) -> None:
@@ -407,7 +407,7 @@ def hops_key(keys: Keys) -> str:
     costs its publisher, ECOSYSTEM.md): the shim, which sees every hop, sends the recorder the
     message it received (tx) with what it made of it (rx or drop notice) in one message.
     """
-    return keys.root + "/shim/hops"
+    return keys.shim_hops
 
 
 def pack_hops(parts: list[tuple[str, bytes, float | None]]) -> bytes:
