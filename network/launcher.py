@@ -51,8 +51,7 @@ from network.nodes.runtime import caller_factory, caller_path, caller_scenario, 
 from network.nodes.startup import startup_progress
 from network.session import SessionError, free_port, open_session, tcp
 from recordings.analysis import recorded_summary
-from recordings.mcap_io import read_recording
-from recordings.mcap_io import run_data_from_recording
+from recordings.mcap_io import run_data_from_file
 
 ORDER = ("recorder", "shim", "controller", "plant")
 
@@ -299,8 +298,9 @@ def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
                 p.kill()
                 p.wait(timeout=5)
         session.close()
-    # the summary is what was recorded: recounted from the recording, as `ncs analyze` does
-    summary = recorded_summary(run_data_from_recording(read_recording(recording)))
+    # the summary is what was recorded: recounted from the recording, as `ncs analyze` does, in
+    # one streaming pass that keeps the plans' scalars only (memory bounded: tests/test_streaming.py)
+    summary = recorded_summary(run_data_from_file(recording, plans="headers"))
     summary["recording"] = str(recording)
     summary["run_id"] = run_id
     summary["pids"] = {"launcher": os.getpid(), **{k: p.pid for k, p in procs.items()}}

@@ -20,7 +20,7 @@ import numpy as np
 
 from controller.scenario import CH2_FAMILIES
 from recordings.metrics import run_summary
-from recordings.run_data import LINKS, STATUS_DELIVERED, STATUS_DROPPED, STATUS_UNKNOWN, RunData
+from recordings.run_data import LINKS, STATUS_DELIVERED, STATUS_DROPPED, STATUS_UNKNOWN, LinkTable, RunData
 
 # The chapter-2 controllers' default reading of (2.13h) (controller/interpolation.py), used
 # when neither the recording's metadata nor the scenario's options name one.
@@ -95,6 +95,21 @@ def link_summary(run: RunData, link: str) -> dict:
     delay's distribution (delivered minus sent).
     """
     msgs = run.messages(link)
+    if isinstance(msgs, LinkTable):  # the columns of a recording read back: counted at once
+        delivered = msgs.status == 0
+        delays = msgs.measured_delay_ms()
+        return {
+            "sent": len(msgs),
+            "delivered": int(np.count_nonzero(delivered)),
+            "dropped": int(np.count_nonzero(msgs.status == 1)),
+            "unknown": int(np.count_nonzero(msgs.status == 2)),
+            "late": int(np.count_nonzero(msgs.late & delivered)),
+            "delayed": int(np.count_nonzero(delays > 0)),
+            "bytes": int(msgs.nbytes.sum()),
+            "bytes_delivered": int(msgs.nbytes[delivered].sum()),
+            "mean_delay_ms": float(np.mean(delays)) if delays.size else 0.0,
+            "delay_ms": _stats(delays),
+        }
     delivered = [m for m in msgs if m.status == STATUS_DELIVERED]
     delays = [m.measured_delay_ms for m in delivered]
     return {

@@ -16,23 +16,28 @@ same messages give the same file whatever order they arrived in.
 
 from __future__ import annotations
 
+import gc
 import io
 import json
 import struct
+import zlib
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Optional
+from typing import Any, Callable, Iterator, Optional
 
+import orjson
 import zstandard
+from mcap.data_stream import ReadDataStream
 from mcap.decoder import DecoderFactory
 from mcap.exceptions import McapError
-from mcap.records import Channel, DataEnd, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.opcode import Opcode
+from mcap.records import Channel, Chunk, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 from network.keys import is_diag
 from network.messages import SCHEMAS
-from recordings.run_data import RunData, run_data_from_messages, telemetry_from_batches
+from recordings.run_data import RunData, RunMessages, run_data_from_messages, telemetry_from_batches
 
 PROFILE = "ncs-cosim"
 
@@ -124,8 +129,20 @@ class JsonDecoderFactory(DecoderFactory):
     def decoder_for(self, message_encoding: str, schema: Optional[Schema]) -> Optional[Callable[[bytes], Any]]:
         """A JSON decoder for ``message_encoding == "json"``, else None (the schema is not needed)."""
         if message_encoding == "json":
-            return lambda data: json.loads(data)
+            return decode_json
         return None
+
+
+def decode_json(data: bytes) -> Any:
+    """One message's JSON: orjson, falling back to :mod:`json` for what orjson refuses.
+
+    The fallback keeps the stdlib's reading of the odd payload orjson does not take (``NaN``,
+    integers beyond 64 bits); anything neither reads raises ``ValueError``.
+    """
+    try:
+        return orjson.loads(data)
+    except orjson.JSONDecodeError:
+        return json.loads(data)
 
 
 @dataclass
@@ -181,41 +198,232 @@ class Recording:
                 if include_diag or not is_diag(m.topic)]
 
 
+@contextmanager
+def paused_gc() -> Iterator[None]:
+    """The garbage collector off for the block (restored after, as it was).
+
+    Decoding a chunk makes thousands of containers that all survive; each generation-0 pass
+    would walk them again (ECOSYSTEM.md: up to 5.5x the decode time on large batches).
+    """
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_RECORD_HEAD = struct.Struct("<BQ")  # opcode, length
+
+
+_MAGIC = b"\x89MCAP0\r\n"
+_CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, uncompressed crc, compression length
+
+
+def _top_records(fh) -> Iterator[tuple[int, bytes]]:
+    """The records of an MCAP file outside its chunks, ``(opcode, body)``, up to the footer.
+
+    The data section's CRC (in the ``DataEnd`` record) is checked; the message indexes and the
+    summary section are read past without being parsed (nothing here needs them).
+
+    Raises
+    ------
+    McapError, EOFError
+        Bad magic, a CRC mismatch, or a file that ends inside a record.
+    """
+    magic = fh.read(8)
+    if magic != _MAGIC:
+        raise McapError(f"not an MCAP file (magic {magic[:8]!r})")
+    crc = zlib.crc32(magic)
+    in_data = True
+    while True:
+        head = fh.read(9)
+        if len(head) < 9:
+            raise EOFError("the file ends inside a record header")
+        opcode, length = _RECORD_HEAD.unpack(head)
+        body = fh.read(length)
+        if len(body) < length:
+            raise EOFError(f"the file ends inside a record (opcode {opcode:#x}, {length} bytes)")
+        if opcode == Opcode.DATA_END and in_data:
+            in_data = False
+            (expected,) = struct.unpack_from("<I", body, 0)
+            if expected != 0 and expected != crc:
+                raise McapError(f"data section CRC mismatch (recorded {expected:#010x}, read {crc:#010x})")
+        elif in_data:
+            crc = zlib.crc32(body, zlib.crc32(head, crc))
+        if opcode in (Opcode.CHUNK, Opcode.MESSAGE, Opcode.SCHEMA, Opcode.CHANNEL, Opcode.METADATA,
+                      Opcode.DATA_END, Opcode.FOOTER):
+            yield opcode, body
+        if opcode == Opcode.FOOTER:
+            if fh.read(8) != _MAGIC:
+                raise EOFError("the file ends before its closing magic")
+            return
+
+
+def _chunk_record(body: bytes) -> Chunk:
+    """A chunk record's fields from its body (the compressed records are not copied)."""
+    start, end, size, crc, clen = _CHUNK_HEAD.unpack_from(body, 0)
+    compression = bytes(body[32:32 + clen]).decode()
+    (n,) = struct.unpack_from("<Q", body, 32 + clen)
+    data = memoryview(body)[40 + clen:40 + clen + n]
+    if len(data) < n:
+        raise EOFError("a chunk ends before its records")
+    return Chunk(compression=compression, data=data, message_end_time=end, message_start_time=start,
+                 uncompressed_crc=crc, uncompressed_size=size)
+
+
+@dataclass
+class RecordingStream:
+    """A recording read in one pass, chunk by chunk, never the whole file in memory.
+
+    Iterating yields ``(topic, log_time_ns, message, payload bytes)`` in file order, the
+    items :class:`recordings.run_data.RunReducer` and :func:`recordings.verify.verify_messages`
+    read; each iteration reads the file again from its start. The MCAP stream is walked with
+    mcap's record reader, but each chunk is decompressed in one call, its records are cut out
+    with :mod:`struct`, and its messages are decoded with orjson with the garbage collector
+    paused (:func:`paused_gc`). A truncated file yields its complete chunks; after an
+    iteration, ``complete``, ``error``, ``count``, ``metadata`` and ``schemas`` say what was
+    read. When the file has no meta message, its ``ncs`` metadata record (the same run
+    metadata) stands in for it, yielded last.
+
+    Parameters
+    ----------
+    path : Path
+        The ``.mcap`` file.
+    topics : callable, optional
+        ``topics(topic) -> bool``: only messages on the topics it accepts are decoded and
+        yielded (the others are skipped undecoded; ``count`` counts every message read).
+    """
+
+    path: Path
+    topics: Optional[Callable[[str], bool]] = None
+    metadata: dict = field(default_factory=dict)
+    schemas: dict[str, dict] = field(default_factory=dict)
+    complete: bool = False
+    error: str | None = None
+    count: int = 0
+
+    def __post_init__(self) -> None:
+        self.path = Path(self.path)
+
+    def __iter__(self) -> Iterator[tuple[str, int, Any, int]]:
+        saw_meta = False
+        for batch in self.batches():
+            with paused_gc():
+                items = [(topic, log_ns, decode_json(payload), len(payload)) for topic, _s, log_ns, payload in batch]
+            for item in items:
+                if not saw_meta and isinstance(item[2], dict) and item[2].get("type") == "meta":
+                    saw_meta = True
+                yield item
+        if not saw_meta and "scenario" in self.metadata:
+            topic = f"ncs/{self.metadata.get('run_id', 'run')}/meta"
+            if self.topics is None or self.topics(topic):
+                yield topic, 0, {"type": "meta", **self.metadata}, 0
+
+    def batches(self) -> Iterator[list[tuple[str, str, int, bytes]]]:
+        """The messages undecoded, one list per chunk: ``(topic, schema name, log_time_ns, payload)``."""
+        self.metadata, self.schemas, self.complete, self.error, self.count = {}, {}, False, None, 0
+        schema_names: dict[int, str] = {}
+        channels: dict[int, tuple[str, str, bool]] = {}  # id -> (topic, schema name, wanted)
+        saw_footer = saw_data_end = False
+        accept = self.topics
+
+        def channel(record: Channel) -> None:
+            channels[record.id] = (record.topic, schema_names.get(record.schema_id, ""),
+                                   accept is None or bool(accept(record.topic)))
+
+        def schema(record: Schema) -> None:
+            schema_names[record.id] = record.name
+            self.schemas[record.name] = json.loads(record.data) if record.data else {}
+
+        with open(self.path, "rb") as fh:
+            try:
+                for opcode, body in _top_records(fh):
+                    if opcode == Opcode.CHUNK:
+                        batch = self._chunk(_chunk_record(body), channels, channel, schema)
+                        if batch:
+                            yield batch
+                    elif opcode == Opcode.MESSAGE:
+                        cid, _seq, log_time, _pub = _MESSAGE_HEAD.unpack_from(body, 0)
+                        self.count += 1
+                        topic, name, wanted = channels[cid]
+                        if wanted:
+                            yield [(topic, name, log_time, bytes(body[22:]))]
+                    elif opcode == Opcode.SCHEMA:
+                        schema(Schema.read(ReadDataStream(io.BytesIO(body))))
+                    elif opcode == Opcode.CHANNEL:
+                        channel(Channel.read(ReadDataStream(io.BytesIO(body))))
+                    elif opcode == Opcode.METADATA:
+                        record = Metadata.read(ReadDataStream(io.BytesIO(body)))
+                        if record.name == "ncs":
+                            self.metadata = {k: json.loads(v) for k, v in record.metadata.items()}
+                    elif opcode == Opcode.DATA_END:
+                        saw_data_end = True
+                    elif opcode == Opcode.FOOTER:
+                        saw_footer = True
+            # a cut file ends inside a record (EOFError, a short struct), or a cut chunk fails
+            # to decompress or its CRC check
+            except (McapError, EOFError, struct.error, ValueError, KeyError, zstandard.ZstdError) as exc:
+                self.error = f"{type(exc).__name__}: {exc}"
+        self.complete = saw_footer and saw_data_end and self.error is None
+        if not self.complete and self.error is None:
+            self.error = "file ends before the MCAP footer (the run did not finish the recording)"
+
+    def _chunk(self, chunk: Chunk, channels: dict, channel: Callable, schema: Callable) -> list:
+        """The messages of one chunk, undecoded (its schema and channel records registered)."""
+        if chunk.compression == "zstd":
+            data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+        elif chunk.compression == "":
+            data = chunk.data
+        else:
+            raise McapError(f"unsupported chunk compression {chunk.compression!r}")
+        if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+            raise McapError("chunk CRC mismatch")
+        view = memoryview(data)
+        out: list[tuple[str, str, int, bytes]] = []
+        pos, end, n = 0, len(data), 0
+        unpack_record, unpack_message = _RECORD_HEAD.unpack_from, _MESSAGE_HEAD.unpack_from
+        while pos < end:
+            opcode, length = unpack_record(data, pos)
+            body = pos + 9
+            pos = body + length
+            if pos > end:
+                raise McapError("a record runs past the end of its chunk")
+            if opcode == Opcode.MESSAGE:
+                cid, _seq, log_time, _pub = unpack_message(data, body)
+                n += 1
+                topic, name, wanted = channels[cid]
+                if wanted:
+                    out.append((topic, name, log_time, bytes(view[body + 22:pos])))
+            elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+                # rare (once per type and topic): mcap parses them
+                stream = ReadDataStream(io.BytesIO(bytes(view[body:pos])))
+                if opcode == Opcode.SCHEMA:
+                    schema(Schema.read(stream))
+                else:
+                    channel(Channel.read(stream))
+        self.count += n
+        return out
+
+
 def read_recording(path: str | Path) -> Recording:
-    """Read a recording; a truncated file yields its complete chunks and ``complete=False``."""
+    """Read a recording; a truncated file yields its complete chunks and ``complete=False``.
+
+    Every message is kept (decoded and as bytes): for tools that need the whole file (``ncs
+    play``, tests). The analysis, the replay, the launcher's summary and ``ncs verify`` read
+    the file in one pass instead (:class:`RecordingStream`).
+    """
     path = Path(path)
     rec = Recording(path=path)
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
-    data = path.read_bytes()
-    reader = StreamReader(io.BytesIO(data), validate_crcs=True)
-    saw_footer = saw_data_end = False
-    try:
-        for record in reader.records:
-            if isinstance(record, Schema):
-                schemas[record.id] = record
-                rec.schemas[record.name] = json.loads(record.data) if record.data else {}
-            elif isinstance(record, Channel):
-                channels[record.id] = record
-            elif isinstance(record, Message):
-                ch = channels[record.channel_id]
-                sc = schemas.get(ch.schema_id)
-                rec.messages.append(RecordedMessage(
-                    topic=ch.topic, log_time_ns=record.log_time,
-                    schema=sc.name if sc else "", data=json.loads(record.data), raw=record.data))
-            elif isinstance(record, Metadata) and record.name == "ncs":
-                rec.metadata = {k: json.loads(v) for k, v in record.metadata.items()}
-            elif isinstance(record, DataEnd):
-                saw_data_end = True
-            elif isinstance(record, Footer):
-                saw_footer = True
-    # a cut file ends inside a record: the stream reader runs out of bytes (EndOfFile, a short
-    # struct), or a cut chunk fails to decompress or its CRC check
-    except (McapError, EOFError, struct.error, ValueError, KeyError, zstandard.ZstdError) as exc:
-        rec.error = f"{type(exc).__name__}: {exc}"
-    rec.complete = saw_footer and saw_data_end and rec.error is None
-    if not rec.complete and rec.error is None:
-        rec.error = "file ends before the MCAP footer (the run did not finish the recording)"
+    stream = RecordingStream(path)
+    for batch in stream.batches():
+        with paused_gc():
+            rec.messages.extend(RecordedMessage(topic=topic, log_time_ns=log_ns, schema=name,
+                                                data=decode_json(payload), raw=payload)
+                                for topic, name, log_ns, payload in batch)
+    rec.metadata, rec.schemas, rec.complete, rec.error = stream.metadata, stream.schemas, stream.complete, stream.error
     return rec
 
 
@@ -263,9 +471,49 @@ def run_data_from_recording(rec: Recording, *, label: str | None = None) -> RunD
         When the messages hold no run metadata, mix runs, or are malformed.
     """
     run = run_data_from_messages(rec.stream(), label=label)
-    run.complete = rec.complete
-    run.metadata["recording"] = str(rec.path)
-    if not rec.complete:
-        run.problems.insert(0, f"the file is truncated or damaged ({rec.error}); "
-                               f"{len(rec.messages)} messages read up to the damage")
+    return _mark_damage(run, rec.path, rec.complete, rec.error, len(rec.messages))
+
+
+def run_data_from_file(path: str | Path, *, label: str | None = None, plans: str = "full") -> RunData:
+    """A recording file as :class:`RunData`, read in one streaming pass (:class:`RecordingStream`).
+
+    Nothing but the reduced columns of :class:`recordings.run_data.RunMessages` is kept while
+    reading: memory grows by tens of bytes per message (``plans="headers"``: what the run's
+    summary reads, without the plans' inputs and predictions), not by the decoded messages.
+
+    Parameters
+    ----------
+    path : str or Path
+    label : str, optional
+        Defaults to the run id in the topics.
+    plans : str
+        ``"full"`` or ``"headers"`` (:func:`recordings.run_data.run_data_from_messages`).
+
+    Returns
+    -------
+    RunData
+        As :func:`run_data_from_recording` gives for the same file.
+
+    Raises
+    ------
+    OSError
+        The file cannot be opened.
+    ValueError, KeyError, TypeError
+        When the messages hold no run metadata, mix runs, or are malformed.
+    """
+    stream = RecordingStream(Path(path))
+    rm = RunMessages(plans=plans)
+    rm.feed(stream)
+    if stream.count == 0 and stream.error:
+        raise ValueError(f"not a readable MCAP recording ({stream.error})")
+    run = run_data_from_messages(rm, label=label)
+    return _mark_damage(run, stream.path, stream.complete, stream.error, stream.count)
+
+
+def _mark_damage(run: RunData, path: Path, complete: bool, error: str | None, count: int) -> RunData:
+    run.complete = complete
+    run.metadata["recording"] = str(path)
+    if not complete:
+        run.problems.insert(0, f"the file is truncated or damaged ({error}); "
+                               f"{count} messages read up to the damage")
     return run

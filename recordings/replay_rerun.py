@@ -43,7 +43,8 @@ from scipy.spatial import ConvexHull, HalfspaceIntersection, QhullError
 
 from controller.errors import RunError
 from controller.polytope import Polytope, SetError
-from recordings.run_data import LINKS, STATUS_DELIVERED, STATUS_DROPPED, RunData, is_event_plan
+from recordings.run_data import (LINKS, STATUS_DELIVERED, STATUS_DROPPED, LinkTable, PlanSeries, RunData,
+                                 is_event_plan)
 
 APPLICATION_ID = "ncs-replay"
 
@@ -125,6 +126,32 @@ def _closed(V: np.ndarray) -> np.ndarray:
     return np.vstack([V, V[:1]])
 
 
+def _plan_columns(plans) -> tuple:
+    """``(t, lam (plans, v) NaN-padded, cost, H, status, note)`` of a run's plans."""
+    if isinstance(plans, PlanSeries):
+        return plans.t, plans.lam_matrix(), plans.cost, plans.horizon, plans.statuses, plans.notes
+    tk = np.array([p.t for p in plans], dtype=np.int64)
+    v = max((p.lam.size for p in plans), default=0)
+    lam = np.array([[pl.lam[p] if pl.lam.size > p else np.nan for p in range(v)] for pl in plans], float)
+    return (tk, lam.reshape(len(plans), v), np.array([p.cost for p in plans], float),
+            np.array([p.horizon for p in plans], np.int64), [p.status for p in plans], [p.note for p in plans])
+
+
+def _link_columns(msgs) -> tuple | None:
+    """``(seq, sent_s, nbytes, status (0 delivered, 1 dropped, 2 unknown), delivered_s, delay_ms)``."""
+    if not len(msgs):
+        return None
+    if isinstance(msgs, LinkTable):
+        return (msgs.seq, msgs.sent_s, msgs.nbytes, msgs.status.astype(np.int64), msgs.delivered_s,
+                np.where(msgs.status == 0, np.where(np.isnan(msgs.delay_ms),
+                                                    (msgs.delivered_s - msgs.sent_s) * 1e3, msgs.delay_ms), np.nan))
+    code = {STATUS_DELIVERED: 0, STATUS_DROPPED: 1}
+    return (np.array([m.seq for m in msgs], np.int64), np.array([m.sent_s for m in msgs], float),
+            np.array([m.nbytes for m in msgs], np.int64), np.array([code.get(m.status, 2) for m in msgs], np.int64),
+            np.array([np.nan if m.delivered_s is None else m.delivered_s for m in msgs], float),
+            np.array([np.nan if m.measured_delay_ms is None else m.measured_delay_ms for m in msgs], float))
+
+
 class _Deferred:
     """Collects ``log`` / ``send_columns`` calls so that the blueprint, which needs the value
     ranges, can be given to ``save`` before any data is sent (as Rerun requires)."""
@@ -197,16 +224,14 @@ class _Logger:
         run = self.run
         if not run.plans:
             return
-        tk = np.array([p.t for p in run.plans], dtype=np.int64)
-        v = max((p.lam.size for p in run.plans), default=0)
-        for p in range(v):
-            lam = np.array([pl.lam[p] if pl.lam.size > p else np.nan for pl in run.plans])
-            self.scalars(f"controller/lambda/lambda{p + 1}", tk, lam, f"lambda{p + 1}", points=False)
+        tk, lam, cost, H, status, note = _plan_columns(run.plans)
+        for p in range(lam.shape[1]):
+            self.scalars(f"controller/lambda/lambda{p + 1}", tk, lam[:, p], f"lambda{p + 1}", points=False)
         st = np.asarray(run.solve_times_s, float) * 1e6
         self.scalars("controller/solve_time_us", tk, st, "solve time (us)", points=True)
-        self.scalars("controller/cost", tk, np.array([p.cost for p in run.plans]), "cost", points=True)
-        self.scalars("controller/H", tk, np.array([p.horizon for p in run.plans], float), "H", points=True)
-        bad = [(p.t, f"{p.status}: {p.note}".rstrip(": ")) for p in run.plans if p.status != "optimal"]
+        self.scalars("controller/cost", tk, cost, "cost", points=True)
+        self.scalars("controller/H", tk, H.astype(float), "H", points=True)
+        bad = [(int(t), f"{s}: {n}".rstrip(": ")) for t, s, n in zip(tk, status, note) if s != "optimal"]
         if bad:
             entity = self.path("controller/status")
             self.rec.send_columns(
@@ -216,28 +241,32 @@ class _Logger:
 
     def network(self) -> None:
         for link in LINKS:
-            msgs = sorted(self.run.messages(link), key=lambda m: (m.sent_s, m.seq))
-            if not msgs:
+            cols = _link_columns(self.run.messages(link))
+            if cols is None:
                 continue
+            seq, sent_s, nbytes, status, delivered_s, delay = cols
+            order = np.lexsort((seq, sent_s))  # by (sent_s, seq)
+            seq, sent_s, nbytes, status = seq[order], sent_s[order], nbytes[order], status[order]
+            delivered_s, delay = delivered_s[order], delay[order]
             color = LINK_COLORS[link]
-            sent_s = np.array([m.sent_s for m in msgs])
             sent_k = self.step_of(sent_s)
-            self.scalars(f"network/{link}/sent", sent_k, np.arange(1, len(msgs) + 1), f"{link} sent",
+            self.scalars(f"network/{link}/sent", sent_k, np.arange(1, len(seq) + 1), f"{link} sent",
                          color=color, sim_s=sent_s)
-            self.scalars(f"network/{link}/bytes", sent_k, np.array([m.nbytes for m in msgs], float),
+            self.scalars(f"network/{link}/bytes", sent_k, nbytes.astype(float),
                          f"{link} bytes", color=color, points=True, sim_s=sent_s)
-            deliv = sorted((m for m in msgs if m.status == STATUS_DELIVERED), key=lambda m: (m.delivered_s, m.seq))
-            if deliv:
-                d_s = np.array([m.delivered_s for m in deliv])
+            d = np.flatnonzero(status == 0)
+            if d.size:
+                d = d[np.lexsort((seq[d], delivered_s[d]))]  # by (delivered_s, seq)
+                d_s = delivered_s[d]
                 d_k = self.step_of(d_s)
-                self.scalars(f"network/{link}/delivered", d_k, np.arange(1, len(deliv) + 1),
+                self.scalars(f"network/{link}/delivered", d_k, np.arange(1, d.size + 1),
                              f"{link} delivered", color=color, sim_s=d_s)
-                self.scalars(f"network/{link}/delay_ms", d_k, np.array([m.measured_delay_ms for m in deliv], float),
+                self.scalars(f"network/{link}/delay_ms", d_k, delay[d],
                              f"{link} delay (ms)", color=color, points=True, sim_s=d_s)
-            drops = [m for m in msgs if m.status == STATUS_DROPPED]
-            if drops:
-                x_s = np.array([m.sent_s for m in drops])
-                self.scalars(f"network/{link}/dropped", self.step_of(x_s), np.arange(1, len(drops) + 1),
+            x = np.flatnonzero(status == 1)
+            if x.size:
+                x_s = sent_s[x]
+                self.scalars(f"network/{link}/dropped", self.step_of(x_s), np.arange(1, x.size + 1),
                              f"{link} dropped", color=(200, 40, 40), sim_s=x_s)
 
     def step_of(self, seconds: np.ndarray) -> np.ndarray:

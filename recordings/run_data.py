@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import json
 import math
+from array import array
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Iterable
 
@@ -220,18 +222,327 @@ def wire_size(msg: dict) -> int:
     return len(json.dumps(msg, separators=(",", ":"), allow_nan=False))
 
 
+_STATUSES = (STATUS_DELIVERED, STATUS_DROPPED, STATUS_UNKNOWN)
+
+
+class LinkTable(Sequence):
+    """The messages of one link as columns; each item is a :class:`LinkMessage`, made on access.
+
+    A run of 10^5 steps sends about 10^5 messages per link: as columns they take a few
+    megabytes, as objects a few tens. Read the columns (``seq``, ``step``, ``sent_s``,
+    ``delivered_s`` (NaN unless delivered), ``status`` (index into ``("delivered", "dropped",
+    "unknown")``), ``nbytes``, ``delay_ms`` (NaN unless delivered), ``late``, ``answers``) for
+    vectorised work, or iterate for :class:`LinkMessage` objects.
+
+    Parameters
+    ----------
+    link : str
+    columns : dict
+        The columns above, equal lengths, in sequence order; ``reason`` a list of str.
+    """
+
+    def __init__(self, link: str, columns: dict) -> None:
+        self.link = link
+        self.seq = np.asarray(columns["seq"], np.int64)
+        self.step = np.asarray(columns["step"], np.int64)
+        self.sent_s = np.asarray(columns["sent_s"], float)
+        self.delivered_s = np.asarray(columns["delivered_s"], float)
+        self.status = np.asarray(columns["status"], np.int8)
+        self.nbytes = np.asarray(columns["nbytes"], np.int64)
+        self.delay_ms = np.asarray(columns["delay_ms"], float)
+        self.late = np.asarray(columns["late"], bool)
+        self.answers = np.asarray(columns["answers"], np.int64)
+        self.reason = list(columns["reason"])
+
+    @classmethod
+    def empty(cls, link: str) -> "LinkTable":
+        """A link with no message."""
+        return cls(link, {k: [] for k in ("seq", "step", "sent_s", "delivered_s", "status", "nbytes",
+                                         "delay_ms", "late", "answers", "reason")})
+
+    def __len__(self) -> int:
+        return int(self.seq.size)
+
+    def _item(self, i: int) -> LinkMessage:
+        status = _STATUSES[int(self.status[i])]
+        delivered = status == STATUS_DELIVERED
+        return LinkMessage(self.link, int(self.seq[i]), int(self.step[i]), float(self.sent_s[i]),
+                           float(self.delivered_s[i]) if delivered else None, status, int(self.nbytes[i]),
+                           float(self.delay_ms[i]) if delivered else None, bool(self.late[i]),
+                           int(self.answers[i]), self.reason[i])
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self._item(k) for k in range(*i.indices(len(self)))]
+        if i < 0:
+            i += len(self)
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        return self._item(i)
+
+    def __iter__(self):
+        return (self._item(i) for i in range(len(self)))
+
+    def __eq__(self, other: object) -> bool:
+        if isinstance(other, (LinkTable, list, tuple)):
+            return len(self) == len(other) and all(a == b for a, b in zip(self, other))
+        return NotImplemented
+
+    def measured_delay_ms(self) -> np.ndarray:
+        """:attr:`LinkMessage.measured_delay_ms` of every delivered message, in sequence order."""
+        d = self.status == 0
+        own = self.delay_ms[d]
+        return np.where(np.isnan(own), (self.delivered_s[d] - self.sent_s[d]) * 1e3, own)
+
+
+@dataclass(frozen=True)
+class PlanHeader:
+    """What a summary reads of a plan, without its inputs and prediction (:class:`PlanSeries`)."""
+
+    t: int
+    horizon: int
+    kind: str
+    lam: np.ndarray
+    cost: float
+    status: str
+    iterations: int
+    note: str
+
+
+class PlanSeries(Sequence):
+    """Every plan of a run, packed in flat arrays; each item is a :class:`~controller.plan.Plan`.
+
+    Built by :class:`RunMessages`; an item is made when it is read (the event plans share the
+    design's trigger tables). With ``full=False`` only the plans' scalars and λ are kept (what
+    :func:`recordings.metrics.run_summary` reads) and items are :class:`PlanHeader`.
+
+    Parameters
+    ----------
+    cols : dict
+        ``t``, ``horizon``, ``cost``, ``iterations`` (arrays); ``kind``, ``status``, ``note``
+        (lists); ``lam``, ``inputs``, ``nominal`` (flat float arrays) with ``lam_at``,
+        ``inputs_at``, ``nominal_at`` (their offsets, one more than plans); ``L`` (inputs per plan).
+    n, m : int
+    tables : TriggerTables or None
+    full : bool
+    """
+
+    def __init__(self, cols: dict, n: int, m: int, tables: Any, full: bool = True) -> None:
+        self.cols, self.n, self.m, self.tables, self.full = cols, n, m, tables, full
+        self.t = np.asarray(cols["t"], np.int64)
+        self.horizon = np.asarray(cols["horizon"], np.int64)
+        self.cost = np.asarray(cols["cost"], float)
+
+    def __len__(self) -> int:
+        return int(self.t.size)
+
+    def lam(self, i: int) -> np.ndarray:
+        """λ of plan ``i`` (a copy)."""
+        a, b = self.cols["lam_at"][i], self.cols["lam_at"][i + 1]
+        return np.array(self.cols["lam"][a:b], float)
+
+    def _item(self, i: int):
+        c = self.cols
+        if not self.full:
+            return PlanHeader(int(self.t[i]), int(self.horizon[i]), c["kind"][i], self.lam(i), float(self.cost[i]),
+                              c["status"][i], int(c["iterations"][i]), c["note"][i])
+        L = int(c["L"][i])
+        a, b = c["inputs_at"][i], c["inputs_at"][i + 1]
+        p, q = c["nominal_at"][i], c["nominal_at"][i + 1]
+        kind = c["kind"][i]
+        return Plan(t=int(self.t[i]), inputs=np.array(c["inputs"][a:b], float).reshape(L, self.m),
+                    nominal=np.array(c["nominal"][p:q], float).reshape(L + 1, self.n),
+                    sample_after=int(self.horizon[i]), kind=kind,
+                    trigger=self.tables if kind == TRIGGER_EVENT else None, lam=self.lam(i),
+                    cost=float(self.cost[i]), status=c["status"][i], iterations=int(c["iterations"][i]),
+                    note=c["note"][i])
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self._item(k) for k in range(*i.indices(len(self)))]
+        if i < 0:
+            i += len(self)
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        return self._item(i)
+
+    def __iter__(self):
+        return (self._item(i) for i in range(len(self)))
+
+    def lam_matrix(self) -> np.ndarray:
+        """λ of every plan as rows, NaN-padded to the longest (shape (plans, v))."""
+        at = np.asarray(self.cols["lam_at"], np.int64)
+        sizes = np.diff(at)
+        v = int(sizes.max()) if sizes.size else 0
+        out = np.full((len(self), v), np.nan)
+        if v and sizes.size:
+            lam = np.asarray(self.cols["lam"], float)
+            rows = np.repeat(np.arange(len(self)), sizes)
+            within = np.arange(lam.size) - np.repeat(at[:-1], sizes)
+            out[rows, within] = lam
+        return out
+
+    @property
+    def statuses(self) -> list[str]:
+        """Each plan's solver status."""
+        return list(self.cols["status"])
+
+    @property
+    def notes(self) -> list[str]:
+        """Each plan's note."""
+        return list(self.cols["note"])
+
+
+class _Plans:
+    """The plans sent on the downlink, packed as they arrive (one row per send)."""
+
+    def __init__(self, full: bool) -> None:
+        self.full = full
+        self.seq, self.answers, self.t, self.horizon, self.L = (array("q") for _ in range(5))
+        self.cost, self.lam, self.inputs, self.nominal = (array("d") for _ in range(4))
+        self.iterations = array("q")
+        self.lam_at, self.inputs_at, self.nominal_at = array("q", [0]), array("q", [0]), array("q", [0])
+        self.kind: list[str] = []
+        self.status: list[str] = []
+        self.note: list[str] = []
+        self._strings: dict[str, str] = {}
+
+    def _s(self, s: Any) -> str:
+        s = str(s)
+        return self._strings.setdefault(s, s)
+
+    def add(self, seq: int, answers: int, body: dict) -> None:
+        inputs = body["inputs"]
+        self.seq.append(seq)
+        self.answers.append(answers)
+        self.t.append(int(body["t"]))
+        self.horizon.append(int(body["sample_after"]))
+        self.L.append(len(inputs))
+        self.cost.append(float(body["cost"]))
+        self.iterations.append(int(body["iterations"]))
+        lam = body["lam"]
+        self.lam.extend(float(v) for v in lam)
+        self.lam_at.append(len(self.lam))
+        if self.full:
+            for row in inputs:
+                self.inputs.extend(row)
+            for row in body["nominal"]:
+                self.nominal.extend(row)
+            self.inputs_at.append(len(self.inputs))
+            self.nominal_at.append(len(self.nominal))
+        self.kind.append(self._s(body["kind"]))
+        self.status.append(self._s(body["status"]))
+        self.note.append(self._s(body["note"]))
+
+    def series(self, rows: np.ndarray, n: int, m: int, tables: Any) -> PlanSeries:
+        """The plans of ``rows`` (indices of sends), checked as :func:`plan_from_wire` checks them."""
+        rows = np.asarray(rows, np.int64)
+
+        def take(a: array) -> np.ndarray:
+            return np.frombuffer(a, np.int64 if a.typecode == "q" else float)[rows] if len(a) else np.zeros(0)
+
+        def flat(values: array, at: array) -> tuple[np.ndarray, np.ndarray]:
+            at = np.frombuffer(at, np.int64)
+            sizes = (at[rows + 1] - at[rows]) if rows.size else np.zeros(0, np.int64)
+            new_at = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+            src = np.frombuffer(values, float) if len(values) else np.zeros(0)
+            idx = np.repeat(at[rows], sizes) + (np.arange(int(new_at[-1])) - np.repeat(new_at[:-1], sizes))
+            return src[idx.astype(np.int64)], new_at
+
+        L, horizon = take(self.L), take(self.horizon)
+        cols = {"t": take(self.t), "horizon": horizon, "cost": take(self.cost), "iterations": take(self.iterations),
+                "L": L, "kind": [self.kind[i] for i in rows], "status": [self.status[i] for i in rows],
+                "note": [self.note[i] for i in rows]}
+        cols["lam"], cols["lam_at"] = flat(self.lam, self.lam_at)
+        if self.full:
+            cols["inputs"], cols["inputs_at"] = flat(self.inputs, self.inputs_at)
+            cols["nominal"], cols["nominal_at"] = flat(self.nominal, self.nominal_at)
+        # what plan_from_wire and Plan check, for every plan at once
+        bad = np.flatnonzero(L < 1) if L.size else []
+        if len(bad):
+            raise MessageError(f"plan message: a plan needs L >= 1 inputs, got {int(L[bad[0]])}")
+        if self.full:
+            bad = np.flatnonzero((np.diff(cols["inputs_at"]) != L * m) | (np.diff(cols["nominal_at"]) != (L + 1) * n))
+            if len(bad):
+                raise MessageError(f"plan message: the plan of step {int(cols['t'][bad[0]])} does not have "
+                                   f"shapes ({int(L[bad[0]])}, {m}) and ({int(L[bad[0]]) + 1}, {n})")
+        bad = np.flatnonzero((horizon < 1) | (horizon > L)) if L.size else []
+        if len(bad):
+            raise MessageError(f"plan message: sample_after must be in 1..{int(L[bad[0]])}, got {int(horizon[bad[0]])}")
+        event = np.array([k == TRIGGER_EVENT for k in cols["kind"]], bool)
+        if event.any():
+            if tables is None:
+                raise MessageError("an event plan arrived but no design message (trigger tables) did: the plant "
+                                   "cannot rebuild its threshold sets")
+            v = np.diff(cols["lam_at"])
+            bad = np.flatnonzero(event & ((v != tables.v) | (horizon - 1 > tables.steps)))
+            if len(bad):
+                raise MessageError(f"plan message: an event plan needs H - 1 = {int(horizon[bad[0]]) - 1} threshold "
+                                   f"sets and {tables.v} weights; its tables have {tables.steps} sets and lam has "
+                                   f"{int(v[bad[0]])}")
+        return PlanSeries(cols, n, m, tables, full=self.full)
+
+
+class _Hops:
+    """One link's sends, deliveries and drop notices, reduced to the fields a summary reads."""
+
+    def __init__(self) -> None:
+        self.tx_seq, self.tx_step, self.tx_nbytes, self.tx_answers = (array("q") for _ in range(4))
+        self.tx_vt = array("d")
+        self.tx_reason: list[str] = []
+        self.rx_seq = array("q")
+        self.rx_vt, self.rx_delay = array("d"), array("d")
+        self.rx_late = bytearray()
+        self.rx_hop = bytearray()  # 1 where the delivery carries a (non-empty) hop
+        self.drop_seq = array("q")
+        self.seen = {"tx": SeqSet(), "rx": SeqSet()}
+
+
+class SeqSet:
+    """A set of sequence numbers: one bit each for 0 <= seq < 2^26, a set for the others."""
+
+    LIMIT = 1 << 26
+
+    def __init__(self) -> None:
+        self.bits = bytearray()
+        self.other: set[int] = set()
+
+    def __contains__(self, seq: int) -> bool:
+        if 0 <= seq < self.LIMIT:
+            i = seq >> 3
+            return i < len(self.bits) and bool(self.bits[i] >> (seq & 7) & 1)
+        return seq in self.other
+
+    def add(self, seq: int) -> None:
+        """Add ``seq``."""
+        if 0 <= seq < self.LIMIT:
+            i = seq >> 3
+            if i >= len(self.bits):
+                self.bits.extend(bytes(max(i + 1 - len(self.bits), len(self.bits))))
+            self.bits[i] |= 1 << (seq & 7)
+        else:
+            self.other.add(seq)
+
+
 class RunMessages:
-    """The messages of one run sorted by role (network/keys.py layout), as recorded.
+    """The messages of one run sorted by role (network/keys.py layout), reduced as they arrive.
 
     The one reading of a recording's messages: :class:`RunData` (analysis, replay, the run's
-    summary) is built from it, and :mod:`recordings.verify` checks it field by field, so it
-    keeps each message as decoded, with its topic and log time (all of them, in memory).
+    summary) is built from it, and :mod:`recordings.verify` extends it with its checks. It
+    reads one message at a time (:meth:`add`) and keeps what a summary needs in compact
+    columns: per-step arrays of the telemetry, a few numbers per link message, the plans
+    packed in flat arrays (or only their scalars), never the decoded messages themselves; so
+    its memory is a few tens of bytes per message, and reading a recording is one pass.
 
     Parameters
     ----------
     messages : iterable of (str, int, dict) or (str, int, dict, int)
         ``(topic, log_time_ns, message)`` in file order; an optional fourth item is the
         payload's size in bytes as recorded.
+    plans : str
+        ``"full"`` (every plan's inputs and prediction: the replay's overlays, ``RunData.plans``
+        as :class:`~controller.plan.Plan`) or ``"headers"`` (only their scalars and λ: what
+        the run's summary reads).
 
     Attributes
     ----------
@@ -241,45 +552,51 @@ class RunMessages:
         The run metadata message and its topic.
     design, design_topic : dict or None, str
         The controller's ``design`` message (the trigger tables of its event plans) and its topic.
-    tx, rx, drops : dict
-        Per link, ``{seq: (topic, log_time_ns, message)}`` of the sends, the shim's deliveries
-        and its drop notices; ``rx_order`` per link the delivered seqs in file order, and
-        ``tx_size`` the recorded payload size of the sends.
-    telemetry, telemetry_topic : dict, str
-        The plant's telemetry batches by first step ``t0``, and their topic.
+    telemetry : TelemetryJoin
+        The plant's telemetry batches joined from step 0; ``telemetry_topic`` their topic.
+    hops : dict
+        Per link, the sends, deliveries and drop notices, reduced.
     diags, events, reports
-        ``<node>/diag`` and ``<node>/event`` messages, and ``{node: (topic, data)}`` of the
-        nodes' final reports.
-    log_times, duplicates
-        ``{topic: [log_time_ns, ...]}`` of every message; ``(topic, seq, log_time_ns)`` of each
-        send or delivery whose seq was already recorded (the last one is kept).
+        Solve times by downlink seq (from the controller's ``diag`` messages), ``<node>/event``
+        messages, and ``{node: (topic, data)}`` of the nodes' final reports.
+    channels, duplicates
+        ``{topic: [count, last log time, first backwards step or None]}``; ``(topic, seq,
+        log_time_ns)`` of each send or delivery whose seq was already recorded (the last one
+        is kept).
     foreign, problems
         Messages outside ``ncs/<run>/`` (ignored); messages not readable at all. Messages of
         no known role are ignored.
     """
 
-    def __init__(self, messages: Iterable[tuple] = ()) -> None:
+    def __init__(self, messages: Iterable[tuple] = (), plans: str = "full") -> None:
+        if plans not in ("full", "headers"):
+            raise ValueError(f"plans must be 'full' or 'headers', got {plans!r}")
         self.runs: list[str] = []
         self.meta: dict | None = None
         self.meta_topic = ""
         self.design: dict | None = None
         self.design_topic = ""
-        self.tx: dict[str, dict[int, tuple[str, int, dict]]] = {link: {} for link in LINKS}
-        self.rx: dict[str, dict[int, tuple[str, int, dict]]] = {link: {} for link in LINKS}
-        self.drops: dict[str, dict[int, tuple[str, int, dict]]] = {link: {} for link in LINKS}
-        self.rx_order: dict[str, list[int]] = {link: [] for link in LINKS}
-        self.tx_size: dict[str, dict[int, int]] = {link: {} for link in LINKS}
-        self.telemetry: dict[int, dict] = {}
+        self.telemetry = TelemetryJoin()
         self.telemetry_topic = ""
-        self.diags: list[dict] = []
+        self.hops: dict[str, _Hops] = {link: _Hops() for link in LINKS}
+        self.plans = _Plans(full=plans == "full")
+        self.solve_seq, self.solve_s = array("q"), array("d")
         self.events: list[dict] = []
         self.reports: dict[str, tuple[str, dict]] = {}
-        self.log_times: dict[str, list[int]] = {}
+        self.channels: dict[str, list] = {}
         self.duplicates: list[tuple[str, int, int]] = []
         self.foreign = 0
+        self.count = 0
         self.problems: list[str] = []
+        self._reasons: dict[str, str] = {}
+        self.feed(messages)
+
+    def feed(self, messages: Iterable[tuple]) -> "RunMessages":
+        """:meth:`add` every item of ``messages``; returns self."""
+        add = self.add
         for item in messages:
-            self.add(*item)
+            add(*item)
+        return self
 
     def add(self, topic: str, log_time_ns: int, msg: Any, nbytes: int | None = None) -> None:
         """Sort one message in.
@@ -293,7 +610,15 @@ class RunMessages:
         nbytes : int, optional
         """
         log_ns = int(log_time_ns)
-        self.log_times.setdefault(topic, []).append(log_ns)
+        self.count += 1
+        ch = self.channels.get(topic)
+        if ch is None:
+            self.channels[topic] = [1, log_ns, None]
+        else:
+            if log_ns < ch[1] and ch[2] is None:
+                ch[2] = (ch[0], ch[1], log_ns)
+            ch[0] += 1
+            ch[1] = log_ns
         try:
             run, rest = topic_parts(topic)
         except ValueError:
@@ -307,30 +632,170 @@ class RunMessages:
         kind = msg.get("type")
         head = rest[0]
         if kind == "meta" or rest == ["meta"]:
-            self.meta, self.meta_topic = msg, topic
+            self.on_meta(topic, msg)
         elif kind == "design":
-            self.design, self.design_topic = msg, topic
+            self.on_design(topic, msg)
         elif kind == "telemetry":
-            self.telemetry[int(msg["t0"])] = msg
             self.telemetry_topic = topic
+            self.on_telemetry(topic, log_ns, msg)
         elif head in ("tx", "rx") and len(rest) > 1 and rest[1] in LINKS and "seq" in msg:
             link, seq = rest[1], int(msg["seq"])
-            table = self.tx if head == "tx" else self.rx
-            if seq in table[link]:
+            seen = self.hops[link].seen[head]
+            if seq in seen:
                 self.duplicates.append((topic, seq, log_ns))
-            table[link][seq] = (topic, log_ns, msg)
-            if head == "rx":
-                self.rx_order[link].append(seq)
-            elif nbytes is not None:
-                self.tx_size[link][seq] = int(nbytes)
+            seen.add(seq)
+            if head == "tx":
+                self.on_send(link, seq, topic, log_ns, msg, int(nbytes) if nbytes is not None else wire_size(msg))
+            else:
+                self.on_delivery(link, seq, topic, log_ns, msg)
         elif kind == "drop" and msg.get("link") in LINKS:
-            self.drops[msg["link"]][int(msg["seq"])] = (topic, log_ns, msg)
+            self.on_drop(msg["link"], int(msg["seq"]), topic, log_ns, msg)
         elif kind == "diag":
-            self.diags.append(msg)
+            self.on_diag(msg)
         elif kind == "event":
             self.events.append(msg)
         elif kind == "report":
             self.reports[str(msg.get("node", head))] = (topic, msg.get("data", {}))
+
+    # -- the roles (a subclass, recordings.verify's, checks them as they arrive) ------------------
+    def on_meta(self, topic: str, msg: dict) -> None:
+        """The run metadata."""
+        self.meta, self.meta_topic = msg, topic
+        scn = msg.get("scenario")
+        if isinstance(scn, dict):
+            try:
+                self.telemetry.reserve(int(msg.get("steps", scn.get("steps", 0))))
+            except (TypeError, ValueError):
+                pass
+
+    def on_design(self, topic: str, msg: dict) -> None:
+        """The controller's trigger tables."""
+        self.design, self.design_topic = msg, topic
+
+    def on_telemetry(self, topic: str, log_ns: int, msg: dict) -> None:
+        """One telemetry batch."""
+        self.telemetry.add(msg)
+
+    def on_send(self, link: str, seq: int, topic: str, log_ns: int, msg: dict, nbytes: int) -> None:
+        """A message sent on ``link`` (a measurement or a plan), as its sender published it."""
+        h = self.hops[link]
+        h.tx_seq.append(seq)
+        h.tx_step.append(int(msg["t"]) if link == "uplink" else int(msg["plan"]["t"]))
+        h.tx_vt.append(float(msg["vt"]))
+        h.tx_nbytes.append(nbytes)
+        h.tx_answers.append(int(msg.get("answers", -1)))
+        reason = msg.get("reason", "")
+        h.tx_reason.append(self._reasons.setdefault(reason, reason) if isinstance(reason, str) else reason)
+        if link == "downlink":
+            self.plans.add(seq, int(msg["answers"]), msg["plan"])
+
+    def on_delivery(self, link: str, seq: int, topic: str, log_ns: int, msg: dict) -> None:
+        """The shim's delivery of a message (its copy with the ``hop``)."""
+        hop = msg["hop"]
+        h = self.hops[link]
+        h.rx_seq.append(seq)
+        h.rx_hop.append(1 if hop else 0)
+        h.rx_vt.append(float(hop["vt_delivered"]) if hop else math.nan)
+        h.rx_delay.append(float(hop["delay_ms"]) if hop else math.nan)
+        h.rx_late.append(1 if hop and hop["late"] else 0)
+
+    def on_drop(self, link: str, seq: int, topic: str, log_ns: int, msg: dict) -> None:
+        """The shim's notice that it dropped a message."""
+        self.hops[link].drop_seq.append(seq)
+
+    def on_diag(self, msg: dict) -> None:
+        """A node's diagnostics: the controller's solve time of each plan is kept."""
+        data = msg.get("data", {})
+        if msg.get("node", "controller") == "controller" and isinstance(data, dict) \
+                and {"solve_time_s", "seq"} <= set(data):
+            self.solve_seq.append(int(data["seq"]))
+            self.solve_s.append(float(data["solve_time_s"]))
+
+
+class TelemetryJoin:
+    """The plant's telemetry batches ``[t0, t1)`` joined from step 0 as they arrive.
+
+    Batches are written into preallocated arrays; one that arrives before its predecessor
+    waits (a sound recording has them in order, so nothing waits). :meth:`result` is the
+    :class:`Telemetry` of the intact prefix.
+    """
+
+    def __init__(self) -> None:
+        self.T = 0
+        self.n = self.m = None
+        self.x = self.u = self.w = None
+        self.plan_t = None
+        self.trigger: list = []
+        self.source: list = []
+        self.x_next = None
+        self.waiting: dict[int, dict] = {}
+        self._capacity = 0
+        self._reserve = 0
+        self._strings: dict[Any, Any] = {}
+
+    def reserve(self, steps: int) -> None:
+        """Expect ``steps`` steps (the arrays are sized once)."""
+        self._reserve = max(self._reserve, int(steps))
+
+    def _grow(self, need: int) -> None:
+        cap = max(need, self._reserve, 2 * self._capacity, 64)
+        for name, width, dtype in (("x", self.n, float), ("u", self.m, float), ("w", self.n, float),
+                                   ("plan_t", None, np.int64)):
+            old = getattr(self, name)
+            new = np.empty((cap,) if width is None else (cap, width), dtype)
+            if old is not None:
+                new[: self.T] = old[: self.T]
+            setattr(self, name, new)
+        self._capacity = cap
+
+    def add(self, b: dict) -> None:
+        """One telemetry batch (any order; duplicates of a joined batch are ignored)."""
+        t0 = int(b["t0"])
+        if t0 != self.T:
+            if t0 > self.T:
+                self.waiting[t0] = b
+            return
+        self._join(b)
+        while self.T in self.waiting:
+            self._join(self.waiting.pop(self.T))
+
+    def _join(self, b: dict) -> None:
+        t1 = int(b["t1"])
+        k = t1 - self.T
+        if self.n is None:
+            self.n = len(b["x_next"]) if b.get("x_next") is not None else (len(b["x"][0]) if b["x"] else 0)
+            self.m = len(b["u"][0]) if b["u"] else 0
+        if t1 > self._capacity:
+            self._grow(t1)
+        s = slice(self.T, t1)
+        self.x[s] = np.asarray(b["x"], float).reshape(k, self.n)
+        self.u[s] = np.asarray(b["u"], float).reshape(k, self.m)
+        self.w[s] = np.asarray(b["w"], float).reshape(k, self.n)
+        self.plan_t[s] = np.asarray(b["plan_t"], np.int64).reshape(k)
+        strings = self._strings
+        trig, src = b["trigger"], b["source"]
+        if len(trig) != k or len(src) != k:
+            raise ValueError(f"telemetry batch [{self.T}, {t1}) holds {len(trig)} triggers and {len(src)} sources")
+        self.trigger.extend(strings.setdefault(r, r) for r in trig)
+        self.source.extend(strings.setdefault(r, r) for r in src)
+        self.x_next = np.asarray(b["x_next"], float)
+        self.T = t1
+
+    def result(self, n: int, m: int) -> "Telemetry":
+        """The intact prefix as a :class:`Telemetry` (``n``, ``m``: the scenario's dimensions)."""
+        T = self.T
+        if T and (self.n, self.m) != (n, m):
+            raise ValueError(f"telemetry of dimensions n={self.n}, m={self.m}; the scenario has n={n}, m={m}")
+        x = self.x[:T].reshape(T, n) if T else np.zeros((0, n))
+        if self.x_next is not None:
+            x = np.vstack([x, self.x_next.reshape(1, n)])
+        else:
+            x = x.copy()
+        return Telemetry(x=x, u=(self.u[:T] if T else np.zeros((0, m))).reshape(T, m).copy(),
+                         w=(self.w[:T] if T else np.zeros((0, n))).reshape(T, n).copy(),
+                         trigger=list(self.trigger[:T]), source=list(self.source[:T]),
+                         plan_t=(self.plan_t[:T].tolist() if T else []),
+                         ignored=sum(1 for t0 in self.waiting if t0 > T))
 
 
 @dataclass
@@ -362,13 +827,13 @@ class Telemetry:
         return int(self.u.shape[0])
 
 
-def telemetry_from_batches(batches: dict[int, dict], n: int, m: int) -> Telemetry:
+def telemetry_from_batches(batches: dict[int, dict] | Iterable[dict], n: int, m: int) -> Telemetry:
     """The plant's telemetry batches ``[t0, t1)`` joined from step 0 to the first gap.
 
     Parameters
     ----------
-    batches : dict
-        ``{t0: telemetry message}``.
+    batches : dict or iterable
+        ``{t0: telemetry message}``, or the messages themselves in any order.
     n, m : int
         State and input dimensions (the shapes of empty arrays).
 
@@ -376,46 +841,74 @@ def telemetry_from_batches(batches: dict[int, dict], n: int, m: int) -> Telemetr
     -------
     Telemetry
     """
-    xs, us, ws, trig, src, plan_t = [], [], [], [], [], []
-    T, x_next = 0, None
-    while T in batches:
-        b = batches[T]
-        xs.extend(b["x"]); us.extend(b["u"]); ws.extend(b["w"])
-        trig.extend(b["trigger"]); src.extend(b["source"]); plan_t.extend(b["plan_t"])
-        x_next = b["x_next"]
-        T = int(b["t1"])
-    x = np.array(xs, float).reshape(T, n)
-    if x_next is not None:
-        x = np.vstack([x, np.asarray(x_next, float).reshape(1, n)])
-    return Telemetry(x=x, u=np.array(us, float).reshape(T, m), w=np.array(ws, float).reshape(T, n),
-                     trigger=trig, source=src, plan_t=plan_t, ignored=sum(1 for t0 in batches if t0 > T))
+    join = TelemetryJoin()
+    for b in (batches.values() if isinstance(batches, dict) else batches):
+        join.add(b)
+    if join.n is None:
+        join.n, join.m = n, m
+    return join.result(n, m)
 
 
-def _links(rm: RunMessages, dt: float, problems: list[str]) -> dict[str, list[LinkMessage]]:
-    out: dict[str, list[LinkMessage]] = {}
+def _last_rows(seq: np.ndarray) -> np.ndarray:
+    """Row indices of the last occurrence of each distinct ``seq``, in ascending seq order."""
+    if seq.size == 0:
+        return np.zeros(0, np.int64)
+    rev = seq[::-1]
+    _u, first_in_rev = np.unique(rev, return_index=True)
+    return (seq.size - 1 - first_in_rev).astype(np.int64)
+
+
+def _np(a: array, dtype=None) -> np.ndarray:
+    if isinstance(a, np.ndarray):
+        return a
+    if len(a) == 0:
+        return np.zeros(0, dtype or (np.int64 if a.typecode == "q" else float))
+    return np.frombuffer(a, np.int64 if a.typecode == "q" else float)
+
+
+def _links(rm: RunMessages, dt: float, problems: list[str]) -> dict[str, LinkTable]:
+    out: dict[str, LinkTable] = {}
     for link in LINKS:
-        msgs = []
-        for seq in sorted(rm.tx[link]):
-            tx = rm.tx[link][seq][2]
-            hop = rm.rx[link][seq][2]["hop"] if seq in rm.rx[link] else None
-            status = STATUS_DELIVERED if hop else STATUS_DROPPED if seq in rm.drops[link] else STATUS_UNKNOWN
-            msgs.append(LinkMessage(
-                link, seq, int(tx["t"]) if link == "uplink" else int(tx["plan"]["t"]), float(tx["vt"]) * dt,
-                float(hop["vt_delivered"]) * dt if hop else None, status,
-                rm.tx_size[link][seq] if seq in rm.tx_size[link] else wire_size(tx),
-                float(hop["delay_ms"]) if hop else None, bool(hop and hop["late"]),
-                int(tx.get("answers", -1)), tx.get("reason", "")))
-        unknown = sum(1 for msg in msgs if msg.status == STATUS_UNKNOWN)
+        h = rm.hops[link]
+        tx_seq = _np(h.tx_seq)
+        rows = _last_rows(tx_seq)
+        seq = tx_seq[rows]
+        rx_seq = _np(h.rx_seq)
+        rx_rows = _last_rows(rx_seq)
+        rx_u = rx_seq[rx_rows]
+        pos = np.searchsorted(rx_u, seq)
+        pos_c = np.minimum(pos, max(rx_u.size - 1, 0))
+        has_rx = (pos < rx_u.size) & (rx_u[pos_c] == seq) if rx_u.size else np.zeros(seq.size, bool)
+        rx_row = rx_rows[pos_c] if rx_u.size else np.zeros(seq.size, np.int64)
+        hop_ok = np.frombuffer(bytes(h.rx_hop), np.uint8).astype(bool) if len(h.rx_hop) else np.zeros(0, bool)
+        delivered = has_rx & (hop_ok[rx_row] if rx_u.size else False)
+        drop_u = np.unique(_np(h.drop_seq))
+        dropped = np.isin(seq, drop_u)
+        status = np.where(delivered, 0, np.where(dropped, 1, 2)).astype(np.int8)
+        nan = np.full(seq.size, np.nan)
+        rx_vt, rx_delay = _np(h.rx_vt), _np(h.rx_delay)
+        late = np.frombuffer(bytes(h.rx_late), np.uint8).astype(bool) if len(h.rx_late) else np.zeros(0, bool)
+        cols = {
+            "seq": seq, "step": _np(h.tx_step)[rows], "sent_s": _np(h.tx_vt)[rows] * dt,
+            "delivered_s": np.where(delivered, rx_vt[rx_row] * dt if rx_u.size else nan, nan),
+            "status": status, "nbytes": _np(h.tx_nbytes)[rows],
+            "delay_ms": np.where(delivered, rx_delay[rx_row] if rx_u.size else nan, nan),
+            "late": delivered & (late[rx_row] if rx_u.size else False),
+            "answers": _np(h.tx_answers)[rows], "reason": [h.tx_reason[i] for i in rows],
+        }
+        table = LinkTable(link, cols)
+        unknown = int(np.count_nonzero(status == 2))
         if unknown:
             problems.append(f"{link}: {unknown} message(s) sent with neither delivery nor drop recorded")
-        orphans = (set(rm.rx[link]) | set(rm.drops[link])) - set(rm.tx[link])
-        if orphans:
-            problems.append(f"{link}: {len(orphans)} delivery/drop record(s) for messages never recorded as sent")
-        out[link] = msgs
+        orphans = np.setdiff1d(np.union1d(rx_u, drop_u), seq)
+        if orphans.size:
+            problems.append(f"{link}: {orphans.size} delivery/drop record(s) for messages never recorded as sent")
+        out[link] = table
     return out
 
 
-def run_data_from_messages(messages: Iterable[tuple] | RunMessages, *, label: str | None = None) -> RunData:
+def run_data_from_messages(messages: Iterable[tuple] | RunMessages, *, label: str | None = None,
+                           plans: str = "full") -> RunData:
     """Build a :class:`RunData` from a recording's ``(topic, log_time_ns, message)`` stream.
 
     Parameters
@@ -423,9 +916,13 @@ def run_data_from_messages(messages: Iterable[tuple] | RunMessages, *, label: st
     messages : iterable of (str, int, dict) or (str, int, dict, int), or RunMessages
         Decoded messages in any order (everything is keyed by step and sequence number); an
         optional fourth item is the payload's size in bytes as recorded (otherwise the size
-        of its compact JSON is computed, which is what the shim counts).
+        of its compact JSON is computed, which is what the shim counts). Read once, one
+        message at a time (:class:`RunMessages`).
     label : str, optional
         Defaults to the run id in the topics.
+    plans : str
+        ``"full"``: ``RunData.plans`` holds every plan; ``"headers"``: only their scalars and λ
+        (:class:`PlanHeader`; what the run's summary reads).
 
     Returns
     -------
@@ -437,7 +934,7 @@ def run_data_from_messages(messages: Iterable[tuple] | RunMessages, *, label: st
     ValueError
         When the stream holds no run metadata, or messages of more than one run.
     """
-    rm = messages if isinstance(messages, RunMessages) else RunMessages(messages)
+    rm = messages if isinstance(messages, RunMessages) else RunMessages(messages, plans=plans)
     if len(rm.runs) > 1:
         raise ValueError(f"the recording mixes runs {rm.runs[0]!r} and {rm.runs[1]!r}; analyse one run at a time")
     problems = list(rm.problems)
@@ -450,7 +947,7 @@ def run_data_from_messages(messages: Iterable[tuple] | RunMessages, *, label: st
     dt = float(scenario.get("sampling_period_s", 0.01))
     n, m = len(scenario["A"]), len(scenario["B"][0])
     expected = int(rm.meta.get("steps", scenario.get("steps", 0)))
-    tel = telemetry_from_batches(rm.telemetry, n, m)
+    tel = rm.telemetry.result(n, m)
     T = tel.steps
     if expected and T == 0:
         problems.append(f"no plant telemetry is intact (0 of {expected} steps): the recording is "
@@ -462,48 +959,52 @@ def run_data_from_messages(messages: Iterable[tuple] | RunMessages, *, label: st
     if tel.ignored:
         problems.append(f"{tel.ignored} telemetry batch(es) after the first gap (step {T}) were ignored")
     links = _links(rm, dt, problems)
+    up, down = links["uplink"], links["downlink"]
     # A trigger instant is one measurement delivered to the controller (each one a solve)
     # and the plan it sends back (SPEC, "What every run reports"): instants are the delivered
     # measurements in sequence order, and plans are all plans sent, in sequence order.
-    delivered = [msg for msg in links["uplink"] if msg.status == STATUS_DELIVERED and 0 <= msg.step < T]
+    delivered = np.flatnonzero((up.status == 0) & (up.step >= 0) & (up.step < T))
     # solve time (s) by the downlink seq of the plan it produced (the controller's diagnostics)
-    solve_times = {int(d["data"]["seq"]): float(d["data"]["solve_time_s"]) for d in rm.diags
-                   if d.get("node", "controller") == "controller" and {"solve_time_s", "seq"} <= set(d.get("data", {}))}
-    sent_plans = {seq: item[2] for seq, item in rm.tx["downlink"].items()}
+    solve_seq = _np(rm.solve_seq)
+    srows = _last_rows(solve_seq)
+    solve_u, solve_v = solve_seq[srows], _np(rm.solve_s)[srows]
     # A plan belongs to the run when the measurement it answers does: with the delay-aware
     # loop (network.compensate_steps) a plan starts after its measurement, possibly at T.
-    measured_at = {msg.seq: msg.step for msg in links["uplink"]}
-
-    def answered_step(tx: dict) -> int:
-        return measured_at.get(int(tx["answers"]), int(tx["plan"]["t"]))
-
+    prow = _last_rows(_np(rm.plans.seq))  # the downlink sends, in seq order (the last of a seq kept)
+    p_seq = _np(rm.plans.seq)[prow]
+    p_answers = _np(rm.plans.answers)[prow]
+    p_t = _np(rm.plans.t)[prow]
+    at = np.searchsorted(up.seq, p_answers)
+    at_c = np.minimum(at, max(up.seq.size - 1, 0))
+    known = (at < up.seq.size) & (up.seq[at_c] == p_answers) if up.seq.size else np.zeros(p_seq.size, bool)
+    answered_step = np.where(known, up.step[at_c] if up.seq.size else 0, p_t)
+    keep = answered_step < T
     try:
         tables = None if rm.design is None else tables_from_design(rm.design, n)
     except MessageError as exc:
         raise ValueError(f"the recording's design message does not load: {exc}") from None
-    plans, st = [], []
-    for seq in sorted(sent_plans):
-        tx = sent_plans[seq]
-        if answered_step(tx) >= T:
-            continue
-        if tx["plan"]["kind"] == TRIGGER_EVENT and tables is None:
-            raise ValueError("the recording holds event plans but no design message (ncs/<run>/controller/design, "
-                             "the trigger tables their sets are rebuilt from): re-record it with this ncs")
-        plans.append(plan_from_wire(tx["plan"], n, m, tables))
-        st.append(solve_times.get(seq, math.nan))
-    beyond = sum(1 for msg in links["uplink"] if msg.step >= T) + \
-        sum(1 for tx in sent_plans.values() if answered_step(tx) >= T)
+    kinds = [rm.plans.kind[i] for i in prow[keep]]
+    if tables is None and TRIGGER_EVENT in kinds:
+        raise ValueError("the recording holds event plans but no design message (ncs/<run>/controller/design, "
+                         "the trigger tables their sets are rebuilt from): re-record it with this ncs")
+    plans = rm.plans.series(prow[keep], n, m, tables)
+    kept_seq = p_seq[keep]
+    sp = np.searchsorted(solve_u, kept_seq)
+    sp_c = np.minimum(sp, max(solve_u.size - 1, 0))
+    has_st = (sp < solve_u.size) & (solve_u[sp_c] == kept_seq) if solve_u.size else np.zeros(kept_seq.size, bool)
+    st = np.where(has_st, solve_v[sp_c] if solve_u.size else math.nan, math.nan)
+    beyond = int(np.count_nonzero(up.step >= T)) + int(np.count_nonzero(~keep))
     if beyond:
         problems.append(f"{beyond} measurement(s) and plan(s) after the intact prefix were left out")
-    answered = {int(tx["answers"]) for tx in sent_plans.values()}
-    unanswered = [msg.seq for msg in delivered if msg.seq not in answered]
-    if unanswered:
-        problems.append(f"{len(unanswered)} delivered measurement(s) have no plan in the recording "
-                        f"(first: uplink seq {unanswered[0]})")
-    if plans and all(math.isnan(s) for s in st):
+    answered = np.unique(_np(down.answers)) if len(down) else np.zeros(0, np.int64)
+    unanswered = up.seq[delivered][~np.isin(up.seq[delivered], answered)]
+    if unanswered.size:
+        problems.append(f"{unanswered.size} delivered measurement(s) have no plan in the recording "
+                        f"(first: uplink seq {int(unanswered[0])})")
+    if len(plans) and np.all(np.isnan(st)):
         problems.append("no solve times in the recording (controller diagnostics missing)")
-    elif any(math.isnan(s) for s in st):
-        problems.append(f"solve times missing for {sum(1 for s in st if math.isnan(s))} plan(s)")
+    elif np.any(np.isnan(st)):
+        problems.append(f"solve times missing for {int(np.count_nonzero(np.isnan(st)))} plan(s)")
     if rm.foreign:
         problems.append(f"{rm.foreign} message(s) on topics outside ncs/<run>/ were ignored")
     run = rm.runs[0] if rm.runs else str(rm.meta.get("run_id", "run"))
@@ -513,8 +1014,8 @@ def run_data_from_messages(messages: Iterable[tuple] | RunMessages, *, label: st
     meta["source"] = "mcap"
     return RunData(
         label=label or run, metadata=meta, scenario=scenario, t=np.arange(T), x=tel.x, u=tel.u, w=tel.w,
-        trigger_times=[msg.step for msg in delivered], trigger_reasons=[msg.reason for msg in delivered],
-        plans=plans, solve_times_s=st, uplink=links["uplink"], downlink=links["downlink"],
+        trigger_times=up.step[delivered].tolist(), trigger_reasons=[up.reason[i] for i in delivered],
+        plans=plans, solve_times_s=st.tolist(), uplink=up, downlink=down,
         fallback_steps=[k for k, s in enumerate(tel.source) if s == "fallback"], events=rm.events,
         reports={node: data for node, (_topic, data) in rm.reports.items()}, problems=problems)
 

@@ -1,128 +1,144 @@
-"""Replay time of recordings of 10^3, 10^4 and 10^5 steps: write, read, analyse, export.
+"""Reading recordings of 10^3, 10^4 and 10^5 steps: ``ncs analyze``, ``ncs replay``, ``ncs verify``.
 
-``ncs bench replay [--steps 1000 10000 100000] [--base 1000] [--json]``. Printed, not a
-timed test.
+``ncs bench replay [--steps 1000 10000 100000] [--scenario ch2-event] [--json]``. Printed, not
+a timed test (issue 11, item 4: analyze and replay <= 5 s each at 10^5 steps, verify <= 2x
+``ncs simulate`` of the same steps, all with bounded memory).
 
-A run of the thesis' event-triggered controller (``ch2-event``, seed 0) is simulated once for
-``--base`` steps and tiled to each length (plans and trigger instants shifted), so every length
-has the same trigger density as a real run without paying for 10^5 solves. For each length it
-times, separately: writing the MCAP recording (the recorder's writer), reading it back into
-:class:`~recordings.run_data.RunData`, the analysis, and the Rerun export (with the default
-cap on drawn threshold polytopes, and without the phase-plane overlays).
+For each length the scenario is simulated once in this process (seed 0) and the messages a
+run over a perfect network records (:func:`recordings.run_data.messages_from_trajectory`) are
+written through the recorder's writer (:class:`recordings.mcap_io.RecordingWriter`, with the
+run metadata and format version the recorder writes), so a 10^5-step recording costs no
+co-simulated run. Then the four commands run one after another, each in its own fresh process
+as a user runs them (start-up and imports included):
+
+* ``ncs simulate SCENARIO --steps T --json`` (the baseline, measured in the same run);
+* ``ncs analyze REC.mcap --json``;
+* ``ncs replay REC.mcap --rrd OUT.rrd`` (plan overlays capped as by default);
+* ``ncs verify REC.mcap`` (which must say OK: the recording is the simulation's).
+
+Each is timed on the wall clock (in a small wrapper process) and its peak resident memory
+is the kernel's (``ru_maxrss`` of the wrapper's one child).
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
-
-import numpy as np
-
-if TYPE_CHECKING:
-    from plant.simulation import Trajectory
 
 
-def tiled(traj: Trajectory, steps: int) -> Trajectory:
-    """``traj`` repeated (shifted in time) up to ``steps`` steps."""
-    from plant.simulation import Trajectory
+def write_recording(scenario: str, steps: int, path: Path, seed: int = 0) -> dict:
+    """Simulate ``scenario`` for ``steps`` steps and write what a perfect-network run records.
 
-    T = traj.u.shape[0]
-    reps = -(-steps // T)
-    x = np.vstack([traj.x[:T]] * reps + [traj.x[T:T + 1]])[: steps + 1]
-    u = np.vstack([traj.u] * reps)[:steps]
-    w = np.vstack([traj.w] * reps)[:steps]
-    out = Trajectory(x=x, u=u, w=w)
-    for r in range(reps):
-        for t, reason, plan, st in zip(traj.trigger_times, traj.trigger_reasons, traj.plans, traj.solve_times_s):
-            k = t + r * T
-            if k < steps:
-                out.trigger_times.append(k)
-                out.trigger_reasons.append(reason)
-                out.plans.append(dataclasses.replace(plan, t=k))
-                out.solve_times_s.append(st)
-    return out
+    Parameters
+    ----------
+    scenario : str
+        A built-in scenario name.
+    steps : int
+    path : Path
+        The ``.mcap`` file to write.
+    seed : int
 
+    Returns
+    -------
+    dict
+        ``triggers``, ``messages``, ``simulate_inproc_s`` (this process's simulation),
+        ``write_s``, ``mcap_MB``.
+    """
+    import dataclasses
 
-def _write_mcap(messages, path: Path) -> None:
-    """Write through the recorder's MCAP writer, as ``ncs run`` does."""
-    from network.messages import encode
+    from controller.scenario import builtin
+    from network.design_cache import cached_controller
+    from network.messages import FORMAT_VERSION, encode
+    from plant.simulation import simulate
     from recordings.mcap_io import RecordingWriter
+    from recordings.run_data import messages_from_trajectory
 
-    w = RecordingWriter(path, {"run_id": messages[0][2].get("run_id", "bench")})
-    for topic, ts, msg in messages:
+    scn = dataclasses.replace(builtin(scenario), steps=steps)
+    ctrl = cached_controller(scn)
+    t = time.perf_counter()
+    traj = simulate(scn, seed=seed, controller=ctrl)
+    sim_s = time.perf_counter() - t
+    t = time.perf_counter()
+    msgs = messages_from_trajectory(scn, traj, seed, run_id=f"bench{steps}")
+    meta = {k: v for k, v in msgs[0][2].items() if k != "type"}
+    w = RecordingWriter(path, {**meta, "format_version": FORMAT_VERSION})
+    for topic, ts, msg in msgs:
         w.add(topic, msg["type"], encode(msg), ts)
     w.close()
+    return {"triggers": len(traj.trigger_times), "messages": len(msgs), "simulate_inproc_s": sim_s,
+            "write_s": time.perf_counter() - t, "mcap_MB": path.stat().st_size / 1e6}
 
 
-def _read_mcap(path: Path) -> list[tuple]:
-    from recordings.mcap_io import read_recording
+# Runs one command and prints its wall time and its peak RSS. The peak is read in this small
+# wrapper, not in the benchmark: Linux carries a process's high-water RSS over fork and exec
+# (the child of a 2 GB parent reports at least 2 GB), so the command's parent must be small.
+_WRAPPER = """
+import os, resource, subprocess, sys, time
+t = time.perf_counter()
+rc = subprocess.call(sys.argv[1:], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+wall = time.perf_counter() - t
+print(wall, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024, rc)
+"""
 
-    return [(m.topic, m.log_time_ns, m.data, len(m.raw)) for m in read_recording(path).messages]
+
+def timed_command(argv: list[str]) -> dict:
+    """Run ``python -m network.cli ARGV`` in a fresh process: wall time, peak RSS, exit status.
+
+    Returns
+    -------
+    dict
+        ``s`` (wall seconds), ``MB`` (the command's peak resident set, MB), ``rc``.
+    """
+    cmd = [sys.executable, "-c", _WRAPPER, sys.executable, "-m", "network.cli", *argv]
+    out = subprocess.run(cmd, stdout=subprocess.PIPE, check=True).stdout.decode().split()
+    return {"s": float(out[0]), "MB": float(out[1]), "rc": int(out[2])}
 
 
-def bench(steps_list: list[int], base: int, echo: bool = True) -> list[dict]:
-    """Time each stage of the replay for recordings of each length in ``steps_list``.
+def bench(steps_list: list[int], scenario: str = "ch2-event", echo: bool = True) -> list[dict]:
+    """Time ``simulate``, ``analyze``, ``replay`` and ``verify`` at each length in ``steps_list``.
 
     Parameters
     ----------
     steps_list : list of int
         Lengths (steps) of the recordings.
-    base : int
-        Steps actually simulated, then tiled to each length.
+    scenario : str
+        The built-in scenario simulated and recorded.
     echo : bool
-        Print progress and one line per length.
+        Print one line per length.
 
     Returns
     -------
     list of dict
-        One row per length: sizes and the seconds of each stage.
+        One row per length: the recording's size, and per command its seconds (``*_s``),
+        peak RSS (``*_MB``) and exit status (``*_rc``); ``verify_over_simulate``.
     """
-    from controller.scenario import builtin
-    from plant.simulation import simulate
-    from recordings.analysis import analyze
-    from recordings.replay_rerun import MAX_PLAN_OVERLAYS, export_rrd
-    from recordings.run_data import messages_from_trajectory, run_data_from_messages
-
-    scn = builtin("ch2-event")
-    t0 = time.perf_counter()
-    traj = simulate(scn, seed=0, steps=base)
-    if echo:
-        print(f"simulated ch2-event for {base} steps in {time.perf_counter() - t0:.1f} s "
-              f"({len(traj.trigger_times)} triggers); tiling to each length")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for steps in steps_list:
-            tr = tiled(traj, steps)
-            msgs = messages_from_trajectory(scn, tr, 0, run_id=f"bench{steps}")
-            row = {"steps": steps, "triggers": len(tr.trigger_times), "messages": len(msgs)}
             mcap = Path(tmp) / f"bench{steps}.mcap"
-            t = time.perf_counter()
-            _write_mcap(msgs, mcap)
-            row["write_mcap_s"] = time.perf_counter() - t
-            row["mcap_MB"] = mcap.stat().st_size / 1e6
-            t = time.perf_counter()
-            msgs = _read_mcap(mcap)
-            row["read_mcap_s"] = time.perf_counter() - t
-            t = time.perf_counter()
-            run = run_data_from_messages(msgs)
-            row["build_s"] = time.perf_counter() - t
-            t = time.perf_counter()
-            analyze(run)
-            row["analyze_s"] = time.perf_counter() - t
-            rep = export_rrd(run, Path(tmp) / f"bench{steps}.rrd", max_plan_overlays=MAX_PLAN_OVERLAYS)
-            row["export_rrd_s"] = rep.seconds
-            row["rrd_MB"] = (Path(tmp) / f"bench{steps}.rrd").stat().st_size / 1e6
-            rep = export_rrd(run, Path(tmp) / f"bench{steps}-plain.rrd", max_plan_overlays=0)
-            row["export_rrd_no_overlays_s"] = rep.seconds
+            row: dict = {"steps": steps, **write_recording(scenario, steps, mcap)}
+            commands = {
+                "simulate": ["simulate", scenario, "--steps", str(steps), "--seed", "0", "--json"],
+                "analyze": ["analyze", str(mcap), "--json"],
+                "replay": ["replay", str(mcap), "--rrd", str(Path(tmp) / f"bench{steps}.rrd")],
+                "verify": ["verify", str(mcap)],
+            }
+            for name, argv in commands.items():
+                r = timed_command(argv)
+                row[f"{name}_s"], row[f"{name}_MB"], row[f"{name}_rc"] = r["s"], r["MB"], r["rc"]
+            row["verify_over_simulate"] = row["verify_s"] / row["simulate_s"]
             rows.append(row)
             if echo:
-                print("  " + ", ".join(f"{k} {v:.2f}" if isinstance(v, float) else f"{k} {v}"
-                                       for k, v in row.items()), flush=True)
+                print(f"{steps:>7d} steps ({row['messages']} messages, {row['mcap_MB']:.1f} MB): "
+                      + ", ".join(f"{name} {row[name + '_s']:.2f} s / {row[name + '_MB']:.0f} MB"
+                                  + ("" if row[name + "_rc"] == 0 else f" (exit {row[name + '_rc']})")
+                                  for name in commands)
+                      + f"; verify/simulate {row['verify_over_simulate']:.2f}x", flush=True)
     return rows
 
 
@@ -130,14 +146,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``ncs bench replay``."""
     parser.add_argument("--steps", type=int, nargs="+", default=[1000, 10_000, 100_000],
                         help="lengths of the recordings (default 1000 10000 100000)")
-    parser.add_argument("--base", type=int, default=1000,
-                        help="steps actually simulated, then tiled (default 1000)")
+    parser.add_argument("--scenario", default="ch2-event", help="built-in scenario (default ch2-event)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
 def main(args: argparse.Namespace) -> int:
     """Run the benchmark with the parsed options and print its report; exit status 0."""
-    rows = bench(args.steps, args.base, echo=not args.json)
+    rows = bench(args.steps, args.scenario, echo=not args.json)
     if args.json:
-        print(json.dumps({"base": args.base, "rows": rows}))
+        print(json.dumps({"scenario": args.scenario, "rows": rows}))
     return 0

@@ -20,7 +20,6 @@ import sys
 from pathlib import Path
 
 from controller.errors import UsageError
-from recordings.mcap_io import run_data_from_recording
 from recordings.run_data import RunData
 
 
@@ -37,26 +36,22 @@ def load_run(path: str | Path, label: str | None = None) -> RunData:
     Returns
     -------
     RunData
-        :func:`recordings.mcap_io.run_data_from_recording` of the file.
+        :func:`recordings.mcap_io.run_data_from_file` of the file (one streaming pass).
 
     Raises
     ------
     UsageError
         The file does not exist, is not an MCAP recording, or holds no run metadata.
     """
-    from recordings.mcap_io import read_recording
+    from recordings.mcap_io import run_data_from_file
 
     path = Path(path)
     if not path.is_file():
         raise UsageError(f"{path}: no such recording")
     try:
-        recording = read_recording(path)
+        return run_data_from_file(path, label=label or path.stem)
     except OSError as exc:
         raise UsageError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    if not recording.messages and recording.error:
-        raise UsageError(f"{path}: not a readable MCAP recording ({recording.error})")
-    try:
-        return run_data_from_recording(recording, label=label or path.stem)
     except (ValueError, KeyError, TypeError) as exc:
         raise UsageError(f"{path}: {exc}") from None
 
