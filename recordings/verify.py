@@ -30,16 +30,18 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable
 
 import numpy as np
+import orjson
 
 from controller.errors import InputError
 from controller.scenario import Scenario, ScenarioError, scenario_from_mapping
 from controller.registry import build_controller
 from network.messages import FORMAT_VERSION, design_message, plan_to_wire
 from network.shim import links_from_network
-from recordings.run_data import LINKS, RunMessages, telemetry_from_batches
-from recordings.verify_triggers import check_trigger_instants
+from recordings.run_data import LINKS, RunMessages, SeqSet, Telemetry
+from recordings.verify_triggers import TriggerCheck
 from controller.settings import NetworkSettings
 from plant.loop import fallback_input
+from plant.simulation import disturbance_sequence
 
 # Recording format versions this verifier understands (docs/recording-format.md). A recording
 # without a version is from before versioning (format 0) and is refused.
@@ -158,25 +160,68 @@ def scenario_from_dict(d: dict) -> Scenario:
 
 
 # -- comparison of JSON-like values ----------------------------------------------------------------
+def _same(recorded: Any, replayed: Any) -> bool:
+    """Exactly equal as JSON: equal values of the same JSON types (C speed: ``==`` and orjson)."""
+    try:
+        return recorded == replayed and orjson.dumps(recorded) == orjson.dumps(replayed)
+    except (TypeError, ValueError, orjson.JSONEncodeError):
+        return False
+
+
+def _numeric(values: list) -> np.ndarray | None:
+    """A list of numbers (nested, rectangular) as an array, else None (bools, strings, ragged)."""
+    try:
+        a = np.asarray(values)
+    except (ValueError, TypeError):
+        return None
+    return a if a.dtype.kind in "if" and a.size else None
+
+
 def first_difference(recorded: Any, replayed: Any, path: str, tol: float) -> tuple[str, Any, Any] | None:
     """The first ``(path, recorded, replayed)`` where two JSON-like values differ, or None.
 
     Numbers agree when equal (``tol == 0``) or within ``tol`` absolutely; integers, strings,
-    booleans and the structure (keys, lengths) must agree exactly.
+    booleans and the structure (keys, lengths) must agree exactly. Equal values are recognised
+    at once (``==`` and their JSON); lists of numbers are compared as arrays; only where they
+    differ is the structure walked to name the path.
     """
+    if _same(recorded, replayed):
+        return None
+    return _walk(recorded, replayed, path, tol)
+
+
+def _walk(recorded: Any, replayed: Any, path: str, tol: float) -> tuple[str, Any, Any] | None:
     if isinstance(recorded, dict) and isinstance(replayed, dict):
         for k in sorted(set(recorded) | set(replayed)):
             if k not in recorded or k not in replayed:
                 return (f"{path}.{k}", recorded.get(k, "<absent>"), replayed.get(k, "<absent>"))
-            d = first_difference(recorded[k], replayed[k], f"{path}.{k}", tol)
+            if _same(recorded[k], replayed[k]):
+                continue
+            d = _walk(recorded[k], replayed[k], f"{path}.{k}", tol)
             if d:
                 return d
         return None
     if isinstance(recorded, list) and isinstance(replayed, list):
         if len(recorded) != len(replayed):
             return (f"{path} (length)", len(recorded), len(replayed))
-        for i, (a, b) in enumerate(zip(recorded, replayed)):
-            d = first_difference(a, b, f"{path}[{i}]", tol)
+        a, b = _numeric(recorded), _numeric(replayed)
+        if a is not None and b is not None and a.shape == b.shape \
+                and not any(isinstance(v, bool) for v in _leaves(recorded, replayed)):
+            ok = a == b
+            if tol > 0:
+                with np.errstate(invalid="ignore"):
+                    ok |= np.isfinite(a) & np.isfinite(b) & (np.abs(a.astype(float) - b.astype(float)) <= tol)
+            if ok.all():
+                return None
+            idx = tuple(int(i) for i in np.argwhere(~ok)[0])
+            r, p = recorded, replayed
+            for i in idx:
+                r, p = r[i], p[i]
+            return (path + "".join(f"[{i}]" for i in idx), r, p)
+        for i, (a_i, b_i) in enumerate(zip(recorded, replayed)):
+            if _same(a_i, b_i):
+                continue
+            d = _walk(a_i, b_i, f"{path}[{i}]", tol)
             if d:
                 return d
         return None
@@ -192,6 +237,21 @@ def first_difference(recorded: Any, replayed: Any, path: str, tol: float) -> tup
     return (path, recorded, replayed)
 
 
+def _leaves(*values: list):
+    """The scalars of nested lists (to find booleans, which an array would turn into numbers)."""
+    for v in values:
+        if isinstance(v, list):
+            if v and not isinstance(v[0], (list, bool)) and not any(isinstance(e, (bool, list)) for e in v):
+                continue
+            for e in v:
+                if isinstance(e, list):
+                    yield from _leaves(e)
+                else:
+                    yield e
+        else:
+            yield v
+
+
 def _array_difference(rec: np.ndarray, rep: np.ndarray, tol: float) -> tuple[tuple[int, ...], float, float] | None:
     """First index (row-major) where two equal-shape arrays differ beyond ``tol``."""
     bad = np.abs(rec - rep) > tol if tol > 0 else rec != rep
@@ -199,12 +259,6 @@ def _array_difference(rec: np.ndarray, rep: np.ndarray, tol: float) -> tuple[tup
         return None
     idx = tuple(int(i) for i in np.argwhere(bad)[0])
     return idx, float(rec[idx]), float(rep[idx])
-
-
-# -- the recording, sorted out ---------------------------------------------------------------------
-# The messages of one run by role, as decoded (the one reading of a recording's messages, which
-# analysis and replay build on too); the checks below compare them field by field.
-_Recording = RunMessages
 
 
 def _check_schemas(schemas: dict[str, dict]) -> None:
@@ -247,283 +301,528 @@ def _check_format(meta: dict, format_version: int | None, schemas: dict[str, dic
                else "use the ncs that wrote it"))
 
 
-# -- the checks --------------------------------------------------------------------------------------
-def _check_recording(rec: _Recording, res: VerifyResult) -> Divergence | None:
-    """Log times monotone per channel; counts of recorded messages equal the shim's counters."""
-    res.counts["channels"] = len(rec.log_times)
-    for topic, times in sorted(rec.log_times.items()):
-        for i in range(1, len(times)):
-            if times[i] < times[i - 1]:
-                return Divergence("recording", times[i - 1] / 1e9 / _dt_or_one(rec), topic,
-                                  f"log_time[{i}]", times[i - 1], times[i],
-                                  "log times go backwards on this channel")
-    for topic, seq, log_ns in rec.duplicates:
-        return Divergence("recording", log_ns / 1e9 / _dt_or_one(rec), topic, f"seq={seq}", "one message",
-                          "two messages", "a sequence number is recorded twice on this channel")
-    shim = rec.reports.get("shim")
-    if shim is None:
-        res.notes.append("no shim report in the recording: counts not compared with the shim's counters")
-        return None
-    topic, data = shim
-    for link in LINKS:
-        counters = data.get(link, data.get("links", {}).get(link)) if isinstance(data, dict) else None
-        if not isinstance(counters, dict):
-            return Divergence("recording", math.inf, topic, f"data.{link}", "<absent>",
-                              "per-link counters", "the shim report has no counters for this link")
-        recorded = {"sent": len(rec.tx[link]), "delivered": len(rec.rx[link]), "dropped": len(rec.drops[link])}
-        for name, count in recorded.items():
-            if name in counters and int(counters[name]) != count:
-                return Divergence("recording", math.inf, topic, f"data.{link}.{name}", int(counters[name]),
-                                  count, "shim counter (recorded) vs messages in the recording (replayed)")
-    return None
+def _value(v: Any) -> Any:
+    """``v()`` for a callable (what a streaming reader knows only as it reads), else ``v``."""
+    return v() if callable(v) else v
 
 
-def _dt_or_one(rec: _Recording) -> float:
-    try:
-        return float(rec.meta["scenario"]["sampling_period_s"])  # type: ignore[index]
-    except (TypeError, KeyError, ValueError):
-        return 1.0
+class _Candidate:
+    """The first divergence of one check, by a key (a sequence number, a step, a position)."""
+
+    def __init__(self) -> None:
+        self.key: Any = None
+        self.div: Divergence | None = None
+
+    def offer(self, key: Any, div: Divergence) -> None:
+        if self.div is None or key < self.key:
+            self.key, self.div = key, div
 
 
-def _check_network(rec: _Recording, scn: Scenario, seed: int, network: dict, tol: float,
-                   complete: bool, res: VerifyResult) -> Divergence | None:
-    """Every delivery/drop has its send; the shim's verdicts are its seeded models' draws."""
-    try:
-        links = links_from_network(network, seed, scn.sampling_period_s)
-    except ValueError as exc:
-        raise RecordingError(f"the recorded network settings do not load: {exc}") from None
-    eps = max(tol, 1e-9)
-    res.counts["deliveries"] = sum(len(rec.rx[k]) for k in LINKS)
-    res.counts["drops"] = sum(len(rec.drops[k]) for k in LINKS)
-    for link in LINKS:
-        model = links[link]
-        last_tx_ns = max((item[1] for item in rec.tx[link].values()), default=-1)
-        for table, what in ((rec.rx[link], "delivery"), (rec.drops[link], "drop")):
-            for seq, (topic, log_ns, _msg) in sorted(table.items()):
-                if seq not in rec.tx[link] and not (not complete and log_ns >= last_tx_ns):
-                    # (a file cut at a chunk boundary may hold a delivery whose send, logged at
-                    # the same virtual time, was in the lost chunk)
-                    return Divergence("network", log_ns / 1e9 / scn.sampling_period_s, topic, f"seq={seq}",
-                                      f"a {what}", "no send", f"a {link} {what} without its send on tx/{link}")
-        for seq in sorted(rec.tx[link]):
-            tx_topic, tx_ns, tx = rec.tx[link][seq]
-            vt = float(tx["vt"])
-            verdict = model.judge(seq, vt, 0)
-            delivered = rec.rx[link].get(seq)
-            dropped = rec.drops[link].get(seq)
-            if delivered is None and dropped is None:
-                if complete:
-                    return Divergence("network", vt, tx_topic, f"seq={seq}", "neither delivered nor dropped",
-                                      "delivered" if verdict.delivered else "dropped",
-                                      "the shim's verdict on this message is missing")
-                continue
-            if delivered is not None and dropped is not None:
-                return Divergence("network", vt, tx_topic, f"seq={seq}", "delivered and dropped",
-                                  "delivered" if verdict.delivered else "dropped", "two verdicts for one message")
-            if dropped is not None and verdict.delivered:
-                return Divergence("network", vt, dropped[0], f"seq={seq}", "dropped", "delivered",
-                                  "the loss model does not drop this message")
-            if delivered is not None and not verdict.delivered:
-                return Divergence("network", vt, delivered[0], f"seq={seq}", "delivered", "dropped",
-                                  f"the loss model drops this message ({verdict.drop_model})")
-            if delivered is None:
-                continue
-            rx_topic, rx_ns, rx = delivered
-            body = {k: v for k, v in rx.items() if k not in ("type", "hop")}
-            sent = {k: v for k, v in tx.items() if k != "type"}
-            d = first_difference(sent, body, "", 0.0)
-            if d:
-                return Divergence("network", vt, rx_topic, f"seq={seq}{d[0]}", d[1], d[2],
-                                  "the delivered message differs from the one sent")
-            hop = rx["hop"]
-            if float(hop["vt_delivered"]) < vt + float(hop["delay_ms"]) / model.step_ms - eps:
-                return Divergence("network", vt, rx_topic, f"seq={seq}.hop.vt_delivered", hop["vt_delivered"],
-                                  vt + float(hop["delay_ms"]) / model.step_ms, "delivered before its delay")
-            if rx_ns < tx_ns:
-                return Divergence("network", vt, rx_topic, f"seq={seq} log_time", rx_ns, tx_ns,
-                                  "delivery logged before its send")
-            expect = {"delay_ms": verdict.delay_ms, "vt_delivered": verdict.vt_delivered, "late": verdict.late}
-            d = first_difference(hop, expect, f"seq={seq}.hop", tol)
-            if d:
-                return Divergence("network", vt, rx_topic, d[0], d[1], d[2], "not what the shim's delay model draws")
-    return None
+class _Verifier(RunMessages):
+    """The checks of :func:`verify_messages`, run as the messages are read (one pass).
 
-
-def _check_controller(rec: _Recording, scn: Scenario, tol: float, incomplete: bool,
-                      res: VerifyResult, build: Callable[[Scenario], Any]) -> Divergence | None:
-    """Feed the delivered measurements to a fresh controller; compare its plans with tx/downlink.
-
-    The controller is called as in the controller node, ``ctrl.step(t, x, u_ahead)`` with the
-    recorded ``u_ahead`` (wrapped as there when ``compensate_steps >= 1``,
-    :func:`controller.delay.compensated`).
+    Built on :class:`recordings.run_data.RunMessages`'s sorting of messages by role; what is
+    kept is the telemetry's arrays, a bit per sequence number, and the messages in flight (a
+    measurement until its plan and its state are read, a send until its delivery or drop),
+    never the whole recording. Messages read before the run metadata wait for it.
     """
-    from controller.delay import compensated
 
-    try:
-        ctrl = compensated(scn, build(scn))
-    except ScenarioError as exc:
-        raise RecordingError(f"the recorded scenario does not load: {exc}") from None
-    d = _check_design(rec, ctrl, tol)
-    if d is not None:
-        return d
-    sent_by_answer: dict[int, tuple[str, int, dict]] = {}
-    for seq, item in rec.tx["downlink"].items():
-        sent_by_answer.setdefault(int(item[2]["answers"]), item)
-    compared = 0
-    order = rec.rx_order["uplink"]
-    last_answered = max((i for i, seq in enumerate(order) if seq in sent_by_answer), default=-1)
-    for pos, seq in enumerate(order):
-        topic, _ns, meas = rec.rx["uplink"][seq]
+    def __init__(self, *, tolerance: float, truncated: bool, format_version: Any,
+                 schemas: Any, build: Callable[[Scenario], Any]) -> None:
+        self.tol, self.truncated, self.format_version, self.schemas, self.build = (
+            tolerance, truncated, format_version, schemas, build)
+        self.ready = False
+        self.early: list[tuple] = []  # messages before the metadata
+        super().__init__(plans="headers")
+
+    # -- start: the metadata ------------------------------------------------------------------
+    def add(self, topic: str, log_time_ns: int, msg: Any, nbytes: int | None = None) -> None:
+        """Sort one message in (before the metadata: kept until it arrives)."""
+        if not self.ready:
+            if isinstance(msg, dict) and msg.get("type") == "meta" and isinstance(msg.get("scenario"), dict):
+                self._start(msg)
+                self.ready = True
+                early, self.early = self.early, []
+                super().add(topic, log_time_ns, msg, nbytes)
+                for item in early:
+                    super().add(*item)
+                return
+            self.early.append((topic, log_time_ns, msg, nbytes))
+            return
+        super().add(topic, log_time_ns, msg, nbytes)
+
+    def _start(self, meta: dict) -> None:
+        from controller.delay import compensated
+        from plant.simulation import make_plant
+
+        self.meta = meta
+        _check_format(meta, _value(self.format_version), _value(self.schemas))
+        self.scn = scn = scenario_from_dict(meta["scenario"])
+        self.seed = int(meta.get("seed", scn.seed))
+        self.network = meta.get("network", scn.network)
+        self.dt = float(scn.sampling_period_s)
+        try:
+            self.models = links_from_network(self.network, self.seed, scn.sampling_period_s)
+        except ValueError as exc:
+            raise RecordingError(f"the recorded network settings do not load: {exc}") from None
+        self.rule = NetworkSettings.from_mapping(self.network).fallback
+        try:
+            self.ctrl = compensated(scn, self.build(scn))
+        except ScenarioError as exc:
+            raise RecordingError(f"the recorded scenario does not load: {exc}") from None
+        self.plant = make_plant(scn, self.seed)
+        self.triggers = TriggerCheck(scn, self.network, meta.get("mode"), lambda *a: Divergence("trigger", *a))
+        # recording: distinct seqs per link and table; network: sends and verdicts in flight
+        self.n_tx = {k: 0 for k in LINKS}
+        self.n_rx = {k: 0 for k in LINKS}
+        self.n_drop = {k: 0 for k in LINKS}
+        self.drop_seen = {k: SeqSet() for k in LINKS}
+        self.tx_distinct = {k: SeqSet() for k in LINKS}
+        self.last_tx_ns = {k: -1 for k in LINKS}
+        self.tx_wait: dict[str, dict[int, tuple]] = {k: {} for k in LINKS}  # seq -> (topic, ns, msg) awaiting its fate
+        self.rx_wait: dict[str, dict[int, tuple]] = {k: {} for k in LINKS}  # deliveries before their send
+        self.drop_wait: dict[str, dict[int, tuple]] = {k: {} for k in LINKS}  # drops before their send
+        self.fate: dict[str, dict[int, str]] = {k: {} for k in LINKS}  # "rx"/"drop" of a send not yet seen
+        self.delivered_seen = {k: SeqSet() for k in LINKS}
+        self.net_orphan = _Candidate()  # (table, seq)
+        self.net_tx = _Candidate()  # seq order (per link: uplink first)
+        # controller: measurements delivered, their replayed plan until the recorded one
+        self.pos = 0
+        self.replayed: dict[int, tuple] = {}  # uplink seq -> (pos, replayed plan, rx topic, step, vt)
+        self.answered: dict[int, tuple] = {}  # uplink seq -> the first plan sent answering it (before its delivery)
+        self.answered_seen = SeqSet()
+        self.plan_orphans: list[tuple] = []  # plans whose measurement was not (yet) delivered
+        self.last_answered = -1
+        self.compared = 0
+        self.ctrl_first = _Candidate()  # by position of the measurement
+        # plant: delivered plans' inputs by plan step, measurements until their states are read
+        self.inputs: dict[int, np.ndarray] = {}
+        self.inputs_end: list[tuple[int, int]] = []
+        self.meas_wait: list[tuple] = []  # (seq, t, x, u_ahead, topic)
+        self.meas_first = _Candidate()
+        self.x_first = _Candidate()
+        self.u_first = _Candidate()
+        self.fallbacks = 0
+        self.checked = 0  # steps whose transition and input are checked
+        self.w_seed = disturbance_sequence(scn, self.seed, max(int(meta.get("steps", scn.steps)), 1))
+
+    # -- the roles --------------------------------------------------------------------------------
+    def on_send(self, link: str, seq: int, topic: str, log_ns: int, msg: dict, nbytes: int) -> None:
+        self.last_tx_ns[link] = max(self.last_tx_ns[link], log_ns)
+        if seq in self.tx_distinct[link]:
+            return  # a repeat: the recording check names it (RunMessages.add lists it as a duplicate)
+        self.n_tx[link] += 1
+        self.tx_distinct[link].add(seq)
+        if link == "uplink":
+            self.triggers.measurement(seq, topic, msg)
+            self.meas_wait.append((seq, int(msg["t"]), np.asarray(msg["x"], float),
+                                   np.asarray(msg.get("u_ahead", []), float), topic))
+        else:
+            self._plan_sent(seq, topic, log_ns, msg)
+        if seq in self.rx_wait[link]:
+            self._judge(link, seq, (topic, log_ns, msg), self.rx_wait[link].pop(seq), None)
+        elif seq in self.drop_wait[link]:
+            self._judge(link, seq, (topic, log_ns, msg), None, self.drop_wait[link].pop(seq))
+        else:
+            self.tx_wait[link][seq] = (topic, log_ns, msg)
+
+    def on_delivery(self, link: str, seq: int, topic: str, log_ns: int, msg: dict) -> None:
+        if seq in self.delivered_seen[link]:
+            return  # a repeat: the recording check names it
+        self.n_rx[link] += 1
+        self.delivered_seen[link].add(seq)
+        item = (topic, log_ns, msg)
+        if seq in self.drop_seen[link]:
+            self._two_verdicts(link, seq, topic)
+        if seq in self.tx_wait[link]:
+            self._judge(link, seq, self.tx_wait[link].pop(seq), item, None)
+        else:
+            self.rx_wait[link][seq] = item
+        if link == "uplink":
+            self._measurement_delivered(seq, topic, msg)
+        else:
+            self.triggers.delivered_plan(msg)
+            self._plan_delivered(msg)
+
+    def on_drop(self, link: str, seq: int, topic: str, log_ns: int, msg: dict) -> None:
+        if seq not in self.drop_seen[link]:
+            self.n_drop[link] += 1
+        self.drop_seen[link].add(seq)
+        self.triggers.drop(msg)
+        item = (topic, log_ns, msg)
+        if seq in self.delivered_seen[link]:
+            self._two_verdicts(link, seq, topic)
+        if seq in self.tx_wait[link]:
+            self._judge(link, seq, self.tx_wait[link].pop(seq), None, item)
+        else:
+            self.drop_wait[link].setdefault(seq, item)
+
+    def on_design(self, topic: str, msg: dict) -> None:
+        super().on_design(topic, msg)
+        self.triggers.design(msg)
+
+    def on_diag(self, msg: dict) -> None:
+        pass  # solve times are not checked
+
+    def on_telemetry(self, topic: str, log_ns: int, msg: dict) -> None:
+        before = self.telemetry.T
+        self.telemetry.add(msg)
+        if self.telemetry.T > before:
+            self._steps(before, self.telemetry.T)
+
+    # -- network ------------------------------------------------------------------------------------
+    def _two_verdicts(self, link: str, seq: int, topic: str) -> None:
+        tx = self.tx_wait[link].get(seq)
+        vt = float(tx[2]["vt"]) if tx else math.inf
+        verdict = self.models[link].judge(seq, vt, 0) if tx else None
+        self.net_tx.offer((LINKS.index(link), seq), Divergence(
+            "network", vt, tx[0] if tx else topic, f"seq={seq}", "delivered and dropped",
+            ("delivered" if verdict.delivered else "dropped") if verdict else "?", "two verdicts for one message"))
+
+    def _judge(self, link: str, seq: int, sent: tuple, delivered: tuple | None, dropped: tuple | None) -> None:
+        """A send and its fate: the shim's verdict is its seeded models' draw."""
+        key = (LINKS.index(link), seq)
+        if self.net_tx.div is not None and key > self.net_tx.key:
+            return
+        model, tol, eps = self.models[link], self.tol, max(self.tol, 1e-9)
+        tx_topic, tx_ns, tx = sent
+        vt = float(tx["vt"])
+        verdict = model.judge(seq, vt, 0)
+        offer = self.net_tx.offer
+        if dropped is not None:
+            if verdict.delivered:
+                offer(key, Divergence("network", vt, dropped[0], f"seq={seq}", "dropped", "delivered",
+                                      "the loss model does not drop this message"))
+            return
+        rx_topic, rx_ns, rx = delivered
+        if not verdict.delivered:
+            offer(key, Divergence("network", vt, rx_topic, f"seq={seq}", "delivered", "dropped",
+                                  f"the loss model drops this message ({verdict.drop_model})"))
+            return
+        body = {k: v for k, v in rx.items() if k not in ("type", "hop")}
+        sent_body = {k: v for k, v in tx.items() if k != "type"}
+        d = first_difference(sent_body, body, "", 0.0)
+        if d:
+            offer(key, Divergence("network", vt, rx_topic, f"seq={seq}{d[0]}", d[1], d[2],
+                                  "the delivered message differs from the one sent"))
+            return
+        hop = rx["hop"]
+        if float(hop["vt_delivered"]) < vt + float(hop["delay_ms"]) / model.step_ms - eps:
+            offer(key, Divergence("network", vt, rx_topic, f"seq={seq}.hop.vt_delivered", hop["vt_delivered"],
+                                  vt + float(hop["delay_ms"]) / model.step_ms, "delivered before its delay"))
+            return
+        if rx_ns < tx_ns:
+            offer(key, Divergence("network", vt, rx_topic, f"seq={seq} log_time", rx_ns, tx_ns,
+                                  "delivery logged before its send"))
+            return
+        expect = {"delay_ms": verdict.delay_ms, "vt_delivered": verdict.vt_delivered, "late": verdict.late}
+        d = first_difference(hop, expect, f"seq={seq}.hop", tol)
+        if d:
+            offer(key, Divergence("network", vt, rx_topic, d[0], d[1], d[2], "not what the shim's delay model draws"))
+
+    def _network_end(self, complete: bool) -> Divergence | None:
+        for i, (table, what) in enumerate(((self.rx_wait, "delivery"), (self.drop_wait, "drop"))):
+            for link in LINKS:
+                for seq, (topic, log_ns, _msg) in sorted(table[link].items()):
+                    if not (not complete and log_ns >= self.last_tx_ns[link]):
+                        # (a file cut at a chunk boundary may hold a delivery whose send, logged at
+                        # the same virtual time, was in the lost chunk)
+                        self.net_orphan.offer((LINKS.index(link), i, seq), Divergence(
+                            "network", log_ns / 1e9 / self.dt, topic, f"seq={seq}", f"a {what}", "no send",
+                            f"a {link} {what} without its send on tx/{link}"))
+                        break
+        if self.net_orphan.div is not None:
+            return self.net_orphan.div
+        if complete:
+            for link in LINKS:
+                for seq, (tx_topic, _ns, tx) in sorted(self.tx_wait[link].items()):
+                    verdict = self.models[link].judge(seq, float(tx["vt"]), 0)
+                    self.net_tx.offer((LINKS.index(link), seq), Divergence(
+                        "network", float(tx["vt"]), tx_topic, f"seq={seq}", "neither delivered nor dropped",
+                        "delivered" if verdict.delivered else "dropped", "the shim's verdict on this message is missing"))
+                    break
+        return self.net_tx.div
+
+    # -- controller ---------------------------------------------------------------------------------
+    def _measurement_delivered(self, seq: int, topic: str, meas: dict) -> None:
+        """Feed the delivered measurement to the fresh controller (as the controller node does)."""
+        pos, self.pos = self.pos, self.pos + 1
+        if self.ctrl_first.div is not None:
+            return
         when = float(meas["hop"]["vt_delivered"])
-        sent = sent_by_answer.get(seq)
-        if sent is None and incomplete and pos > last_answered:
-            break  # the recording ends before the controller's answer
-        decision = ctrl.step(int(meas["t"]), np.asarray(meas["x"], dtype=float),
-                             np.asarray(meas["u_ahead"], dtype=float).reshape(-1, scn.m))
-        if sent is None:
-            plan_topic = topic.replace("/rx/uplink/", "/tx/downlink/").replace("/measurement", "/plan")
-            return Divergence("controller", when, plan_topic, f"answers={seq}", "no plan", "a plan",
-                              f"no plan was recorded for the measurement of step {meas['t']}")
-        plan_topic, _pns, plan_msg = sent
+        decision = self.ctrl.step(int(meas["t"]), np.asarray(meas["x"], dtype=float),
+                                  np.asarray(meas["u_ahead"], dtype=float).reshape(-1, self.scn.m))
         replayed = {"vt": when, "plan": plan_to_wire(decision.plan)}
-        d = first_difference({"vt": plan_msg["vt"], "plan": plan_msg["plan"]}, replayed, "", tol)
-        compared += 1
+        entry = (pos, replayed, topic, int(meas["t"]), when)
+        sent = self.answered.pop(seq, None)
+        if sent is not None:
+            self._compare(entry, sent)
+        else:
+            self.replayed[seq] = entry
+
+    def _plan_sent(self, seq: int, topic: str, log_ns: int, msg: dict) -> None:
+        answers = int(msg["answers"])
+        if answers in self.answered_seen:
+            return  # the first plan answering a measurement is the one compared
+        self.answered_seen.add(answers)
+        if answers not in self.delivered_seen["uplink"]:
+            self.plan_orphans.append((seq, topic, float(msg["vt"]), msg["answers"], answers))
+        sent = (topic, {"vt": msg["vt"], "plan": msg["plan"]}, int(msg["seq"]))
+        entry = self.replayed.pop(answers, None)
+        if entry is not None:
+            self._compare(entry, sent)
+        else:
+            self.answered[answers] = sent
+
+    def _compare(self, entry: tuple, sent: tuple) -> None:
+        pos, replayed, _topic, t, when = entry
+        self.last_answered = max(self.last_answered, pos)
+        if self.ctrl_first.div is not None and pos > self.ctrl_first.key:
+            return
+        plan_topic, recorded, plan_seq = sent
+        d = first_difference(recorded, replayed, "", self.tol)
+        self.compared += 1
         if d:
-            d = (d[0].lstrip("."), d[1], d[2])
-            return Divergence("controller", when, plan_topic, f"seq={plan_msg['seq']}:{d[0]}", d[1], d[2],
-                              f"plan answering the measurement of step {meas['t']}")
-    res.counts["plans"] = compared
-    answered = set(rec.rx_order["uplink"])
-    for seq, (topic, _ns, plan_msg) in sorted(rec.tx["downlink"].items()):
-        if int(plan_msg["answers"]) not in answered:
-            return Divergence("controller", float(plan_msg["vt"]), topic, f"seq={seq}.answers",
-                              plan_msg["answers"], "no delivered measurement",
-                              "a plan answers a measurement the controller never received")
-    return None
+            self.ctrl_first.offer(pos, Divergence("controller", when, plan_topic, f"seq={plan_seq}:{d[0].lstrip('.')}",
+                                                  d[1], d[2], f"plan answering the measurement of step {t}"))
 
-
-def _check_design(rec: _Recording, ctrl: Any, tol: float) -> Divergence | None:
-    """The recorded trigger tables (the design message) are the fresh controller's, field by field."""
-
-    replayed = design_message("controller", ctrl.trigger_tables())["tables"]
-    if rec.design is None:
-        if not rec.tx["downlink"]:
-            return None  # no plan was sent: neither was the design
-        topic = f"ncs/{rec.runs[0]}/controller/design" if rec.runs else "controller/design"
-        return Divergence("controller", 0.0, topic, "tables", "<absent>", "the trigger tables" if replayed else None,
-                          "no design message: the plans' trigger sets cannot be rebuilt")
-    d = first_difference(rec.design.get("tables"), replayed, "tables", tol)
-    if d:
-        return Divergence("controller", float(rec.design.get("vt", 0.0)), rec.design_topic, d[0], d[1], d[2],
-                          "the trigger tables of the design message")
-    return None
-
-
-def _telemetry(rec: _Recording, n: int, m: int) -> dict[str, Any]:
-    """The intact prefix of the plant's telemetry (:func:`recordings.run_data.telemetry_from_batches`)."""
-    tel = telemetry_from_batches(rec.telemetry, n, m)
-    return {"T": tel.steps, "x": tel.x, "u": tel.u, "w": tel.w, "source": tel.source, "plan_t": tel.plan_t}
-
-
-def _check_plant(rec: _Recording, scn: Scenario, seed: int, network: dict, tel: dict, tol: float,
-                 res: VerifyResult) -> Divergence | None:
-    """Re-simulate the plant from the recorded x(0), u and w; check w, u and measurements.
-
-    The states with the plant's own :meth:`~controller.protocols.Plant.transition`; the
-    fallback steps with the loop's rule, :func:`plant.loop.fallback_input`.
-    """
-    from plant.simulation import disturbance_sequence, make_plant
-
-    T, x, u, w = tel["T"], tel["x"], tel["u"], tel["w"]
-    topic = rec.telemetry_topic or "plant/telemetry"
-    res.counts["states"] = T
-    if T == 0:
+    def _controller_end(self, incomplete: bool, res: VerifyResult) -> Divergence | None:
+        d = self._check_design()
+        if d is not None:
+            return d
+        for _seq, (pos, _rep, topic, t, when) in self.replayed.items():
+            if incomplete and pos > self.last_answered:
+                continue  # the recording ends before the controller's answer
+            plan_topic = topic.replace("/rx/uplink/", "/tx/downlink/").replace("/measurement", "/plan")
+            self.ctrl_first.offer(pos, Divergence("controller", when, plan_topic, f"answers={_seq}", "no plan",
+                                                  "a plan", f"no plan was recorded for the measurement of step {t}"))
+        if self.ctrl_first.div is not None:
+            return self.ctrl_first.div
+        res.counts["plans"] = self.compared
+        for seq, topic, vt, answers_raw, answers in sorted(self.plan_orphans):
+            if answers not in self.delivered_seen["uplink"]:
+                return Divergence("controller", vt, topic, f"seq={seq}.answers", answers_raw,
+                                  "no delivered measurement",
+                                  "a plan answers a measurement the controller never received")
         return None
-    d = _array_difference(x[0], np.asarray(scn.x0, float), tol)
-    if d:
-        return Divergence("plant", 0, topic, f"x[0][{d[0][0]}]", d[1], d[2], "initial state is not the scenario's x0")
-    w_seed = disturbance_sequence(scn, seed, T)
-    d = _array_difference(w, w_seed, tol)
-    if d:
-        return Divergence("plant", d[0][0], topic, f"w[{d[0][0]}][{d[0][1]}]", d[1], d[2],
-                          f"disturbance is not the realisation of seed {seed}")
-    plant = make_plant(scn, seed)
-    for t in range(min(T, x.shape[0] - 1)):
-        nxt = plant.transition(x[t], u[t], w[t])
-        d = _array_difference(x[t + 1], np.asarray(nxt, float), tol)
+
+    def _check_design(self) -> Divergence | None:
+        """The recorded trigger tables (the design message) are the fresh controller's, field by field."""
+        replayed = design_message("controller", self.ctrl.trigger_tables())["tables"]
+        if self.design is None:
+            if not self.n_tx["downlink"]:
+                return None  # no plan was sent: neither was the design
+            topic = f"ncs/{self.runs[0]}/controller/design" if self.runs else "controller/design"
+            return Divergence("controller", 0.0, topic, "tables", "<absent>", "the trigger tables" if replayed else None,
+                              "no design message: the plans' trigger sets cannot be rebuilt")
+        d = first_difference(self.design.get("tables"), replayed, "tables", self.tol)
         if d:
-            return Divergence("plant", t + 1, topic, f"x[{t + 1}][{d[0][0]}]", d[1], d[2],
-                              f"state after applying u[{t}] and w[{t}] to x[{t}]")
-    plans = {int(msg["plan"]["t"]): msg["plan"] for _topic, _ns, msg in rec.rx["downlink"].values()}
-    fallbacks = 0
-    rule = NetworkSettings.from_mapping(network).fallback
-    for t in range(T):
-        if tel["source"][t] != "plan":
-            fallbacks += 1
-            # the plant's declared fallback, as plant.loop.PlantLoop applies it
-            held = fallback_input(rule, u[t - 1] if t > 0 else np.zeros(scn.m))
-            d = _array_difference(u[t], held, tol)
+            return Divergence("controller", float(self.design.get("vt", 0.0)), self.design_topic, d[0], d[1], d[2],
+                              "the trigger tables of the design message")
+        return None
+
+    # -- plant --------------------------------------------------------------------------------------
+    def _plan_delivered(self, msg: dict) -> None:
+        body = msg["plan"]
+        p = int(body["t"])
+        inputs = body["inputs"]
+        self.inputs[p] = np.asarray(inputs, float)
+        self.inputs_end.append((p + len(inputs), p))
+
+    def _steps(self, a: int, b: int) -> None:
+        """Steps [a, b) of the telemetry are in: check their transitions and inputs, the
+        measurements they cover, and re-drive the trigger loop."""
+        tel, tol, scn = self.telemetry, self.tol, self.scn
+        x, u, w = tel.x, tel.u, tel.w
+        topic = self.telemetry_topic or "plant/telemetry"
+        if self.x_first.div is None:
+            for t in range(max(a - 1, 0), b - 1):  # x[t + 1] known for t + 1 < b
+                nxt = self.plant.transition(x[t], u[t], w[t])
+                d = _array_difference(x[t + 1], np.asarray(nxt, float), tol)
+                if d:
+                    self.x_first.offer(t, Divergence("plant", t + 1, topic, f"x[{t + 1}][{d[0][0]}]", d[1], d[2],
+                                                     f"state after applying u[{t}] and w[{t}] to x[{t}]"))
+                    break
+        if self.u_first.div is None:
+            source, plan_t = tel.source, tel.plan_t
+            for t in range(a, b):
+                if source[t] != "plan":
+                    self.fallbacks += 1
+                    held = fallback_input(self.rule, u[t - 1] if t > 0 else np.zeros(scn.m))
+                    d = _array_difference(u[t], held, tol)
+                    if d:
+                        self.u_first.offer(t, Divergence("plant", t, topic, f"u[{t}][{d[0][0]}]", d[1], d[2],
+                                                         f"fallback {self.rule!r} applied at this step"))
+                        break
+                    continue
+                p = int(plan_t[t])
+                inputs = self.inputs.get(p)
+                i = t - p
+                if inputs is None or not 0 <= i < inputs.shape[0]:
+                    self.u_first.offer(t, Divergence("plant", t, topic, f"plan_t[{t}]", p,
+                                                     "a delivered plan covering this step",
+                                                     "the input applied is from a plan the plant never received"))
+                    break
+                d = _array_difference(u[t], inputs[i].reshape(-1), tol)
+                if d:
+                    self.u_first.offer(t, Divergence("plant", t, topic, f"u[{t}][{d[0][0]}]", d[1], d[2],
+                                                     f"input {i} of the plan of step {p}"))
+                    break
+            # plans that no step from b on can use
+            keep = [(end, p) for end, p in self.inputs_end if end > b or p >= b]
+            for end, p in self.inputs_end:
+                if not (end > b or p >= b) and p in self.inputs and self.inputs[p].shape[0] + p == end:
+                    del self.inputs[p]
+            self.inputs_end = keep
+        self._measurements(x, b, final=False)
+        self.triggers.advance(x, b)
+
+    def _measurements(self, x: np.ndarray, known: int, final: bool) -> None:
+        """Measurements whose states (and the inputs they announce) are read: compared."""
+        tol, T = self.tol, self.telemetry.T
+        rest = []
+        for seq, t, xm, ahead, mtopic in self.meas_wait:
+            k_need = t + max(len(ahead), 1)
+            if not final and (t >= known or k_need > known):
+                rest.append((seq, t, xm, ahead, mtopic))
+                continue
+            if self.meas_first.div is not None and seq > self.meas_first.key:
+                continue
+            if t >= x.shape[0]:
+                continue
+            d = _array_difference(xm, x[t], tol)
             if d:
-                return Divergence("plant", t, topic, f"u[{t}][{d[0][0]}]", d[1], d[2],
-                                  f"fallback {rule!r} applied at this step")
-            continue
-        p = int(tel["plan_t"][t])
-        body = plans.get(p)
-        i = t - p
-        if body is None or not 0 <= i < len(body["inputs"]):
-            return Divergence("plant", t, topic, f"plan_t[{t}]", p, "a delivered plan covering this step",
-                              "the input applied is from a plan the plant never received")
-        d = _array_difference(u[t], np.asarray(body["inputs"][i], float), tol)
+                self.meas_first.offer(seq, Divergence("plant", t, mtopic, f"seq={seq}.x[{d[0][0]}]", d[1], d[2],
+                                                      f"measurement is not the state x[{t}] of the telemetry"))
+                continue
+            # delay-aware loop: no plan answering this measurement (nor any other) can take force
+            # before t + d, so u_ahead must be exactly the inputs then applied
+            for k, ua in enumerate(ahead):
+                if t + k >= T:
+                    break
+                d = _array_difference(np.asarray(ua, float).reshape(-1), self.telemetry.u[t + k], tol)
+                if d:
+                    self.meas_first.offer(seq, Divergence(
+                        "plant", t + k, mtopic, f"seq={seq}.u_ahead[{k}][{d[0][0]}]", d[1], d[2],
+                        f"u_ahead is not the input u[{t + k}] the plant applied"))
+                    break
+        self.meas_wait = rest
+
+    def _plant_end(self, tel: Telemetry, res: VerifyResult) -> Divergence | None:
+        T, x, w = tel.steps, tel.x, tel.w
+        topic = self.telemetry_topic or "plant/telemetry"
+        res.counts["states"] = T
+        if T == 0:
+            return None
+        d = _array_difference(x[0], np.asarray(self.scn.x0, float), tol := self.tol)
         if d:
-            return Divergence("plant", t, topic, f"u[{t}][{d[0][0]}]", d[1], d[2],
-                              f"input {i} of the plan of step {p}")
-    res.counts["fallback_steps"] = fallbacks
-    for link_seq, (mtopic, _ns, meas) in sorted(rec.tx["uplink"].items()):
-        t = int(meas["t"])
-        if t >= x.shape[0]:
-            continue
-        d = _array_difference(np.asarray(meas["x"], float), x[t], tol)
+            return Divergence("plant", 0, topic, f"x[0][{d[0][0]}]", d[1], d[2], "initial state is not the scenario's x0")
+        w_seed = self.w_seed if self.w_seed.shape[0] >= T else disturbance_sequence(self.scn, self.seed, T)
+        d = _array_difference(w, w_seed[:T], tol)
         if d:
-            return Divergence("plant", t, mtopic, f"seq={link_seq}.x[{d[0][0]}]", d[1], d[2],
-                              f"measurement is not the state x[{t}] of the telemetry")
-        # delay-aware loop: no plan answering this measurement (nor any other) can take force
-        # before t + d, so u_ahead must be exactly the inputs then applied
-        for k, ua in enumerate(meas.get("u_ahead", [])):
-            if t + k >= T:
-                break
-            d = _array_difference(np.asarray(ua, float), u[t + k], tol)
+            return Divergence("plant", d[0][0], topic, f"w[{d[0][0]}][{d[0][1]}]", d[1], d[2],
+                              f"disturbance is not the realisation of seed {self.seed}")
+        # the last state, x[T] (the last batch's x_next), after the last input
+        if self.x_first.div is None and x.shape[0] > T:
+            nxt = self.plant.transition(x[T - 1], tel.u[T - 1], w[T - 1])
+            d = _array_difference(x[T], np.asarray(nxt, float), tol)
             if d:
-                return Divergence("plant", t + k, mtopic, f"seq={link_seq}.u_ahead[{k}][{d[0][0]}]", d[1], d[2],
-                                  f"u_ahead is not the input u[{t + k}] the plant applied")
-    return None
+                self.x_first.offer(T - 1, Divergence("plant", T, topic, f"x[{T}][{d[0][0]}]", d[1], d[2],
+                                                     f"state after applying u[{T - 1}] and w[{T - 1}] to x[{T - 1}]"))
+        if self.x_first.div is not None:
+            return self.x_first.div
+        if self.u_first.div is not None:
+            return self.u_first.div
+        res.counts["fallback_steps"] = self.fallbacks
+        self._measurements(x, T, final=True)
+        return self.meas_first.div
+
+    # -- recording ----------------------------------------------------------------------------------
+    def _recording_end(self, res: VerifyResult) -> Divergence | None:
+        """Log times monotone per channel; counts of recorded messages equal the shim's counters."""
+        res.counts["channels"] = len(self.channels)
+        for topic in sorted(self.channels):
+            back = self.channels[topic][2]
+            if back is not None:
+                i, prev, cur = back
+                return Divergence("recording", prev / 1e9 / self.dt, topic, f"log_time[{i}]", prev, cur,
+                                  "log times go backwards on this channel")
+        for topic, seq, log_ns in self.duplicates:
+            return Divergence("recording", log_ns / 1e9 / self.dt, topic, f"seq={seq}", "one message",
+                              "two messages", "a sequence number is recorded twice on this channel")
+        shim = self.reports.get("shim")
+        if shim is None:
+            res.notes.append("no shim report in the recording: counts not compared with the shim's counters")
+            return None
+        topic, data = shim
+        for link in LINKS:
+            counters = data.get(link, data.get("links", {}).get(link)) if isinstance(data, dict) else None
+            if not isinstance(counters, dict):
+                return Divergence("recording", math.inf, topic, f"data.{link}", "<absent>",
+                                  "per-link counters", "the shim report has no counters for this link")
+            recorded = {"sent": self.n_tx[link], "delivered": self.n_rx[link], "dropped": self.n_drop[link]}
+            for name, count in recorded.items():
+                if name in counters and int(counters[name]) != count:
+                    return Divergence("recording", math.inf, topic, f"data.{link}.{name}", int(counters[name]),
+                                      count, "shim counter (recorded) vs messages in the recording (replayed)")
+        return None
+
+    def finish(self, res: VerifyResult) -> None:
+        """The stream has ended: the checks' first divergences, into ``res``."""
+        if not self.ready:
+            raise RecordingError("the recording has no run metadata (ncs/<run>/meta with the scenario): "
+                                 "was it written by `ncs run`, and is its beginning intact?")
+        _check_format(self.meta, _value(self.format_version), _value(self.schemas))  # every schema read
+        tel = self.telemetry.result(self.scn.n, self.scn.m)
+        expected = int(self.meta.get("steps", self.scn.steps))
+        res.incomplete = bool(self.truncated) or tel.steps < expected
+        if res.incomplete:
+            res.notes.append(f"recording incomplete: telemetry for {tel.steps} of {expected} steps"
+                             + ("; the file is truncated" if self.truncated else "")
+                             + ": verified the intact prefix")
+        recording = self._recording_end(res)
+        res.counts["deliveries"] = sum(self.n_rx.values())
+        res.counts["drops"] = sum(self.n_drop.values())
+        network = self._network_end(not res.incomplete)
+        controller = self._controller_end(res.incomplete, res)
+        plant = self._plant_end(tel, res)
+        if tel.steps:
+            self.triggers.advance(self.telemetry.x, tel.steps, final=True)
+        found = [recording, network, controller, plant, self.triggers.result]
+        res.divergences = [d for d in found if d is not None]
 
 
 def verify_messages(
     messages: Iterable[tuple[str, int, Any]],
     *,
     tolerance: float = 0.0,
-    truncated: bool = False,
-    format_version: int | None = None,
-    schemas: dict[str, dict] | None = None,
+    truncated: bool | Callable[[], bool] = False,
+    format_version: int | None | Callable[[], int | None] = None,
+    schemas: dict[str, dict] | None | Callable[[], dict[str, dict]] = None,
     build: Callable[[Scenario], Any] = build_controller,
 ) -> VerifyResult:
     """Verify one recording's messages (see the module docstring for what is checked).
+
+    One pass: each message is checked when what it is compared with has been read, and is then
+    let go (:class:`_Verifier`); memory holds the telemetry's arrays and the messages in flight.
 
     Parameters
     ----------
     messages : iterable of (str, int, dict) or (str, int, dict, int)
         ``(topic, log_time_ns, decoded message[, payload bytes])`` in the order they are in
-        the file (:meth:`recordings.mcap_io.Recording.stream`).
+        the file (:class:`recordings.mcap_io.RecordingStream`).
     tolerance : float
         Absolute tolerance on floats; 0.0 (the default) means exact equality.
-    truncated : bool
-        The reader found the file cut short (no footer / incomplete chunk).
-    format_version : int, optional
+    truncated : bool or callable
+        The reader found the file cut short (no footer / incomplete chunk); a callable is asked
+        after the last message (a streaming reader knows only then).
+    format_version : int or callable, optional
         The version the file's own metadata states; else the meta message's ``format_version``.
-    schemas : dict, optional
+    schemas : dict or callable, optional
         The JSON schemas embedded in the file, by message type: each must equal today's
         declaration (:data:`network.messages.SCHEMAS`), else the recording is of another
-        format. An unversioned recording is accepted only with its schemas.
+        format. An unversioned recording is accepted only with its schemas. A callable is
+        asked when the metadata arrives and again after the last message.
     build : callable, optional
         Builds the fresh controller from the recorded scenario (the registry's
         :func:`~controller.registry.build_controller` by default; the CLI passes one that
@@ -537,28 +836,12 @@ def verify_messages(
     """
     if not (isinstance(tolerance, (int, float)) and math.isfinite(tolerance) and tolerance >= 0):
         raise ValueError(f"tolerance must be a finite number >= 0, got {tolerance!r}")
-    rec = RunMessages(messages)
-    if rec.meta is None or not isinstance(rec.meta.get("scenario"), dict):
-        raise RecordingError("the recording has no run metadata (ncs/<run>/meta with the scenario): "
-                             "was it written by `ncs run`, and is its beginning intact?")
-    _check_format(rec.meta, format_version, schemas)
-    scn = scenario_from_dict(rec.meta["scenario"])
-    seed = int(rec.meta.get("seed", scn.seed))
-    network = rec.meta.get("network", scn.network)
+    v = _Verifier(tolerance=float(tolerance), truncated=False, format_version=format_version,
+                  schemas=schemas, build=build)
+    v.feed(messages)
+    v.truncated = truncated() if callable(truncated) else bool(truncated)
     res = VerifyResult(tolerance=float(tolerance))
-    tel = _telemetry(rec, scn.n, scn.m)
-    expected = int(rec.meta.get("steps", scn.steps))
-    res.incomplete = bool(truncated) or tel["T"] < expected
-    if res.incomplete:
-        res.notes.append(f"recording incomplete: telemetry for {tel['T']} of {expected} steps"
-                         + ("; the file is truncated" if truncated else "")
-                         + ": verified the intact prefix")
-    found = [
-        _check_recording(rec, res),
-        _check_network(rec, scn, seed, network, tolerance, not res.incomplete, res),
-        _check_controller(rec, scn, tolerance, res.incomplete, res, build),
-        _check_plant(rec, scn, seed, network, tel, tolerance, res),
-        check_trigger_instants(rec, scn, network, tel, lambda *a: Divergence("trigger", *a)),
-    ]
-    res.divergences = [d for d in found if d is not None]
+    v.finish(res)
+    order = ("channels", "deliveries", "drops", "plans", "states", "fallback_steps")
+    res.counts = {k: res.counts[k] for k in order if k in res.counts}
     return res

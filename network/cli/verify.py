@@ -30,25 +30,23 @@ def verify_file(path: str | Path, tolerance: float = 0.0) -> VerifyResult:
         The file does not exist or is not a readable recording, holds no metadata, or is of a
         format version this ncs does not verify.
     """
-    from recordings import mcap_io
+    from network.design_cache import cached_controller
+    from recordings.mcap_io import RecordingStream
 
     path = Path(path)
     if not path.is_file():
         raise UsageError(f"{path}: no such recording")
+    stream = RecordingStream(path)  # one pass over the file, chunk by chunk: memory does not grow with it
     try:
-        recording = mcap_io.read_recording(path)
-    except (OSError, ValueError) as exc:
+        result = verify_messages(stream, tolerance=tolerance, truncated=lambda: not stream.complete,
+                                 format_version=lambda: recording_format_version(stream.metadata),
+                                 schemas=lambda: stream.schemas, build=cached_controller)
+    except OSError as exc:
         raise UsageError(f"{path}: cannot read the recording: {exc}") from None
-    from network.design_cache import cached_controller
-
-    try:
-        result = verify_messages(recording.stream(), tolerance=tolerance, truncated=not recording.complete,
-                                 format_version=recording_format_version(recording.metadata),
-                                 schemas=recording.schemas, build=cached_controller)
     except RecordingError as exc:
         raise UsageError(f"{path}: {exc}") from None
-    if recording.error:
-        result.notes.insert(0, f"read up to the last complete chunk: {recording.error}")
+    if stream.error:
+        result.notes.insert(0, f"read up to the last complete chunk: {stream.error}")
     return result
 
 
