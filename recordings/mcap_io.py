@@ -295,6 +295,16 @@ class RecordingStream:
     topics : callable, optional
         ``topics(topic) -> bool``: only messages on the topics it accepts are decoded and
         yielded (the others are skipped undecoded; ``count`` counts every message read).
+    metadata : dict
+        Set by reading: the ``ncs`` metadata record (JSON-decoded values).
+    schemas : dict
+        Set by reading: the embedded JSON schemas by message type.
+    complete : bool
+        Set by reading: the file ends with its footer and nothing was damaged.
+    error : str or None
+        Set by reading: why it is not complete.
+    count : int
+        Set by reading: messages read.
     """
 
     path: Path

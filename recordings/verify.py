@@ -301,6 +301,15 @@ def _check_format(meta: dict, format_version: int | None, schemas: dict[str, dic
                else "use the ncs that wrote it"))
 
 
+def _beyond(rec: np.ndarray, rep: np.ndarray, tol: float) -> tuple[int, int] | None:
+    """First (row, column) where two (k, d) arrays differ beyond ``tol`` (as :func:`_array_difference`)."""
+    bad = np.abs(rec - rep) > tol if tol > 0 else rec != rep
+    if not bad.any():
+        return None
+    r, c = np.argwhere(bad)[0]
+    return int(r), int(c)
+
+
 def _value(v: Any) -> Any:
     """``v()`` for a callable (what a streaming reader knows only as it reads), else ``v``."""
     return v() if callable(v) else v
@@ -635,39 +644,47 @@ class _Verifier(RunMessages):
         tel, tol, scn = self.telemetry, self.tol, self.scn
         x, u, w = tel.x, tel.u, tel.w
         topic = self.telemetry_topic or "plant/telemetry"
-        if self.x_first.div is None:
-            for t in range(max(a - 1, 0), b - 1):  # x[t + 1] known for t + 1 < b
-                nxt = self.plant.transition(x[t], u[t], w[t])
-                d = _array_difference(x[t + 1], np.asarray(nxt, float), tol)
-                if d:
-                    self.x_first.offer(t, Divergence("plant", t + 1, topic, f"x[{t + 1}][{d[0][0]}]", d[1], d[2],
-                                                     f"state after applying u[{t}] and w[{t}] to x[{t}]"))
-                    break
+        if self.x_first.div is None and b - 1 > max(a - 1, 0):
+            lo, hi = max(a - 1, 0), b - 1  # x[t + 1] is known for t + 1 < b
+            nxt = np.array([self.plant.transition(x[t], u[t], w[t]) for t in range(lo, hi)], float)
+            bad = _beyond(x[lo + 1:hi + 1], nxt.reshape(hi - lo, -1), tol)
+            if bad is not None:
+                r, c = bad
+                t = lo + r
+                self.x_first.offer(t, Divergence("plant", t + 1, topic, f"x[{t + 1}][{c}]", float(x[t + 1][c]),
+                                                 float(nxt[r].reshape(-1)[c]),
+                                                 f"state after applying u[{t}] and w[{t}] to x[{t}]"))
         if self.u_first.div is None:
             source, plan_t = tel.source, tel.plan_t
+            expect = np.empty((b - a, scn.m))
+            why: list[str] = []
+            stop, missing = b, None
+            fallbacks = 0
             for t in range(a, b):
                 if source[t] != "plan":
-                    self.fallbacks += 1
-                    held = fallback_input(self.rule, u[t - 1] if t > 0 else np.zeros(scn.m))
-                    d = _array_difference(u[t], held, tol)
-                    if d:
-                        self.u_first.offer(t, Divergence("plant", t, topic, f"u[{t}][{d[0][0]}]", d[1], d[2],
-                                                         f"fallback {self.rule!r} applied at this step"))
-                        break
+                    fallbacks += 1
+                    expect[t - a] = fallback_input(self.rule, u[t - 1] if t > 0 else np.zeros(scn.m))
+                    why.append(f"fallback {self.rule!r} applied at this step")
                     continue
                 p = int(plan_t[t])
                 inputs = self.inputs.get(p)
                 i = t - p
                 if inputs is None or not 0 <= i < inputs.shape[0]:
-                    self.u_first.offer(t, Divergence("plant", t, topic, f"plan_t[{t}]", p,
-                                                     "a delivered plan covering this step",
-                                                     "the input applied is from a plan the plant never received"))
+                    stop, missing = t, p
                     break
-                d = _array_difference(u[t], inputs[i].reshape(-1), tol)
-                if d:
-                    self.u_first.offer(t, Divergence("plant", t, topic, f"u[{t}][{d[0][0]}]", d[1], d[2],
-                                                     f"input {i} of the plan of step {p}"))
-                    break
+                expect[t - a] = inputs[i].reshape(-1)
+                why.append(f"input {i} of the plan of step {p}")
+            bad = _beyond(u[a:stop], expect[: stop - a], tol) if stop > a else None
+            if bad is not None:
+                r, c = bad
+                t = a + r
+                self.u_first.offer(t, Divergence("plant", t, topic, f"u[{t}][{c}]", float(u[t][c]),
+                                                 float(expect[r][c]), why[r]))
+            elif missing is not None:
+                self.u_first.offer(stop, Divergence("plant", stop, topic, f"plan_t[{stop}]", missing,
+                                                    "a delivered plan covering this step",
+                                                    "the input applied is from a plan the plant never received"))
+            self.fallbacks += fallbacks
             # plans that no step from b on can use
             keep = [(end, p) for end, p in self.inputs_end if end > b or p >= b]
             for end, p in self.inputs_end:

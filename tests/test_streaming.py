@@ -1,0 +1,171 @@
+"""Reading a recording keeps memory bounded: one streaming pass, no code path holds every message.
+
+Issue 11, items 3 and 4: the launcher's summary (``run_data_from_file(..., plans="headers")``),
+``ncs analyze``/``ncs replay`` (:func:`recordings.mcap_io.run_data_from_file`) and ``ncs verify``
+(:func:`recordings.verify.verify_messages`) read a recording once, reducing each message as it
+arrives. Shown by construction, not by timing:
+
+* a counting fake: every message (and every dict inside it) is an object the test can watch
+  with a weak reference; the largest number alive at once during the pass, and after it, must
+  stay a small constant (the metadata, the design, the messages in flight), the same for a
+  run ten times longer;
+* tracemalloc: the peak of reading a real MCAP file of 2000 steps against one of 200 grows by
+  less per message than one decoded message weighs (what holding the file would cost), which
+  the whole-file reader (:func:`recordings.mcap_io.read_recording`, kept for ``ncs play``) is
+  shown to exceed, so the bound can fail.
+"""
+
+from __future__ import annotations
+
+import gc
+import tracemalloc
+import weakref
+
+import pytest
+
+from controller.registry import build_controller
+from controller.scenario import builtin
+from network.messages import FORMAT_VERSION, encode
+from plant.simulation import simulate
+from recordings.mcap_io import RecordingWriter, read_recording, run_data_from_file
+from recordings.run_data import messages_from_trajectory, run_data_from_messages
+from recordings.verify import verify_messages
+
+SHORT, LONG = 200, 2000
+
+
+class Msg(dict):
+    """A decoded message the test can watch (a dict that takes weak references)."""
+
+    __slots__ = ("__weakref__",)
+
+
+class Alive:
+    """How many watched objects are alive (counted down by their weak references' callbacks)."""
+
+    def __init__(self) -> None:
+        self.n = 0
+        self.refs: list = []
+
+    def __len__(self) -> int:
+        return self.n
+
+    def add(self, obj) -> None:
+        self.n += 1
+        self.refs.append(weakref.ref(obj, self._gone))
+
+    def _gone(self, _ref) -> None:
+        self.n -= 1
+
+
+def _watched(obj, alive: Alive):
+    if isinstance(obj, dict):
+        out = Msg({k: _watched(v, alive) for k, v in obj.items()})
+        alive.add(out)
+        return out
+    if isinstance(obj, list):
+        return [_watched(v, alive) for v in obj]
+    return obj
+
+
+@pytest.fixture(scope="module")
+def runs(ch2_design):
+    scn = builtin("ch2-event")
+    ctrl = build_controller(scn)
+    out = {}
+    for steps in (SHORT, LONG):
+        traj = simulate(scn, seed=0, steps=steps, controller=ctrl)
+        out[steps] = messages_from_trajectory(scn, traj, 0, run_id=f"s{steps}")
+    return out
+
+
+def _stream(messages, alive: Alive, peak: list):
+    """The messages as fresh watched objects, one at a time (as a file reader decodes them),
+    noting the most alive at once."""
+    for topic, ts, msg in messages:
+        item = _watched(encode_roundtrip(msg), alive)
+        yield topic, ts, item
+        del item
+        peak[0] = max(peak[0], len(alive))
+
+
+def encode_roundtrip(msg: dict) -> dict:
+    import orjson
+
+    return orjson.loads(encode(msg))
+
+
+@pytest.mark.parametrize("reader", ["summary", "analysis", "verify"])
+def test_no_code_path_holds_the_messages_of_a_long_run(runs, reader):
+    """Counting fake: at most a constant number of decoded message objects is alive at any
+    time of the pass, and the same constant for a run of 2000 steps as for one of 200 (a
+    reader that kept the messages would hold about 8000 of them)."""
+    peaks = {}
+    for steps, msgs in runs.items():
+        alive = Alive()
+        peak = [0]
+        stream = _stream(msgs, alive, peak)
+        if reader == "verify":
+            res = verify_messages(stream, format_version=FORMAT_VERSION)
+            assert res.ok, res.first.line()
+            kept = res
+        else:
+            kept = run_data_from_messages(stream, plans="headers" if reader == "summary" else "full")
+            assert kept.steps == steps
+        gc.collect()
+        peaks[steps] = (peak[0], len(alive))
+        del kept
+    (short_peak, short_after), (long_peak, long_after) = peaks[SHORT], peaks[LONG]
+    assert len(runs[LONG]) > 4 * LONG * 0.7  # the long run has thousands of messages
+    assert long_peak <= 200 and long_after <= 200, peaks
+    assert long_peak <= short_peak + 20, peaks
+
+
+def _write(messages, path):
+    meta = {k: v for k, v in messages[0][2].items() if k != "type"}
+    w = RecordingWriter(path, {**meta, "format_version": FORMAT_VERSION})
+    for topic, ts, msg in messages:
+        w.add(topic, msg["type"], encode(msg), ts)
+    w.close()
+    return path
+
+
+def _peak(fn) -> int:
+    gc.collect()
+    tracemalloc.start()
+    try:
+        result = fn()
+        _current, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    del result
+    return peak
+
+
+def test_reading_a_long_recording_grows_memory_by_less_than_one_message_per_message(runs, tmp_path):
+    """tracemalloc, on real MCAP files: the streaming pass (the launcher's summary, and
+    verify) grows by well under the weight of a decoded message per message, while the
+    whole-file reader, measured the same way, grows by more than that bound."""
+    files = {steps: _write(msgs, tmp_path / f"r{steps}.mcap") for steps, msgs in runs.items()}
+    extra = len(runs[LONG]) - len(runs[SHORT])
+
+    def per_message(fn) -> float:
+        return (_peak(lambda: fn(files[LONG])) - _peak(lambda: fn(files[SHORT]))) / extra
+
+    whole = per_message(lambda p: read_recording(p))
+    summary = per_message(lambda p: run_data_from_file(p, plans="headers"))
+    bound = 250.0  # bytes per message: a few columns' worth; a decoded plan alone is kilobytes
+    assert whole > 4 * bound, f"the whole-file reader grows by only {whole:.0f} B per message"
+    assert summary < bound, f"the summary's pass grows by {summary:.0f} B per message"
+
+
+def test_verify_of_a_long_recording_grows_memory_by_less_than_one_message_per_message(runs, tmp_path):
+    """As above for verify's pass (the controller and the plant re-driven, not the file kept)."""
+    from network.cli.verify import verify_file
+
+    files = {steps: _write(msgs, tmp_path / f"v{steps}.mcap") for steps, msgs in runs.items()}
+    extra = len(runs[LONG]) - len(runs[SHORT])
+    for steps in files:  # the design cache and the solver warm up outside the measurement
+        assert verify_file(files[steps]).ok
+    grow = (_peak(lambda: verify_file(files[LONG])) - _peak(lambda: verify_file(files[SHORT]))) / extra
+    assert grow < 250.0, f"verify's pass grows by {grow:.0f} B per message"
