@@ -484,7 +484,7 @@ def run_data_from_recording(rec: Recording, *, label: str | None = None) -> RunD
     return _mark_damage(run, rec.path, rec.complete, rec.error, len(rec.messages))
 
 
-def run_data_from_file(path: str | Path, *, label: str | None = None, plans: str = "full") -> RunData:
+def run_data_from_file(path: str | Path, *, label: str | None = None, plans: str | int = "full") -> RunData:
     """A recording file as :class:`RunData`, read in one streaming pass (:class:`RecordingStream`).
 
     Nothing but the reduced columns of :class:`recordings.run_data.RunMessages` is kept while
@@ -496,8 +496,9 @@ def run_data_from_file(path: str | Path, *, label: str | None = None, plans: str
     path : str or Path
     label : str, optional
         Defaults to the run id in the topics.
-    plans : str
-        ``"full"`` or ``"headers"`` (:func:`recordings.run_data.run_data_from_messages`).
+    plans : str or int
+        ``"full"``, ``"headers"`` or the number of plans kept whole
+        (:func:`recordings.run_data.run_data_from_messages`).
 
     Returns
     -------

@@ -122,6 +122,54 @@ def threshold_polygon(G: np.ndarray, g: np.ndarray) -> np.ndarray:
     return Polytope(G, g).polygon()
 
 
+def threshold_polygons(sets: Sequence[tuple[np.ndarray, np.ndarray]]) -> list[np.ndarray | None]:
+    """:func:`threshold_polygon` of many 2-D sets at once; None where a set needs the exact route.
+
+    Sets with the same number of rows are done together: every pair of their lines is
+    intersected and the points inside the set kept (for a set with the origin inside and
+    normals that surround it, those are its vertices), then sorted by angle. A set with a
+    non-positive ``g``, unbounded, or degenerate is left to :func:`threshold_polygon`.
+    """
+    out: list[np.ndarray | None] = [None] * len(sets)
+    groups: dict[int, list[int]] = {}
+    for idx, (G, g) in enumerate(sets):
+        if G.ndim == 2 and G.shape[1] == 2 and g.shape == (G.shape[0],) and G.shape[0] >= 3:
+            groups.setdefault(G.shape[0], []).append(idx)
+    batches = [(k, ms[s:s + 128]) for k, ms in groups.items() for s in range(0, len(ms), 128)]  # cache-sized
+    for k, members in batches:
+        G = np.stack([sets[m][0] for m in members])  # (B, k, 2)
+        g = np.stack([sets[m][1] for m in members])  # (B, k)
+        scale = np.maximum(1.0, np.abs(g).max(axis=1))
+        ang = np.sort(np.arctan2(G[:, :, 1], G[:, :, 0]), axis=1)
+        gaps = np.diff(np.concatenate([ang, ang[:, :1] + 2 * np.pi], axis=1), axis=1)
+        good = np.all(g > 1e-9 * scale[:, None], axis=1) & (gaps.max(axis=1) < np.pi - 1e-9)
+        i, j = np.triu_indices(k, 1)
+        a, b = G[:, i], G[:, j]  # (B, P, 2)
+        gi, gj = g[:, i], g[:, j]
+        det = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+        ok = np.abs(det) > 1e-12 * np.linalg.norm(a, axis=2) * np.linalg.norm(b, axis=2)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            P = np.stack([(gi * b[..., 1] - a[..., 1] * gj) / det, (a[..., 0] * gj - gi * b[..., 0]) / det], axis=2)
+        Px, Py = np.where(ok, P[..., 0], 0.0), np.where(ok, P[..., 1], 0.0)
+        inside = G[:, :, 0, None] * Px[:, None, :] + G[:, :, 1, None] * Py[:, None, :] \
+            <= g[:, :, None] + 1e-9 * np.maximum(1.0, np.abs(g))[:, :, None]
+        keep = ok & np.all(inside, axis=1) & good[:, None]
+        # each set's points by angle about their mean (inside the polygon), duplicates dropped
+        P = np.round(np.where(keep[..., None], P, 0.0), 10)
+        n_keep = keep.sum(axis=1)
+        c = P.sum(axis=1) / np.maximum(n_keep, 1)[:, None]
+        theta = np.where(keep, np.arctan2(P[..., 1] - c[:, None, 1], P[..., 0] - c[:, None, 0]), np.inf)
+        order = np.argsort(theta, axis=1, kind="stable")
+        P = np.take_along_axis(P, order[..., None], axis=1)
+        keep = np.take_along_axis(keep, order, axis=1)
+        fresh = np.concatenate([np.ones((len(members), 1), bool), np.any(P[:, 1:] != P[:, :-1], axis=2)], axis=1)
+        keep &= fresh
+        for r, m in enumerate(members):
+            if keep[r].sum() >= 3:
+                out[m] = P[r][keep[r]]
+    return out
+
+
 def _closed(V: np.ndarray) -> np.ndarray:
     return np.vstack([V, V[:1]])
 
@@ -350,6 +398,18 @@ class _Logger:
         cache: dict[bytes, np.ndarray | None] = {}
         failed = 0
         draw_sets = run.n == 2
+        if draw_sets:  # every threshold set to draw, its polygon computed in batches
+            todo: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+            for plan in plans:
+                if is_event_plan(plan):
+                    for i, (G, g) in enumerate(zip(plan.G, plan.g), start=1):
+                        if i >= plan.nominal.shape[0]:
+                            break
+                        G, g = np.asarray(G, float), np.asarray(g, float)
+                        todo.setdefault(G.tobytes() + g.tobytes(), (G, g))
+            for key, poly in zip(todo, threshold_polygons(list(todo.values()))):
+                if poly is not None:
+                    cache[key] = poly
         for plan in plans:
             nom = np.asarray(plan.nominal, float)[:, :2]
             nominal_strips.append(nom)

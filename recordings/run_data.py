@@ -313,8 +313,8 @@ class PlanSeries(Sequence):
     """Every plan of a run, packed in flat arrays; each item is a :class:`~controller.plan.Plan`.
 
     Built by :class:`RunMessages`; an item is made when it is read (the event plans share the
-    design's trigger tables). With ``full=False`` only the plans' scalars and λ are kept (what
-    :func:`recordings.metrics.run_summary` reads) and items are :class:`PlanHeader`.
+    design's trigger tables). Where only the plans' scalars and λ were kept (what
+    :func:`recordings.metrics.run_summary` reads), items are :class:`PlanHeader`.
 
     Parameters
     ----------
@@ -324,11 +324,13 @@ class PlanSeries(Sequence):
         ``inputs_at``, ``nominal_at`` (their offsets, one more than plans); ``L`` (inputs per plan).
     n, m : int
     tables : TriggerTables or None
-    full : bool
+    full : ndarray of bool
+        Per plan, whether its inputs and prediction were kept (else its item is a :class:`PlanHeader`).
     """
 
-    def __init__(self, cols: dict, n: int, m: int, tables: Any, full: bool = True) -> None:
-        self.cols, self.n, self.m, self.tables, self.full = cols, n, m, tables, full
+    def __init__(self, cols: dict, n: int, m: int, tables: Any, full: np.ndarray) -> None:
+        self.cols, self.n, self.m, self.tables = cols, n, m, tables
+        self.full = np.asarray(full, bool)
         self.t = np.asarray(cols["t"], np.int64)
         self.horizon = np.asarray(cols["horizon"], np.int64)
         self.cost = np.asarray(cols["cost"], float)
@@ -343,7 +345,7 @@ class PlanSeries(Sequence):
 
     def _item(self, i: int):
         c = self.cols
-        if not self.full:
+        if not self.full[i]:
             return PlanHeader(int(self.t[i]), int(self.horizon[i]), c["kind"][i], self.lam(i), float(self.cost[i]),
                               c["status"][i], int(c["iterations"][i]), c["note"][i])
         L = int(c["L"][i])
@@ -396,8 +398,8 @@ class PlanSeries(Sequence):
 class _Plans:
     """The plans sent on the downlink, packed as they arrive (one row per send)."""
 
-    def __init__(self, full: bool) -> None:
-        self.full = full
+    def __init__(self, keep: int | None) -> None:
+        self.keep = keep  # sends kept whole (None: all)
         self.seq, self.answers, self.t, self.horizon, self.L = (array("q") for _ in range(5))
         self.cost, self.lam, self.inputs, self.nominal = (array("d") for _ in range(4))
         self.iterations = array("q")
@@ -423,13 +425,13 @@ class _Plans:
         lam = body["lam"]
         self.lam.extend(float(v) for v in lam)
         self.lam_at.append(len(self.lam))
-        if self.full:
+        if self.keep is None or len(self.seq) <= self.keep:
             for row in inputs:
                 self.inputs.extend(row)
             for row in body["nominal"]:
                 self.nominal.extend(row)
-            self.inputs_at.append(len(self.inputs))
-            self.nominal_at.append(len(self.nominal))
+        self.inputs_at.append(len(self.inputs))
+        self.nominal_at.append(len(self.nominal))
         self.kind.append(self._s(body["kind"]))
         self.status.append(self._s(body["status"]))
         self.note.append(self._s(body["note"]))
@@ -454,15 +456,16 @@ class _Plans:
                 "L": L, "kind": [self.kind[i] for i in rows], "status": [self.status[i] for i in rows],
                 "note": [self.note[i] for i in rows]}
         cols["lam"], cols["lam_at"] = flat(self.lam, self.lam_at)
-        if self.full:
-            cols["inputs"], cols["inputs_at"] = flat(self.inputs, self.inputs_at)
-            cols["nominal"], cols["nominal_at"] = flat(self.nominal, self.nominal_at)
+        full = rows < (len(self.seq) if self.keep is None else self.keep)
+        cols["inputs"], cols["inputs_at"] = flat(self.inputs, self.inputs_at)
+        cols["nominal"], cols["nominal_at"] = flat(self.nominal, self.nominal_at)
         # what plan_from_wire and Plan check, for every plan at once
         bad = np.flatnonzero(L < 1) if L.size else []
         if len(bad):
             raise MessageError(f"plan message: a plan needs L >= 1 inputs, got {int(L[bad[0]])}")
-        if self.full:
-            bad = np.flatnonzero((np.diff(cols["inputs_at"]) != L * m) | (np.diff(cols["nominal_at"]) != (L + 1) * n))
+        if full.any():
+            bad = np.flatnonzero(full & ((np.diff(cols["inputs_at"]) != L * m)
+                                         | (np.diff(cols["nominal_at"]) != (L + 1) * n)))
             if len(bad):
                 raise MessageError(f"plan message: the plan of step {int(cols['t'][bad[0]])} does not have "
                                    f"shapes ({int(L[bad[0]])}, {m}) and ({int(L[bad[0]]) + 1}, {n})")
@@ -480,7 +483,7 @@ class _Plans:
                 raise MessageError(f"plan message: an event plan needs H - 1 = {int(horizon[bad[0]]) - 1} threshold "
                                    f"sets and {tables.v} weights; its tables have {tables.steps} sets and lam has "
                                    f"{int(v[bad[0]])}")
-        return PlanSeries(cols, n, m, tables, full=self.full)
+        return PlanSeries(cols, n, m, tables, full=full)
 
 
 class _Hops:
@@ -539,10 +542,11 @@ class RunMessages:
     messages : iterable of (str, int, dict) or (str, int, dict, int)
         ``(topic, log_time_ns, message)`` in file order; an optional fourth item is the
         payload's size in bytes as recorded.
-    plans : str
-        ``"full"`` (every plan's inputs and prediction: the replay's overlays, ``RunData.plans``
-        as :class:`~controller.plan.Plan`) or ``"headers"`` (only their scalars and λ: what
-        the run's summary reads).
+    plans : str or int
+        ``"full"`` (every plan's inputs and prediction, ``RunData.plans`` as
+        :class:`~controller.plan.Plan`), ``"headers"`` (only their scalars and λ: what the
+        run's summary reads), or N: the first N plans whole, the others' headers (what the
+        replay draws: its overlays are capped).
 
     Attributes
     ----------
@@ -568,9 +572,9 @@ class RunMessages:
         no known role are ignored.
     """
 
-    def __init__(self, messages: Iterable[tuple] = (), plans: str = "full") -> None:
-        if plans not in ("full", "headers"):
-            raise ValueError(f"plans must be 'full' or 'headers', got {plans!r}")
+    def __init__(self, messages: Iterable[tuple] = (), plans: str | int = "full") -> None:
+        if plans not in ("full", "headers") and not (isinstance(plans, int) and plans >= 0):
+            raise ValueError(f"plans must be 'full', 'headers' or a count >= 0, got {plans!r}")
         self.runs: list[str] = []
         self.meta: dict | None = None
         self.meta_topic = ""
@@ -579,7 +583,7 @@ class RunMessages:
         self.telemetry = TelemetryJoin()
         self.telemetry_topic = ""
         self.hops: dict[str, _Hops] = {link: _Hops() for link in LINKS}
-        self.plans = _Plans(full=plans == "full")
+        self.plans = _Plans(None if plans == "full" else 0 if plans == "headers" else int(plans))
         self.solve_seq, self.solve_s = array("q"), array("d")
         self.events: list[dict] = []
         self.reports: dict[str, tuple[str, dict]] = {}
@@ -589,6 +593,7 @@ class RunMessages:
         self.count = 0
         self.problems: list[str] = []
         self._reasons: dict[str, str] = {}
+        self._topics: dict[str, tuple] = {}
         self.feed(messages)
 
     def feed(self, messages: Iterable[tuple]) -> "RunMessages":
@@ -619,11 +624,17 @@ class RunMessages:
                 ch[2] = (ch[0], ch[1], log_ns)
             ch[0] += 1
             ch[1] = log_ns
-        try:
-            run, rest = topic_parts(topic)
-        except ValueError:
+        parsed = self._topics.get(topic)
+        if parsed is None:  # each topic is split once
+            try:
+                parsed = topic_parts(topic)
+            except ValueError:
+                parsed = ()
+            self._topics[topic] = parsed
+        if not parsed:
             self.foreign += 1
             return
+        run, rest = parsed
         if run not in self.runs:
             self.runs.append(run)
         if not isinstance(msg, dict):
@@ -908,7 +919,7 @@ def _links(rm: RunMessages, dt: float, problems: list[str]) -> dict[str, LinkTab
 
 
 def run_data_from_messages(messages: Iterable[tuple] | RunMessages, *, label: str | None = None,
-                           plans: str = "full") -> RunData:
+                           plans: str | int = "full") -> RunData:
     """Build a :class:`RunData` from a recording's ``(topic, log_time_ns, message)`` stream.
 
     Parameters
@@ -920,9 +931,10 @@ def run_data_from_messages(messages: Iterable[tuple] | RunMessages, *, label: st
         message at a time (:class:`RunMessages`).
     label : str, optional
         Defaults to the run id in the topics.
-    plans : str
+    plans : str or int
         ``"full"``: ``RunData.plans`` holds every plan; ``"headers"``: only their scalars and λ
-        (:class:`PlanHeader`; what the run's summary reads).
+        (:class:`PlanHeader`; what the run's summary reads); N: the first N whole
+        (:class:`RunMessages`).
 
     Returns
     -------

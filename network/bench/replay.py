@@ -16,8 +16,8 @@ as a user runs them (start-up and imports included):
 * ``ncs replay REC.mcap --rrd OUT.rrd`` (plan overlays capped as by default);
 * ``ncs verify REC.mcap`` (which must say OK: the recording is the simulation's).
 
-Each is timed on the wall clock (in a small wrapper process) and its peak resident memory
-is the kernel's (``ru_maxrss`` of the wrapper's one child).
+Each is timed on the wall clock and in CPU seconds (in a small wrapper process), and its peak
+resident memory is the kernel's (``ru_maxrss`` of the wrapper's one child).
 """
 
 from __future__ import annotations
@@ -82,7 +82,8 @@ import os, resource, subprocess, sys, time
 t = time.perf_counter()
 rc = subprocess.call(sys.argv[1:], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 wall = time.perf_counter() - t
-print(wall, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024, rc)
+r = resource.getrusage(resource.RUSAGE_CHILDREN)
+print(wall, r.ru_maxrss / 1024, rc, r.ru_utime + r.ru_stime)
 """
 
 
@@ -92,11 +93,12 @@ def timed_command(argv: list[str]) -> dict:
     Returns
     -------
     dict
-        ``s`` (wall seconds), ``MB`` (the command's peak resident set, MB), ``rc``.
+        ``s`` (wall seconds), ``MB`` (the command's peak resident set, MB), ``rc``, ``cpu_s``
+        (its user + system CPU seconds: steadier than the wall clock on a shared machine).
     """
     cmd = [sys.executable, "-c", _WRAPPER, sys.executable, "-m", "network.cli", *argv]
     out = subprocess.run(cmd, stdout=subprocess.PIPE, check=True).stdout.decode().split()
-    return {"s": float(out[0]), "MB": float(out[1]), "rc": int(out[2])}
+    return {"s": float(out[0]), "MB": float(out[1]), "rc": int(out[2]), "cpu_s": float(out[3])}
 
 
 def bench(steps_list: list[int], scenario: str = "ch2-event", echo: bool = True) -> list[dict]:
@@ -131,14 +133,17 @@ def bench(steps_list: list[int], scenario: str = "ch2-event", echo: bool = True)
             for name, argv in commands.items():
                 r = timed_command(argv)
                 row[f"{name}_s"], row[f"{name}_MB"], row[f"{name}_rc"] = r["s"], r["MB"], r["rc"]
+                row[f"{name}_cpu_s"] = r["cpu_s"]
             row["verify_over_simulate"] = row["verify_s"] / row["simulate_s"]
+            row["verify_over_simulate_cpu"] = row["verify_cpu_s"] / row["simulate_cpu_s"]
             rows.append(row)
             if echo:
                 print(f"{steps:>7d} steps ({row['messages']} messages, {row['mcap_MB']:.1f} MB): "
-                      + ", ".join(f"{name} {row[name + '_s']:.2f} s / {row[name + '_MB']:.0f} MB"
+                      + ", ".join(f"{name} {row[name + '_s']:.2f} s (cpu {row[name + '_cpu_s']:.2f} s) / {row[name + '_MB']:.0f} MB"
                                   + ("" if row[name + "_rc"] == 0 else f" (exit {row[name + '_rc']})")
                                   for name in commands)
-                      + f"; verify/simulate {row['verify_over_simulate']:.2f}x", flush=True)
+                      + f"; verify/simulate {row['verify_over_simulate']:.2f}x (cpu {row['verify_over_simulate_cpu']:.2f}x)",
+                      flush=True)
     return rows
 
 

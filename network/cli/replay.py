@@ -23,7 +23,7 @@ from controller.errors import UsageError
 from recordings.run_data import RunData
 
 
-def load_run(path: str | Path, label: str | None = None) -> RunData:
+def load_run(path: str | Path, label: str | None = None, plans: str | int = "full") -> RunData:
     """A recording file as :class:`RunData` (what is intact of it, with its problems listed).
 
     Parameters
@@ -32,6 +32,10 @@ def load_run(path: str | Path, label: str | None = None) -> RunData:
         The ``.mcap`` file.
     label : str, optional
         Default: the file name without its suffix.
+    plans : str or int
+        What of the plans to keep (:func:`recordings.run_data.run_data_from_messages`):
+        ``"full"``, ``"headers"`` (``ncs analyze``), or the number of plans kept whole
+        (``ncs replay``: those it draws).
 
     Returns
     -------
@@ -49,7 +53,7 @@ def load_run(path: str | Path, label: str | None = None) -> RunData:
     if not path.is_file():
         raise UsageError(f"{path}: no such recording")
     try:
-        return run_data_from_file(path, label=label or path.stem)
+        return run_data_from_file(path, label=label or path.stem, plans=plans)
     except OSError as exc:
         raise UsageError(f"{path}: cannot read: {exc.strerror or exc}") from None
     except (ValueError, KeyError, TypeError) as exc:
@@ -73,7 +77,7 @@ def _warn(verb: str, runs: list[RunData]) -> None:
 def cmd_replay(args: argparse.Namespace) -> int:
     from recordings.replay_rerun import ScreenshotError, export_rrd, screenshot, viewer_binary
 
-    runs = [load_run(p, label) for p, label in zip(args.recordings, _labels(args.recordings))]
+    runs = [load_run(p, label, plans=max(args.max_overlays, 1)) for p, label in zip(args.recordings, _labels(args.recordings))]
     _warn("replay", runs)
     out = Path(args.rrd) if args.rrd else Path(args.recordings[0]).with_suffix(".rrd")
     if out.suffix != ".rrd":
@@ -112,7 +116,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     from recordings.analysis import analyze, comparison_table
     from recordings.analysis_plots import write_plots
 
-    runs = [load_run(p, label) for p, label in zip(args.recordings, _labels(args.recordings))]
+    runs = [load_run(p, label, plans="headers") for p, label in zip(args.recordings, _labels(args.recordings))]
     _warn("analyze", runs)
     analyses = [analyze(r) for r in runs]
     if args.plots:
