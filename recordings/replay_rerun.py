@@ -125,15 +125,17 @@ def threshold_polygon(G: np.ndarray, g: np.ndarray) -> np.ndarray:
 def threshold_polygons(sets: Sequence[tuple[np.ndarray, np.ndarray]]) -> list[np.ndarray | None]:
     """:func:`threshold_polygon` of many 2-D sets at once; None where a set needs the exact route.
 
-    Sets with the same number of rows are done together: every pair of their lines is
+    Sets with the same (small) number of rows are done together: every pair of their lines is
     intersected and the points inside the set kept (for a set with the origin inside and
     normals that surround it, those are its vertices), then sorted by angle. A set with a
-    non-positive ``g``, unbounded, or degenerate is left to :func:`threshold_polygon`.
+    non-positive ``g``, unbounded, degenerate or of more than 16 rows is left to
+    :func:`threshold_polygon`.
     """
     out: list[np.ndarray | None] = [None] * len(sets)
     groups: dict[int, list[int]] = {}
     for idx, (G, g) in enumerate(sets):
-        if G.ndim == 2 and G.shape[1] == 2 and g.shape == (G.shape[0],) and G.shape[0] >= 3:
+        # (pairs grow as k^2: beyond about 16 rows qhull, one set at a time, is faster)
+        if G.ndim == 2 and G.shape[1] == 2 and g.shape == (G.shape[0],) and 3 <= G.shape[0] <= 16:
             groups.setdefault(G.shape[0], []).append(idx)
     batches = [(k, ms[s:s + 128]) for k, ms in groups.items() for s in range(0, len(ms), 128)]  # cache-sized
     for k, members in batches:
