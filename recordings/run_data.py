@@ -126,12 +126,15 @@ class RunData:
         included), in uplink sequence order.
     trigger_reasons : list of str
         Why each was sent (:mod:`plant.plan_buffer` reasons), aligned with ``trigger_times``.
-    plans : list of Plan
-        Every plan the controller sent, in downlink sequence order (one per solve).
+    plans : sequence of Plan
+        Every plan the controller sent, in downlink sequence order (one per solve). Read from
+        a recording it is a :class:`PlanSeries` (packed; items made on access; with
+        ``plans="headers"`` its items are :class:`PlanHeader`).
     solve_times_s : list of float
         Wall-clock solve time of each plan (diagnostics channel; NaN where missing),
         aligned with ``plans``.
-    uplink, downlink : list of LinkMessage
+    uplink, downlink : sequence of LinkMessage
+        Read from a recording, a :class:`LinkTable` each (columns; items made on access).
     fallback_steps : list of int
         Steps at which the plant applied its fallback instead of a plan input.
     events : list of dict
