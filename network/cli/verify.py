@@ -17,8 +17,12 @@ import json
 import sys
 from pathlib import Path
 
+from typing import TYPE_CHECKING
+
 from controller.errors import UsageError
-from recordings.verify import RecordingError, VerifyResult, verify_messages
+
+if TYPE_CHECKING:  # recordings.verify (the solvers, cvxpy) is imported when a verb needs it
+    from recordings.verify import VerifyResult
 
 
 def verify_file(path: str | Path, tolerance: float = 0.0) -> VerifyResult:
@@ -32,6 +36,7 @@ def verify_file(path: str | Path, tolerance: float = 0.0) -> VerifyResult:
     """
     from network.design_cache import cached_controller
     from recordings.mcap_io import RecordingStream
+    from recordings.verify import RecordingError, verify_messages
 
     path = Path(path)
     if not path.is_file():
