@@ -795,21 +795,31 @@ class TelemetryJoin:
         self.x_next = np.asarray(b["x_next"], float)
         self.T = t1
 
-    def result(self, n: int, m: int) -> "Telemetry":
-        """The intact prefix as a :class:`Telemetry` (``n``, ``m``: the scenario's dimensions)."""
+    def result(self, n: int, m: int, release: bool = False) -> "Telemetry":
+        """The intact prefix as a :class:`Telemetry` (``n``, ``m``: the scenario's dimensions).
+
+        With ``release`` the join hands its arrays over instead of copying them (and is then
+        empty): one run's telemetry is in memory once, not twice.
+        """
         T = self.T
         if T and (self.n, self.m) != (n, m):
             raise ValueError(f"telemetry of dimensions n={self.n}, m={self.m}; the scenario has n={n}, m={m}")
+        keep = (lambda a: a) if release else np.copy
         x = self.x[:T].reshape(T, n) if T else np.zeros((0, n))
         if self.x_next is not None:
             x = np.vstack([x, self.x_next.reshape(1, n)])
         else:
-            x = x.copy()
-        return Telemetry(x=x, u=(self.u[:T] if T else np.zeros((0, m))).reshape(T, m).copy(),
-                         w=(self.w[:T] if T else np.zeros((0, n))).reshape(T, n).copy(),
-                         trigger=list(self.trigger[:T]), source=list(self.source[:T]),
-                         plan_t=(self.plan_t[:T].tolist() if T else []),
-                         ignored=sum(1 for t0 in self.waiting if t0 > T))
+            x = keep(x)
+        out = Telemetry(x=x, u=keep((self.u[:T] if T else np.zeros((0, m))).reshape(T, m)),
+                        w=keep((self.w[:T] if T else np.zeros((0, n))).reshape(T, n)),
+                        trigger=self.trigger[:T] if not release else self.trigger,
+                        source=self.source[:T] if not release else self.source,
+                        plan_t=(self.plan_t[:T].tolist() if T else []) if not release else [],
+                        ignored=sum(1 for t0 in self.waiting if t0 > T))
+        if release:
+            del out.trigger[T:], out.source[T:]
+            self.__init__()
+        return out
 
 
 @dataclass
@@ -918,6 +928,7 @@ def _links(rm: RunMessages, dt: float, problems: list[str]) -> dict[str, LinkTab
         if orphans.size:
             problems.append(f"{link}: {orphans.size} delivery/drop record(s) for messages never recorded as sent")
         out[link] = table
+        rm.hops[link] = _Hops()  # reduced into the table: let the columns go
     return out
 
 
@@ -931,7 +942,8 @@ def run_data_from_messages(messages: Iterable[tuple] | RunMessages, *, label: st
         Decoded messages in any order (everything is keyed by step and sequence number); an
         optional fourth item is the payload's size in bytes as recorded (otherwise the size
         of its compact JSON is computed, which is what the shim counts). Read once, one
-        message at a time (:class:`RunMessages`).
+        message at a time (:class:`RunMessages`); a :class:`RunMessages` given is consumed (its
+        columns are handed over to the result).
     label : str, optional
         Defaults to the run id in the topics.
     plans : str or int
@@ -962,7 +974,7 @@ def run_data_from_messages(messages: Iterable[tuple] | RunMessages, *, label: st
     dt = float(scenario.get("sampling_period_s", 0.01))
     n, m = len(scenario["A"]), len(scenario["B"][0])
     expected = int(rm.meta.get("steps", scenario.get("steps", 0)))
-    tel = rm.telemetry.result(n, m)
+    tel = rm.telemetry.result(n, m, release=True)  # (plan_t is not read here)
     T = tel.steps
     if expected and T == 0:
         problems.append(f"no plant telemetry is intact (0 of {expected} steps): the recording is "
