@@ -222,7 +222,7 @@ def test_controller(loaded: Loaded, *, connect: list[str] | None = None, run_id:
     run_id : str, optional
         Key space of the test (default: the recording's run id).
     tolerance : float
-        Absolute tolerance on floats (0: exact), as ``ncs verify --tolerance``.
+        Tolerance on floats (0: exact), as ``ncs verify --tolerance`` (absolute below 1, relative above).
     timeout_s : float
         Per answer: no plan within this long ends the test (``timed_out``).
     startup_timeout_s : float

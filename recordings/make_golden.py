@@ -22,6 +22,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 GOLDEN_DIR = Path(__file__).resolve().parent / "golden"
+
+# The tolerance the golden tests verify with (``ncs verify --tolerance``, absolute below 1,
+# relative above). A golden is exact on the machine that recorded it; on another CPU the
+# design's interior-point LMI and the solvers' iterations may end apart by their own
+# tolerance. Seen with the same pinned packages on two machines: a ch2 plan cost 2e-6 apart
+# (41027.638 vs 41027.555), ch3 costs up to 6e-5 apart (ch3-nonlinear-self's SQP). 1e-4 admits
+# that and nothing a change of behaviour makes: trigger instants, counts and the plant's
+# recursion are compared exactly whatever the tolerance.
+GOLDEN_TOLERANCE = 1e-4
 STARTUP_ATTEMPTS = 3  # runs started again when a node missed the start-up deadline
 
 

@@ -29,7 +29,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from controller.plan import TRIGGER_EVENT, Plan
+from controller.plan import TRIGGER_EVENT, Plan, RelativeRule
 from controller.polytope import Polytope
 from network.messages import MessageError, plan_from_wire, tables_from_design
 
@@ -355,12 +355,16 @@ class PlanSeries(Sequence):
         a, b = c["inputs_at"][i], c["inputs_at"][i + 1]
         p, q = c["nominal_at"][i], c["nominal_at"][i + 1]
         kind = c["kind"][i]
+        rule = c.get("relative", [None] * len(self))[i]
         return Plan(t=int(self.t[i]), inputs=np.array(c["inputs"][a:b], float).reshape(L, self.m),
                     nominal=np.array(c["nominal"][p:q], float).reshape(L + 1, self.n),
                     sample_after=int(self.horizon[i]), kind=kind,
                     trigger=self.tables if kind == TRIGGER_EVENT else None, lam=self.lam(i),
                     cost=float(self.cost[i]), status=c["status"][i], iterations=int(c["iterations"][i]),
-                    note=c["note"][i])
+                    note=c["note"][i],
+                    relative=None if rule is None else RelativeRule(
+                        sigma=float(rule["sigma"]), norm=rule["norm"],
+                        ref=np.array(rule["ref"], dtype=float).reshape(self.n)))
 
     def __getitem__(self, i):
         if isinstance(i, slice):
@@ -410,6 +414,7 @@ class _Plans:
         self.kind: list[str] = []
         self.status: list[str] = []
         self.note: list[str] = []
+        self.relative: list[dict | None] = []  # kind relative: its rule (sigma, norm, ref), small
         self._strings: dict[str, str] = {}
 
     def _s(self, s: Any) -> str:
@@ -438,6 +443,7 @@ class _Plans:
         self.kind.append(self._s(body["kind"]))
         self.status.append(self._s(body["status"]))
         self.note.append(self._s(body["note"]))
+        self.relative.append(body.get("relative"))
 
     def series(self, rows: np.ndarray, n: int, m: int, tables: Any) -> PlanSeries:
         """The plans of ``rows`` (indices of sends), checked as :func:`plan_from_wire` checks them."""
@@ -457,7 +463,7 @@ class _Plans:
         L, horizon = take(self.L), take(self.horizon)
         cols = {"t": take(self.t), "horizon": horizon, "cost": take(self.cost), "iterations": take(self.iterations),
                 "L": L, "kind": [self.kind[i] for i in rows], "status": [self.status[i] for i in rows],
-                "note": [self.note[i] for i in rows]}
+                "note": [self.note[i] for i in rows], "relative": [self.relative[i] for i in rows]}
         cols["lam"], cols["lam_at"] = flat(self.lam, self.lam_at)
         full = rows < (len(self.seq) if self.keep is None else self.keep)
         cols["inputs"], cols["inputs_at"] = flat(self.inputs, self.inputs_at)

@@ -105,7 +105,7 @@ class VerifyResult:
     notes : list of str
         Facts worth a line that are not divergences (incomplete prefix, fallbacks unchecked).
     tolerance : float
-        Absolute tolerance used for floats (0.0: exact).
+        Tolerance on floats (0.0: exact; else absolute below 1, relative above: :func:`within`).
     """
 
     divergences: list[Divergence] = field(default_factory=list)
@@ -177,10 +177,20 @@ def _numeric(values: list) -> np.ndarray | None:
     return a if a.dtype.kind in "if" and a.size else None
 
 
+def within(recorded: Any, replayed: Any, tol: float) -> Any:
+    """Whether numbers (or arrays, elementwise) agree within ``tol``: ``|a - b| <= tol * max(1, |b|)``.
+
+    Absolute below 1, relative above (``numpy.isclose`` with ``atol = rtol = tol``, symmetric in
+    scale): one tolerance serves states near 0 and plan costs of 4e4 alike.
+    """
+    return np.abs(np.subtract(recorded, replayed)) <= tol * np.maximum(1.0, np.abs(replayed))
+
+
 def first_difference(recorded: Any, replayed: Any, path: str, tol: float) -> tuple[str, Any, Any] | None:
     """The first ``(path, recorded, replayed)`` where two JSON-like values differ, or None.
 
-    Numbers agree when equal (``tol == 0``) or within ``tol`` absolutely; integers, strings,
+    Numbers agree when equal (``tol == 0``) or when ``|a - b| <= tol * max(1, |b|)`` (:func:`within`:
+    absolute below 1, relative above, as plan costs of 4e4 and states of 1e-3 both occur); integers, strings,
     booleans and the structure (keys, lengths) must agree exactly. Equal values are recognised
     at once (``==`` and their JSON); lists of numbers are compared as arrays; only where they
     differ is the structure walked to name the path.
@@ -210,7 +220,7 @@ def _walk(recorded: Any, replayed: Any, path: str, tol: float) -> tuple[str, Any
             ok = a == b
             if tol > 0:
                 with np.errstate(invalid="ignore"):
-                    ok |= np.isfinite(a) & np.isfinite(b) & (np.abs(a.astype(float) - b.astype(float)) <= tol)
+                    ok |= np.isfinite(a) & np.isfinite(b) & within(a.astype(float), b.astype(float), tol)
             if ok.all():
                 return None
             idx = tuple(int(i) for i in np.argwhere(~ok)[0])
@@ -231,7 +241,7 @@ def _walk(recorded: Any, replayed: Any, path: str, tol: float) -> tuple[str, Any
     if isinstance(recorded, (int, float)) and isinstance(replayed, (int, float)):
         if recorded == replayed:
             return None
-        if tol > 0 and math.isfinite(recorded) and math.isfinite(replayed) and abs(recorded - replayed) <= tol:
+        if tol > 0 and math.isfinite(recorded) and math.isfinite(replayed) and within(recorded, replayed, tol):
             return None
         return (path, recorded, replayed)
     return (path, recorded, replayed)
@@ -254,7 +264,7 @@ def _leaves(*values: list):
 
 def _array_difference(rec: np.ndarray, rep: np.ndarray, tol: float) -> tuple[tuple[int, ...], float, float] | None:
     """First index (row-major) where two equal-shape arrays differ beyond ``tol``."""
-    bad = np.abs(rec - rep) > tol if tol > 0 else rec != rep
+    bad = ~within(rec, rep, tol) if tol > 0 else rec != rep
     if not np.any(bad):
         return None
     idx = tuple(int(i) for i in np.argwhere(bad)[0])
@@ -303,7 +313,7 @@ def _check_format(meta: dict, format_version: int | None, schemas: dict[str, dic
 
 def _beyond(rec: np.ndarray, rep: np.ndarray, tol: float) -> tuple[int, int] | None:
     """First (row, column) where two (k, d) arrays differ beyond ``tol`` (as :func:`_array_difference`)."""
-    bad = np.abs(rec - rep) > tol if tol > 0 else rec != rep
+    bad = ~within(rec, rep, tol) if tol > 0 else rec != rep
     if not bad.any():
         return None
     r, c = np.argwhere(bad)[0]
@@ -829,7 +839,8 @@ def verify_messages(
         ``(topic, log_time_ns, decoded message[, payload bytes])`` in the order they are in
         the file (:class:`recordings.mcap_io.RecordingStream`).
     tolerance : float
-        Absolute tolerance on floats; 0.0 (the default) means exact equality.
+        Tolerance on floats (:func:`within`: absolute below 1, relative above); 0.0 (the
+        default) means exact equality.
     truncated : bool or callable
         The reader found the file cut short (no footer / incomplete chunk); a callable is asked
         after the last message (a streaming reader knows only then).

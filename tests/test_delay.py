@@ -20,6 +20,7 @@ from network.messages import MessageError
 from plant.plan_buffer import PlanBuffer
 from plant.simulation import simulate
 from recordings.metrics import summarize
+from recordings.make_golden import GOLDEN_TOLERANCE
 
 
 def scheduled(t: int, L: int, H: int, offset: float = 0.0) -> Plan:
@@ -226,10 +227,10 @@ def test_the_compensated_golden_verifies_and_a_forged_u_ahead_is_caught():
     from recordings.verify import verify_messages
 
     msgs, fmt = _golden("ch2-event-comp-delay-loss")
-    assert verify_messages(msgs, **fmt).ok
+    assert verify_messages(msgs, tolerance=GOLDEN_TOLERANCE, **fmt).ok
     for topic, _ns, msg in msgs:
         if topic.endswith("/tx/uplink/measurement") and msg["u_ahead"]:
             msg["u_ahead"][0][0] += 0.5
             break
-    res = verify_messages(msgs, **fmt)
+    res = verify_messages(msgs, tolerance=GOLDEN_TOLERANCE, **fmt)
     assert not res.ok and any("u_ahead" in d.field for d in res.divergences)

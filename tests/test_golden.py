@@ -17,6 +17,7 @@ from network import messages as wire
 from network.cli import main as ncs
 from recordings.make_golden import GOLDEN_DIR, GOLDENS
 from recordings.mcap_io import RecordingWriter, read_recording
+from recordings.make_golden import GOLDEN_TOLERANCE
 
 REPO = Path(__file__).resolve().parent.parent
 RERUN = Path(sys.executable).parent / "rerun"
@@ -41,7 +42,7 @@ def test_the_goldens_cover_both_chapters_and_a_lossy_delayed_network():
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("path", GOLDEN_FILES, ids=lambda p: p.stem)
 def test_ncs_verify_passes_on_a_golden_recording(path, capsys):
-    assert ncs(["verify", str(path)]) == 0, capsys.readouterr().out
+    assert ncs(["verify", "--tolerance", str(GOLDEN_TOLERANCE), str(path)]) == 0, capsys.readouterr().out
     assert "OK" in capsys.readouterr().out
 
 
@@ -66,14 +67,14 @@ def test_a_golden_with_one_altered_plan_value_fails_and_names_the_place(tmp_path
         if topic.endswith("tx/downlink/plan") and not target and data["plan"]["t"] >= 20:
             data = dict(data, plan=dict(data["plan"]))
             data["plan"]["inputs"] = [list(r) for r in data["plan"]["inputs"]]
-            data["plan"]["inputs"][0][0] += 1e-6
+            data["plan"]["inputs"][0][0] += 1e-2  # far beyond GOLDEN_TOLERANCE
             target.update(seq=data["seq"], t=data["plan"]["t"], value=data["plan"]["inputs"][0][0], topic=topic)
             return data
         return None
 
     altered = tmp_path / "altered.mcap"
     _rewrite(src, altered, alter)
-    assert ncs(["verify", str(altered)]) == 1
+    assert ncs(["verify", "--tolerance", str(GOLDEN_TOLERANCE), str(altered)]) == 1
     out = capsys.readouterr().out
     line = next(ln for ln in out.splitlines() if "controller:" in ln)
     assert f"topic={target['topic']}" in line
@@ -87,7 +88,7 @@ def test_a_golden_copied_unchanged_still_verifies(tmp_path):
     src = GOLDEN_DIR / "ch2-event.mcap"
     copy = tmp_path / "copy.mcap"
     _rewrite(src, copy, lambda topic, data: None)
-    assert ncs(["verify", str(copy)]) == 0
+    assert ncs(["verify", "--tolerance", str(GOLDEN_TOLERANCE), str(copy)]) == 0
 
 
 @pytest.mark.timeout(60)
@@ -116,7 +117,7 @@ def test_the_recording_format_doc_names_every_message_type_and_topic():
 
 
 def test_ncs_verify_json_reports_counts_and_the_first_divergence(tmp_path, capsys):
-    assert ncs(["verify", "--json", str(GOLDEN_DIR / "ch2-event.mcap")]) == 0
+    assert ncs(["verify", "--json", "--tolerance", str(GOLDEN_TOLERANCE), str(GOLDEN_DIR / "ch2-event.mcap")]) == 0
     report = __import__("json").loads(capsys.readouterr().out)
     assert report["ok"] is True and report["first"] is None and report["counts"]["plans"] > 0
 
@@ -128,14 +129,21 @@ def test_a_negative_tolerance_is_bad_input(capsys):
 @pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_regenerating_a_golden_gives_the_same_messages(tmp_path):
-    """Virtual time: the same scenario, seed and run id record the same messages (diag and
-    the run metadata, which names the git commit and package versions, left out)."""
+    """Virtual time: the same scenario, seed and run id record the same messages on every
+    channel, in the same order (diag and the run metadata, which names the git commit and
+    package versions, left out). Expected value: the committed golden. Across channels, messages
+    of one virtual instant (the nodes' final reports) are written in the order they arrive,
+    which the processes' scheduling decides: that order is not compared."""
     from recordings.make_golden import regenerate
 
     name = "ch3-tube-self"
     (new,) = regenerate([name], out_dir=tmp_path)
 
-    def content(path: Path) -> list:
-        return [c for c in read_recording(path).content() if not c[0].endswith("/meta")]
+    def content(path: Path) -> dict:
+        by_topic: dict = {}
+        for c in read_recording(path).content():
+            if not c[0].endswith("/meta"):
+                by_topic.setdefault(c[0], []).append(c)
+        return by_topic
 
     assert content(new) == content(GOLDEN_DIR / f"{name}.mcap")

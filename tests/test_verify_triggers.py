@@ -20,6 +20,7 @@ from network.messages import FORMAT_VERSION
 from plant.simulation import simulate
 from recordings.run_data import messages_from_trajectory
 from recordings.verify import verify_messages
+from recordings.make_golden import GOLDEN_TOLERANCE
 
 STEPS = 120
 
@@ -97,6 +98,6 @@ def test_lossy_and_compensated_goldens_pass_the_trigger_check(name):
     path = Path(__file__).resolve().parents[1] / "recordings" / "golden" / f"{name}.mcap"
     if not path.exists():
         pytest.skip(f"no golden {name}")
-    res = verify_file(path)
+    res = verify_file(path, GOLDEN_TOLERANCE)
     assert res.ok, res.first.line()
     assert not [d for d in res.divergences if d.check == "trigger"]

@@ -32,7 +32,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="wait until these nodes of the run are up (their liveliness tokens), e.g. recorder")
     p.add_argument("--test-controller", action="store_true",
                    help="send the recorded deliveries to a live controller and compare its plans")
-    p.add_argument("--tolerance", type=float, default=0.0, help="absolute tolerance on floats (default 0: exact)")
+    p.add_argument("--tolerance", type=float, default=0.0, help="tolerance on floats: |a - b| <= T max(1, |b|), absolute below 1, relative above (default 0: exact)")
     p.add_argument("--timeout-s", type=float, default=10.0, help="per answer (default 10)")
     p.add_argument("--startup-timeout-s", type=float, default=300.0,
                    help="self-test: the controller node's design and ready (default 300)")

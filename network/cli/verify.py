@@ -123,7 +123,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "re-simulates to the recorded states, and the recording's invariants hold.")
     p.add_argument("recordings", nargs="+", metavar="RECORDING.mcap")
     p.add_argument("--tolerance", type=float, default=0.0, metavar="T",
-                   help="absolute tolerance on floats (default 0: exact)")
+                   help="tolerance on floats: |a - b| <= T max(1, |b|), absolute below 1, relative above (default 0: exact)")
     p.add_argument("--allow-incomplete", action="store_true",
                    help="exit 0 for a truncated recording whose intact prefix agrees")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
