@@ -70,26 +70,29 @@ def trace_rows(messages: list[tuple], by: str = "seq") -> tuple[list[dict], dict
     UsageError
         When the messages hold no run metadata.
     """
-    from recordings.run_data import RunMessages, telemetry_from_batches
+    from recordings.run_data import RunMessages, run_data_from_messages
 
     rm = RunMessages(messages)
     if rm.meta is None or not isinstance(rm.meta.get("scenario"), dict):
         raise UsageError("the recording has no run metadata (ncs/<run>/meta): not a recording of ncs run")
-    scn = rm.meta["scenario"]
+    meta = rm.meta
+    scn = meta["scenario"]
     dt = float(scn.get("sampling_period_s", 0.01))
     step_ms = 1000.0 * dt
-    realtime = rm.meta.get("mode") == "realtime"
+    realtime = meta.get("mode") == "realtime"
     n, m = len(scn["A"]), len(scn["B"][0])
-    tel = telemetry_from_batches(rm.telemetry, n, m)
-    applied = set(tel.plan_t)
-    late = _late_plans(rm.events)
+    tel = rm.telemetry.result(n, m)
+    events = list(rm.events)
+    run = run_data_from_messages(rm)
+    applied = set(int(p) for p in tel.plan_t)
+    late = _late_plans(events)
     lead = int((scn.get("network") or {}).get("compensate_steps", 0))
-    info: dict = {"mode": rm.meta.get("mode"), "run_id": rm.meta.get("run_id"), "scenario": scn.get("name"),
+    info: dict = {"mode": meta.get("mode"), "run_id": meta.get("run_id"), "scenario": scn.get("name"),
                   "by": BY[by], "notes": [], "late_plans": 0, "exact_until_step": None}
     if realtime:
         # a loss the plant learnt of after its resend time: in virtual time a drop notice stands
         # for the sender's timeout, so a replay recovers at the resend time, earlier than this run
-        for e in rm.events:
+        for e in events:
             d = e.get("detail", {})
             if e.get("node") == "plant" and e.get("kind") == "loss" and float(e["vt"]) > int(d["resend_at"]):
                 info["notes"].append(f"{d['link']} seq {d['seq']}: its loss reached the plant at step "
@@ -101,21 +104,20 @@ def trace_rows(messages: list[tuple], by: str = "seq") -> tuple[list[dict], dict
     for link in LINK_NAMES:
         count = lost_count = 0
         seen_t: set[float] = set()
-        for seq in sorted(rm.tx[link]):
-            _topic, _ns, tx = rm.tx[link][seq]
-            delivered, dropped = rm.rx[link].get(seq), rm.drops[link].get(seq)
-            if delivered is None and dropped is None:
+        for msg in sorted(run.messages(link), key=lambda lm: lm.seq):
+            seq = msg.seq
+            if msg.status not in ("delivered", "dropped"):
                 info["notes"].append(f"{link}: the recording ends before the fate of seq {seq}; the trace "
                                      f"stops there")
                 break
-            lost = dropped is not None
+            lost = msg.status == "dropped"
             delay = 0.0
             if not lost and not realtime:
-                delay = float(delivered[2]["hop"]["delay_ms"])
+                delay = float(msg.delay_ms)
             elif not lost and link == "downlink":
                 # the round trip the plant measured, in whole steps of the scenario's time
-                p = int(tx["plan"]["t"])
-                t_meas = int(rm.tx["uplink"][int(tx["answers"])][2]["t"])
+                t_meas = int(msg.step)
+                p = t_meas + lead  # the step the plan is for (the delay-aware loop plans d ahead)
                 if late.get(p):
                     delay = (p + late[p].pop(0) - t_meas) * step_ms
                     info["late_plans"] += 1
@@ -127,7 +129,8 @@ def trace_rows(messages: list[tuple], by: str = "seq") -> tuple[list[dict], dict
             if by == "seq":
                 row["seq"] = seq
             else:
-                t_s = float(tx["vt"]) * step_ms / 1000.0  # as network.shim.Link.judge indexes it
+                # as network.shim.Link.judge indexes it (sends happen at whole steps)
+                t_s = float(round(msg.sent_s / dt)) * step_ms / 1000.0
                 if t_s in seen_t:
                     info["notes"].append(f"{link} seq {seq}: sent at the same time as the one before; a trace by "
                                          "time keeps the first")
