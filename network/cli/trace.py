@@ -129,8 +129,7 @@ def trace_rows(messages: list[tuple], by: str = "seq") -> tuple[list[dict], dict
             if by == "seq":
                 row["seq"] = seq
             else:
-                # as network.shim.Link.judge indexes it (sends happen at whole steps)
-                t_s = float(round(msg.sent_s / dt)) * step_ms / 1000.0
+                t_s = float(msg.sent_s)  # as network.shim.Link.judge indexes it (vt * step_ms / 1000)
                 if t_s in seen_t:
                     info["notes"].append(f"{link} seq {seq}: sent at the same time as the one before; a trace by "
                                          "time keeps the first")
