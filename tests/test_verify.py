@@ -83,11 +83,13 @@ def test_one_altered_plan_value_fails_and_names_time_topic_field_and_values(ch2_
 
 
 def test_a_tolerance_accepts_a_small_change_and_refuses_a_large_one(ch2_event):
+    """``--tolerance`` is absolute below 1 and relative above: a cost moved by 1e-8 of itself
+    (hand-computed) is within 1e-6 and beyond 1e-12."""
     msgs = copy.deepcopy(ch2_event)
     seq = _first_plan(msgs, 10)["seq"]
     for topic, _n, m in msgs:  # both hops, as a controller that decides differently would send it
         if "/downlink/" in topic and m.get("seq") == seq:
-            m["plan"]["cost"] += 1e-9
+            m["plan"]["cost"] += 1e-8 * max(1.0, abs(m["plan"]["cost"]))
     assert verify_messages(msgs, format_version=FORMAT_VERSION, tolerance=1e-6).ok
     assert not verify_messages(msgs, format_version=FORMAT_VERSION, tolerance=1e-12).ok
 

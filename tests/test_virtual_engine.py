@@ -65,10 +65,10 @@ def test_a_lossy_delayed_link_drops_and_delays_what_the_keyed_models_draw(ch2_de
             assert msg.status == ("dropped" if lost else "delivered"), (link, msg.seq)
             if not lost:
                 assert msg.delay_ms == 2.0 + 5.0 * keyed_uniform(4, link, msg.seq, 1)
-    assert sum(m.status == "dropped" for m in run.uplink + run.downlink) > 0
+    assert sum(m.status == "dropped" for m in [*run.messages("uplink"), *run.messages("downlink")]) > 0
     # every loss is seen by the plant, and recovered unless its timeout falls after the end
     counted = sum(1 for e in run.events if e["kind"] == "loss")
-    assert counted == sum(m.status == "dropped" for m in run.uplink + run.downlink)
+    assert counted == sum(m.status == "dropped" for m in [*run.messages("uplink"), *run.messages("downlink")])
 
 
 def test_the_recording_of_the_engine_passes_ncs_verify(tmp_path, ch2_design):
