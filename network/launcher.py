@@ -43,7 +43,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from controller.errors import RunError
+from controller.errors import EXIT_USAGE, InputError, RunError
 from network import messages as wire
 from network.keys import Keys, check_run_id
 from network.messages import MessageError
@@ -55,6 +55,14 @@ from recordings.mcap_io import read_recording
 from recordings.mcap_io import run_data_from_recording
 
 ORDER = ("recorder", "shim", "controller", "plant")
+
+
+class NodeInputError(InputError):
+    """A node found the input bad during start-up (exit status 2); the message is the node's own line."""
+
+    def __init__(self, message: str, node: str) -> None:
+        super().__init__(message)
+        self.node = node
 
 
 class RunFailed(RunError):
@@ -101,6 +109,10 @@ class RunConfig:
         Progress on stderr: the start-up (``controller designing ... 12 s``), then a bar.
     node_args : dict
         Extra command-line flags per node (tests: fault injection).
+    overwrite : bool
+        Replace an existing recording ``<out>/<run_id>.mcap`` (without it the run refuses).
+    min_free_mb : float
+        Refuse to start when the recording's file system has less free space than this (MB).
     """
 
     scenario: str
@@ -117,6 +129,8 @@ class RunConfig:
     idle_timeout_s: float | None = None
     progress: bool = False
     node_args: dict = field(default_factory=dict)  # extra CLI flags per node (tests: fault injection)
+    overwrite: bool = False
+    min_free_mb: float = 100.0
 
 
 class _Args:
@@ -205,12 +219,81 @@ def run(cfg: RunConfig) -> dict:
         A node died, hung or was not ready within ``cfg.startup_s`` (exit status 1); the
         recording is readable up to the failure.
     """
-    for attempt in range(1, PORT_ATTEMPTS + 1):
+    ccfg = caller_config(cfg)
+    scn, seed, _ = resolve_run(_Args(ccfg))
+    run_id = check_run_id(ccfg.run_id or f"{scn.name}-s{seed}")
+    recording = Path(ccfg.out) / f"{run_id}.mcap"
+    recording.parent.mkdir(parents=True, exist_ok=True)
+    lock = _lock_run_id(recording, run_id)
+    try:
+        if recording.exists() and not cfg.overwrite:
+            raise RunIdInUse(f"recording {recording} exists: give another --run-id, or --overwrite to replace it")
+        _check_free_space(recording.parent, cfg.min_free_mb)
+        for attempt in range(1, PORT_ATTEMPTS + 1):
+            try:
+                return _run_once(cfg, last_attempt=attempt == PORT_ATTEMPTS)
+            except _PortTaken:
+                continue
+        raise AssertionError("unreachable: the last attempt raises")
+    finally:
+        lock.unlink(missing_ok=True)
+
+
+class RunIdInUse(InputError):
+    """The run id is taken: another live run holds its lock, or its recording exists (exit status 2)."""
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _lock_run_id(recording: Path, run_id: str) -> Path:
+    """Take ``<recording>.lock`` (holding this pid); :class:`RunIdInUse` naming the live pid holding it.
+
+    A lock whose pid is no longer alive (a launcher killed with SIGKILL) is stale and taken over.
+    """
+    lock = recording.with_name(recording.name + ".lock")
+    for _ in range(3):
         try:
-            return _run_once(cfg, last_attempt=attempt == PORT_ATTEMPTS)
-        except _PortTaken:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            try:
+                pid = int(lock.read_text().split()[0])
+            except (OSError, ValueError, IndexError):
+                pid = None
+            if pid is not None and _pid_alive(pid):
+                raise RunIdInUse(f"run id {run_id!r} is in use by pid {pid} (lock file {lock}); "
+                                 "give another --run-id") from None
+            if pid is None and time.time() - _mtime(lock) < 5.0:
+                time.sleep(0.2)  # being written by the launcher that just created it
+                continue
+            lock.unlink(missing_ok=True)
             continue
-    raise AssertionError("unreachable: the last attempt raises")
+        with os.fdopen(fd, "w") as f:
+            f.write(f"{os.getpid()}\n")
+        return lock
+    raise RunIdInUse(f"run id {run_id!r}: cannot take the lock file {lock}")
+
+
+def _mtime(path: Path) -> float:
+    try:
+        return path.stat().st_mtime
+    except OSError:
+        return 0.0
+
+
+def _check_free_space(folder: Path, min_free_mb: float) -> None:
+    """:class:`~controller.errors.InputError` when ``folder``'s file system has less than ``min_free_mb`` free."""
+    free_mb = shutil.disk_usage(folder).free / 1e6
+    if free_mb < min_free_mb:
+        raise InputError(f"only {free_mb:.0f} MB free in {folder}, below the {min_free_mb:g} MB a run needs "
+                         "(--min-free-mb)")
 
 
 def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
@@ -282,12 +365,19 @@ def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
         wall_run = time.monotonic() - t_go
         state.wait_exits(10.0)
     except RunFailed as exc:
+        if not started:
+            _remove_unstarted(procs, recording)
         if not started and not last_attempt and _port_taken(logdir):
             shutil.rmtree(logdir, ignore_errors=True)
             raise _PortTaken() from exc
         raise RunFailed(f"{exc}; node logs kept in {logdir}", exc.node, exc.recording, exc.summary) from exc
     except BaseException as exc:
-        exc.add_note(f"node logs kept in {logdir}")
+        if not started:
+            _remove_unstarted(procs, recording)
+        if isinstance(exc, NodeInputError):
+            shutil.rmtree(logdir, ignore_errors=True)  # the node's own line says it all
+        else:
+            exc.add_note(f"node logs kept in {logdir}")
         raise
     finally:
         if bar is not None:
@@ -310,6 +400,15 @@ def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
     return summary
 
 
+def _remove_unstarted(procs: dict, recording: Path) -> None:
+    """After a failed start-up: stop the nodes and remove the recording, which holds no step."""
+    for p in procs.values():
+        if p.poll() is None:
+            p.kill()
+            p.wait(timeout=5)
+    recording.unlink(missing_ok=True)
+
+
 class _Monitor:
     """The launcher's view of a run: readiness, progress, reports, and who to blame."""
 
@@ -318,8 +417,10 @@ class _Monitor:
         self.ready: set[str] = set()
         self.doing: dict[str, str] = {}  # what each node last said it was doing (start-up)
         self.reports: dict[str, dict] = {}
-        self.step = 0
+        self.step = 0  # the last step reached: the end of the latest telemetry batch
         self.hops = hops  # messages seen per hop, counted by the launcher's subscribers
+        self.rejected = 0  # malformed messages on the keys the launcher reads
+        self.queue: queue.Queue | None = None
 
     def _fail(self, node: str, what: str, session=None) -> None:
         if session is not None:
@@ -328,12 +429,21 @@ class _Monitor:
             rec = self.procs["recorder"]
             while rec.poll() is None and time.monotonic() < deadline and node != "recorder":
                 time.sleep(0.02)
+        self._drain()  # the plant's last telemetry (sent on abort) says the step reached
         detail = _last_line(self.logdir / f"{node}.err")
         msg = f"{node} {what} at step {self.step}"
         if detail:
             msg += f" ({detail})"
         msg += f"; recording up to the failure: {self.recording}"
         raise RunFailed(msg, node, self.recording)
+
+    def _drain(self) -> None:
+        """Take what is queued (telemetry, reports) without waiting: the last step reached."""
+        while self.queue is not None:
+            try:
+                self._take(*self.queue.get_nowait(), None)
+            except queue.Empty:
+                return
 
     def _check_procs(self, session, allowed: set[str]) -> None:
         for name, p in self.procs.items():
@@ -346,17 +456,24 @@ class _Monitor:
     def _take(self, key: str, payload: bytes, bar) -> None:
         rel = key[len(self.keys.root) + 1:]
         try:
+            # what the launcher reads is checked as the nodes check theirs: a malformed message
+            # is counted and ignored, it never ends the run
             msg = wire.parse(payload)
+            kind = "telemetry" if rel == "plant/telemetry" else "report" if rel.endswith("/report") else "control"
+            wire.validate(kind, msg)
+            if kind == "report" and msg["node"] != rel.partition("/")[0]:
+                raise MessageError(f"a report of node {msg['node']!r} on {rel}")
         except MessageError:
+            self.rejected += 1
             return
         if rel == "control/ready":
-            self.ready.add(str(msg.get("node")))
+            self.ready.add(str(msg["node"]))
         elif rel == "control/status":
-            self.doing[str(msg.get("node"))] = str(msg.get("data", {}).get("doing", ""))
-        elif rel.endswith("/report"):
-            self.reports[str(msg.get("node"))] = msg.get("data", {})
-        elif rel == "plant/telemetry":
-            t1 = int(msg.get("t1", 0))
+            self.doing[str(msg["node"])] = str(msg["data"].get("doing", ""))
+        elif kind == "report":
+            self.reports[msg["node"]] = msg["data"]
+        elif kind == "telemetry":
+            t1 = max(self.step, int(msg["t1"]))
             if bar is not None:
                 bar.update(t1 - self.step)
             self.step = t1
@@ -384,6 +501,7 @@ class _Monitor:
         """
         t0 = time.monotonic()
         shown = 0.0
+        self.queue = q
         try:
             while not set(ORDER) <= self.ready:
                 try:
@@ -394,6 +512,9 @@ class _Monitor:
                     code = p.poll()
                     if code is not None:
                         detail = _last_line(self.logdir / f"{name}.err")
+                        if code == EXIT_USAGE and not _port_taken(self.logdir):
+                            raise NodeInputError(detail or f"{name} refused its input (exit status {code})",
+                                                 name)
                         raise RunFailed(f"{name} exited during start-up (exit status {code})"
                                         + (f": {detail}" if detail else ""), name, None)
                 now = time.monotonic()
@@ -413,9 +534,32 @@ class _Monitor:
             if shown:
                 print("\r\x1b[K", end="", file=sys.stderr, flush=True)
 
+    def stalled(self, now: float, watchdog_s: float) -> str | None:
+        """The node (controller or shim) that holds a transmission and has put nothing for ``watchdog_s``.
+
+        In real time the plant does not wait for answers (it applies its fallback), so telemetry
+        keeps flowing while a stopped controller answers nothing: the run is moving but a node
+        is not. A node is stalled when messages wait on it (the controller: measurements
+        delivered and not answered; the shim: messages sent and neither delivered nor dropped)
+        and its own output count has not grown for ``watchdog_s``.
+        """
+        h = self.hops
+        waiting = {"controller": (h["rx_up"] > h["tx_down"], h["tx_down"]),
+                   "shim": (h["tx_up"] + h["tx_down"] > h["rx_up"] + h["drop_up"] + h["rx_down"] + h["drop_down"],
+                            h["rx_up"] + h["drop_up"] + h["rx_down"] + h["drop_down"])}
+        for node, (owes, out) in waiting.items():
+            seen = self._outputs.get(node)
+            if seen is None or seen[0] != out or not owes:
+                self._outputs[node] = (out, now)
+            elif now - seen[1] > watchdog_s:
+                return node
+        return None
+
     def follow(self, q: queue.Queue, session, watchdog_s: float, bar) -> None:
+        self.queue = q
         last = time.monotonic()
         stopping = False
+        self._outputs: dict[str, tuple[int, float]] = {}
         while "recorder" not in self.reports:
             try:
                 self._take(*q.get(timeout=0.05), bar)
@@ -430,6 +574,9 @@ class _Monitor:
                     session.put(self.keys.control_stop, wire.encode(wire.control(node, verb="stop")))
                 last = time.monotonic()
             self._check_procs(session, allowed=set())
+            stalled = None if stopping else self.stalled(time.monotonic(), watchdog_s)
+            if stalled is not None:
+                self._fail(stalled, f"hung (messages waiting on it, none answered for {watchdog_s:g} s)", session)
             if time.monotonic() - last > watchdog_s:
                 node = self.blame() if not stopping else next(
                     (n for n in ("controller", "shim", "recorder") if n not in self.reports), "recorder")

@@ -14,6 +14,7 @@ are modelled in time, not only in whole steps).
 from __future__ import annotations
 
 import math
+import os
 from itertools import chain
 from typing import Any, Callable
 
@@ -35,6 +36,20 @@ FORMAT_VERSION = 4
 
 class MessageError(InputError):
     """A message that is not valid JSON, fails its schema, or has the wrong dimensions."""
+
+
+def _max_message_bytes() -> int:
+    raw = os.environ.get("NCS_MAX_MESSAGE_BYTES", "")
+    try:
+        return int(raw) if raw.strip() else 1_000_000
+    except ValueError:
+        raise InputError(f"NCS_MAX_MESSAGE_BYTES: expected a number of bytes, got {raw!r}") from None
+
+
+# A received payload longer than this is refused before it is parsed (a 50 MB message must not
+# cost a node the time and memory of parsing it). The environment variable
+# ``NCS_MAX_MESSAGE_BYTES`` sets it for a run: the launcher's children inherit it.
+MAX_MESSAGE_BYTES = _max_message_bytes()
 
 
 _NUM = {"type": "number"}
@@ -391,8 +406,20 @@ def _has_nonfinite(v: Any) -> bool:
     return False
 
 
+def check_size(payload: bytes, limit: int | None = None) -> None:
+    """:class:`MessageError` when ``payload`` is longer than ``limit`` (default :data:`MAX_MESSAGE_BYTES`)."""
+    limit = MAX_MESSAGE_BYTES if limit is None else limit
+    if len(payload) > limit:
+        raise MessageError(f"message of {len(payload)} bytes exceeds the limit of {limit} bytes "
+                           "(NCS_MAX_MESSAGE_BYTES)")
+
+
 def parse(payload: bytes) -> dict:
-    """JSON bytes to a dict, refusing NaN/Infinity; :class:`MessageError` when malformed."""
+    """JSON bytes to a dict, refusing NaN/Infinity; :class:`MessageError` when malformed.
+
+    The length is checked first (:func:`check_size`): an oversized payload is never parsed.
+    """
+    check_size(payload)
     try:
         obj = orjson.loads(payload)
     except orjson.JSONDecodeError as exc:
@@ -404,6 +431,10 @@ def parse(payload: bytes) -> dict:
 
 def validate(kind: str, msg: dict, n: int | None = None, m: int | None = None) -> dict:
     """``msg`` itself if it satisfies the schema of ``kind`` (and dimensions n, m if given).
+
+    The dimensions are checked for measurements (x: n, u_ahead rows: m), plans (inputs rows:
+    m, nominal: L+1 rows of n) and telemetry (t1 > t0, every per-step array t1 - t0 long, x
+    and w rows n, x_next n, u rows m). Numbers are finite everywhere (JSON has no NaN).
 
     Raises
     ------
@@ -423,6 +454,8 @@ def validate(kind: str, msg: dict, n: int | None = None, m: int | None = None) -
             _check_rows(msg["u_ahead"], m, "u_ahead")
     if kind.startswith("plan") and n is not None and m is not None:
         _check_plan_dims(msg["plan"], n, m)
+    if kind == "telemetry":
+        _check_telemetry_dims(msg, n, m)
     return msg
 
 
@@ -444,6 +477,20 @@ def _check_rows(rows: list, size: int, where: str) -> None:
         return
     for i, row in enumerate(rows):
         _check_len(row, size, f"{where}[{i}]")
+
+
+def _check_telemetry_dims(msg: dict, n: int | None, m: int | None) -> None:
+    T = int(msg["t1"]) - int(msg["t0"])
+    if T < 1:
+        raise MessageError(f"telemetry message, field t1: {msg['t1']} is not above t0 = {msg['t0']}")
+    for f in ("x", "u", "w", "trigger", "source", "plan_t"):
+        _check_len(msg[f], T, f"{f} (t1 - t0 rows)")
+    if n is not None:
+        _check_rows(msg["x"], n, "x")
+        _check_rows(msg["w"], n, "w")
+        _check_len(msg["x_next"], n, "x_next")
+    if m is not None:
+        _check_rows(msg["u"], m, "u")
 
 
 def _check_plan_dims(p: dict, n: int, m: int) -> None:

@@ -128,11 +128,11 @@ def simulate(
     -------
     Trajectory
     """
-    from controller.delay import compensated
+    from controller.guard import protected
 
     seed = scn.seed if seed is None else seed
     steps = scn.steps if steps is None else steps
-    ctrl = compensated(scn, build_controller(scn) if controller is None else controller)
+    ctrl = protected(scn, build_controller(scn) if controller is None else controller)  # the guard
     loop = PlantLoop(scn.m, fallback=scn.net.fallback, lead=scn.net.compensate_steps)
     plant = make_plant(scn, seed)
     w = disturbance_sequence(scn, seed, steps)

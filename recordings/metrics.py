@@ -36,6 +36,38 @@ def constraint_violations(x: np.ndarray, u: np.ndarray, X: Polytope, U: Polytope
     return int(np.count_nonzero(bad_x | bad_u))
 
 
+DIVERGE_STEPS = 10
+
+
+def diverged(x: np.ndarray, X: Polytope, k: int = DIVERGE_STEPS, tol: float = 1e-7) -> bool:
+    """Whether the state left X and did not come back: outside X at each of the last ``k`` states.
+
+    The states looked at are the last ``k`` rows of ``x`` (x(T) included when given; all rows
+    when there are fewer than ``k``); a non-finite state is outside X. A run that ends inside X,
+    or that was back in X at any of its last ``k`` states, has not diverged.
+
+    Parameters
+    ----------
+    x : ndarray, shape (T + 1, n) or (T, n)
+    X : Polytope
+    k : int
+    tol : float
+
+    Returns
+    -------
+    bool
+    """
+    tail = np.asarray(x, dtype=float)[-k:]
+    if tail.shape[0] == 0:
+        return False
+    finite = np.all(np.isfinite(tail), axis=1)
+    inside = np.zeros(tail.shape[0], dtype=bool)
+    if finite.any():
+        with np.errstate(over="ignore", invalid="ignore"):
+            inside[finite] = X.contains(tail[finite], tol=tol)
+    return bool(not inside.any())
+
+
 def percentile_us(samples_s: list[float] | np.ndarray) -> dict:
     """Median and 99th percentile of durations given in seconds, in microseconds."""
     s = np.asarray(samples_s, dtype=float)
@@ -95,8 +127,8 @@ def run_summary(
     dict
         ``scenario``, ``controller``, ``seed``, ``steps``, ``Jp``, ``solves``,
         ``avg_sampling_period``, ``triggers_first_30``, ``trigger_times``,
-        ``inter_event_times``, ``lambda_first``, ``constraint_violations``,
-        ``infeasible_solves``, ``terminal_reading``, ``solve_time_us`` and, for the
+        ``inter_event_times``, ``lambda_first``, ``constraint_violations``, ``diverged``
+        (:func:`diverged`), ``infeasible_solves``, ``terminal_reading``, ``solve_time_us`` and, for the
         chapter-3 controllers, ``H``.
     """
     T = int(u.shape[0])
@@ -115,6 +147,7 @@ def run_summary(
         "inter_event_times": [b - a for a, b in zip(times, times[1:])],
         "lambda_first": [float(v) for v in first.lam] if first is not None and first.lam.size else None,
         "constraint_violations": constraint_violations(x, u, X, U),
+        "diverged": diverged(x, X),
         "infeasible_solves": sum(1 for p in plans if p.status != "optimal"),
         "terminal_reading": terminal_reading,
         "solve_time_us": percentile_us(solve_times_s),

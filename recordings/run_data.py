@@ -29,7 +29,7 @@ import numpy as np
 
 from controller.plan import TRIGGER_EVENT, Plan
 from controller.polytope import Polytope
-from network.messages import MessageError, plan_from_wire, tables_from_design
+from network.messages import MessageError, plan_from_wire, tables_from_design, validate
 
 LINKS = ("uplink", "downlink")
 
@@ -313,7 +313,16 @@ class RunMessages:
         elif kind == "telemetry":
             self.telemetry[int(msg["t0"])] = msg
             self.telemetry_topic = topic
-        elif head in ("tx", "rx") and len(rest) > 1 and rest[1] in LINKS and "seq" in msg:
+        elif head in ("tx", "rx") and len(rest) > 1 and rest[1] in LINKS:
+            expected = ("measurement" if rest[1] == "uplink" else "plan") + ("_rx" if head == "rx" else "")
+            try:  # a message that is not what its link carries is no send (a recorder rejects it too)
+                if kind != expected:
+                    raise MessageError(f"a {kind!r} message where a {expected} belongs")
+                validate(expected, msg)
+            except MessageError as exc:
+                self.problems.append(f"{topic}: message logged at {log_ns} ns is not a valid {expected} ({exc}); "
+                                     "not counted as a send")
+                return
             link, seq = rest[1], int(msg["seq"])
             table = self.tx if head == "tx" else self.rx
             if seq in table[link]:

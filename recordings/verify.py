@@ -357,10 +357,10 @@ def _check_controller(rec: _Recording, scn: Scenario, tol: float, incomplete: bo
     recorded ``u_ahead`` (wrapped as there when ``compensate_steps >= 1``,
     :func:`controller.delay.compensated`).
     """
-    from controller.delay import compensated
+    from controller.guard import protected
 
     try:
-        ctrl = compensated(scn, build(scn))
+        ctrl = protected(scn, build(scn))
     except ScenarioError as exc:
         raise RecordingError(f"the recorded scenario does not load: {exc}") from None
     d = _check_design(rec, ctrl, tol)

@@ -37,6 +37,7 @@ MODULES = [
     "controller.gains",
     "controller.scenario",
     "controller.delay",
+    "controller.guard",
     "controller.chen_allgower",
     "controller.interpolation",
     "controller.interpolation_design",

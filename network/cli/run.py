@@ -39,7 +39,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
                     out=args.out, network=_network_overrides(args), realtime=args.realtime,
                     period_ms=args.period_ms, controller_factory=args.controller_factory,
                     watchdog_s=args.watchdog_s, startup_s=args.startup_timeout_s,
-                    progress=not args.json and sys.stderr.isatty())
+                    progress=not args.json and sys.stderr.isatty(), overwrite=args.overwrite,
+                    min_free_mb=args.min_free_mb)
     try:
         summary = run(cfg)
     except (ValueError, SessionError) as exc:
@@ -62,7 +63,39 @@ def _cmd_run(args: argparse.Namespace) -> int:
         print(f"  late plans {n['late_plans']}, fallback steps {n['fallback_steps']} ({n['fallback']}), "
               f"resends {n['resends']}")
         print(f"  recording: {summary['recording']}")
+    if args.strict:
+        faults = strict_faults(summary)
+        if faults:
+            print(f"ncs run: --strict: {'; '.join(faults)}", file=sys.stderr)
+            return 1
     return 0
+
+
+def strict_faults(summary: dict) -> list[str]:
+    """What makes a completed run fail ``ncs run --strict``: violations, infeasible solves,
+    deadline misses (0 when the summary does not count them) and divergence.
+
+    Parameters
+    ----------
+    summary : dict
+        The run summary (:func:`network.launcher.run`).
+
+    Returns
+    -------
+    list of str
+        One phrase per fault, empty for a clean run.
+    """
+    out = []
+    for key, what in (("constraint_violations", "constraint violations"), ("infeasible_solves", "infeasible solves"),
+                      ("deadline_misses", "deadline misses")):
+        value = summary.get(key) or 0
+        if isinstance(value, dict):  # counted per node or per link
+            value = sum(v for v in value.values() if isinstance(v, (int, float)))
+        if value:
+            out.append(f"{value:g} {what}")
+    if summary.get("diverged"):
+        out.append("the state diverged (left X and did not come back)")
+    return out
 
 
 def _cmd_node(args: argparse.Namespace) -> int:
@@ -102,6 +135,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="time for every node to be ready, the controller's design included; "
                         f"after it the run fails naming the slow node (default {STARTUP_TIMEOUT_S:g})")
     p.add_argument("--controller-factory", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--strict", action="store_true",
+                   help="exit 1 for a completed run with constraint violations, infeasible solves, deadline "
+                        "misses or divergence (for CI)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing recording of the same run id")
+    p.add_argument("--min-free-mb", type=float, default=100.0, metavar="MB",
+                   help="refuse to start with less free space than this where the recording goes (default 100)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=_cmd_run)
 

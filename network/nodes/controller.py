@@ -10,7 +10,8 @@ import time
 import numpy as np
 import zenoh
 
-from controller.delay import compensated
+from controller.errors import InputError
+from controller.guard import guard_of, protected
 from controller.protocols import check_controller
 from network import messages as wire
 from network.keys import Keys
@@ -39,7 +40,13 @@ def run_controller(args: argparse.Namespace, session: zenoh.Session) -> int:
     n, m = scn.n, scn.m
     injections = parse_injections(args.inject)
     origin = f"--controller-factory {args.controller_factory}" if args.controller_factory else scn.controller
-    ctrl = compensated(scn, check_controller(load_factory(args.controller_factory)(scn), origin))
+    # guarded: a state it cannot solve on (non-finite, huge, infeasible) gets the fallback plan
+    try:
+        factory = load_factory(args.controller_factory)
+    except (ValueError, ImportError) as exc:  # a bad --controller-factory: the user's input
+        raise InputError(str(exc)) from None
+    ctrl = protected(scn, check_controller(factory(scn), origin))
+    guard = guard_of(ctrl)
     # the trigger tables go out once, just before the first plan: by then the plant has sent a
     # measurement, so it and the recorder (ready before the plant's go) are subscribed
     tables = ctrl.trigger_tables()
@@ -79,6 +86,8 @@ def run_controller(args: argparse.Namespace, session: zenoh.Session) -> int:
         decision = ctrl.step(int(msg["t"]), np.array(msg["x"], dtype=float),
                              np.array(msg["u_ahead"], dtype=float).reshape(-1, m))
         inbox.touch()
+        for ev in guard.take_events():
+            pub_event.put(wire.encode(wire.event("controller", vt, "fallback_plan", **ev)))
         plan = decision.plan
         if not design_sent:
             session.put(keys.design, wire.encode(wire.design_message("controller", tables, vt)))
@@ -95,6 +104,7 @@ def run_controller(args: argparse.Namespace, session: zenoh.Session) -> int:
         if lam_first is None:
             lam_first = [float(v) for v in plan.lam]
     report = {"solves": solves, "plans_sent": seq, "rejected": rejected, "infeasible_solves": infeasible,
+              "fallback_plans": guard.fallbacks,
               "lambda_first": lam_first, "controller_class": type(ctrl).__name__,
               "terminal_reading": ctrl.terminal_reading}
     publisher(session, keys.report("controller")).put(

@@ -199,10 +199,17 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
             pub_meas.put(malformed(wire.measurement(loop.next_seq, t, float(t), x, "threshold"), kind))
         act = loop.actuate(t)
         publish_events()
+        with np.errstate(all="ignore"):
+            x_next = plant.step(act.u, w[t])
+        if not np.all(np.isfinite(x_next)):
+            # the state overflowed: nothing after this step can be simulated (or sent: JSON has no
+            # infinity); the run ends with step t-1, its last finite state recorded
+            aborted = f"the state is not finite after step {t} (the run diverged)"
+            break
         for k, v in (("x", x.tolist()), ("u", act.u.tolist()), ("w", w[t].tolist()), ("trigger", reason),
                      ("source", act.source), ("plan_t", act.plan_t)):
             rows[k].append(v)
-        x = plant.step(act.u, w[t])
+        x = x_next
         if t + 1 - t0 >= TELEMETRY_BATCH:
             publish_telemetry(t + 1, x)
         step_wall["with" if reason is not None else "without"].append(time.perf_counter() - t_step)

@@ -11,7 +11,7 @@ from typing import Any
 import zenoh
 
 from network import messages as wire
-from network.keys import Keys
+from network.keys import NODES, Keys
 from network.messages import MessageError
 from network.nodes.runtime import (EXIT_FAILED, Inbox, NodeError, announce_ready, control_verb, git_commit,
                                    package_versions, resolve_run)
@@ -22,6 +22,12 @@ _TYPE_OF = {"tx/uplink/measurement": "measurement", "rx/uplink/measurement": "me
             "tx/downlink/plan": "plan", "rx/downlink/plan": "plan_rx",
             "shim/uplink/drop": "drop", "shim/downlink/drop": "drop", "plant/telemetry": "telemetry",
             "meta": "meta", "controller/design": "design"}
+
+
+def _node_kind(rel: str) -> str | None:
+    """``event``, ``report`` or ``diag`` for ``<node>/<kind>`` of a node of the run, else None."""
+    node, _, kind = rel.partition("/")
+    return kind if node in NODES and kind in ("event", "report", "diag") else None
 
 
 def message_vt(msg: dict) -> float:
@@ -101,21 +107,23 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
                 grace = time.monotonic() + 1.5
                 threading.Timer(1.6, inbox.wake, args=(b"{}",)).start()
                 continue
-            if verb == "stop" and "await" in data:
-                awaited = set(data["await"])
+            if verb == "stop" and isinstance(data.get("await"), list):
+                awaited = set(map(str, data["await"]))
             if awaited <= reports:
                 break
             continue
-        kind = _TYPE_OF.get(rel)
+        kind = _TYPE_OF.get(rel) or _node_kind(rel)
         try:
+            # every message is checked as the nodes check it (size, schema, the scenario's n and
+            # m): what fails is recorded as a rejection, never on its channel (so never a send)
+            if kind is None:
+                raise MessageError(f"{rel} is not a key of the run")
             msg = wire.parse(payload)
-            kind = kind or str(msg.get("type"))
             if msg.get("type") != kind:
                 raise MessageError(f"expected a {kind} message on {rel}, got type {msg.get('type')!r}")
-            # the shim's forwarded copies are built from messages it validated: checking them
-            # again would only cost CPU that the run's processes share
-            if not kind.endswith("_rx"):
-                wire.validate(kind, msg)
+            wire.validate(kind, msg, scn.n, scn.m)
+            if kind in ("event", "report", "diag") and msg["node"] != rel.partition("/")[0]:
+                raise MessageError(f"a {kind} of node {msg['node']!r} on {rel}")
         except MessageError as exc:
             rejected += 1
             ev = wire.event("recorder", 0.0, "rejected", key=key, error=str(exc),

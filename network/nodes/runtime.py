@@ -368,9 +368,13 @@ class Inbox:
 
 
 def control_verb(payload: bytes) -> tuple[str, dict]:
-    msg = wire.parse(payload)
-    data = msg.get("data", {})
-    return str(data.get("verb", "")), data
+    """(verb, data) of a control message; ``("", {})`` for one that is not a valid control message."""
+    try:
+        data = wire.validate("control", wire.parse(payload))["data"]
+    except MessageError:
+        return "", {}
+    verb = data.get("verb", "")
+    return (verb, data) if isinstance(verb, str) else ("", {})
 
 
 def wait_exit(inbox: Inbox, node: str, timeout_s: float = 10.0) -> None:

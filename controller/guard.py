@@ -1,0 +1,171 @@
+"""The guard: a controller that answers every measurement, whatever the state.
+
+A controller's solve can fail on a state it was never designed for: a non-finite state (the
+plant's state overflowed), a huge one (the LP's data overflow: ``linprog`` refuses ``b_ub``
+holding ``inf``), or an infeasible or raising solve. :class:`GuardedController` wraps any
+:class:`~controller.protocols.Controller` and answers such a measurement with a *fallback
+plan* instead of an exception: one step of the scenario's declared fallback input
+(``network.fallback``, :data:`controller.settings.DEFAULT_FALLBACK`; ``hold``: the input the
+controller's last plan gives for that step, ``zero``: zeros), ``sample_after = 1`` (the plant
+measures again at the next step), status ``"fallback"`` (so it counts as an infeasible solve)
+and the reason in ``note``. Each fallback is counted (:attr:`GuardedController.fallbacks`) and
+kept as an event (:meth:`GuardedController.take_events`).
+
+The controller node, :func:`plant.simulation.simulate` and ``ncs verify`` all wrap their
+controller with :func:`protected` (the guard inside the delay compensation), so they answer the
+same measurements with the same plans.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from controller.delay import compensated
+from controller.errors import NcsError
+from controller.plan import TRIGGER_SCHEDULED, Decision, Plan
+from controller.settings import DEFAULT_FALLBACK, FALLBACKS
+from controller.trigger_sets import TriggerTables
+
+# A state with an entry beyond this is answered with the fallback without solving: no
+# design of this project has constraints within many orders of magnitude of it, and the
+# solvers' data (products of the state with the model matrices) lose all precision there.
+HUGE_STATE = 1e12
+
+
+class GuardedController:
+    """``inner`` with a fallback plan wherever it cannot give a finite plan.
+
+    Parameters
+    ----------
+    inner : Controller
+    n, m : int
+        State and input dimensions.
+    fallback : str
+        The declared fallback rule, one of :data:`controller.settings.FALLBACKS`.
+    limit : float
+        States with an entry of magnitude above this get the fallback without a solve.
+
+    Attributes
+    ----------
+    fallbacks : int
+        Fallback plans given so far.
+    """
+
+    def __init__(self, inner, n: int, m: int, fallback: str = DEFAULT_FALLBACK, limit: float = HUGE_STATE) -> None:
+        if fallback not in FALLBACKS:
+            raise ValueError(f"fallback rule {fallback!r}: one of {', '.join(FALLBACKS)}")
+        self.inner, self.n, self.m, self.fallback, self.limit = inner, n, m, fallback, limit
+        self.fallbacks = 0
+        self._last: Plan | None = None
+        self._events: list[dict] = []
+
+    @property
+    def terminal_reading(self) -> str | None:
+        """The inner controller's reading of (2.13h)."""
+        return self.inner.terminal_reading
+
+    def trigger_tables(self) -> TriggerTables | None:
+        """The inner controller's trigger tables."""
+        return self.inner.trigger_tables()
+
+    def reset(self) -> None:
+        """Reset the inner controller and forget the last plan (the ``hold`` input) and the counts."""
+        self.inner.reset()
+        self._last = None
+        self.fallbacks = 0
+        self._events = []
+
+    def take_events(self) -> list[dict]:
+        """The fallbacks since the last call, oldest first: ``{"t", "reason"}`` each.
+
+        Returns
+        -------
+        list of dict
+        """
+        out, self._events = self._events, []
+        return out
+
+    def step(self, t: int, x: np.ndarray, u_ahead: np.ndarray | None = None) -> Decision:
+        """The inner controller's decision, or a fallback plan (see the module docstring).
+
+        Parameters
+        ----------
+        t : int
+        x : ndarray, shape (n,)
+        u_ahead : ndarray, shape (d, m), optional
+
+        Returns
+        -------
+        Decision
+
+        Raises
+        ------
+        NcsError
+            What the inner controller raises on purpose (e.g. ``u_ahead`` it cannot use): a
+            configuration error, not a state it cannot handle.
+        """
+        t0 = time.perf_counter()
+        x = np.asarray(x, dtype=float)
+        with np.errstate(all="ignore"):
+            size = float(np.max(np.abs(x))) if x.size else 0.0
+        if not np.all(np.isfinite(x)):
+            reason = "the state is not finite"
+        elif size > self.limit:
+            reason = f"the state is huge (max |x_i| = {size:.3g} > {self.limit:g})"
+        else:
+            try:
+                with np.errstate(all="ignore"):
+                    decision = self.inner.step(t, x, u_ahead)
+            except NcsError:
+                raise
+            except Exception as exc:  # noqa: BLE001 -- any failure of the solve becomes the fallback
+                reason = f"the solve failed: {type(exc).__name__}: {exc}"
+            else:
+                p = decision.plan
+                if _finite_plan(p):
+                    self._last = p
+                    return decision
+                reason = "the solve gave a plan that is not finite"
+        self.fallbacks += 1
+        self._events.append({"t": int(t), "reason": reason})
+        return Decision(self._fallback_plan(int(t), x, reason), time.perf_counter() - t0)
+
+    def _fallback_plan(self, t: int, x: np.ndarray, reason: str) -> Plan:
+        u = np.zeros(self.m)
+        if self.fallback == "hold" and self._last is not None:
+            i = t - self._last.t
+            if i >= 0:
+                u = np.asarray(self._last.inputs[min(i, self._last.length - 1)], dtype=float)
+        x0 = x if np.all(np.isfinite(x)) else np.zeros(self.n)
+        return Plan(t=t, inputs=u.reshape(1, self.m).copy(), nominal=np.vstack([x0, x0]), kind=TRIGGER_SCHEDULED,
+                    status="fallback", note=f"fallback {self.fallback}: {reason}", sample_after=1)
+
+
+def _finite_plan(p: Plan) -> bool:
+    return bool(np.all(np.isfinite(p.inputs)) and np.all(np.isfinite(p.nominal))
+                and np.all(np.isfinite(np.asarray(p.lam, dtype=float))) and np.isfinite(p.cost))
+
+
+def protected(scn, inner):
+    """``inner`` guarded (:class:`GuardedController`) and then delay-compensated as the scenario says.
+
+    Parameters
+    ----------
+    scn : Scenario
+    inner : Controller
+
+    Returns
+    -------
+    Controller
+        A :class:`GuardedController`, or a :class:`controller.delay.DelayCompensated` around one.
+    """
+    return compensated(scn, GuardedController(inner, scn.n, scn.m, scn.net.fallback))
+
+
+def guard_of(ctrl) -> GuardedController | None:
+    """The :class:`GuardedController` in ``ctrl`` (itself or inside a delay compensation), or None."""
+    while ctrl is not None and not isinstance(ctrl, GuardedController):
+        ctrl = getattr(ctrl, "inner", None)
+    return ctrl
