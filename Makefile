@@ -10,7 +10,7 @@ endif
 VENV := .venv
 STAMP := $(VENV)/.installed
 
-.PHONY: setup main test test-fast bench mutate
+.PHONY: setup main test test-fast bench mutate soak
 
 $(STAMP): pyproject.toml
 	@test -x $(VENV)/bin/python || test -n "$(PY)" || { echo "make: no Python 3.11-3.13 found (tried $(PY_CANDIDATES)); install one or pass PY=/path/to/python3.x" >&2; exit 1; }
@@ -26,10 +26,10 @@ OUT ?= runs/main
 NCS := $(VENV)/bin/ncs
 main: $(STAMP)
 	mkdir -p $(OUT)
-	$(NCS) run ch2-event --seed 0 --out $(OUT)
-	$(NCS) run ch2-periodic --seed 0 --out $(OUT)
-	$(NCS) run ch2-event --seed 0 --loss 0.1 --run-id ch2-event-s0-lossy --out $(OUT)
-	$(NCS) run ch2-event --seed 0 --delay-ms 4 --loss 0.05 --compensate-steps 1 --run-id ch2-event-s0-delayed --out $(OUT)
+	$(NCS) run ch2-event --seed 0 --out $(OUT) --overwrite
+	$(NCS) run ch2-periodic --seed 0 --out $(OUT) --overwrite
+	$(NCS) run ch2-event --seed 0 --loss 0.1 --run-id ch2-event-s0-lossy --out $(OUT) --overwrite
+	$(NCS) run ch2-event --seed 0 --delay-ms 4 --loss 0.05 --compensate-steps 1 --run-id ch2-event-s0-delayed --out $(OUT) --overwrite
 	$(NCS) verify $(OUT)/ch2-event-s0.mcap $(OUT)/ch2-periodic-s0.mcap $(OUT)/ch2-event-s0-lossy.mcap $(OUT)/ch2-event-s0-delayed.mcap
 	$(NCS) analyze $(OUT)/ch2-periodic-s0.mcap $(OUT)/ch2-event-s0.mcap $(OUT)/ch2-event-s0-lossy.mcap $(OUT)/ch2-event-s0-delayed.mcap --plots $(OUT)/plots
 	$(NCS) replay $(OUT)/ch2-periodic-s0.mcap $(OUT)/ch2-event-s0.mcap --rrd $(OUT)/ch2-side-by-side.rrd
@@ -54,3 +54,8 @@ bench: $(STAMP)
 # against the fast suite; prints the score and names the survivors (about 10-20 minutes).
 mutate: $(STAMP)
 	$(VENV)/bin/python tests/mutate.py
+
+# Soak: one ncs run of 10^5 steps; the RSS of every process is sampled and must stay bounded,
+# and the recording must verify (tests/soak.py; about 5 minutes on a quiet machine).
+soak: $(STAMP)
+	$(VENV)/bin/python tests/soak.py --steps 100000

@@ -28,10 +28,11 @@ from controller.plan import TRIGGER_SCHEDULED, Decision, Plan
 from controller.settings import DEFAULT_FALLBACK, FALLBACKS
 from controller.trigger_sets import TriggerTables
 
-# A state with an entry beyond this is answered with the fallback without solving: no
-# design of this project has constraints within many orders of magnitude of it, and the
-# solvers' data (products of the state with the model matrices) lose all precision there.
-HUGE_STATE = 1e12
+# A state with an entry beyond this is answered with the fallback without solving: above about
+# 1e154 the quadratic forms x'Px of the online problems overflow to inf (and the solvers refuse
+# inf in their data). Below it the controllers' own least-violating fallbacks are kept, so runs
+# that diverge without overflowing (README's network table) are answered as before.
+HUGE_STATE = 1e150
 
 
 class GuardedController:

@@ -394,6 +394,7 @@ def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
     summary["recording"] = str(recording)
     summary["run_id"] = run_id
     summary["pids"] = {"launcher": os.getpid(), **{k: p.pid for k, p in procs.items()}}
+    summary["launcher_rejected"] = state.rejected  # malformed messages on the keys the launcher reads
     summary["wall_s"] = {"total": time.monotonic() - t_wall, "run": wall_run,
                          "per_step_us": wall_run / max(summary["steps"], 1) * 1e6}
     shutil.rmtree(logdir, ignore_errors=True)

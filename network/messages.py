@@ -252,7 +252,8 @@ def _compile(schema: dict, where: str = "") -> Callable[[Any, str], None]:
                 raise MessageError(f"field {path}: {v!r} is not one of {options}")
         checks.append(_enum)
     t = schema.get("type")
-    if t is not None:
+    is_object = t == "object" and ("properties" in schema or "required" in schema)
+    if t is not None and not is_object:  # an object's type is checked with its properties
         types = (t,) if isinstance(t, str) else tuple(t)
         def _type(v: Any, path: str) -> None:
             for ty in types:
@@ -289,20 +290,29 @@ def _compile(schema: dict, where: str = "") -> Callable[[Any, str], None]:
         props = {k: _compile(v) for k, v in schema.get("properties", {}).items()}
         required = list(schema.get("required", ()))
         closed = schema.get("additionalProperties", True) is False
+        required_set = frozenset(required)
+        # set operations on the keys first (in C); the per-field loop then needs no lookups
         def _props(v: Any, path: str) -> None:
             if not isinstance(v, dict):
+                if is_object:
+                    raise MessageError(f"field {path or '(message)'}: expected object, got {type(v).__name__}")
                 return
-            for k in required:
-                if k not in v:
-                    raise MessageError(f"field {path or '(message)'}: {k!r} is a required property")
+            keys = v.keys()
+            if not required_set <= keys:
+                k = next(k for k in required if k not in v)
+                raise MessageError(f"field {path or '(message)'}: {k!r} is a required property")
+            if closed and not keys <= props.keys():
+                k = next(k for k in v if k not in props)
+                raise MessageError(f"field {path or '(message)'}: unexpected property {k!r}")
+            prefix = path + "." if path else ""
             for k, e in v.items():
                 check = props.get(k)
-                sub = f"{path}.{k}" if path else k
                 if check is not None:
-                    check(e, sub)
-                elif closed:
-                    raise MessageError(f"field {path or '(message)'}: unexpected property {k!r}")
+                    check(e, prefix + k)
         checks.append(_props)
+
+    if len(checks) == 1:
+        return checks[0]
 
     def run(v: Any, path: str = "") -> None:
         for c in checks:
@@ -634,3 +644,32 @@ def forwarded_bytes(payload: bytes, msg: dict, delay_ms: float, vt_delivered: fl
         return (b'{"type":"' + msg["type"].encode() + b'_rx",' + payload[len(prefix):-1]
                 + b',"hop":' + orjson.dumps(hop) + b"}")
     return encode(forwarded(msg, delay_ms, vt_delivered, late))
+
+
+_HOP_CHECK = _compile(_HOP)
+
+
+def is_forwarded_copy(rx_payload: bytes, msg: dict, tx_payload: bytes | None) -> bool:
+    """Whether ``rx_payload`` (parsed: ``msg``) is exactly the shim's copy of ``tx_payload`` with a valid hop.
+
+    The shim forwards a message as its sender's bytes with the type renamed and ``hop``
+    appended (:func:`forwarded_bytes`); a reader that has validated ``tx_payload`` can accept
+    such a copy after checking only the hop (the recorder does: a plan's full check costs
+    tens of microseconds). Anything else -- another body, a hop that is not in the shim's
+    form, extra fields -- is False, and must be validated in full.
+    """
+    hop = msg.get("hop")
+    if tx_payload is None or not isinstance(hop, dict):
+        return False
+    kind = msg.get("type", "")
+    prefix = b'{"type":"' + kind[:-3].encode() + b'",'
+    if not (kind.endswith("_rx") and tx_payload.startswith(prefix) and tx_payload.endswith(b"}")):
+        return False
+    try:
+        _HOP_CHECK(hop, "hop")
+    except MessageError:
+        return False
+    expected = (b'{"type":"' + kind.encode() + b'",' + tx_payload[len(prefix):-1] + b',"hop":'
+                + orjson.dumps(hop) + b"}")
+    return rx_payload == expected
+

@@ -108,9 +108,11 @@ class LiveRun:
         self.session.put(f"{self.keys.root}/{rel}", payload)
 
     def __exit__(self, *exc) -> None:
+        """Wait for the run to end, then close the foreign session (once)."""
         self.thread.join(self.timeout_s)
-        self.sub.undeclare()
-        self.session.close()
+        if not self.session.is_closed():
+            self.sub.undeclare()
+            self.session.close()
 
 
 # -- one run, attacked with malformed messages while it runs ------------------------------------
@@ -213,7 +215,7 @@ def test_the_guard_answers_a_huge_or_non_finite_state_with_the_declared_fallback
 
     inner = cached_controller(ch2_scenario)
     x_max = np.array([1e308, 1e308])
-    with pytest.raises(ValueError, match="inf"):
+    with pytest.raises(ValueError, match="inf"), np.errstate(all="ignore"):
         inner.step(0, x_max)
     guard = GuardedController(cached_controller(ch2_scenario), 2, 1, fallback="hold")
     first = guard.step(0, np.array([1.0, 0.5])).plan
@@ -221,7 +223,7 @@ def test_the_guard_answers_a_huge_or_non_finite_state_with_the_declared_fallback
     guard.limit = np.inf  # the solve itself fails on x_max (above, unguarded)
     p = guard.step(1, x_max).plan
     assert p.status == "fallback" and "ValueError" in p.note
-    guard.limit = 1e12
+    guard.limit = 1e12  # a huge state: not solved on (the default limit is 1e150)
     for t, x in ((2, np.array([6e87, -6e87])), (3, np.array([np.nan, 0.0]))):
         p = guard.step(t, x).plan
         assert p.status == "fallback" and p.horizon == 1 and p.kind == "scheduled"
@@ -231,8 +233,9 @@ def test_the_guard_answers_a_huge_or_non_finite_state_with_the_declared_fallback
 
 
 class Pusher:
-    """The thesis controller, except that its first plans hold u = 5 for 30 steps: the unstable
-    plant (eigenvalues 1.1 and 1.3) leaves X and cannot be brought back."""
+    """The thesis controller, except that its first plans hold u = 5 for 30 steps (the unstable
+    plant, eigenvalues 1.1 and 1.3, leaves X and cannot be brought back) and that its solves of
+    steps 30-32 raise."""
 
     terminal_reading = None
 
@@ -248,6 +251,8 @@ class Pusher:
         return None
 
     def step(self, t, x, u_ahead=None):
+        if 30 <= t < 33:
+            raise RuntimeError("the solver crashed")  # the guard answers with the fallback
         if t < 30:
             return Decision(Plan(t=t, inputs=np.full((30 - t, 1), 5.0), nominal=np.tile(x, (31 - t, 1))), 0.0)
         d = self.inner.step(t, x)
@@ -260,9 +265,10 @@ def pusher(scn) -> Pusher:
 
 
 def test_a_diverging_run_completes_says_diverged_and_fails_strict(tmp_path, capsys):
-    """Fault row "huge state": route, ``ncs run --strict --json`` of a run driven out of X
-    (states up to about 1e20, :class:`Pusher`): it completes (no node crashes), the guard's
-    fallback plans are recorded as events and count as infeasible solves, the summary says
+    """Fault rows "huge state", "raising solve": route, ``ncs run --strict --json`` of a run
+    driven out of X (states beyond 1e12, :class:`Pusher`): it completes (no node crashes), the
+    guard's fallback plans for the three raising solves are recorded as events and count as
+    infeasible solves, the summary says
     ``diverged`` (its definition: outside X at each of the last 10 states, checked here on the
     recorded states), and --strict exits 1 naming why."""
     code = ncs(["run", "ch2-event", "--steps", "200", "--out", str(tmp_path), "--json", "--strict",
@@ -276,8 +282,9 @@ def test_a_diverging_run_completes_says_diverged_and_fails_strict(tmp_path, caps
     scn = load_scenario("ch2-event")
     assert not scn.X.contains(x[-10:]).any() and np.abs(x).max() > 1e12
     fallbacks = [m.data for m in rec.on("controller/event") if m.data["kind"] == "fallback_plan"]
-    assert fallbacks and summary["infeasible_solves"] >= len(fallbacks)
-    assert any("huge" in f["detail"]["reason"] for f in fallbacks)
+    assert [f["detail"]["t"] for f in fallbacks] == [30, 31, 32]
+    assert all("RuntimeError: the solver crashed" in f["detail"]["reason"] for f in fallbacks)
+    assert summary["infeasible_solves"] >= len(fallbacks)
 
 
 # -- stalls, start-up failures, messages ---------------------------------------------------------

@@ -71,6 +71,7 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
     reports: set[str] = set()
     awaited = {"plant", "controller", "shim"}
     rejected = 0
+    validated_tx: dict[tuple[str, int], bytes] = {}
     abort_reason = None
     local_key = keys.root + "/recorder/local"
 
@@ -121,7 +122,10 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
             msg = wire.parse(payload)
             if msg.get("type") != kind:
                 raise MessageError(f"expected a {kind} message on {rel}, got type {msg.get('type')!r}")
-            wire.validate(kind, msg, scn.n, scn.m)
+            seq = msg.get("seq") if type(msg.get("seq")) is int else None
+            if not (kind.endswith("_rx") and wire.is_forwarded_copy(
+                    payload, msg, validated_tx.pop((kind[:-3], seq), None))):
+                wire.validate(kind, msg, scn.n, scn.m)  # (an exact copy of a valid send: its hop only)
             if kind in ("event", "report", "diag") and msg["node"] != rel.partition("/")[0]:
                 raise MessageError(f"a {kind} of node {msg['node']!r} on {rel}")
         except MessageError as exc:
@@ -130,6 +134,10 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
                             payload=payload[:2000].decode("utf-8", "replace"))
             writer.add(keys.event("recorder"), "event", wire.encode(ev), writer_time_hint(writer))
             continue
+        if kind in ("measurement", "plan"):
+            validated_tx[(kind, msg["seq"])] = payload  # until its forwarded copy (or its drop) arrives
+        elif kind == "drop":
+            validated_tx.pop(("measurement" if msg["link"] == "uplink" else "plan", msg["seq"]), None)
         if key in topic_count:
             counts[topic_count[key]] += 1
         writer.add(key, kind, payload, vt_to_ns(message_vt(msg), dt))
