@@ -13,6 +13,7 @@ Usage: ``python tests/soak.py [--steps N] [--scenario NAME] [--out DIR] [--max-g
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
 import sys
@@ -24,7 +25,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from network.cli import main as ncs  # noqa: E402
+from network.keys import Keys  # noqa: E402
 from network.launcher import RunConfig, run  # noqa: E402
+from network.session import open_session, tcp  # noqa: E402
 
 
 def _status_kb(pid: int, field: str) -> int | None:
@@ -39,6 +42,11 @@ def _status_kb(pid: int, field: str) -> int | None:
 
 def _nodes() -> dict[str, int]:
     """name -> pid of the node processes this process started."""
+    return {name: pid for name, (pid, _) in _node_ports().items()}
+
+
+def _node_ports() -> dict[str, tuple[int, int]]:
+    """name -> (pid, listening port) of the node processes this process started."""
     out = {}
     for f in Path(f"/proc/{os.getpid()}/task").glob("*/children"):
         try:
@@ -51,7 +59,8 @@ def _nodes() -> dict[str, int]:
             except OSError:
                 continue
             if b"network.nodes" in argv:
-                out[argv[argv.index(b"network.nodes") + 1].decode()] = int(pid)
+                port = int(argv[argv.index(b"--listen") + 1].rsplit(b":", 1)[1])
+                out[argv[argv.index(b"network.nodes") + 1].decode()] = (int(pid), port)
     return out
 
 
@@ -65,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     tmp = None if args.out else tempfile.TemporaryDirectory(prefix="ncs-soak-")
     out = args.out or tmp.name
-    samples: dict[str, list[float]] = {}  # process -> RSS (MB) per sample
+    samples: dict[str, list[tuple[int, float]]] = {}  # process -> (step reached, RSS in MB) per sample
     peaks: dict[str, float] = {}
     result: dict = {}
 
@@ -79,16 +88,26 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     worker = threading.Thread(target=target, daemon=True)
     worker.start()
+    progress = {"t1": 0}
+    session = None
     while worker.is_alive():
         time.sleep(0.5)
-        procs = {**_nodes(), "launcher": os.getpid()}
-        if len(procs) < 5:
+        nodes = _node_ports()
+        if len(nodes) < 4:
             continue  # starting or ending
-        for name, pid in procs.items():
+        if session is None:
+            # the step reached, from the plant's telemetry (a peer of the run, as the launcher is)
+            session = open_session([], [tcp(port) for _, port in nodes.values()])
+            session.declare_subscriber(Keys("soak").telemetry, lambda smp: progress.__setitem__(
+                "t1", max(progress["t1"], int(json.loads(smp.payload.to_bytes())["t1"]))))
+        step = progress["t1"]
+        for name, pid in {**{n: v[0] for n, v in nodes.items()}, "launcher": os.getpid()}.items():
             rss, hwm = _status_kb(pid, "VmRSS"), _status_kb(pid, "VmHWM")
             if rss is not None:
-                samples.setdefault(name, []).append(rss / 1024)
+                samples.setdefault(name, []).append((step, rss / 1024))
                 peaks[name] = max(peaks.get(name, 0.0), (hwm or rss) / 1024)
+    if session is not None:
+        session.close()
     if "error" in result:
         print(f"soak: the run failed: {result['error']}", file=sys.stderr)
         return 1
@@ -97,13 +116,16 @@ def main(argv: list[str] | None = None) -> int:
           f"({summary['wall_s']['per_step_us']:.0f} us per step), {summary['solves']} solves")
     ok = True  # memory bounded
     print(f"  {'process':10s} {'RSS q2 (MB)':>12s} {'RSS q4 max':>11s} {'growth':>8s} {'peak':>8s}")
-    for name, rss in sorted(samples.items()):
-        k = len(rss)
-        if k < 8:
-            print(f"  {name}: only {k} samples (run too short to judge)")
+    n = summary["steps"]
+    for name, points in sorted(samples.items()):
+        q2 = [r for t, r in points if n / 4 <= t < n / 2]
+        q4 = [r for t, r in points if t >= 3 * n / 4]
+        if not q2 or not q4:
+            print(f"  {name}: too few samples in the second or last quarter (run too short to judge)")
+            ok = False
             continue
-        base = statistics.median(rss[k // 4: k // 2])
-        late = max(rss[3 * k // 4:])
+        base = statistics.median(q2)
+        late = max(q4)
         growth = late - base
         bounded = growth <= args.max_growth_mb
         ok &= bounded
