@@ -22,11 +22,20 @@ reports; the recorder, holding all three reports (each the last message of its s
 everything before it has arrived), writes and closes the MCAP file and publishes ``exit``; every
 node then closes its session and exits. The launcher waits for each process, bounded in time.
 
-Failure: a node that exits early or a run that makes no progress for ``watchdog_s`` (the hang is
-blamed on the node holding the outstanding transmission) makes the launcher send ``abort``;
+Failure: a node that exits early, a run that makes no progress for ``watchdog_s`` (the hang is
+blamed on the node holding the outstanding transmission), or a controller or shim that leaves
+messages waiting on it unanswered for ``watchdog_s`` while the run moves on (real time: the
+plant does not wait) makes the launcher send ``abort``;
 the recorder closes the file with everything it has, the others exit, stragglers are killed
 (by PID, only the launcher's own children), and the run returns exit status 1 with one line
-naming the node.
+naming the node and the last step reached (the plant's last telemetry, which it sends on abort).
+
+Guards: the run id is locked for the run (``<out>/<id>.mcap.lock`` holding the launcher's pid:
+a second launcher with the same id refuses, naming it); an existing recording is kept unless
+``overwrite``; the start refuses below ``min_free_mb`` of free space; a failed start-up leaves
+no recording; a node that refuses its input during start-up (exit status 2) makes the run
+exit 2 with the node's own line. What the launcher reads is validated like what the nodes
+read (a malformed message is counted in ``launcher_rejected``, never fatal).
 """
 
 from __future__ import annotations
@@ -427,8 +436,10 @@ class _Monitor:
         if session is not None:
             session.put(self.keys.control_stop, wire.encode(wire.control("*", verb="abort", reason=what)))
             deadline = time.monotonic() + 5.0
-            rec = self.procs["recorder"]
-            while rec.poll() is None and time.monotonic() < deadline and node != "recorder":
+            # the recorder closes the file after the plant's last telemetry; without a recorder,
+            # the plant's own exit says its last telemetry is out
+            last = self.procs["recorder" if node != "recorder" else "plant"]
+            while last.poll() is None and time.monotonic() < deadline:
                 time.sleep(0.02)
         self._drain()  # the plant's last telemetry (sent on abort) says the step reached
         detail = _last_line(self.logdir / f"{node}.err")
