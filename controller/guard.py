@@ -170,3 +170,16 @@ def guard_of(ctrl) -> GuardedController | None:
     while ctrl is not None and not isinstance(ctrl, GuardedController):
         ctrl = getattr(ctrl, "inner", None)
     return ctrl
+
+
+def controller_class(ctrl) -> str:
+    """The class name a run reports for ``ctrl``: the guarded controller's, not the guard's.
+
+    ``DelayCompensated`` for a compensated controller (as before the guard), else the class of
+    the controller the guard wraps.
+    """
+    guard = guard_of(ctrl)
+    if guard is None or ctrl is not guard:
+        return type(ctrl).__name__
+    return type(guard.inner).__name__
+

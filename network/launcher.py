@@ -156,9 +156,15 @@ STARTUP_MARGIN_S = 15.0  # the nodes' own start-up limit is later: the launcher'
 
 
 def caller_config(cfg: RunConfig) -> RunConfig:
-    """``cfg`` with its paths made absolute against the caller's working directory."""
+    """``cfg`` with its paths made absolute against the caller's working directory.
+
+    A ``trace`` in the network overrides is a path too: the nodes run in another directory.
+    """
+    network = dict(cfg.network)
+    if isinstance(network.get("trace"), str):
+        network["trace"] = caller_path(network["trace"])
     return dataclasses.replace(cfg, scenario=caller_scenario(cfg.scenario), out=caller_path(cfg.out),
-                               controller_factory=caller_factory(cfg.controller_factory))
+                               controller_factory=caller_factory(cfg.controller_factory), network=network)
 
 
 def _node_cmd(name: str, cfg: RunConfig, run_id: str, seed: int, steps: int, ports: dict, recording: Path) -> list[str]:
@@ -403,7 +409,8 @@ def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
     summary["recording"] = str(recording)
     summary["run_id"] = run_id
     summary["pids"] = {"launcher": os.getpid(), **{k: p.pid for k, p in procs.items()}}
-    summary["launcher_rejected"] = state.rejected  # malformed messages on the keys the launcher reads
+    if state.rejected:  # malformed messages on the keys the launcher reads (absent when none)
+        summary["launcher_rejected"] = state.rejected
     summary["wall_s"] = {"total": time.monotonic() - t_wall, "run": wall_run,
                          "per_step_us": wall_run / max(summary["steps"], 1) * 1e6}
     shutil.rmtree(logdir, ignore_errors=True)

@@ -130,5 +130,5 @@ def test_a_live_run_with_the_generated_payloads_ends_normally_rejects_each_and_v
                 if m.data["kind"] == "rejected"]
     assert sorted(rejected) == sorted(rel for rel, _ in sent if not rel.startswith("control/"))
     launcher_keys = ("control/ready", "control/status", "plant/report", "plant/telemetry")
-    assert got["launcher_rejected"] == sum(rel in launcher_keys for rel, _ in sent)
+    assert got.get("launcher_rejected", 0) == sum(rel in launcher_keys for rel, _ in sent)
     assert ncs(["verify", got["recording"]]) == 0

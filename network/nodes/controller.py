@@ -11,7 +11,7 @@ import numpy as np
 import zenoh
 
 from controller.errors import InputError
-from controller.guard import guard_of, protected
+from controller.guard import controller_class, guard_of, protected
 from controller.protocols import check_controller
 from network import messages as wire
 from network.keys import Keys
@@ -105,7 +105,7 @@ def run_controller(args: argparse.Namespace, session: zenoh.Session) -> int:
             lam_first = [float(v) for v in plan.lam]
     report = {"solves": solves, "plans_sent": seq, "rejected": rejected, "infeasible_solves": infeasible,
               "fallback_plans": guard.fallbacks,
-              "lambda_first": lam_first, "controller_class": type(ctrl).__name__,
+              "lambda_first": lam_first, "controller_class": controller_class(ctrl),
               "terminal_reading": ctrl.terminal_reading}
     publisher(session, keys.report("controller")).put(
         wire.encode(wire.report("controller", last_vt, report)))
