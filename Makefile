@@ -56,6 +56,6 @@ mutate: $(STAMP)
 	$(VENV)/bin/python tests/mutate.py
 
 # Soak: one ncs run of 10^5 steps; the RSS of every process is sampled and must stay bounded,
-# and the recording must verify (tests/soak.py; about 5 minutes on a quiet machine).
+# and the recording must verify (tests/soak.py; the run took 549 s on the shared 2-core machine, verify about as long).
 soak: $(STAMP)
 	$(VENV)/bin/python tests/soak.py --steps 100000
