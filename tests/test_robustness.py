@@ -321,3 +321,31 @@ def test_a_scenario_error_found_by_a_node_is_exit_2_with_its_line_and_leaves_not
     assert err.value.exit_status == 2
     assert str(err.value).startswith("ncs node controller: error:") and "is not a controller" in str(err.value)
     assert list((tmp_path / "runs").iterdir()) == [] and list(tmp.iterdir()) == []
+
+
+def test_a_stale_lock_of_a_dead_launcher_is_taken_over(tmp_path):
+    """Route: a lock file holding the pid of a process that has exited (a launcher killed with
+    SIGKILL leaves one): the next launcher takes it over, writing its own pid."""
+    import subprocess
+
+    from network.launcher import _lock_run_id
+
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    (tmp_path / "x.mcap.lock").write_text(f"{dead.pid}\n")
+    lock = _lock_run_id(tmp_path / "x.mcap", "x")
+    assert lock.read_text().split() == [str(os.getpid())]
+
+
+def test_diverged_means_outside_x_at_each_of_the_last_10_states(ch2_scenario):
+    """Route: hand-built trajectories against X = |x1| <= 30, |x2| <= 10 (the scenario's): out
+    for the last 10 states (or not finite) is divergence; back inside at any of them is not."""
+    from recordings.metrics import diverged
+
+    X = ch2_scenario.X
+    inside, outside = [0.0, 0.0], [0.0, 50.0]
+    assert diverged(np.array([inside] * 5 + [outside] * 10), X)
+    assert not diverged(np.array([inside] * 5 + [outside] * 9), X)
+    assert not diverged(np.array([outside] * 20 + [inside]), X)
+    assert diverged(np.array([inside] * 5 + [outside] * 9 + [[np.inf, 0.0]]), X)
+    assert diverged(np.array([outside] * 3), X) and not diverged(np.zeros((0, 2)), X)
