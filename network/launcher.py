@@ -95,7 +95,8 @@ class RunConfig:
         Overrides of the scenario's.
     run_id : str or None
         Default ``<scenario name>-s<seed>``: the same scenario and seed give the same key space
-        and hence the same recording.
+        and hence the same recording path, which a second run refuses to replace without
+        ``overwrite`` (and refuses outright while the first one runs: the id's lock file).
     out : str
         Directory of the recording ``<out>/<run_id>.mcap`` (relative: to the caller's working
         directory).
