@@ -349,3 +349,39 @@ def test_diverged_means_outside_x_at_each_of_the_last_10_states(ch2_scenario):
     assert not diverged(np.array([outside] * 20 + [inside]), X)
     assert diverged(np.array([inside] * 5 + [outside] * 9 + [[np.inf, 0.0]]), X)
     assert diverged(np.array([outside] * 3), X) and not diverged(np.zeros((0, 2)), X)
+
+
+class Runaway:
+    """One plan of u = 5 for 3000 steps: the unstable plant's state grows as 1.3^t and overflows."""
+
+    terminal_reading = None
+
+    def __init__(self, scn) -> None:
+        pass
+
+    def reset(self) -> None:
+        pass
+
+    def trigger_tables(self):
+        return None
+
+    def step(self, t, x, u_ahead=None):
+        return Decision(Plan(t=t, inputs=np.full((3000, 1), 5.0), nominal=np.tile(x, (3001, 1))), 0.0)
+
+
+def runaway(scn) -> Runaway:
+    return Runaway(scn)
+
+
+def test_a_state_that_overflows_ends_the_run_at_its_last_finite_step(tmp_path):
+    """Fault row "state overflow": route, a real run whose state grows as 1.3^t (:class:`Runaway`)
+    until it is no longer a float (about step 2700): the plant stops at the last finite step
+    (JSON carries no infinity), the launcher names it with exit 1, and the recording holds every
+    step before it, all finite."""
+    with pytest.raises(RunFailed) as err:
+        run(RunConfig(scenario="ch2-event", steps=3000, out=str(tmp_path), run_id="overflow",
+                      controller_factory=f"{HERE}:runaway", watchdog_s=30.0))
+    assert err.value.node == "plant" and "the state is not finite after step" in str(err.value)
+    t = int(re.search(r"not finite after step (\d+)", str(err.value)).group(1))
+    x = np.array(plant_trajectory(read_recording(err.value.recording))["x"])
+    assert 2000 < t < 3000 and len(x) == t + 1 and np.all(np.isfinite(x)) and np.abs(x).max() > 1e300
