@@ -137,14 +137,14 @@ def attacked(tmp_path_factory):
     out = tmp_path_factory.mktemp("attacked")
     cfg = RunConfig(scenario="ch2-event", steps=600, out=str(out), run_id="attacked", watchdog_s=60.0)
     with LiveRun(cfg) as live:
-        for rel, payload in ATTACKS.values():
-            live.put(rel, payload)
         try:
             run(RunConfig(scenario="ch2-event", steps=10, out=str(out), run_id="attacked"))
         except RunIdInUse as exc:
             second = exc
         else:
             second = None
+        for rel, payload in ATTACKS.values():
+            live.put(rel, payload)
     return live, second
 
 
@@ -293,7 +293,7 @@ def test_a_stopped_controller_in_real_time_is_named_by_the_watchdog_at_the_step_
     (the plant goes on with its fallback, so telemetry keeps flowing); the launcher names the
     controller within its watchdog, and the step in the message is the last one recorded."""
     cfg = RunConfig(scenario="ch2-event", steps=3000, out=str(tmp_path), run_id="stopped", realtime=True,
-                    period_ms=10.0, controller_factory=FIXED, watchdog_s=1.5)
+                    period_ms=10.0, controller_factory=FIXED, watchdog_s=1.0)
     with LiveRun(cfg) as live:
         os.kill(live.nodes["controller"]["pid"], signal.SIGSTOP)
         t_stop = time.monotonic()
