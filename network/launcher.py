@@ -36,6 +36,13 @@ a second launcher with the same id refuses, naming it); an existing recording is
 no recording; a node that refuses its input during start-up (exit status 2) makes the run
 exit 2 with the node's own line. What the launcher reads is validated like what the nodes
 read (a malformed message is counted in ``launcher_rejected``, never fatal).
+
+Security (:mod:`network.security`): each run has its own credentials, a random password and
+Zenoh id per role, in a private temporary directory (mode 0700, files 0600) that is removed
+when the run ends; each node gets the directory's path (``--credentials``), never a secret on
+its command line. Every session authenticates as its role and applies the run's access
+control, so a peer without the credentials cannot connect, and a node's put on a key not of
+its role is dropped.
 """
 
 from __future__ import annotations
@@ -56,9 +63,10 @@ from controller.errors import EXIT_USAGE, InputError, RunError
 from network import messages as wire
 from network.keys import Keys, check_run_id
 from network.messages import MessageError
-from network.nodes.runtime import caller_factory, caller_path, caller_scenario, resolve_run
+from network.nodes.runtime import WHERE, caller_factory, caller_path, caller_scenario, resolve_run, where_key
 from network.nodes.startup import startup_progress
-from network.session import SessionError, free_port, open_session, tcp
+from network import security as sec
+from network.session import SessionError, free_port, node_security, open_session, tcp
 from recordings.analysis import recorded_summary
 from recordings.mcap_io import read_recording
 from recordings.mcap_io import run_data_from_recording
@@ -123,6 +131,9 @@ class RunConfig:
         Replace an existing recording ``<out>/<run_id>.mcap`` (without it the run refuses).
     min_free_mb : float
         Refuse to start when the recording's file system has less free space than this (MB).
+    secure : bool
+        Per-run credentials and access control (:mod:`network.security`); False opens the
+        sessions to anyone who reaches the ports, as before (benchmarks of the cost).
     """
 
     scenario: str
@@ -141,6 +152,7 @@ class RunConfig:
     node_args: dict = field(default_factory=dict)  # extra CLI flags per node (tests: fault injection)
     overwrite: bool = False
     min_free_mb: float = 100.0
+    secure: bool = True  # per-run credentials and access control (False: open sessions, as before)
 
 
 class _Args:
@@ -168,7 +180,8 @@ def caller_config(cfg: RunConfig) -> RunConfig:
                                controller_factory=caller_factory(cfg.controller_factory), network=network)
 
 
-def _node_cmd(name: str, cfg: RunConfig, run_id: str, seed: int, steps: int, ports: dict, recording: Path) -> list[str]:
+def _node_cmd(name: str, cfg: RunConfig, run_id: str, seed: int, steps: int, ports: dict, recording: Path,
+              credentials: Path | None = None) -> list[str]:
     names = ("launcher", *ORDER)
     earlier = names[: names.index(name)]
     idle = cfg.idle_timeout_s if cfg.idle_timeout_s is not None else max(30.0, cfg.watchdog_s + 10.0)
@@ -179,12 +192,16 @@ def _node_cmd(name: str, cfg: RunConfig, run_id: str, seed: int, steps: int, por
            "--parent-pid", str(os.getpid()), "--recording", str(recording)]
     for other in earlier:
         cmd += ["--connect", tcp(ports[other])]
+    if credentials is not None:
+        cmd += ["--credentials", str(credentials)]
     if cfg.realtime:
         cmd.append("--realtime")
     if cfg.period_ms:
         cmd += ["--period-ms", str(cfg.period_ms)]
     if cfg.controller_factory and name == "controller":
         cmd += ["--controller-factory", cfg.controller_factory]
+    if name == "recorder":
+        cmd += ["--links-via", "shim"]  # off the link keys: the shim hands it each hop
     cmd += list(cfg.node_args.get(name, ()))
     return cmd
 
@@ -202,6 +219,21 @@ PORT_ATTEMPTS = 3
 
 class _PortTaken(Exception):
     """A node (or the launcher) could not bind the loopback port picked for it."""
+
+
+def write_credentials(run_id: str) -> Path:
+    """Fresh credentials of a run in a new private directory (0700; its files 0600).
+
+    The directory holds :data:`network.security.CREDENTIALS_FILE` and the dictionary file;
+    the caller removes it when the run ends.
+    """
+    creds = sec.new_credentials()
+    d = Path(tempfile.mkdtemp(prefix=f"ncs-{run_id}-cred-"))  # mkdtemp: mode 0700
+    for name, text in ((sec.CREDENTIALS_FILE, creds.to_json()), (sec.DICTIONARY_FILE, creds.dictionary())):
+        fd = os.open(d / name, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+    return d
 
 
 def _port_taken(logdir: Path) -> bool:
@@ -332,9 +364,13 @@ def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
     recording = Path(cfg.out) / f"{run_id}.mcap"
     recording.parent.mkdir(parents=True, exist_ok=True)
     ports = {name: free_port() for name in ("launcher", *ORDER)}
+    creds = write_credentials(run_id) if cfg.secure else None
     try:
-        session = open_session([tcp(ports["launcher"])], [])
+        session = open_session([tcp(ports["launcher"])], [],
+                               security=node_security(run_id, "launcher", str(creds)) if creds else None)
     except SessionError as exc:
+        if creds is not None:
+            shutil.rmtree(creds, ignore_errors=True)
         if "Address already in use" in str(exc) and not last_attempt:
             raise _PortTaken() from exc
         raise
@@ -342,19 +378,9 @@ def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
     subs = [session.declare_subscriber(k, lambda s: q.put((str(s.key_expr), s.payload.to_bytes())))
             for k in (keys.root + "/control/ready", keys.root + "/control/status", keys.root + "/*/report",
                       keys.telemetry)]
-    # the link hops only to know who holds an outstanding transmission when a run hangs:
-    # counted in the callback, never parsed (plans are several KB)
-    hop_counts = {"tx_up": 0, "rx_up": 0, "drop_up": 0, "tx_down": 0, "rx_down": 0, "drop_down": 0}
-
-    def _counter(name: str):
-        def count(_sample) -> None:
-            hop_counts[name] += 1
-        return count
-
-    for name, k in (("tx_up", keys.tx_uplink), ("rx_up", keys.rx_uplink), ("drop_up", keys.drop_uplink),
-                    ("tx_down", keys.tx_downlink), ("rx_down", keys.rx_downlink),
-                    ("drop_down", keys.drop_downlink)):
-        subs.append(session.declare_subscriber(k, _counter(name)))
+    # no subscriber on the link keys (each one costs every put of the run): progress comes from
+    # the telemetry, and on a hang the nodes say what they hold (``where``, _Monitor.blame)
+    subs.append(session.declare_subscriber(where_key(keys), lambda s: q.put((str(s.key_expr), s.payload.to_bytes()))))
     # the nodes' stderr: removed after a clean run, kept (and named) after a failed one
     logdir = Path(tempfile.mkdtemp(prefix=f"ncs-{run_id}-"))
     procs: dict[str, subprocess.Popen] = {}
@@ -364,11 +390,11 @@ def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
     try:
         for name in ORDER:
             err = open(logdir / f"{name}.err", "wb")
-            procs[name] = subprocess.Popen(_node_cmd(name, cfg, run_id, seed, steps, ports, recording),
+            procs[name] = subprocess.Popen(_node_cmd(name, cfg, run_id, seed, steps, ports, recording, creds),
                                            stdout=subprocess.DEVNULL, stderr=err, stdin=subprocess.DEVNULL,
                                            cwd=Path(__file__).resolve().parent.parent)
             err.close()
-        state = _Monitor(keys, procs, logdir, recording, hop_counts)
+        state = _Monitor(keys, procs, logdir, recording)
         state.wait_ready(q, cfg.startup_s, cfg.progress)
         if cfg.progress:
             from tqdm import tqdm
@@ -405,6 +431,8 @@ def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
                 p.kill()
                 p.wait(timeout=5)
         session.close()
+        if creds is not None:
+            shutil.rmtree(creds, ignore_errors=True)
     # the summary is what was recorded: recounted from the recording, as `ncs analyze` does
     summary = recorded_summary(run_data_from_recording(read_recording(recording)))
     summary["recording"] = str(recording)
@@ -430,15 +458,17 @@ def _remove_unstarted(procs: dict, recording: Path) -> None:
 class _Monitor:
     """The launcher's view of a run: readiness, progress, reports, and who to blame."""
 
-    def __init__(self, keys: Keys, procs: dict, logdir: Path, recording: Path, hops: dict) -> None:
+    def __init__(self, keys: Keys, procs: dict, logdir: Path, recording: Path) -> None:
         self.keys, self.procs, self.logdir, self.recording = keys, procs, logdir, recording
         self.ready: set[str] = set()
         self.doing: dict[str, str] = {}  # what each node last said it was doing (start-up)
         self.reports: dict[str, dict] = {}
         self.step = 0  # the last step reached: the end of the latest telemetry batch
-        self.hops = hops  # messages seen per hop, counted by the launcher's subscribers
+        self.where: dict[str, dict] = {}  # the nodes' hop counters, as they answered ``where``
         self.rejected = 0  # malformed messages on the keys the launcher reads
         self.queue: queue.Queue | None = None
+        self._probe_t = time.monotonic()
+        self._outputs: dict[str, tuple] = {}
 
     def _fail(self, node: str, what: str, session=None) -> None:
         if session is not None:
@@ -490,6 +520,9 @@ class _Monitor:
             self.ready.add(str(msg["node"]))
         elif rel == "control/status":
             self.doing[str(msg["node"])] = str(msg["data"].get("doing", ""))
+        elif rel == "control/where":
+            data = msg["data"]
+            self.where[str(data.get("who"))] = data.get("progress", {}) if isinstance(data.get("progress"), dict) else {}
         elif kind == "report":
             self.reports[msg["node"]] = msg["data"]
         elif kind == "telemetry":
@@ -498,14 +531,32 @@ class _Monitor:
                 bar.update(t1 - self.step)
             self.step = t1
 
-    def blame(self) -> str:
-        """Who holds the outstanding transmission when nothing moves (one is in flight at most)."""
-        h = self.hops
-        if h["tx_up"] > h["rx_up"] + h["drop_up"]:
+    def blame(self, q: queue.Queue, session, timeout_s: float = 2.0) -> str:
+        """Who holds the outstanding transmission when nothing moves (one is in flight at most).
+
+        The launcher is off the link keys: it asks the plant, the shim and the controller for
+        their hop counters (``where``; each answers from its subscriber's thread, so a node whose
+        main loop hangs still answers) and compares them. A node that does not answer within
+        ``timeout_s`` is the one blamed.
+        """
+        self.where = {}
+        session.put(self.keys.control_stop, wire.encode(wire.control("*", verb=WHERE)))
+        deadline = time.monotonic() + timeout_s
+        nodes = ("plant", "shim", "controller")
+        while not set(nodes) <= set(self.where) and time.monotonic() < deadline:
+            try:
+                self._take(*q.get(timeout=0.05), None)
+            except queue.Empty:
+                pass
+        silent = [n for n in nodes if n not in self.where]
+        if silent:
+            return silent[0]
+        plant, shim, ctrl = (self.where[n] for n in nodes)
+        if plant.get("meas_sent", 0) > shim.get("uplink_out", 0):
             return "shim"
-        if h["rx_up"] > h["tx_down"]:
+        if shim.get("uplink_delivered", 0) > ctrl.get("plans_sent", 0):
             return "controller"
-        if h["tx_down"] > h["rx_down"] + h["drop_down"]:
+        if ctrl.get("plans_sent", 0) > shim.get("downlink_out", 0):
             return "shim"
         return "plant"
 
@@ -554,32 +605,39 @@ class _Monitor:
             if shown:
                 print("\r\x1b[K", end="", file=sys.stderr, flush=True)
 
-    def stalled(self, now: float, watchdog_s: float) -> str | None:
-        """The node (controller or shim) that holds a transmission and has put nothing for ``watchdog_s``.
+    def stalled(self, q: queue.Queue, session, watchdog_s: float) -> tuple[str, str] | None:
+        """(node, why) for a controller or shim that stalls while the run moves on, else None.
 
         In real time the plant does not wait for answers (it applies its fallback), so telemetry
-        keeps flowing while a stopped controller answers nothing: the run is moving but a node
-        is not. A node is stalled when messages wait on it (the controller: measurements
-        delivered and not answered; the shim: messages sent and neither delivered nor dropped)
-        and its own output count has not grown for ``watchdog_s``.
+        keeps flowing while a stopped controller answers nothing. Every ``watchdog_s`` the
+        launcher asks the nodes ``where`` they are (:meth:`blame`): a node that does not answer
+        is stalled, and so is one that owes messages (the controller: measurements delivered and
+        not answered; the shim: messages taken and not passed on) without having passed any on
+        since the previous probe.
         """
-        h = self.hops
-        waiting = {"controller": (h["rx_up"] > h["tx_down"], h["tx_down"]),
-                   "shim": (h["tx_up"] + h["tx_down"] > h["rx_up"] + h["drop_up"] + h["rx_down"] + h["drop_down"],
-                            h["rx_up"] + h["drop_up"] + h["rx_down"] + h["drop_down"])}
-        for node, (owes, out) in waiting.items():
-            seen = self._outputs.get(node)
-            if seen is None or seen[0] != out or not owes:
-                self._outputs[node] = (out, now)
-            elif now - seen[1] > watchdog_s:
-                return node
+        now = time.monotonic()
+        if now - self._probe_t < watchdog_s:
+            return None
+        self._probe_t = now
+        timeout = min(2.0, watchdog_s)
+        node = self.blame(q, session, timeout_s=timeout)
+        if node not in self.where:
+            return node, f"hung (no answer to the launcher within {timeout:g} s)"
+        plant, shim, ctrl = (self.where.get(n, {}) for n in ("plant", "shim", "controller"))
+        owes = {"controller": (shim.get("uplink_delivered", 0) > ctrl.get("plans_sent", 0), ctrl.get("plans_sent", 0)),
+                "shim": (plant.get("meas_sent", 0) > shim.get("uplink_out", 0)
+                         or ctrl.get("plans_sent", 0) > shim.get("downlink_out", 0),
+                         (shim.get("uplink_out", 0), shim.get("downlink_out", 0)))}
+        for name, (owing, out) in owes.items():
+            before, self._outputs[name] = self._outputs.get(name), out
+            if owing and before == out:
+                return name, f"hung (messages waiting on it, none answered for {watchdog_s:g} s)"
         return None
 
     def follow(self, q: queue.Queue, session, watchdog_s: float, bar) -> None:
         self.queue = q
         last = time.monotonic()
         stopping = False
-        self._outputs: dict[str, tuple[int, float]] = {}
         while "recorder" not in self.reports:
             try:
                 self._take(*q.get(timeout=0.05), bar)
@@ -594,11 +652,11 @@ class _Monitor:
                     session.put(self.keys.control_stop, wire.encode(wire.control(node, verb="stop")))
                 last = time.monotonic()
             self._check_procs(session, allowed=set())
-            stalled = None if stopping else self.stalled(time.monotonic(), watchdog_s)
+            stalled = None if stopping else self.stalled(q, session, watchdog_s)
             if stalled is not None:
-                self._fail(stalled, f"hung (messages waiting on it, none answered for {watchdog_s:g} s)", session)
+                self._fail(*stalled, session)
             if time.monotonic() - last > watchdog_s:
-                node = self.blame() if not stopping else next(
+                node = self.blame(q, session) if not stopping else next(
                     (n for n in ("controller", "shim", "recorder") if n not in self.reports), "recorder")
                 self._fail(node, f"hung (no progress for {watchdog_s:g} s)", session)
 

@@ -45,6 +45,8 @@ MODULES = [
     "controller.minmax_qp",
     "controller.nonlinear_minmax",
     "controller.tube_self",
+    "controller.classic",
+    "recordings.report_baselines",
     "plant.loop",
     "plant.plan_buffer",
     "plant.simulation",
@@ -56,6 +58,13 @@ MODULES = [
     "network.virtual",
     "recordings.virtual_run",
     "network.cli.trace",
+    "network.sweep.spec",
+    "network.sweep.runner",
+    "network.sweep.cli",
+    "network.bench.sweep",
+    "recordings.fronts",
+    "recordings.fronts_plots",
+    "network.security",
 ]
 
 _SECTION = re.compile(r"^\s*(\S.*?)\s*\n\s*-{3,}\s*$", re.MULTILINE)

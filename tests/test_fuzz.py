@@ -111,24 +111,32 @@ def test_generated_payloads_are_refused_by_the_readers_of_their_keys(item):
 
 
 def test_a_live_run_with_the_generated_payloads_ends_normally_rejects_each_and_verifies(tmp_path):
-    """Route: a real run of ch2-event (thesis controller, 800 steps); once its first telemetry
-    is out, the foreign peer puts every payload generated above on its key. The run completes;
-    the recorder lists exactly the payloads put on keys it records (all but control/*) as
-    rejections, the launcher counts those on its keys, and ``ncs verify`` re-drives the
-    recording exactly."""
+    """Route: a real run of ch2-event (thesis controller, 2000 steps); once its first telemetry
+    is out, the foreign peer puts every payload generated above on its key (open sessions, as in
+    tests/test_robustness.py). The run completes; each node rejects and counts exactly the
+    payloads on its keys, the recorder lists those on the other keys it reads, the launcher
+    counts those on its keys, and ``ncs verify`` re-drives the recording exactly."""
     sent = list(GENERATED)
     assert len(sent) >= 30
-    cfg = RunConfig(scenario="ch2-event", steps=800, out=str(tmp_path), run_id="fuzz", watchdog_s=60.0)
+    cfg = RunConfig(scenario="ch2-event", steps=2000, out=str(tmp_path), run_id="fuzz", watchdog_s=60.0)
     with LiveRun(cfg) as live:
         for rel, payload in sent:
             live.put(rel, payload)
     assert live.error is None, live.error
     got = live.summary
-    assert got["steps"] == 800
+    assert got["steps"] == 2000
     rec = read_recording(got["recording"])
     rejected = [m.data["detail"]["key"].split("/", 2)[2] for m in rec.on("recorder/event")
                 if m.data["kind"] == "rejected"]
-    assert sorted(rejected) == sorted(rel for rel, _ in sent if not rel.startswith("control/"))
+    # link keys: their reader rejects and counts them (the recorder takes the links from the shim)
+    readers = {"tx/uplink/measurement": "shim", "tx/downlink/plan": "shim", "rx/uplink/measurement": "controller",
+               "rx/downlink/plan": "plant", "shim/uplink/drop": "plant", "shim/downlink/drop": "plant",
+               "controller/design": "plant"}
+    for node in ("plant", "controller", "shim"):
+        assert got["network"]["rejected"][node] == sum(readers.get(rel) == node for rel, _ in sent), node
+    others = [rel for rel, _ in sent if rel not in readers or rel == "controller/design"]
+    others = [rel for rel in others if not rel.startswith("control/")]
+    assert all(rejected.count(rel) >= others.count(rel) for rel in set(others))
     launcher_keys = ("control/ready", "control/status", "plant/report", "plant/telemetry")
     assert got.get("launcher_rejected", 0) == sum(rel in launcher_keys for rel, _ in sent)
     assert ncs(["verify", got["recording"]]) == 0

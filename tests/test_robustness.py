@@ -2,12 +2,16 @@
 sessions on loopback, real MCAP files.
 
 A foreign Zenoh peer (:class:`LiveRun`) connects to the ports of the running nodes, as one
-connecting to the ports ``ps`` shows would, and puts messages on the keys they read. Each test
+connecting to the ports ``ps`` shows would, and puts messages on the keys they read. Those
+runs have open sessions (``secure=False``): access control (network.security) would stop the
+peer before any node reads its message; validation is what stands behind it, against a node
+with valid credentials that sends something malformed. Each test
 names the fault of README's "Faults" table it stands for.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import re
 import signal
@@ -71,7 +75,10 @@ class LiveRun:
     """
 
     def __init__(self, cfg: RunConfig, timeout_s: float = 120.0) -> None:
-        self.cfg, self.timeout_s = cfg, timeout_s
+        # open sessions (secure=False): under the run's access control a foreign peer cannot
+        # connect, and a node may put only on its role's keys; what is tested here is the second
+        # line, what a node with valid credentials but a bug (or an attacker holding them) can put
+        self.cfg, self.timeout_s = dataclasses.replace(cfg, secure=False), timeout_s
         self.summary = self.error = None
         self.keys = Keys(cfg.run_id)
         self.started = threading.Event()
@@ -132,10 +139,10 @@ ATTACKS = {
 
 @pytest.fixture(scope="module")
 def attacked(tmp_path_factory):
-    """ch2-event (the thesis controller, 600 steps) with :data:`ATTACKS` put on it while it runs,
+    """ch2-event (the thesis controller, 1500 steps) with :data:`ATTACKS` put on it while it runs,
     and a second run with the same id tried meanwhile."""
     out = tmp_path_factory.mktemp("attacked")
-    cfg = RunConfig(scenario="ch2-event", steps=600, out=str(out), run_id="attacked", watchdog_s=60.0)
+    cfg = RunConfig(scenario="ch2-event", steps=1500, out=str(out), run_id="attacked", watchdog_s=60.0)
     with LiveRun(cfg) as live:
         try:
             run(RunConfig(scenario="ch2-event", steps=10, out=str(out), run_id="attacked"))
@@ -149,30 +156,32 @@ def attacked(tmp_path_factory):
 
 
 def test_malformed_and_oversized_messages_crash_nothing_and_the_run_completes(attacked):
-    """Fault rows "malformed message", "oversized message": route, the real run of 600 steps
+    """Fault rows "malformed message", "oversized message": route, the real run of 1500 steps
     that ends normally with every node's report, while the peer's messages are counted as
     rejected by the nodes that read them (the plant: plan_rx; the shim: both measurements)."""
     live, _ = attacked
     assert live.error is None, live.error
     got = live.summary
-    assert got["steps"] == 600
+    assert got["steps"] == 1500
     assert got["network"]["rejected"]["plant"] == 1
     assert got["transmissions"]["uplink"]["rejected"] == 2
 
 
 def test_the_recording_holds_no_rejected_message_as_a_send_and_verifies(attacked):
     """Route: the recording read back; every message on a link channel has the scenario's
-    dimensions, the recorder lists each attack as a rejection (five: the control message is not
-    recorded), and ``ncs verify`` re-drives the run exactly."""
+    dimensions, the attacks are listed as rejections (by the shim for its link, by the recorder
+    for the other keys), and ``ncs verify`` re-drives the run exactly."""
     live, _ = attacked
     rec = read_recording(live.summary["recording"])
     assert all(len(m.data["x"]) == 2 for m in rec.on("tx/uplink/measurement") + rec.on("rx/uplink/measurement"))
     assert all("hop" in m.data for m in rec.on("rx/downlink/plan"))
     assert len(rec.on("tx/uplink/measurement")) == live.summary["transmissions"]["uplink"]["sent"]
     rejected = [m.data["detail"] for m in rec.on("recorder/event") if m.data["kind"] == "rejected"]
-    assert sorted(d["key"].split("/", 2)[2] for d in rejected) == sorted(
-        rel for rel, _ in ATTACKS.values() if not rel.startswith("control/"))
-    assert any("exceeds the limit" in d["error"] for d in rejected)
+    # the recorder takes the link hops from the shim, which rejects what it cannot check and
+    # hands it on to be recorded as a rejection; the other keys the recorder reads itself
+    assert {"intruder/event", "plant/telemetry"} <= {d["key"].split("/", 2)[2] for d in rejected}
+    shim = [m.data["detail"] for m in rec.on("shim/event") if m.data["kind"] == "rejected"]
+    assert len(shim) == 2 and any("exceeds the limit" in d["error"] for d in shim)
     assert not [m for m in rec.messages if "intruder" in m.topic]
     assert ncs(["verify", live.summary["recording"]]) == 0
 

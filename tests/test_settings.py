@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import inspect
+import json
 
 import numpy as np
 import pytest
@@ -15,9 +16,12 @@ from controller.scenario import (
     CH2_FAMILIES,
     CH3_LINEAR_FAMILIES,
     CH3_NONLINEAR_FAMILIES,
+    CLASSIC_FAMILIES,
     CONTROLLER_FAMILIES,
+    RELATIVE_FAMILIES,
     builtin,
     load_scenario,
+    scenario_from_mapping,
 )
 from controller.settings import (
     DEFAULT_FALLBACK,
@@ -25,6 +29,8 @@ from controller.settings import (
     MinMaxOptions,
     NetworkSettings,
     NonlinearMinMaxOptions,
+    RelativeTriggerOptions,
+    SampledInterpolationOptions,
 )
 from network.cli import main
 from network.shim import links_from_network
@@ -32,11 +38,12 @@ from plant.chen_allgower import ChenAllgowerPlant, plant_from_scenario
 
 ONE_PER_FAMILY = {"event": "ch2-event", "periodic": "ch2-periodic", "ch3-self": "ch3-self",
                   "ch3-periodic": "ch3-periodic", "ch3-tube-self": "ch3-tube-self",
-                  "ch3-nonlinear-self": "ch3-nonlinear-self", "ch3-nonlinear-periodic": "ch3-nonlinear-periodic"}
+                  "ch3-nonlinear-self": "ch3-nonlinear-self", "ch3-nonlinear-periodic": "ch3-nonlinear-periodic",
+                  "etc-relative": "etc-relative", "stc-lqr": "stc-lqr", "periodic-h": "periodic-h2"}
 
 
 def test_the_families_partition_the_controller_names():
-    assert CH2_FAMILIES + CH3_LINEAR_FAMILIES + CH3_NONLINEAR_FAMILIES == CONTROLLER_FAMILIES
+    assert CH2_FAMILIES + CH3_LINEAR_FAMILIES + CH3_NONLINEAR_FAMILIES + CLASSIC_FAMILIES == CONTROLLER_FAMILIES
     assert set(ONE_PER_FAMILY) == set(CONTROLLER_FAMILIES)
 
 
@@ -44,6 +51,8 @@ def test_the_families_partition_the_controller_names():
 def test_every_builtin_carries_its_parsed_settings(name):
     scn = builtin(name)
     want = (InterpolationOptions if scn.controller in CH2_FAMILIES else
+            RelativeTriggerOptions if scn.controller in RELATIVE_FAMILIES else
+            SampledInterpolationOptions if scn.controller in CLASSIC_FAMILIES else
             MinMaxOptions if scn.controller in CH3_LINEAR_FAMILIES else NonlinearMinMaxOptions)
     assert isinstance(scn.opts, want)
     assert scn.net == NetworkSettings.from_mapping({})
@@ -141,3 +150,14 @@ def test_the_chen_allgower_model_has_one_set_of_defaults():
 def test_a_linear_scenario_on_the_chen_allgower_plant_gets_the_default_model():
     scn = builtin("ch3-self").replace(plant="chen-allgower")
     assert scn.model.T == DEFAULTS["T"] and np.isclose(scn.model.mu_lo, 0.45)
+
+
+@pytest.mark.parametrize("name", sorted(BUILTINS))
+def test_every_builtin_reads_back_from_its_dict_form(name):
+    """``scenario_from_mapping(scn.to_dict())`` is the same scenario for every built-in (what a
+    sweep and a recording's metadata rely on). Expected value: the original's own dict form;
+    the chapter-3 built-ins, which have no low gains, once read their 0 x 0 ``Gamma`` back as
+    1 x 0 and were refused."""
+    scn = load_scenario(name)
+    again = scenario_from_mapping(scn.to_dict())
+    assert json.dumps(again.to_dict(), sort_keys=True) == json.dumps(scn.to_dict(), sort_keys=True)

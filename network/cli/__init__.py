@@ -23,6 +23,8 @@ VERB_MODULES = [
     "network.cli.run",
     "network.cli.play",
     "network.cli.trace",
+    "network.sweep.cli",
+    "network.cli.certs",
 ]
 
 
