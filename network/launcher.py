@@ -395,6 +395,7 @@ def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
                                            cwd=Path(__file__).resolve().parent.parent)
             err.close()
         state = _Monitor(keys, procs, logdir, recording)
+        state.realtime = bool(cfg.realtime)
         state.wait_ready(q, cfg.startup_s, cfg.progress)
         if cfg.progress:
             from tqdm import tqdm
@@ -468,6 +469,7 @@ class _Monitor:
         self.rejected = 0  # malformed messages on the keys the launcher reads
         self.queue: queue.Queue | None = None
         self._probe_t = time.monotonic()
+        self.realtime = False  # set by the launcher: the stall probe runs in real time only
         self._outputs: dict[str, tuple] = {}
 
     def _fail(self, node: str, what: str, session=None) -> None:
@@ -652,7 +654,8 @@ class _Monitor:
                     session.put(self.keys.control_stop, wire.encode(wire.control(node, verb="stop")))
                 last = time.monotonic()
             self._check_procs(session, allowed=set())
-            stalled = None if stopping else self.stalled(q, session, watchdog_s)
+            # real time only: in virtual time the plant waits, so a stall stops all progress
+            stalled = None if stopping or not self.realtime else self.stalled(q, session, watchdog_s)
             if stalled is not None:
                 self._fail(*stalled, session)
             if time.monotonic() - last > watchdog_s:

@@ -89,7 +89,7 @@ def put_keys(keys: Keys, role: str, launcher: bool = True) -> list[str]:
         "launcher": [f"{r}/control/**"],
     }[role]
     return own + [keys.event(role), keys.diag(role), keys.report(role), keys.control_ready,
-                  f"{r}/control/status"]
+                  f"{r}/control/status", f"{r}/control/where"]  # where: the answers to the launcher's probe
 
 
 def subscribe_keys(keys: Keys, role: str) -> list[str]:
