@@ -22,11 +22,20 @@ reports; the recorder, holding all three reports (each the last message of its s
 everything before it has arrived), writes and closes the MCAP file and publishes ``exit``; every
 node then closes its session and exits. The launcher waits for each process, bounded in time.
 
-Failure: a node that exits early or a run that makes no progress for ``watchdog_s`` (the hang is
-blamed on the node holding the outstanding transmission) makes the launcher send ``abort``;
+Failure: a node that exits early, a run that makes no progress for ``watchdog_s`` (the hang is
+blamed on the node holding the outstanding transmission), or a controller or shim that leaves
+messages waiting on it unanswered for ``watchdog_s`` while the run moves on (real time: the
+plant does not wait) makes the launcher send ``abort``;
 the recorder closes the file with everything it has, the others exit, stragglers are killed
 (by PID, only the launcher's own children), and the run returns exit status 1 with one line
-naming the node.
+naming the node and the last step reached (the plant's last telemetry, which it sends on abort).
+
+Guards: the run id is locked for the run (``<out>/<id>.mcap.lock`` holding the launcher's pid:
+a second launcher with the same id refuses, naming it); an existing recording is kept unless
+``overwrite``; the start refuses below ``min_free_mb`` of free space; a failed start-up leaves
+no recording; a node that refuses its input during start-up (exit status 2) makes the run
+exit 2 with the node's own line. What the launcher reads is validated like what the nodes
+read (a malformed message is counted in ``launcher_rejected``, never fatal).
 
 Security (:mod:`network.security`): each run has its own credentials, a random password and
 Zenoh id per role, in a private temporary directory (mode 0700, files 0600) that is removed
@@ -50,7 +59,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from controller.errors import RunError
+from controller.errors import EXIT_USAGE, InputError, RunError
 from network import messages as wire
 from network.keys import Keys, check_run_id
 from network.messages import MessageError
@@ -62,6 +71,14 @@ from recordings.analysis import recorded_summary
 from recordings.mcap_io import run_data_from_file
 
 ORDER = ("recorder", "shim", "controller", "plant")
+
+
+class NodeInputError(InputError):
+    """A node found the input bad during start-up (exit status 2); the message is the node's own line."""
+
+    def __init__(self, message: str, node: str) -> None:
+        super().__init__(message)
+        self.node = node
 
 
 class RunFailed(RunError):
@@ -85,7 +102,8 @@ class RunConfig:
         Overrides of the scenario's.
     run_id : str or None
         Default ``<scenario name>-s<seed>``: the same scenario and seed give the same key space
-        and hence the same recording.
+        and hence the same recording path, which a second run refuses to replace without
+        ``overwrite`` (and refuses outright while the first one runs: the id's lock file).
     out : str
         Directory of the recording ``<out>/<run_id>.mcap`` (relative: to the caller's working
         directory).
@@ -108,6 +126,10 @@ class RunConfig:
         Progress on stderr: the start-up (``controller designing ... 12 s``), then a bar.
     node_args : dict
         Extra command-line flags per node (tests: fault injection).
+    overwrite : bool
+        Replace an existing recording ``<out>/<run_id>.mcap`` (without it the run refuses).
+    min_free_mb : float
+        Refuse to start when the recording's file system has less free space than this (MB).
     secure : bool
         Per-run credentials and access control (:mod:`network.security`); False opens the
         sessions to anyone who reaches the ports, as before (benchmarks of the cost).
@@ -127,6 +149,8 @@ class RunConfig:
     idle_timeout_s: float | None = None
     progress: bool = False
     node_args: dict = field(default_factory=dict)  # extra CLI flags per node (tests: fault injection)
+    overwrite: bool = False
+    min_free_mb: float = 100.0
     secure: bool = True  # per-run credentials and access control (False: open sessions, as before)
 
 
@@ -242,12 +266,81 @@ def run(cfg: RunConfig) -> dict:
         A node died, hung or was not ready within ``cfg.startup_s`` (exit status 1); the
         recording is readable up to the failure.
     """
-    for attempt in range(1, PORT_ATTEMPTS + 1):
+    ccfg = caller_config(cfg)
+    scn, seed, _ = resolve_run(_Args(ccfg))
+    run_id = check_run_id(ccfg.run_id or f"{scn.name}-s{seed}")
+    recording = Path(ccfg.out) / f"{run_id}.mcap"
+    recording.parent.mkdir(parents=True, exist_ok=True)
+    lock = _lock_run_id(recording, run_id)
+    try:
+        if recording.exists() and not cfg.overwrite:
+            raise RunIdInUse(f"recording {recording} exists: give another --run-id, or --overwrite to replace it")
+        _check_free_space(recording.parent, cfg.min_free_mb)
+        for attempt in range(1, PORT_ATTEMPTS + 1):
+            try:
+                return _run_once(cfg, last_attempt=attempt == PORT_ATTEMPTS)
+            except _PortTaken:
+                continue
+        raise AssertionError("unreachable: the last attempt raises")
+    finally:
+        lock.unlink(missing_ok=True)
+
+
+class RunIdInUse(InputError):
+    """The run id is taken: another live run holds its lock, or its recording exists (exit status 2)."""
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _lock_run_id(recording: Path, run_id: str) -> Path:
+    """Take ``<recording>.lock`` (holding this pid); :class:`RunIdInUse` naming the live pid holding it.
+
+    A lock whose pid is no longer alive (a launcher killed with SIGKILL) is stale and taken over.
+    """
+    lock = recording.with_name(recording.name + ".lock")
+    for _ in range(3):
         try:
-            return _run_once(cfg, last_attempt=attempt == PORT_ATTEMPTS)
-        except _PortTaken:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            try:
+                pid = int(lock.read_text().split()[0])
+            except (OSError, ValueError, IndexError):
+                pid = None
+            if pid is not None and _pid_alive(pid):
+                raise RunIdInUse(f"run id {run_id!r} is in use by pid {pid} (lock file {lock}); "
+                                 "give another --run-id") from None
+            if pid is None and time.time() - _mtime(lock) < 5.0:
+                time.sleep(0.2)  # being written by the launcher that just created it
+                continue
+            lock.unlink(missing_ok=True)
             continue
-    raise AssertionError("unreachable: the last attempt raises")
+        with os.fdopen(fd, "w") as f:
+            f.write(f"{os.getpid()}\n")
+        return lock
+    raise RunIdInUse(f"run id {run_id!r}: cannot take the lock file {lock}")
+
+
+def _mtime(path: Path) -> float:
+    try:
+        return path.stat().st_mtime
+    except OSError:
+        return 0.0
+
+
+def _check_free_space(folder: Path, min_free_mb: float) -> None:
+    """:class:`~controller.errors.InputError` when ``folder``'s file system has less than ``min_free_mb`` free."""
+    free_mb = shutil.disk_usage(folder).free / 1e6
+    if free_mb < min_free_mb:
+        raise InputError(f"only {free_mb:.0f} MB free in {folder}, below the {min_free_mb:g} MB a run needs "
+                         "(--min-free-mb)")
 
 
 def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
@@ -301,6 +394,7 @@ def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
                                            cwd=Path(__file__).resolve().parent.parent)
             err.close()
         state = _Monitor(keys, procs, logdir, recording)
+        state.realtime = bool(cfg.realtime)
         state.wait_ready(q, cfg.startup_s, cfg.progress)
         if cfg.progress:
             from tqdm import tqdm
@@ -313,12 +407,19 @@ def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
         wall_run = time.monotonic() - t_go
         state.wait_exits(10.0)
     except RunFailed as exc:
+        if not started:
+            _remove_unstarted(procs, recording)
         if not started and not last_attempt and _port_taken(logdir):
             shutil.rmtree(logdir, ignore_errors=True)
             raise _PortTaken() from exc
         raise RunFailed(f"{exc}; node logs kept in {logdir}", exc.node, exc.recording, exc.summary) from exc
     except BaseException as exc:
-        exc.add_note(f"node logs kept in {logdir}")
+        if not started:
+            _remove_unstarted(procs, recording)
+        if isinstance(exc, NodeInputError):
+            shutil.rmtree(logdir, ignore_errors=True)  # the node's own line says it all
+        else:
+            exc.add_note(f"node logs kept in {logdir}")
         raise
     finally:
         if bar is not None:
@@ -338,10 +439,21 @@ def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
     summary["recording"] = str(recording)
     summary["run_id"] = run_id
     summary["pids"] = {"launcher": os.getpid(), **{k: p.pid for k, p in procs.items()}}
+    if state.rejected:  # malformed messages on the keys the launcher reads (absent when none)
+        summary["launcher_rejected"] = state.rejected
     summary["wall_s"] = {"total": time.monotonic() - t_wall, "run": wall_run,
                          "per_step_us": wall_run / max(summary["steps"], 1) * 1e6}
     shutil.rmtree(logdir, ignore_errors=True)
     return summary
+
+
+def _remove_unstarted(procs: dict, recording: Path) -> None:
+    """After a failed start-up: stop the nodes and remove the recording, which holds no step."""
+    for p in procs.values():
+        if p.poll() is None:
+            p.kill()
+            p.wait(timeout=5)
+    recording.unlink(missing_ok=True)
 
 
 class _Monitor:
@@ -352,22 +464,38 @@ class _Monitor:
         self.ready: set[str] = set()
         self.doing: dict[str, str] = {}  # what each node last said it was doing (start-up)
         self.reports: dict[str, dict] = {}
-        self.step = 0
+        self.step = 0  # the last step reached: the end of the latest telemetry batch
         self.where: dict[str, dict] = {}  # the nodes' hop counters, as they answered ``where``
+        self.rejected = 0  # malformed messages on the keys the launcher reads
+        self.queue: queue.Queue | None = None
+        self._probe_t = time.monotonic()
+        self.realtime = False  # set by the launcher: the stall probe runs in real time only
+        self._outputs: dict[str, tuple] = {}
 
     def _fail(self, node: str, what: str, session=None) -> None:
         if session is not None:
             session.put(self.keys.control_stop, wire.encode(wire.control("*", verb="abort", reason=what)))
             deadline = time.monotonic() + 5.0
-            rec = self.procs["recorder"]
-            while rec.poll() is None and time.monotonic() < deadline and node != "recorder":
+            # the recorder closes the file after the plant's last telemetry; without a recorder,
+            # the plant's own exit says its last telemetry is out
+            last = self.procs["recorder" if node != "recorder" else "plant"]
+            while last.poll() is None and time.monotonic() < deadline:
                 time.sleep(0.02)
+        self._drain()  # the plant's last telemetry (sent on abort) says the step reached
         detail = _last_line(self.logdir / f"{node}.err")
         msg = f"{node} {what} at step {self.step}"
         if detail:
             msg += f" ({detail})"
         msg += f"; recording up to the failure: {self.recording}"
         raise RunFailed(msg, node, self.recording)
+
+    def _drain(self) -> None:
+        """Take what is queued (telemetry, reports) without waiting: the last step reached."""
+        while self.queue is not None:
+            try:
+                self._take(*self.queue.get_nowait(), None)
+            except queue.Empty:
+                return
 
     def _check_procs(self, session, allowed: set[str]) -> None:
         for name, p in self.procs.items():
@@ -380,20 +508,27 @@ class _Monitor:
     def _take(self, key: str, payload: bytes, bar) -> None:
         rel = key[len(self.keys.root) + 1:]
         try:
+            # what the launcher reads is checked as the nodes check theirs: a malformed message
+            # is counted and ignored, it never ends the run
             msg = wire.parse(payload)
+            kind = "telemetry" if rel == "plant/telemetry" else "report" if rel.endswith("/report") else "control"
+            wire.validate(kind, msg)
+            if kind == "report" and msg["node"] != rel.partition("/")[0]:
+                raise MessageError(f"a report of node {msg['node']!r} on {rel}")
         except MessageError:
+            self.rejected += 1
             return
         if rel == "control/ready":
-            self.ready.add(str(msg.get("node")))
+            self.ready.add(str(msg["node"]))
         elif rel == "control/status":
-            self.doing[str(msg.get("node"))] = str(msg.get("data", {}).get("doing", ""))
+            self.doing[str(msg["node"])] = str(msg["data"].get("doing", ""))
         elif rel == "control/where":
-            data = msg.get("data", {})
-            self.where[str(data.get("who"))] = data.get("progress", {})
-        elif rel.endswith("/report"):
-            self.reports[str(msg.get("node"))] = msg.get("data", {})
-        elif rel == "plant/telemetry":
-            t1 = int(msg.get("t1", 0))
+            data = msg["data"]
+            self.where[str(data.get("who"))] = data.get("progress", {}) if isinstance(data.get("progress"), dict) else {}
+        elif kind == "report":
+            self.reports[msg["node"]] = msg["data"]
+        elif kind == "telemetry":
+            t1 = max(self.step, int(msg["t1"]))
             if bar is not None:
                 bar.update(t1 - self.step)
             self.step = t1
@@ -439,6 +574,7 @@ class _Monitor:
         """
         t0 = time.monotonic()
         shown = 0.0
+        self.queue = q
         try:
             while not set(ORDER) <= self.ready:
                 try:
@@ -449,6 +585,9 @@ class _Monitor:
                     code = p.poll()
                     if code is not None:
                         detail = _last_line(self.logdir / f"{name}.err")
+                        if code == EXIT_USAGE and not _port_taken(self.logdir):
+                            raise NodeInputError(detail or f"{name} refused its input (exit status {code})",
+                                                 name)
                         raise RunFailed(f"{name} exited during start-up (exit status {code})"
                                         + (f": {detail}" if detail else ""), name, None)
                 now = time.monotonic()
@@ -468,7 +607,37 @@ class _Monitor:
             if shown:
                 print("\r\x1b[K", end="", file=sys.stderr, flush=True)
 
+    def stalled(self, q: queue.Queue, session, watchdog_s: float) -> tuple[str, str] | None:
+        """(node, why) for a controller or shim that stalls while the run moves on, else None.
+
+        In real time the plant does not wait for answers (it applies its fallback), so telemetry
+        keeps flowing while a stopped controller answers nothing. Every ``watchdog_s`` the
+        launcher asks the nodes ``where`` they are (:meth:`blame`): a node that does not answer
+        is stalled, and so is one that owes messages (the controller: measurements delivered and
+        not answered; the shim: messages taken and not passed on) without having passed any on
+        since the previous probe.
+        """
+        now = time.monotonic()
+        if now - self._probe_t < watchdog_s:
+            return None
+        self._probe_t = now
+        timeout = min(2.0, watchdog_s)
+        node = self.blame(q, session, timeout_s=timeout)
+        if node not in self.where:
+            return node, f"hung (no answer to the launcher within {timeout:g} s)"
+        plant, shim, ctrl = (self.where.get(n, {}) for n in ("plant", "shim", "controller"))
+        owes = {"controller": (shim.get("uplink_delivered", 0) > ctrl.get("plans_sent", 0), ctrl.get("plans_sent", 0)),
+                "shim": (plant.get("meas_sent", 0) > shim.get("uplink_out", 0)
+                         or ctrl.get("plans_sent", 0) > shim.get("downlink_out", 0),
+                         (shim.get("uplink_out", 0), shim.get("downlink_out", 0)))}
+        for name, (owing, out) in owes.items():
+            before, self._outputs[name] = self._outputs.get(name), out
+            if owing and before == out:
+                return name, f"hung (messages waiting on it, none answered for {watchdog_s:g} s)"
+        return None
+
     def follow(self, q: queue.Queue, session, watchdog_s: float, bar) -> None:
+        self.queue = q
         last = time.monotonic()
         stopping = False
         while "recorder" not in self.reports:
@@ -485,6 +654,10 @@ class _Monitor:
                     session.put(self.keys.control_stop, wire.encode(wire.control(node, verb="stop")))
                 last = time.monotonic()
             self._check_procs(session, allowed=set())
+            # real time only: in virtual time the plant waits, so a stall stops all progress
+            stalled = None if stopping or not self.realtime else self.stalled(q, session, watchdog_s)
+            if stalled is not None:
+                self._fail(*stalled, session)
             if time.monotonic() - last > watchdog_s:
                 node = self.blame(q, session) if not stopping else next(
                     (n for n in ("controller", "shim", "recorder") if n not in self.reports), "recorder")

@@ -14,6 +14,7 @@ are modelled in time, not only in whole steps).
 from __future__ import annotations
 
 import math
+import os
 from itertools import chain
 from typing import Any, Callable
 
@@ -37,6 +38,20 @@ FORMAT_VERSION = 5
 
 class MessageError(InputError):
     """A message that is not valid JSON, fails its schema, or has the wrong dimensions."""
+
+
+def _max_message_bytes() -> int:
+    raw = os.environ.get("NCS_MAX_MESSAGE_BYTES", "")
+    try:
+        return int(raw) if raw.strip() else 1_000_000
+    except ValueError:
+        raise InputError(f"NCS_MAX_MESSAGE_BYTES: expected a number of bytes, got {raw!r}") from None
+
+
+# A received payload longer than this is refused before it is parsed (a 50 MB message must not
+# cost a node the time and memory of parsing it). The environment variable
+# ``NCS_MAX_MESSAGE_BYTES`` sets it for a run: the launcher's children inherit it.
+MAX_MESSAGE_BYTES = _max_message_bytes()
 
 
 _NUM = {"type": "number"}
@@ -248,7 +263,8 @@ def _compile(schema: dict, where: str = "") -> Callable[[Any, str], None]:
                 raise MessageError(f"field {path}: {v!r} is not one of {options}")
         checks.append(_enum)
     t = schema.get("type")
-    if t is not None:
+    is_object = t == "object" and ("properties" in schema or "required" in schema)
+    if t is not None and not is_object:  # an object's type is checked with its properties
         types = (t,) if isinstance(t, str) else tuple(t)
         def _type(v: Any, path: str) -> None:
             for ty in types:
@@ -285,20 +301,29 @@ def _compile(schema: dict, where: str = "") -> Callable[[Any, str], None]:
         props = {k: _compile(v) for k, v in schema.get("properties", {}).items()}
         required = list(schema.get("required", ()))
         closed = schema.get("additionalProperties", True) is False
+        required_set = frozenset(required)
+        # set operations on the keys first (in C); the per-field loop then needs no lookups
         def _props(v: Any, path: str) -> None:
             if not isinstance(v, dict):
+                if is_object:
+                    raise MessageError(f"field {path or '(message)'}: expected object, got {type(v).__name__}")
                 return
-            for k in required:
-                if k not in v:
-                    raise MessageError(f"field {path or '(message)'}: {k!r} is a required property")
+            keys = v.keys()
+            if not required_set <= keys:
+                k = next(k for k in required if k not in v)
+                raise MessageError(f"field {path or '(message)'}: {k!r} is a required property")
+            if closed and not keys <= props.keys():
+                k = next(k for k in v if k not in props)
+                raise MessageError(f"field {path or '(message)'}: unexpected property {k!r}")
+            prefix = path + "." if path else ""
             for k, e in v.items():
                 check = props.get(k)
-                sub = f"{path}.{k}" if path else k
                 if check is not None:
-                    check(e, sub)
-                elif closed:
-                    raise MessageError(f"field {path or '(message)'}: unexpected property {k!r}")
+                    check(e, prefix + k)
         checks.append(_props)
+
+    if len(checks) == 1:
+        return checks[0]
 
     def run(v: Any, path: str = "") -> None:
         for c in checks:
@@ -402,8 +427,20 @@ def _has_nonfinite(v: Any) -> bool:
     return False
 
 
+def check_size(payload: bytes, limit: int | None = None) -> None:
+    """:class:`MessageError` when ``payload`` is longer than ``limit`` (default :data:`MAX_MESSAGE_BYTES`)."""
+    limit = MAX_MESSAGE_BYTES if limit is None else limit
+    if len(payload) > limit:
+        raise MessageError(f"message of {len(payload)} bytes exceeds the limit of {limit} bytes "
+                           "(NCS_MAX_MESSAGE_BYTES)")
+
+
 def parse(payload: bytes) -> dict:
-    """JSON bytes to a dict, refusing NaN/Infinity; :class:`MessageError` when malformed."""
+    """JSON bytes to a dict, refusing NaN/Infinity; :class:`MessageError` when malformed.
+
+    The length is checked first (:func:`check_size`): an oversized payload is never parsed.
+    """
+    check_size(payload)
     try:
         obj = orjson.loads(payload)
     except orjson.JSONDecodeError as exc:
@@ -415,6 +452,10 @@ def parse(payload: bytes) -> dict:
 
 def validate(kind: str, msg: dict, n: int | None = None, m: int | None = None) -> dict:
     """``msg`` itself if it satisfies the schema of ``kind`` (and dimensions n, m if given).
+
+    The dimensions are checked for measurements (x: n, u_ahead rows: m), plans (inputs rows:
+    m, nominal: L+1 rows of n) and telemetry (t1 > t0, every per-step array t1 - t0 long, x
+    and w rows n, x_next n, u rows m). Numbers are finite everywhere (JSON has no NaN).
 
     Raises
     ------
@@ -434,6 +475,8 @@ def validate(kind: str, msg: dict, n: int | None = None, m: int | None = None) -
             _check_rows(msg["u_ahead"], m, "u_ahead")
     if kind.startswith("plan") and n is not None and m is not None:
         _check_plan_dims(msg["plan"], n, m)
+    if kind == "telemetry":
+        _check_telemetry_dims(msg, n, m)
     return msg
 
 
@@ -455,6 +498,20 @@ def _check_rows(rows: list, size: int, where: str) -> None:
         return
     for i, row in enumerate(rows):
         _check_len(row, size, f"{where}[{i}]")
+
+
+def _check_telemetry_dims(msg: dict, n: int | None, m: int | None) -> None:
+    T = int(msg["t1"]) - int(msg["t0"])
+    if T < 1:
+        raise MessageError(f"telemetry message, field t1: {msg['t1']} is not above t0 = {msg['t0']}")
+    for f in ("x", "u", "w", "trigger", "source", "plan_t"):
+        _check_len(msg[f], T, f"{f} (t1 - t0 rows)")
+    if n is not None:
+        _check_rows(msg["x"], n, "x")
+        _check_rows(msg["w"], n, "w")
+        _check_len(msg["x_next"], n, "x_next")
+    if m is not None:
+        _check_rows(msg["u"], m, "u")
 
 
 def _check_plan_dims(p: dict, n: int, m: int) -> None:
@@ -604,3 +661,32 @@ def forwarded_bytes(payload: bytes, msg: dict, delay_ms: float, vt_delivered: fl
         return (b'{"type":"' + msg["type"].encode() + b'_rx",' + payload[len(prefix):-1]
                 + b',"hop":' + orjson.dumps(hop) + b"}")
     return encode(forwarded(msg, delay_ms, vt_delivered, late))
+
+
+_HOP_CHECK = _compile(_HOP)
+
+
+def is_forwarded_copy(rx_payload: bytes, msg: dict, tx_payload: bytes | None) -> bool:
+    """Whether ``rx_payload`` (parsed: ``msg``) is exactly the shim's copy of ``tx_payload`` with a valid hop.
+
+    The shim forwards a message as its sender's bytes with the type renamed and ``hop``
+    appended (:func:`forwarded_bytes`); a reader that has validated ``tx_payload`` can accept
+    such a copy after checking only the hop (the recorder does: a plan's full check costs
+    tens of microseconds). Anything else -- another body, a hop that is not in the shim's
+    form, extra fields -- is False, and must be validated in full.
+    """
+    hop = msg.get("hop")
+    if tx_payload is None or not isinstance(hop, dict):
+        return False
+    kind = msg.get("type", "")
+    prefix = b'{"type":"' + kind[:-3].encode() + b'",'
+    if not (kind.endswith("_rx") and tx_payload.startswith(prefix) and tx_payload.endswith(b"}")):
+        return False
+    try:
+        _HOP_CHECK(hop, "hop")
+    except MessageError:
+        return False
+    expected = (b'{"type":"' + kind.encode() + b'",' + tx_payload[len(prefix):-1] + b',"hop":'
+                + orjson.dumps(hop) + b"}")
+    return rx_payload == expected
+

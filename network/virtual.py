@@ -7,7 +7,7 @@ instead of over four processes:
   :mod:`plant.simulation` (as :func:`network.nodes.plant.run_plant` drives them);
 * the controller is built by ``controller_factory`` (default
   :func:`controller.registry.build_controller`), checked and wrapped for delay compensation
-  as the controller node does (:func:`controller.delay.compensated`);
+  as the controller node does (:func:`controller.guard.protected`);
 * the network is the shim's seeded links (:func:`network.shim.links_from_network`), each
   message judged by :meth:`network.shim.Link.judge` with its sequence number, virtual send
   time and size on the wire;
@@ -35,7 +35,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from controller.delay import compensated, compensation_of
+from controller.delay import compensation_of
+from controller.guard import controller_class, guard_of, protected
 from controller.errors import InputError
 from controller.protocols import check_controller
 from controller.registry import build_controller
@@ -196,7 +197,8 @@ def run_in_process(scn: Scenario, seed: int, steps: int, *, run_id: str | None =
     # -- the controller node's set-up
     factory = build_controller if controller_factory is None else controller_factory
     origin = getattr(factory, "__name__", "controller factory") if controller_factory else scn.controller
-    ctrl = compensated(scn, check_controller(factory(scn), origin))
+    ctrl = protected(scn, check_controller(factory(scn), origin))  # guarded, as the controller node
+    guard = guard_of(ctrl)
     tables = ctrl.trigger_tables()
     c_seq = solves = infeasible = 0
     lam_first = None
@@ -257,6 +259,8 @@ def run_in_process(scn: Scenario, seed: int, steps: int, *, run_id: str | None =
         c_last_vt = vt
         decision = ctrl.step(int(meas_msg["t"]), np.array(meas_msg["x"], dtype=float),
                              np.array(meas_msg["u_ahead"], dtype=float).reshape(-1, m))
+        for ev in guard.take_events():
+            rec.add(keys.event("controller"), wire.event("controller", vt, "fallback_plan", **ev))
         plan = decision.plan
         if not design_sent:
             rec.add(keys.design, wire.design_message("controller", tables, vt))
@@ -314,7 +318,7 @@ def run_in_process(scn: Scenario, seed: int, steps: int, *, run_id: str | None =
     # the launcher stops the controller and the shim after the plant's report: theirs come last
     rec.add(keys.report("controller"), wire.report("controller", c_last_vt, {
         "solves": solves, "plans_sent": c_seq, "rejected": 0, "infeasible_solves": infeasible,
-        "lambda_first": lam_first, "controller_class": type(ctrl).__name__,
+        "fallback_plans": guard.fallbacks, "lambda_first": lam_first, "controller_class": controller_class(ctrl),
         "terminal_reading": ctrl.terminal_reading}))
     rec.add(keys.report("shim"), wire.report("shim", s_last_vt, {
         "links": {k: v.counters.as_dict() for k, v in links.items()},

@@ -658,7 +658,15 @@ class RunMessages:
         elif kind == "telemetry":
             self.telemetry_topic = topic
             self.on_telemetry(topic, log_ns, msg)
-        elif head in ("tx", "rx") and len(rest) > 1 and rest[1] in LINKS and "seq" in msg:
+        elif head in ("tx", "rx") and len(rest) > 1 and rest[1] in LINKS:
+            expected = ("measurement" if rest[1] == "uplink" else "plan") + ("_rx" if head == "rx" else "")
+            # a message that is not what its link carries is no send (the recorder rejects it
+            # too); the full schema check is ncs verify's, not every reader's (it would triple
+            # the cost of reading a long run)
+            if kind != expected or not isinstance(msg.get("seq"), int) or isinstance(msg.get("seq"), bool):
+                self.problems.append(f"{topic}: message logged at {log_ns} ns is not a {expected} "
+                                     f"(type {kind!r}, seq {msg.get('seq')!r}); not counted as a send")
+                return
             link, seq = rest[1], int(msg["seq"])
             seen = self.hops[link].seen[head]
             if seq in seen:

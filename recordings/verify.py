@@ -371,7 +371,7 @@ class _Verifier(RunMessages):
         super().add(topic, log_time_ns, msg, nbytes)
 
     def _start(self, meta: dict) -> None:
-        from controller.delay import compensated
+        from controller.guard import protected
         from plant.simulation import make_plant
 
         self.meta = meta
@@ -386,7 +386,7 @@ class _Verifier(RunMessages):
             raise RecordingError(f"the recorded network settings do not load: {exc}") from None
         self.rule = NetworkSettings.from_mapping(self.network).fallback
         try:
-            self.ctrl = compensated(scn, self.build(scn))
+            self.ctrl = protected(scn, self.build(scn))
         except ScenarioError as exc:
             raise RecordingError(f"the recorded scenario does not load: {exc}") from None
         self.plant = make_plant(scn, self.seed)

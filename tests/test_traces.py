@@ -187,7 +187,7 @@ def test_a_realtime_runs_trace_replays_per_seq_in_process_and_through_the_shim_n
     assert until > 0
     assert np.array_equal(a["x"][:until + 1], b["x"][:until + 1]) and a["plan_t"][:until] == b["plan_t"][:until]
     real = run(RunConfig(scenario="ch2-event", seed=2, steps=STEPS, out=str(tmp_path), network=replay,
-                         run_id="replay", watchdog_s=30.0))
+                         run_id="replay", watchdog_s=30.0, overwrite=True))  # replaces the engine's replay.mcap
     for key in mine:
         if key not in ("solve_time_us", "recording", "run_id"):
             assert real[key] == mine[key], key

@@ -137,7 +137,8 @@ def test_in_process_equals_ncs_run_key_by_key(tmp_path):
     from network.launcher import RunConfig, run
 
     for name, net in CASES:
-        real = run(RunConfig(scenario=name, seed=3, steps=120, out=str(tmp_path), network=net, watchdog_s=30.0))
+        real = run(RunConfig(scenario=name, seed=3, steps=120, out=str(tmp_path), network=net, watchdog_s=30.0,
+                             overwrite=True))  # the cases of one scenario share its default run id
         scn = load_scenario(name).replace(network={**load_scenario(name).network, **net})
         mine = in_process_summary(scn, 3, 120, record=tmp_path / f"virtual-{len(net)}.mcap")
         for key in set(real) | set(mine):

@@ -11,7 +11,7 @@ from typing import Any
 import zenoh
 
 from network import messages as wire
-from network.keys import Keys
+from network.keys import NODES, Keys
 from network.messages import MessageError
 from network.nodes.runtime import (EXIT_FAILED, Inbox, NodeError, announce_ready, control_verb, git_commit,
                                    hops_key, package_versions, resolve_run, unpack_hops)
@@ -22,6 +22,12 @@ _TYPE_OF = {"tx/uplink/measurement": "measurement", "rx/uplink/measurement": "me
             "tx/downlink/plan": "plan", "rx/downlink/plan": "plan_rx",
             "shim/uplink/drop": "drop", "shim/downlink/drop": "drop", "plant/telemetry": "telemetry",
             "meta": "meta", "controller/design": "design"}
+
+
+def _node_kind(rel: str) -> str | None:
+    """``event``, ``report`` or ``diag`` for ``<node>/<kind>`` of a node of the run, else None."""
+    node, _, kind = rel.partition("/")
+    return kind if node in NODES and kind in ("event", "report", "diag") else None
 
 
 def message_vt(msg: dict) -> float:
@@ -78,6 +84,7 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
     reports: set[str] = set()
     awaited = {"plant", "controller", "shim"}
     rejected = 0
+    validated_tx: dict[tuple[str, int], bytes] = {}
     abort_reason = None
     local_key = keys.root + "/recorder/local"
 
@@ -107,18 +114,28 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
             counts[topic_count[key]] += 1
             writer.add(key, kind, payload, vt_to_ns(vt, dt))
             return
+        kind = kind or _node_kind(rel)
         try:
+            # every message is checked as the nodes check it (size, schema, the scenario's n and
+            # m): what fails is recorded as a rejection, never on its channel (so never a send)
+            if kind is None:
+                raise MessageError(f"{rel} is not a key of the run")
             msg = wire.parse(payload)
-            kind = kind or str(msg.get("type"))
             if msg.get("type") != kind:
                 raise MessageError(f"expected a {kind} message on {rel}, got type {msg.get('type')!r}")
-            # the shim's forwarded copies are built from messages it validated: checking them
-            # again would only cost CPU that the run's processes share
-            if not kind.endswith("_rx"):
-                wire.validate(kind, msg)
+            seq = msg.get("seq") if type(msg.get("seq")) is int else None
+            if not (kind.endswith("_rx") and wire.is_forwarded_copy(
+                    payload, msg, validated_tx.pop((kind[:-3], seq), None))):
+                wire.validate(kind, msg, scn.n, scn.m)  # (an exact copy of a valid send: its hop only)
+            if kind in ("event", "report", "diag") and msg["node"] != rel.partition("/")[0]:
+                raise MessageError(f"a {kind} of node {msg['node']!r} on {rel}")
         except MessageError as exc:
             reject(key, payload, exc)
             return
+        if kind in ("measurement", "plan"):
+            validated_tx[(kind, msg["seq"])] = payload  # until its forwarded copy (or its drop) arrives
+        elif kind == "drop":
+            validated_tx.pop(("measurement" if msg["link"] == "uplink" else "plan", msg["seq"]), None)
         if key in topic_count:
             counts[topic_count[key]] += 1
         writer.add(key, kind, payload, vt_to_ns(message_vt(msg), dt))
@@ -149,8 +166,8 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
                 grace = time.monotonic() + 1.5
                 threading.Timer(1.6, inbox.wake, args=(b"{}",)).start()
                 continue
-            if verb == "stop" and "await" in data:
-                awaited = set(data["await"])
+            if verb == "stop" and isinstance(data.get("await"), list):
+                awaited = set(map(str, data["await"]))
             if awaited <= reports:
                 break
             continue
