@@ -289,3 +289,30 @@ def test_a_two_node_ray_cluster_gives_the_local_pools_table(reference_sweep):
     finally:
         ray.shutdown()
         cluster.shutdown()
+
+
+def test_the_classic_baselines_sweep_like_the_thesis_controllers(tmp_path):
+    """Issue 14: the classic rules in a sweep, on a perfect and a lossy network. Route: each
+    row's Jp, solves and trigger times equal ``ncs simulate``'s (plant.simulation.simulate) on
+    the perfect network, and the lossy rows drop what the shim's keyed loss model draws (at
+    least one loss over these runs, and the controllers still answer every delivered one)."""
+    from controller.scenario import load_scenario
+    from plant.simulation import simulate
+
+    names = ["etc-relative", "stc-lqr", "periodic-h2"]
+    spec = _spec(tmp_path, f'scenarios = {json.dumps(names)}\nseeds = "0"\nsteps = 60\n'
+                 '[grid]\n"network.loss" = [0, 0.2]\n')
+    out = tmp_path / "out"
+    assert main(["sweep", str(spec), "--out", str(out), "--workers", "1"]) == 0
+    rows = _read(out / "results.parquet")
+    assert len(rows) == 6 and all(r["status"] == "ok" for r in rows)
+    for r in rows:
+        if r["network.loss"] == 0:
+            traj = simulate(load_scenario(r["scenario"]), seed=0, steps=60)
+            assert r["trigger_times"] == [int(t) for t in traj.trigger_times], r["scenario"]
+            assert r["solves"] == len(traj.trigger_times)
+            assert r["Jp"] == pytest.approx(float(np.mean(
+                np.einsum("ti,ij,tj->t", traj.x[:60], load_scenario(r["scenario"]).Q, traj.x[:60])
+                + np.einsum("ti,ij,tj->t", traj.u, load_scenario(r["scenario"]).R, traj.u))), rel=1e-12)
+    lossy = [r for r in rows if r["network.loss"] == 0.2]
+    assert sum(r["transmissions"]["uplink"]["dropped"] + r["transmissions"]["downlink"]["dropped"] for r in lossy) > 0
