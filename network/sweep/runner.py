@@ -300,9 +300,16 @@ def write_results(rows: list[dict], path: Path) -> None:
 def _local_pool(jobs: list[Job], workers: int) -> Iterator[dict]:
     import multiprocessing as mp
 
-    import recordings.virtual_run  # noqa: F401  imported once here, inherited by forked workers
-
-    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
+    # Workers are forked from a fork server, not from this process: this one may hold Zenoh's
+    # runtime threads (a caller that ran `ncs run`, the test session), and a child forked from
+    # a process with those threads can hang for good in its first Zenoh call (seen: a
+    # `--processes` worker stuck in the launcher's session.close()). The server preloads the
+    # engine, so each worker starts with it imported.
+    if "forkserver" in mp.get_all_start_methods():
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(["recordings.virtual_run", "network.sweep.runner"])
+    else:
+        ctx = None
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
     try:
         pending = {pool.submit(execute, job) for job in jobs}
