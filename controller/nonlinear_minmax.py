@@ -43,7 +43,7 @@ import time
 import numpy as np
 import daqp
 
-from controller.chen_allgower import chen_allgower_jacobians, chen_allgower_step, linearisation
+from controller.chen_allgower import chen_allgower_step, linearisation
 from controller.gains import lqr_gain, terminal_weight_lmi
 from controller.invariant import maximal_rpi
 from controller.minmax import choose_horizon

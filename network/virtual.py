@@ -28,7 +28,6 @@ summary of ``ncs run --json`` and, if asked, into an MCAP recording.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -189,7 +188,7 @@ def run_in_process(scn: Scenario, seed: int, steps: int, *, run_id: str | None =
     except ValueError as exc:
         raise InputError(str(exc)) from None
     keys = Keys(run_id)
-    n, m, dt = scn.n, scn.m, scn.sampling_period_s
+    m, dt = scn.m, scn.sampling_period_s
     rec = _Recorder(dt)
     meta = _meta(scn, run_id, seed, steps)
     rec.add(keys.meta, meta)

@@ -31,7 +31,7 @@ import numpy as np
 
 from controller.plan import TRIGGER_EVENT, Plan, RelativeRule
 from controller.polytope import Polytope
-from network.messages import MessageError, plan_from_wire, tables_from_design
+from network.messages import MessageError, tables_from_design
 
 LINKS = ("uplink", "downlink")
 

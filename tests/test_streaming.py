@@ -115,7 +115,7 @@ def test_no_code_path_holds_the_messages_of_a_long_run(runs, reader):
         gc.collect()
         peaks[steps] = (peak[0], len(alive))
         del kept
-    (short_peak, short_after), (long_peak, long_after) = peaks[SHORT], peaks[LONG]
+    (short_peak, _short_after), (long_peak, long_after) = peaks[SHORT], peaks[LONG]
     assert len(runs[LONG]) > 4 * LONG * 0.7  # the long run has thousands of messages
     assert long_peak <= 200 and long_after <= 200, peaks
     assert long_peak <= short_peak + 20, peaks

@@ -12,7 +12,6 @@ import time
 import numpy as np
 import pytest
 
-from controller.registry import build_controller
 from controller.scenario import load_scenario
 from network.cli.verify import verify_file
 from network.shim import keyed_uniform
