@@ -2,9 +2,9 @@
 
 The routes are the commands the tables name: ``ncs reproduce ch2 --seeds 0-9``,
 ``ncs reproduce ch3 --seeds 0-4 --betas ... ``, and ``ncs run`` over real processes. A row is
-compared as printed, so the tolerance is the printing's: half a unit of the last digit shown
-(4 decimals for Table 2.1 and the chapter-3 table, 3 or 4 significant digits for Jp in the
-network table). These are slow (real runs over 10 seeds, real processes).
+compared as printed, so the tolerance is the printing's: one unit of the last digit shown
+(:func:`rows_agree`; 4 decimals for Table 2.1 and the chapter-3 table), and 4 significant
+digits for Jp in the network table. These are slow (real runs over 10 seeds, real processes).
 """
 
 from __future__ import annotations
@@ -27,11 +27,44 @@ def table_rows(text: str, first_cell: str) -> list[str]:
             if line.startswith("|") and line.split("|")[1].strip() == first_cell]
 
 
+_NUMBER = re.compile(r"[-+]?\d+(?:\.(\d+))?(?:e[-+]?\d+)?")
+
+
+def rows_agree(printed: str, computed: str) -> bool:
+    """Whether a README row and a computed row print the same, number by number.
+
+    The words and the layout must be equal; two printed numbers may differ by one unit of
+    their last digit and no more. Both are rounded, so a value that lies at a rounding boundary
+    prints either way when the design's solvers end a few 1e-9 apart on another machine
+    (Table 2.1's periodic Jp mean printed 3.6037 on one machine and 3.6036 on another); one
+    unit is the least that admits that and refuses any change of two units.
+    """
+    if _NUMBER.sub("#", printed) != _NUMBER.sub("#", computed):
+        return False
+    for a, b in zip(_NUMBER.finditer(printed), _NUMBER.finditer(computed)):
+        decimals = len(a.group(1) or "")
+        x, y = float(a.group(0)), float(b.group(0))
+        if decimals == 0 and "e" not in a.group(0):
+            if x != y:  # counts (violations, solves) are exact
+                return False
+        elif abs(x - y) > 1.000001 * 10.0 ** -decimals and "e" not in a.group(0):
+            return False
+        if "e" in a.group(0) and abs(x - y) > 1e-3 * abs(y):
+            return False
+    return True
+
+
+def in_table(row: str, table: str) -> bool:
+    """Whether ``table`` (markdown) has a row that :func:`rows_agree` with ``row``."""
+    return any(rows_agree(row, line.strip()) for line in table.splitlines())
+
+
 def test_readme_table_2_1_is_what_reproduce_ch2_computes():
     """Route: ``reproduce_ch2`` over seeds 0-9 (what ``ncs reproduce ch2 --seeds 0-9`` prints).
 
-    Both rows must appear verbatim: the means, minima and maxima agree to the 4 decimals
-    printed (±5e-5), the trigger counts to 0.1, violations and infeasible solves exactly.
+    Both rows must appear as printed (:func:`rows_agree`): the means, minima and maxima to one
+    unit of the 4 decimals printed, the trigger counts to 0.1, violations and infeasible
+    solves exactly.
     The per-seed difference line is checked to its 3 printed decimals.
     """
     from controller.scenario import builtin
@@ -42,7 +75,7 @@ def test_readme_table_2_1_is_what_reproduce_ch2_computes():
     for name in ("periodic", "event"):
         readme = table_rows(README, name)
         assert readme, f"README has no Table 2.1 row {name!r}"
-        assert readme[0] in md.splitlines(), f"README's {name} row is not what reproduce computes:\n{md}"
+        assert in_table(readme[0], md), f"README's {name} row is not what reproduce computes:\n{md}"
     diffs = out["jp_event_minus_periodic"]
     m = re.search(r"per seed: mean \+([0-9.]+), min \+([0-9.]+), max \+([0-9.]+)", README)
     assert m, "README lost its Jp(event) - Jp(periodic) line"
@@ -61,7 +94,7 @@ def test_chapter3_table_rows_at_beta_5_are_what_reproduce_ch3_computes():
     out = reproduce_ch3(list(range(5)), [5.0])
     for row in out["table_markdown"].splitlines():
         if row.startswith("| ") and not row.startswith("| controller") and "| 5 |" in row:
-            assert row in CHAPTER3, f"docs/chapter3.md does not print this row: {row}"
+            assert in_table(row, CHAPTER3), f"docs/chapter3.md does not print this row: {row}"
 
 
 def _network_row(scenario: str, network: str) -> list[str]:
@@ -119,4 +152,4 @@ def test_readme_baselines_row_of_etc_relative_on_a_perfect_network_is_what_repro
     row = out["table_markdown"].splitlines()[-1]
     readme = [r for r in table_rows(README, "etc-relative") if "| perfect |" in r]
     assert readme, "README's baselines table has no etc-relative / perfect row"
-    assert readme[0] == row
+    assert rows_agree(readme[0], row), (readme[0], row)
