@@ -16,7 +16,7 @@ from controller.protocols import check_controller
 from network import messages as wire
 from network.keys import Keys
 from network.messages import MessageError
-from network.nodes.runtime import (EXIT_FAILED, MALFORMED, Inbox, announce_ready, control_verb, load_factory,
+from network.nodes.runtime import (await_subscriber, EXIT_FAILED, MALFORMED, Inbox, announce_ready, control_verb, load_factory,
                                    malformed, parse_injections, resolve_run, wait_exit)
 from network.session import publisher
 
@@ -93,6 +93,8 @@ def run_controller(args: argparse.Namespace, session: zenoh.Session) -> int:
         if not design_sent:
             session.put(keys.design, wire.encode(wire.design_message("controller", tables, vt)))
             design_sent = True
+        if seq == 0:
+            await_subscriber(pub_plan)  # the shim's subscriber, before the first plan
         pub_plan.put(wire.encode(wire.plan_message(seq, msg["seq"], vt, plan)))
         pub_diag.put(wire.encode(wire.diag("controller", vt, {
             "t": int(msg["t"]), "seq": seq, "answers": msg["seq"], "solve_time_s": float(decision.solve_time_s),

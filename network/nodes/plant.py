@@ -12,7 +12,7 @@ from controller.delay import compensation_of
 from network import messages as wire
 from network.keys import Keys
 from network.messages import MessageError
-from network.nodes.runtime import (EXIT_FAILED, MALFORMED, TELEMETRY_BATCH, Inbox, announce_ready,
+from network.nodes.runtime import (await_subscriber, EXIT_FAILED, MALFORMED, TELEMETRY_BATCH, Inbox, announce_ready,
                                    control_verb, malformed, parse_injections, resolve_run, wait_alive, wait_exit)
 from network.session import publisher
 from plant.loop import PlantLoop
@@ -187,6 +187,8 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
         while meas is not None:
             reason = meas.reason  # the last one sent at this step (a start-up resend: recovery)
             publish_events()
+            if meas.seq == 0:
+                await_subscriber(pub_meas)  # the shim's subscriber, before the run's first send
             pub_meas.put(wire.encode(wire.measurement(meas.seq, t, float(t), meas.x, meas.reason, meas.resend,
                                                       meas.u_ahead)))
             if realtime:

@@ -446,6 +446,23 @@ def control_verb(payload: bytes) -> tuple[str, dict]:
     return (verb, data) if isinstance(verb, str) else ("", {})
 
 
+def await_subscriber(pub: Any, timeout_s: float = 10.0) -> bool:
+    """Wait, bounded, until ``pub`` has a matching subscriber; whether it has one.
+
+    A node says it is ready once its own subscribers are declared, but a peer learns of them
+    asynchronously: a put made before the publishing session knows of a subscriber reaches
+    nobody (seen in CI: the shim's first forward to a controller that had declared its
+    subscriber, and the run hung at step 0). The first put on each link waits for its
+    subscriber; after ``timeout_s`` it is made anyway (and the run's watchdog names the hang).
+    """
+    deadline = time.monotonic() + timeout_s
+    while not pub.matching_status.matching:
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.001)
+    return True
+
+
 def wait_exit(inbox: Inbox, node: str, timeout_s: float = 10.0) -> None:
     """After the report: wait for the recorder's ``exit`` (so the report is recorded)."""
     inbox.idle_timeout_s = timeout_s

@@ -11,7 +11,8 @@ import zenoh
 from network import messages as wire
 from network.keys import Keys
 from network.messages import MessageError
-from network.nodes.runtime import Inbox, announce_ready, control_verb, hops_key, pack_hops, resolve_run, wait_exit
+from network.nodes.runtime import (Inbox, announce_ready, await_subscriber, control_verb, hops_key, pack_hops,
+                                   resolve_run, wait_exit)
 from network.shim import links_from_network
 from network.session import publisher
 
@@ -35,6 +36,7 @@ def run_shim(args: argparse.Namespace, session: zenoh.Session) -> int:
     drop_key = {"uplink": keys.drop_uplink, "downlink": keys.drop_downlink}
     announce_ready(session, keys, "shim", args)
     held: list[tuple[float, int, str, bytes, list]] = []  # real time: (due wall time, order, link, bytes, hops)
+    matched: set = set()  # the publishers whose subscriber is known (await_subscriber before their first put)
     order = 0
     last_vt = 0.0
     stop_reason = None
@@ -82,6 +84,9 @@ def run_shim(args: argparse.Namespace, session: zenoh.Session) -> int:
         if not verdict.delivered:
             drop = wire.encode({"type": "drop", "link": link, "seq": msg["seq"], "answers": answers,
                                 "vt": vt, "model": verdict.drop_model})
+            if ("drop", link) not in matched:
+                await_subscriber(pub_drop[link])
+                matched.add(("drop", link))
             pub_drop[link].put(drop)
             progress[f"{link}_out"] += 1
             pub_hops.put(pack_hops([(key, payload, vt), (drop_key[link], drop, vt)]))
@@ -92,6 +97,9 @@ def run_shim(args: argparse.Namespace, session: zenoh.Session) -> int:
             heapq.heappush(held, (time.monotonic() + verdict.delay_ms / 1000.0, order, link, data, parts))
             order += 1
         else:
+            if link not in matched:
+                await_subscriber(pub[link])
+                matched.add(link)
             pub[link].put(data)
             pub_hops.put(pack_hops(parts))
         progress[f"{link}_out"] += 1
