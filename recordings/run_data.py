@@ -228,7 +228,26 @@ def wire_size(msg: dict) -> int:
 _STATUSES = (STATUS_DELIVERED, STATUS_DROPPED, STATUS_UNKNOWN)
 
 
-class LinkTable(Sequence):
+class _Rows(Sequence):
+    """A sequence whose items are made when read, from row ``i`` (:meth:`_item`) of columns."""
+
+    def _item(self, i: int) -> Any:
+        raise NotImplementedError
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self._item(k) for k in range(*i.indices(len(self)))]
+        if i < 0:
+            i += len(self)
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        return self._item(i)
+
+    def __iter__(self):
+        return (self._item(i) for i in range(len(self)))
+
+
+class LinkTable(_Rows):
     """The messages of one link as columns; each item is a :class:`LinkMessage`, made on access.
 
     A run of 10^5 steps sends about 10^5 messages per link: as columns they take a few
@@ -274,17 +293,6 @@ class LinkTable(Sequence):
                            float(self.delay_ms[i]) if delivered else None, bool(self.late[i]),
                            int(self.answers[i]), self.reason[i])
 
-    def __getitem__(self, i):
-        if isinstance(i, slice):
-            return [self._item(k) for k in range(*i.indices(len(self)))]
-        if i < 0:
-            i += len(self)
-        if not 0 <= i < len(self):
-            raise IndexError(i)
-        return self._item(i)
-
-    def __iter__(self):
-        return (self._item(i) for i in range(len(self)))
 
     def __eq__(self, other: object) -> bool:
         if isinstance(other, (LinkTable, list, tuple)):
@@ -312,7 +320,7 @@ class PlanHeader:
     note: str
 
 
-class PlanSeries(Sequence):
+class PlanSeries(_Rows):
     """Every plan of a run, packed in flat arrays; each item is a :class:`~controller.plan.Plan`.
 
     Built by :class:`RunMessages`; an item is made when it is read (the event plans share the
@@ -366,17 +374,6 @@ class PlanSeries(Sequence):
                         sigma=float(rule["sigma"]), norm=rule["norm"],
                         ref=np.array(rule["ref"], dtype=float).reshape(self.n)))
 
-    def __getitem__(self, i):
-        if isinstance(i, slice):
-            return [self._item(k) for k in range(*i.indices(len(self)))]
-        if i < 0:
-            i += len(self)
-        if not 0 <= i < len(self):
-            raise IndexError(i)
-        return self._item(i)
-
-    def __iter__(self):
-        return (self._item(i) for i in range(len(self)))
 
     def lam_matrix(self) -> np.ndarray:
         """λ of every plan as rows, NaN-padded to the longest (shape (plans, v))."""
