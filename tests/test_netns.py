@@ -125,9 +125,11 @@ def two_hosts(tmp_path_factory):
 
         node = ["-m", "network.cli", "node"]
         rec = start("b", *node, "recorder", *common, "--listen", ep["recorder"], "--out", str(tmp))
-        ctrl = start("b", *node, "controller", *common, "--listen", ep["controller"], "--connect", ep["recorder"])
+        # each node says it is up only once it knows the nodes it sends to (--start-after)
+        ctrl = start("b", *node, "controller", *common, "--listen", ep["controller"], "--connect", ep["recorder"],
+                     "--start-after", "recorder")
         shim = start("a", *node, "shim", *common, "--listen", ep["shim"], "--connect", ep["recorder"],
-                     "--connect", ep["controller"])
+                     "--connect", ep["controller"], "--start-after", "recorder,controller")
         # the plant listens too: the observer's liveliness token reaches it only over a link of its own
         plant = start("a", *node, "plant", *common, "--listen", ep["plant"], "--connect", ep["recorder"],
                       "--connect", ep["shim"],

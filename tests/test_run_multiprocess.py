@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -229,6 +230,15 @@ def test_realtime_run_completes_against_the_wall_clock(tmp_path):
 
 
 def test_nodes_started_by_hand_with_explicit_endpoints_make_a_complete_recording(tmp_path):
+    """Nodes by hand, the recorder started last: the recording is whole and re-drives exactly.
+
+    The recorder comes up seconds after the others, so the shim's and the controller's links
+    to it come up late (their connect retries); with ``--start-after recorder`` they declare
+    themselves up only once they know it, and the plant waits for them. Independent routes:
+    the in-process reference run (same seed) for the trajectory, and the messages themselves
+    on a perfect network: a design, and every hop heard on both of its sides (what CI missed
+    across two namespaces before the fix: the design and the first plan).
+    """
     from network.session import free_port
 
     ncs = str(Path(sys.executable).parent / "ncs")
@@ -237,23 +247,32 @@ def test_nodes_started_by_hand_with_explicit_endpoints_make_a_complete_recording
               "--controller-factory", FACTORY, "--idle-timeout-s", "20"]
     ep = lambda p: f"tcp/127.0.0.1:{p}"  # noqa: E731
     procs = [
-        subprocess.Popen([ncs, "node", "recorder", *common, "--listen", ep(pr), "--out", str(tmp_path)]),
-        subprocess.Popen([ncs, "node", "shim", *common, "--listen", ep(ps), "--connect", ep(pr)]),
+        subprocess.Popen([ncs, "node", "shim", *common, "--listen", ep(ps), "--connect", ep(pr),
+                          "--start-after", "recorder,controller"]),
         subprocess.Popen([ncs, "node", "controller", *common, "--listen", ep(pc), "--connect", ep(pr),
-                          "--connect", ep(ps)]),
+                          "--connect", ep(ps), "--start-after", "recorder"]),
     ]
     try:
-        plant = subprocess.run([ncs, "node", "plant", *common, "--connect", ep(pr), "--connect", ep(ps),
-                                "--connect", ep(pc), "--start-after", "recorder,shim,controller"],
-                               capture_output=True, text=True, timeout=90)
+        plant = subprocess.Popen([ncs, "node", "plant", *common, "--connect", ep(pr), "--connect", ep(ps),
+                                  "--connect", ep(pc), "--start-after", "recorder,shim,controller"],
+                                 stderr=subprocess.PIPE, text=True)
+        time.sleep(3.0)  # the others are up and retrying their connects to the recorder
+        procs.append(subprocess.Popen([ncs, "node", "recorder", *common, "--listen", ep(pr),
+                                       "--out", str(tmp_path)]))
+        _, plant_err = plant.communicate(timeout=90)
         codes = [p.wait(timeout=30) for p in procs]
     finally:
-        for p in procs:
+        for p in [*procs, plant]:
             if p.poll() is None:
                 p.kill()
-    assert plant.returncode == 0, plant.stderr
+    assert plant.returncode == 0, plant_err
     assert codes == [0, 0, 0]
     rec = read_recording(tmp_path / "byhand.mcap")
     assert rec.complete
     _, traj = _reference(50)
     assert np.array_equal(plant_trajectory(rec)["x"], traj.x)
+    assert len(rec.on("controller/design")) == 1
+    for link, kind in (("uplink", "measurement"), ("downlink", "plan")):
+        sent = [m.data["seq"] for m in rec.on(f"tx/{link}/{kind}")]
+        heard = [m.data["seq"] for m in rec.on(f"rx/{link}/{kind}")]
+        assert sent == heard == list(range(len(sent))) and sent, link

@@ -85,8 +85,10 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
                    help="MODULE:CALLABLE or FILE.py:CALLABLE building the controller from the scenario "
                         "(default: the registry's controller on the cached design, network.design_cache)")
     p.add_argument("--start-after", default="", metavar="NODES",
-                   help="plant started by hand: start when these nodes are up, e.g. recorder,shim,controller "
-                        "(without it the plant waits for the launcher's go)")
+                   help="started by hand: the plant starts the run when these nodes are up, e.g. "
+                        "recorder,shim,controller (without it the plant waits for the launcher's go); "
+                        "another node declares itself up only once these are (the shim: "
+                        "recorder,controller; the controller: recorder)")
     p.add_argument("--inject", action="append", default=[], metavar="STEP:KIND", help=argparse.SUPPRESS)
     # fault injection for tests: plant/controller publish a malformed message (KIND: type, dim,
     # nan, json) on their tx link at virtual step STEP; controller KIND 'die' kills itself

@@ -143,11 +143,23 @@ def announce_ready(session: zenoh.Session, keys: Keys, node: str, args: argparse
     """Say ``ready`` (to the launcher) and hold a liveliness token (for nodes started by hand).
 
     ``--peers K`` first waits for K connected peers, up to :data:`PEERS_TIMEOUT_S` (a check of
-    the endpoints: the peers' sessions open at their start, before any design).
+    the endpoints: the peers' sessions open at their start, before any design). A node other
+    than the plant with ``--start-after NODES`` (started by hand) then waits for those nodes'
+    tokens before declaring its own; the plant waits after (it starts the run).
     """
     if args.peers:
         STARTUP.phase = "waiting for peers"
         wait_for_peers(session, args.peers, PEERS_TIMEOUT_S, node)
+    after = [n for n in (args.start_after or "").split(",") if n]
+    if after and node != "plant":
+        # started by hand: hold the token only once the nodes this one sends to are known to
+        # it. A token arrives over the same link as, and after, the subscribers its node
+        # declared before it, so the plant's --start-after then implies that every node it
+        # waits for knows its peers' subscribers. Without this a node whose link to the
+        # recorder came up late put its first messages to nobody (seen in CI across two
+        # namespaces: the recorder missed the design and the first plan).
+        STARTUP.phase = "waiting for " + ",".join(after)
+        wait_alive(session, keys, after, node=node)
     _TOKENS.append(session.liveliness().declare_token(f"{keys.root}/alive/{node}"))
     session.put(keys.control_ready, wire.encode(wire.control(node, verb="ready", pid=os.getpid())))
     STARTUP.phase, STARTUP.ready = "ready", True
