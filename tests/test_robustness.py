@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 
 from controller.errors import InputError
 from controller.guard import GuardedController
@@ -112,7 +113,9 @@ class LiveRun:
         return node_children()
 
     def put(self, rel: str, payload: bytes) -> None:
-        self.session.put(f"{self.keys.root}/{rel}", payload)
+        # blocking, as an attacker who wants it delivered would: under Zenoh's default (drop),
+        # a fragmented message above a megabyte was dropped on a loaded machine (seen here)
+        self.session.put(f"{self.keys.root}/{rel}", payload, congestion_control=zenoh.CongestionControl.BLOCK)
 
     def __exit__(self, *exc) -> None:
         """Wait for the run to end, then close the foreign session (once)."""
