@@ -15,17 +15,21 @@ import sys
 
 from controller.errors import NcsError, UsageError
 
-# Modules that contribute verbs, in the order they appear in --help.
-VERB_MODULES = [
-    "network.cli.design",
-    "network.cli.verify",
-    "network.cli.replay",
-    "network.cli.run",
-    "network.cli.play",
-    "network.cli.trace",
-    "network.sweep.cli",
-    "network.cli.certs",
-]
+# Modules that contribute verbs, in the order they appear in --help, and the verbs of each.
+# ``ncs VERB ...`` imports only VERB's module (the others pull in cvxpy and scipy, about 1.5 s
+# of every ``ncs analyze``); ``ncs --help`` or an unknown verb imports all of them.
+# tests/test_cli_verbs.py checks this table against what each module registers.
+VERBS = {
+    "network.cli.design": ("bench", "scenarios", "design", "simulate", "reproduce"),
+    "network.cli.verify": ("verify", "golden"),
+    "network.cli.replay": ("replay", "analyze"),
+    "network.cli.run": ("run", "node"),
+    "network.cli.play": ("play",),
+    "network.cli.trace": ("trace",),
+    "network.sweep.cli": ("sweep",),
+    "network.cli.certs": ("certs",),
+}
+VERB_MODULES = list(VERBS)
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -45,20 +49,23 @@ def parse_seeds(text: str) -> list[int]:
         raise UsageError(f"--seeds: expected N or A-B with 0 <= A <= B, got {text!r}") from None
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(verb: str | None = None) -> argparse.ArgumentParser:
+    """The ``ncs`` parser: every verb, or only ``verb``'s module when it is a known verb."""
     parser = argparse.ArgumentParser(
         prog="ncs",
         description="Event- and self-triggered robust MPC, co-simulated over Zenoh, recorded to MCAP.",
     )
     sub = parser.add_subparsers(dest="verb", metavar="VERB")
     sub.required = True
-    for name in VERB_MODULES:
+    modules = [m for m, verbs in VERBS.items() if verb in verbs] or VERB_MODULES
+    for name in modules:
         importlib.import_module(name).register(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv[0] if argv else None)
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
