@@ -20,11 +20,15 @@ used.
 
 from __future__ import annotations
 
-import cvxpy as cp
+from typing import TYPE_CHECKING
+
 import numpy as np
 import scipy.linalg as sla
 
 from controller.errors import DesignError, DesignInputError
+
+if TYPE_CHECKING:
+    import cvxpy as cp
 
 
 def check_stabilisable(A: np.ndarray, B: np.ndarray, tol: float = 1e-9) -> None:
@@ -76,6 +80,7 @@ def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.n
 
 def _solve_min_sigma(prob: cp.Problem, what: str) -> None:
     """Solve with Clarabel and apply the status rule of the module docstring."""
+    import cvxpy as cp  # lazily: about 1 s to import, for a design only
     try:
         prob.solve(solver=cp.CLARABEL)
     except cp.error.SolverError as exc:
@@ -109,6 +114,7 @@ def terminal_weight(Phi: np.ndarray, Qbar: np.ndarray, Rbar: np.ndarray,
     DesignError
         When Clarabel does not return ``optimal`` (module docstring).
     """
+    import cvxpy as cp  # lazily: about 1 s to import, for a design only
     nz = Phi.shape[0]
     E = np.eye(nz) if E is None else E
     nd = E.shape[1]
@@ -214,6 +220,7 @@ def joint_terminal_design(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.nda
     DesignError
         When Clarabel does not return ``optimal``.
     """
+    import cvxpy as cp  # lazily: about 1 s to import, for a design only
     n, m = B.shape
     S = cp.Variable((n, n), symmetric=True)
     Y = cp.Variable((m, n))

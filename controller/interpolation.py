@@ -47,17 +47,16 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-import cvxpy as cp
 import daqp
 import numpy as np
 import osqp
 import scipy.sparse as sp
-from scipy.optimize import linprog
 
 from controller.errors import DesignInputError
 from controller.interpolation_design import Design
 from controller.interpolation_design import design as _design
 from controller.plan import TRIGGER_EVENT, TRIGGER_SCHEDULED, Decision, Plan
+from controller.polytope import linprog
 from controller.protocols import refuse_u_ahead
 from controller.scenario import CH2_FAMILIES, Scenario
 from controller.trigger_sets import TriggerTables
@@ -136,6 +135,7 @@ class QPTemplate:
 
 def solve_qp_cvxpy(qp: QPData) -> tuple[str, np.ndarray | None, float | None]:
     """Reference solution of one (2.13) through cvxpy (Clarabel): status, Λ, value."""
+    import cvxpy as cp  # lazily: about 1 s to import, for the reference route only
     v = qp.q.size
     lam = cp.Variable(v)
     Hs = (qp.H + qp.H.T) / 2

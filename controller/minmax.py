@@ -32,14 +32,13 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from scipy.optimize import linprog
 
 from controller.gains import joint_terminal_design, lqr_gain, terminal_weight_lmi
 from controller.invariant import maximal_rpi
 from controller.minmax_qp import EpigraphQP, HorizonSolution, MinMaxError, horizon_tables, vertex_sequences
 from controller.minmax_worst import BoundWorstCase, BranchBoundWorstCase, check_size, count_vertex_sequences
 from controller.plan import TRIGGER_SCHEDULED, Decision, Plan
-from controller.polytope import Polytope, Zonotope, box_as_zonotope
+from controller.polytope import Polytope, Zonotope, box_as_zonotope, linprog
 from controller.errors import ScenarioError, SetError
 from controller.protocols import SelfTriggeredBase, refuse_u_ahead
 from controller.scenario import Scenario

@@ -36,17 +36,15 @@ from __future__ import annotations
 import itertools
 from dataclasses import dataclass, field
 
-import cvxpy as cp
 import daqp
 import numpy as np
 import osqp
 import scipy.linalg as sla
 import scipy.sparse as sp
-from scipy.optimize import linprog
 
 from controller.errors import RunError
 from controller.minmax_worst import EnumeratedWorstCase, stage_vertices
-from controller.polytope import Polytope, Zonotope
+from controller.polytope import Polytope, Zonotope, linprog
 from controller.settings import QP_BACKENDS
 
 
@@ -507,6 +505,7 @@ def solve_all_rows_cvxpy(tab: HorizonTables, x: np.ndarray, worst_case: bool = T
     Slow (rebuilds the problem, tens of milliseconds): for the tests' exactness checks and the
     benchmark (``network/bench/minmax.py``), never in the loop.
     """
+    import cvxpy as cp  # lazily: about 1 s to import, for the reference route only
     d = tab.Hc.shape[0]
     c = cp.Variable(d)
     tau = cp.Variable()

@@ -23,8 +23,15 @@ import itertools
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import linprog
 from scipy.spatial import ConvexHull, HalfspaceIntersection, QhullError
+
+
+def linprog(*args, **kwargs):
+    """:func:`scipy.optimize.linprog`, imported on first use (scipy.optimize costs about 0.5 s
+    to import, and reading a recording never solves an LP)."""
+    from scipy.optimize import linprog as _linprog
+
+    return _linprog(*args, **kwargs)
 
 from controller.errors import SetError
 

@@ -41,7 +41,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import lsq_linear
 
 from controller.polytope import Polytope, Zonotope
 
@@ -282,6 +281,8 @@ def zonotope_contains(Z: np.ndarray, pinv: np.ndarray, y: np.ndarray) -> bool:
         xi = clipped + pinv @ r
     # the nearest point of Z to y: min |Z ξ - y|² over the box, by bounded-variable least
     # squares (an active-set method, exact at termination); y ∈ Z iff that distance is 0
+    from scipy.optimize import lsq_linear  # lazily (as controller.polytope.linprog)
+
     res = lsq_linear(Z, y, bounds=(-1.0, 1.0), method="bvls")
     if not res.success:
         raise RuntimeError(f"trigger test: the membership problem failed ({res.message})")
