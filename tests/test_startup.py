@@ -106,12 +106,13 @@ def test_a_design_slower_than_the_idle_timeout_completes_and_verifies(tmp_path):
 @pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_a_start_up_timeout_shorter_than_the_design_fails_in_one_line_naming_the_controller(tmp_path):
-    # 20 s: on two loaded cores a node's imports alone took 10 s, and the line must say "designing"
-    out = _ncs("run", "ch2-event", "--steps", "20", "--out", "runs", "--startup-timeout-s", "20",
+    # 12 s: the line must say "designing", so the nodes' imports must be done by then (under a
+    # second since cvxpy is imported lazily; 10 s was once seen on two loaded cores, with cvxpy)
+    out = _ncs("run", "ch2-event", "--steps", "20", "--out", "runs", "--startup-timeout-s", "12",
                "--controller-factory", f"{HERE}:endless_design", cwd=tmp_path, timeout=100)
     assert out.returncode == 1, out.stderr
     assert out.stderr.count("\n") == 1, out.stderr
-    assert "start-up timed out after 20 s" in out.stderr and "not ready: controller (designing)" in out.stderr
+    assert "start-up timed out after 12 s" in out.stderr and "not ready: controller (designing)" in out.stderr
     assert "node logs kept in" in out.stderr
 
 
@@ -131,10 +132,10 @@ def test_a_node_started_by_hand_waits_past_its_idle_timeout_and_gives_up_at_the_
 @pytest.mark.timeout(60)
 def test_a_controller_started_by_hand_that_designs_past_the_start_up_timeout_says_so(tmp_path):
     out = _ncs("node", "controller", "--run-id", "alone", "--scenario", "ch2-event",
-               "--controller-factory", f"{HERE}:endless_design", "--startup-timeout-s", "15",
+               "--controller-factory", f"{HERE}:endless_design", "--startup-timeout-s", "10",
                cwd=tmp_path, timeout=50)
     assert out.returncode == 1 and out.stderr.count("\n") == 1, out.stderr
-    assert "did not begin within 15 s" in out.stderr and "designing when it ran out" in out.stderr
+    assert "did not begin within 10 s" in out.stderr and "designing when it ran out" in out.stderr
 
 
 @pytest.mark.slow
@@ -142,10 +143,10 @@ def test_a_controller_started_by_hand_that_designs_past_the_start_up_timeout_say
 def test_a_plant_started_by_hand_waits_for_the_others_up_to_the_start_up_timeout(tmp_path):
     t0 = time.monotonic()
     out = _ncs("node", "plant", "--run-id", "alone", "--scenario", "ch2-event", "--idle-timeout-s", "1",
-               "--start-after", "controller", "--startup-timeout-s", "12", cwd=tmp_path, timeout=50)
+               "--start-after", "controller", "--startup-timeout-s", "8", cwd=tmp_path, timeout=50)
     assert out.returncode != 0 and out.stderr.count("\n") == 1, out.stderr
-    assert "controller (never heard of) not up after 12 s" in out.stderr
-    assert time.monotonic() - t0 >= 12.0
+    assert "controller (never heard of) not up after 8 s" in out.stderr
+    assert time.monotonic() - t0 >= 8.0
 
 
 def _group(pgid: int) -> list[int]:

@@ -4,7 +4,9 @@ Route: ``ncs run`` (four processes over Zenoh, virtual time, perfect network) ag
 single-process ``simulate`` of the same scenario and seed — trigger instants and states equal
 exactly —; then ``ncs verify`` re-drives a fresh controller and plant loop from the recording
 (exit 0), and the Rerun export read back through ``rerun.chunk.RrdReader`` holds the run's
-states. Slow: each system's nodes design (or load the cached design) before the run.
+states. The reference takes its controller from the design cache (``network.design_cache``),
+as the nodes do: the design is computed once (the mass chain's takes about 15 s), and what is
+compared is the co-simulation, not two designs.
 """
 
 from __future__ import annotations
@@ -28,13 +30,14 @@ pytestmark = pytest.mark.slow
 def test_user_system_runs_over_processes_as_simulated_and_verifies_and_replays(name, tmp_path):
     from network.cli.replay import load_run
     from network.cli.verify import verify_file
+    from network.design_cache import cached_controller
     from network.launcher import RunConfig, run
     from recordings.mcap_io import plant_trajectory, read_recording
     from recordings.replay_rerun import export_rrd
 
     spec = str(SYSTEMS / f"{name}.toml")
     scn = load_scenario(spec)
-    ref = simulate(scn, seed=0, steps=STEPS)
+    ref = simulate(scn, seed=0, steps=STEPS, controller=cached_controller(scn))
     got = run(RunConfig(scenario=spec, seed=0, steps=STEPS, out=str(tmp_path), watchdog_s=120.0))
     assert got["trigger_times"] == ref.trigger_times
     assert got["constraint_violations"] == 0 and got["infeasible_solves"] == 0
