@@ -14,6 +14,10 @@ Every operation is exact:
 * redundancy removal by one LP per row;
 * vertex enumeration through scipy's ``HalfspaceIntersection`` (qhull).
 
+scipy's ``optimize`` and ``spatial`` are imported on first use: together about 0.8 s of every
+process' start, and a node running from a cached design, or a reader of recordings, may
+never solve an LP or build a hull.
+
 Docstrings follow numpydoc. Shapes: ``n`` state dimension, ``r`` number of rows.
 """
 
@@ -23,19 +27,17 @@ import itertools
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import ConvexHull, HalfspaceIntersection, QhullError
-
-
-def linprog(*args, **kwargs):
-    """:func:`scipy.optimize.linprog`, imported on first use (scipy.optimize costs about 0.5 s
-    to import, and reading a recording never solves an LP)."""
-    from scipy.optimize import linprog as _linprog
-
-    return _linprog(*args, **kwargs)
 
 from controller.errors import SetError
 
 TOL = 1e-9
+
+
+def linprog(*args, **kwargs):
+    """:func:`scipy.optimize.linprog`, imported on first use (module docstring)."""
+    from scipy.optimize import linprog as _linprog
+
+    return _linprog(*args, **kwargs)
 
 
 def _lp_max(c: np.ndarray, H: np.ndarray, h: np.ndarray) -> float:
@@ -198,6 +200,7 @@ class Polytope:
     @classmethod
     def from_vertices(cls, V: np.ndarray) -> Polytope:
         """Convex hull of the rows of ``V`` (must be full-dimensional)."""
+        from scipy.spatial import ConvexHull, QhullError  # on first use (module docstring)
         V = np.atleast_2d(np.asarray(V, dtype=float))
         if V.shape[1] == 1:
             return cls.box(V.min(axis=0), V.max(axis=0))
@@ -426,6 +429,7 @@ class Polytope:
 
     def vertices(self) -> np.ndarray:
         """Vertices (shape (k, n)) through qhull's half-space intersection."""
+        from scipy.spatial import HalfspaceIntersection  # on first use (module docstring)
         if self.dim == 1:
             lo = -self.support(np.array([-1.0]))
             hi = self.support(np.array([1.0]))
@@ -441,6 +445,7 @@ class Polytope:
 
     def volume(self) -> float:
         """Lebesgue measure (area in 2-D)."""
+        from scipy.spatial import ConvexHull  # on first use (module docstring)
         V = self.vertices()
         if self.dim == 1:
             return float(V.max() - V.min())
@@ -448,6 +453,7 @@ class Polytope:
 
     def polygon(self) -> np.ndarray:
         """2-D vertices in counter-clockwise order (for plotting)."""
+        from scipy.spatial import ConvexHull  # on first use (module docstring)
         if self.dim != 2:
             raise SetError("polygon() needs a 2-D polytope")
         V = self.vertices()
@@ -516,6 +522,7 @@ class Zonotope:
 
     def vertices(self) -> np.ndarray:
         """All corner images ``c + G t``, t in {-1, 1}^q, reduced to the hull's vertices."""
+        from scipy.spatial import ConvexHull  # on first use (module docstring)
         q = self.G.shape[1]
         if q == 0:
             return self.c[None, :]
