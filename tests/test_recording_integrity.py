@@ -22,6 +22,7 @@ from recordings.mcap_io import RecordingWriter, read_recording
 from recordings.verify import verify_messages
 
 sys.path.insert(0, str(Path(__file__).parent))
+from test_startup import _group  # noqa: E402  (live processes of a process group, from /proc)
 from test_verify import _recording  # noqa: E402  (the synthetic recording of a perfect-network run)
 
 REPO = Path(__file__).resolve().parent.parent
@@ -119,27 +120,48 @@ def test_a_run_whose_recorder_is_killed_leaves_a_readable_incomplete_recording(t
     assert res.ok, res.first.line()
 
 
-@pytest.mark.slow
-@pytest.mark.timeout(180)
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-def test_a_run_stopped_by_a_signal_leaves_a_recording_that_verify_and_analyze_read(tmp_path, sig, capsys):
+def _start_long_run(tmp_path: Path) -> tuple[subprocess.Popen, Path]:
+    """``ncs run`` of 20000 steps in a session of its own, once its recording holds 100 kB."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "network.cli", "run", "ch2-event", "--steps", "20000", "--run-id", "stopped",
          "--out", str(tmp_path), "--json"],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     target = tmp_path / "stopped.mcap"
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline and not (target.exists() and target.stat().st_size > 100_000):
+        time.sleep(0.05)
+    assert target.exists(), "the run did not start writing its recording"
+    return proc, target
+
+
+def _left_running(pgid: int, within_s: float) -> list[int]:
+    """The processes of group ``pgid`` still alive after ``within_s`` seconds (from /proc)."""
+    deadline = time.monotonic() + within_s
+    while (left := _group(pgid)) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return left
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_run_stopped_by_a_signal_leaves_a_recording_that_verify_and_analyze_read(tmp_path, sig, capsys):
+    """Ctrl-C or ``kill``: the launcher stops its nodes (none is left running, by /proc) and
+    exits 130 or 143; the recording is finished, says it is incomplete, and verifies.
+
+    Before SIGTERM was handled, the launcher died alone and its four nodes ran the rest of
+    the run, writing on while this test verified the file.
+    """
+    proc, target = _start_long_run(tmp_path)
     try:
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline and not (target.exists() and target.stat().st_size > 100_000):
-            time.sleep(0.05)
-        assert target.exists(), "the run did not start writing its recording"
         proc.send_signal(sig)
         proc.communicate(timeout=60)
+        assert _left_running(proc.pid, 10.0) == [], "nodes outlived their launcher"
     finally:
-        if proc.poll() is None:
+        if proc.poll() is None or _group(proc.pid):
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(timeout=20)
-    assert proc.returncode != 0, "a run stopped by a signal must not exit 0"
+    assert proc.returncode == {signal.SIGINT: 130, signal.SIGTERM: 143}[sig]
     rec, res = _verify(target)
     assert res.incomplete, "a stopped run's recording must say it is incomplete"
     assert res.ok, res.first.line()
@@ -147,6 +169,24 @@ def test_a_run_stopped_by_a_signal_leaves_a_recording_that_verify_and_analyze_re
     capsys.readouterr()
     assert ncs(["analyze", str(target)]) == 0
     assert "truncated" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+def test_nodes_whose_launcher_is_killed_mid_run_end_and_leave_a_readable_recording(tmp_path):
+    """SIGKILL (no clean-up possible): each node sees its launcher's PID gone and ends within
+    seconds (by /proc), and the recording reads back up to where it stopped and verifies."""
+    proc, target = _start_long_run(tmp_path)
+    try:
+        proc.kill()
+        proc.wait(timeout=20)
+        assert _left_running(proc.pid, 15.0) == [], "nodes outlived their launcher"
+    finally:
+        if _group(proc.pid):
+            os.killpg(proc.pid, signal.SIGKILL)
+    rec = read_recording(target)
+    assert rec.on("tx/uplink/measurement")
+    assert ncs(["verify", "--allow-incomplete", str(target)]) == 0
 
 
 def _pids_of(tmp_path: Path, proc: subprocess.Popen) -> dict[str, int]:

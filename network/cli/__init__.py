@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
+import threading
 
 from controller.errors import NcsError, UsageError
 
@@ -63,16 +65,40 @@ def build_parser(verb: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread so that a verb cleans up as after Ctrl-C."""
+
+
+def _on_sigterm(signum, frame) -> None:
+    raise Terminated()
+
+
 def main(argv: list[str] | None = None) -> int:
+    """``ncs``: parse, run the verb, one line and an exit status for what it raised.
+
+    SIGTERM is handled like Ctrl-C (``kill`` of an ``ncs run`` stops its nodes and leaves a
+    readable recording, where the default action killed the launcher alone and left its four
+    nodes running the rest of the run), with the shell's status for it, 143.
+    """
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser(argv[0] if argv else None)
     args = parser.parse_args(argv)
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    else:
+        previous = None
     try:
         return int(args.func(args) or 0)
     except NcsError as exc:
         print(f"ncs {args.verb}: error: {exc}", file=sys.stderr)
         return exc.exit_status
+    except Terminated:
+        print(f"ncs {args.verb}: terminated", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
         print(f"ncs {args.verb}: interrupted", file=sys.stderr)
         return 130
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 

@@ -329,6 +329,10 @@ class Inbox:
                 if self.gave_up is not None:
                     self.session.close()
                     return
+            elif (gone := STARTUP.launcher_gone()) is not None:
+                self.gave_up = gone
+                self.session.close()
+                return
             elif time.monotonic() - self.last > self.idle_timeout_s:
                 self.timed_out = True
                 self.session.close()

@@ -76,10 +76,21 @@ class StartUp:
         """Seconds left before the start-up times out (at least 0)."""
         return max(0.0, self.timeout_s - self.elapsed_s())
 
+    def launcher_gone(self) -> str | None:
+        """Why the node must end because its launcher is gone (start-up or run), or None.
+
+        The nodes of one run keep each other busy, so no idle watchdog fires when only the
+        launcher died (killed, SIGKILL): without this check they ran the rest of the run.
+        """
+        if self.parent_pid is not None and os.getppid() != self.parent_pid:
+            return f"the launcher (PID {self.parent_pid}) is gone"
+        return None
+
     def given_up(self) -> str | None:
         """Why the start-up must end now (time-out, launcher gone), or None."""
-        if self.parent_pid is not None and os.getppid() != self.parent_pid:
-            return f"the launcher (PID {self.parent_pid}) is gone during start-up"
+        gone = self.launcher_gone()
+        if gone is not None:
+            return gone + " during start-up"
         if self.elapsed_s() > self.timeout_s:
             return (f"the run did not begin within {self.timeout_s:g} s "
                     f"(--startup-timeout-s; {self.phase} when it ran out)")
