@@ -13,12 +13,12 @@ are modelled in time, not only in whole steps).
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 from itertools import chain
 from typing import Any, Callable
 
-import jsonschema
 import numpy as np
 import orjson
 
@@ -390,12 +390,22 @@ def _is_type(v: Any, ty: str) -> bool:
 
 
 _CHECKERS = {name: _compile(s) for name, s in SCHEMAS.items()}
-_VALIDATORS = {name: jsonschema.Draft202012Validator(s) for name, s in SCHEMAS.items()}
+
+
+@functools.cache
+def _validator(kind: str):
+    """``jsonschema``'s validator of a schema, built on first use (jsonschema and its
+    dependencies take longer to import than a node or a reader of recordings needs)."""
+    import jsonschema
+
+    return jsonschema.Draft202012Validator(SCHEMAS[kind])
 
 
 def validate_strict(kind: str, msg: dict) -> None:
     """Validate with ``jsonschema`` itself (slow; for tests and offline checks)."""
-    error = jsonschema.exceptions.best_match(_VALIDATORS[kind].iter_errors(msg))
+    import jsonschema
+
+    error = jsonschema.exceptions.best_match(_validator(kind).iter_errors(msg))
     if error is not None:
         where = ".".join(str(p) for p in error.absolute_path) or "(message)"
         raise MessageError(f"{kind} message, field {where}: {error.message}")
