@@ -125,51 +125,63 @@ def threshold_polygon(G: np.ndarray, g: np.ndarray) -> np.ndarray:
 def threshold_polygons(sets: Sequence[tuple[np.ndarray, np.ndarray]]) -> list[np.ndarray | None]:
     """:func:`threshold_polygon` of many 2-D sets at once; None where a set needs the exact route.
 
-    Sets with the same (small) number of rows are done together: every pair of their lines is
-    intersected and the points inside the set kept (for a set with the origin inside and
-    normals that surround it, those are its vertices), then sorted by angle. A set with a
-    non-positive ``g``, unbounded, degenerate or of more than 16 rows is left to
-    :func:`threshold_polygon`.
+    Sets with the same number of rows are done together, in O(rows^2) each: every line
+    ``G_i e = g_i`` is clipped by the other rows to its segment ``[lo_i, hi_i]`` (the interval
+    of the parameter ``s`` of ``e = t_i + s d_i``, ``d_i`` the normal turned a quarter
+    counter-clockwise, that all rows admit). A row is a facet iff its segment has positive
+    length, and the segment's end ``t_i + hi_i d_i`` is the vertex shared with the next facet
+    counter-clockwise, so the facets' ends in the order of their normals' angles are the
+    polygon's vertices. A set with a non-positive ``g`` (the origin not inside), a zero row, an
+    unbounded facet or fewer than three vertices is left to :func:`threshold_polygon`.
+    (This replaces intersecting every pair of lines and testing each point against every row,
+    O(rows^3), which confined the batches to 16 rows: the thresholds of a plan reach 48.)
     """
     out: list[np.ndarray | None] = [None] * len(sets)
     groups: dict[int, list[int]] = {}
     for idx, (G, g) in enumerate(sets):
-        # (pairs grow as k^2: beyond about 16 rows qhull, one set at a time, is faster)
-        if G.ndim == 2 and G.shape[1] == 2 and g.shape == (G.shape[0],) and 3 <= G.shape[0] <= 16:
+        if G.ndim == 2 and G.shape[1] == 2 and g.shape == (G.shape[0],) and G.shape[0] >= 3:
             groups.setdefault(G.shape[0], []).append(idx)
-    batches = [(k, ms[s:s + 128]) for k, ms in groups.items() for s in range(0, len(ms), 128)]  # cache-sized
-    for k, members in batches:
-        G = np.stack([sets[m][0] for m in members])  # (B, k, 2)
-        g = np.stack([sets[m][1] for m in members])  # (B, k)
-        scale = np.maximum(1.0, np.abs(g).max(axis=1))
-        ang = np.sort(np.arctan2(G[:, :, 1], G[:, :, 0]), axis=1)
-        gaps = np.diff(np.concatenate([ang, ang[:, :1] + 2 * np.pi], axis=1), axis=1)
-        good = np.all(g > 1e-9 * scale[:, None], axis=1) & (gaps.max(axis=1) < np.pi - 1e-9)
-        i, j = np.triu_indices(k, 1)
-        a, b = G[:, i], G[:, j]  # (B, P, 2)
-        gi, gj = g[:, i], g[:, j]
-        det = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-        ok = np.abs(det) > 1e-12 * np.linalg.norm(a, axis=2) * np.linalg.norm(b, axis=2)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            P = np.stack([(gi * b[..., 1] - a[..., 1] * gj) / det, (a[..., 0] * gj - gi * b[..., 0]) / det], axis=2)
-        Px, Py = np.where(ok, P[..., 0], 0.0), np.where(ok, P[..., 1], 0.0)
-        inside = G[:, :, 0, None] * Px[:, None, :] + G[:, :, 1, None] * Py[:, None, :] \
-            <= g[:, :, None] + 1e-9 * np.maximum(1.0, np.abs(g))[:, :, None]
-        keep = ok & np.all(inside, axis=1) & good[:, None]
-        # each set's points by angle about their mean (inside the polygon), duplicates dropped
-        P = np.round(np.where(keep[..., None], P, 0.0), 10)
-        n_keep = keep.sum(axis=1)
-        c = P.sum(axis=1) / np.maximum(n_keep, 1)[:, None]
-        theta = np.where(keep, np.arctan2(P[..., 1] - c[:, None, 1], P[..., 0] - c[:, None, 0]), np.inf)
-        order = np.argsort(theta, axis=1, kind="stable")
-        P = np.take_along_axis(P, order[..., None], axis=1)
-        keep = np.take_along_axis(keep, order, axis=1)
-        fresh = np.concatenate([np.ones((len(members), 1), bool), np.any(P[:, 1:] != P[:, :-1], axis=2)], axis=1)
-        keep &= fresh
-        for r, m in enumerate(members):
-            if keep[r].sum() >= 3:
-                out[m] = P[r][keep[r]]
+    for k, ms in groups.items():
+        size = max(1, 200_000 // (k * k))  # (size, k, k) arrays of a few MB
+        for s0 in range(0, len(ms), size):
+            members = ms[s0:s0 + size]
+            G = np.stack([sets[m][0] for m in members]).astype(float)  # (B, k, 2)
+            g = np.stack([sets[m][1] for m in members]).astype(float)  # (B, k)
+            for r, V in zip(members, _polygons_by_facets(G, g)):
+                out[r] = V
     return out
+
+
+def _polygons_by_facets(G: np.ndarray, g: np.ndarray) -> list[np.ndarray | None]:
+    """The vertices of ``{e : G[b] e <= g[b]}`` for each b (:func:`threshold_polygons`)."""
+    scale = np.maximum(1.0, np.abs(g).max(axis=1))  # (B,)
+    nrm = np.linalg.norm(G, axis=2)  # (B, k)
+    good = np.all(g > 1e-9 * scale[:, None], axis=1) & np.all(nrm > 0, axis=1)
+    nrm = np.where(nrm > 0, nrm, 1.0)
+    t = G * (g / nrm ** 2)[..., None]  # the point of each line nearest the origin
+    d = np.stack([-G[..., 1], G[..., 0]], axis=2) / nrm[..., None]  # along the line, counter-clockwise
+    a = np.einsum("bjc,bic->bij", G, d)  # a[b, i, j] = G_j . d_i
+    c = g[:, None, :] - np.einsum("bjc,bic->bij", G, t)  # row j on line i: a s <= c
+    tiny = 1e-12 * nrm[:, None, :]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = c / a
+    hi = np.where(a > tiny, ratio, np.inf).min(axis=2)
+    lo = np.where(a < -tiny, ratio, -np.inf).max(axis=2)
+    blocked = np.any((np.abs(a) <= tiny) & (c < -1e-9 * scale[:, None, None]), axis=2)  # a parallel row cuts it off
+    facet = (hi - lo > 1e-9 * scale[:, None]) & ~blocked
+    ends = t + np.where(np.isfinite(hi), hi, 0.0)[..., None] * d
+    order = np.argsort(np.arctan2(G[..., 1], G[..., 0]), axis=1, kind="stable")
+    result: list[np.ndarray | None] = []
+    for b in range(G.shape[0]):
+        rows = order[b][facet[b][order[b]]]
+        if not good[b] or rows.size < 3 or not np.all(np.isfinite(hi[b, rows]) & np.isfinite(lo[b, rows])):
+            result.append(None)
+            continue
+        V = np.round(ends[b, rows], 10)
+        fresh = np.any(V != np.roll(V, 1, axis=0), axis=1)  # a vertex where three or more lines meet, once
+        V = V[fresh]
+        result.append(V if len(V) >= 3 else None)
+    return result
 
 
 def _closed(V: np.ndarray) -> np.ndarray:

@@ -12,6 +12,7 @@ import pyarrow as pa
 import pytest
 from rerun.chunk import RrdReader
 
+from controller.errors import SetError
 from controller.polytope import Polytope
 from controller.scenario import builtin
 from plant.simulation import simulate
@@ -243,6 +244,42 @@ def test_threshold_polygons_are_those_of_the_polytope_module(event_run):
         fast, exact = threshold_polygon(G, g), Polytope(G, g).polygon()
         assert fast.shape == exact.shape
         assert np.allclose(canonical(fast), canonical(exact), atol=1e-9)
+
+
+def test_the_batched_polygons_are_qhulls(event_run):
+    """Route: the polytope module's own vertex enumeration (qhull's halfspace intersection and
+    hull), set by set, against the batched facet clipping of ``threshold_polygons``: on the
+    run's threshold sets (12 to 48 rows), on random sets with redundant and repeated rows, and
+    None (the exact route) where the origin is not inside or the set is unbounded."""
+    from recordings.replay_rerun import threshold_polygons
+
+    def canonical(V):
+        return np.roll(V, -np.lexsort((V[:, 1], V[:, 0]))[0], axis=0)
+
+    rng = np.random.default_rng(7)
+    sets = [(np.asarray(G, float), np.asarray(g, float)) for p in event_run.plans[:20] for G, g in zip(p.G, p.g)]
+    assert {G.shape[0] for G, _ in sets} >= {12, 48}
+    for k in (3, 5, 9, 30):
+        for _ in range(20):
+            ang = rng.uniform(0, 2 * np.pi, k)
+            G = np.column_stack([np.cos(ang), np.sin(ang)]) * rng.uniform(0.5, 2.0, (k, 1))
+            g = rng.uniform(0.2, 1.0, k)
+            G = np.vstack([G, G[:2], 0.1 * G[:1]])  # two repeated rows and one far outside (redundant)
+            g = np.concatenate([g, g[:2], [1.0]])
+            try:
+                Polytope(G, g).polygon()
+            except SetError:  # an unbounded draw (about a fifth of them)
+                continue
+            sets.append((G, g))
+    assert len(sets) > 100
+    got = threshold_polygons(sets)
+    for (G, g), V in zip(sets, got):
+        exact = Polytope(G, g).polygon()
+        assert V is not None and V.shape == exact.shape
+        assert np.allclose(canonical(V), canonical(exact), atol=1e-9)
+    half_plane = (np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]]), np.ones(3))  # unbounded below
+    off_origin = (np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, -1.0]]), np.array([1.0, 1.0, -0.5]))
+    assert threshold_polygons([half_plane, off_origin]) == [None, None]
 
 
 def test_ncs_replay_of_an_mcap_recording_holds_exactly_its_values(tmp_path, capsys):
