@@ -26,12 +26,11 @@ from controller.scenario import BUILTINS
 from network import messages as wire
 from network.keys import Keys, check_run_id
 from network.messages import MessageError
-from network.session import free_port, open_session, publisher, tcp, wait_for_peers
+from network.session import PEERS_TIMEOUT_S, free_port, open_session, publisher, tcp, wait_for_peers
 from recordings.mcap_io import Recording, read_recording
 from recordings.verify import Divergence, _check_format, first_difference
 
 KEY_SETS = ("uplink", "downlink", "all")
-PEER_TIMEOUT_S = 10.0
 REPORT_PAUSE_S = 0.3  # between the last message of the run and the nodes' reports
 SUBSCRIBE_GRACE_S = 0.5  # after the peer connects: its subscriptions reach this session
 
@@ -210,7 +209,7 @@ def controller_command(loaded: Loaded, endpoint: str, run_id: str, timeout_s: fl
 
 def test_controller(loaded: Loaded, *, connect: list[str] | None = None, run_id: str | None = None,
                     tolerance: float = 0.0, timeout_s: float = 10.0, startup_timeout_s: float = 300.0,
-                    cfg: list[str] = ()) -> TestResult:
+                    cfg: list[str] = (), peers_timeout_s: float = PEERS_TIMEOUT_S) -> TestResult:
     """Send the recorded deliveries to a live controller and compare its answers with the recording.
 
     Parameters
@@ -227,6 +226,10 @@ def test_controller(loaded: Loaded, *, connect: list[str] | None = None, run_id:
         Per answer: no plan within this long ends the test (``timed_out``).
     startup_timeout_s : float
         The controller's ``ready`` (its design included) within this long.
+    cfg : list of str
+        ``--cfg KEY:VALUE`` entries of the test's Zenoh session.
+    peers_timeout_s : float
+        With ``connect``: the controller's endpoint reachable within this long.
 
     Returns
     -------
@@ -252,7 +255,7 @@ def test_controller(loaded: Loaded, *, connect: list[str] | None = None, run_id:
             for k in (keys.tx_downlink, keys.design, keys.control_ready)]
     try:
         if connect:
-            wait_for_peers(session, 1, PEER_TIMEOUT_S, "ncs play")
+            wait_for_peers(session, 1, peers_timeout_s, "ncs play")
             time.sleep(SUBSCRIBE_GRACE_S)
         else:
             proc = subprocess.Popen(controller_command(loaded, tcp(port), rid, timeout_s),

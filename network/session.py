@@ -34,6 +34,8 @@ LOOPBACK = "127.0.0.1"
 class SessionError(InputError):
     """A Zenoh session that could not be opened or connected (bad endpoint, port in use)."""
 
+PEERS_TIMEOUT_S = 10.0  # a wait for connected peers: an endpoint check (exit 2 fast), not a start-up wait
+
 
 def add_session_args(parser: argparse.ArgumentParser) -> None:
     """The connection flags shared by every node: --mode, --listen, --connect, --cfg."""
@@ -46,6 +48,9 @@ def add_session_args(parser: argparse.ArgumentParser) -> None:
                    help="endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable)")
     g.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE",
                    help="raw zenoh config entry, VALUE in JSON5, e.g. 'transport/unicast/lowlatency:true'")
+    g.add_argument("--peers-timeout-s", type=float, default=PEERS_TIMEOUT_S, metavar="S",
+                   help="how long a wait for connected peers (--peers, --wait-peers) may take before "
+                        f"it is an unreachable endpoint, exit 2 (default {PEERS_TIMEOUT_S:g})")
 
 
 def add_security_args(parser: argparse.ArgumentParser) -> None:

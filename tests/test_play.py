@@ -88,9 +88,13 @@ def test_bad_keys_and_missing_file_are_bad_input(tmp_path, capsys):
 @pytest.mark.timeout(300)
 @pytest.mark.parametrize("golden", GOLDEN, ids=lambda p: p.stem)
 def test_the_self_test_passes_on_every_golden(golden):
-    r = _play(str(golden), "--test-controller", "--json", "--timeout-s", "30", "--tolerance", str(GOLDEN_TOLERANCE))
-    assert r.returncode == 0, r.stderr
-    counts = json.loads(r.stdout)
+    """A live controller node (``ncs node controller``, started by the self-test) answers every
+    recorded delivery of each golden as recorded. Called in process (``ncs play``'s own
+    function; the verb's output is tested on an altered golden below): a second of start-up
+    less per golden."""
+    res = player.test_controller(player.load(golden), tolerance=GOLDEN_TOLERANCE, timeout_s=30.0)
+    counts = res.as_json()
+    assert res.ok, counts
     assert counts["measurements"] == counts["answered"] == counts["matched"] > 0
     assert counts["first_divergence"] is None  # within GOLDEN_TOLERANCE (made on another machine)
 
@@ -171,7 +175,7 @@ def test_garbage_answers_are_rejected_and_counted(tmp_path):
 @pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_an_unreachable_endpoint_is_one_line_and_bad_input():
-    r = _play(str(CH2), "--test-controller", "--connect", tcp(free_port()), timeout=50)
+    r = _play(str(CH2), "--test-controller", "--connect", tcp(free_port()), "--peers-timeout-s", "2", timeout=50)
     assert r.returncode == 2
     err = r.stderr.strip().splitlines()
     assert len(err) == 1 and "peers" in err[0]

@@ -207,8 +207,9 @@ def test_node_on_a_port_in_use_is_a_one_line_error_with_exit_status_2():
 
 def test_node_with_unreachable_endpoint_is_a_one_line_error_with_exit_status_2():
     out = _ncs("node", "shim", "--run-id", "x", "--scenario", "ch2-event", "--connect", "tcp/127.0.0.1:9",
-               "--peers", "1")
+               "--peers", "1", "--peers-timeout-s", "2")
     assert out.returncode == 2 and out.stderr.count("\n") == 1, out.stderr
+    assert "only 0 of 1 zenoh peers reachable after 2 s" in out.stderr
 
 
 def test_run_json_prints_the_summary_keys(tmp_path):

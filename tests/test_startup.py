@@ -17,7 +17,6 @@ from pathlib import Path
 
 import pytest
 
-from controller.registry import build_controller
 from network.launcher import RunConfig, run
 from network.nodes.runtime import absolute_node_paths, caller_factory, caller_scenario
 from network.nodes.startup import startup_progress
@@ -28,9 +27,11 @@ SLOW_DESIGN_S = 4.0  # longer than the idle timeout of the test below
 
 
 def slow_thesis_design(scn):
-    """The scenario's controller, after a design that takes :data:`SLOW_DESIGN_S` longer."""
+    """The scenario's controller (on the cached design), after :data:`SLOW_DESIGN_S` of sleep."""
+    from network.design_cache import cached_controller
+
     time.sleep(SLOW_DESIGN_S)
-    return build_controller(scn)
+    return cached_controller(scn)
 
 
 def endless_design(scn):
@@ -106,13 +107,14 @@ def test_a_design_slower_than_the_idle_timeout_completes_and_verifies(tmp_path):
 @pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_a_start_up_timeout_shorter_than_the_design_fails_in_one_line_naming_the_controller(tmp_path):
-    # 12 s: the line must say "designing", so the nodes' imports must be done by then (under a
-    # second since cvxpy is imported lazily; 10 s was once seen on two loaded cores, with cvxpy)
-    out = _ncs("run", "ch2-event", "--steps", "20", "--out", "runs", "--startup-timeout-s", "12",
+    # 7 s: the line must say "designing", so the nodes' imports must be done by then (under a
+    # second since cvxpy and scipy's optimize and spatial are imported lazily; 10 s was once
+    # seen on two loaded cores with them)
+    out = _ncs("run", "ch2-event", "--steps", "20", "--out", "runs", "--startup-timeout-s", "7",
                "--controller-factory", f"{HERE}:endless_design", cwd=tmp_path, timeout=100)
     assert out.returncode == 1, out.stderr
     assert out.stderr.count("\n") == 1, out.stderr
-    assert "start-up timed out after 12 s" in out.stderr and "not ready: controller (designing)" in out.stderr
+    assert "start-up timed out after 7 s" in out.stderr and "not ready: controller (designing)" in out.stderr
     assert "node logs kept in" in out.stderr
 
 
@@ -132,10 +134,10 @@ def test_a_node_started_by_hand_waits_past_its_idle_timeout_and_gives_up_at_the_
 @pytest.mark.timeout(60)
 def test_a_controller_started_by_hand_that_designs_past_the_start_up_timeout_says_so(tmp_path):
     out = _ncs("node", "controller", "--run-id", "alone", "--scenario", "ch2-event",
-               "--controller-factory", f"{HERE}:endless_design", "--startup-timeout-s", "10",
+               "--controller-factory", f"{HERE}:endless_design", "--startup-timeout-s", "6",
                cwd=tmp_path, timeout=50)
     assert out.returncode == 1 and out.stderr.count("\n") == 1, out.stderr
-    assert "did not begin within 10 s" in out.stderr and "designing when it ran out" in out.stderr
+    assert "did not begin within 6 s" in out.stderr and "designing when it ran out" in out.stderr
 
 
 @pytest.mark.slow
@@ -143,10 +145,10 @@ def test_a_controller_started_by_hand_that_designs_past_the_start_up_timeout_say
 def test_a_plant_started_by_hand_waits_for_the_others_up_to_the_start_up_timeout(tmp_path):
     t0 = time.monotonic()
     out = _ncs("node", "plant", "--run-id", "alone", "--scenario", "ch2-event", "--idle-timeout-s", "1",
-               "--start-after", "controller", "--startup-timeout-s", "8", cwd=tmp_path, timeout=50)
+               "--start-after", "controller", "--startup-timeout-s", "5", cwd=tmp_path, timeout=50)
     assert out.returncode != 0 and out.stderr.count("\n") == 1, out.stderr
-    assert "controller (never heard of) not up after 8 s" in out.stderr
-    assert time.monotonic() - t0 >= 8.0
+    assert "controller (never heard of) not up after 5 s" in out.stderr
+    assert time.monotonic() - t0 >= 5.0
 
 
 def _group(pgid: int) -> list[int]:

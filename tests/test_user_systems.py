@@ -20,6 +20,7 @@ from controller.interpolation_design import design
 from controller.polytope import Polytope, Zonotope, cartesian_power
 from controller.scenario import THESIS_CH2, load_scenario, scenario_from_mapping
 from network.cli import main
+from network.design_cache import cached_design
 from plant.simulation import disturbance_sequence, simulate
 
 SYSTEMS = Path(__file__).resolve().parent / "systems"
@@ -28,8 +29,11 @@ SLOW = ["cart-pole", "mass-chain"]
 
 
 def _closed_loop_ok(name: str, steps: int = 120) -> None:
+    """The closed loop stays in X and U and regulates. The design comes through the design
+    cache (``network.design_cache``; the session's own, empty at its start), so the mass
+    chain's 13 s design is made once for this test and the co-simulation one."""
     scn = load_scenario(str(SYSTEMS / f"{name}.toml")).replace(steps=steps)
-    ctrl = InterpolationMPC.from_scenario(scn)
+    ctrl = InterpolationMPC.from_scenario(scn, design=cached_design(scn)[0])
     tr = simulate(scn, controller=ctrl)
     assert tr.fallback_steps == 0, "no infeasible solve"
     assert np.all(scn.X.contains(tr.x[:steps], tol=1e-7)), "x(t) in X"

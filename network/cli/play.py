@@ -53,7 +53,8 @@ def cmd_play(args: argparse.Namespace) -> int:
     if args.test_controller:
         res = player.test_controller(loaded, connect=args.connect or None, run_id=args.run_id,
                                      tolerance=args.tolerance, timeout_s=args.timeout_s,
-                                     startup_timeout_s=args.startup_timeout_s, cfg=args.cfg)
+                                     startup_timeout_s=args.startup_timeout_s, cfg=args.cfg,
+                                     peers_timeout_s=args.peers_timeout_s)
         if args.json:
             print(json.dumps(res.as_json()))
         if res.timed_out:
@@ -71,7 +72,7 @@ def cmd_play(args: argparse.Namespace) -> int:
     try:
         peers = args.wait_peers if args.wait_peers is not None else (1 if args.connect else 0)
         if peers:
-            wait_for_peers(session, peers, player.PEER_TIMEOUT_S, "ncs play")
+            wait_for_peers(session, peers, args.peers_timeout_s, "ncs play")
             import time
             time.sleep(player.SUBSCRIBE_GRACE_S)
         if args.wait_for:
@@ -79,7 +80,7 @@ def cmd_play(args: argparse.Namespace) -> int:
             from network.nodes.startup import wait_alive
 
             wait_alive(session, Keys(args.run_id or loaded.run_id),
-                       [n for n in args.wait_for.split(",") if n], player.PEER_TIMEOUT_S * 3, node="play")
+                       [n for n in args.wait_for.split(",") if n], args.peers_timeout_s * 3, node="play")
         tty = sys.stderr.isatty()
 
         def progress(done: int, total: int) -> None:

@@ -23,11 +23,10 @@ import zenoh
 from network import messages as wire
 from network.keys import Keys
 from network.messages import MessageError
-from network.session import SessionError, wait_for_peers
+from network.session import PEERS_TIMEOUT_S, SessionError, wait_for_peers
 
 EXIT_FAILED = 1
 STARTUP_TIMEOUT_S = 600.0
-PEERS_TIMEOUT_S = 10.0  # --peers: an endpoint check (exit 2 fast), not the start-up wait
 STATUS_PERIOD_S = 1.0
 
 
@@ -153,14 +152,14 @@ _TOKENS: list = []  # liveliness tokens live as long as the node's session
 def announce_ready(session: zenoh.Session, keys: Keys, node: str, args: argparse.Namespace) -> None:
     """Say ``ready`` (to the launcher) and hold a liveliness token (for nodes started by hand).
 
-    ``--peers K`` first waits for K connected peers, up to :data:`PEERS_TIMEOUT_S` (a check of
+    ``--peers K`` first waits for K connected peers, up to ``--peers-timeout-s`` (a check of
     the endpoints: the peers' sessions open at their start, before any design). A node other
     than the plant with ``--start-after NODES`` (started by hand) then waits for those nodes'
     tokens before declaring its own; the plant waits after (it starts the run).
     """
     if args.peers:
         STARTUP.phase = "waiting for peers"
-        wait_for_peers(session, args.peers, PEERS_TIMEOUT_S, node)
+        wait_for_peers(session, args.peers, getattr(args, "peers_timeout_s", PEERS_TIMEOUT_S), node)
     after = [n for n in (args.start_after or "").split(",") if n]
     if after and node != "plant":
         # started by hand: hold the token only once the nodes this one sends to are known to
