@@ -35,11 +35,17 @@ main: $(STAMP)
 	$(NCS) replay $(OUT)/ch2-periodic-s0.mcap $(OUT)/ch2-event-s0.mcap --rrd $(OUT)/ch2-side-by-side.rrd
 	$(NCS) reproduce ch2 --seeds 0-9
 
+# The fast tests (one process each, CPU-bound numpy) on two xdist workers with one BLAS thread
+# each: 95 s against 120-200 s in one process on 2 cores. The slow ones start Zenoh nodes and
+# measure wall-clock behaviour, so they run one at a time.
+FAST_PARALLEL := OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 $(VENV)/bin/python -m pytest -m 'not slow' -n 2
+
 test: $(STAMP)
-	$(VENV)/bin/python -m pytest
+	$(FAST_PARALLEL)
+	$(VENV)/bin/python -m pytest -m slow
 
 test-fast: $(STAMP)
-	$(VENV)/bin/python -m pytest -m 'not slow'
+	$(FAST_PARALLEL)
 
 # The four printed benchmarks of `ncs bench NAME` (about 2 min: `replay` goes to 10^5 steps).
 bench: $(STAMP)
