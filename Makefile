@@ -36,13 +36,15 @@ main: $(STAMP)
 	$(NCS) reproduce ch2 --seeds 0-9
 
 # The fast tests (one process each, CPU-bound numpy) on two xdist workers with one BLAS thread
-# each: 95 s against 120-200 s in one process on 2 cores. The slow ones start Zenoh nodes and
-# measure wall-clock behaviour, so they run one at a time.
-FAST_PARALLEL := OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 $(VENV)/bin/python -m pytest -m 'not slow' -n 2
+# each: 95 s against 120-200 s in one process on 2 cores; the slow in-process ones
+# (-m inprocess) with them. The other slow ones start Zenoh nodes and check wall-clock
+# behaviour, so they run one at a time.
+PARALLEL := OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 $(VENV)/bin/python -m pytest -n 2
+FAST_PARALLEL := $(PARALLEL) -m 'not slow'
 
 test: $(STAMP)
-	$(FAST_PARALLEL)
-	$(VENV)/bin/python -m pytest -m slow
+	$(PARALLEL) -m 'not slow or inprocess'
+	$(VENV)/bin/python -m pytest -m 'slow and not inprocess'
 
 test-fast: $(STAMP)
 	$(FAST_PARALLEL)

@@ -23,11 +23,13 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from network.cli import main as ncs  # noqa: E402
 from network.keys import Keys  # noqa: E402
 from network.launcher import RunConfig, run  # noqa: E402
 from network.session import open_session, tcp  # noqa: E402
+from test_robustness import node_children  # noqa: E402  (the node processes this one started, from /proc)
 
 
 def _status_kb(pid: int, field: str) -> int | None:
@@ -38,30 +40,6 @@ def _status_kb(pid: int, field: str) -> int | None:
     except OSError:
         return None
     return None
-
-
-def _nodes() -> dict[str, int]:
-    """name -> pid of the node processes this process started."""
-    return {name: pid for name, (pid, _) in _node_ports().items()}
-
-
-def _node_ports() -> dict[str, tuple[int, int]]:
-    """name -> (pid, listening port) of the node processes this process started."""
-    out = {}
-    for f in Path(f"/proc/{os.getpid()}/task").glob("*/children"):
-        try:
-            pids = f.read_text().split()
-        except OSError:
-            continue
-        for pid in pids:
-            try:
-                argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-            except OSError:
-                continue
-            if b"network.nodes" in argv:
-                port = int(argv[argv.index(b"--listen") + 1].rsplit(b":", 1)[1])
-                out[argv[argv.index(b"network.nodes") + 1].decode()] = (int(pid), port)
-    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -92,16 +70,17 @@ def main(argv: list[str] | None = None) -> int:
     session = None
     while worker.is_alive():
         time.sleep(0.5)
-        nodes = _node_ports()
+        nodes = node_children()
         if len(nodes) < 4:
             continue  # starting or ending
         if session is None:
             # the step reached, from the plant's telemetry (a peer of the run, as the launcher is)
-            session = open_session([], [tcp(port) for _, port in nodes.values()])
+            ports = sorted({p for n in nodes.values() for p in n["ports"]})
+            session = open_session([], [tcp(port) for port in ports])
             session.declare_subscriber(Keys("soak").telemetry, lambda smp: progress.__setitem__(
                 "t1", max(progress["t1"], int(json.loads(smp.payload.to_bytes())["t1"]))))
         step = progress["t1"]
-        for name, pid in {**{n: v[0] for n, v in nodes.items()}, "launcher": os.getpid()}.items():
+        for name, pid in {**{n: v["pid"] for n, v in nodes.items()}, "launcher": os.getpid()}.items():
             rss, hwm = _status_kb(pid, "VmRSS"), _status_kb(pid, "VmHWM")
             if rss is not None:
                 samples.setdefault(name, []).append((step, rss / 1024))

@@ -49,6 +49,7 @@ def test_design_works_for_a_triple_integrator(tmp_path, capsys):
 
 
 @pytest.mark.slow
+@pytest.mark.inprocess
 def test_design_works_for_a_quadruple_integrator_with_the_bound(tmp_path, capsys):
     path = write_scenario(tmp_path / "q.toml", 4, 5, [0.5, -0.2, 0.1, 0.0], worst_case="bound")
     r = design_json(capsys, path)
@@ -117,6 +118,7 @@ def test_bound_gap_to_the_exact_worst_case_in_3d_is_reported(capsys):
 
 
 @pytest.mark.slow
+@pytest.mark.inprocess
 def test_a_decision_at_n4_n10_completes_with_the_bound(capsys):
     t0 = time.perf_counter()
     ctrl = _chain_ctrl(4, 10, "bound")

@@ -102,6 +102,7 @@ def test_self_triggered_closed_loop_satisfies_constraints_and_samples_less_in_th
 
 
 @pytest.mark.slow
+@pytest.mark.inprocess
 @pytest.mark.parametrize("seed", [2, 3])
 def test_self_triggered_closed_loop_over_seeds_and_initial_states(seed):
     rng = np.random.default_rng(seed)

@@ -59,6 +59,7 @@ def in_table(row: str, table: str) -> bool:
     return any(rows_agree(row, line.strip()) for line in table.splitlines())
 
 
+@pytest.mark.inprocess
 def test_readme_table_2_1_is_what_reproduce_ch2_computes():
     """Route: ``reproduce_ch2`` over seeds 0-9 (what ``ncs reproduce ch2 --seeds 0-9`` prints).
 
@@ -85,6 +86,7 @@ def test_readme_table_2_1_is_what_reproduce_ch2_computes():
     assert all(d > 0 for d in diffs)  # README: "above the periodic one on all 10 seeds"
 
 
+@pytest.mark.inprocess
 def test_chapter3_table_rows_at_beta_5_are_what_reproduce_ch3_computes():
     """Route: ``reproduce_ch3`` over seeds 0-4 at beta = 5 (one row block of docs/chapter3.md's
     table, made by ``ncs reproduce ch3 --seeds 0-4 --betas 1,2,5,20,100``). Rows as printed:

@@ -50,6 +50,7 @@ def test_user_system_designs_and_simulates_within_constraints(name):
 
 
 @pytest.mark.slow
+@pytest.mark.inprocess
 @pytest.mark.parametrize("name", SLOW)
 def test_large_user_system_designs_and_simulates_within_constraints(name):
     _closed_loop_ok(name, steps=60)
