@@ -59,6 +59,7 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
     x = plant.reset()
     pub_meas = publisher(session, keys.tx_uplink)
     pub_tel = publisher(session, keys.telemetry)
+    tel_matched: list[bool] = []  # set once the first telemetry waited for its subscriber
     pub_event = publisher(session, keys.event("plant"))
     inbox = Inbox(session, keys.root + "/rx/downlink/**", keys.root + "/rx/downlink/local", keys, "plant",
                   args.idle_timeout_s, side_keys=(keys.drop_uplink, keys.drop_downlink, keys.design))
@@ -142,6 +143,9 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
         msg = {"type": "telemetry", "t0": t0, "t1": t1, "x": rows["x"], "x_next": x_next.tolist(),
                "u": rows["u"], "w": rows["w"], "trigger": rows["trigger"], "source": rows["source"],
                "plan_t": rows["plan_t"], "meas_sent": counts["meas_sent"], "answers": counts["answers"]}
+        if not tel_matched:
+            await_subscriber(pub_tel)  # the recorder's subscriber, before the first telemetry
+            tel_matched.append(True)
         pub_tel.put(wire.encode(msg))
         t0 = t1
         rows = {k: [] for k in rows}

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import heapq
 import time
+from typing import Any
 
 import zenoh
 
@@ -41,12 +42,19 @@ def run_shim(args: argparse.Namespace, session: zenoh.Session) -> int:
     last_vt = 0.0
     stop_reason = None
 
+    def put(tag: object, pub_: Any, data: bytes) -> None:
+        """``pub_.put(data)``; the first put of each publisher waits (bounded) for its subscriber."""
+        if tag not in matched:
+            await_subscriber(pub_)
+            matched.add(tag)
+        pub_.put(data)
+
     def release_due() -> None:
         now = time.monotonic()
         while held and held[0][0] <= now:
             _, _, link, data, parts = heapq.heappop(held)
-            pub[link].put(data)
-            pub_hops.put(pack_hops(parts))
+            put(link, pub[link], data)
+            put("hops", pub_hops, pack_hops(parts))
 
     while True:
         if realtime:
@@ -77,19 +85,16 @@ def run_shim(args: argparse.Namespace, session: zenoh.Session) -> int:
         except MessageError as exc:
             links[link].counters.rejected += 1
             pub_event.put(wire.encode(wire.event("shim", last_vt, "rejected", link=link, key=key, error=str(exc))))
-            pub_hops.put(pack_hops([(key, payload, None)]))  # the recorder checks and records it itself
+            put("hops", pub_hops, pack_hops([(key, payload, None)]))  # the recorder checks and records it
             continue
         last_vt = vt = float(msg["vt"])
         verdict = links[link].judge(msg["seq"], msg["vt"], len(payload))
         if not verdict.delivered:
             drop = wire.encode({"type": "drop", "link": link, "seq": msg["seq"], "answers": answers,
                                 "vt": vt, "model": verdict.drop_model})
-            if ("drop", link) not in matched:
-                await_subscriber(pub_drop[link])
-                matched.add(("drop", link))
-            pub_drop[link].put(drop)
+            put(("drop", link), pub_drop[link], drop)
             progress[f"{link}_out"] += 1
-            pub_hops.put(pack_hops([(key, payload, vt), (drop_key[link], drop, vt)]))
+            put("hops", pub_hops, pack_hops([(key, payload, vt), (drop_key[link], drop, vt)]))
             continue
         data = wire.forwarded_bytes(payload, msg, verdict.delay_ms, verdict.vt_delivered, verdict.late)
         parts = [(key, payload, vt), (rx_key[link], data, float(verdict.vt_delivered))]
@@ -97,16 +102,13 @@ def run_shim(args: argparse.Namespace, session: zenoh.Session) -> int:
             heapq.heappush(held, (time.monotonic() + verdict.delay_ms / 1000.0, order, link, data, parts))
             order += 1
         else:
-            if link not in matched:
-                await_subscriber(pub[link])
-                matched.add(link)
-            pub[link].put(data)
-            pub_hops.put(pack_hops(parts))
+            put(link, pub[link], data)
+            put("hops", pub_hops, pack_hops(parts))
         progress[f"{link}_out"] += 1
         progress[f"{link}_delivered"] += 1
     for _, _, link, data, parts in sorted(held):
-        pub[link].put(data)
-        pub_hops.put(pack_hops(parts))
+        put(link, pub[link], data)
+        put("hops", pub_hops, pack_hops(parts))
     report = {"links": {k: v.counters.as_dict() for k, v in links.items()},
               "models": {k: {"delay": repr(v.delay), "loss": v.loss.kind} for k, v in links.items()}}
     publisher(session, keys.report("shim")).put(wire.encode(wire.report("shim", last_vt, report)))
