@@ -30,8 +30,9 @@ SLOW = ["cart-pole", "mass-chain"]
 
 def _closed_loop_ok(name: str, steps: int = 120) -> None:
     """The closed loop stays in X and U and regulates. The design comes through the design
-    cache (``network.design_cache``; the session's own, empty at its start), so the mass
-    chain's 13 s design is made once for this test and the co-simulation one."""
+    cache (``network.design_cache``; each pytest process has its own, empty at its start), so
+    in one process the mass chain's 13 s design is made once for this test and the
+    co-simulation's."""
     scn = load_scenario(str(SYSTEMS / f"{name}.toml")).replace(steps=steps)
     ctrl = InterpolationMPC.from_scenario(scn, design=cached_design(scn)[0])
     tr = simulate(scn, controller=ctrl)
