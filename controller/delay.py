@@ -25,8 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from controller.plan import Decision
-from controller.trigger_sets import TriggerTables
-from controller.protocols import Controller
+from controller.protocols import Controller, Wrapper
 from controller.scenario import Scenario, ScenarioError
 
 from controller.settings import COMPENSATE_KEY
@@ -53,7 +52,7 @@ def predict_state(A: np.ndarray, B: np.ndarray, x: np.ndarray, u_ahead: np.ndarr
     return xh
 
 
-class DelayCompensated:
+class DelayCompensated(Wrapper):
     """A controller that answers the measurement of step t with a plan starting at t + d.
 
     Pure (no I/O): the same object runs in the controller node, in
@@ -85,19 +84,6 @@ class DelayCompensated:
         self.A = np.asarray(A, dtype=float)
         self.B = np.asarray(B, dtype=float)
         self.d = d
-
-    @property
-    def terminal_reading(self) -> str | None:
-        """The inner controller's terminal reading (reported by the controller node)."""
-        return self.inner.terminal_reading
-
-    def trigger_tables(self) -> TriggerTables | None:
-        """The inner controller's trigger tables (the wrapper does not change the sets)."""
-        return self.inner.trigger_tables()
-
-    def reset(self) -> None:
-        """Reset the inner controller (the wrapper itself keeps no state between decisions)."""
-        self.inner.reset()
 
     def step(self, t: int, x: np.ndarray, u_ahead: np.ndarray | list | None = None) -> Decision:
         """The plan answering the measurement ``(t, x, u_ahead)``.

@@ -27,8 +27,8 @@ import numpy as np
 from controller.delay import compensated
 from controller.errors import InputError
 from controller.plan import TRIGGER_SCHEDULED, Decision, Plan
+from controller.protocols import Wrapper
 from controller.settings import DEFAULT_FALLBACK, FALLBACKS
-from controller.trigger_sets import TriggerTables
 
 # A state with an entry beyond this is answered with the fallback without solving: above about
 # 1e154 the quadratic forms x'Px of the online problems overflow to inf (and the solvers refuse
@@ -37,7 +37,7 @@ from controller.trigger_sets import TriggerTables
 HUGE_STATE = 1e150
 
 
-class GuardedController:
+class GuardedController(Wrapper):
     """``inner`` with a fallback plan wherever it cannot give a finite plan.
 
     Parameters
@@ -64,18 +64,9 @@ class GuardedController:
         self._last: Plan | None = None
         self._events: list[dict] = []
 
-    @property
-    def terminal_reading(self) -> str | None:
-        """The inner controller's reading of (2.13h)."""
-        return self.inner.terminal_reading
-
-    def trigger_tables(self) -> TriggerTables | None:
-        """The inner controller's trigger tables."""
-        return self.inner.trigger_tables()
-
     def reset(self) -> None:
         """Reset the inner controller and forget the last plan (the ``hold`` input) and the counts."""
-        self.inner.reset()
+        super().reset()
         self._last = None
         self.fallbacks = 0
         self._events = []

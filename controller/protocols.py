@@ -119,6 +119,30 @@ class Plant(Protocol):
         ...
 
 
+class Wrapper:
+    """A controller around another (``inner``): what it does not change is the inner one's.
+
+    The delay compensation and the guard both wrap a controller; the terminal reading, the
+    trigger tables and the reset pass through (a subclass that keeps state of its own extends
+    :meth:`reset`).
+    """
+
+    inner: Controller
+
+    @property
+    def terminal_reading(self) -> str | None:
+        """The inner controller's reading of (2.13h) (reported by the controller node)."""
+        return self.inner.terminal_reading
+
+    def trigger_tables(self) -> TriggerTables | None:
+        """The inner controller's trigger tables (a wrapper does not change the sets)."""
+        return self.inner.trigger_tables()
+
+    def reset(self) -> None:
+        """Reset the inner controller."""
+        self.inner.reset()
+
+
 class SelfTriggeredBase:
     """What the chapter-3 controllers share: no (2.13h) reading, no trigger sets, warm starts.
 
