@@ -68,7 +68,7 @@ from network.nodes.startup import startup_progress
 from network import security as sec
 from network.session import SessionError, free_port, node_security, open_session, tcp
 from recordings.analysis import recorded_summary
-from recordings.mcap_io import run_data_from_file
+from recordings.mcap_io import run_counts_from_file
 
 ORDER = ("recorder", "shim", "controller", "plant")
 
@@ -434,8 +434,8 @@ def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
         if creds is not None:
             shutil.rmtree(creds, ignore_errors=True)
     # the summary is what was recorded: recounted from the recording, as `ncs analyze` does, in
-    # one streaming pass that keeps the plans' scalars only (memory bounded: tests/test_streaming.py)
-    summary = recorded_summary(run_data_from_file(recording, plans="headers"))
+    # one streaming pass that keeps nothing per step (recordings/run_counts.py)
+    summary = recorded_summary(run_counts_from_file(recording))
     summary["recording"] = str(recording)
     summary["run_id"] = run_id
     summary["pids"] = {"launcher": os.getpid(), **{k: p.pid for k, p in procs.items()}}
@@ -443,8 +443,27 @@ def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
         summary["launcher_rejected"] = state.rejected
     summary["wall_s"] = {"total": time.monotonic() - t_wall, "run": wall_run,
                          "per_step_us": wall_run / max(summary["steps"], 1) * 1e6}
+    # peak resident sets in MB (the kernel's VmHWM): the launcher's after the summary, each node's
+    # as last read while it ran (issue 11, item 3: none may grow with the run)
+    summary["peak_rss_MB"] = {"launcher": peak_rss_mb(os.getpid()), **state.peak_mb}
     shutil.rmtree(logdir, ignore_errors=True)
     return summary
+
+
+def peak_rss_mb(pid: int) -> float | None:
+    """A process's peak resident set in MB (``VmHWM`` of ``/proc/PID/status``; None when gone).
+
+    Not ``ru_maxrss``: Linux carries the parent's high-water mark over fork and exec, so a node
+    started by the launcher would report at least the launcher's.
+    """
+    try:
+        with open(f"/proc/{pid}/status", "rb") as f:
+            for line in f:
+                if line.startswith(b"VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
 
 
 def _remove_unstarted(procs: dict, recording: Path) -> None:
@@ -471,6 +490,19 @@ class _Monitor:
         self._probe_t = time.monotonic()
         self.realtime = False  # set by the launcher: the stall probe runs in real time only
         self._outputs: dict[str, tuple] = {}
+        self.peak_mb: dict[str, float] = {}  # each node's peak resident set (VmHWM), as last read
+        self._mem_t = 0.0
+
+    def sample_memory(self, every_s: float = 0.5) -> None:
+        """Read each live node's peak resident set (at most every ``every_s`` seconds)."""
+        now = time.monotonic()
+        if now - self._mem_t < every_s:
+            return
+        self._mem_t = now
+        for name, p in self.procs.items():
+            mb = peak_rss_mb(p.pid)
+            if mb is not None:
+                self.peak_mb[name] = max(mb, self.peak_mb.get(name, 0.0))
 
     def _fail(self, node: str, what: str, session=None) -> None:
         if session is not None:
@@ -527,6 +559,7 @@ class _Monitor:
             self.where[str(data.get("who"))] = data.get("progress", {}) if isinstance(data.get("progress"), dict) else {}
         elif kind == "report":
             self.reports[msg["node"]] = msg["data"]
+            self.sample_memory(every_s=0.0)  # a node's report is its last message: its peak is reached
         elif kind == "telemetry":
             t1 = max(self.step, int(msg["t1"]))
             if bar is not None:
@@ -654,6 +687,7 @@ class _Monitor:
                     session.put(self.keys.control_stop, wire.encode(wire.control(node, verb="stop")))
                 last = time.monotonic()
             self._check_procs(session, allowed=set())
+            self.sample_memory()
             # real time only: in virtual time the plant waits, so a stall stops all progress
             stalled = None if stopping or not self.realtime else self.stalled(q, session, watchdog_s)
             if stalled is not None:

@@ -3,9 +3,11 @@
 :func:`recorded_summary` is what ``ncs run --json`` prints for a recorded run (the keys of
 :func:`recordings.metrics.run_summary`, which ``ncs simulate --json`` prints too, and the
 transmissions and network counts recounted from the messages). :func:`analyze` gives, for one
-:class:`~recordings.run_data.RunData`, that summary plus what only a recording shows: the
-inter-event time distribution, transmissions and bytes per link, observed delays, drops and
-recoveries, fallbacks, and whether the recording is intact.
+recording, that summary plus what only a recording shows: the inter-event time distribution,
+transmissions and bytes per link, observed delays, drops and recoveries, fallbacks, and whether
+the recording is intact. Both read a :class:`~recordings.run_counts.RunStats`, the recording
+reduced in one streaming pass to counts and the per-solve lists they print
+(:mod:`recordings.run_counts`), never its per-step columns.
 
 :func:`comparison_table` lays several analyses side by side; :func:`recordings.analysis_plots.write_plots` draws
 communication against performance and the inter-event histograms (matplotlib, Agg backend).
@@ -19,15 +21,16 @@ from typing import Sequence
 import numpy as np
 
 from controller.scenario import CH2_FAMILIES
-from recordings.metrics import run_summary
-from recordings.run_data import LINKS, STATUS_DELIVERED, STATUS_DROPPED, STATUS_UNKNOWN, LinkTable, RunData
+from recordings.metrics import summary_of
+from recordings.run_counts import RunStats
+from recordings.run_data import LINKS
 
 # The chapter-2 controllers' default reading of (2.13h) (controller/interpolation.py), used
 # when neither the recording's metadata nor the scenario's options name one.
 CH2_DEFAULT_TERMINAL_READING = "x-block"
 
 
-def terminal_reading(run: RunData) -> str | None:
+def terminal_reading(run: RunStats) -> str | None:
     """Which reading of (2.13h) the run used, as far as the recording says."""
     if run.metadata.get("terminal_reading") is not None:
         return run.metadata["terminal_reading"]
@@ -42,7 +45,7 @@ def terminal_reading(run: RunData) -> str | None:
     return None
 
 
-def recorded_summary(run: RunData) -> dict:
+def recorded_summary(run: RunStats) -> dict:
     """What ``ncs run --json`` prints, less its wall-clock keys, from the run's recording.
 
     The launcher prints this for the run it recorded, and :func:`analyze` starts from it, so
@@ -50,12 +53,14 @@ def recorded_summary(run: RunData) -> dict:
 
     Parameters
     ----------
-    run : RunData
+    run : RunStats
+        The recording's counts (:func:`recordings.run_counts.run_counts`,
+        :func:`recordings.mcap_io.run_counts_from_file`).
 
     Returns
     -------
     dict
-        :func:`recordings.metrics.run_summary` of the intact steps (only ``scenario``,
+        :func:`recordings.metrics.run_summary`'s keys for the intact steps (only ``scenario``,
         ``controller``, ``seed`` and ``steps`` = 0 when no step is intact), then
         ``transmissions`` (:func:`transmissions`), ``network`` (:func:`network_summary`) and
         ``recording_complete``.
@@ -66,11 +71,12 @@ def recorded_summary(run: RunData) -> dict:
     if run.steps == 0:
         out = {"scenario": scenario, "controller": controller, "seed": seed, "steps": 0}
     else:
-        out = run_summary(
-            scenario=scenario, controller=controller, seed=seed, x=run.x, u=run.u,
-            trigger_times=run.trigger_times, plans=run.plans, Q=run.matrix("Q"), R=run.matrix("R"),
-            X=run.polytope("X"), U=run.polytope("U"), terminal_reading=terminal_reading(run),
-            solve_times_s=[s for s in run.solve_times_s if np.isfinite(s)])
+        out = summary_of(
+            scenario=scenario, controller=controller, seed=seed, steps=run.steps, Jp=run.Jp,
+            trigger_times=run.trigger_times, lambda_first=run.lambda_first,
+            constraint_violations=run.constraint_violations, diverged=run.diverged,
+            infeasible_solves=run.infeasible_solves, terminal_reading=terminal_reading(run),
+            solve_times_s=run.solve_times_s, horizons=run.horizons)
     out["transmissions"] = transmissions(run)
     out["network"] = network_summary(run)
     if "deadline_misses" in run.reports.get("plant", {}):  # real time: answers after the actuation instant
@@ -79,97 +85,57 @@ def recorded_summary(run: RunData) -> dict:
     return out
 
 
-def _stats(values: Sequence[float]) -> dict:
-    v = np.asarray(values, float)
-    if v.size == 0:
-        return {"mean": None, "median": None, "p99": None, "max": None}
-    return {"mean": float(v.mean()), "median": float(np.median(v)), "p99": float(np.percentile(v, 99)),
-            "max": float(v.max())}
-
-
-def link_summary(run: RunData, link: str) -> dict:
+def link_summary(run: RunStats, link: str) -> dict:
     """Transmissions, bytes, delays and losses of one link.
 
     The counter names are those of the shim's own counters (``network.shim.LinkCounters``):
     ``sent``, ``delivered``, ``dropped``, ``late``, ``bytes``, ``bytes_delivered``,
     ``mean_delay_ms``; ``unknown`` counts messages whose fate the recording does not show,
     ``delayed`` those delivered with a positive delay, and ``delay_ms`` the observed
-    delay's distribution (delivered minus sent).
+    delay's distribution (the shim's delay of each delivered message).
     """
-    msgs = run.messages(link)
-    if isinstance(msgs, LinkTable):  # the columns of a recording read back: counted at once
-        delivered = msgs.status == 0
-        delays = msgs.measured_delay_ms()
-        return {
-            "sent": len(msgs),
-            "delivered": int(np.count_nonzero(delivered)),
-            "dropped": int(np.count_nonzero(msgs.status == 1)),
-            "unknown": int(np.count_nonzero(msgs.status == 2)),
-            "late": int(np.count_nonzero(msgs.late & delivered)),
-            "delayed": int(np.count_nonzero(delays > 0)),
-            "bytes": int(msgs.nbytes.sum()),
-            "bytes_delivered": int(msgs.nbytes[delivered].sum()),
-            "mean_delay_ms": float(np.mean(delays)) if delays.size else 0.0,
-            "delay_ms": _stats(delays),
-        }
-    delivered = [m for m in msgs if m.status == STATUS_DELIVERED]
-    delays = [m.measured_delay_ms for m in delivered]
-    return {
-        "sent": len(msgs),
-        "delivered": len(delivered),
-        "dropped": sum(1 for m in msgs if m.status == STATUS_DROPPED),
-        "unknown": sum(1 for m in msgs if m.status == STATUS_UNKNOWN),
-        "late": sum(1 for m in delivered if m.late),
-        "delayed": sum(1 for d in delays if d > 0),
-        "bytes": int(sum(m.nbytes for m in msgs)),
-        "bytes_delivered": int(sum(m.nbytes for m in delivered)),
-        "mean_delay_ms": float(np.mean(delays)) if delays else 0.0,
-        "delay_ms": _stats(delays),
-    }
+    if link not in LINKS:
+        raise ValueError(f"unknown link {link!r} (one of {', '.join(LINKS)})")
+    return dict(run.links[link])
 
 
-def transmissions(run: RunData) -> dict:
+def transmissions(run: RunStats) -> dict:
     """Per link ``sent``, ``delivered``, ``dropped``, ``late``, ``rejected``, ``bytes``: the
     ``transmissions`` of ``ncs run --json``, counted from the recorded messages (``rejected``:
     the shim's rejection events, which have no message of their own on the link)."""
     out = {}
     for link in LINKS:
-        s = link_summary(run, link)
-        rejected = sum(1 for e in run.events if e.get("node") == "shim" and e.get("kind") == "rejected"
-                       and e.get("detail", {}).get("link") == link)
+        s = run.links[link]
         out[link] = {"sent": s["sent"], "delivered": s["delivered"], "dropped": s["dropped"], "late": s["late"],
-                     "rejected": rejected, "bytes": s["bytes"]}
+                     "rejected": run.rejected_by_link[link], "bytes": s["bytes"]}
     return out
 
 
-def network_summary(run: RunData) -> dict:
+def network_summary(run: RunStats) -> dict:
     """The ``network`` block of ``ncs run --json``, from the telemetry and the nodes' events.
 
     ``fallback`` (the rule) comes from the plant's report or the scenario; every count is
     recounted from the recording (fallback steps from the telemetry, the rest from the
     ``<node>/event`` messages).
     """
-    def count(node: str, kind: str, **detail) -> int:
-        return sum(1 for e in run.events if e.get("node") == node and e.get("kind") == kind
-                   and all(e.get("detail", {}).get(k) == v for k, v in detail.items()))
-
+    count = run.event_counts
     fallback = run.reports.get("plant", {}).get("fallback", (run.scenario.get("network") or {}).get("fallback"))
     return {
         "fallback": fallback,
-        "late_plans": count("plant", "late_plan"),
-        "expired_plans": count("plant", "late_plan", expired=True),
-        "fallback_steps": len(run.fallback_steps),
-        "fallback_events": count("plant", "fallback"),
-        "resends": count("plant", "recovery"),
-        "losses_seen": count("plant", "loss"),
-        "unexpected": count("plant", "unexpected"),
-        "rejected": {node: count(node, "rejected") for node in ("plant", "controller", "shim", "recorder")},
+        "late_plans": count["plant", "late_plan"],
+        "expired_plans": run.expired_plans,
+        "fallback_steps": run.fallback_steps,
+        "fallback_events": count["plant", "fallback"],
+        "resends": count["plant", "recovery"],
+        "losses_seen": count["plant", "loss"],
+        "unexpected": count["plant", "unexpected"],
+        "rejected": {node: count[node, "rejected"] for node in ("plant", "controller", "shim", "recorder")},
         "mode": run.metadata.get("mode"),
         "compensate_steps": int((run.scenario.get("network") or {}).get("compensate_steps", 0)),
     }
 
 
-def _check_against_reports(run: RunData, trans: dict, net: dict) -> list[str]:
+def _check_against_reports(run: RunStats, trans: dict, net: dict) -> list[str]:
     """Where the nodes' own final counters (recorded reports) disagree with the recount."""
     out = []
     shim = run.reports.get("shim", {}).get("links", {})
@@ -184,7 +150,7 @@ def _check_against_reports(run: RunData, trans: dict, net: dict) -> list[str]:
     return out
 
 
-def analyze(run: RunData) -> dict:
+def analyze(run: RunStats) -> dict:
     """Everything ``ncs analyze --json`` prints for one recording.
 
     The keys of :func:`recordings.metrics.run_summary` come first and equal the run's own
@@ -194,7 +160,7 @@ def analyze(run: RunData) -> dict:
     ``trigger_reasons`` (counts), ``links`` (per link, :func:`link_summary`), ``recoveries``,
     ``fallback_steps``, ``events`` (counts by kind), ``label``, ``intact`` and ``problems``
     (what is damaged or missing). Only the wall-clock keys of ``ncs run`` (``pids``,
-    ``wall_s``) are not in a recording.
+    ``wall_s``, ``peak_rss_MB``) are not in a recording.
     """
     out = recorded_summary(run)
     counted = {k: out.pop(k) for k in ("transmissions", "network", "recording_complete")}
@@ -207,11 +173,11 @@ def analyze(run: RunData) -> dict:
         "min": int(min(gaps)) if gaps else None,
         "max": int(max(gaps)) if gaps else None,
     }
-    out["trigger_reasons"] = dict(Counter(run.trigger_reasons))
+    out["trigger_reasons"] = dict(run.trigger_reasons)
     out["links"] = {link: link_summary(run, link) for link in LINKS}
-    out["recoveries"] = sum(1 for r in run.trigger_reasons if r == "recovery")
-    out["fallback_steps"] = len(run.fallback_steps)
-    out["events"] = dict(Counter(str(e.get("kind", "?")) for e in run.events))
+    out["recoveries"] = run.trigger_reasons.get("recovery", 0)
+    out["fallback_steps"] = run.fallback_steps
+    out["events"] = dict(run.event_kinds)
     out.update(counted)
     if "recording" in run.metadata:
         out["recording"] = run.metadata["recording"]

@@ -24,7 +24,7 @@ import zlib
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Optional
+from typing import TYPE_CHECKING, Any, Callable, Iterator, Optional
 
 import orjson
 import zstandard
@@ -38,6 +38,9 @@ from mcap.writer import CompressionType, Writer
 from network.keys import is_diag
 from network.messages import SCHEMAS
 from recordings.run_data import RunData, RunMessages, run_data_from_messages, telemetry_from_batches
+
+if TYPE_CHECKING:  # recordings.run_counts (and the metrics it sums with) is imported by the reader that needs it
+    from recordings.run_counts import RunStats
 
 PROFILE = "ncs-cosim"
 
@@ -519,6 +522,42 @@ def run_data_from_file(path: str | Path, *, label: str | None = None, plans: str
         raise ValueError(f"not a readable MCAP recording ({stream.error})")
     run = run_data_from_messages(rm, label=label)
     return _mark_damage(run, stream.path, stream.complete, stream.error, stream.count)
+
+
+def run_counts_from_file(path: str | Path, *, label: str | None = None) -> RunStats:
+    """A recording file reduced to its summary's counts in one streaming pass.
+
+    What :func:`recordings.analysis.recorded_summary` and :func:`recordings.analysis.analyze`
+    read (:class:`recordings.run_counts.RunCounts`): nothing per step is kept, and per
+    transmission only the few numbers the summary prints or takes order statistics of.
+
+    Parameters
+    ----------
+    path : str or Path
+    label : str, optional
+        Defaults to the run id in the topics.
+
+    Returns
+    -------
+    RunStats
+        With ``complete`` as the file reader found it, ``metadata["recording"]`` the file's
+        path, and a truncated file's damage as its first problem.
+
+    Raises
+    ------
+    OSError
+        The file cannot be opened.
+    ValueError, KeyError, TypeError
+        When the messages hold no run metadata, mix runs, or are malformed.
+    """
+    from recordings.run_counts import RunCounts
+
+    stream = RecordingStream(Path(path))
+    counts = RunCounts(label=label)
+    counts.feed(stream)
+    if stream.count == 0 and stream.error:
+        raise ValueError(f"not a readable MCAP recording ({stream.error})")
+    return _mark_damage(counts.finish(), stream.path, stream.complete, stream.error, stream.count)
 
 
 def _mark_damage(run: RunData, path: Path, complete: bool, error: str | None, count: int) -> RunData:

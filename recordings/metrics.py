@@ -17,11 +17,67 @@ from controller.scenario import CH2_FAMILIES, Scenario
 from plant.simulation import Trajectory
 
 
+# Jp's sum is taken in blocks of this many steps, the same blocks whether the steps come as
+# one array (a simulation) or batch by batch (a recording read as it streams): both routes
+# add the same floats in the same order, so they agree to the last bit.
+COST_BLOCK = 4096
+
+
+class CostSum:
+    """sum_t x(t)'Q x(t) + u(t)'R u(t) over steps fed in order, in blocks of :data:`COST_BLOCK`.
+
+    Memory is one block of states and inputs, whatever the number of steps.
+
+    Parameters
+    ----------
+    Q : ndarray, shape (n, n)
+    R : ndarray, shape (m, m)
+    """
+
+    def __init__(self, Q: np.ndarray, R: np.ndarray) -> None:
+        self.Q, self.R = np.asarray(Q, float), np.asarray(R, float)
+        n, m = self.Q.shape[0], self.R.shape[0]
+        self._x, self._u = np.empty((COST_BLOCK, n)), np.empty((COST_BLOCK, m))
+        self._fill = 0
+        self.steps = 0
+        self._total = 0.0
+
+    def _fold(self) -> None:
+        k = self._fill
+        if k:
+            xs, us = self._x[:k], self._u[:k]
+            self._total += float(np.einsum("ti,ij,tj->", xs, self.Q, xs) + np.einsum("ti,ij,tj->", us, self.R, us))
+            self._fill = 0
+
+    def add(self, x: np.ndarray, u: np.ndarray) -> None:
+        """Add steps: ``x`` shape (k, n), ``u`` shape (k, m), the next k steps in order."""
+        k, i = int(u.shape[0]), 0
+        while i < k:
+            take = min(k - i, COST_BLOCK - self._fill)
+            self._x[self._fill:self._fill + take] = x[i:i + take]
+            self._u[self._fill:self._fill + take] = u[i:i + take]
+            self._fill += take
+            i += take
+            if self._fill == COST_BLOCK:
+                self._fold()
+        self.steps += k
+
+    def total(self) -> float:
+        """The sum over every step added so far."""
+        self._fold()
+        return self._total
+
+
 def performance_index(x: np.ndarray, u: np.ndarray, Q: np.ndarray, R: np.ndarray) -> float:
-    """Jp = (1/T) sum_{t<T} x(t)'Q x(t) + u(t)'R u(t); x has shape (>=T, n), u shape (T, m)."""
+    """Jp = (1/T) sum_{t<T} x(t)'Q x(t) + u(t)'R u(t); x has shape (>=T, n), u shape (T, m).
+
+    The sum is :class:`CostSum`'s (blocks of :data:`COST_BLOCK` steps), so a recording's
+    streamed summary gives the same float.
+    """
     T = u.shape[0]
-    xs = x[:T]
-    return float((np.einsum("ti,ij,tj->", xs, Q, xs) + np.einsum("ti,ij,tj->", u, R, u)) / T)
+    acc = CostSum(Q, R)
+    acc.add(np.asarray(x, float)[:T], np.asarray(u, float))
+    return float(np.float64(acc.total()) / T)
 
 
 def constraint_violations(x: np.ndarray, u: np.ndarray, X: Polytope, U: Polytope, tol: float = 1e-7) -> int:
@@ -131,29 +187,65 @@ def run_summary(
         (:func:`diverged`), ``infeasible_solves``, ``terminal_reading``, ``solve_time_us`` and, for the
         chapter-3 controllers, ``H``.
     """
-    T = int(u.shape[0])
-    times = [int(t) for t in trigger_times]
     first = plans[0] if plans else None
+    return summary_of(
+        scenario=scenario, controller=controller, seed=seed, steps=int(u.shape[0]),
+        Jp=performance_index(x, u, Q, R), trigger_times=trigger_times,
+        lambda_first=[float(v) for v in first.lam] if first is not None and first.lam.size else None,
+        constraint_violations=constraint_violations(x, u, X, U), diverged=diverged(x, X),
+        infeasible_solves=sum(1 for p in plans if p.status != "optimal"), terminal_reading=terminal_reading,
+        solve_times_s=solve_times_s, horizons=[p.horizon for p in plans])
+
+
+def summary_of(*, scenario: str, controller: str, seed: int, steps: int, Jp: float, trigger_times: Sequence[int],
+               lambda_first: list | None, constraint_violations: int, diverged: bool, infeasible_solves: int,
+               terminal_reading: str | None, solve_times_s: Sequence[float], horizons: Sequence[int]) -> dict:
+    """:func:`run_summary`'s dict from the quantities it is made of (a recording's streamed
+    counts give them without the per-step arrays: :mod:`recordings.run_counts`).
+
+    Parameters
+    ----------
+    scenario, controller : str
+    seed, steps : int
+    Jp : float
+    trigger_times : sequence of int
+    lambda_first : list of float or None
+    constraint_violations : int
+    diverged : bool
+    infeasible_solves : int
+    terminal_reading : str or None
+    solve_times_s : sequence of float
+        Or an array.
+    horizons : sequence of int
+        Every plan's horizon (listed as ``H`` except for the chapter-2 controllers); an array too.
+
+    Returns
+    -------
+    dict
+        The keys :func:`run_summary` lists.
+    """
+    T = int(steps)
+    times = trigger_times.tolist() if isinstance(trigger_times, np.ndarray) else [int(t) for t in trigger_times]
     out = {
         "scenario": scenario,
         "controller": controller,
         "seed": int(seed),
         "steps": T,
-        "Jp": performance_index(x, u, Q, R),
+        "Jp": Jp,
         "solves": len(times),
         "avg_sampling_period": T / len(times) if times else None,
         "triggers_first_30": sum(1 for t in times if t < 30),
         "trigger_times": times,
         "inter_event_times": [b - a for a, b in zip(times, times[1:])],
-        "lambda_first": [float(v) for v in first.lam] if first is not None and first.lam.size else None,
-        "constraint_violations": constraint_violations(x, u, X, U),
-        "diverged": diverged(x, X),
-        "infeasible_solves": sum(1 for p in plans if p.status != "optimal"),
+        "lambda_first": lambda_first,
+        "constraint_violations": int(constraint_violations),
+        "diverged": bool(diverged),
+        "infeasible_solves": int(infeasible_solves),
         "terminal_reading": terminal_reading,
         "solve_time_us": percentile_us(solve_times_s),
     }
     if controller not in CH2_FAMILIES:
-        out["H"] = [p.horizon for p in plans]
+        out["H"] = np.asarray(horizons, np.int64).tolist()
     return out
 
 

@@ -678,7 +678,7 @@ class RunMessages:
         elif kind == "diag":
             self.on_diag(msg)
         elif kind == "event":
-            self.events.append(msg)
+            self.on_event(msg)
         elif kind == "report":
             self.reports[str(msg.get("node", head))] = (topic, msg.get("data", {}))
 
@@ -727,6 +727,10 @@ class RunMessages:
     def on_drop(self, link: str, seq: int, topic: str, log_ns: int, msg: dict) -> None:
         """The shim's notice that it dropped a message."""
         self.hops[link].drop_seq.append(seq)
+
+    def on_event(self, msg: dict) -> None:
+        """A node's event (``<node>/event``)."""
+        self.events.append(msg)
 
     def on_diag(self, msg: dict) -> None:
         """A node's diagnostics: the controller's solve time of each plan is kept."""
@@ -888,6 +892,8 @@ def _last_rows(seq: np.ndarray) -> np.ndarray:
     """Row indices of the last occurrence of each distinct ``seq``, in ascending seq order."""
     if seq.size == 0:
         return np.zeros(0, np.int64)
+    if seq.size == 1 or bool(np.all(seq[1:] > seq[:-1])):  # a sound recording: each seq once, in order
+        return np.arange(seq.size, dtype=np.int64)
     rev = seq[::-1]
     _u, first_in_rev = np.unique(rev, return_index=True)
     return (seq.size - 1 - first_in_rev).astype(np.int64)

@@ -2,7 +2,7 @@
 
 :func:`in_process_summary` runs one configuration with :func:`network.virtual.run_in_process`
 and summarises its messages exactly as ``ncs run --json`` summarises its recording
-(:func:`recordings.analysis.recorded_summary` of :func:`recordings.run_data.run_data_from_messages`),
+(:func:`recordings.analysis.recorded_summary` of :func:`recordings.run_counts.run_counts`),
 less the wall-clock keys (``wall_s``, ``pids``). With ``record`` it writes the messages to an
 MCAP file in the recorder's format (:class:`recordings.mcap_io.RecordingWriter`: the same
 schemas, channels, metadata record and message order), which ``ncs verify`` accepts.
@@ -18,7 +18,7 @@ from network import messages as wire
 from network.virtual import VirtualRun, run_in_process
 from recordings.analysis import recorded_summary
 from recordings.mcap_io import RecordingWriter
-from recordings.run_data import run_data_from_messages
+from recordings.run_counts import run_counts
 
 def write_recording(run: VirtualRun, path: str | Path) -> Path:
     """Write an in-process run's messages as the recorder writes a run: one MCAP file.
@@ -79,7 +79,7 @@ def in_process_summary(scn: Scenario, seed: int, steps: int, *, run_id: str | No
 
         controller_factory = cached_controller
     run = run_in_process(scn, seed, steps, run_id=run_id, controller_factory=controller_factory)
-    summary = recorded_summary(run_data_from_messages(run.messages))
+    summary = recorded_summary(run_counts(run.messages))
     if record is not None:
         summary["recording"] = str(write_recording(run, record))
     summary["run_id"] = run.metadata["run_id"]

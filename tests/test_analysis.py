@@ -17,6 +17,7 @@ from plant.simulation import simulate
 from recordings.analysis import analyze, comparison_table
 from recordings.analysis_plots import write_plots
 from recordings.metrics import summarize
+from recordings.run_counts import run_counts
 from recordings.run_data import messages_from_trajectory, run_data_from_messages
 
 STEPS = 60
@@ -50,21 +51,21 @@ def test_plumbing_analysis_of_a_recording_equals_the_runs_own_summary(event_case
     """Plumbing: both sides end in recordings.metrics.run_summary; what it checks is that the
     recording carries everything the summary needs (Jp's oracle: tests/test_oracles_ch2.py)."""
     _, _, own, msgs = event_case
-    a = analyze(run_data_from_messages(_json_roundtrip(msgs)))
+    a = analyze(run_counts(_json_roundtrip(msgs)))
     assert {k: a[k] for k in own} == own
 
 
 def test_plumbing_analysis_of_a_self_triggered_recording_reports_its_horizons(self_case):
     """Plumbing, as above: the horizons travel with the recorded plans."""
     _, _, own, msgs = self_case
-    a = analyze(run_data_from_messages(_json_roundtrip(msgs)))
+    a = analyze(run_counts(_json_roundtrip(msgs)))
     assert "H" in own
     assert {k: a[k] for k in own} == own
 
 
 def test_every_trigger_is_one_uplink_measurement_and_one_downlink_plan(event_case):
     _, traj, own, msgs = event_case
-    a = analyze(run_data_from_messages(msgs))
+    a = analyze(run_counts(msgs))
     for link, kind in (("uplink", "measurement"), ("downlink", "plan")):
         sizes = [len(wire.encode(m)) for t, _, m in msgs if t.endswith(f"/tx/{link}/{kind}")]
         s = a["links"][link]
@@ -91,7 +92,7 @@ def test_observed_delays_and_drops_are_read_off_the_two_hops(event_case):
             m = wire.forwarded({k: v for k, v in m.items() if k != "hop"} | {"type": "plan"}, 4.0,
                                m["vt"] + 4.0 * dt_steps_per_ms, True)
         out.append((topic, ts, m))
-    a = analyze(run_data_from_messages(out))
+    a = analyze(run_counts(out))
     up, down = a["links"]["uplink"], a["links"]["downlink"]
     assert (up["dropped"], up["delivered"]) == (1, up["sent"] - 1)
     assert (down["delayed"], down["late"]) == (1, 1)
@@ -105,7 +106,7 @@ def test_a_truncated_recording_is_analysed_up_to_the_damage_and_says_so(event_ca
     kept = [(t, ts, m) for t, ts, m in msgs
             if not (m["type"] == "telemetry" and m["t0"] >= cut)
             and not (m["type"] == "measurement_rx" and m["t"] >= cut - 5)]
-    run = run_data_from_messages(kept)
+    run = run_counts(kept)
     a = analyze(run)
     assert a["steps"] == cut and not a["intact"]
     assert any("intact for steps 0..29 of 60" in p for p in a["problems"])
@@ -121,21 +122,23 @@ def test_a_truncated_recording_is_analysed_up_to_the_damage_and_says_so(event_ca
 
 def test_a_recording_without_metadata_is_refused_with_what_to_check(event_case):
     *_, msgs = event_case
-    with pytest.raises(ValueError, match="no run metadata"):
-        run_data_from_messages([m for m in msgs if m[2]["type"] != "meta"])
+    for read in (run_data_from_messages, run_counts):
+        with pytest.raises(ValueError, match="no run metadata"):
+            read([m for m in msgs if m[2]["type"] != "meta"])
 
 
 def test_a_recording_mixing_runs_is_refused(event_case):
     *_, msgs = event_case
     other = [(t.replace("ncs/ev/", "ncs/other/"), ts, m) for t, ts, m in msgs[:5]]
-    with pytest.raises(ValueError, match="mixes runs"):
-        run_data_from_messages(msgs + other)
+    for read in (run_data_from_messages, run_counts):
+        with pytest.raises(ValueError, match="mixes runs"):
+            read(msgs + other)
 
 
 def test_comparison_table_has_one_row_per_recording_and_lists_damage(event_case, tmp_path):
     _, _, _, msgs = event_case
-    good = analyze(run_data_from_messages(msgs, label="event"))
-    bad = analyze(run_data_from_messages([m for m in msgs if not (m[2]["type"] == "telemetry" and m[2]["t0"] >= 30)],
+    good = analyze(run_counts(msgs, label="event"))
+    bad = analyze(run_counts([m for m in msgs if not (m[2]["type"] == "telemetry" and m[2]["t0"] >= 30)],
                                          label="event-cut"))
     table = comparison_table([good, bad]).splitlines()
     assert table[0].split()[:3] == ["recording", "controller", "steps"]
@@ -206,7 +209,7 @@ def test_ncs_analyze_of_a_missing_file_is_a_usage_error(tmp_path, capsys):
 
 
 # -- against a real `ncs run` ------------------------------------------------------------------------
-WALL_CLOCK_KEYS = {"pids", "wall_s"}  # the only keys of `ncs run --json` a recording cannot hold
+WALL_CLOCK_KEYS = {"pids", "wall_s", "peak_rss_MB"}  # the only keys of `ncs run --json` a recording cannot hold
 
 
 @pytest.mark.slow
@@ -241,11 +244,11 @@ GOLDEN = sorted((Path(__file__).resolve().parent.parent / "recordings" / "golden
 def test_golden_recordings_recount_to_the_nodes_own_counters(path):
     """Transmissions, drops, fallbacks and resends recounted from the messages agree with the
     final reports the shim and the plant recorded (a disagreement would be listed)."""
-    from network.cli.replay import load_run
+    from network.cli.replay import load_counts
 
-    a = analyze(load_run(path))
+    a = analyze(load_counts(path))
     assert a["intact"], a["problems"]
-    shim = load_run(path).reports["shim"]["links"]
+    shim = load_counts(path).reports["shim"]["links"]
     for link in ("uplink", "downlink"):
         assert a["transmissions"][link]["sent"] == shim[link]["sent"]
         assert a["transmissions"][link]["bytes"] == shim[link]["bytes"]
@@ -288,16 +291,17 @@ def test_a_recording_with_no_intact_step_gives_the_minimal_summary(event_case, t
 def test_a_recording_of_event_plans_without_its_design_message_is_refused_with_what_to_do():
     scn = builtin("ch2-event").replace(steps=30)
     msgs = [item for item in messages_from_trajectory(scn, simulate(scn), scn.seed) if item[2]["type"] != "design"]
-    with pytest.raises(ValueError, match="no design message.*re-record"):
-        run_data_from_messages(msgs)
+    for read in (run_data_from_messages, run_counts):
+        with pytest.raises(ValueError, match="no design message.*re-record"):
+            read(msgs)
 
 
 def test_the_golden_event_recording_analyses_with_its_plans_rebuilt():
     from recordings.make_golden import GOLDEN_DIR
-    from recordings.mcap_io import read_recording, run_data_from_recording
+    from recordings.mcap_io import read_recording, run_counts_from_file, run_data_from_recording
 
     run = run_data_from_recording(read_recording(GOLDEN_DIR / "ch2-event.mcap"))
     assert run.plans and all(p.trigger is not None for p in run.plans if p.kind == "event")
-    out = analyze(run)
+    out = analyze(run_counts_from_file(GOLDEN_DIR / "ch2-event.mcap"))
     assert out["intact"], out["problems"]
     assert out["transmissions"]["downlink"]["sent"] == len(run.plans)

@@ -29,6 +29,7 @@ MODULES = [
     "network.keys",
     "recordings.metrics",
     "recordings.analysis",
+    "recordings.run_counts",
     "recordings.run_data",
     "recordings.mcap_io",
     "recordings.verify",

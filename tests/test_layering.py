@@ -40,7 +40,7 @@ ALLOWED = {
 CORE_PACKAGES = ("controller", "plant")
 CORE_MODULES = (
     "network.messages", "network.keys", "network.shim", "network.virtual",
-    "recordings.metrics", "recordings.analysis", "recordings.run_data", "recordings.verify",
+    "recordings.metrics", "recordings.analysis", "recordings.run_counts", "recordings.run_data", "recordings.verify",
 )
 FORBIDDEN_IN_CORE = ("matplotlib", "zenoh", "mcap", "rerun", "tqdm")
 

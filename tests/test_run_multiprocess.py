@@ -83,6 +83,10 @@ def test_run_over_zenoh_equals_single_process_simulation_for_the_thesis_controll
         assert got[key] == ref[key], key
     assert set(ref) <= set(got)
     assert set(got["pids"]) == {"launcher", "plant", "controller", "shim", "recorder"}
+    # every process's peak resident set, read from the kernel (VmHWM): each imports numpy and
+    # zenoh, so none is below 30 MB; none of these short runs needs 1 GB
+    assert set(got["peak_rss_MB"]) == set(got["pids"])
+    assert all(30 < mb < 1024 for mb in got["peak_rss_MB"].values()), got["peak_rss_MB"]
 
 
 def test_run_reproduces_the_reference_trajectory_exactly(tmp_path):

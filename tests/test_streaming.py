@@ -1,7 +1,8 @@
 """Reading a recording keeps memory bounded: one streaming pass, no code path holds every message.
 
-Issue 11, items 3 and 4: the launcher's summary (``run_data_from_file(..., plans="headers")``),
-``ncs analyze``/``ncs replay`` (:func:`recordings.mcap_io.run_data_from_file`) and ``ncs verify``
+Issue 11, items 3 and 4: the launcher's summary and ``ncs analyze``
+(:func:`recordings.mcap_io.run_counts_from_file`: counts, nothing per step), ``ncs replay``
+(:func:`recordings.mcap_io.run_data_from_file`: compact columns) and ``ncs verify``
 (:func:`recordings.verify.verify_messages`) read a recording once, reducing each message as it
 arrives. Shown by construction, not by timing:
 
@@ -12,7 +13,8 @@ arrives. Shown by construction, not by timing:
 * tracemalloc: the peak of reading a real MCAP file of 2000 steps against one of 200 grows by
   less per message than one decoded message weighs (what holding the file would cost), which
   the whole-file reader (:func:`recordings.mcap_io.read_recording`, kept for ``ncs play``) is
-  shown to exceed, so the bound can fail.
+  shown to exceed, so the bound can fail; the summary's counts grow by a few packed numbers
+  per message and by nothing per step, bounds the column reader is shown to exceed.
 """
 
 from __future__ import annotations
@@ -27,7 +29,8 @@ from controller.registry import build_controller
 from controller.scenario import builtin
 from network.messages import FORMAT_VERSION, encode
 from plant.simulation import simulate
-from recordings.mcap_io import RecordingWriter, read_recording, run_data_from_file
+from recordings.mcap_io import RecordingWriter, read_recording, run_counts_from_file, run_data_from_file
+from recordings.run_counts import run_counts
 from recordings.run_data import messages_from_trajectory, run_data_from_messages
 from recordings.verify import verify_messages
 
@@ -109,8 +112,11 @@ def test_no_code_path_holds_the_messages_of_a_long_run(runs, reader):
             res = verify_messages(stream, format_version=FORMAT_VERSION)
             assert res.ok, res.first.line()
             kept = res
+        elif reader == "summary":
+            kept = run_counts(stream)
+            assert kept.steps == steps
         else:
-            kept = run_data_from_messages(stream, plans="headers" if reader == "summary" else "full")
+            kept = run_data_from_messages(stream, plans="full")
             assert kept.steps == steps
         gc.collect()
         peaks[steps] = (peak[0], len(alive))
@@ -153,19 +159,41 @@ def test_reading_a_long_recording_grows_memory_by_less_than_one_message_per_mess
         return (_peak(lambda: fn(files[LONG])) - _peak(lambda: fn(files[SHORT]))) / extra
 
     whole = per_message(lambda p: read_recording(p))
-    summary = per_message(lambda p: run_data_from_file(p, plans="headers"))
+    columns = per_message(lambda p: run_data_from_file(p, plans="headers"))
     bound = 250.0  # bytes per message: a few columns' worth; a decoded plan alone is kilobytes
     assert whole > 4 * bound, f"the whole-file reader grows by only {whole:.0f} B per message"
-    assert summary < bound, f"the summary's pass grows by {summary:.0f} B per message"
+    assert columns < bound, f"the column reader's pass grows by {columns:.0f} B per message"
+    # the summary's counts: per transmission (five messages: two hops of two sides, one
+    # diagnostic) about 100 bytes of packed numbers, so about 20 per message; the column
+    # reader keeps about 75 and copies them once more into its tables
+    counts = per_message(lambda p: run_counts_from_file(p))
+    assert counts < 40.0 < columns, f"the counts grow by {counts:.0f} B per message (columns: {columns:.0f})"
 
 
-def test_verify_of_a_long_recording_grows_memory_by_less_than_one_message_per_message(runs, tmp_path):
-    """As above for verify's pass (the controller and the plant re-driven, not the file kept)."""
-    from network.cli.verify import verify_file
+def test_the_summary_keeps_nothing_per_step(runs, tmp_path):
+    """tracemalloc, on real MCAP files of the plant's telemetry alone: the long run's batches
+    repeated 2 and 10 times (4000 and 20000 steps, every chunk of both files full). The
+    summary's pass grows by less than a byte a step (Jp is summed in a block of fixed size,
+    violations and fallbacks counted, the last few states kept), while the column reader,
+    measured the same way, keeps tens of bytes a step."""
+    head = [m for m in runs[LONG] if m[2]["type"] in ("meta", "design")]
+    batches = [m for m in runs[LONG] if m[2]["type"] == "telemetry"]
 
-    files = {steps: _write(msgs, tmp_path / f"v{steps}.mcap") for steps, msgs in runs.items()}
-    extra = len(runs[LONG]) - len(runs[SHORT])
-    for steps in files:  # the design cache and the solver warm up outside the measurement
-        assert verify_file(files[steps]).ok
-    grow = (_peak(lambda: verify_file(files[LONG])) - _peak(lambda: verify_file(files[SHORT]))) / extra
-    assert grow < 250.0, f"verify's pass grows by {grow:.0f} B per message"
+    def telemetry(times: int):
+        meta = head[0]
+        out = [(meta[0], meta[1], {**meta[2], "steps": LONG * times}), *head[1:]]
+        span = batches[-1][1] + 1  # log times shifted too: the file stays in step order
+        for k in range(times):
+            out += [(t, ts + k * span, {**b, "t0": b["t0"] + k * LONG, "t1": b["t1"] + k * LONG})
+                    for t, ts, b in batches]
+        return out
+
+    files = {times: _write(telemetry(times), tmp_path / f"t{times}.mcap") for times in (2, 10)}
+    extra = 8 * LONG
+
+    def per_step(fn) -> float:
+        return (_peak(lambda: fn(files[10])) - _peak(lambda: fn(files[2]))) / extra
+
+    counts = per_step(lambda p: run_counts_from_file(p))
+    columns = per_step(lambda p: run_data_from_file(p, plans="headers"))
+    assert counts < 1.0 < 20.0 < columns, f"per step: counts {counts:.1f} B, columns {columns:.1f} B"

@@ -22,7 +22,7 @@ from recordings.run_data import run_data_from_messages
 from recordings.virtual_run import in_process_summary
 
 # what differs between two runs of one configuration: wall-clock and solve-time keys
-WALL_KEYS = ("wall_s", "pids", "solve_time_us", "recording")
+WALL_KEYS = ("wall_s", "pids", "peak_rss_MB", "solve_time_us", "recording")
 
 
 def test_the_engine_shares_the_nodes_constants():
@@ -89,9 +89,9 @@ def test_the_recording_of_the_engine_passes_ncs_verify(tmp_path, ch2_design):
         [nbytes for topic, *_, nbytes in vr.messages if "/diag" not in topic]
     again = in_process_summary(scn, 1, 80, controller_factory=factory)
     from recordings.analysis import recorded_summary
-    from recordings.mcap_io import run_data_from_recording
+    from recordings.mcap_io import run_counts_from_file
 
-    from_file = recorded_summary(run_data_from_recording(rec))
+    from_file = recorded_summary(run_counts_from_file(path))
     for key in got:
         if key not in WALL_KEYS + ("run_id",):
             assert from_file[key] == got[key] == again[key], key

@@ -18,9 +18,13 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from controller.errors import UsageError
-from recordings.run_data import RunData
+
+if TYPE_CHECKING:
+    from recordings.run_counts import RunStats
+    from recordings.run_data import RunData
 
 
 def load_run(path: str | Path, label: str | None = None, plans: str | int = "full") -> RunData:
@@ -49,11 +53,41 @@ def load_run(path: str | Path, label: str | None = None, plans: str | int = "ful
     """
     from recordings.mcap_io import run_data_from_file
 
+    return _read(path, lambda p: run_data_from_file(p, label=label or p.stem, plans=plans))
+
+
+def load_counts(path: str | Path, label: str | None = None) -> RunStats:
+    """A recording file reduced to its summary's counts (``ncs analyze``; one streaming pass
+    that keeps nothing per step: :mod:`recordings.run_counts`).
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.mcap`` file.
+    label : str, optional
+        Default: the file name without its suffix.
+
+    Returns
+    -------
+    RunStats
+        :func:`recordings.mcap_io.run_counts_from_file` of the file.
+
+    Raises
+    ------
+    UsageError
+        The file does not exist, is not an MCAP recording, or holds no run metadata.
+    """
+    from recordings.mcap_io import run_counts_from_file
+
+    return _read(path, lambda p: run_counts_from_file(p, label=label or p.stem))
+
+
+def _read(path: str | Path, reader):
     path = Path(path)
     if not path.is_file():
         raise UsageError(f"{path}: no such recording")
     try:
-        return run_data_from_file(path, label=label or path.stem, plans=plans)
+        return reader(path)
     except OSError as exc:
         raise UsageError(f"{path}: cannot read: {exc.strerror or exc}") from None
     except (ValueError, KeyError, TypeError) as exc:
@@ -68,7 +102,7 @@ def _labels(paths: list[str]) -> list[str]:
     return [f"{s}-{i + 1}" for i, s in enumerate(stems)]
 
 
-def _warn(verb: str, runs: list[RunData]) -> None:
+def _warn(verb: str, runs: list[RunData] | list[RunStats]) -> None:
     for run in runs:
         for p in run.problems:
             print(f"ncs {verb}: warning: {run.label}: {p}", file=sys.stderr)
@@ -116,7 +150,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     from recordings.analysis import analyze, comparison_table
     from recordings.analysis_plots import write_plots
 
-    runs = [load_run(p, label, plans="headers") for p, label in zip(args.recordings, _labels(args.recordings))]
+    runs = [load_counts(p, label) for p, label in zip(args.recordings, _labels(args.recordings))]
     _warn("analyze", runs)
     analyses = [analyze(r) for r in runs]
     if args.plots:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from array import array
 
 import numpy as np
 import zenoh
@@ -154,8 +155,10 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
     # them (90 % of the period; for the delay-aware loop, of the step lead steps later)
     deadline_misses = 0
     due_at: tuple[int, int] | None = None  # (seq, step) of the answer awaited, not yet judged
-    step_wall = {"with": [], "without": []}  # wall time per step, by whether it transmitted
-    answer_wall: list[float] = []  # from sending a measurement to knowing its answer
+    # wall time per step, by whether it transmitted; from sending a measurement to knowing its
+    # answer: packed, 8 bytes a step (issue 11, item 3)
+    step_wall = {"with": array("d"), "without": array("d")}
+    answer_wall = array("d")
     for t in range(steps):
         t_step = time.perf_counter()
         if realtime:
