@@ -37,7 +37,7 @@ from mcap.writer import CompressionType, Writer
 
 from network.keys import is_diag
 from network.messages import SCHEMAS
-from recordings.run_data import RunData, RunMessages, run_data_from_messages, telemetry_from_batches
+from recordings.run_data import LinkHeads, RunData, RunMessages, run_data_from_messages, telemetry_from_batches
 
 if TYPE_CHECKING:  # recordings.run_counts (and the metrics it sums with) is imported by the reader that needs it
     from recordings.run_counts import RunStats
@@ -298,6 +298,11 @@ class RecordingStream:
     topics : callable, optional
         ``topics(topic) -> bool``: only messages on the topics it accepts are decoded and
         yielded (the others are skipped undecoded; ``count`` counts every message read).
+    heads : callable, optional
+        ``heads(topic) -> decoder or None``, asked once per topic: a decoder of only the fields
+        a reader needs (:class:`recordings.run_data.LinkHeads`), which raises ValueError
+        for a payload that does not have them in their types; that payload, and every topic
+        without one, is decoded whole.
     metadata : dict
         Set by reading: the ``ncs`` metadata record (JSON-decoded values).
     schemas : dict
@@ -312,6 +317,7 @@ class RecordingStream:
 
     path: Path
     topics: Optional[Callable[[str], bool]] = None
+    heads: Optional[Callable[[str], Optional[Callable[[bytes], Any]]]] = None
     metadata: dict = field(default_factory=dict)
     schemas: dict[str, dict] = field(default_factory=dict)
     complete: bool = False
@@ -323,9 +329,13 @@ class RecordingStream:
 
     def __iter__(self) -> Iterator[tuple[str, int, Any, int]]:
         saw_meta = False
+        decode = decode_json if self.heads is None else self._head_decoding()
         for batch in self.batches():
             with paused_gc():
-                items = [(topic, log_ns, decode_json(payload), len(payload)) for topic, _s, log_ns, payload in batch]
+                if self.heads is None:
+                    items = [(topic, log_ns, decode_json(payload), len(payload)) for topic, _s, log_ns, payload in batch]
+                else:
+                    items = [(topic, log_ns, decode(topic, payload), len(payload)) for topic, _s, log_ns, payload in batch]
             for item in items:
                 if not saw_meta and isinstance(item[2], dict) and item[2].get("type") == "meta":
                     saw_meta = True
@@ -334,6 +344,23 @@ class RecordingStream:
             topic = f"ncs/{self.metadata.get('run_id', 'run')}/meta"
             if self.topics is None or self.topics(topic):
                 yield topic, 0, {"type": "meta", **self.metadata}, 0
+
+    def _head_decoding(self) -> Callable[[str, bytes], Any]:
+        heads, by_topic = self.heads, {}
+
+        def decode(topic: str, payload: bytes) -> Any:
+            try:
+                head = by_topic[topic]
+            except KeyError:
+                head = by_topic[topic] = heads(topic)
+            if head is not None:
+                try:
+                    return head(payload)
+                except ValueError:
+                    pass
+            return decode_json(payload)
+
+        return decode
 
     def batches(self) -> Iterator[list[tuple[str, str, int, bytes]]]:
         """The messages undecoded, one list per chunk: ``(topic, schema name, log_time_ns, payload)``."""
@@ -515,8 +542,8 @@ def run_data_from_file(path: str | Path, *, label: str | None = None, plans: str
     ValueError, KeyError, TypeError
         When the messages hold no run metadata, mix runs, or are malformed.
     """
-    stream = RecordingStream(Path(path))
-    rm = RunMessages(plans=plans)
+    stream = RecordingStream(Path(path), heads=LinkHeads(None if plans == "full" else 0 if plans == "headers" else int(plans)))
+    rm = RunMessages(plans=plans, bookkeeping=False)
     rm.feed(stream)
     if stream.count == 0 and stream.error:
         raise ValueError(f"not a readable MCAP recording ({stream.error})")
@@ -552,7 +579,7 @@ def run_counts_from_file(path: str | Path, *, label: str | None = None) -> RunSt
     """
     from recordings.run_counts import RunCounts
 
-    stream = RecordingStream(Path(path))
+    stream = RecordingStream(Path(path), heads=LinkHeads(0))
     counts = RunCounts(label=label)
     counts.feed(stream)
     if stream.count == 0 and stream.error:

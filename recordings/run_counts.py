@@ -166,7 +166,7 @@ class RunCounts(RunMessages):
     """
 
     def __init__(self, messages: Iterable[tuple] = (), label: str | None = None) -> None:
-        super().__init__((), plans="headers")
+        super().__init__((), plans="headers", bookkeeping=False)
         self.label = label
         self.T = 0
         self._dims: tuple[int, int] | None = None  # (n, m) of the first batch joined
@@ -252,7 +252,7 @@ class RunCounts(RunMessages):
         """A measurement or a plan as its sender published it."""
         s = self.sends[link]
         s.seq.append(seq)
-        s.nbytes.append(_i32(nbytes))
+        s.nbytes.append(nbytes if 0 <= nbytes < _I32[1] else _i32(nbytes))
         if link == "uplink":
             s.step.append(int(msg["t"]))
             reason = msg.get("reason", "")
@@ -263,10 +263,11 @@ class RunCounts(RunMessages):
         plan = msg["plan"]
         s.step.append(int(plan["t"]))
         s.answers.append(int(msg["answers"]))
-        s.horizon.append(_i32(plan["sample_after"]))
-        s.L.append(_i32(len(plan["inputs"])))
+        h = plan["sample_after"]
+        s.horizon.append(h if type(h) is int and -_I32[1] < h < _I32[1] else _i32(h))
+        s.L.append(len(plan["inputs"]))
         lam = plan["lam"]
-        s.nlam.append(_i32(len(lam)))
+        s.nlam.append(len(lam))
         s.code.append((1 if plan["status"] == "optimal" else 0) | (2 if str(plan["kind"]) == TRIGGER_EVENT else 0))
         lams = self._lams
         if seq in lams or len(lams) < LAMBDAS_KEPT or seq < max(lams):

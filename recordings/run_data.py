@@ -25,8 +25,9 @@ import math
 from array import array
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable, NotRequired, TypedDict
 
+import msgspec
 import numpy as np
 
 from controller.plan import TRIGGER_EVENT, Plan, RelativeRule
@@ -533,6 +534,103 @@ class SeqSet:
             self.other.add(seq)
 
 
+# -- the fields RunMessages reads of the four link messages, decoded alone -----------------------
+class _MeasurementHead(TypedDict):
+    type: str
+    seq: int
+    t: int
+    vt: Any
+    reason: NotRequired[Any]
+    answers: NotRequired[Any]
+
+
+class _PlanBodyHead(TypedDict):
+    t: int
+    sample_after: int
+    inputs: list[msgspec.Raw]  # counted, not parsed
+    lam: list
+    cost: Any
+    iterations: Any
+    kind: Any
+    status: Any
+    note: Any
+    relative: NotRequired[Any]
+
+
+class _PlanHead(TypedDict):
+    type: str
+    seq: int
+    answers: int
+    vt: Any
+    plan: _PlanBodyHead
+
+
+class _DeliveryHead(TypedDict):
+    type: str
+    seq: int
+    hop: Any
+
+
+_HEADS = {("tx", "uplink"): _MeasurementHead, ("rx", "uplink"): _DeliveryHead,
+          ("tx", "downlink"): _PlanHead, ("rx", "downlink"): _DeliveryHead}
+
+
+class LinkHeads:
+    """Decoders of only the fields :class:`RunMessages` reads of the link messages.
+
+    A link message (``ncs/<run>/{tx,rx}/{uplink,downlink}/...``) is about 80 % of a
+    recording's messages and most of its bytes, and a reader needs few of its fields: the type,
+    sequence number, step, time, reason and hop, and of a plan its header (step, horizon, λ,
+    cost, status, ...) with its inputs counted but not parsed. msgspec decodes those and skips
+    the rest (the state, the predictions, a delivery's copy of the message), several times
+    faster than decoding the message whole. The first ``whole_plans`` plans sent are decoded
+    whole (those a reader keeps whole: :class:`RunMessages`'s ``plans``).
+
+    Called with a topic (:class:`recordings.mcap_io.RecordingStream`'s ``heads``), it gives
+    that topic's decoder, or None for a topic it has none for. A decoder raises ValueError when
+    the payload does not have those fields in those types; the stream then decodes it whole,
+    and it is judged as every message is (:meth:`RunMessages.add`).
+
+    Parameters
+    ----------
+    whole_plans : int or None
+        Plans decoded whole, in the order sent (None: all).
+    """
+
+    def __init__(self, whole_plans: int | None = 0) -> None:
+        self.whole_plans = whole_plans
+        self._plans = 0
+        self._decoders = {key: msgspec.json.Decoder(t).decode for key, t in _HEADS.items()}
+
+    def __call__(self, topic: str) -> Callable[[bytes], Any] | None:
+        parts = topic.split("/", 5)
+        if len(parts) < 5 or parts[0] != "ncs" or (parts[2], parts[3]) not in _HEADS:
+            return None
+        key = (parts[2], parts[3])
+        if key == ("tx", "downlink"):
+            if self.whole_plans is None:
+                return None
+            return self._plan
+        dec = self._decoders[key]
+
+        def decode(payload: bytes) -> Any:
+            try:
+                return dec(payload)
+            except msgspec.MsgspecError as exc:
+                raise ValueError(str(exc)) from None
+
+        return decode
+
+    def _plan(self, payload: bytes) -> Any:
+        self._plans += 1
+        if self._plans <= self.whole_plans:
+            raise ValueError("decoded whole")
+        try:
+            return self._decoders["tx", "downlink"](payload)
+        except msgspec.MsgspecError as exc:
+            raise ValueError(str(exc)) from None
+
+
 class RunMessages:
     """The messages of one run sorted by role (network/keys.py layout), reduced as they arrive.
 
@@ -553,6 +651,9 @@ class RunMessages:
         :class:`~controller.plan.Plan`), ``"headers"`` (only their scalars and λ: what the
         run's summary reads), or N: the first N plans whole, the others' headers (what the
         replay draws: its overlays are capped).
+    bookkeeping : bool
+        Keep ``channels`` and ``duplicates`` (what ``ncs verify`` checks; a summary, an
+        analysis or a replay reads neither, and skips them).
 
     Attributes
     ----------
@@ -578,9 +679,10 @@ class RunMessages:
         no known role are ignored.
     """
 
-    def __init__(self, messages: Iterable[tuple] = (), plans: str | int = "full") -> None:
+    def __init__(self, messages: Iterable[tuple] = (), plans: str | int = "full", bookkeeping: bool = True) -> None:
         if plans not in ("full", "headers") and not (isinstance(plans, int) and plans >= 0):
             raise ValueError(f"plans must be 'full', 'headers' or a count >= 0, got {plans!r}")
+        self.bookkeeping = bookkeeping
         self.runs: list[str] = []
         self.meta: dict | None = None
         self.meta_topic = ""
@@ -620,34 +722,43 @@ class RunMessages:
             As decoded (anything else is listed under ``problems``).
         nbytes : int, optional
         """
-        log_ns = int(log_time_ns)
+        log_ns = log_time_ns if type(log_time_ns) is int else int(log_time_ns)
         self.count += 1
-        ch = self.channels.get(topic)
-        if ch is None:
-            self.channels[topic] = [1, log_ns, None]
-        else:
-            if log_ns < ch[1] and ch[2] is None:
-                ch[2] = (ch[0], ch[1], log_ns)
-            ch[0] += 1
-            ch[1] = log_ns
-        parsed = self._topics.get(topic)
-        if parsed is None:  # each topic is split once
-            try:
-                parsed = topic_parts(topic)
-            except ValueError:
-                parsed = ()
-            self._topics[topic] = parsed
-        if not parsed:
+        if self.bookkeeping:
+            ch = self.channels.get(topic)
+            if ch is None:
+                self.channels[topic] = [1, log_ns, None]
+            else:
+                if log_ns < ch[1] and ch[2] is None:
+                    ch[2] = (ch[0], ch[1], log_ns)
+                ch[0] += 1
+                ch[1] = log_ns
+        route = self._topics.get(topic)
+        if route is None:  # each topic is split once
+            route = self._topics[topic] = self._route(topic)
+            if route and route[0] not in self.runs:
+                self.runs.append(route[0])
+        if not route:
             self.foreign += 1
             return
-        run, rest = parsed
-        if run not in self.runs:
-            self.runs.append(run)
         if not isinstance(msg, dict):
             self.problems.append(f"{topic}: message logged at {log_ns} ns is not a JSON object; skipped")
             return
         kind = msg.get("type")
-        head = rest[0]
+        _run, rest, head, link, expected = route
+        if link is not None and kind == expected:  # a send or a delivery: most of a recording
+            seq = msg.get("seq")
+            if type(seq) is int:
+                if self.bookkeeping:
+                    seen = self.hops[link].seen[head]
+                    if seq in seen:
+                        self.duplicates.append((topic, seq, log_ns))
+                    seen.add(seq)
+                if head == "tx":
+                    self.on_send(link, seq, topic, log_ns, msg, int(nbytes) if nbytes is not None else wire_size(msg))
+                else:
+                    self.on_delivery(link, seq, topic, log_ns, msg)
+                return
         if kind == "meta" or rest == ["meta"]:
             self.on_meta(topic, msg)
         elif kind == "design":
@@ -655,24 +766,12 @@ class RunMessages:
         elif kind == "telemetry":
             self.telemetry_topic = topic
             self.on_telemetry(topic, log_ns, msg)
-        elif head in ("tx", "rx") and len(rest) > 1 and rest[1] in LINKS:
-            expected = ("measurement" if rest[1] == "uplink" else "plan") + ("_rx" if head == "rx" else "")
+        elif link is not None:
             # a message that is not what its link carries is no send (the recorder rejects it
             # too); the full schema check is ncs verify's, not every reader's (it would triple
             # the cost of reading a long run)
-            if kind != expected or not isinstance(msg.get("seq"), int) or isinstance(msg.get("seq"), bool):
-                self.problems.append(f"{topic}: message logged at {log_ns} ns is not a {expected} "
-                                     f"(type {kind!r}, seq {msg.get('seq')!r}); not counted as a send")
-                return
-            link, seq = rest[1], int(msg["seq"])
-            seen = self.hops[link].seen[head]
-            if seq in seen:
-                self.duplicates.append((topic, seq, log_ns))
-            seen.add(seq)
-            if head == "tx":
-                self.on_send(link, seq, topic, log_ns, msg, int(nbytes) if nbytes is not None else wire_size(msg))
-            else:
-                self.on_delivery(link, seq, topic, log_ns, msg)
+            self.problems.append(f"{topic}: message logged at {log_ns} ns is not a {expected} "
+                                 f"(type {kind!r}, seq {msg.get('seq')!r}); not counted as a send")
         elif kind == "drop" and msg.get("link") in LINKS:
             self.on_drop(msg["link"], int(msg["seq"]), topic, log_ns, msg)
         elif kind == "diag":
@@ -681,6 +780,19 @@ class RunMessages:
             self.on_event(msg)
         elif kind == "report":
             self.reports[str(msg.get("node", head))] = (topic, msg.get("data", {}))
+
+    @staticmethod
+    def _route(topic: str) -> tuple:
+        """``(run, rest, head, link, expected type)`` of a topic (``link`` None off the links), ``()`` if foreign."""
+        try:
+            run, rest = topic_parts(topic)
+        except ValueError:
+            return ()
+        head = rest[0]
+        if head in ("tx", "rx") and len(rest) > 1 and rest[1] in LINKS:
+            link = rest[1]
+            return (run, rest, head, link, ("measurement" if link == "uplink" else "plan") + ("_rx" if head == "rx" else ""))
+        return (run, rest, head, None, None)
 
     # -- the roles (a subclass, recordings.verify's, checks them as they arrive) ------------------
     def on_meta(self, topic: str, msg: dict) -> None:

@@ -144,3 +144,68 @@ def test_jp_is_the_same_float_however_the_steps_come():
         assert acc.total() / T == whole
     exact = math.fsum(float(x[t] @ Q @ x[t] + u[t] @ R @ u[t]) for t in range(T)) / T
     assert whole == pytest.approx(exact, rel=1e-12)
+
+
+def _corrupted_file(tmp_path):
+    """The lossy golden rewritten with link payloads the head decoders must refuse: a float
+    sequence number, a boolean step, a null hop, a string horizon, a boolean answered
+    measurement, and a payload that is a JSON list, not an object."""
+    import orjson
+
+    from network.messages import FORMAT_VERSION
+    from recordings.mcap_io import RecordingWriter
+
+    rec = read_recording(GOLDEN_DIR / "ch2-event-delay-loss.mcap")
+    meta = dict(rec.metadata)
+    w = RecordingWriter(tmp_path / "corrupt.mcap", {**meta, "format_version": FORMAT_VERSION})
+    spoil = {
+        "measurement": [lambda m: {**m, "seq": float(m["seq"])}, lambda m: {**m, "t": True}],
+        "measurement_rx": [lambda m: {k: v for k, v in m.items() if k != "hop"} | {"hop": None}],
+        "plan": [lambda m: {**m, "plan": {**m["plan"], "sample_after": "3"}},
+                 lambda m: {**m, "answers": True}],
+        "plan_rx": [lambda m: {**m, "seq": -1.5}],
+    }
+    seen: Counter = Counter()
+    for m in rec.messages:
+        payload = m.raw
+        kind = m.data.get("type") if isinstance(m.data, dict) else None
+        fixes = spoil.get(kind, [])
+        k = seen[kind]
+        seen[kind] += 1
+        if k in (20, 40) and k // 20 - 1 < len(fixes):
+            payload = orjson.dumps(fixes[k // 20 - 1](m.data))
+        elif kind == "measurement_rx" and k == 60:
+            payload = b"[1, 2]"
+        w.add(m.topic, kind or "x", payload, m.log_time_ns)
+    w.close()
+    return tmp_path / "corrupt.mcap"
+
+
+@pytest.mark.parametrize("path", [*GOLDENS[:3], "corrupt"], ids=lambda p: getattr(p, "stem", p))
+def test_the_link_heads_read_what_decoding_the_messages_whole_reads(path, tmp_path):
+    """recordings.run_data.LinkHeads decodes only the fields the readers use (msgspec); the
+    other route decodes every payload whole (orjson). Both readers (the counts, the columns
+    with the first 50 plans whole) must come to the same summary, columns and problems,
+    including on payloads the heads refuse (a float seq, a bool step, a null hop, a string
+    horizon, a list), which must fall back to the whole decoding and be judged as before."""
+    from recordings.mcap_io import RecordingStream
+    from recordings.run_counts import RunCounts
+    from recordings.run_data import LinkHeads, RunMessages
+
+    path = _corrupted_file(tmp_path) if path == "corrupt" else path
+
+    def counts(heads):
+        c = RunCounts()
+        c.feed(RecordingStream(path, heads=heads))
+        return analyze(c.finish())
+
+    def columns(heads):
+        rm = RunMessages(plans=50, bookkeeping=False)
+        rm.feed(RecordingStream(path, heads=heads))
+        run = run_data_from_messages(rm)
+        return column_route(run), [(p.t, p.horizon, p.lam.tolist(), p.status) for p in run.plans[:60]]
+
+    assert counts(LinkHeads(0)) == counts(None)
+    assert columns(LinkHeads(50)) == columns(None)
+    if path.stem == "corrupt":
+        assert sum("not a" in p or "not a JSON object" in p for p in counts(None)["problems"]) >= 3
