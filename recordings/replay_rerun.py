@@ -39,7 +39,6 @@ from typing import Sequence
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
-from scipy.spatial import ConvexHull, HalfspaceIntersection, QhullError
 
 from controller.errors import RunError
 from controller.polytope import Polytope, SetError
@@ -108,6 +107,8 @@ def threshold_polygon(G: np.ndarray, g: np.ndarray) -> np.ndarray:
     most of the cost when thousands of plans are drawn. Otherwise it defers to
     :meth:`controller.polytope.Polytope.polygon`.
     """
+    from scipy.spatial import ConvexHull, HalfspaceIntersection, QhullError  # the rare route: on first use
+
     G, g = np.asarray(G, float), np.asarray(g, float)
     if G.shape[1] != 2:
         raise SetError("threshold_polygon() needs 2-D threshold sets")
@@ -182,6 +183,14 @@ def _polygons_by_facets(G: np.ndarray, g: np.ndarray) -> list[np.ndarray | None]
         V = V[fresh]
         result.append(V if len(V) >= 3 else None)
     return result
+
+
+def set_polygon(P: Polytope) -> np.ndarray:
+    """Vertices (counter-clockwise) of a 2-D set: :func:`threshold_polygons`' clipping when the
+    origin is inside (a constraint set about the equilibrium), else
+    :meth:`controller.polytope.Polytope.polygon` (an LP and qhull, and scipy's import)."""
+    V = threshold_polygons([(np.asarray(P.H, float), np.asarray(P.h, float))])[0] if P.dim == 2 else None
+    return P.polygon() if V is None else V
 
 
 def _closed(V: np.ndarray) -> np.ndarray:
@@ -370,7 +379,7 @@ class _Logger:
             self.report.notes.append(f"{run.label}: phase plane shows (x1, x2) only; sets are not drawn for n > 2")
         else:
             try:
-                X = run.polytope("X").polygon()
+                X = set_polygon(run.polytope("X"))
                 rec.log(self.path("phase/X"), rr.LineStrips2D([_closed(X)], colors=[(200, 200, 200)],
                                                                 radii=[-1.0]), static=True)
                 self.report.entities[self.path("phase/X")] = 1
@@ -517,7 +526,7 @@ def blueprint(runs: Sequence[RunData], prefixes: Sequence[str],
         bounds = None
         if "X" in run.scenario and run.n == 2:
             try:
-                V = run.polytope("X").polygon()
+                V = set_polygon(run.polytope("X"))
                 lo, hi = V.min(axis=0), V.max(axis=0)
                 pad = 0.05 * (hi - lo)
                 bounds = rrb.VisualBounds2D(x_range=(lo[0] - pad[0], hi[0] + pad[0]),
