@@ -385,3 +385,20 @@ def test_threshold_sets_of_a_recording_are_rebuilt_from_its_design_message(ch2_d
         q = ctrl.step(p.t, run.x[p.t]).plan  # the measurement (nominal[0] is Σ w_p x, not x bit for bit)
         assert len(p.G) == ch2_design.N - 1
         assert all(np.array_equal(a, b) for a, b in zip(p.G + p.g, q.G + q.g))
+
+
+def test_the_constraint_sets_polygon_is_the_qhull_one():
+    """Route: Polytope.polygon (Chebyshev LP and qhull) against set_polygon's clipping, for the
+    built-in scenarios' X and U x U sets and a box that does not contain the origin (which
+    takes the exact route: the same vertices)."""
+    from controller.scenario import BUILTINS, builtin
+    from recordings.replay_rerun import set_polygon
+
+    def canonical(V):
+        return np.roll(np.asarray(V), -np.lexsort((V[:, 1], V[:, 0]))[0], axis=0)
+
+    sets = [builtin(name).X for name in BUILTINS if builtin(name).X.dim == 2]
+    sets.append(Polytope(np.vstack([np.eye(2), -np.eye(2)]), np.array([3.0, 2.0, -1.0, 1.0])))  # x1 in [1, 3]
+    assert len(sets) >= 3
+    for P in sets:
+        np.testing.assert_allclose(canonical(set_polygon(P)), canonical(P.polygon()), atol=1e-9)
