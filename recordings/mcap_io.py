@@ -219,6 +219,7 @@ def paused_gc() -> Iterator[None]:
 
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, length
+_RECORD_AND_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # the two, for a message record
 
 
 _MAGIC = b"\x89MCAP0\r\n"
@@ -424,19 +425,23 @@ class RecordingStream:
         view = memoryview(data)
         out: list[tuple[str, str, int, bytes]] = []
         pos, end, n = 0, len(data), 0
-        unpack_record, unpack_message = _RECORD_HEAD.unpack_from, _MESSAGE_HEAD.unpack_from
+        unpack_record, unpack_both = _RECORD_HEAD.unpack_from, _RECORD_AND_MESSAGE_HEAD.unpack_from
+        MESSAGE, both = int(Opcode.MESSAGE), _RECORD_AND_MESSAGE_HEAD.size
+        append = out.append
         while pos < end:
-            opcode, length = unpack_record(data, pos)
+            if pos + both <= end:  # most records are messages: both heads in one unpack
+                opcode, length, cid, _seq, log_time, _pub = unpack_both(data, pos)
+            else:
+                opcode, length = unpack_record(data, pos)
             body = pos + 9
             pos = body + length
             if pos > end:
                 raise McapError("a record runs past the end of its chunk")
-            if opcode == Opcode.MESSAGE:
-                cid, _seq, log_time, _pub = unpack_message(data, body)
+            if opcode == MESSAGE:
                 n += 1
                 topic, name, wanted = channels[cid]
                 if wanted:
-                    out.append((topic, name, log_time, bytes(view[body + 22:pos])))
+                    append((topic, name, log_time, bytes(view[body + 22:pos])))
             elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
                 # rare (once per type and topic): mcap parses them
                 stream = ReadDataStream(io.BytesIO(bytes(view[body:pos])))
@@ -579,9 +584,25 @@ def run_counts_from_file(path: str | Path, *, label: str | None = None) -> RunSt
     """
     from recordings.run_counts import RunCounts
 
-    stream = RecordingStream(Path(path), heads=LinkHeads(0))
+    stream = RecordingStream(Path(path))
     counts = RunCounts(label=label)
-    counts.feed(stream)
+    add, link_of, add_links = counts.add, counts.link_of, counts.add_link_payloads
+    for batch in stream.batches():
+        # a chunk's link messages go in by topic, one decoding call each (RunCounts is order-free);
+        # the others, and a group it refuses, one at a time
+        with paused_gc():
+            links: dict[str, list] = {}
+            for topic, _name, log_ns, payload in batch:
+                if link_of(topic) is not None:
+                    links.setdefault(topic, []).append((log_ns, payload))
+                else:
+                    add(topic, log_ns, decode_json(payload), len(payload))
+            for topic, items in links.items():
+                if not add_links(topic, [p for _, p in items]):
+                    for log_ns, payload in items:
+                        add(topic, log_ns, decode_json(payload), len(payload))
+    if counts.meta is None and "scenario" in stream.metadata:  # as RecordingStream's iteration does
+        add(f"ncs/{stream.metadata.get('run_id', 'run')}/meta", 0, {"type": "meta", **stream.metadata}, 0)
     if stream.count == 0 and stream.error:
         raise ValueError(f"not a readable MCAP recording ({stream.error})")
     return _mark_damage(counts.finish(), stream.path, stream.complete, stream.error, stream.count)

@@ -7,14 +7,16 @@ run`` and ``ncs analyze``), so the three agree by construction on the quantities
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
 from controller.plan import Plan
 from controller.polytope import Polytope
 from controller.scenario import CH2_FAMILIES, Scenario
-from plant.simulation import Trajectory
+
+if TYPE_CHECKING:  # a reader of recordings needs no simulator (and not the controllers it imports)
+    from plant.simulation import Trajectory
 
 
 # Jp's sum is taken in blocks of this many steps, the same blocks whether the steps come as

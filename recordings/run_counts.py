@@ -29,8 +29,9 @@ import math
 from array import array
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Any, Iterable
+from typing import Any, Iterable, Literal, NotRequired, Optional, TypedDict
 
+import msgspec
 import numpy as np
 
 from controller.plan import TRIGGER_EVENT
@@ -131,6 +132,12 @@ class _Ints:
             self.a = array("q", self.a)
             self.a.append(v)
 
+    def extend(self, values: array) -> None:
+        """Append packed integers (an ``array`` of either size)."""
+        if values.typecode == "q" and self.a.typecode == "i":
+            self.a = array("q", self.a)
+        self.a.extend(values if values.typecode == self.a.typecode else array(self.a.typecode, values))
+
     def __len__(self) -> int:
         return len(self.a)
 
@@ -186,6 +193,107 @@ class RunCounts(RunMessages):
         self.expired_plans = 0
         self.rejected_by_link: Counter = Counter()
         self.feed(messages)
+
+    # -- a chunk's link messages at once ------------------------------------------------------------
+    def link_of(self, topic: str) -> tuple | None:
+        """``(head, link)`` of a link topic (``tx``/``rx``, ``uplink``/``downlink``), ``("diag",
+        "controller")`` of the controller's diagnostics, else None: the topics
+        :meth:`add_link_payloads` takes."""
+        route = self._topics.get(topic)
+        if route is None:
+            route = self._topics[topic] = self._route(topic)
+            if route and route[0] not in self.runs:
+                self.runs.append(route[0])
+        if not route:
+            return None
+        if route[3] is not None:
+            return route[2], route[3]
+        return ("diag", "controller") if route[1] == ["controller", "diag"] else None
+
+    def add_link_payloads(self, topic: str, payloads: list) -> bool:
+        """Sort in the payloads of one link topic at once (a chunk's, in file order).
+
+        One msgspec call decodes them all (:data:`_BULK`: the fields :meth:`on_send` and
+        :meth:`on_delivery` read, the type pinned to the link's), and the packed arrays are
+        extended once. When any payload is not such a message, nothing is added and False is
+        returned: the caller adds them one at a time (:meth:`add`), where each is judged.
+
+        Parameters
+        ----------
+        topic : str
+        payloads : list of bytes
+
+        Returns
+        -------
+        bool
+        """
+        where = self.link_of(topic)
+        if where is None:
+            return False
+        head, link = where
+        try:
+            msgs = _BULK[where](b"[" + b",".join(payloads) + b"]")
+        except msgspec.MsgspecError:
+            return False
+        if head == "diag":
+            try:
+                seq = array("q", [m["data"]["seq"] for m in msgs])
+            except OverflowError:
+                return False
+            self.solve_seq.extend(seq)
+            self.solve_s.extend(array("d", [m["data"]["solve_time_s"] for m in msgs]))
+            self.count += len(msgs)
+            return True
+        s = self.sends[link]
+        try:
+            seq = array("q", [m["seq"] for m in msgs])
+            if head == "rx":
+                delay = array("d", [m["hop"]["delay_ms"] if m["hop"] else math.nan for m in msgs])
+                flags = bytes([(1 | (2 if m["hop"]["late"] else 0)) if m["hop"] else 0 for m in msgs])
+                s.rx_seq.extend(seq)
+                s.rx_delay.extend(delay)
+                s.rx_flags.extend(flags)
+            elif link == "uplink":
+                step = array("q", [m["t"] for m in msgs])
+                nbytes = array("i", [len(p) for p in payloads])
+                codes = self._reason_codes
+                code = bytes([min(codes.setdefault(r if isinstance(r, str) else str(r), len(codes)), 255)
+                              for r in (m.get("reason", "") for m in msgs)])
+                s.seq.extend(seq)
+                s.step.extend(step)
+                s.nbytes.extend(nbytes)
+                s.code.extend(code)
+            else:
+                plans = [m["plan"] for m in msgs]
+                step = array("q", [p["t"] for p in plans])
+                answers = array("q", [m["answers"] for m in msgs])
+                nbytes = array("i", [len(p) for p in payloads])
+                horizon = array("i", [p["sample_after"] for p in plans])
+                L = array("i", [len(p["inputs"]) for p in plans])
+                nlam = array("i", [len(p["lam"]) for p in plans])
+                code = bytes([(1 if p["status"] == "optimal" else 0) | (2 if str(p["kind"]) == TRIGGER_EVENT else 0)
+                              for p in plans])
+                for m in msgs[:LAMBDAS_KEPT] if not self._lams else msgs:
+                    self._keep_lam(m["seq"], m["plan"]["lam"])
+                s.seq.extend(seq)
+                s.step.extend(step)
+                s.answers.extend(answers)
+                s.nbytes.extend(nbytes)
+                s.horizon.extend(horizon)
+                s.L.extend(L)
+                s.nlam.extend(nlam)
+                s.code.extend(code)
+        except OverflowError:  # a number beyond what the packed arrays take: one at a time
+            return False
+        self.count += len(msgs)
+        return True
+
+    def _keep_lam(self, seq: int, lam: list) -> None:
+        lams = self._lams
+        if seq in lams or len(lams) < LAMBDAS_KEPT or seq < max(lams):
+            lams[seq] = [float(v) for v in lam]
+            if len(lams) > LAMBDAS_KEPT:
+                del lams[max(lams)]
 
     # -- the roles ------------------------------------------------------------------------------
     def on_meta(self, topic: str, msg: dict) -> None:
@@ -269,11 +377,7 @@ class RunCounts(RunMessages):
         lam = plan["lam"]
         s.nlam.append(len(lam))
         s.code.append((1 if plan["status"] == "optimal" else 0) | (2 if str(plan["kind"]) == TRIGGER_EVENT else 0))
-        lams = self._lams
-        if seq in lams or len(lams) < LAMBDAS_KEPT or seq < max(lams):
-            lams[seq] = [float(v) for v in lam]
-            if len(lams) > LAMBDAS_KEPT:
-                del lams[max(lams)]
+        self._keep_lam(seq, lam)
 
     def on_delivery(self, link: str, seq: int, topic: str, log_ns: int, msg: dict) -> None:
         """The shim's delivery of a message (its copy with the ``hop``)."""
@@ -517,6 +621,68 @@ def _stats(values: np.ndarray) -> dict:
         return {"mean": None, "median": None, "p99": None, "max": None}
     return {"mean": float(v.mean()), "median": float(np.median(v)), "p99": float(np.percentile(v, 99)),
             "max": float(v.max())}
+
+
+# -- the bulk decoders of RunCounts.add_link_payloads: what on_send and on_delivery read, the
+# type pinned to the link's (a payload that differs fails the whole list, which is then added
+# message by message)
+class _Hop(TypedDict):
+    delay_ms: float
+    late: bool
+
+
+class _Delivery(TypedDict):
+    seq: int
+    hop: Optional[_Hop]
+
+
+class _MeasurementDelivery(_Delivery):
+    type: Literal["measurement_rx"]
+
+
+class _PlanDelivery(_Delivery):
+    type: Literal["plan_rx"]
+
+
+class _Measurement(TypedDict):
+    type: Literal["measurement"]
+    seq: int
+    t: int
+    reason: NotRequired[Any]
+
+
+class _PlanBody(TypedDict):
+    t: int
+    sample_after: int
+    inputs: list[msgspec.Raw]  # counted, not parsed
+    lam: list[float]
+    status: Any
+    kind: Any
+
+
+class _Plan(TypedDict):
+    type: Literal["plan"]
+    seq: int
+    answers: int
+    plan: _PlanBody
+
+
+class _SolveTime(TypedDict):
+    seq: int
+    solve_time_s: float
+
+
+class _Diag(TypedDict):
+    type: Literal["diag"]
+    node: Literal["controller"]
+    data: _SolveTime
+
+
+_BULK = {("diag", "controller"): msgspec.json.Decoder(list[_Diag]).decode,
+         ("tx", "uplink"): msgspec.json.Decoder(list[_Measurement]).decode,
+         ("rx", "uplink"): msgspec.json.Decoder(list[_MeasurementDelivery]).decode,
+         ("tx", "downlink"): msgspec.json.Decoder(list[_Plan]).decode,
+         ("rx", "downlink"): msgspec.json.Decoder(list[_PlanDelivery]).decode}
 
 
 def run_counts(messages: Iterable[tuple], *, label: str | None = None) -> RunStats:

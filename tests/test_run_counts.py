@@ -149,7 +149,8 @@ def test_jp_is_the_same_float_however_the_steps_come():
 def _corrupted_file(tmp_path):
     """The lossy golden rewritten with link payloads the head decoders must refuse: a float
     sequence number, a boolean step, a null hop, a string horizon, a boolean answered
-    measurement, and a payload that is a JSON list, not an object."""
+    measurement, a diagnostic of another node, and a payload that is a JSON list, not an
+    object."""
     import orjson
 
     from network.messages import FORMAT_VERSION
@@ -164,6 +165,7 @@ def _corrupted_file(tmp_path):
         "plan": [lambda m: {**m, "plan": {**m["plan"], "sample_after": "3"}},
                  lambda m: {**m, "answers": True}],
         "plan_rx": [lambda m: {**m, "seq": -1.5}],
+        "diag": [lambda m: {**m, "node": "plant"}],  # on the controller's topic: not its solve time
     }
     seen: Counter = Counter()
     for m in rec.messages:
@@ -183,9 +185,10 @@ def _corrupted_file(tmp_path):
 
 @pytest.mark.parametrize("path", [*GOLDENS[:3], "corrupt"], ids=lambda p: getattr(p, "stem", p))
 def test_the_link_heads_read_what_decoding_the_messages_whole_reads(path, tmp_path):
-    """recordings.run_data.LinkHeads decodes only the fields the readers use (msgspec); the
-    other route decodes every payload whole (orjson). Both readers (the counts, the columns
-    with the first 50 plans whole) must come to the same summary, columns and problems,
+    """recordings.run_data.LinkHeads decodes only the fields the readers use (msgspec), and the
+    file reader of the counts decodes a chunk's link messages per topic in one call; the other
+    route decodes every payload whole (orjson), one at a time. The readers (the counts, the
+    columns with the first 50 plans whole) must come to the same summary, columns and problems,
     including on payloads the heads refuse (a float seq, a bool step, a null hop, a string
     horizon, a list), which must fall back to the whole decoding and be judged as before."""
     from recordings.mcap_io import RecordingStream
@@ -205,7 +208,14 @@ def test_the_link_heads_read_what_decoding_the_messages_whole_reads(path, tmp_pa
         run = run_data_from_messages(rm)
         return column_route(run), [(p.t, p.horizon, p.lam.tolist(), p.status) for p in run.plans[:60]]
 
-    assert counts(LinkHeads(0)) == counts(None)
+    whole = counts(None)
+    assert counts(LinkHeads(0)) == whole
     assert columns(LinkHeads(50)) == columns(None)
+    # the file reader's own route: a chunk's link messages decoded per topic in one call
+    # (RunCounts.add_link_payloads), a refused group one message at a time; the problems are
+    # the same, their order within a chunk may differ
+    bulk = analyze(run_counts_from_file(path))
+    assert bulk.pop("recording") == str(path)
+    assert {**bulk, "problems": sorted(bulk["problems"])} == {**whole, "problems": sorted(whole["problems"])}
     if path.stem == "corrupt":
         assert sum("not a" in p or "not a JSON object" in p for p in counts(None)["problems"]) >= 3

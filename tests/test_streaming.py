@@ -173,9 +173,11 @@ def test_reading_a_long_recording_grows_memory_by_less_than_one_message_per_mess
 def test_the_summary_keeps_nothing_per_step(runs, tmp_path):
     """tracemalloc, on real MCAP files of the plant's telemetry alone: the long run's batches
     repeated 2 and 10 times (4000 and 20000 steps, every chunk of both files full). The
-    summary's pass grows by less than a byte a step (Jp is summed in a block of fixed size,
-    violations and fallbacks counted, the last few states kept), while the column reader,
-    measured the same way, keeps tens of bytes a step."""
+    summary's pass keeps nothing per step (Jp is summed in a block of fixed size, violations and
+    fallbacks counted, the last few states kept): its peak differs between the two by less than
+    a chunk of the file (the chunk being read, about 60 KB, falls differently), under 10 bytes a
+    step over the 16000, while the column reader, measured the same way, keeps 64 bytes a
+    step."""
     head = [m for m in runs[LONG] if m[2]["type"] in ("meta", "design")]
     batches = [m for m in runs[LONG] if m[2]["type"] == "telemetry"]
 
@@ -196,4 +198,4 @@ def test_the_summary_keeps_nothing_per_step(runs, tmp_path):
 
     counts = per_step(lambda p: run_counts_from_file(p))
     columns = per_step(lambda p: run_data_from_file(p, plans="headers"))
-    assert counts < 1.0 < 20.0 < columns, f"per step: counts {counts:.1f} B, columns {columns:.1f} B"
+    assert counts < 10.0 < 40.0 < columns, f"per step: counts {counts:.1f} B, columns {columns:.1f} B"

@@ -148,12 +148,13 @@ def _json_default(o):
 
 def cmd_analyze(args: argparse.Namespace) -> int:
     from recordings.analysis import analyze, comparison_table
-    from recordings.analysis_plots import write_plots
 
     runs = [load_counts(p, label) for p, label in zip(args.recordings, _labels(args.recordings))]
     _warn("analyze", runs)
     analyses = [analyze(r) for r in runs]
     if args.plots:
+        from recordings.analysis_plots import write_plots  # matplotlib: only when asked
+
         for p in write_plots(analyses, args.plots):
             print(f"wrote {p}", file=sys.stderr)
     if args.json:
