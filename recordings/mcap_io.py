@@ -37,7 +37,7 @@ from mcap.writer import CompressionType, Writer
 
 from network.keys import is_diag
 from network.messages import SCHEMAS
-from recordings.run_data import LinkHeads, RunData, RunMessages, run_data_from_messages, telemetry_from_batches
+from recordings.run_data import RunData, RunMessages, run_data_from_messages, telemetry_from_batches
 
 if TYPE_CHECKING:  # recordings.run_counts (and the metrics it sums with) is imported by the reader that needs it
     from recordings.run_counts import RunStats
@@ -299,11 +299,6 @@ class RecordingStream:
     topics : callable, optional
         ``topics(topic) -> bool``: only messages on the topics it accepts are decoded and
         yielded (the others are skipped undecoded; ``count`` counts every message read).
-    heads : callable, optional
-        ``heads(topic) -> decoder or None``, asked once per topic: a decoder of only the fields
-        a reader needs (:class:`recordings.run_data.LinkHeads`), which raises ValueError
-        for a payload that does not have them in their types; that payload, and every topic
-        without one, is decoded whole.
     metadata : dict
         Set by reading: the ``ncs`` metadata record (JSON-decoded values).
     schemas : dict
@@ -318,7 +313,6 @@ class RecordingStream:
 
     path: Path
     topics: Optional[Callable[[str], bool]] = None
-    heads: Optional[Callable[[str], Optional[Callable[[bytes], Any]]]] = None
     metadata: dict = field(default_factory=dict)
     schemas: dict[str, dict] = field(default_factory=dict)
     complete: bool = False
@@ -330,13 +324,9 @@ class RecordingStream:
 
     def __iter__(self) -> Iterator[tuple[str, int, Any, int]]:
         saw_meta = False
-        decode = decode_json if self.heads is None else self._head_decoding()
         for batch in self.batches():
             with paused_gc():
-                if self.heads is None:
-                    items = [(topic, log_ns, decode_json(payload), len(payload)) for topic, _s, log_ns, payload in batch]
-                else:
-                    items = [(topic, log_ns, decode(topic, payload), len(payload)) for topic, _s, log_ns, payload in batch]
+                items = [(topic, log_ns, decode_json(payload), len(payload)) for topic, _s, log_ns, payload in batch]
             for item in items:
                 if not saw_meta and isinstance(item[2], dict) and item[2].get("type") == "meta":
                     saw_meta = True
@@ -345,23 +335,6 @@ class RecordingStream:
             topic = f"ncs/{self.metadata.get('run_id', 'run')}/meta"
             if self.topics is None or self.topics(topic):
                 yield topic, 0, {"type": "meta", **self.metadata}, 0
-
-    def _head_decoding(self) -> Callable[[str, bytes], Any]:
-        heads, by_topic = self.heads, {}
-
-        def decode(topic: str, payload: bytes) -> Any:
-            try:
-                head = by_topic[topic]
-            except KeyError:
-                head = by_topic[topic] = heads(topic)
-            if head is not None:
-                try:
-                    return head(payload)
-                except ValueError:
-                    pass
-            return decode_json(payload)
-
-        return decode
 
     def batches(self) -> Iterator[list[tuple[str, str, int, bytes]]]:
         """The messages undecoded, one list per chunk: ``(topic, schema name, log_time_ns, payload)``."""
@@ -547,9 +520,9 @@ def run_data_from_file(path: str | Path, *, label: str | None = None, plans: str
     ValueError, KeyError, TypeError
         When the messages hold no run metadata, mix runs, or are malformed.
     """
-    stream = RecordingStream(Path(path), heads=LinkHeads(None if plans == "full" else 0 if plans == "headers" else int(plans)))
+    stream = RecordingStream(Path(path))
     rm = RunMessages(plans=plans, bookkeeping=False)
-    rm.feed(stream)
+    feed_by_topic(stream, rm)
     if stream.count == 0 and stream.error:
         raise ValueError(f"not a readable MCAP recording ({stream.error})")
     run = run_data_from_messages(rm, label=label)
@@ -586,10 +559,28 @@ def run_counts_from_file(path: str | Path, *, label: str | None = None) -> RunSt
 
     stream = RecordingStream(Path(path))
     counts = RunCounts(label=label)
-    add, link_of, add_links = counts.add, counts.link_of, counts.add_link_payloads
+    feed_by_topic(stream, counts)
+    if stream.count == 0 and stream.error:
+        raise ValueError(f"not a readable MCAP recording ({stream.error})")
+    return _mark_damage(counts.finish(), stream.path, stream.complete, stream.error, stream.count)
+
+
+def feed_by_topic(stream: RecordingStream, reader: RunMessages) -> None:
+    """Feed a recording to a reader chunk by chunk, a chunk's link messages by topic.
+
+    The messages of each link topic (and the controller's diagnostics) of a chunk go in with
+    one decoding call (:meth:`recordings.run_data.RunMessages.add_link_payloads`); the others,
+    and a group the reader refuses, one at a time, decoded whole. The readers that take this
+    (the columns without verify's bookkeeping, the counts) do not depend on the order of
+    messages of different topics; within a topic it is the file's.
+
+    Parameters
+    ----------
+    stream : RecordingStream
+    reader : RunMessages
+    """
+    add, link_of, add_links = reader.add, reader.link_of, reader.add_link_payloads
     for batch in stream.batches():
-        # a chunk's link messages go in by topic, one decoding call each (RunCounts is order-free);
-        # the others, and a group it refuses, one at a time
         with paused_gc():
             links: dict[str, list] = {}
             for topic, _name, log_ns, payload in batch:
@@ -601,11 +592,8 @@ def run_counts_from_file(path: str | Path, *, label: str | None = None) -> RunSt
                 if not add_links(topic, [p for _, p in items]):
                     for log_ns, payload in items:
                         add(topic, log_ns, decode_json(payload), len(payload))
-    if counts.meta is None and "scenario" in stream.metadata:  # as RecordingStream's iteration does
+    if reader.meta is None and "scenario" in stream.metadata:  # as RecordingStream's iteration does
         add(f"ncs/{stream.metadata.get('run_id', 'run')}/meta", 0, {"type": "meta", **stream.metadata}, 0)
-    if stream.count == 0 and stream.error:
-        raise ValueError(f"not a readable MCAP recording ({stream.error})")
-    return _mark_damage(counts.finish(), stream.path, stream.complete, stream.error, stream.count)
 
 
 def _mark_damage(run: RunData, path: Path, complete: bool, error: str | None, count: int) -> RunData:

@@ -195,28 +195,14 @@ class RunCounts(RunMessages):
         self.feed(messages)
 
     # -- a chunk's link messages at once ------------------------------------------------------------
-    def link_of(self, topic: str) -> tuple | None:
-        """``(head, link)`` of a link topic (``tx``/``rx``, ``uplink``/``downlink``), ``("diag",
-        "controller")`` of the controller's diagnostics, else None: the topics
-        :meth:`add_link_payloads` takes."""
-        route = self._topics.get(topic)
-        if route is None:
-            route = self._topics[topic] = self._route(topic)
-            if route and route[0] not in self.runs:
-                self.runs.append(route[0])
-        if not route:
-            return None
-        if route[3] is not None:
-            return route[2], route[3]
-        return ("diag", "controller") if route[1] == ["controller", "diag"] else None
-
     def add_link_payloads(self, topic: str, payloads: list) -> bool:
         """Sort in the payloads of one link topic at once (a chunk's, in file order).
 
         One msgspec call decodes them all (:data:`_BULK`: the fields :meth:`on_send` and
         :meth:`on_delivery` read, the type pinned to the link's), and the packed arrays are
         extended once. When any payload is not such a message, nothing is added and False is
-        returned: the caller adds them one at a time (:meth:`add`), where each is judged.
+        returned: the caller adds them one at a time (:meth:`add`), where each is judged
+        (:meth:`recordings.run_data.RunMessages.add_link_payloads` for the columns).
 
         Parameters
         ----------

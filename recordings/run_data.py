@@ -25,7 +25,7 @@ import math
 from array import array
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable, NotRequired, TypedDict
+from typing import Any, Iterable, Literal, NotRequired, Optional, TypedDict
 
 import msgspec
 import numpy as np
@@ -443,6 +443,29 @@ class _Plans:
         self.note.append(self._s(body["note"]))
         self.relative.append(body.get("relative"))
 
+    def add_headers(self, seq: array, answers: array, bodies: list) -> None:
+        """:meth:`add` of plans past those kept whole: their scalars and λ (the bodies decoded
+        without their inputs' values, :meth:`RunMessages.add_link_payloads`)."""
+        self.seq.extend(seq)
+        self.answers.extend(answers)
+        self.t.extend(array("q", [b["t"] for b in bodies]))
+        self.horizon.extend(array("q", [b["sample_after"] for b in bodies]))
+        self.L.extend(array("q", [len(b["inputs"]) for b in bodies]))
+        self.cost.extend(array("d", [b["cost"] for b in bodies]))
+        self.iterations.extend(array("q", [b["iterations"] for b in bodies]))
+        lam, lam_at = self.lam, self.lam_at
+        for b in bodies:
+            lam.extend(b["lam"])
+            lam_at.append(len(lam))
+        k = len(bodies)
+        self.inputs_at.extend(array("q", [len(self.inputs)]) * k)
+        self.nominal_at.extend(array("q", [len(self.nominal)]) * k)
+        s = self._s
+        self.kind.extend(s(b["kind"]) for b in bodies)
+        self.status.extend(s(b["status"]) for b in bodies)
+        self.note.extend(s(b["note"]) for b in bodies)
+        self.relative.extend(b.get("relative") for b in bodies)
+
     def series(self, rows: np.ndarray, n: int, m: int, tables: Any) -> PlanSeries:
         """The plans of ``rows`` (indices of sends), checked as :func:`plan_from_wire` checks them."""
         rows = np.asarray(rows, np.int64)
@@ -534,101 +557,72 @@ class SeqSet:
             self.other.add(seq)
 
 
-# -- the fields RunMessages reads of the four link messages, decoded alone -----------------------
-class _MeasurementHead(TypedDict):
-    type: str
+# -- the bulk decoders of RunMessages.add_link_payloads: the fields its handlers read, the type
+# pinned to the link's (a payload that differs fails the whole list, added then one at a time)
+class _HopCols(TypedDict):
+    delay_ms: float
+    vt_delivered: float
+    late: bool
+
+
+class _MeasurementRxCols(TypedDict):
+    type: Literal["measurement_rx"]
+    seq: int
+    hop: Optional[_HopCols]
+
+
+class _PlanRxCols(TypedDict):
+    type: Literal["plan_rx"]
+    seq: int
+    hop: Optional[_HopCols]
+
+
+class _MeasurementCols(TypedDict):
+    type: Literal["measurement"]
     seq: int
     t: int
-    vt: Any
+    vt: float
     reason: NotRequired[Any]
-    answers: NotRequired[Any]
+    answers: NotRequired[int]
 
 
-class _PlanBodyHead(TypedDict):
+class _PlanBodyCols(TypedDict):
     t: int
     sample_after: int
     inputs: list[msgspec.Raw]  # counted, not parsed
-    lam: list
-    cost: Any
-    iterations: Any
+    lam: list[float]
+    cost: float
+    iterations: int
     kind: Any
     status: Any
     note: Any
     relative: NotRequired[Any]
 
 
-class _PlanHead(TypedDict):
-    type: str
+class _PlanCols(TypedDict):
+    type: Literal["plan"]
     seq: int
     answers: int
-    vt: Any
-    plan: _PlanBodyHead
+    vt: float
+    plan: _PlanBodyCols
 
 
-class _DeliveryHead(TypedDict):
-    type: str
+class _SolveTimeCols(TypedDict):
     seq: int
-    hop: Any
+    solve_time_s: float
 
 
-_HEADS = {("tx", "uplink"): _MeasurementHead, ("rx", "uplink"): _DeliveryHead,
-          ("tx", "downlink"): _PlanHead, ("rx", "downlink"): _DeliveryHead}
+class _DiagCols(TypedDict):
+    type: Literal["diag"]
+    node: Literal["controller"]
+    data: _SolveTimeCols
 
 
-class LinkHeads:
-    """Decoders of only the fields :class:`RunMessages` reads of the link messages.
-
-    A link message (``ncs/<run>/{tx,rx}/{uplink,downlink}/...``) is about 80 % of a
-    recording's messages and most of its bytes, and a reader needs few of its fields: the type,
-    sequence number, step, time, reason and hop, and of a plan its header (step, horizon, λ,
-    cost, status, ...) with its inputs counted but not parsed. msgspec decodes those and skips
-    the rest (the state, the predictions, a delivery's copy of the message), several times
-    faster than decoding the message whole. The first ``whole_plans`` plans sent are decoded
-    whole (those a reader keeps whole: :class:`RunMessages`'s ``plans``).
-
-    Called with a topic (:class:`recordings.mcap_io.RecordingStream`'s ``heads``), it gives
-    that topic's decoder, or None for a topic it has none for. A decoder raises ValueError when
-    the payload does not have those fields in those types; the stream then decodes it whole,
-    and it is judged as every message is (:meth:`RunMessages.add`).
-
-    Parameters
-    ----------
-    whole_plans : int or None
-        Plans decoded whole, in the order sent (None: all).
-    """
-
-    def __init__(self, whole_plans: int | None = 0) -> None:
-        self.whole_plans = whole_plans
-        self._plans = 0
-        self._decoders = {key: msgspec.json.Decoder(t).decode for key, t in _HEADS.items()}
-
-    def __call__(self, topic: str) -> Callable[[bytes], Any] | None:
-        parts = topic.split("/", 5)
-        if len(parts) < 5 or parts[0] != "ncs" or (parts[2], parts[3]) not in _HEADS:
-            return None
-        key = (parts[2], parts[3])
-        if key == ("tx", "downlink"):
-            if self.whole_plans is None:
-                return None
-            return self._plan
-        dec = self._decoders[key]
-
-        def decode(payload: bytes) -> Any:
-            try:
-                return dec(payload)
-            except msgspec.MsgspecError as exc:
-                raise ValueError(str(exc)) from None
-
-        return decode
-
-    def _plan(self, payload: bytes) -> Any:
-        self._plans += 1
-        if self._plans <= self.whole_plans:
-            raise ValueError("decoded whole")
-        try:
-            return self._decoders["tx", "downlink"](payload)
-        except msgspec.MsgspecError as exc:
-            raise ValueError(str(exc)) from None
+_BULK_COLUMNS = {("diag", "controller"): msgspec.json.Decoder(list[_DiagCols]).decode,
+                 ("tx", "uplink"): msgspec.json.Decoder(list[_MeasurementCols]).decode,
+                 ("rx", "uplink"): msgspec.json.Decoder(list[_MeasurementRxCols]).decode,
+                 ("tx", "downlink"): msgspec.json.Decoder(list[_PlanCols]).decode,
+                 ("rx", "downlink"): msgspec.json.Decoder(list[_PlanRxCols]).decode}
 
 
 class RunMessages:
@@ -793,6 +787,91 @@ class RunMessages:
             link = rest[1]
             return (run, rest, head, link, ("measurement" if link == "uplink" else "plan") + ("_rx" if head == "rx" else ""))
         return (run, rest, head, None, None)
+
+    # -- a chunk's messages of one topic at once (the file readers: recordings.mcap_io) ----------
+    def link_of(self, topic: str) -> tuple | None:
+        """``(head, link)`` of a link topic (``tx``/``rx``, ``uplink``/``downlink``), ``("diag",
+        "controller")`` of the controller's diagnostics, else None: the topics
+        :meth:`add_link_payloads` takes."""
+        route = self._topics.get(topic)
+        if route is None:
+            route = self._topics[topic] = self._route(topic)
+            if route and route[0] not in self.runs:
+                self.runs.append(route[0])
+        if not route:
+            return None
+        if route[3] is not None:
+            return route[2], route[3]
+        return ("diag", "controller") if route[1] == ["controller", "diag"] else None
+
+    def add_link_payloads(self, topic: str, payloads: list) -> bool:
+        """Sort in the payloads of one topic of :meth:`link_of` at once (a chunk's, in file order).
+
+        One msgspec call decodes them all (the fields the handlers read, the type pinned to the
+        link's) and the columns are extended once: what :meth:`add` does one message at a time,
+        for a reader without ``bookkeeping`` (verify keeps it, and adds one at a time) and past
+        the plans kept whole. When any payload is not such a message, nothing is added and
+        False is returned: the caller adds them one at a time, where each is judged.
+
+        Parameters
+        ----------
+        topic : str
+        payloads : list of bytes
+
+        Returns
+        -------
+        bool
+        """
+        where = self.link_of(topic)
+        if where is None or self.bookkeeping or (where == ("tx", "downlink") and
+                                                 (self.plans.keep is None or len(self.plans.seq) < self.plans.keep)):
+            return False
+        try:
+            msgs = _BULK_COLUMNS[where](b"[" + b",".join(payloads) + b"]")
+        except msgspec.MsgspecError:
+            return False
+        head, link = where
+        try:
+            if head == "diag":
+                seq = array("q", [m["data"]["seq"] for m in msgs])
+                self.solve_seq.extend(seq)
+                self.solve_s.extend(array("d", [m["data"]["solve_time_s"] for m in msgs]))
+            elif head == "rx":
+                h = self.hops[link]
+                seq = array("q", [m["seq"] for m in msgs])
+                hops = [m["hop"] for m in msgs]
+                h.rx_seq.extend(seq)
+                h.rx_hop.extend(bytes([1 if hop else 0 for hop in hops]))
+                h.rx_vt.extend(array("d", [hop["vt_delivered"] if hop else math.nan for hop in hops]))
+                h.rx_delay.extend(array("d", [hop["delay_ms"] if hop else math.nan for hop in hops]))
+                h.rx_late.extend(bytes([1 if hop and hop["late"] else 0 for hop in hops]))
+            else:
+                h = self.hops[link]
+                seq = array("q", [m["seq"] for m in msgs])
+                reasons = self._reasons
+                if link == "uplink":
+                    step = array("q", [m["t"] for m in msgs])
+                    answers = array("q", [m.get("answers", -1) for m in msgs])
+                    reason = [m.get("reason", "") for m in msgs]
+                else:
+                    bodies = [m["plan"] for m in msgs]
+                    step = array("q", [b["t"] for b in bodies])
+                    answers = array("q", [m["answers"] for m in msgs])
+                    reason = [""] * len(msgs)
+                vt = array("d", [m["vt"] for m in msgs])
+                nbytes = array("q", [len(p) for p in payloads])
+                h.tx_seq.extend(seq)
+                h.tx_step.extend(step)
+                h.tx_vt.extend(vt)
+                h.tx_nbytes.extend(nbytes)
+                h.tx_answers.extend(answers)
+                h.tx_reason.extend(reasons.setdefault(r, r) if isinstance(r, str) else r for r in reason)
+                if link == "downlink":
+                    self.plans.add_headers(seq, answers, bodies)
+        except OverflowError:  # a number beyond 64 bits (a damaged recording): one at a time
+            return False
+        self.count += len(msgs)
+        return True
 
     # -- the roles (a subclass, recordings.verify's, checks them as they arrive) ------------------
     def on_meta(self, topic: str, msg: dict) -> None:

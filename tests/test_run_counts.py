@@ -184,38 +184,45 @@ def _corrupted_file(tmp_path):
 
 
 @pytest.mark.parametrize("path", [*GOLDENS[:3], "corrupt"], ids=lambda p: getattr(p, "stem", p))
-def test_the_link_heads_read_what_decoding_the_messages_whole_reads(path, tmp_path):
-    """recordings.run_data.LinkHeads decodes only the fields the readers use (msgspec), and the
-    file reader of the counts decodes a chunk's link messages per topic in one call; the other
-    route decodes every payload whole (orjson), one at a time. The readers (the counts, the
-    columns with the first 50 plans whole) must come to the same summary, columns and problems,
-    including on payloads the heads refuse (a float seq, a bool step, a null hop, a string
-    horizon, a list), which must fall back to the whole decoding and be judged as before."""
-    from recordings.mcap_io import RecordingStream
+def test_the_file_readers_read_what_decoding_each_message_whole_reads(path, tmp_path):
+    """The file readers (recordings.mcap_io.feed_by_topic) decode a chunk's link messages per
+    topic in one msgspec call, only the fields they read; the other route decodes every payload
+    whole (orjson) and adds the messages one at a time, in file order. The counts, and the
+    columns with the first 50 plans whole, must come to the same summary, columns and problems,
+    including on payloads the bulk decoders refuse (a float seq, a bool step, a null hop, a
+    string horizon, a bool answered measurement, another node's diagnostic, a list), whose
+    group must fall back to one message at a time and be judged as before. The problems are
+    the same; their order within a chunk may differ."""
+    from recordings.mcap_io import RecordingStream, feed_by_topic
     from recordings.run_counts import RunCounts
-    from recordings.run_data import LinkHeads, RunMessages
+    from recordings.run_data import RunMessages
 
     path = _corrupted_file(tmp_path) if path == "corrupt" else path
 
-    def counts(heads):
-        c = RunCounts()
-        c.feed(RecordingStream(path, heads=heads))
-        return analyze(c.finish())
+    def one_by_one(reader):
+        reader.feed(RecordingStream(path))
+        return reader
 
-    def columns(heads):
-        rm = RunMessages(plans=50, bookkeeping=False)
-        rm.feed(RecordingStream(path, heads=heads))
-        run = run_data_from_messages(rm)
-        return column_route(run), [(p.t, p.horizon, p.lam.tolist(), p.status) for p in run.plans[:60]]
+    def by_topic(reader):
+        feed_by_topic(RecordingStream(path), reader)
+        return reader
 
-    whole = counts(None)
-    assert counts(LinkHeads(0)) == whole
-    assert columns(LinkHeads(50)) == columns(None)
-    # the file reader's own route: a chunk's link messages decoded per topic in one call
-    # (RunCounts.add_link_payloads), a refused group one message at a time; the problems are
-    # the same, their order within a chunk may differ
+    def counts(feed):
+        a = analyze(feed(RunCounts()).finish())
+        return {**a, "problems": sorted(a["problems"])}
+
+    def columns(feed):
+        run = run_data_from_messages(feed(RunMessages(plans=50, bookkeeping=False)))
+        ref = column_route(run)
+        return {**ref, "problems": sorted(ref["problems"])}, \
+            [(p.t, p.horizon, p.lam.tolist(), p.status, p.inputs.tolist() if i < 50 else None)
+             for i, p in enumerate(run.plans[:60])]
+
+    assert counts(by_topic) == counts(one_by_one)
+    assert columns(by_topic) == columns(one_by_one)
     bulk = analyze(run_counts_from_file(path))
     assert bulk.pop("recording") == str(path)
-    assert {**bulk, "problems": sorted(bulk["problems"])} == {**whole, "problems": sorted(whole["problems"])}
+    assert {**bulk, "problems": sorted(bulk["problems"])} == counts(one_by_one)
     if path.stem == "corrupt":
-        assert sum("not a" in p or "not a JSON object" in p for p in counts(None)["problems"]) >= 3
+        assert sum("not a" in p for p in bulk["problems"]) >= 3
+        assert any("solve times missing" in p for p in bulk["problems"])
