@@ -161,8 +161,9 @@ def _polygons_by_facets(G: np.ndarray, g: np.ndarray) -> list[np.ndarray | None]
     nrm = np.where(nrm > 0, nrm, 1.0)
     t = G * (g / nrm ** 2)[..., None]  # the point of each line nearest the origin
     d = np.stack([-G[..., 1], G[..., 0]], axis=2) / nrm[..., None]  # along the line, counter-clockwise
-    a = np.einsum("bjc,bic->bij", G, d)  # a[b, i, j] = G_j . d_i
-    c = g[:, None, :] - np.einsum("bjc,bic->bij", G, t)  # row j on line i: a s <= c
+    Gt = G.transpose(0, 2, 1)
+    a = np.matmul(d, Gt)  # a[b, i, j] = G_j . d_i
+    c = g[:, None, :] - np.matmul(t, Gt)  # row j on line i: a s <= c
     tiny = 1e-12 * nrm[:, None, :]
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = c / a
@@ -172,17 +173,20 @@ def _polygons_by_facets(G: np.ndarray, g: np.ndarray) -> list[np.ndarray | None]
     facet = (hi - lo > 1e-9 * scale[:, None]) & ~blocked
     ends = t + np.where(np.isfinite(hi), hi, 0.0)[..., None] * d
     order = np.argsort(np.arctan2(G[..., 1], G[..., 0]), axis=1, kind="stable")
-    result: list[np.ndarray | None] = []
-    for b in range(G.shape[0]):
-        rows = order[b][facet[b][order[b]]]
-        if not good[b] or rows.size < 3 or not np.all(np.isfinite(hi[b, rows]) & np.isfinite(lo[b, rows])):
-            result.append(None)
-            continue
-        V = np.round(ends[b, rows], 10)
-        fresh = np.any(V != np.roll(V, 1, axis=0), axis=1)  # a vertex where three or more lines meet, once
-        V = V[fresh]
-        result.append(V if len(V) >= 3 else None)
-    return result
+    # every set at once, its rows in the order of their normals' angles: the facets' ends are
+    # the vertices, each compared with the previous facet's (cyclically) so that a vertex
+    # where three or more lines meet is kept once
+    F = np.take_along_axis(facet, order, axis=1)  # (B, k)
+    E = np.round(np.take_along_axis(ends, order[..., None], axis=1), 10)  # (B, k, 2)
+    finite = np.take_along_axis(np.isfinite(hi) & np.isfinite(lo), order, axis=1)
+    k = F.shape[1]
+    idx = np.where(F, np.arange(k), -1)
+    prev = np.concatenate([np.full((len(F), 1), -1), np.maximum.accumulate(idx, axis=1)[:, :-1]], axis=1)
+    prev = np.where(prev < 0, idx.max(axis=1)[:, None], prev)  # the first facet's previous is the last
+    fresh = np.any(E != np.take_along_axis(E, np.maximum(prev, 0)[..., None], axis=1), axis=2)
+    keep = F & fresh
+    ok = good & (F.sum(axis=1) >= 3) & ~np.any(F & ~finite, axis=1) & (keep.sum(axis=1) >= 3)
+    return [E[b][keep[b]] if ok[b] else None for b in range(len(F))]
 
 
 def set_polygon(P: Polytope) -> np.ndarray:
