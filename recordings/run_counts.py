@@ -29,16 +29,15 @@ import math
 from array import array
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Literal, NotRequired, Optional, TypedDict
+from typing import Any, Iterable
 
-import msgspec
 import numpy as np
 
 from controller.plan import TRIGGER_EVENT
 from controller.polytope import Polytope
 from network.messages import MessageError, tables_from_design
 from recordings.metrics import DIVERGE_STEPS, CostSum, diverged
-from recordings.run_data import LINKS, RunMessages, _last_rows, _np
+from recordings.run_data import LINKS, BatchJoin, RunMessages, _last_rows, _np, check_plan_headers, decode_group
 
 # λ is kept for this many plans of the lowest sequence numbers: the summary prints the first
 # plan's (``lambda_first``); a few more cover plans of a damaged prefix left out.
@@ -160,6 +159,19 @@ class _Sends:
         self.drop_seq = _Ints()
 
 
+class _Steps(BatchJoin):
+    """The telemetry batches in step order, each handed to its :class:`RunCounts` and let go."""
+
+    def __init__(self, owner: "RunCounts") -> None:
+        super().__init__()
+        self.owner = owner
+
+    def take(self, x: np.ndarray, u: np.ndarray, w: np.ndarray, plan_t: np.ndarray, trigger: list, source: list,
+             x_next: np.ndarray) -> None:
+        """Count the batch's steps (:meth:`recordings.run_data.BatchJoin.take`)."""
+        self.owner._batch(x, u, source, x_next)
+
+
 class RunCounts(RunMessages):
     """A run's messages reduced to counters as they arrive (see the module's docstring).
 
@@ -175,9 +187,7 @@ class RunCounts(RunMessages):
     def __init__(self, messages: Iterable[tuple] = (), label: str | None = None) -> None:
         super().__init__((), plans="headers", bookkeeping=False)
         self.label = label
-        self.T = 0
-        self._dims: tuple[int, int] | None = None  # (n, m) of the first batch joined
-        self._waiting: dict[int, dict] = {}
+        self.steps = _Steps(self)
         self._early: list[tuple[np.ndarray, np.ndarray]] = []  # steps joined before the metadata
         self._sets: tuple | None = None  # (CostSum, X, U) from the scenario
         self._sets_error: Exception | None = None
@@ -198,11 +208,9 @@ class RunCounts(RunMessages):
     def add_link_payloads(self, topic: str, payloads: list) -> bool:
         """Sort in the payloads of one link topic at once (a chunk's, in file order).
 
-        One msgspec call decodes them all (:data:`_BULK`: the fields :meth:`on_send` and
-        :meth:`on_delivery` read, the type pinned to the link's), and the packed arrays are
-        extended once. When any payload is not such a message, nothing is added and False is
-        returned: the caller adds them one at a time (:meth:`add`), where each is judged
-        (:meth:`recordings.run_data.RunMessages.add_link_payloads` for the columns).
+        As :meth:`recordings.run_data.RunMessages.add_link_payloads` does for the columns
+        (:func:`recordings.run_data.decode_group`), into the packed arrays: True when taken,
+        False (nothing added) when the caller must add them one at a time.
 
         Parameters
         ----------
@@ -214,13 +222,10 @@ class RunCounts(RunMessages):
         bool
         """
         where = self.link_of(topic)
-        if where is None:
+        msgs = None if where is None else decode_group(where, payloads)
+        if msgs is None:
             return False
         head, link = where
-        try:
-            msgs = _BULK[where](b"[" + b",".join(payloads) + b"]")
-        except msgspec.MsgspecError:
-            return False
         if head == "diag":
             try:
                 seq = array("q", [m["data"]["seq"] for m in msgs])
@@ -300,39 +305,17 @@ class RunCounts(RunMessages):
         self._early = []
 
     def on_telemetry(self, topic: str, log_ns: int, msg: dict) -> None:
-        """One telemetry batch, joined in step order (one ahead of its predecessor waits)."""
-        t0 = int(msg["t0"])
-        if t0 != self.T:
-            if t0 > self.T:
-                self._waiting[t0] = msg
-            return
-        self._join(msg)
-        while self.T in self._waiting:
-            self._join(self._waiting.pop(self.T))
+        """One telemetry batch, joined in step order (:class:`recordings.run_data.BatchJoin`)."""
+        self.steps.add(msg)
 
-    def _join(self, b: dict) -> None:
-        t1 = int(b["t1"])
-        k = t1 - self.T
-        if self._dims is None:
-            n = len(b["x_next"]) if b.get("x_next") is not None else (len(b["x"][0]) if b["x"] else 0)
-            self._dims = (n, len(b["u"][0]) if b["u"] else 0)
-            self._tail = np.zeros((0, n))
-        n, m = self._dims
-        x = np.asarray(b["x"], float).reshape(k, n)
-        u = np.asarray(b["u"], float).reshape(k, m)
-        np.asarray(b["w"], float).reshape(k, n)  # checked as the full reader checks it
-        np.asarray(b["plan_t"], np.int64).reshape(k)
-        trig, src = b["trigger"], b["source"]
-        if len(trig) != k or len(src) != k:
-            raise ValueError(f"telemetry batch [{self.T}, {t1}) holds {len(trig)} triggers and {len(src)} sources")
-        self.fallback += sum(1 for s in src if s == "fallback")
-        self.x_next = np.asarray(b["x_next"], float)
-        self._tail = np.vstack([self._tail, x])[-DIVERGE_STEPS:]
+    def _batch(self, x: np.ndarray, u: np.ndarray, source: list, x_next: np.ndarray) -> None:
+        self.fallback += sum(1 for s in source if s == "fallback")
+        self.x_next = x_next
+        self._tail = np.vstack([self._tail, x])[-DIVERGE_STEPS:] if self._tail.size else x[-DIVERGE_STEPS:]
         if self._sets is None:
             self._early.append((x, u))
         else:
             self._steps(x, u)
-        self.T = t1
 
     def _steps(self, x: np.ndarray, u: np.ndarray) -> None:
         cost, X, U = self._sets
@@ -471,9 +454,9 @@ class RunCounts(RunMessages):
         scenario = self.meta["scenario"]
         n, m = len(scenario["A"]), len(scenario["B"][0])
         expected = int(self.meta.get("steps", scenario.get("steps", 0)))
-        T = self.T
-        if T and self._dims != (n, m):
-            raise ValueError(f"telemetry of dimensions n={self._dims[0]}, m={self._dims[1]}; the scenario has n={n}, m={m}")
+        T = self.steps.T
+        if T and (self.steps.n, self.steps.m) != (n, m):
+            raise ValueError(f"telemetry of dimensions n={self.steps.n}, m={self.steps.m}; the scenario has n={n}, m={m}")
         if expected and T == 0:
             problems.append(f"no plant telemetry is intact (0 of {expected} steps): the recording is "
                             "truncated or damaged before its first batch; nothing per step to analyse")
@@ -481,7 +464,7 @@ class RunCounts(RunMessages):
             problems.append(
                 f"plant telemetry is intact for steps 0..{T - 1} of {expected} ({expected - T} missing:"
                 " the recording is truncated or damaged); analysed the intact prefix")
-        ignored = sum(1 for t0 in self._waiting if t0 > T)
+        ignored = sum(1 for t0 in self.steps.waiting if t0 > T)
         if ignored:
             problems.append(f"{ignored} telemetry batch(es) after the first gap (step {T}) were ignored")
         up_sum, up = self._link("uplink", problems)
@@ -511,7 +494,11 @@ class RunCounts(RunMessages):
             tables = None if self.design is None else tables_from_design(self.design, n)
         except MessageError as exc:
             raise ValueError(f"the recording's design message does not load: {exc}") from None
-        _check_plans(tables, horizon, L, nlam, (code & 2).astype(bool))
+        event = (code & 2).astype(bool)
+        if tables is None and event.any():
+            raise ValueError("the recording holds event plans but no design message (ncs/<run>/controller/design, "
+                             "the trigger tables their sets are rebuilt from): re-record it with this ncs")
+        check_plan_headers(tables, horizon, L, nlam, event)
         kept_seq = p_seq[keep]
         solve_seq = _np(self.solve_seq)
         srows = _unique_rows(solve_seq)
@@ -554,7 +541,7 @@ class RunCounts(RunMessages):
             cost, X, _U = self._sets
             jp = float(np.float64(cost.total()) / T)
             viol = self.violations
-            x_end = self._tail if self.x_next is None else np.vstack([self._tail, self.x_next.reshape(1, n)])
+            x_end = self._tail if self.x_next is None else np.vstack([self._tail.reshape(-1, n), self.x_next.reshape(1, n)])
             div = diverged(x_end, X)
         first = int(kept_seq[0]) if kept_seq.size else None
         return RunStats(
@@ -568,26 +555,6 @@ class RunCounts(RunMessages):
             links={"uplink": up_sum, "downlink": down_sum}, event_counts=self.event_counts,
             event_kinds=self.event_kinds, expired_plans=self.expired_plans,
             rejected_by_link=self.rejected_by_link, problems=problems)
-
-def _check_plans(tables: Any, horizon: np.ndarray, L: np.ndarray, nlam: np.ndarray, event: np.ndarray) -> None:
-    """What :func:`network.messages.plan_from_wire` checks of a plan's header, for every kept
-    plan, in the order :func:`recordings.run_data.run_data_from_messages` checks it."""
-    if tables is None and event.any():
-        raise ValueError("the recording holds event plans but no design message (ncs/<run>/controller/design, "
-                         "the trigger tables their sets are rebuilt from): re-record it with this ncs")
-    bad = np.flatnonzero(L < 1)
-    if bad.size:
-        raise MessageError(f"plan message: a plan needs L >= 1 inputs, got {int(L[bad[0]])}")
-    bad = np.flatnonzero((horizon < 1) | (horizon > L))
-    if bad.size:
-        raise MessageError(f"plan message: sample_after must be in 1..{int(L[bad[0]])}, got {int(horizon[bad[0]])}")
-    if event.any():
-        bad = np.flatnonzero(event & ((nlam != tables.v) | (horizon - 1 > tables.steps)))
-        if bad.size:
-            raise MessageError(f"plan message: an event plan needs H - 1 = {int(horizon[bad[0]]) - 1} threshold "
-                               f"sets and {tables.v} weights; its tables have {tables.steps} sets and lam has "
-                               f"{int(nlam[bad[0]])}")
-
 
 def _unique_rows(seq: np.ndarray) -> np.ndarray | None:
     """:func:`recordings.run_data._last_rows` of ``seq``, or None when those rows are all of
@@ -607,68 +574,6 @@ def _stats(values: np.ndarray) -> dict:
         return {"mean": None, "median": None, "p99": None, "max": None}
     return {"mean": float(v.mean()), "median": float(np.median(v)), "p99": float(np.percentile(v, 99)),
             "max": float(v.max())}
-
-
-# -- the bulk decoders of RunCounts.add_link_payloads: what on_send and on_delivery read, the
-# type pinned to the link's (a payload that differs fails the whole list, which is then added
-# message by message)
-class _Hop(TypedDict):
-    delay_ms: float
-    late: bool
-
-
-class _Delivery(TypedDict):
-    seq: int
-    hop: Optional[_Hop]
-
-
-class _MeasurementDelivery(_Delivery):
-    type: Literal["measurement_rx"]
-
-
-class _PlanDelivery(_Delivery):
-    type: Literal["plan_rx"]
-
-
-class _Measurement(TypedDict):
-    type: Literal["measurement"]
-    seq: int
-    t: int
-    reason: NotRequired[Any]
-
-
-class _PlanBody(TypedDict):
-    t: int
-    sample_after: int
-    inputs: list[msgspec.Raw]  # counted, not parsed
-    lam: list[float]
-    status: Any
-    kind: Any
-
-
-class _Plan(TypedDict):
-    type: Literal["plan"]
-    seq: int
-    answers: int
-    plan: _PlanBody
-
-
-class _SolveTime(TypedDict):
-    seq: int
-    solve_time_s: float
-
-
-class _Diag(TypedDict):
-    type: Literal["diag"]
-    node: Literal["controller"]
-    data: _SolveTime
-
-
-_BULK = {("diag", "controller"): msgspec.json.Decoder(list[_Diag]).decode,
-         ("tx", "uplink"): msgspec.json.Decoder(list[_Measurement]).decode,
-         ("rx", "uplink"): msgspec.json.Decoder(list[_MeasurementDelivery]).decode,
-         ("tx", "downlink"): msgspec.json.Decoder(list[_Plan]).decode,
-         ("rx", "downlink"): msgspec.json.Decoder(list[_PlanDelivery]).decode}
 
 
 def run_counts(messages: Iterable[tuple], *, label: str | None = None) -> RunStats:

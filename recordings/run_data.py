@@ -490,30 +490,50 @@ class _Plans:
         cols["inputs"], cols["inputs_at"] = flat(self.inputs, self.inputs_at)
         cols["nominal"], cols["nominal_at"] = flat(self.nominal, self.nominal_at)
         # what plan_from_wire and Plan check, for every plan at once
-        bad = np.flatnonzero(L < 1) if L.size else []
-        if len(bad):
-            raise MessageError(f"plan message: a plan needs L >= 1 inputs, got {int(L[bad[0]])}")
+        event = np.array([k == TRIGGER_EVENT for k in cols["kind"]], bool)
+        if event.any() and tables is None:
+            raise MessageError("an event plan arrived but no design message (trigger tables) did: the plant "
+                               "cannot rebuild its threshold sets")
+        check_plan_headers(tables, horizon, L, np.diff(cols["lam_at"]), event)
         if full.any():
             bad = np.flatnonzero(full & ((np.diff(cols["inputs_at"]) != L * m)
                                          | (np.diff(cols["nominal_at"]) != (L + 1) * n)))
             if len(bad):
                 raise MessageError(f"plan message: the plan of step {int(cols['t'][bad[0]])} does not have "
                                    f"shapes ({int(L[bad[0]])}, {m}) and ({int(L[bad[0]]) + 1}, {n})")
-        bad = np.flatnonzero((horizon < 1) | (horizon > L)) if L.size else []
-        if len(bad):
-            raise MessageError(f"plan message: sample_after must be in 1..{int(L[bad[0]])}, got {int(horizon[bad[0]])}")
-        event = np.array([k == TRIGGER_EVENT for k in cols["kind"]], bool)
-        if event.any():
-            if tables is None:
-                raise MessageError("an event plan arrived but no design message (trigger tables) did: the plant "
-                                   "cannot rebuild its threshold sets")
-            v = np.diff(cols["lam_at"])
-            bad = np.flatnonzero(event & ((v != tables.v) | (horizon - 1 > tables.steps)))
-            if len(bad):
-                raise MessageError(f"plan message: an event plan needs H - 1 = {int(horizon[bad[0]]) - 1} threshold "
-                                   f"sets and {tables.v} weights; its tables have {tables.steps} sets and lam has "
-                                   f"{int(v[bad[0]])}")
         return PlanSeries(cols, n, m, tables, full=full)
+
+
+def check_plan_headers(tables: Any, horizon: np.ndarray, L: np.ndarray, nlam: np.ndarray, event: np.ndarray) -> None:
+    """What :func:`network.messages.plan_from_wire` checks of plans' headers, for many at once.
+
+    Parameters
+    ----------
+    tables : TriggerTables or None
+        The design's tables (needed when ``event`` has a True).
+    horizon, L, nlam : ndarray of int
+        Each plan's H (``sample_after``), its number of inputs and the length of its λ.
+    event : ndarray of bool
+        Which are event plans.
+
+    Raises
+    ------
+    MessageError
+        The first plan that breaks a rule: L >= 1, 1 <= H <= L, and for an event plan H - 1
+        threshold sets in the tables and as many weights in λ as the tables have.
+    """
+    bad = np.flatnonzero(L < 1)
+    if bad.size:
+        raise MessageError(f"plan message: a plan needs L >= 1 inputs, got {int(L[bad[0]])}")
+    bad = np.flatnonzero((horizon < 1) | (horizon > L))
+    if bad.size:
+        raise MessageError(f"plan message: sample_after must be in 1..{int(L[bad[0]])}, got {int(horizon[bad[0]])}")
+    if event.any():
+        bad = np.flatnonzero(event & ((nlam != tables.v) | (horizon - 1 > tables.steps)))
+        if bad.size:
+            raise MessageError(f"plan message: an event plan needs H - 1 = {int(horizon[bad[0]]) - 1} threshold "
+                               f"sets and {tables.v} weights; its tables have {tables.steps} sets and lam has "
+                               f"{int(nlam[bad[0]])}")
 
 
 class _Hops:
@@ -557,8 +577,9 @@ class SeqSet:
             self.other.add(seq)
 
 
-# -- the bulk decoders of RunMessages.add_link_payloads: the fields its handlers read, the type
-# pinned to the link's (a payload that differs fails the whole list, added then one at a time)
+# -- the bulk decoders of add_link_payloads (RunMessages' and RunCounts'): the fields their
+# handlers read, the type pinned to the link's (a payload that differs fails the whole list,
+# which is then added one message at a time)
 class _HopCols(TypedDict):
     delay_ms: float
     vt_delivered: float
@@ -618,7 +639,7 @@ class _DiagCols(TypedDict):
     data: _SolveTimeCols
 
 
-_BULK_COLUMNS = {("diag", "controller"): msgspec.json.Decoder(list[_DiagCols]).decode,
+LINK_DECODERS = {("diag", "controller"): msgspec.json.Decoder(list[_DiagCols]).decode,
                  ("tx", "uplink"): msgspec.json.Decoder(list[_MeasurementCols]).decode,
                  ("rx", "uplink"): msgspec.json.Decoder(list[_MeasurementRxCols]).decode,
                  ("tx", "downlink"): msgspec.json.Decoder(list[_PlanCols]).decode,
@@ -826,9 +847,8 @@ class RunMessages:
         if where is None or self.bookkeeping or (where == ("tx", "downlink") and
                                                  (self.plans.keep is None or len(self.plans.seq) < self.plans.keep)):
             return False
-        try:
-            msgs = _BULK_COLUMNS[where](b"[" + b",".join(payloads) + b"]")
-        except msgspec.MsgspecError:
+        msgs = decode_group(where, payloads)
+        if msgs is None:
             return False
         head, link = where
         try:
@@ -932,23 +952,76 @@ class RunMessages:
             self.solve_s.append(float(data["solve_time_s"]))
 
 
-class TelemetryJoin:
-    """The plant's telemetry batches ``[t0, t1)`` joined from step 0 as they arrive.
+def decode_group(where: tuple, payloads: list) -> list | None:
+    """The payloads of one topic of :meth:`RunMessages.link_of` decoded in one call
+    (:data:`LINK_DECODERS`), or None when one of them is not such a message."""
+    try:
+        return LINK_DECODERS[where](b"[" + b",".join(payloads) + b"]")
+    except msgspec.MsgspecError:
+        return None
 
-    Batches are written into preallocated arrays; one that arrives before its predecessor
-    waits (a sound recording has them in order, so nothing waits). :meth:`result` is the
-    :class:`Telemetry` of the intact prefix.
+
+class BatchJoin:
+    """The plant's telemetry batches ``[t0, t1)`` taken in step order from step 0.
+
+    A batch that arrives before its predecessor waits (a sound recording has them in order, so
+    nothing waits); a batch of steps already taken is ignored. Each batch is parsed and checked
+    here (the state and input dimensions are the first batch's) and handed to :meth:`take`.
     """
 
     def __init__(self) -> None:
         self.T = 0
         self.n = self.m = None
+        self.waiting: dict[int, dict] = {}
+
+    def add(self, b: dict) -> None:
+        """One telemetry batch (any order; duplicates of a joined batch are ignored)."""
+        t0 = int(b["t0"])
+        if t0 != self.T:
+            if t0 > self.T:
+                self.waiting[t0] = b
+            return
+        self._join(b)
+        while self.T in self.waiting:
+            self._join(self.waiting.pop(self.T))
+
+    def _join(self, b: dict) -> None:
+        t1 = int(b["t1"])
+        k = t1 - self.T
+        if self.n is None:
+            self.n = len(b["x_next"]) if b.get("x_next") is not None else (len(b["x"][0]) if b["x"] else 0)
+            self.m = len(b["u"][0]) if b["u"] else 0
+        x = np.asarray(b["x"], float).reshape(k, self.n)
+        u = np.asarray(b["u"], float).reshape(k, self.m)
+        w = np.asarray(b["w"], float).reshape(k, self.n)
+        plan_t = np.asarray(b["plan_t"], np.int64).reshape(k)
+        trig, src = b["trigger"], b["source"]
+        if len(trig) != k or len(src) != k:
+            raise ValueError(f"telemetry batch [{self.T}, {t1}) holds {len(trig)} triggers and {len(src)} sources")
+        self.take(x, u, w, plan_t, trig, src, np.asarray(b["x_next"], float))
+        self.T = t1
+
+    def take(self, x: np.ndarray, u: np.ndarray, w: np.ndarray, plan_t: np.ndarray, trigger: list, source: list,
+             x_next: np.ndarray) -> None:
+        """The next batch's steps ``T..T+k-1``: shapes (k, n), (k, m), (k, n), (k,), then lists of
+        k, and the state after the batch's last input."""
+        raise NotImplementedError
+
+
+class TelemetryJoin(BatchJoin):
+    """The plant's telemetry batches joined from step 0 as they arrive (:class:`BatchJoin`).
+
+    Batches are written into preallocated arrays. :meth:`result` is the :class:`Telemetry` of
+    the intact prefix.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
         self.x = self.u = self.w = None
         self.plan_t = None
         self.trigger: list = []
         self.source: list = []
         self.x_next = None
-        self.waiting: dict[int, dict] = {}
         self._capacity = 0
         self._reserve = 0
         self._strings: dict[Any, Any] = {}
@@ -968,38 +1041,18 @@ class TelemetryJoin:
             setattr(self, name, new)
         self._capacity = cap
 
-    def add(self, b: dict) -> None:
-        """One telemetry batch (any order; duplicates of a joined batch are ignored)."""
-        t0 = int(b["t0"])
-        if t0 != self.T:
-            if t0 > self.T:
-                self.waiting[t0] = b
-            return
-        self._join(b)
-        while self.T in self.waiting:
-            self._join(self.waiting.pop(self.T))
-
-    def _join(self, b: dict) -> None:
-        t1 = int(b["t1"])
-        k = t1 - self.T
-        if self.n is None:
-            self.n = len(b["x_next"]) if b.get("x_next") is not None else (len(b["x"][0]) if b["x"] else 0)
-            self.m = len(b["u"][0]) if b["u"] else 0
+    def take(self, x: np.ndarray, u: np.ndarray, w: np.ndarray, plan_t: np.ndarray, trigger: list, source: list,
+             x_next: np.ndarray) -> None:
+        """Write the batch into the arrays (:meth:`BatchJoin.take`)."""
+        t1 = self.T + len(plan_t)
         if t1 > self._capacity:
             self._grow(t1)
         s = slice(self.T, t1)
-        self.x[s] = np.asarray(b["x"], float).reshape(k, self.n)
-        self.u[s] = np.asarray(b["u"], float).reshape(k, self.m)
-        self.w[s] = np.asarray(b["w"], float).reshape(k, self.n)
-        self.plan_t[s] = np.asarray(b["plan_t"], np.int64).reshape(k)
+        self.x[s], self.u[s], self.w[s], self.plan_t[s] = x, u, w, plan_t
         strings = self._strings
-        trig, src = b["trigger"], b["source"]
-        if len(trig) != k or len(src) != k:
-            raise ValueError(f"telemetry batch [{self.T}, {t1}) holds {len(trig)} triggers and {len(src)} sources")
-        self.trigger.extend(strings.setdefault(r, r) for r in trig)
-        self.source.extend(strings.setdefault(r, r) for r in src)
-        self.x_next = np.asarray(b["x_next"], float)
-        self.T = t1
+        self.trigger.extend(strings.setdefault(r, r) for r in trigger)
+        self.source.extend(strings.setdefault(r, r) for r in source)
+        self.x_next = x_next
 
     def result(self, n: int, m: int, release: bool = False) -> "Telemetry":
         """The intact prefix as a :class:`Telemetry` (``n``, ``m``: the scenario's dimensions).
