@@ -1,7 +1,8 @@
 """A recording reduced to what its summary prints, in one pass that keeps nothing per step.
 
 :class:`RunCounts` reads a run's messages as :class:`recordings.run_data.RunMessages` sorts
-them (one at a time, in any order) and keeps no per-step column and no decoded message:
+them (one at a time, in any order, or a chunk's messages of one link topic at once:
+:meth:`RunCounts.add_link_payloads`) and keeps no per-step column and no decoded message:
 
 * per step (the plant's telemetry, joined from step 0): Jp's sum
   (:class:`recordings.metrics.CostSum`, one block of states), the counts of constraint
@@ -10,8 +11,9 @@ them (one at a time, in any order) and keeps no per-step column and no decoded m
   reason as a one-byte code; the downlink's answered measurement, horizon, length, λ's length
   and two flags); when delivered its sequence number, delay and flags; when dropped its
   sequence number. These are what the summary prints (trigger times, horizons) or takes
-  exact order statistics of (delays, solve times): about 120 bytes per transmission, where
-  :class:`recordings.run_data.RunData` keeps about 600 and a copy while it is built;
+  exact order statistics of (delays, solve times): about 20 bytes a message, 100 a
+  transmission with its five messages (tests/test_streaming.py measures it), where
+  :class:`recordings.run_data.RunData` keeps about 75 a message and a copy while it is built;
 * λ of the first plans only (:data:`LAMBDAS_KEPT`), the nodes' events as counters, their final
   reports as they are.
 
