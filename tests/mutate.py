@@ -86,8 +86,11 @@ def run_mutant(mutant: Mutant, pytest_args: list[str]) -> tuple[bool, float, str
         target.write_text(text.replace(mutant.old, mutant.new))
         env = {**os.environ, "PYTHONPATH": tmp, "PYTHONDONTWRITEBYTECODE": "1"}
         t0 = time.monotonic()
+        # (tests/test_mutants_apply.py checks that a mutant's text is there to mutate: on the
+        # mutated copy it would fail by construction, so it does not count as a kill)
         proc = subprocess.run([sys.executable, "-m", "pytest", "-m", "not slow", "-x", "-q", "-p", "no:cacheprovider",
-                               *pytest_args], cwd=tmp, env=env, capture_output=True, text=True, timeout=1800)
+                               "--ignore=tests/test_mutants_apply.py", *pytest_args],
+                              cwd=tmp, env=env, capture_output=True, text=True, timeout=1800)
         failed = next((line.split(" ")[1] + (" (error)" if line.startswith("ERROR ") else "")
                        for line in proc.stdout.splitlines() if line.startswith(("FAILED ", "ERROR "))),
                       "the suite's exit status")
