@@ -331,10 +331,25 @@ class RecordingStream:
                 if not saw_meta and isinstance(item[2], dict) and item[2].get("type") == "meta":
                     saw_meta = True
                 yield item
-        if not saw_meta and "scenario" in self.metadata:
-            topic = f"ncs/{self.metadata.get('run_id', 'run')}/meta"
-            if self.topics is None or self.topics(topic):
-                yield topic, 0, {"type": "meta", **self.metadata}, 0
+        stand_in = None if saw_meta else self.metadata_message()
+        if stand_in is not None:
+            yield stand_in
+
+    def metadata_message(self) -> tuple[str, int, dict, int] | None:
+        """The file's ``ncs`` metadata record as the meta message it stands in for (read
+        after a pass; None when the file has none or its topic is not accepted).
+
+        Returns
+        -------
+        tuple or None
+            ``(topic, 0, message, 0)``.
+        """
+        if "scenario" not in self.metadata:
+            return None
+        topic = f"ncs/{self.metadata.get('run_id', 'run')}/meta"
+        if self.topics is not None and not self.topics(topic):
+            return None
+        return topic, 0, {"type": "meta", **self.metadata}, 0
 
     def batches(self) -> Iterator[list[tuple[str, str, int, bytes]]]:
         """The messages undecoded, one list per chunk: ``(topic, schema name, log_time_ns, payload)``."""
@@ -592,8 +607,9 @@ def feed_by_topic(stream: RecordingStream, reader: RunMessages) -> None:
                 if not add_links(topic, [p for _, p in items]):
                     for log_ns, payload in items:
                         add(topic, log_ns, decode_json(payload), len(payload))
-    if reader.meta is None and "scenario" in stream.metadata:  # as RecordingStream's iteration does
-        add(f"ncs/{stream.metadata.get('run_id', 'run')}/meta", 0, {"type": "meta", **stream.metadata}, 0)
+    stand_in = None if reader.meta is not None else stream.metadata_message()  # as the iteration does
+    if stand_in is not None:
+        add(*stand_in)
 
 
 def _mark_damage(run: RunData, path: Path, complete: bool, error: str | None, count: int) -> RunData:
