@@ -55,6 +55,14 @@ from controller.scenario import Scenario
 from controller.settings import NonlinearMinMaxOptions
 
 
+def _kernel():
+    """:mod:`controller.nonlinear_kernel`, imported on first use: numba's import costs about
+    0.7 s, which only a process that runs this controller should pay."""
+    from controller import nonlinear_kernel
+
+    return nonlinear_kernel
+
+
 class NonlinearMinMaxMPC(SelfTriggeredBase):
     """Scenario-based self-triggered min-max MPC for the Chen–Allgöwer system (see module doc).
 
@@ -114,6 +122,9 @@ class NonlinearMinMaxMPC(SelfTriggeredBase):
         self.Ut = Polytope(U.H, U.h * (1 - self.margin))
         self._warm: dict[int, np.ndarray] = {}
         self.last_solutions: list[HorizonSolution] = []
+        # numba's import and the kernel's compilation (or its load from numba's cache: 0.8 s, a
+        # first compilation 7 s) belong to the design, not to the first decision's deadline
+        self._evaluate_many(np.zeros(2), [(np.zeros(self.N), self.horizons[0])])
 
     @classmethod
     def from_scenario(cls, scn: Scenario) -> NonlinearMinMaxMPC:
@@ -161,9 +172,7 @@ class NonlinearMinMaxMPC(SelfTriggeredBase):
         """Scenario predictions and their sensitivities to c.
 
         The Euler step and its Jacobians (:mod:`controller.chen_allgower`) written out for the two
-        states at once, over every row: a few array operations per step instead of a few dozen
-        (the decision's time was almost all numpy call overhead on arrays of 9 x 8; README,
-        "Benchmarks").
+        states, row by row, compiled (:func:`controller.nonlinear_kernel.rollout_rows`).
 
         Parameters
         ----------
@@ -184,120 +193,61 @@ class NonlinearMinMaxMPC(SelfTriggeredBase):
         dus : ndarray, shape (S, N, N)
             d us / d c.
         """
-        S, N, T = len(mu), self.N, self.T
-        C = np.broadcast_to(np.asarray(c, float), (S, N)).T  # (N, S)
-        Hs = np.broadcast_to(np.asarray(H), (S,))
-        xs = np.empty((N + 1, 2, S))
-        dxs = np.zeros((N + 1, 2, S, N))
-        us = np.empty((N, S))
-        dus = np.zeros((N, S, N))
-        om = 1.0 - np.asarray(mu, float)
-        omc = np.stack([om, -4.0 * om])  # d(x1+, x2+)/du's state-dependent parts: mu + omc * x
-        vT = np.asarray(v, float).T
-        k0, k1 = self.K[0]
-        X = xs[0]
-        X[:] = np.asarray(x, float)[:, None]
-        D = dxs[0]
-        h_lo, h_hi = int(Hs.min()), int(Hs.max())
-        for j in range(N):
-            if j < h_lo:  # shared inputs in every row
-                u = C[j]
-            else:
-                u = k0 * X[0] + k1 * X[1] + C[j]
-                dus[j] = k0 * D[0] + k1 * D[1]
-                if j < h_hi:  # rows whose H is past j: the offset alone
-                    shared = j < Hs
-                    u = np.where(shared, C[j], u)
-                    dus[j][shared] = 0.0
-            dus[j, :, j] += 1.0
-            us[j] = u
-            ab = mu + omc * X  # (mu + (1-mu) x1, mu - 4 (1-mu) x2)
-            xs[j + 1] = X + T * (X[::-1] + u * ab) + vT
-            Tu = T * u
-            dxs[j + 1] = ((1.0 + Tu * omc)[:, :, None] * D + T * D[::-1]
-                          + (T * ab)[:, :, None] * dus[j][None])
-            X, D = xs[j + 1], dxs[j + 1]
-        return (xs.transpose(2, 0, 1), us.T, dxs.transpose(2, 0, 1, 3), dus.transpose(1, 0, 2))
+        S, N = len(mu), self.N
+        xs, us = np.empty((S, N + 1, 2)), np.empty((S, N))
+        dxs, dus = np.empty((S, N + 1, 2, N)), np.empty((S, N, N))
+        _kernel().rollout_rows(*self._rows(x, c, H, mu, v), float(self.K[0, 0]), float(self.K[0, 1]), self.T,
+                     xs, us, dxs, dus)
+        return xs, us, dxs, dus
+
+    def _rows(self, x, c, H, mu, v) -> tuple:
+        """The kernel's row arguments: contiguous float64 (int64 for H), c and H broadcast to rows."""
+        S = len(mu)
+        return (np.ascontiguousarray(x, float), np.ascontiguousarray(np.broadcast_to(np.asarray(c, float), (S, self.N))),
+                np.ascontiguousarray(np.broadcast_to(np.asarray(H, np.int64), (S,))),
+                np.ascontiguousarray(mu, float), np.ascontiguousarray(v, float))
 
     def _weights(self, H: int) -> np.ndarray:
         return np.array([1.0 / self.beta if j < H else 1.0 for j in range(self.N)])
-
-    def _input_rows(self, H: int) -> np.ndarray:
-        """Indices of the input-constraint rows kept for H, in the order (step, scenario, facet).
-
-        Inputs before H are shared by every scenario: one scenario's rows suffice.
-        """
-        cache = self.__dict__.setdefault("_input_rows_cache", {})
-        if H not in cache:
-            S, r = len(self.scen_mu), len(self.Ut.h)
-            idx = np.arange(self.N * S * r).reshape(self.N, S, r)
-            cache[H] = np.concatenate([idx[j, :1].ravel() if j < H else idx[j].ravel() for j in range(self.N)])
-        return cache[H]
 
     def _evaluate(self, x, c, H):
         """Scenario costs, cost gradients, GN Hessian (nominal), constraint rows and Jacobians."""
         return self._evaluate_many(x, [(c, H)])[0]
 
     def _evaluate_many(self, x, requests):
-        """:meth:`_evaluate` of several ``(c, H)`` at once: one rollout over all their scenarios.
+        """:meth:`_evaluate` of several ``(c, H)`` at once: one compiled pass over all their scenarios.
 
         Constraint rows, per request, in the order: the tightened X at steps 1..N-1, X_f at
         step N (each by step, scenario, facet), then U by step (one scenario for the shared
-        inputs before H).
+        inputs before H). The arithmetic is :func:`controller.nonlinear_kernel.evaluate_rows`.
         """
-        S0, N, K = len(self.scen_mu), self.N, len(requests)
-        Hs = np.array([H for _, H in requests])
+        return [p[:7] for p in self._evaluate_points(x, requests)]
+
+    def _evaluate_points(self, x, requests):
+        """:meth:`_evaluate_many`'s tuples, each followed by its largest cost and constraint value."""
+        S0, K = len(self.scen_mu), len(requests)
+        Hs = np.array([H for _, H in requests], np.int64)
         C = np.repeat(np.array([c for c, _ in requests], float), S0, axis=0)
-        xs, us, dxs, dus = self.rollout(x, C, np.repeat(Hs, S0), np.tile(self.scen_mu, K),
-                                        np.tile(self.scen_v, (K, 1)))
-        W = np.where(np.arange(N)[None, :] < np.repeat(Hs, S0)[:, None], 1.0 / self.beta, 1.0)
-        Q, R, P = self.Q, self.R[0, 0], self.P
-        xq = xs[:, :-1] @ Q  # (rows, N, 2)
-        xN = xs[:, -1]
-        xP = xN @ P
-        J = np.einsum("sj,sji,sji->s", W, xq, xs[:, :-1]) + R * np.einsum("sj,sj->s", W, us ** 2) \
-            + np.einsum("si,si->s", xP, xN)
-        # contractions over (step, state) as batched matrix products (einsum over four indices
-        # without a path is several times slower at these sizes)
-        rows_n = len(xs)
-        wxq = (W[:, :, None] * xq).reshape(rows_n, 1, -1)
-        gJ = (2 * np.matmul(wxq, dxs[:, :-1].reshape(rows_n, -1, N))[:, 0]
-              + 2 * R * np.einsum("sj,sj,sjn->sn", W, us, dus)
-              + 2 * np.matmul(xP[:, None, :], dxs[:, -1])[:, 0])
-        d0, u0, w0 = dxs[::S0], dus[::S0], W[::S0]  # the nominal scenario of each request
-        wd = (d0[:, :-1] * w0[:, :, None, None]).reshape(K, -1, N)
-        d0q = np.matmul(Q, d0[:, :-1]).reshape(K, -1, N)  # Q applied at each step
-        dN = d0[:, -1]
-        Hgn = 2 * (np.matmul(wd.transpose(0, 2, 1), d0q) + R * np.einsum("bjn,bj,bjm->bnm", u0, w0, u0)
-                   + np.matmul(dN.transpose(0, 2, 1), np.matmul(P, dN)))
-        HX, hX, HF, hF = self.Xt.H, self.Xt.h, self.Xf.H, self.Xf.h
-        hu, rx, rf = self.Ut.H[:, 0], len(hX), len(hF)
-        n_x, n_f = (N - 1) * S0 * rx, S0 * rf
-        # every row of every request in one array, (request, row), then each request's kept rows
-        vals = np.empty((K, n_x + n_f + N * S0 * len(hu)))
-        rows = np.empty((K, vals.shape[1], N))
-        vals[:, :n_x] = (np.einsum("sji,ri->jsr", xs[:, 1:N], HX) - hX).reshape(N - 1, K, -1).transpose(1, 0, 2) \
-            .reshape(K, -1)
-        rows[:, :n_x] = np.einsum("ri,sjin->jsrn", HX, dxs[:, 1:N]).reshape(N - 1, K, -1, N).transpose(1, 0, 2, 3) \
-            .reshape(K, -1, N)
-        vals[:, n_x:n_x + n_f] = (xN @ HF.T - hF).reshape(K, -1)
-        rows[:, n_x:n_x + n_f] = np.einsum("ri,sin->srn", HF, dxs[:, -1]).reshape(K, -1, N)
-        vals[:, n_x + n_f:] = (us.T[:, :, None] * hu - self.Ut.h).reshape(N, K, -1).transpose(1, 0, 2).reshape(K, -1)
-        rows[:, n_x + n_f:] = (dus.transpose(1, 0, 2)[:, :, None, :] * hu[:, None]).reshape(N, K, -1, N) \
-            .transpose(1, 0, 2, 3).reshape(K, -1, N)
+        J, gJ, Hgn, vals, rows, counts, jmax, gmax, xs, us, _, _ = _kernel().evaluate_rows(
+            np.ascontiguousarray(x, float), C, np.repeat(Hs, S0), *self._kernel_args(K))
         out = []
-        for k, (_, H) in enumerate(requests):
-            sl = slice(k * S0, (k + 1) * S0)
-            keep = self._kept_rows(H, n_x + n_f)
-            out.append((J[sl], gJ[sl], Hgn[k], vals[k, keep], rows[k, keep], xs[sl], us[sl]))
+        for i in range(K):
+            sl, m = slice(i * S0, (i + 1) * S0), counts[i]
+            out.append((J[sl], gJ[sl], Hgn[i], vals[i, :m], rows[i, :m], xs[sl], us[sl], float(jmax[i]),
+                        float(gmax[i])))
         return out
 
-    def _kept_rows(self, H: int, n_state: int) -> np.ndarray:
-        """Indices of the constraint rows kept for H: every state row, then :meth:`_input_rows`."""
-        cache = self.__dict__.setdefault("_kept_rows_cache", {})
-        if (H, n_state) not in cache:
-            cache[H, n_state] = np.concatenate([np.arange(n_state), n_state + self._input_rows(H)])
-        return cache[H, n_state]
+    def _kernel_args(self, K: int) -> tuple:
+        """The kernel's scenario rows for K requests and its fixed arguments, contiguous float64,
+        built once per K."""
+        cache = self.__dict__.setdefault("_kernel_cache", {})
+        if K not in cache:
+            f = lambda a: np.ascontiguousarray(a, float)  # noqa: E731
+            cache[K] = (f(np.tile(self.scen_mu, K)), f(np.tile(self.scen_v, (K, 1))),
+                        float(self.K[0, 0]), float(self.K[0, 1]), self.T, self.beta, f(self.Q), float(self.R[0, 0]),
+                        f(self.P), f(self.Xt.H), f(self.Xt.h), f(self.Xf.H), f(self.Xf.h), f(self.Ut.H[:, 0]),
+                        f(self.Ut.h), len(self.scen_mu))
+        return cache[K]
 
     def solve_horizon(self, x: np.ndarray, H: int, c0: np.ndarray) -> HorizonSolution:
         """Gauss-Newton SQP for one H (module docstring); feasible iff every scenario is."""
@@ -314,7 +264,7 @@ class NonlinearMinMaxMPC(SelfTriggeredBase):
         asked = {H: next(g) for H, g in runs.items()}
         sols: dict[int, HorizonSolution] = {}
         while asked:
-            got = self._evaluate_many(x, [(c, H) for H, c in asked.items()])
+            got = self._evaluate_points(x, [(c, H) for H, c in asked.items()])
             for (H, _), result in zip(list(asked.items()), got):
                 try:
                     asked[H] = runs[H].send(result)
@@ -327,48 +277,28 @@ class NonlinearMinMaxMPC(SelfTriggeredBase):
         """The SQP of one H as a generator: it yields each c to evaluate and is sent the result."""
         N, rho, radius = self.N, 1e4, 1.0
         c = np.clip(c0.copy(), self.u_lo, self.u_hi)
-        J, gJ, Hgn, g, G, _, _ = yield c
-        merit = J.max() + rho * max(0.0, g.max())
+        J, gJ, Hgn, g, G, _, _, jmax, gmax = yield c
+        merit = jmax + rho * max(0.0, gmax)
         sol = HorizonSolution(H=H, feasible=False)
-        S, r = len(J), len(g)
-        nz = N + 2  # (dc, tau, slack)
-        q = np.zeros(nz)
-        q[N], q[N + 1] = 1.0, rho
-        # the QP's fixed parts, once per H; each iteration fills in the linearisation
-        A = np.zeros((S + r + N + 1, nz))
-        A[:S, N] = -1.0                                    # J_s + gJ_s dc <= tau
-        A[S:S + r, N + 1] = -1.0                           # g + G dc <= slack
-        A[S + r:S + r + N, :N] = np.eye(N)                 # trust region
-        A[-1, N + 1] = 1.0                                 # slack >= 0
-        lo = np.full(S + r + N + 1, -1e30)
-        hi = np.empty(S + r + N + 1)
-        lo[-1], hi[-1] = 0.0, 1e30
-        sense = np.zeros(len(hi), dtype=np.int32)
-        Pm = np.zeros((nz, nz))
+        qp = _kernel().sqp_qp
         for _ in range(self.max_sqp_iter):
-            Pm[:N, :N] = Hgn + 1e-6 * np.eye(N)
-            A[:S, :N] = gJ
-            A[S:S + r, :N] = G
-            lo[S + r:S + r + N], hi[S + r:S + r + N] = -radius, radius
-            # (the bounds are clipped at +-1e30, as DAQP wants them finite)
-            np.minimum(-J, 1e30, out=hi[:S])
-            np.minimum(-g, 1e30, out=hi[S:S + r])
-            # Dense active-set QP (DAQP): small and dense, with a singular Hessian in
-            # (tau, slack), so DAQP's automatic proximal regularisation is on.
-            xq, _, flag, info = daqp.solve(Pm.copy(), q.copy(), A.copy(), hi.copy(), lo.copy(), sense.copy(),
-                                           eps_prox=-1.0, iter_limit=2000)
+            # Dense active-set QP (DAQP), without the rows that cannot bind in the trust region
+            # (:func:`controller.nonlinear_kernel.sqp_qp`): small and dense, with a singular
+            # Hessian in (tau, slack), so DAQP's automatic proximal regularisation is on.
+            xq, _, flag, info = daqp.solve(*qp(J, gJ, Hgn, g, G, radius, rho, 1e-6), eps_prox=-1.0, iter_limit=2000)
             sol.qp_solves += 1
             sol.iterations += int(info["iterations"]) if isinstance(info, dict) and "iterations" in info else 0
             if flag != 1:
                 sol.status = f"daqp exit {flag}"
                 break
             dc = np.asarray(xq)[:N]
+            dc_max = float(np.abs(dc).max())  # |step dc| = step |dc|: step is a power of 2
             step, accepted = 1.0, False
             for _ls in range(6):
                 cn = c + step * dc
-                Jn, gJn, Hn, gn, Gn, _, _ = yield cn
-                mn = Jn.max() + rho * max(0.0, gn.max())
-                if mn <= merit - 1e-10 * max(1.0, abs(merit)) or np.abs(step * dc).max() < 1e-9:
+                Jn, gJn, Hn, gn, Gn, _, _, jn, gnm = yield cn
+                mn = jn + rho * max(0.0, gnm)
+                if mn <= merit - 1e-10 * max(1.0, abs(merit)) or step * dc_max < 1e-9:
                     accepted = True
                     break
                 step *= 0.5
@@ -378,13 +308,13 @@ class NonlinearMinMaxMPC(SelfTriggeredBase):
                     break
                 continue
             gain = merit - mn
-            c, J, gJ, Hgn, g, G, merit = cn, Jn, gJn, Hn, gn, Gn, mn
+            c, J, gJ, Hgn, g, G, jmax, gmax, merit = cn, Jn, gJn, Hn, gn, Gn, jn, gnm, mn
             if self.trace is not None:
-                self.trace.append((H, merit, float(np.abs(step * dc).max())))
-            if np.abs(step * dc).max() < 1e-6 or (g.max() <= 0 and gain <= self.sqp_rtol * max(1.0, abs(merit))):
+                self.trace.append((H, merit, step * dc_max))
+            if step * dc_max < 1e-6 or (gmax <= 0 and gain <= self.sqp_rtol * max(1.0, abs(merit))):
                 break
-        if g.max() <= 1e-9:
-            sol.feasible, sol.c, sol.value, sol.lower_bound = True, c, float(J.max()), float(J.max())
+        if gmax <= 1e-9:
+            sol.feasible, sol.c, sol.value, sol.lower_bound = True, c, jmax, jmax
             sol.status = "optimal"
         elif not sol.status:
             sol.status = "infeasible"

@@ -45,6 +45,7 @@ MODULES = [
     "controller.minmax",
     "controller.minmax_qp",
     "controller.nonlinear_minmax",
+    "controller.nonlinear_kernel",
     "controller.tube_self",
     "controller.classic",
     "recordings.report_baselines",

@@ -162,13 +162,19 @@ def _old_evaluate(ctrl, x, c, H):
 
 def test_the_fast_decision_equals_the_route_before_the_rewrite():
     """Route: the code before the speed-up (tests' _old_rollout/_old_evaluate: the model's step
-    and Jacobians per scenario, one H at a time). The batched evaluation of several (c, H)
-    equals it request by request, and whole decisions -- the lockstep SQP on the batched
-    evaluation against the same SQP fed by the old evaluation one request at a time -- agree
-    to solver tolerance (same H*, inputs to 1e-9) on closed-loop states."""
+    and Jacobians per scenario, one H at a time, in numpy). The compiled evaluation of several
+    (c, H) (``controller.nonlinear_kernel``) equals it request by request to 1e-12, and whole
+    decisions -- the lockstep SQP on the compiled evaluation and QP assembly against the same
+    SQP fed by the old evaluation one request at a time (its maxima by numpy) -- agree to
+    solver tolerance (same H*, inputs to 1e-9) on closed-loop states."""
     scn = builtin("ch3-nonlinear-self")
     fast, slow = build_controller(scn), build_controller(scn)
-    slow._evaluate_many = lambda x, reqs: [_old_evaluate(slow, x, c, H) for c, H in reqs]
+
+    def old_points(x, reqs):
+        out = [_old_evaluate(slow, x, c, H) for c, H in reqs]
+        return [(*o, float(o[0].max()), float(o[3].max())) for o in out]
+
+    slow._evaluate_points = old_points
     rng = np.random.default_rng(3)
     x = np.array([-0.3, 0.2])
     reqs = [(rng.normal(scale=0.4, size=fast.N), H) for H in (1, 3, 5)]
@@ -176,8 +182,46 @@ def test_the_fast_decision_equals_the_route_before_the_rewrite():
         for a, b in zip(got, want):
             np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
     traj = simulate(scn, steps=30, controller=build_controller(scn))
+    calls = []
+    slow._evaluate_points = lambda x, reqs, f=slow._evaluate_points: calls.append(1) or f(x, reqs)
     for t in traj.trigger_times[:6]:
         a, b = fast.step(int(t), traj.x[t]), slow.step(int(t), traj.x[t])
         assert a.plan.horizon == b.plan.horizon
         np.testing.assert_allclose(a.plan.inputs, b.plan.inputs, atol=1e-9)
         assert abs(a.plan.cost - b.plan.cost) <= 1e-9 * max(1.0, abs(b.plan.cost))
+    assert calls  # the slow controller's SQP did run on the old evaluation
+
+
+def test_the_qp_without_the_rows_that_cannot_bind_has_the_full_qps_minimiser():
+    """Route: the full QP of an SQP iteration (every constraint row, built here with numpy) solved
+    by Clarabel through cvxpy, an interior-point method, against DAQP on the QP of
+    ``nonlinear_kernel.sqp_qp``, which leaves out the rows with ``g + |G|_1 radius <= 0``. The
+    minimisers agree to 1e-6 (Clarabel's default tolerances are about 1e-8 relative; the
+    costs are O(1)), at two trust-region radii, and some rows are in fact left out."""
+    import cvxpy as cp
+    import daqp
+
+    from controller.nonlinear_kernel import sqp_qp
+
+    scn = builtin("ch3-nonlinear-self")
+    ctrl = build_controller(scn)
+    rng = np.random.default_rng(5)
+    rho, N = 1e4, ctrl.N
+    dropped = 0
+    for trial in range(4):
+        x = rng.uniform([-0.4, -0.3], [0.4, 0.3])
+        H = (1, 3, 5, 2)[trial]
+        c = np.clip(rng.normal(scale=0.3, size=N), ctrl.u_lo, ctrl.u_hi)
+        J, gJ, Hgn, g, G, _, _ = ctrl._evaluate(x, c, H)
+        for radius in (1.0, 0.1):
+            P, q, A, hi, lo, sense = sqp_qp(J, gJ, Hgn, g, G, radius, rho, 1e-6)
+            dropped += len(g) + len(J) + N + 1 - len(hi)
+            xq, _, flag, _ = daqp.solve(P, q, A, hi, lo, sense, eps_prox=-1.0, iter_limit=2000)
+            assert flag == 1
+            dc, tau, slack = cp.Variable(N), cp.Variable(), cp.Variable()
+            cons = [J + gJ @ dc <= tau, g + G @ dc <= slack, cp.abs(dc) <= radius, slack >= 0]
+            prob = cp.Problem(cp.Minimize(0.5 * cp.quad_form(dc, cp.psd_wrap(Hgn + 1e-6 * np.eye(N))) + tau + rho * slack),
+                              cons)
+            prob.solve(solver=cp.CLARABEL)
+            np.testing.assert_allclose(np.asarray(xq)[:N], dc.value, atol=1e-6)
+    assert dropped > 0
