@@ -341,6 +341,7 @@ def _vector(value: Any, field_name: str, size: int) -> np.ndarray:
 
 
 def _polytope(value: Any, field_name: str, dim: int) -> Polytope:
+    box_radius = None  # known without an LP for a box (every node loads the scenario: no scipy.optimize)
     if isinstance(value, Polytope):
         P = value
     elif isinstance(value, dict) and {"lower", "upper"} <= value.keys():
@@ -349,6 +350,7 @@ def _polytope(value: Any, field_name: str, dim: int) -> Polytope:
         if np.any(lo > up):
             raise ScenarioError(f"field '{field_name}': lower must not exceed upper")
         P = Polytope.box(lo, up)
+        box_radius = float(np.min(up - lo)) / 2  # a box's Chebyshev radius: half its shortest side
     elif isinstance(value, dict) and {"H", "h"} <= value.keys():
         H = _matrix(value["H"], f"{field_name}.H", (None, dim))
         h = _vector(value["h"], f"{field_name}.h", H.shape[0])
@@ -360,7 +362,7 @@ def _polytope(value: Any, field_name: str, dim: int) -> Polytope:
     try:
         if not P.contains(np.zeros(dim)):
             raise ScenarioError(f"field '{field_name}': the set must contain the origin")
-        _, radius = P.chebyshev_center()
+        radius = P.chebyshev_center()[1] if box_radius is None else box_radius
     except SetError as exc:
         raise ScenarioError(f"field '{field_name}': {exc}") from None
     if radius <= 1e-12:

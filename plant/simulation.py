@@ -24,7 +24,6 @@ import numpy as np
 
 from controller.plan import Decision, Plan
 from controller.protocols import Controller, Plant
-from controller.registry import build_controller
 from controller.scenario import Scenario
 from plant.disturbance import Disturbance
 from plant.loop import PlantLoop
@@ -129,6 +128,7 @@ def simulate(
     Trajectory
     """
     from controller.guard import protected
+    from controller.registry import build_controller  # every controller and its solvers: not for the plant node
 
     seed = scn.seed if seed is None else seed
     steps = scn.steps if steps is None else steps

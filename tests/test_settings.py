@@ -161,3 +161,24 @@ def test_every_builtin_reads_back_from_its_dict_form(name):
     scn = load_scenario(name)
     again = scenario_from_mapping(scn.to_dict())
     assert json.dumps(again.to_dict(), sort_keys=True) == json.dumps(scn.to_dict(), sort_keys=True)
+
+
+@pytest.mark.parametrize("lower,upper,ok", [([-1.0, -2.0], [3.0, 0.5], True), ([-1.0, 0.0], [1.0, 0.0], False),
+                                            ([-1.0, -1e-13], [1.0, 1e-13], False), ([-1.0, -1e-6], [1.0, 1e-6], True)])
+def test_a_box_needs_an_interior_as_its_chebyshev_lp_says(lower, upper, ok):
+    """Route: the Chebyshev ball's LP (``Polytope.chebyshev_center``, scipy's HiGHS) on the same
+    box as {H, h}, which the scenario's X goes through; a box given as {lower, upper} is judged
+    without the LP (half its shortest side), and both must agree: accepted, or refused with the
+    same one-line error."""
+    base = dict(builtin("ch2-event").to_dict())
+    H = np.vstack([np.eye(2), -np.eye(2)])
+    h = np.concatenate([upper, -np.asarray(lower)])
+    verdicts = []
+    for X in ({"lower": lower, "upper": upper}, {"H": H.tolist(), "h": h.tolist()}):
+        try:
+            scenario_from_mapping({**base, "X": X})
+            verdicts.append("ok")
+        except ScenarioError as exc:
+            verdicts.append(str(exc))
+    assert verdicts[0] == verdicts[1]
+    assert (verdicts[0] == "ok") == ok, verdicts

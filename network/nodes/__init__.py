@@ -14,6 +14,7 @@ message for its delay.
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import sys
 from typing import Callable
@@ -21,18 +22,32 @@ from typing import Callable
 import zenoh
 
 from controller.errors import NcsError
-from network.nodes.controller import run_controller
-from network.nodes.plant import run_plant
-from network.nodes.recorder import run_recorder
 from network.nodes.runtime import EXIT_USAGE, STARTUP, absolute_node_paths, add_run_args, resolve_run, start_status
-from network.nodes.shim import run_shim
 from network.keys import Keys
 from network.session import add_session_args, session_from_args
 
 # -- entry point -----------------------------------------------------------------------------------
-NODE_MAINS: dict[str, Callable[[argparse.Namespace, zenoh.Session], int]] = {
-    "plant": run_plant, "controller": run_controller, "shim": run_shim, "recorder": run_recorder,
+# Each node's module and main, imported by the one process that runs it: a shim or a recorder
+# does not import the controllers and their solvers (start-up is paid by every run, four times).
+NODE_MAINS: dict[str, str] = {
+    "plant": "run_plant", "controller": "run_controller", "shim": "run_shim", "recorder": "run_recorder",
 }
+
+
+def node_function(node: str) -> Callable[[argparse.Namespace, zenoh.Session], int]:
+    """The main of one node (``network.nodes.<node>.run_<node>``), imported on demand.
+
+    Parameters
+    ----------
+    node : str
+        A key of :data:`NODE_MAINS`.
+
+    Returns
+    -------
+    callable
+        ``main(args, session) -> exit status``.
+    """
+    return getattr(importlib.import_module(f"network.nodes.{node}"), NODE_MAINS[node])
 
 
 def build_node_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
@@ -63,7 +78,7 @@ def node_main(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     start_status(session, keys, args.node)
     try:
-        return NODE_MAINS[args.node](args, session)
+        return node_function(args.node)(args, session)
     except NcsError as exc:
         print(f"ncs node {args.node}: error: {exc}", file=sys.stderr)
         return exc.exit_status

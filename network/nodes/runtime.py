@@ -41,7 +41,6 @@ import zenoh
 from controller.errors import RunError
 from controller.delay import compensation_of
 from controller.scenario import BUILTINS, Scenario, load_scenario
-from network.design_cache import cached_controller
 # the fallback's choices and default live with the [network] table (controller/settings.py);
 from network import messages as wire
 from network.keys import Keys
@@ -193,6 +192,8 @@ def load_factory(spec: str | None) -> Callable[[Scenario], Any]:
     (:data:`STARTUP`), which the launcher shows and names if the start-up times out.
     """
     if spec is None:
+        from network.design_cache import cached_controller  # the controller node's alone (scipy, cvxpy)
+
         return _designing(cached_controller)
     target, sep, name = spec.rpartition(":")
     if not sep or not target or not name:
