@@ -34,7 +34,7 @@ import subprocess
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import rerun as rr
@@ -63,6 +63,12 @@ LINK_COLORS = {"uplink": (70, 160, 230), "downlink": (240, 140, 50)}
 # plane: each costs a vertex enumeration per plan step, and beyond a few thousand nobody
 # scrubs through them one by one.
 MAX_PLAN_OVERLAYS = 2000
+
+# Memory that does not grow with the run: each entity's rows go to Rerun in pieces of at most
+# PIECE_ROWS rows (its encoder's buffers scale with the chunk), and the export waits for the
+# file writer after every FLUSH_ROWS rows sent (Rerun queues up to ~100 MB before pushing back).
+PIECE_ROWS = 4096
+FLUSH_ROWS = 4096
 
 
 @dataclass
@@ -227,42 +233,83 @@ def _link_columns(msgs) -> tuple | None:
             np.array([np.nan if m.measured_delay_ms is None else m.measured_delay_ms for m in msgs], float))
 
 
-class _Deferred:
-    """Collects ``log`` / ``send_columns`` calls so that the blueprint, which needs the value
-    ranges, can be given to ``save`` before any data is sent (as Rerun requires)."""
+class _Sender:
+    """Passes ``log`` / ``send_columns`` calls on to a recording stream, waiting for the file
+    writer after every ``flush_rows`` rows sent.
 
-    def __init__(self) -> None:
-        self.ops: list[tuple[str, tuple, dict]] = []
+    Rerun's batcher and file sink queue up to about 100 MB of chunks before they push back
+    (``ChunkBatcherConfig.max_bytes_in_flight``, which the Python API does not expose), so
+    columns sent faster than the writer compresses them pile up in memory in proportion to the
+    run. A blocking ``flush`` every ``flush_rows`` rows bounds what is queued to the last few
+    columns.
+    """
+
+    def __init__(self, rec: rr.RecordingStream, flush_rows: int) -> None:
+        self.rec, self.flush_rows, self.pending = rec, flush_rows, 0
 
     def log(self, *args, **kwargs) -> None:
-        self.ops.append(("log", args, kwargs))
+        self.rec.log(*args, **kwargs)
 
-    def send_columns(self, *args, **kwargs) -> None:
-        self.ops.append(("send_columns", args, kwargs))
-
-    def replay(self, rec: rr.RecordingStream) -> None:
-        for name, args, kwargs in self.ops:
-            getattr(rec, name)(*args, **kwargs)
+    def send_columns(self, entity: str, *, indexes: list, columns, rows: int) -> None:
+        self.rec.send_columns(entity, indexes=indexes, columns=columns)
+        self.pending += rows
+        if self.pending >= self.flush_rows:
+            self.rec.flush()
+            self.pending = 0
 
 
 class _Logger:
-    """Sends the columns of one run, remembering what it sent (for the report)."""
+    """Sends the columns of one run, remembering what it sent (for the report).
 
-    def __init__(self, rec: _Deferred, run: RunData, prefix: str, report: ExportReport,
-                 max_plan_overlays: int, title: str) -> None:
+    With ``rec=None`` nothing is built or sent: only the scalars' entities and value ranges
+    go into ``report`` (the pass that gives the blueprint its y axes before any data). With
+    ``release``, each of the run's columns is dropped from it once sent for the last time
+    (:meth:`drop`).
+    """
+
+    def __init__(self, rec: _Sender | None, run: RunData, prefix: str, report: ExportReport,
+                 max_plan_overlays: int, title: str, release: bool = False) -> None:
         self.rec, self.run, self.prefix, self.report = rec, run, prefix, report
         self.max_plan_overlays = max_plan_overlays
         self.title = title
         self.dt = run.dt
+        self.release = release and rec is not None
+        # what the phase plane draws of the plans (the first few, whole), and how many there were
+        self.overlay_plans = run.plans[:max_plan_overlays] if rec is not None else []
+        self.plan_count = len(run.plans)
+
+    def drop(self, *names: str) -> None:
+        """With ``release``: replace the run's columns ``names`` by empty ones, so that what
+        they held can go (the caller gave the run up: :func:`export_rrd`)."""
+        if not self.release:
+            return
+        run = self.run
+        for name in names:
+            old = getattr(run, name)
+            if isinstance(old, np.ndarray):
+                new = np.zeros((0,) + old.shape[1:], old.dtype)
+            elif isinstance(old, LinkTable):
+                new = LinkTable.empty(old.link)
+            else:
+                new = []
+            setattr(run, name, new)
 
     # -- low level -------------------------------------------------------------------------
     def path(self, rest: str) -> str:
         return _path(self.prefix, rest)
 
-    def indexes(self, steps: np.ndarray, sim_s: np.ndarray | None = None) -> list[rr.TimeColumn]:
+    def send(self, entity: str, steps: np.ndarray, build: Callable[[slice], Any],
+             sim_s: np.ndarray | None = None) -> None:
+        """Send the rows of an entity at ``steps`` (virtual times ``sim_s``, default
+        ``steps * dt``) in pieces of at most :data:`PIECE_ROWS` rows; ``build(rows)`` gives
+        the component columns of the rows ``rows`` (a slice)."""
         steps = np.asarray(steps, dtype=np.int64)
         sim = steps * self.dt if sim_s is None else np.asarray(sim_s, float)
-        return [rr.TimeColumn("step", sequence=steps), rr.TimeColumn("sim_time", duration=sim)]
+        for a in range(0, len(steps), PIECE_ROWS):
+            rows = slice(a, a + PIECE_ROWS)
+            self.rec.send_columns(entity, indexes=[rr.TimeColumn("step", sequence=steps[rows]),
+                                                   rr.TimeColumn("sim_time", duration=sim[rows])],
+                                  columns=build(rows), rows=len(steps[rows]))
 
     def scalars(self, rest: str, steps: np.ndarray, values: np.ndarray, name: str,
                 color: tuple[int, int, int] | None = None, points: bool = False,
@@ -274,14 +321,16 @@ class _Logger:
         steps = np.asarray(steps)[keep]
         sim = None if sim_s is None else np.asarray(sim_s, float)[keep]
         entity = self.path(rest)
+        self.report.entities[entity] = int(keep.sum())
+        self.report.ranges[entity] = (float(values[keep].min()), float(values[keep].max()))
+        if self.rec is None:
+            return
         label = f"{self.title}: {name}" if self.title else name
         style = (rr.SeriesPoints(names=label, colors=color, marker_sizes=marker_size) if points
                  else rr.SeriesLines(names=label, colors=color))
         self.rec.log(entity, style, static=True)
-        self.rec.send_columns(entity, indexes=self.indexes(steps, sim),
-                              columns=rr.Scalars.columns(scalars=values[keep]))
-        self.report.entities[entity] = int(keep.sum())
-        self.report.ranges[entity] = (float(values[keep].min()), float(values[keep].max()))
+        values = values[keep]
+        self.send(entity, steps, lambda rows: rr.Scalars.columns(scalars=values[rows]), sim)
 
     # -- groups ----------------------------------------------------------------------------
     def plant(self) -> None:
@@ -306,12 +355,14 @@ class _Logger:
         self.scalars("controller/solve_time_us", tk, st, "solve time (us)", points=True)
         self.scalars("controller/cost", tk, cost, "cost", points=True)
         self.scalars("controller/H", tk, H.astype(float), "H", points=True)
+        if self.rec is None:
+            return
         bad = [(int(t), f"{s}: {n}".rstrip(": ")) for t, s, n in zip(tk, status, note) if s != "optimal"]
         if bad:
             entity = self.path("controller/status")
-            self.rec.send_columns(
-                entity, indexes=self.indexes(np.array([b[0] for b in bad])),
-                columns=rr.TextLog.columns(text=[b[1] for b in bad], level=["WARN"] * len(bad)))
+            text = [b[1] for b in bad]
+            self.send(entity, np.array([b[0] for b in bad]),
+                      lambda rows: rr.TextLog.columns(text=text[rows], level=["WARN"] * len(text[rows])))
             self.report.entities[entity] = len(bad)
 
     def network(self) -> None:
@@ -356,9 +407,10 @@ class _Logger:
         gaps = np.diff(tk, prepend=tk[0]).astype(float)  # 0 for the first trigger
         reasons = np.array(run.trigger_reasons, dtype=object)
         entity = self.path("trigger/reason")
-        self.rec.send_columns(entity, indexes=self.indexes(tk),
-                              columns=rr.TextLog.columns(text=list(reasons), level=["INFO"] * len(tk)))
-        self.report.entities[entity] = len(tk)
+        if self.rec is not None:
+            self.send(entity, tk, lambda rows: rr.TextLog.columns(text=list(reasons[rows]),
+                                                                   level=["INFO"] * len(reasons[rows])))
+            self.report.entities[entity] = len(tk)
         for reason in dict.fromkeys(reasons):
             sel = reasons == reason
             self.scalars(f"trigger/{entity_prefix(str(reason))}", tk[sel], gaps[sel], f"{reason} (inter-event)",
@@ -375,6 +427,8 @@ class _Logger:
 
     def phase(self) -> None:
         run = self.run
+        if self.rec is None:
+            return
         if run.n < 2:
             self.report.notes.append(f"{run.label}: no phase plane (the state has one component)")
             return
@@ -397,9 +451,9 @@ class _Logger:
                 static=True)
         self.report.entities[self.path("phase/trajectory")] = 1
         k = np.arange(xy.shape[0])
-        rec.send_columns(self.path("phase/state"), indexes=self.indexes(k),
-                         columns=rr.Points2D.columns(positions=xy, radii=np.full(len(k), -5.0),
-                                                     colors=np.tile([255, 255, 255], (len(k), 1))))
+        self.send(self.path("phase/state"), k,
+                  lambda rows: rr.Points2D.columns(positions=xy[rows], radii=np.full(len(k[rows]), -5.0),
+                                                   colors=np.tile([255, 255, 255], (len(k[rows]), 1))))
         self.report.entities[self.path("phase/state")] = len(k)
         if run.trigger_times:
             tk = np.array(run.trigger_times)
@@ -412,11 +466,11 @@ class _Logger:
 
     def plan_overlays(self) -> None:
         run = self.run
-        plans = run.plans[: self.max_plan_overlays]
-        if len(run.plans) > len(plans):
+        plans, self.overlay_plans = self.overlay_plans, []
+        if self.plan_count > len(plans):
             self.report.notes.append(
                 f"{run.label}: prediction and threshold polytopes drawn for the first {len(plans)} of "
-                f"{len(run.plans)} plans (raise max_plan_overlays to draw more)")
+                f"{self.plan_count} plans (raise max_plan_overlays to draw more)")
         if not plans:
             return
         nominal_strips: list[np.ndarray] = []
@@ -460,16 +514,18 @@ class _Logger:
                     c += 1
             counts.append(c)
         tk = np.array([p.t for p in plans], dtype=np.int64)
-        self.rec.send_columns(
-            self.path("phase/plan/nominal"), indexes=self.indexes(tk),
-            columns=rr.LineStrips2D.columns(strips=nominal_strips, colors=np.tile([255, 200, 60], (len(tk), 1)),
-                                            radii=np.full(len(tk), -1.0)))
+        self.send(self.path("phase/plan/nominal"), tk,
+                  lambda rows: rr.LineStrips2D.columns(strips=nominal_strips[rows],
+                                                       colors=np.tile([255, 200, 60], (len(tk[rows]), 1)),
+                                                       radii=np.full(len(tk[rows]), -1.0)))
         self.report.entities[self.path("phase/plan/nominal")] = len(tk)
         if threshold_strips:
             # Rows with no polytope (scheduled plans) clear the previous plan's polytopes.
-            self.rec.send_columns(
-                self.path("phase/plan/thresholds"), indexes=self.indexes(tk),
-                columns=rr.LineStrips2D.columns(strips=threshold_strips).partition(counts))
+            ends = np.concatenate([[0], np.cumsum(counts)])
+            self.send(self.path("phase/plan/thresholds"), tk,
+                      lambda rows: rr.LineStrips2D.columns(
+                          strips=threshold_strips[ends[rows.start]:ends[min(rows.stop, len(counts))]]
+                      ).partition(counts[rows]))
             self.report.entities[self.path("phase/plan/thresholds")] = len(tk)
         if failed:
             self.report.notes.append(f"{run.label}: {failed} threshold set(s) empty or unbounded, not drawn")
@@ -567,6 +623,8 @@ def export_rrd(
     *,
     max_plan_overlays: int = MAX_PLAN_OVERLAYS,
     recording_id: str | None = None,
+    flush_rows: int = FLUSH_ROWS,
+    release: bool = False,
 ) -> ExportReport:
     """Write one or several runs to a .rrd file with the trigger-timing blueprint.
 
@@ -581,6 +639,13 @@ def export_rrd(
         Draw the prediction and thresholds of at most this many plans per run.
     recording_id : str, optional
         Fixed recording id (default: derived from the labels, so re-exports compare equal).
+    flush_rows : int
+        Wait for the file writer after every this many rows sent (bounds what Rerun queues).
+    release : bool
+        Give the runs up: each column of a run is emptied once it has been sent for the last
+        time, so that the export does not hold the run and its Rerun columns at once (the runs
+        keep their label, metadata, scenario and problems; their steps, plans and messages
+        are left empty). For a caller that reads nothing of them afterwards (``ncs replay``).
 
     Returns
     -------
@@ -599,21 +664,36 @@ def export_rrd(
     path.parent.mkdir(parents=True, exist_ok=True)
     report = ExportReport(path=path)
     start = time.perf_counter()
-    ops = _Deferred()
+    # The blueprint's y axes need every scalar's value range, and Rerun wants the blueprint
+    # before any data: a first pass computes only the ranges, then each column is built,
+    # sent and dropped in turn (nothing of the run is held twice).
+    sizing = ExportReport(path=path)
     for run, prefix in zip(runs, prefixes):
-        log = _Logger(ops, run, prefix, report, max_plan_overlays, run.label if len(runs) > 1 else "")
-        log.plant()
-        log.controller()
-        log.network()
-        log.triggers()
-        log.phase()
-        if run.problems:
-            report.notes.extend(f"{run.label}: {p}" for p in run.problems)
+        dry = _Logger(None, run, prefix, sizing, max_plan_overlays, run.label if len(runs) > 1 else "")
+        dry.plant()
+        dry.controller()
+        dry.network()
+        dry.triggers()
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id or "+".join(p or runs[0].label
                                                                                    for p in prefixes))
-    rec.save(path, default_blueprint=blueprint(runs, prefixes, report.ranges))
+    rec.save(path, default_blueprint=blueprint(runs, prefixes, sizing.ranges))
     try:
-        ops.replay(rec)
+        sender = _Sender(rec, flush_rows)
+        for run, prefix in zip(runs, prefixes):
+            log = _Logger(sender, run, prefix, report, max_plan_overlays, run.label if len(runs) > 1 else "",
+                          release=release)
+            log.plant()
+            log.drop("w")
+            log.controller()
+            log.drop("plans", "solve_times_s")
+            log.network()
+            log.drop("uplink", "downlink")
+            log.triggers()
+            log.drop("u")
+            log.phase()
+            log.drop("x", "t", "trigger_times", "trigger_reasons", "fallback_steps", "events")
+            if run.problems:
+                report.notes.extend(f"{run.label}: {p}" for p in run.problems)
         rec.flush()
     finally:
         rec.disconnect()

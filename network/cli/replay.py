@@ -116,8 +116,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
     out = Path(args.rrd) if args.rrd else Path(args.recordings[0]).with_suffix(".rrd")
     if out.suffix != ".rrd":
         raise UsageError(f"--rrd: the output should end in .rrd, got {out}")
-    report = export_rrd(runs, out, max_plan_overlays=args.max_overlays)
     steps = sum(r.steps for r in runs)
+    # the runs are given up to the export, which lets each column go once sent: memory that
+    # does not grow with the recording (issue 11)
+    report = export_rrd(runs, out, max_plan_overlays=args.max_overlays, release=True)
     print(f"{out}: {len(report.entities)} entities, {steps} steps, written in {report.seconds:.2f} s")
     for note in report.notes:
         print(f"  note: {note}")
