@@ -469,12 +469,19 @@ class _Plans:
     def series(self, rows: np.ndarray, n: int, m: int, tables: Any) -> PlanSeries:
         """The plans of ``rows`` (indices of sends), checked as :func:`plan_from_wire` checks them."""
         rows = np.asarray(rows, np.int64)
+        every = _every_row(rows, len(self.seq))  # then the columns are handed over, not copied
 
         def take(a: array) -> np.ndarray:
-            return np.frombuffer(a, np.int64 if a.typecode == "q" else float)[rows] if len(a) else np.zeros(0)
+            return _rows_of(np.frombuffer(a, np.int64 if a.typecode == "q" else float), rows) if len(a) \
+                else np.zeros(0)
+
+        def pick(a: list) -> list:
+            return a if every else [a[i] for i in rows]
 
         def flat(values: array, at: array) -> tuple[np.ndarray, np.ndarray]:
             at = np.frombuffer(at, np.int64)
+            if every:
+                return (np.frombuffer(values, float) if len(values) else np.zeros(0)), at
             sizes = (at[rows + 1] - at[rows]) if rows.size else np.zeros(0, np.int64)
             new_at = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
             src = np.frombuffer(values, float) if len(values) else np.zeros(0)
@@ -483,8 +490,8 @@ class _Plans:
 
         L, horizon = take(self.L), take(self.horizon)
         cols = {"t": take(self.t), "horizon": horizon, "cost": take(self.cost), "iterations": take(self.iterations),
-                "L": L, "kind": [self.kind[i] for i in rows], "status": [self.status[i] for i in rows],
-                "note": [self.note[i] for i in rows], "relative": [self.relative[i] for i in rows]}
+                "L": L, "kind": pick(self.kind), "status": pick(self.status),
+                "note": pick(self.note), "relative": pick(self.relative)}
         cols["lam"], cols["lam_at"] = flat(self.lam, self.lam_at)
         full = rows < (len(self.seq) if self.keep is None else self.keep)
         cols["inputs"], cols["inputs_at"] = flat(self.inputs, self.inputs_at)
@@ -1143,6 +1150,17 @@ def _last_rows(seq: np.ndarray) -> np.ndarray:
     return (seq.size - 1 - first_in_rev).astype(np.int64)
 
 
+def _every_row(rows: np.ndarray, n: int) -> bool:
+    """Whether ``rows`` is ``0..n-1`` in order (a sound recording: each seq once, in order)."""
+    return rows.size == n and bool(np.array_equal(rows, np.arange(n)))
+
+
+def _rows_of(a: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """``a[rows]``; ``a`` itself, not a copy, when ``rows`` is every row in order (the columns
+    of a sound recording are handed over rather than held twice while the result is built)."""
+    return a if _every_row(rows, a.shape[0]) else a[rows]
+
+
 def _np(a: array, dtype=None) -> np.ndarray:
     if isinstance(a, np.ndarray):
         return a
@@ -1157,7 +1175,7 @@ def _links(rm: RunMessages, dt: float, problems: list[str]) -> dict[str, LinkTab
         h = rm.hops[link]
         tx_seq = _np(h.tx_seq)
         rows = _last_rows(tx_seq)
-        seq = tx_seq[rows]
+        seq = _rows_of(tx_seq, rows)
         rx_seq = _np(h.rx_seq)
         rx_rows = _last_rows(rx_seq)
         rx_u = rx_seq[rx_rows]
@@ -1174,12 +1192,13 @@ def _links(rm: RunMessages, dt: float, problems: list[str]) -> dict[str, LinkTab
         rx_vt, rx_delay = _np(h.rx_vt), _np(h.rx_delay)
         late = np.frombuffer(bytes(h.rx_late), np.uint8).astype(bool) if len(h.rx_late) else np.zeros(0, bool)
         cols = {
-            "seq": seq, "step": _np(h.tx_step)[rows], "sent_s": _np(h.tx_vt)[rows] * dt,
+            "seq": seq, "step": _rows_of(_np(h.tx_step), rows), "sent_s": _rows_of(_np(h.tx_vt), rows) * dt,
             "delivered_s": np.where(delivered, rx_vt[rx_row] * dt if rx_u.size else nan, nan),
-            "status": status, "nbytes": _np(h.tx_nbytes)[rows],
+            "status": status, "nbytes": _rows_of(_np(h.tx_nbytes), rows),
             "delay_ms": np.where(delivered, rx_delay[rx_row] if rx_u.size else nan, nan),
             "late": delivered & (late[rx_row] if rx_u.size else False),
-            "answers": _np(h.tx_answers)[rows], "reason": [h.tx_reason[i] for i in rows],
+            "answers": _rows_of(_np(h.tx_answers), rows),
+            "reason": h.tx_reason if _every_row(rows, len(h.tx_reason)) else [h.tx_reason[i] for i in rows],
         }
         table = LinkTable(link, cols)
         unknown = int(np.count_nonzero(status == 2))
@@ -1255,7 +1274,8 @@ def run_data_from_messages(messages: Iterable[tuple] | RunMessages, *, label: st
     # solve time (s) by the downlink seq of the plan it produced (the controller's diagnostics)
     solve_seq = _np(rm.solve_seq)
     srows = _last_rows(solve_seq)
-    solve_u, solve_v = solve_seq[srows], _np(rm.solve_s)[srows]
+    solve_u, solve_v = _rows_of(solve_seq, srows), _rows_of(_np(rm.solve_s), srows)
+    rm.solve_seq, rm.solve_s = array("q"), array("d")  # handed over
     # A plan belongs to the run when the measurement it answers does: with the delay-aware
     # loop (network.compensate_steps) a plan starts after its measurement, possibly at T.
     prow = _last_rows(_np(rm.plans.seq))  # the downlink sends, in seq order (the last of a seq kept)
@@ -1276,6 +1296,7 @@ def run_data_from_messages(messages: Iterable[tuple] | RunMessages, *, label: st
         raise ValueError("the recording holds event plans but no design message (ncs/<run>/controller/design, "
                          "the trigger tables their sets are rebuilt from): re-record it with this ncs")
     plans = rm.plans.series(prow[keep], n, m, tables)
+    rm.plans = _Plans(rm.plans.keep)  # handed over to the series: let the rest go
     kept_seq = p_seq[keep]
     sp = np.searchsorted(solve_u, kept_seq)
     sp_c = np.minimum(sp, max(solve_u.size - 1, 0))
