@@ -185,6 +185,46 @@ def test_two_recordings_replay_side_by_side_under_their_labels(periodic_run, eve
     assert not any(e.startswith("plant/") for e in data)
 
 
+def test_rows_go_to_rerun_in_pieces_with_waits_for_its_writer_and_read_back_the_same(event_run, event_rrd,
+                                                                                      tmp_path, monkeypatch):
+    """A spy on Rerun's own ``RecordingStream`` (the rows of each call into its API, from the
+    time index passed): with pieces of 16 rows and a wait every 16, no call carries more than
+    16 rows and at most 32 are sent between two blocking flushes (what Rerun can have queued,
+    whatever the length of the run), and the .rrd read back through Rerun holds exactly what
+    the fixture's export (one piece per entity: 60 steps, pieces of 4096) holds."""
+    import rerun as rr
+
+    import recordings.replay_rerun as replay
+
+    calls: list[int] = []
+    send_columns, flush = rr.RecordingStream.send_columns, rr.RecordingStream.flush
+
+    def spy_send(self, entity, *, indexes, columns):
+        calls.append(len(indexes[0].as_arrow_array()))
+        return send_columns(self, entity, indexes=indexes, columns=columns)
+
+    def spy_flush(self, *args, **kwargs):
+        calls.append(-1)  # a blocking wait for the writer
+        return flush(self, *args, **kwargs)
+
+    monkeypatch.setattr(replay, "PIECE_ROWS", 16)
+    monkeypatch.setattr(rr.RecordingStream, "send_columns", spy_send)
+    monkeypatch.setattr(rr.RecordingStream, "flush", spy_flush)
+    path = tmp_path / "pieces.rrd"
+    export_rrd(event_run, path, flush_rows=16)
+    sizes = [c for c in calls if c >= 0]
+    assert max(sizes) == 16 and len(sizes) > 30  # 60 steps: the long entities went in pieces
+    queued = 0
+    for c in calls:
+        queued = 0 if c < 0 else queued + c
+        assert queued <= 32
+    assert calls[-1] == -1
+    ours, theirs = read_back(path), read_back(event_rrd)
+    ours.pop("__properties", None)
+    theirs.pop("__properties", None)
+    assert ours == theirs
+
+
 def test_export_refuses_two_runs_with_the_same_label(event_run, tmp_path):
     with pytest.raises(ValueError, match="distinct labels"):
         export_rrd([event_run, event_run], tmp_path / "x.rrd")

@@ -14,7 +14,10 @@ arrives. Shown by construction, not by timing:
   less per message than one decoded message weighs (what holding the file would cost), which
   the whole-file reader (:func:`recordings.mcap_io.read_recording`, kept for ``ncs play``) is
   shown to exceed, so the bound can fail; the summary's counts grow by a few packed numbers
-  per message and by nothing per step, bounds the column reader is shown to exceed.
+  per message and by nothing per step, bounds the column reader is shown to exceed;
+* tracemalloc on the export to .rrd (``ncs replay``): above the run it is given, it grows per
+  step by less than holding the columns it sends would (a holding Rerun stream exceeds it),
+  and once done it leaves nothing per step.
 """
 
 from __future__ import annotations
@@ -199,3 +202,58 @@ def test_the_summary_keeps_nothing_per_step(runs, tmp_path):
     counts = per_step(lambda p: run_counts_from_file(p))
     columns = per_step(lambda p: run_data_from_file(p, plans="headers"))
     assert counts < 10.0 < 40.0 < columns, f"per step: counts {counts:.1f} B, columns {columns:.1f} B"
+
+
+def test_replay_holds_nothing_per_step_beyond_the_run_it_was_given(runs, tmp_path, monkeypatch):
+    """tracemalloc, on real exports to .rrd of the 200- and 2000-step runs (``ncs replay``'s
+    route: :func:`recordings.replay_rerun.export_rrd` with ``release=True``; plan overlays
+    capped at 20, a fixed cost), the run built under the same tracing. The independent routes
+    are the run's own columns, measured the same way (about 400 bytes a step), and what
+    holding the columns sent to Rerun would cost: at least their two time indexes, 16 bytes a
+    row, over the rows a step that the report counts (about 19). Per step of the longer run:
+
+    * during the export, memory above the run's grows by less than half of that holding cost,
+      while a Rerun stream that keeps what it is sent (as the deferred export did), measured
+      the same way, grows by more;
+    * after it, what is left grows by less than a twentieth of the run's columns: they are let
+      go once sent (a caller keeping its run would leave all of them, traced as they are).
+    """
+    import rerun as rr
+
+    from recordings.replay_rerun import export_rrd
+
+    export_rrd(run_data_from_messages(iter(runs[SHORT])), tmp_path / "warm.rrd", max_plan_overlays=20)  # one-offs
+    held: list = []
+    send_columns = rr.RecordingStream.send_columns
+
+    def holding(self, *args, **kwargs):
+        held.append((args, kwargs))
+        return send_columns(self, *args, **kwargs)
+
+    def measure(steps: int) -> tuple[int, int, int, int]:
+        """(the run's memory, the export's peak above it, what is left after, rows sent)."""
+        gc.collect()
+        tracemalloc.start()
+        try:
+            run = run_data_from_messages(iter(runs[steps]))
+            own = tracemalloc.get_traced_memory()[0]
+            tracemalloc.reset_peak()
+            report = export_rrd(run, tmp_path / f"r{steps}.rrd", max_plan_overlays=20, release=True)
+            gc.collect()
+            left, peak = tracemalloc.get_traced_memory()
+        finally:
+            tracemalloc.stop()
+            held.clear()
+        return own, peak - own, left, sum(report.entities.values())
+
+    def per_step() -> tuple[float, ...]:
+        short, long = measure(SHORT), measure(LONG)
+        return tuple((b - a) / (LONG - SHORT) for a, b in zip(short, long))
+
+    own, above, left, rows = per_step()
+    monkeypatch.setattr(rr.RecordingStream, "send_columns", holding)
+    _own, held_above, _left, _rows = per_step()
+    holding_cost = 16 * rows
+    assert own > 200 and rows > 10, (own, rows)
+    assert above < holding_cost / 2 < held_above, f"per step: export {above:.0f} B, holding {held_above:.0f} B"
+    assert left < own / 20, f"per step: {left:.0f} B left after the export, the run held {own:.0f} B"
