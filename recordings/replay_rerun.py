@@ -23,6 +23,11 @@ exact virtual send / delivery time of a message). Entity paths read like the sys
 
 Several runs go into one recording under an entity prefix each (``<label>/plant/...``), and
 the blueprint overlays their time series and puts their phase planes side by side.
+
+Memory does not grow with the run beyond the run itself: the value ranges the blueprint needs
+are computed first, then each column is built, sent in pieces of :data:`PIECE_ROWS` rows with
+a wait for Rerun's file writer, and let go; ``ncs replay`` also gives its runs up to the
+export (``release=True``), which empties each column of the run once it is sent.
 """
 
 from __future__ import annotations
