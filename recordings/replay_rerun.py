@@ -72,8 +72,8 @@ MAX_PLAN_OVERLAYS = 2000
 # Memory that does not grow with the run: each entity's rows go to Rerun in pieces of at most
 # PIECE_ROWS rows (its encoder's buffers scale with the chunk), and the export waits for the
 # file writer after every FLUSH_ROWS rows sent (Rerun queues up to ~100 MB before pushing back).
-PIECE_ROWS = 4096
-FLUSH_ROWS = 4096
+PIECE_ROWS = 8192
+FLUSH_ROWS = 32768
 
 
 @dataclass

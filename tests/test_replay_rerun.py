@@ -191,7 +191,7 @@ def test_rows_go_to_rerun_in_pieces_with_waits_for_its_writer_and_read_back_the_
     time index passed): with pieces of 16 rows and a wait every 16, no call carries more than
     16 rows and at most 32 are sent between two blocking flushes (what Rerun can have queued,
     whatever the length of the run), and the .rrd read back through Rerun holds exactly what
-    the fixture's export (one piece per entity: 60 steps, pieces of 4096) holds."""
+    the fixture's export (one piece per entity: 60 steps, pieces of 8192) holds."""
     import rerun as rr
 
     import recordings.replay_rerun as replay
