@@ -214,7 +214,7 @@ def test_replay_holds_nothing_per_step_beyond_the_run_it_was_given(runs, tmp_pat
 
     * during the export, memory above the run's grows by less than half of that holding cost,
       while a Rerun stream that keeps what it is sent (as the deferred export did), measured
-      the same way, grows by more;
+      the same way on the longer run, goes above the export's by more than half of it;
     * after it, what is left grows by less than a twentieth of the run's columns: they are let
       go once sent (a caller keeping its run would leave all of them, traced as they are).
     """
@@ -232,7 +232,6 @@ def test_replay_holds_nothing_per_step_beyond_the_run_it_was_given(runs, tmp_pat
 
     def measure(steps: int) -> tuple[int, int, int, int]:
         """(the run's memory, the export's peak above it, what is left after, rows sent)."""
-        gc.collect()
         tracemalloc.start()
         try:
             run = run_data_from_messages(iter(runs[steps]))
@@ -246,14 +245,11 @@ def test_replay_holds_nothing_per_step_beyond_the_run_it_was_given(runs, tmp_pat
             held.clear()
         return own, peak - own, left, sum(report.entities.values())
 
-    def per_step() -> tuple[float, ...]:
-        short, long = measure(SHORT), measure(LONG)
-        return tuple((b - a) / (LONG - SHORT) for a, b in zip(short, long))
-
-    own, above, left, rows = per_step()
+    short, long = measure(SHORT), measure(LONG)
+    own, above, left, rows = ((b - a) / (LONG - SHORT) for a, b in zip(short, long))
     monkeypatch.setattr(rr.RecordingStream, "send_columns", holding)
-    _own, held_above, _left, _rows = per_step()
-    holding_cost = 16 * rows
+    held = measure(LONG)
     assert own > 200 and rows > 10, (own, rows)
-    assert above < holding_cost / 2 < held_above, f"per step: export {above:.0f} B, holding {held_above:.0f} B"
+    assert above < 16 * rows / 2, f"per step: the export {above:.0f} B above the run, holding {16 * rows:.0f} B"
+    assert held[1] - long[1] > 16 * long[3] / 2, f"holding: {held[1] - long[1]} B more, {16 * long[3]} B sent"
     assert left < own / 20, f"per step: {left:.0f} B left after the export, the run held {own:.0f} B"
