@@ -9,8 +9,9 @@ median against a 2 ms target; the profile is in README, "Benchmarks"). Here the 
 arithmetic runs as plain loops compiled by numba (``cache=True``: compiled once per machine
 into ``__pycache__``, then loaded).
 
-The formulas are those of the numpy code they replace (kept as the tests' reference route,
-``tests/test_nonlinear_minmax.py``): for row s with multiplier mu_s, offsets c_s and horizon
+The formulas are those of the numpy code they replace; the tests check them against an
+independent numpy route, the model's own step and Jacobians one scenario at a time
+(``tests/test_nonlinear_minmax.py``). For row s with multiplier mu_s, offsets c_s and horizon
 H_s,
 
     u_j = c_j (j < H_s),  u_j = K x_j + c_j (j >= H_s)
@@ -21,7 +22,8 @@ with forward sensitivities to c, the weighted cost ``sum_j w_j (x_j'Q x_j + R u_
 x_N' P x_N`` (w_j = 1/beta before H, 1 after) and its gradient, the Gauss-Newton Hessian of the
 first row of each request (the nominal scenario), and the constraint rows ``H x - h`` /
 ``H u - h`` with their Jacobians. No fast-math: the results are IEEE double arithmetic in the
-order written, the same on every run and process.
+order written, the same on every run and process. A NaN cost or constraint value makes its
+request's maximum NaN (as numpy's ``max`` did), and a NaN row is never left out of the QP.
 """
 
 from __future__ import annotations
@@ -209,11 +211,13 @@ def evaluate_rows(x, C, Hs, mu, v, k0, k1, T, beta, Q, R, P, HX, hX, HF, hF, hu,
                         rows[k, base + r, n] = dus[s, j, n] * hu[r]
     Jmax = np.full(K, -np.inf)
     gmax = np.full(K, -np.inf)
-    for s in range(S):
-        Jmax[s // S0] = max(Jmax[s // S0], J[s])
+    for s in range(S):  # NaN wins, as in numpy's max (``v > nan`` is False, so it stays)
+        if J[s] != J[s] or J[s] > Jmax[s // S0]:
+            Jmax[s // S0] = J[s]
     for k in range(K):
         for i in range(counts[k]):
-            gmax[k] = max(gmax[k], vals[k, i])
+            if vals[k, i] != vals[k, i] or vals[k, i] > gmax[k]:
+                gmax[k] = vals[k, i]
     return J, gJ, Hgn, vals, rows, counts, Jmax, gmax, xs, us, dxs, dus
 
 
@@ -251,7 +255,7 @@ def sqp_qp(J, gJ, Hgn, g, G, radius, rho, reg):  # pragma: no cover - compiled
         a = 0.0
         for n in range(N):
             a += abs(G[i, n])
-        live[i] = g[i] + a * radius > 0.0
+        live[i] = not (g[i] + a * radius <= 0.0)  # a NaN row stays
         if live[i]:
             r += 1
     nz, nr = N + 2, S + r + N + 1

@@ -123,8 +123,11 @@ class NonlinearMinMaxMPC(SelfTriggeredBase):
         self._warm: dict[int, np.ndarray] = {}
         self.last_solutions: list[HorizonSolution] = []
         # numba's import and the kernel's compilation (or its load from numba's cache: 0.8 s, a
-        # first compilation 7 s) belong to the design, not to the first decision's deadline
-        self._evaluate_many(np.zeros(2), [(np.zeros(self.N), self.horizons[0])])
+        # first compilation 7 s) belong to the design, not to the first decision's deadline:
+        # each compiled function is called once here, with the argument types a decision uses
+        J, gJ, Hgn, g, G, _, _ = self._evaluate(np.zeros(2), np.zeros(self.N), self.horizons[0])
+        _kernel().sqp_qp(J, gJ, Hgn, g, G, 1.0, 1e4, 1e-6)
+        self.rollout(np.zeros(2), np.zeros(self.N), self.horizons[0], self.scen_mu[:1], self.scen_v[:1])
 
     @classmethod
     def from_scenario(cls, scn: Scenario) -> NonlinearMinMaxMPC:
@@ -201,11 +204,12 @@ class NonlinearMinMaxMPC(SelfTriggeredBase):
         return xs, us, dxs, dus
 
     def _rows(self, x, c, H, mu, v) -> tuple:
-        """The kernel's row arguments: contiguous float64 (int64 for H), c and H broadcast to rows."""
+        """The kernel's row arguments: fresh writable C-ordered float64 (int64 for H), c and H
+        broadcast to rows. Copies, so that one compiled version serves every call (numba types
+        a read-only or a non-contiguous array apart, and would compile again in a decision)."""
         S = len(mu)
-        return (np.ascontiguousarray(x, float), np.ascontiguousarray(np.broadcast_to(np.asarray(c, float), (S, self.N))),
-                np.ascontiguousarray(np.broadcast_to(np.asarray(H, np.int64), (S,))),
-                np.ascontiguousarray(mu, float), np.ascontiguousarray(v, float))
+        return (np.array(x, float), np.array(np.broadcast_to(np.asarray(c, float), (S, self.N))),
+                np.array(np.broadcast_to(np.asarray(H, np.int64), (S,))), np.array(mu, float), np.array(v, float))
 
     def _weights(self, H: int) -> np.ndarray:
         return np.array([1.0 / self.beta if j < H else 1.0 for j in range(self.N)])
@@ -229,7 +233,7 @@ class NonlinearMinMaxMPC(SelfTriggeredBase):
         Hs = np.array([H for _, H in requests], np.int64)
         C = np.repeat(np.array([c for c, _ in requests], float), S0, axis=0)
         J, gJ, Hgn, vals, rows, counts, jmax, gmax, xs, us, _, _ = _kernel().evaluate_rows(
-            np.ascontiguousarray(x, float), C, np.repeat(Hs, S0), *self._kernel_args(K))
+            np.array(x, float), C, np.repeat(Hs, S0), *self._kernel_args(K))
         out = []
         for i in range(K):
             sl, m = slice(i * S0, (i + 1) * S0), counts[i]
@@ -242,7 +246,7 @@ class NonlinearMinMaxMPC(SelfTriggeredBase):
         built once per K."""
         cache = self.__dict__.setdefault("_kernel_cache", {})
         if K not in cache:
-            f = lambda a: np.ascontiguousarray(a, float)  # noqa: E731
+            f = lambda a: np.array(a, float)  # noqa: E731  (fresh: writable, C-ordered)
             cache[K] = (f(np.tile(self.scen_mu, K)), f(np.tile(self.scen_v, (K, 1))),
                         float(self.K[0, 0]), float(self.K[0, 1]), self.T, self.beta, f(self.Q), float(self.R[0, 0]),
                         f(self.P), f(self.Xt.H), f(self.Xt.h), f(self.Xf.H), f(self.Xf.h), f(self.Ut.H[:, 0]),
@@ -257,8 +261,8 @@ class NonlinearMinMaxMPC(SelfTriggeredBase):
         """The SQP of every H in ``starts`` (H -> first guess), in lockstep.
 
         Each H runs its own iterations (:meth:`_sqp`); what they ask to evaluate at the same
-        time is evaluated in one rollout (:meth:`_evaluate_many`), which costs little more
-        than one.
+        time is evaluated in one compiled pass (:meth:`_evaluate_points`), which costs little
+        more than one.
         """
         runs = {H: self._sqp(x, H, c0) for H, c0 in starts.items()}
         asked = {H: next(g) for H, g in runs.items()}

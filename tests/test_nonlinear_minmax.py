@@ -225,3 +225,19 @@ def test_the_qp_without_the_rows_that_cannot_bind_has_the_full_qps_minimiser():
             prob.solve(solver=cp.CLARABEL)
             np.testing.assert_allclose(np.asarray(xq)[:N], dc.value, atol=1e-6)
     assert dropped > 0
+
+
+def test_a_decision_compiles_nothing_the_design_did_not():
+    """Route: numba's own record of what each compiled function has been compiled for
+    (``Dispatcher.signatures``). Building the controller compiles (or loads) every kernel with
+    the argument types a decision uses, so closed-loop decisions, from a cold start and warm,
+    add no signature: the first decision's deadline does not pay a compilation."""
+    from controller import nonlinear_kernel as nk
+
+    scn = builtin("ch3-nonlinear-self")
+    ctrl = build_controller(scn)
+    kernels = (nk.evaluate_rows, nk.sqp_qp, nk.rollout_rows)
+    before = [len(k.signatures) for k in kernels]
+    assert all(n >= 1 for n in before)
+    simulate(scn, steps=12, controller=ctrl)
+    assert [len(k.signatures) for k in kernels] == before
