@@ -23,7 +23,6 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.linalg as sla
 
 from controller.errors import DesignError, DesignInputError
 
@@ -74,6 +73,8 @@ def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.n
     -------
     ndarray, shape (m, n)
     """
+    import scipy.linalg as sla  # on use: a controller built from the design cache needs no Riccati
+
     S = sla.solve_discrete_are(A, B, Q, R)
     return -np.linalg.solve(R + B.T @ S @ B, B.T @ S @ A)
 
@@ -225,6 +226,8 @@ def joint_terminal_design(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.nda
     S = cp.Variable((n, n), symmetric=True)
     Y = cp.Variable((m, n))
     sigma = cp.Variable()
+    import scipy.linalg as sla
+
     Qh, Rh = sla.sqrtm(Q).real, sla.sqrtm(R).real
     Zn, Znm, Zmn = np.zeros((n, n)), np.zeros((n, m)), np.zeros((m, n))
     In = np.eye(n)
