@@ -211,9 +211,6 @@ class NonlinearMinMaxMPC(SelfTriggeredBase):
         return (np.array(x, float), np.array(np.broadcast_to(np.asarray(c, float), (S, self.N))),
                 np.array(np.broadcast_to(np.asarray(H, np.int64), (S,))), np.array(mu, float), np.array(v, float))
 
-    def _weights(self, H: int) -> np.ndarray:
-        return np.array([1.0 / self.beta if j < H else 1.0 for j in range(self.N)])
-
     def _evaluate(self, x, c, H):
         """Scenario costs, cost gradients, GN Hessian (nominal), constraint rows and Jacobians."""
         return self._evaluate_many(x, [(c, H)])[0]

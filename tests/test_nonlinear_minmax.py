@@ -138,7 +138,7 @@ def _old_rollout(ctrl, x, c, H, mu, v):
 def _old_evaluate(ctrl, x, c, H):
     """The evaluation before the rewrite (one H, loops over the steps for the constraint rows)."""
     xs, us, dxs, dus = _old_rollout(ctrl, x, c, H, ctrl.scen_mu, ctrl.scen_v)
-    w = ctrl._weights(H)
+    w = np.array([1.0 / ctrl.beta if j < H else 1.0 for j in range(ctrl.N)])  # the stage weights
     Q, R, P = ctrl.Q, ctrl.R[0, 0], ctrl.P
     J = (np.einsum("j,sji,ik,sjk->s", w, xs[:, :-1], Q, xs[:, :-1]) + R * (us ** 2) @ w
          + np.einsum("si,ik,sk->s", xs[:, -1], P, xs[:, -1]))
