@@ -187,6 +187,7 @@ class TriggerSets:
         self.active = active_blocks(lam, tables.v)
         self._halfspaces: tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]] | None = None
         self._gen_cache: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
+        self._step_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     def halfspaces(self) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]]:
         """(G_i, g_i) for i = 1..N-1 (facet route only): the half-spaces of format 3, bit for bit.
@@ -205,11 +206,24 @@ class TriggerSets:
         if T.route != ROUTE_FACETS:
             raise ValueError("trigger sets of the generator route have no half-space list (too many facets)")
         if self._halfspaces is None:
-            G = tuple(np.vstack([T.NA[i]] + [T.NpA[i][p - 1] for p in self.active]) for i in range(T.steps))
-            g = tuple(np.concatenate([self.weights @ T.S[i]] + [T.Sp[i][p - 1] for p in self.active])
-                      for i in range(T.steps))
-            self._halfspaces = (G, g)
+            steps = [self._halfspace(i) for i in range(1, T.steps + 1)]
+            self._halfspaces = (tuple(G for G, _ in steps), tuple(g for _, g in steps))
         return self._halfspaces
+
+    def _halfspace(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """(G_i, g_i) of plan step i alone, built on its first test (facet route).
+
+        A plan is mostly tested at its first step or two before the next transmission replaces
+        it, so the plant builds only the steps it tests (each the same arrays as in
+        :meth:`halfspaces`).
+        """
+        got = self._step_cache.get(i)
+        if got is None:
+            T, k = self.tables, i - 1
+            got = (np.vstack([T.NA[k]] + [T.NpA[k][p - 1] for p in self.active]),
+                   np.concatenate([self.weights @ T.S[k]] + [T.Sp[k][p - 1] for p in self.active]))
+            self._step_cache[i] = got
+        return got
 
     def contains(self, i: int, e: np.ndarray) -> bool:
         """Whether the deviation ``e`` at plan step ``i`` (1 <= i < N) is inside the trigger set.
@@ -224,8 +238,8 @@ class TriggerSets:
         bool
         """
         if self.tables.route == ROUTE_FACETS:
-            G, g = self.halfspaces()
-            return bool(np.all(G[i - 1] @ e <= g[i - 1] + FACET_TOL))
+            G, g = self._halfspace(i)
+            return bool((G @ e <= g + FACET_TOL).all())
         y = self.tables.A @ np.asarray(e, dtype=float)
         return all(zonotope_contains(Z, pinv, y) for Z, pinv in self._generators(i))
 
