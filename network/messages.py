@@ -342,18 +342,22 @@ def _numeric_depth(schema: dict) -> int:
     return d + 1 if d else 0
 
 
-_NUMBER_TYPES = {float, int}
+_NUMBER_TYPES = frozenset({float, int})
+_LIST_TYPE = frozenset({list})
 
 
 def _tensor_ok(v: Any, depth: int) -> bool:
     if type(v) is not list:
         return False
     # map() and chain() keep the per-entry work in C: a plan holds hundreds of numbers
-    for _ in range(depth - 1):
-        if not set(map(type, v)) <= {list}:
+    while depth > 1:
+        if not v:
+            return True
+        if not _LIST_TYPE.issuperset(map(type, v)):
             return False
         v = list(chain.from_iterable(v))
-    return set(map(type, v)) <= _NUMBER_TYPES and all(map(math.isfinite, v))
+        depth -= 1
+    return _NUMBER_TYPES.issuperset(map(type, v)) and all(map(math.isfinite, v))
 
 
 def _check_tensor(v: Any, depth: int, path: str) -> None:
@@ -390,6 +394,102 @@ def _is_type(v: Any, ty: str) -> bool:
 
 
 _CHECKERS = {name: _compile(s) for name, s in SCHEMAS.items()}
+
+# -- the same checks as straight-line code: whether a message passes, at a node's receive rate --
+_GEN_KEYWORDS = frozenset({"$schema", "title", "description", "type", "properties", "required",
+                           "additionalProperties", "const", "enum", "minimum", "items", "minItems"})
+_GEN_TYPES = {
+    "number": "((type({v}) is float and _isfinite({v})) or type({v}) is int)",
+    "integer": "(type({v}) is int or (type({v}) is float and {v}.is_integer()))",
+    "string": "isinstance({v}, str)", "boolean": "(type({v}) is bool)", "null": "({v} is None)",
+    "array": "isinstance({v}, list)", "object": "isinstance({v}, dict)",
+}
+
+
+def _generate(schema: dict, name: str) -> Callable[[Any], bool] | None:
+    """Whether a message satisfies ``schema``, as one generated Python function (None: not supported).
+
+    The interpreter of :func:`_compile` calls a closure per field and builds each field's path
+    for its error message; at a node's receive rate that is most of a message's check. This is
+    the same decision written out as straight-line code for the schema at hand (a field's
+    checks inline, vectors and matrices through :func:`_tensor_ok`), without the path: it only
+    says pass or fail, and :func:`validate` asks the interpreter which field failed.
+    ``tests/test_messages.py`` checks that both decide alike on messages mutated at random.
+    """
+    env: dict[str, Any] = {"_isfinite": math.isfinite, "_tensor_ok": _tensor_ok}
+    lines: list[str] = [f"def {name}(v0):"]
+    names = iter(range(1, 1 << 20))
+
+    def const(value: Any) -> str:
+        key = f"_c{len(env)}"
+        env[key] = value
+        return key
+
+    def emit(sc: dict, v: str, ind: str) -> bool:
+        if set(sc) - _GEN_KEYWORDS or sc.get("additionalProperties", False) is not False and \
+                "additionalProperties" in sc:
+            return False
+        out = lines.append
+        if "const" in sc:
+            out(f"{ind}if {v} != {const(sc['const'])}: return False")
+        if "enum" in sc:
+            options = list(sc["enum"])
+            strs = frozenset(o for o in options if type(o) is str)
+            if len(strs) + options.count(None) != len(options):
+                return False
+            none = f"{v} is None or " if None in options else ""
+            out(f"{ind}if not ({none}(type({v}) is str and {v} in {const(strs)})): return False")
+        t = sc.get("type")
+        is_object = t == "object" and ("properties" in sc or "required" in sc)
+        depth = _numeric_depth(sc)
+        if depth:
+            min_items = sc.get("minItems", 0)
+            out(f"{ind}if not _tensor_ok({v}, {depth}): return False")
+            if min_items:
+                out(f"{ind}if len({v}) < {min_items}: return False")
+            return True
+        if t is not None and not is_object:
+            types = (t,) if isinstance(t, str) else tuple(t)
+            if set(types) - set(_GEN_TYPES):
+                return False
+            out(f"{ind}if not ({' or '.join(_GEN_TYPES[ty].format(v=v) for ty in types)}): return False")
+        if "minimum" in sc:
+            out(f"{ind}if {_GEN_TYPES['number'].format(v=v)} and {v} < {const(sc['minimum'])}: return False")
+        if "items" in sc:
+            e = f"v{next(names)}"
+            out(f"{ind}if isinstance({v}, list):")
+            if sc.get("minItems", 0):
+                out(f"{ind}    if len({v}) < {sc['minItems']}: return False")
+            out(f"{ind}    for {e} in {v}:")
+            out(f"{ind}        pass")
+            if not emit(sc["items"], e, ind + "        "):
+                return False
+        if "properties" in sc or "required" in sc:
+            props = sc.get("properties", {})
+            out(f"{ind}if isinstance({v}, dict):")
+            out(f"{ind}    keys = {v}.keys()")
+            out(f"{ind}    if not {const(frozenset(sc.get('required', ())))} <= keys: return False")
+            if sc.get("additionalProperties", True) is False:
+                out(f"{ind}    if not keys <= {const(frozenset(props))}: return False")
+            for k, sub in props.items():
+                e = f"v{next(names)}"
+                out(f"{ind}    if {k!r} in {v}:")
+                out(f"{ind}        {e} = {v}[{k!r}]")
+                if not emit(sub, e, ind + "        "):
+                    return False
+            if is_object:
+                out(f"{ind}else:")
+                out(f"{ind}    return False")
+        return True
+
+    if not emit(schema, "v0", "    "):
+        return None
+    lines.append("    return True")
+    exec(compile("\n".join(lines), f"<schema {name}>", "exec"), env)  # noqa: S102 -- our own schemas
+    return env[name]
+
+
+_PASSES = {name: fn for name, s in SCHEMAS.items() if (fn := _generate(s, f"passes_{name}")) is not None}
 
 
 @functools.cache
@@ -472,13 +572,17 @@ def validate(kind: str, msg: dict, n: int | None = None, m: int | None = None) -
     MessageError
         Naming the first failing field, e.g. ``plan.inputs[0]: expected 1 entries, got 2``.
     """
-    check = _CHECKERS.get(kind)
-    if check is None:
-        raise MessageError(f"unknown message type {kind!r} (known: {', '.join(SCHEMAS)})")
-    try:
-        check(msg, "")
-    except MessageError as exc:
-        raise MessageError(f"{kind} message, {exc}") from None
+    passes = _PASSES.get(kind)
+    if passes is None or not passes(msg):
+        check = _CHECKERS.get(kind)
+        if check is None:
+            raise MessageError(f"unknown message type {kind!r} (known: {', '.join(SCHEMAS)})")
+        try:
+            check(msg, "")  # which field fails (the generated check says only that one does)
+        except MessageError as exc:
+            raise MessageError(f"{kind} message, {exc}") from None
+        if passes is not None:  # never seen: the two are tested to agree
+            raise MessageError(f"{kind} message: fails its schema")
     if kind.startswith("measurement") and n is not None:
         _check_len(msg["x"], n, "x")
         if m is not None:
@@ -496,6 +600,24 @@ def decode(kind: str, payload: bytes, n: int | None = None, m: int | None = None
     if msg.get("type") != kind:
         raise MessageError(f"expected a {kind} message, got type {msg.get('type')!r}")
     return validate(kind, msg, n, m)
+
+
+def decode_forwarded(kind: str, payload: bytes, n: int | None = None, m: int | None = None,
+                     checked: bool = True) -> dict:
+    """Parse one message the shim forwarded (``measurement_rx``, ``plan_rx``); validate it unless ``checked``.
+
+    ``checked``: the message comes from the trust boundary, which validated it (the schema and
+    the scenario's n and m) before it appended its hop; under the run's access control only the
+    shim may put on the rx keys (:func:`network.session.access_controlled`). Its type is still
+    checked. Without access control anyone may put there, and the whole message is validated
+    as :func:`decode` does.
+    """
+    if not checked:
+        return decode(kind, payload, n, m)
+    msg = parse(payload)
+    if msg.get("type") != kind:
+        raise MessageError(f"expected a {kind} message, got type {msg.get('type')!r}")
+    return msg
 
 
 def _check_len(v: list, size: int, where: str) -> None:

@@ -149,3 +149,28 @@ def test_message_of_another_type_or_not_json_is_refused():
         wire.decode("plan", wire.encode(wire.measurement(0, 0, 0.0, np.ones(2), "initial")))
     with pytest.raises(MessageError, match="not JSON"):
         wire.decode("plan", b'{"type": "plan", ')
+
+
+def test_a_forwarded_message_is_validated_in_full_unless_it_came_through_the_trust_boundary():
+    """Route: hand-made copies of the shim's forwarding (``forwarded_bytes``). Without access
+    control (``checked=False``) a plan_rx of the wrong dimension, or with a field of the wrong
+    type, is refused as :func:`decode` refuses it; from the shim under access control
+    (``checked=True``) the same bytes are only parsed, and a good copy reads back the same
+    either way. A payload that is not JSON, has an infinity or another type is refused both ways."""
+    good = wire.plan_message(0, 0, 7.0, _plan())
+    payload = wire.encode(good)
+    fwd = wire.forwarded_bytes(payload, good, 0.0, 7.0, False)
+    assert wire.decode_forwarded("plan_rx", fwd, 2, 1, checked=True) == wire.decode_forwarded(
+        "plan_rx", fwd, 2, 1, checked=False) == wire.decode("plan_rx", fwd, 2, 1)
+    wrong_dim = wire.forwarded_bytes(payload, good, 0.0, 7.0, False)  # read as m = 2
+    with pytest.raises(MessageError, match="inputs"):
+        wire.decode_forwarded("plan_rx", wrong_dim, 2, 2, checked=False)
+    assert wire.decode_forwarded("plan_rx", wrong_dim, 2, 2, checked=True)["seq"] == 0
+    bad_type = fwd.replace(b'"seq":0', b'"seq":"zero"')
+    with pytest.raises(MessageError, match="seq"):
+        wire.decode_forwarded("plan_rx", bad_type, 2, 1, checked=False)
+    for broken in (b'{"type":"plan_rx",', fwd.replace(b'"vt":7.0', b'"vt":1e999'),
+                   fwd.replace(b'"type":"plan_rx"', b'"type":"measurement_rx"')):
+        for checked in (False, True):
+            with pytest.raises(MessageError):
+                wire.decode_forwarded("plan_rx", broken, 2, 1, checked=checked)

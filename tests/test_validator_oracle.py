@@ -1,7 +1,8 @@
 """The fast message checker agrees with ``jsonschema`` on corrupted messages (property-based).
 
 Route: ``jsonschema``'s Draft 2020-12 validator on the same declaration is the oracle; the
-fast checker (``network.messages.validate``) must accept exactly what it accepts. The valid
+fast checker (``network.messages.validate``: the generated code that decides, and the
+interpreter that names the failing field) must accept exactly what it accepts. The valid
 messages are those a real closed loop records (ch2-event and ch3-self, 40 steps, through
 ``recordings.run_data.messages_from_trajectory``); hypothesis corrupts one field at a time:
 a wrong type, a non-integral float where an integer belongs, a negative number, a missing
@@ -122,7 +123,14 @@ def test_the_fast_checker_refuses_exactly_what_jsonschema_refuses(data):
         with pytest.raises(MessageError):
             wire.decode(kind, json.dumps(bad).encode())
         return
-    assert _verdict(wire.validate, kind, bad) == _verdict(wire.validate_strict, kind, bad), (kind, path, how)
+    oracle = _verdict(wire.validate_strict, kind, bad)
+    assert _verdict(wire.validate, kind, bad) == oracle, (kind, path, how)
+    # validate() decides with the generated code and names the field with the interpreter: both agree
+    assert wire._PASSES[kind](bad) == oracle == _verdict(_interpreted, kind, bad), (kind, path, how)
+
+
+def _interpreted(kind: str, msg: dict) -> None:
+    wire._CHECKERS[kind](msg, "")
 
 
 def test_a_non_integral_float_is_not_an_integer():
