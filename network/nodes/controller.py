@@ -18,7 +18,7 @@ from network.keys import Keys
 from network.messages import MessageError
 from network.nodes.runtime import (await_subscriber, EXIT_FAILED, MALFORMED, Inbox, announce_ready, control_verb, load_factory,
                                    malformed, parse_injections, resolve_run, wait_exit)
-from network.session import publisher
+from network.session import access_controlled, publisher
 
 # -- controller ------------------------------------------------------------------------------------
 def run_controller(args: argparse.Namespace, session: zenoh.Session) -> int:
@@ -57,6 +57,7 @@ def run_controller(args: argparse.Namespace, session: zenoh.Session) -> int:
     inbox = Inbox(session, keys.root + "/rx/uplink/**", keys.root + "/rx/uplink/local", keys, "controller",
                   args.idle_timeout_s)
     inbox.progress["plans_sent"] = 0
+    trusted = access_controlled(args)  # only the shim, which validated it, puts on rx/uplink
     announce_ready(session, keys, "controller", args)
     seq = solves = rejected = infeasible = 0
     lam_first = None
@@ -71,7 +72,7 @@ def run_controller(args: argparse.Namespace, session: zenoh.Session) -> int:
                 break
             continue
         try:
-            msg = wire.decode("measurement_rx", payload, n, m)
+            msg = wire.decode_forwarded("measurement_rx", payload, n, m, checked=trusted)
         except MessageError as exc:
             rejected += 1
             pub_event.put(wire.encode(wire.event("controller", last_vt, "rejected", key=key, error=str(exc))))

@@ -15,7 +15,7 @@ from network.keys import Keys
 from network.messages import MessageError
 from network.nodes.runtime import (await_subscriber, EXIT_FAILED, MALFORMED, TELEMETRY_BATCH, Inbox, announce_ready,
                                    control_verb, malformed, parse_injections, resolve_run, wait_alive, wait_exit)
-from network.session import publisher
+from network.session import access_controlled, publisher
 from plant.loop import PlantLoop
 from plant.simulation import disturbance_sequence, make_plant
 from recordings.metrics import percentile_us
@@ -55,6 +55,7 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
     period_s = (args.period_ms if args.period_ms else 1000.0 * scn.sampling_period_s) / 1000.0
 
     injections = parse_injections(args.inject)
+    trusted = access_controlled(args)  # only the shim, which validated it, puts on rx/downlink
     plant = make_plant(scn, seed)
     w = disturbance_sequence(scn, seed, steps)
     x = plant.reset()
@@ -115,7 +116,7 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
             if key.endswith("/drop"):
                 msg = wire.decode("drop", payload)
             else:
-                msg = wire.decode("plan_rx", payload, n, m)
+                msg = wire.decode_forwarded("plan_rx", payload, n, m, checked=trusted)
                 if not design["received"]:
                     design["early"].append((key, payload))
                     return
