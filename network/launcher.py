@@ -199,8 +199,10 @@ def _node_cmd(name: str, cfg: RunConfig, run_id: str, seed: int, steps: int, por
         cmd += ["--period-ms", str(cfg.period_ms)]
     if cfg.controller_factory and name == "controller":
         cmd += ["--controller-factory", cfg.controller_factory]
-    if name == "recorder":
-        cmd += ["--links-via", "shim"]  # off the link keys: the shim hands it each hop
+    if name in ("recorder", "controller"):
+        # the recorder off the link keys: the shim hands it each hop, and the controller's
+        # diagnostics ride on its plans to the shim, which hands them over with the hops
+        cmd += ["--links-via", "shim"]
     cmd += list(cfg.node_args.get(name, ()))
     return cmd
 

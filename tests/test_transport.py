@@ -1,7 +1,8 @@
 """The transport of ``ncs run``: who hears which hop, and the real-time deadline count.
 
 The recorder and the launcher are off the link keys (network/nodes/recorder.py): the shim hands
-the recorder both sides of every hop in one message. These tests check, with real processes
+the recorder the hops of each transmission, and the controller's diagnostic attached to its
+plan, in one message. These tests check, with real processes
 and real Zenoh sessions, that the recording still holds both sides of every hop, and that
 ``--realtime`` counts the answers that arrive after their actuation instant.
 """
@@ -18,7 +19,7 @@ from controller.plan import Decision, Plan
 from network import messages as wire
 from network.launcher import RunConfig, run
 from network.messages import MessageError
-from network.nodes.runtime import pack_hops, unpack_hops
+from network.nodes.runtime import HopBatch, pack_hops, unpack_hops
 from recordings.mcap_io import read_recording
 
 HERE = Path(__file__).resolve()
@@ -69,6 +70,24 @@ def test_hops_pack_and_unpack_to_the_same_parts_and_refuse_a_torn_message():
         unpack_hops(data[:-5])
 
 
+def test_a_transmission_s_hops_go_to_the_recorder_in_one_message():
+    """Route: by hand. An uplink's parts wait; the downlink's (or a rejected message's) go out
+    with them in one message, in the order given; a long run of uplinks with no answer goes out
+    at the limit; what waits at the end is taken; nothing held, nothing sent."""
+    up = [("tx/up", b"m", 1.0), ("rx/up", b"mm", 1.0)]
+    down = [("tx/down", b"p", 1.0), ("rx/down", b"pp", 1.0), ("diag", b"d", None)]
+    batch = HopBatch(limit=5)
+    assert batch.add(up, "uplink") is None
+    assert unpack_hops(batch.add(down, "downlink")) == up + down
+    assert batch.take() is None
+    assert batch.add(up, "uplink") is None
+    assert unpack_hops(batch.add([("tx/up", b"x", None)], None)) == up + [("tx/up", b"x", None)]
+    assert batch.add(up, "uplink") is None and batch.add(up, "uplink") is None
+    third = batch.add(up, "uplink")  # 6 parts >= 5: out
+    assert unpack_hops(third) == up * 3
+    assert batch.add(up, "uplink") is None and unpack_hops(batch.take()) == up and batch.take() is None
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_the_recording_holds_both_sides_of_every_hop_under_delay_and_loss(tmp_path):
@@ -93,6 +112,11 @@ def test_the_recording_holds_both_sides_of_every_hop_under_delay_and_loss(tmp_pa
             hop = msg["hop"]
             assert msg == wire.forwarded(sent[seq], hop["delay_ms"], hop["vt_delivered"], hop["late"])
     assert shim["uplink"]["dropped"] + shim["downlink"]["dropped"] > 0  # the loss path was exercised
+    # the controller's diagnostics ride on its plans through the shim: one for each plan it
+    # sent (its report's count), the plans lost on the downlink included
+    plans_sent = next(m.data["data"] for m in rec.on("controller/report"))["plans_sent"]
+    assert sorted(m.data["data"]["seq"] for m in rec.on("controller/diag")) == list(range(plans_sent))
+    assert plans_sent == shim["downlink"]["sent"]
 
 
 @pytest.mark.slow

@@ -10,7 +10,8 @@ the same invocation, on the same machine:
 * a raw Zenoh ping-pong between two processes with the session options of ``ncs run``
   (FIFO subscriber, express publisher), for a measurement-sized and a plan-sized payload;
 * the floor of a transmission: the same hops as in ``ncs run`` (plant, shim, controller,
-  shim, plant, the shim handing a recorder both sides of each hop), through bare relay
+  shim, plant: the controller's diagnostic attached to its plan, and the shim handing a
+  recorder the transmission's hops and that diagnostic in one message), through bare relay
   processes (four processes, this one the plant), with the payload sizes of the run's
   recording and the same session options, and no work at all.
 
@@ -56,18 +57,21 @@ def _pong(port: int) -> int:
     return 0
 
 
-def _relay(role: str, port0: int, port1: int, sizes: tuple[int, int, int, int] = (0, 0, 0, 0)) -> int:
+def _relay(role: str, port0: int, port1: int, sizes: tuple[int, ...] = (0, 0, 0, 0, 0)) -> int:
     """A bare relay standing for the shim, the controller or the recorder: no decoding, no work.
 
     ``sizes`` are the payload sizes of a transmission's four link hops (tx up, rx up, tx down,
-    rx down): the shim answers a tx with an rx of the run's size and hands the recorder both in
-    one message, as the shim node does; the controller answers with a plan-sized payload; the
+    rx down) and of the controller's diagnostic: the shim answers a tx with an rx of the run's
+    size and hands the recorder a transmission's hops in one message, with the diagnostic
+    attached to the plan, as the shim node does (:class:`network.nodes.runtime.HopBatch`); the
+    controller answers with a plan-sized payload and a diagnostic-sized attachment; the
     recorder only receives.
     """
-    from network.nodes.runtime import pack_hops
+    from network.nodes.runtime import HopBatch
     from network.session import open_session, publisher, tcp, wait_for_peers
 
-    _, rx_up, tx_down, rx_down = sizes
+    _, rx_up, tx_down, rx_down, diag_size = sizes
+    batch = HopBatch()
     rx_of = {"bench/tx/up": ("bench/rx/up", b"r" * rx_up), "bench/tx/down": ("bench/rx/down", b"r" * rx_down)}
     if role == "shim":
         session = open_session([tcp(port1)], [tcp(port0)])
@@ -79,7 +83,7 @@ def _relay(role: str, port0: int, port1: int, sizes: tuple[int, int, int, int] =
         session = open_session([tcp(port1 + 1)], [tcp(port0), tcp(port1)])
         sub = session.declare_subscriber("bench/rx/up")
         pubs = {"bench/rx/up": publisher(session, "bench/tx/down")}
-        plan = b"p" * tx_down
+        plan, diag = b"p" * tx_down, b"d" * diag_size
         peers = 3
     else:  # recorder
         session = open_session([], [tcp(port0), tcp(port1), tcp(port1 + 1)])
@@ -99,12 +103,23 @@ def _relay(role: str, port0: int, port1: int, sizes: tuple[int, int, int, int] =
             rx_key, rx = rx_of[key]
             out = rx if data else b""
             pubs[key].put(out)
-            hops.put(pack_hops([(key, data, 0.0), (rx_key, out, 0.0)]) if data else b"")
-            if not data and key == "bench/tx/down":
-                break
-        else:
-            pubs[key].put(plan if data else b"")
             if not data:
+                hops.put(b"")
+                if key == "bench/tx/down":
+                    break
+                continue
+            att = sample.attachment
+            parts = [(key, data, 0.0), (rx_key, out, 0.0)]
+            if att is not None:
+                parts.append(("bench/diag", att.to_bytes(), None))
+            packed = batch.add(parts, "uplink" if key == "bench/tx/up" else "downlink")
+            if packed is not None:
+                hops.put(packed)
+        else:
+            if data:
+                pubs[key].put(plan, attachment=diag)
+            else:
+                pubs[key].put(b"")
                 break
     time.sleep(0.05)
     session.close()
@@ -143,12 +158,13 @@ def _wait_ready(ready, count: int, timeout_s: float = 30.0) -> None:
         seen.add(str(sample.key_expr))
 
 
-def relay_loop(size: int = 8192, n: int = 1000, sizes: tuple[int, int, int, int] | None = None) -> dict:
+def relay_loop(size: int = 8192, n: int = 1000, sizes: tuple[int, ...] | None = None) -> dict:
     """The floor of one transmission: the run's hops through bare relays, with the run's payload sizes.
 
-    plant -> shim -> controller -> shim -> plant, the shim handing a recorder both sides of
-    each hop in one message (as in ``ncs run``): four processes (this one is the plant), six
-    puts, the session options of ``ncs run``, and no work (no decoding, no decision, no file).
+    plant -> shim -> controller -> shim -> plant, the controller's diagnostic attached to its
+    plan and the shim handing a recorder the transmission's hops with it in one message (as
+    in ``ncs run``): four processes (this one is the plant), five puts, the session options of
+    ``ncs run``, and no work (no decoding, no decision, no file).
 
     Parameters
     ----------
@@ -156,8 +172,9 @@ def relay_loop(size: int = 8192, n: int = 1000, sizes: tuple[int, int, int, int]
         Payload bytes of every hop when ``sizes`` is not given.
     n : int
         Timed round trips.
-    sizes : tuple of 4 int, optional
-        Bytes of tx up, rx up, tx down, rx down (median sizes in a run's recording).
+    sizes : tuple of 5 int, optional
+        Bytes of tx up, rx up, tx down, rx down and the controller's diagnostic (median sizes
+        in a run's recording).
 
     Returns
     -------
@@ -166,7 +183,7 @@ def relay_loop(size: int = 8192, n: int = 1000, sizes: tuple[int, int, int, int]
     """
     from network.session import free_port, open_session, publisher, tcp
 
-    sizes = tuple(sizes) if sizes is not None else (size,) * 4
+    sizes = tuple(sizes) if sizes is not None else (size,) * 5
     p0, p1 = free_port(), free_port()
     while p1 + 1 == p0 or not _port_free(p1 + 1):
         p1 = free_port()
@@ -281,7 +298,8 @@ def simulate_steps(scenario: str, steps: int, factory: str | None) -> dict:
             "total_s": total}
 
 
-HOP_TOPICS = ("tx/uplink/measurement", "rx/uplink/measurement", "tx/downlink/plan", "rx/downlink/plan")
+HOP_TOPICS = ("tx/uplink/measurement", "rx/uplink/measurement", "tx/downlink/plan", "rx/downlink/plan",
+              "controller/diag")
 
 
 def run_steps(scenario: str, steps: int, factory: str | None) -> dict:
@@ -289,8 +307,8 @@ def run_steps(scenario: str, steps: int, factory: str | None) -> dict:
 
     ``total_s`` is the launcher's whole :func:`network.launcher.run`: the nodes' start-up (the
     controller's design from the cache), the run and the summary read from the recording.
-    ``sizes`` are the median payload bytes of the four hops of a transmission, in the recording
-    (its first 2000 of each).
+    ``sizes`` are the median payload bytes of the four hops of a transmission and of the
+    controller's diagnostic, in the recording (its first 2000 of each).
     """
     from mcap.reader import make_reader
 
@@ -350,10 +368,10 @@ def main(args: argparse.Namespace) -> int:
           f"   (p99 {net['without_p99']:.1f} / {net['with_p99']:.1f}; whole run {net['per_step']:.1f} per step)")
     print(f"  zenoh ping-pong round trip     64 B {r64:7.1f} (p99 {rtt[64]['p99']:.1f})"
           f"   8 KiB {r8k:7.1f} (p99 {rtt[8192]['p99']:.1f})")
-    a, b, c, d = loop["sizes"]
-    print(f"  floor: the run's 6 puts through bare relays, 4 processes (plant>shim>controller>shim>plant, the shim "
-          f"handing a recorder each hop), payloads {a}/{b}/{c}/{d} B, no work: {loop['median']:.1f}"
-          f" (p99 {loop['p99']:.1f})")
+    a, b, c, d, e = loop["sizes"]
+    print(f"  floor: the run's 5 puts through bare relays, 4 processes (plant>shim>controller>shim>plant, the "
+          f"controller's diagnostic attached to its plan, the shim handing a recorder a transmission's hops in one "
+          f"message), payloads {a}/{b}/{c}/{d} B + {e} B, no work: {loop['median']:.1f} (p99 {loop['p99']:.1f})")
     print(f"  a step with a tx vs the floor:     {ratios['with_tx_vs_floor']:.2f}x (target <= 3)")
     print(f"  a step without a tx vs simulate:   {ratios['without_tx_vs_simulate']:.2f}x (target <= 2)")
     print(f"  whole run vs simulate, {args.steps} steps: {net['total_s']:.1f} s / {sim['total_s']:.1f} s = "
@@ -368,7 +386,7 @@ def _child_main(argv: list[str] | None = None) -> int:
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--pong", type=int, metavar="PORT")
     g.add_argument("--relay", nargs=3, metavar=("ROLE", "PORT0", "PORT1"))
-    p.add_argument("--sizes", nargs=4, type=int, default=(0, 0, 0, 0))
+    p.add_argument("--sizes", nargs=5, type=int, default=(0, 0, 0, 0, 0))
     args = p.parse_args(argv)
     if args.pong is not None:
         return _pong(args.pong)

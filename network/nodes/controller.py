@@ -57,6 +57,7 @@ def run_controller(args: argparse.Namespace, session: zenoh.Session) -> int:
     inbox = Inbox(session, keys.root + "/rx/uplink/**", keys.root + "/rx/uplink/local", keys, "controller",
                   args.idle_timeout_s)
     inbox.progress["plans_sent"] = 0
+    diag_via_shim = getattr(args, "links_via", "wire") == "shim"
     trusted = access_controlled(args)  # only the shim, which validated it, puts on rx/uplink
     announce_ready(session, keys, "controller", args)
     seq = solves = rejected = infeasible = 0
@@ -96,10 +97,14 @@ def run_controller(args: argparse.Namespace, session: zenoh.Session) -> int:
             design_sent = True
         if seq == 0:
             await_subscriber(pub_plan)  # the shim's subscriber, before the first plan
-        pub_plan.put(wire.encode(wire.plan_message(seq, msg["seq"], vt, plan)))
-        pub_diag.put(wire.encode(wire.diag("controller", vt, {
+        diag = wire.encode(wire.diag("controller", vt, {
             "t": int(msg["t"]), "seq": seq, "answers": msg["seq"], "solve_time_s": float(decision.solve_time_s),
-            "wall_ns": time.time_ns()})))
+            "wall_ns": time.time_ns()}))
+        if diag_via_shim:  # one message fewer a transmission: the shim hands it to the recorder
+            pub_plan.put(wire.encode(wire.plan_message(seq, msg["seq"], vt, plan)), attachment=diag)
+        else:
+            pub_plan.put(wire.encode(wire.plan_message(seq, msg["seq"], vt, plan)))
+            pub_diag.put(diag)
         for kind in (k for k in faults if k in MALFORMED):
             pub_plan.put(malformed(wire.plan_message(seq, msg["seq"], vt, plan), kind))
         seq += 1

@@ -46,9 +46,10 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
     With ``--links-via shim`` (what ``ncs run`` uses) the recorder is off the link keys (an
     extra subscriber there costs every put of the run): it subscribes to ``ncs/<run>/*/*``,
     the keys of two chunks (telemetry, design, events, reports, diagnostics, control), and the
-    shim hands it both sides of every hop in one message
-    (:func:`network.nodes.runtime.pack_hops`): the message it received (tx) and what it made
-    of it (rx or drop notice), each recorded on its own key as if it had been heard there.
+    shim hands it both sides of every hop, a transmission's in one message
+    (:class:`network.nodes.runtime.HopBatch`): the message it received (tx) and what it made
+    of it (rx or drop notice), with the controller's diagnostic that rode on the plan, each
+    recorded on its own key as if it had been heard there.
     What the shim validated is recorded as it is; what it rejected the recorder checks itself,
     as it checks every other message. With ``--links-via wire`` (the default: nodes started by
     hand, ``ncs play`` into a recorder) it hears everything under ``ncs/<run>/**``, the link
@@ -144,9 +145,12 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
         if kind == "report":
             reports.add(str(msg["node"]))
 
-    grace = None  # after an abort: a short wait for the plant's last telemetry and report
+    # after an abort: a short wait for the plant's last telemetry and report, and the shim's
+    # (it hands over the hops it still holds, an unanswered measurement's, before its report)
+    grace = None
+    last_words = {"plant", "shim"}
     while True:
-        if grace is not None and ("plant" in reports or time.monotonic() > grace):
+        if grace is not None and (last_words <= reports or time.monotonic() > grace):
             break
         try:
             key, payload = inbox.recv()

@@ -94,8 +94,10 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
     # (SIGKILL) when it receives the measurement of STEP, 'hang' stops answering
     p.add_argument("--links-via", choices=("wire", "shim"), default="wire",
                    help="recorder: hear the link hops on the link keys themselves (wire, the default: "
-                        "nodes by hand, ncs play) or from the shim, both sides of a hop in one message "
-                        "(shim: what ncs run uses; no extra subscriber on the link keys)")
+                        "nodes by hand, ncs play) or from the shim, the hops of a transmission in one "
+                        "message (shim: what ncs run uses; no extra subscriber on the link keys); "
+                        "controller: publish each diagnostic on its own key (wire) or attach it to "
+                        "the plan for the shim to hand to the recorder with the hops (shim)")
     p.add_argument("--out", default="runs", help="recorder: directory of the MCAP file")
     p.add_argument("--recording", default=None, help="recorder: MCAP path (default: OUT/<run-id>.mcap)")
     add_security_args(p)  # --tls DIR (network.security), the launcher's --credentials DIR
@@ -283,6 +285,7 @@ class Inbox:
         # the node's hop counters, set by its main loop: answered on the launcher's ``where``
         # (from the callback thread, so a node whose main loop hangs still answers)
         self.progress: dict = {}
+        self.attachment: bytes | None = None  # the last message's attachment (not a side message's)
         self._keys = keys
         if capacity is None:
             self.sub = session.declare_subscriber(key)
@@ -353,15 +356,16 @@ class Inbox:
         return NodeError(f"{self.node}: zenoh session closed")
 
     def recv(self) -> tuple[str, bytes]:
-        """(key, payload) of the next message; side messages come with their original key."""
+        """(key, payload) of the next message; side messages come with their original key.
+
+        A message's own attachment (a side message's is its key) is :attr:`attachment` until
+        the next one: the controller's diagnostics ride on its plans to the shim.
+        """
         try:
             sample = self.sub.recv()
         except zenoh.ZError:
             raise self._closed() from None
-        att = sample.attachment
-        key = att.to_bytes().decode() if att is not None else str(sample.key_expr)
-        self._arrived(key)
-        return key, sample.payload.to_bytes()
+        return self._take(sample)
 
     def try_recv(self) -> tuple[str, bytes] | None:
         """(key, payload) of the next message if one is there, else None (never blocks)."""
@@ -371,8 +375,15 @@ class Inbox:
             raise self._closed() from None
         if sample is None:
             return None
+        return self._take(sample)
+
+    def _take(self, sample: zenoh.Sample) -> tuple[str, bytes]:
         att = sample.attachment
-        key = att.to_bytes().decode() if att is not None else str(sample.key_expr)
+        key = str(sample.key_expr)
+        if att is not None and key == self.wake_key:
+            key, self.attachment = att.to_bytes().decode(), None
+        else:
+            self.attachment = None if att is None else att.to_bytes()
         self._arrived(key)
         return key, sample.payload.to_bytes()
 
@@ -406,13 +417,14 @@ def answer_where(session: zenoh.Session, keys: Keys, node: str, progress: dict) 
                                                           progress=dict(progress))))
 
 
-# -- the shim's hops for the recorder: both sides of a hop in one message ------------------------
+# -- the shim's hops for the recorder: a transmission's in one message ---------------------------
 def hops_key(keys: Keys) -> str:
     """The key on which the shim hands the recorder the sides of its hops (never recorded itself).
 
     The recorder and the launcher stay off the link keys (every extra subscriber on a link key
     costs its publisher, ECOSYSTEM.md): the shim, which sees every hop, sends the recorder the
-    message it received (tx) with what it made of it (rx or drop notice) in one message.
+    message it received (tx) with what it made of it (rx or drop notice), a transmission's two
+    hops and the controller's diagnostic (attached to its plan) in one message (:class:`HopBatch`).
     """
     return keys.shim_hops
 
@@ -425,6 +437,41 @@ def pack_hops(parts: list[tuple[str, bytes, float | None]]) -> bytes:
     """
     header = orjson.dumps([[k, len(p), vt] for k, p, vt in parts])
     return b"".join([len(header).to_bytes(4, "little"), header, *(p for _, p, _ in parts)])
+
+
+class HopBatch:
+    """The shim's hops on their way to the recorder: a transmission's in one message.
+
+    An uplink's parts (the measurement received, its forwarded copy or drop notice) wait for
+    the answer's; a downlink's parts (the plan, its copy or drop notice, the controller's
+    diagnostic) or a rejected message's go out with everything waiting. At most ``limit`` parts
+    wait (uplinks that no plan answers: a controller that died, losses), and whatever waits
+    goes out when the shim stops (:meth:`take`). One message a transmission instead of two
+    (every message costs its publisher, its subscriber and both Zenoh runtimes, ECOSYSTEM.md).
+
+    Parameters
+    ----------
+    limit : int
+        Parts held at most.
+    """
+
+    def __init__(self, limit: int = 16) -> None:
+        self.limit = limit
+        self._parts: list[tuple[str, bytes, float | None]] = []
+
+    def add(self, parts: list[tuple[str, bytes, float | None]], link: str | None) -> bytes | None:
+        """Hold ``parts`` of a message on ``link`` (None: a rejected one); the message to send now, or None."""
+        self._parts.extend(parts)
+        if link == "uplink" and len(self._parts) < self.limit:
+            return None
+        return self.take()
+
+    def take(self) -> bytes | None:
+        """Everything held, packed (:func:`pack_hops`), or None when nothing is."""
+        if not self._parts:
+            return None
+        data, self._parts = pack_hops(self._parts), []
+        return data
 
 
 def unpack_hops(data: bytes) -> list[tuple[str, bytes, float | None]]:

@@ -12,12 +12,15 @@ import zenoh
 from network import messages as wire
 from network.keys import Keys
 from network.messages import MessageError
-from network.nodes.runtime import (Inbox, announce_ready, await_subscriber, control_verb, hops_key, pack_hops,
+from network.nodes.runtime import (HopBatch, Inbox, announce_ready, await_subscriber, control_verb, hops_key,
                                    resolve_run, wait_exit)
 from network.shim import links_from_network
 from network.session import publisher
 
 # -- shim ------------------------------------------------------------------------------------------
+HOPS_HELD = 16  # parts the shim holds at most before it hands them to the recorder (HopBatch)
+
+
 def run_shim(args: argparse.Namespace, session: zenoh.Session) -> int:
     """The network: the only path between plant and controller (delay, loss, counters)."""
     scn, seed, steps = resolve_run(args)
@@ -28,7 +31,8 @@ def run_shim(args: argparse.Namespace, session: zenoh.Session) -> int:
     pub = {"uplink": publisher(session, keys.rx_uplink), "downlink": publisher(session, keys.rx_downlink)}
     pub_drop = {"uplink": publisher(session, keys.drop_uplink), "downlink": publisher(session, keys.drop_downlink)}
     pub_event = publisher(session, keys.event("shim"))
-    pub_hops = publisher(session, hops_key(keys))  # both sides of each hop, for the recorder alone
+    pub_hops = publisher(session, hops_key(keys))  # the hops of a transmission, for the recorder alone
+    diag_key = keys.diag("controller")
     inbox = Inbox(session, keys.root + "/tx/**", keys.root + "/tx/local", keys, "shim", args.idle_timeout_s)
     # hops passed on (delivered or dropped) per link: the launcher asks for them on a hang
     progress = inbox.progress
@@ -37,6 +41,7 @@ def run_shim(args: argparse.Namespace, session: zenoh.Session) -> int:
     drop_key = {"uplink": keys.drop_uplink, "downlink": keys.drop_downlink}
     announce_ready(session, keys, "shim", args)
     held: list[tuple[float, int, str, bytes, list]] = []  # real time: (due wall time, order, link, bytes, hops)
+    batch = HopBatch(HOPS_HELD)  # the hops of a transmission go to the recorder in one message
     matched: set = set()  # the publishers whose subscriber is known (await_subscriber before their first put)
     order = 0
     last_vt = 0.0
@@ -49,12 +54,22 @@ def run_shim(args: argparse.Namespace, session: zenoh.Session) -> int:
             matched.add(tag)
         pub_.put(data)
 
+    def hand(parts: list, link: str | None) -> None:
+        """Give the recorder ``parts`` of a message on ``link`` (None: rejected), batched (:class:`HopBatch`)."""
+        data = batch.add(parts, link)
+        if data is not None:
+            put("hops", pub_hops, data)
+
+    def diag_part(link: str, attachment: bytes | None) -> list:
+        """The controller's diagnostic attached to a plan, as a part for the recorder (which checks it)."""
+        return [] if attachment is None or link != "downlink" else [(diag_key, attachment, None)]
+
     def release_due() -> None:
         now = time.monotonic()
         while held and held[0][0] <= now:
             _, _, link, data, parts = heapq.heappop(held)
             put(link, pub[link], data)
-            put("hops", pub_hops, pack_hops(parts))
+            hand(parts, link)
 
     while True:
         if realtime:
@@ -85,7 +100,7 @@ def run_shim(args: argparse.Namespace, session: zenoh.Session) -> int:
         except MessageError as exc:
             links[link].counters.rejected += 1
             pub_event.put(wire.encode(wire.event("shim", last_vt, "rejected", link=link, key=key, error=str(exc))))
-            put("hops", pub_hops, pack_hops([(key, payload, None)]))  # the recorder checks and records it
+            hand([(key, payload, None)] + diag_part(link, inbox.attachment), None)  # the recorder checks it
             continue
         last_vt = vt = float(msg["vt"])
         verdict = links[link].judge(msg["seq"], msg["vt"], len(payload))
@@ -94,21 +109,24 @@ def run_shim(args: argparse.Namespace, session: zenoh.Session) -> int:
                                 "vt": vt, "model": verdict.drop_model})
             put(("drop", link), pub_drop[link], drop)
             progress[f"{link}_out"] += 1
-            put("hops", pub_hops, pack_hops([(key, payload, vt), (drop_key[link], drop, vt)]))
+            hand([(key, payload, vt), (drop_key[link], drop, vt)] + diag_part(link, inbox.attachment), link)
             continue
         data = wire.forwarded_bytes(payload, msg, verdict.delay_ms, verdict.vt_delivered, verdict.late)
-        parts = [(key, payload, vt), (rx_key[link], data, float(verdict.vt_delivered))]
+        parts = [(key, payload, vt), (rx_key[link], data, float(verdict.vt_delivered))] + diag_part(
+            link, inbox.attachment)
         if realtime and verdict.delay_ms > 0:
             heapq.heappush(held, (time.monotonic() + verdict.delay_ms / 1000.0, order, link, data, parts))
             order += 1
         else:
             put(link, pub[link], data)
-            put("hops", pub_hops, pack_hops(parts))
+            hand(parts, link)
         progress[f"{link}_out"] += 1
         progress[f"{link}_delivered"] += 1
     for _, _, link, data, parts in sorted(held):
         put(link, pub[link], data)
-        put("hops", pub_hops, pack_hops(parts))
+        hand(parts, link)
+    if (rest := batch.take()) is not None:
+        put("hops", pub_hops, rest)
     report = {"links": {k: v.counters.as_dict() for k, v in links.items()},
               "models": {k: {"delay": repr(v.delay), "loss": v.loss.kind} for k, v in links.items()}}
     publisher(session, keys.report("shim")).put(wire.encode(wire.report("shim", last_vt, report)))
