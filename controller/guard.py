@@ -20,6 +20,7 @@ same measurements with the same plans.
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -102,9 +103,10 @@ class GuardedController(Wrapper):
         """
         t0 = time.perf_counter()
         x = np.asarray(x, dtype=float)
-        with np.errstate(all="ignore"):
-            size = float(np.max(np.abs(x))) if x.size else 0.0
-        if not np.all(np.isfinite(x)):
+        # on the list of a state's few entries: numpy's reductions cost microseconds each per call
+        entries = x.ravel().tolist()
+        size = max(map(abs, entries), default=0.0)
+        if not all(map(math.isfinite, entries)):
             reason = "the state is not finite"
         elif size > self.limit:
             reason = f"the state is huge (max |x_i| = {size:.3g} > {self.limit:g})"
@@ -138,8 +140,8 @@ class GuardedController(Wrapper):
 
 
 def _finite_plan(p: Plan) -> bool:
-    return bool(np.all(np.isfinite(p.inputs)) and np.all(np.isfinite(p.nominal))
-                and np.all(np.isfinite(np.asarray(p.lam, dtype=float))) and np.isfinite(p.cost))
+    return bool(np.isfinite(p.inputs).all() and np.isfinite(p.nominal).all()
+                and np.isfinite(np.asarray(p.lam, dtype=float)).all() and math.isfinite(p.cost))
 
 
 def protected(scn, inner):

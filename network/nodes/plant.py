@@ -224,7 +224,7 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
         publish_events()
         with np.errstate(all="ignore"):
             x_next = plant.step(act.u, w[t])
-        if not np.all(np.isfinite(x_next)):
+        if not np.isfinite(x_next).all():
             # the state overflowed: nothing after this step can be simulated (or sent: JSON has no
             # infinity); the run ends with step t-1, its last finite state recorded
             aborted = f"the state is not finite after step {t} (the run diverged)"
