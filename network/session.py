@@ -168,6 +168,15 @@ def session_config(listen: list[str], connect: list[str], mode: str = "peer",
 
 LOWLATENCY_ENV = "NCS_ZENOH_LOWLATENCY"
 
+# Zenoh's runtimes in a process (zenoh-runtime, read from this variable when the first session
+# opens): by default five (app, acc, tx, rx with two workers, net), six threads. On two shared
+# cores with five processes of a run, the receive, accept and network work handed over to one
+# application thread, with sends on their own (a put from a subscriber's callback that waits for
+# room in the queue is drained by the tx thread, so nothing waits on itself): about 0.9x the run
+# phase and its CPU (README, "Benchmarks"). A ZENOH_RUNTIME of the user's own is kept.
+RUNTIME_ENV = "ZENOH_RUNTIME"
+RUNTIME = "(rx: (handover: app), acc: (handover: app), net: (handover: app), app: (worker_threads: 1))"
+
 
 def transport_config(conf: zenoh.Config) -> None:
     """Zenoh's transport settings (a separate hunk from the connection and security settings).
@@ -197,6 +206,7 @@ def open_session(listen: list[str], connect: list[str], mode: str = "peer",
         See :func:`session_config`.
     """
     conf = session_config(listen, connect, mode, extra, security)
+    os.environ.setdefault(RUNTIME_ENV, RUNTIME)  # before the first session: children inherit it
     try:
         return zenoh.open(conf)
     except zenoh.ZError as exc:

@@ -132,3 +132,43 @@ def test_realtime_counts_the_answers_that_arrive_after_the_actuation_instant(tmp
     assert got["solves"] >= max(SLOW_CALLS)
     assert got["deadline_misses"] == len(SLOW_CALLS)
     assert got["network"]["late_plans"] == len(SLOW_CALLS)
+
+
+_THREADS = """
+import os, time
+from network.session import open_session, free_port, tcp, wait_for_peers
+port = free_port()
+a = open_session([tcp(port)], [])
+b = open_session([], [tcp(port)])
+wait_for_peers(b, 1, 20.0, "b")
+got = []
+b.declare_subscriber("t/x", lambda s: got.append(1))
+deadline = time.monotonic() + 20.0
+while not got and time.monotonic() < deadline:  # a put received: every runtime has done its work
+    a.put("t/x", b"1")
+    time.sleep(0.05)
+names = [open(f"/proc/self/task/{t}/comm").read().strip() for t in os.listdir("/proc/self/task")]
+print(sorted({n.rsplit("-", 1)[0] for n in names if n != "python"}))
+b.close()
+a.close()
+"""
+
+
+@pytest.mark.parametrize("env,expected", [({}, ["app", "tx"]),
+                                          ({"ZENOH_RUNTIME": "(app: (worker_threads: 2))"},
+                                           ["acc", "app", "net", "rx", "tx"])])
+def test_a_session_runs_zenoh_on_the_threads_it_is_given(env, expected):
+    """Route: the kernel's list of the process's threads (/proc/self/task, named by zenoh's
+    runtimes) in a fresh process whose two sessions are connected and have passed a sample: by
+    default the receive, accept and network runtimes are handed over to the application's,
+    and sends have their own; a ZENOH_RUNTIME of the user's is kept (the receive, accept and
+    network runtimes on threads of their own, as zenoh has them)."""
+    import os
+    import subprocess
+    import sys
+
+    run_env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"} | env
+    out = subprocess.run([sys.executable, "-c", _THREADS], capture_output=True, text=True, timeout=60,
+                         env=run_env, cwd=HERE.parent.parent)
+    assert out.returncode == 0, out.stderr
+    assert eval(out.stdout.strip()) == expected  # noqa: S307 -- our own child's printed list
