@@ -44,9 +44,9 @@ MUTANTS = [
            "hU[p, j] = 0.0 * _support_sum(Wset, powers[p][:j], HU @ K[p])"),
     Mutant("jp-over-T-plus-1", "recordings/metrics.py",
            "return float(np.float64(acc.total()) / T)", "return float(np.float64(acc.total()) / (T + 1))"),
-    Mutant("validator-accepts-1.5-as-integer", "network/messages.py",
-           "return type(v) is int or (type(v) is float and v.is_integer())",
-           "return type(v) is int or type(v) is float"),
+    Mutant("validator-accepts-1.5-as-integer", "network/messages.py",  # the generated check decides
+           '"integer": "(type({v}) is int or (type({v}) is float and {v}.is_integer()))"',
+           '"integer": "(type({v}) is int or type({v}) is float)"'),
     Mutant("state-tightening-loses-newest-term", "controller/interpolation_design.py",
            "hX[p, j] = _support_sum(Wset, powers[p][:j], HX)",
            "hX[p, j] = _support_sum(Wset, powers[p][:max(j - 1, 0)], HX)"),
