@@ -62,7 +62,7 @@ class Keys:
         self.control_exit = f"{root}/control/exit"
         # the nodes' answers to the launcher's ``where`` (their hop counters, on a hang)
         self.control_where = f"{root}/control/where"
-        # the shim hands the recorder both sides of each hop here, a transmission's in one message,
+        # the shim hands the recorder both sides of each hop here, eight transmissions' in a message,
         # with the controller's diagnostic (never recorded itself)
         self.shim_hops = f"{root}/shim/hops"
 

@@ -70,10 +70,11 @@ def test_hops_pack_and_unpack_to_the_same_parts_and_refuse_a_torn_message():
         unpack_hops(data[:-5])
 
 
-def test_a_transmission_s_hops_go_to_the_recorder_in_one_message():
+def test_transmissions_hops_go_to_the_recorder_together():
     """Route: by hand. An uplink's parts wait; the downlink's (or a rejected message's) go out
     with them in one message, in the order given; a long run of uplinks with no answer goes out
-    at the limit; what waits at the end is taken; nothing held, nothing sent."""
+    at the limit; what waits at the end is taken; nothing held, nothing sent; with ``per`` = 3,
+    three transmissions go in one message."""
     up = [("tx/up", b"m", 1.0), ("rx/up", b"mm", 1.0)]
     down = [("tx/down", b"p", 1.0), ("rx/down", b"pp", 1.0), ("diag", b"d", None)]
     batch = HopBatch(limit=5)
@@ -86,6 +87,12 @@ def test_a_transmission_s_hops_go_to_the_recorder_in_one_message():
     third = batch.add(up, "uplink")  # 6 parts >= 5: out
     assert unpack_hops(third) == up * 3
     assert batch.add(up, "uplink") is None and unpack_hops(batch.take()) == up and batch.take() is None
+    # three transmissions a message: the third answer sends all three, in order
+    batch = HopBatch(per=3, limit=100)
+    assert all(batch.add(p, link) is None for p, link in ((up, "uplink"), (down, "downlink")) * 2)
+    assert batch.add(up, "uplink") is None
+    assert unpack_hops(batch.add(down, "downlink")) == (up + down) * 3
+    assert batch.take() is None
 
 
 @pytest.mark.slow

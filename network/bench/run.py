@@ -11,7 +11,7 @@ the same invocation, on the same machine:
   (FIFO subscriber, express publisher), for a measurement-sized and a plan-sized payload;
 * the floor of a transmission: the same hops as in ``ncs run`` (plant, shim, controller,
   shim, plant: the controller's diagnostic attached to its plan, and the shim handing a
-  recorder the transmission's hops and that diagnostic in one message), through bare relay
+  recorder the hops of eight transmissions and their diagnostics in one message), through bare relay
   processes (four processes, this one the plant), with the payload sizes of the run's
   recording and the same session options, and no work at all.
 
@@ -62,16 +62,17 @@ def _relay(role: str, port0: int, port1: int, sizes: tuple[int, ...] = (0, 0, 0,
 
     ``sizes`` are the payload sizes of a transmission's four link hops (tx up, rx up, tx down,
     rx down) and of the controller's diagnostic: the shim answers a tx with an rx of the run's
-    size and hands the recorder a transmission's hops in one message, with the diagnostic
+    size and hands the recorder eight transmissions' hops in one message, with the diagnostic
     attached to the plan, as the shim node does (:class:`network.nodes.runtime.HopBatch`); the
     controller answers with a plan-sized payload and a diagnostic-sized attachment; the
     recorder only receives.
     """
     from network.nodes.runtime import HopBatch
+    from network.nodes.shim import HOPS_HELD, HOPS_PER_MESSAGE
     from network.session import open_session, publisher, tcp, wait_for_peers
 
     _, rx_up, tx_down, rx_down, diag_size = sizes
-    batch = HopBatch()
+    batch = HopBatch(HOPS_PER_MESSAGE, HOPS_HELD)
     rx_of = {"bench/tx/up": ("bench/rx/up", b"r" * rx_up), "bench/tx/down": ("bench/rx/down", b"r" * rx_down)}
     if role == "shim":
         session = open_session([tcp(port1)], [tcp(port0)])
@@ -162,9 +163,10 @@ def relay_loop(size: int = 8192, n: int = 1000, sizes: tuple[int, ...] | None = 
     """The floor of one transmission: the run's hops through bare relays, with the run's payload sizes.
 
     plant -> shim -> controller -> shim -> plant, the controller's diagnostic attached to its
-    plan and the shim handing a recorder the transmission's hops with it in one message (as
-    in ``ncs run``): four processes (this one is the plant), five puts, the session options of
-    ``ncs run``, and no work (no decoding, no decision, no file).
+    plan and the shim handing a recorder eight transmissions' hops with them in one message (as
+    in ``ncs run``): four processes (this one is the plant), four puts a round trip and one in
+    eight to the recorder, the session options of ``ncs run``, and no work (no decoding, no
+    decision, no file).
 
     Parameters
     ----------
@@ -369,8 +371,8 @@ def main(args: argparse.Namespace) -> int:
     print(f"  zenoh ping-pong round trip     64 B {r64:7.1f} (p99 {rtt[64]['p99']:.1f})"
           f"   8 KiB {r8k:7.1f} (p99 {rtt[8192]['p99']:.1f})")
     a, b, c, d, e = loop["sizes"]
-    print(f"  floor: the run's 5 puts through bare relays, 4 processes (plant>shim>controller>shim>plant, the "
-          f"controller's diagnostic attached to its plan, the shim handing a recorder a transmission's hops in one "
+    print(f"  floor: the run's puts (4 a round trip, and 1 in 8 to the recorder) through bare relays, 4 processes (plant>shim>controller>shim>plant, the "
+          f"controller's diagnostic attached to its plan, the shim handing a recorder 8 transmissions' hops in one "
           f"message), payloads {a}/{b}/{c}/{d} B + {e} B, no work: {loop['median']:.1f} (p99 {loop['p99']:.1f})")
     print(f"  a step with a tx vs the floor:     {ratios['with_tx_vs_floor']:.2f}x (target <= 3)")
     print(f"  a step without a tx vs simulate:   {ratios['without_tx_vs_simulate']:.2f}x (target <= 2)")

@@ -46,7 +46,7 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
     With ``--links-via shim`` (what ``ncs run`` uses) the recorder is off the link keys (an
     extra subscriber there costs every put of the run): it subscribes to ``ncs/<run>/*/*``,
     the keys of two chunks (telemetry, design, events, reports, diagnostics, control), and the
-    shim hands it both sides of every hop, a transmission's in one message
+    shim hands it both sides of every hop, eight transmissions' in one message
     (:class:`network.nodes.runtime.HopBatch`): the message it received (tx) and what it made
     of it (rx or drop notice), with the controller's diagnostic that rode on the plan, each
     recorded on its own key as if it had been heard there.

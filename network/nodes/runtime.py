@@ -417,14 +417,15 @@ def answer_where(session: zenoh.Session, keys: Keys, node: str, progress: dict) 
                                                           progress=dict(progress))))
 
 
-# -- the shim's hops for the recorder: a transmission's in one message ---------------------------
+# -- the shim's hops for the recorder: several transmissions' in one message ---------------------
 def hops_key(keys: Keys) -> str:
     """The key on which the shim hands the recorder the sides of its hops (never recorded itself).
 
     The recorder and the launcher stay off the link keys (every extra subscriber on a link key
     costs its publisher, ECOSYSTEM.md): the shim, which sees every hop, sends the recorder the
-    message it received (tx) with what it made of it (rx or drop notice), a transmission's two
-    hops and the controller's diagnostic (attached to its plan) in one message (:class:`HopBatch`).
+    message it received (tx) with what it made of it (rx or drop notice): the two hops of
+    several transmissions and the controller's diagnostics (attached to its plans) in one
+    message (:class:`HopBatch`).
     """
     return keys.shim_hops
 
@@ -440,34 +441,43 @@ def pack_hops(parts: list[tuple[str, bytes, float | None]]) -> bytes:
 
 
 class HopBatch:
-    """The shim's hops on their way to the recorder: a transmission's in one message.
+    """The shim's hops on their way to the recorder: ``per`` transmissions' in one message.
 
     An uplink's parts (the measurement received, its forwarded copy or drop notice) wait for
     the answer's; a downlink's parts (the plan, its copy or drop notice, the controller's
-    diagnostic) or a rejected message's go out with everything waiting. At most ``limit`` parts
-    wait (uplinks that no plan answers: a controller that died, losses), and whatever waits
-    goes out when the shim stops (:meth:`take`). One message a transmission instead of two
-    (every message costs its publisher, its subscriber and both Zenoh runtimes, ECOSYSTEM.md).
+    diagnostic) or a rejected message's complete a transmission, and every ``per``-th goes out
+    with everything waiting. At most ``limit`` parts wait (uplinks that no plan answers: a
+    controller that died, losses), and whatever waits goes out when the shim stops
+    (:meth:`take`). Every message costs its publisher, its subscriber and both Zenoh runtimes
+    (ECOSYSTEM.md), and the recorder's work, woken once for ``per`` transmissions, competes
+    less often with the loop's. The recorder writes a time only once it holds every hop before
+    it, so holding them delays its writing by at most ``per`` transmissions, never its content.
 
     Parameters
     ----------
+    per : int
+        Transmissions a message.
     limit : int
         Parts held at most.
     """
 
-    def __init__(self, limit: int = 16) -> None:
-        self.limit = limit
+    def __init__(self, per: int = 1, limit: int = 16) -> None:
+        self.per, self.limit = per, limit
         self._parts: list[tuple[str, bytes, float | None]] = []
+        self._done = 0
 
     def add(self, parts: list[tuple[str, bytes, float | None]], link: str | None) -> bytes | None:
         """Hold ``parts`` of a message on ``link`` (None: a rejected one); the message to send now, or None."""
         self._parts.extend(parts)
-        if link == "uplink" and len(self._parts) < self.limit:
+        if link != "uplink":
+            self._done += 1
+        if self._done < self.per and len(self._parts) < self.limit:
             return None
         return self.take()
 
     def take(self) -> bytes | None:
         """Everything held, packed (:func:`pack_hops`), or None when nothing is."""
+        self._done = 0
         if not self._parts:
             return None
         data, self._parts = pack_hops(self._parts), []

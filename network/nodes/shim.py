@@ -18,7 +18,8 @@ from network.shim import links_from_network
 from network.session import publisher
 
 # -- shim ------------------------------------------------------------------------------------------
-HOPS_HELD = 16  # parts the shim holds at most before it hands them to the recorder (HopBatch)
+HOPS_PER_MESSAGE = 8  # transmissions whose hops go to the recorder in one message (HopBatch)
+HOPS_HELD = 64  # parts the shim holds at most before it hands them over
 
 
 def run_shim(args: argparse.Namespace, session: zenoh.Session) -> int:
@@ -41,7 +42,7 @@ def run_shim(args: argparse.Namespace, session: zenoh.Session) -> int:
     drop_key = {"uplink": keys.drop_uplink, "downlink": keys.drop_downlink}
     announce_ready(session, keys, "shim", args)
     held: list[tuple[float, int, str, bytes, list]] = []  # real time: (due wall time, order, link, bytes, hops)
-    batch = HopBatch(HOPS_HELD)  # the hops of a transmission go to the recorder in one message
+    batch = HopBatch(HOPS_PER_MESSAGE, HOPS_HELD)  # the hops of transmissions, to the recorder
     matched: set = set()  # the publishers whose subscriber is known (await_subscriber before their first put)
     order = 0
     last_vt = 0.0
