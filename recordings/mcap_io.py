@@ -353,15 +353,35 @@ class RecordingStream:
 
     def batches(self) -> Iterator[list[tuple[str, str, int, bytes]]]:
         """The messages undecoded, one list per chunk: ``(topic, schema name, log_time_ns, payload)``."""
+        for singles, _groups in self.grouped_batches(None):
+            yield singles
+
+    def grouped_batches(self, group: Optional[Callable[[str], object]]) -> Iterator[tuple[list, dict]]:
+        """The messages undecoded, per chunk: those of the topics ``group`` takes gathered by topic.
+
+        Parameters
+        ----------
+        group : callable or None
+            ``group(topic)``, asked once per channel: a true value gathers its messages.
+
+        Yields
+        ------
+        singles : list of (str, str, int, bytes)
+            ``(topic, schema name, log_time_ns, payload)`` of the other topics, in file order.
+        groups : dict
+            ``topic -> (log times, payloads)``, each list in file order; a payload is a
+            memoryview into the chunk (no copy: a reader that decodes them in one call joins them).
+        """
         self.metadata, self.schemas, self.complete, self.error, self.count = {}, {}, False, None, 0
         schema_names: dict[int, str] = {}
-        channels: dict[int, tuple[str, str, bool]] = {}  # id -> (topic, schema name, wanted)
+        channels: dict[int, tuple[str, str, bool, bool]] = {}  # id -> (topic, schema name, wanted, gathered)
         saw_footer = saw_data_end = False
         accept = self.topics
 
         def channel(record: Channel) -> None:
-            channels[record.id] = (record.topic, schema_names.get(record.schema_id, ""),
-                                   accept is None or bool(accept(record.topic)))
+            wanted = accept is None or bool(accept(record.topic))
+            channels[record.id] = (record.topic, schema_names.get(record.schema_id, ""), wanted,
+                                   wanted and group is not None and bool(group(record.topic)))
 
         def schema(record: Schema) -> None:
             schema_names[record.id] = record.name
@@ -371,15 +391,15 @@ class RecordingStream:
             try:
                 for opcode, body in _top_records(fh):
                     if opcode == Opcode.CHUNK:
-                        batch = self._chunk(_chunk_record(body), channels, channel, schema)
-                        if batch:
-                            yield batch
+                        batch, groups = self._chunk(_chunk_record(body), channels, channel, schema)
+                        if batch or groups:
+                            yield batch, {channels[cid][0]: g for cid, g in groups.items()}
                     elif opcode == Opcode.MESSAGE:
                         cid, _seq, log_time, _pub = _MESSAGE_HEAD.unpack_from(body, 0)
                         self.count += 1
-                        topic, name, wanted = channels[cid]
+                        topic, name, wanted, _gathered = channels[cid]
                         if wanted:
-                            yield [(topic, name, log_time, bytes(body[22:]))]
+                            yield [(topic, name, log_time, bytes(body[22:]))], {}
                     elif opcode == Opcode.SCHEMA:
                         schema(Schema.read(ReadDataStream(io.BytesIO(body))))
                     elif opcode == Opcode.CHANNEL:
@@ -400,8 +420,9 @@ class RecordingStream:
         if not self.complete and self.error is None:
             self.error = "file ends before the MCAP footer (the run did not finish the recording)"
 
-    def _chunk(self, chunk: Chunk, channels: dict, channel: Callable, schema: Callable) -> list:
-        """The messages of one chunk, undecoded (its schema and channel records registered)."""
+    def _chunk(self, chunk: Chunk, channels: dict, channel: Callable, schema: Callable) -> tuple[list, dict]:
+        """The messages of one chunk, undecoded (its schema and channel records registered):
+        ``(singles, {channel id: (log times, payload views)})`` (:meth:`grouped_batches`)."""
         if chunk.compression == "zstd":
             data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
         elif chunk.compression == "":
@@ -412,6 +433,7 @@ class RecordingStream:
             raise McapError("chunk CRC mismatch")
         view = memoryview(data)
         out: list[tuple[str, str, int, bytes]] = []
+        groups: dict[int, tuple[list, list]] = {}
         pos, end, n = 0, len(data), 0
         unpack_record, unpack_both = _RECORD_HEAD.unpack_from, _RECORD_AND_MESSAGE_HEAD.unpack_from
         MESSAGE, both = int(Opcode.MESSAGE), _RECORD_AND_MESSAGE_HEAD.size
@@ -427,8 +449,14 @@ class RecordingStream:
                 raise McapError("a record runs past the end of its chunk")
             if opcode == MESSAGE:
                 n += 1
-                topic, name, wanted = channels[cid]
-                if wanted:
+                topic, name, wanted, gathered = channels[cid]
+                if gathered:
+                    g = groups.get(cid)
+                    if g is None:
+                        g = groups[cid] = ([], [])
+                    g[0].append(log_time)
+                    g[1].append(view[body + 22:pos])
+                elif wanted:
                     append((topic, name, log_time, bytes(view[body + 22:pos])))
             elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
                 # rare (once per type and topic): mcap parses them
@@ -438,7 +466,7 @@ class RecordingStream:
                 else:
                     channel(Channel.read(stream))
         self.count += n
-        return out
+        return out, groups
 
 
 def read_recording(path: str | Path) -> Recording:
@@ -594,18 +622,14 @@ def feed_by_topic(stream: RecordingStream, reader: RunMessages) -> None:
     stream : RecordingStream
     reader : RunMessages
     """
-    add, link_of, add_links = reader.add, reader.link_of, reader.add_link_payloads
-    for batch in stream.batches():
+    add, add_links = reader.add, reader.add_link_payloads
+    for batch, links in stream.grouped_batches(lambda topic: reader.link_of(topic) is not None):
         with paused_gc():
-            links: dict[str, list] = {}
             for topic, _name, log_ns, payload in batch:
-                if link_of(topic) is not None:
-                    links.setdefault(topic, []).append((log_ns, payload))
-                else:
-                    add(topic, log_ns, decode_json(payload), len(payload))
-            for topic, items in links.items():
-                if not add_links(topic, [p for _, p in items]):
-                    for log_ns, payload in items:
+                add(topic, log_ns, decode_json(payload), len(payload))
+            for topic, (times, payloads) in links.items():
+                if not add_links(topic, payloads):
+                    for log_ns, payload in zip(times, payloads):
                         add(topic, log_ns, decode_json(payload), len(payload))
     stand_in = None if reader.meta is not None else stream.metadata_message()  # as the iteration does
     if stand_in is not None:
