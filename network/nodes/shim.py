@@ -32,7 +32,7 @@ def run_shim(args: argparse.Namespace, session: zenoh.Session) -> int:
     pub = {"uplink": publisher(session, keys.rx_uplink), "downlink": publisher(session, keys.rx_downlink)}
     pub_drop = {"uplink": publisher(session, keys.drop_uplink), "downlink": publisher(session, keys.drop_downlink)}
     pub_event = publisher(session, keys.event("shim"))
-    pub_hops = publisher(session, hops_key(keys))  # the hops of a transmission, for the recorder alone
+    pub_hops = publisher(session, hops_key(keys))  # the hops of transmissions, for the recorder alone
     diag_key = keys.diag("controller")
     inbox = Inbox(session, keys.root + "/tx/**", keys.root + "/tx/local", keys, "shim", args.idle_timeout_s)
     # hops passed on (delivered or dropped) per link: the launcher asks for them on a hang
