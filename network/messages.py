@@ -426,9 +426,8 @@ def _generate(schema: dict, name: str) -> Callable[[Any], bool] | None:
         return key
 
     def emit(sc: dict, v: str, ind: str) -> bool:
-        if set(sc) - _GEN_KEYWORDS or sc.get("additionalProperties", False) is not False and \
-                "additionalProperties" in sc:
-            return False
+        if set(sc) - _GEN_KEYWORDS or sc.get("additionalProperties") not in (None, False):
+            return False  # a keyword the generator does not write: the interpreter alone checks
         out = lines.append
         if "const" in sc:
             out(f"{ind}if {v} != {const(sc['const'])}: return False")
