@@ -94,7 +94,7 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
     # (SIGKILL) when it receives the measurement of STEP, 'hang' stops answering
     p.add_argument("--links-via", choices=("wire", "shim"), default="wire",
                    help="recorder: hear the link hops on the link keys themselves (wire, the default: "
-                        "nodes by hand, ncs play) or from the shim, the hops of a transmission in one "
+                        "nodes by hand, ncs play) or from the shim, eight transmissions' hops in one "
                         "message (shim: what ncs run uses; no extra subscriber on the link keys); "
                         "controller: publish each diagnostic on its own key (wire) or attach it to "
                         "the plan for the shim to hand to the recorder with the hops (shim)")
