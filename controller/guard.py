@@ -140,8 +140,11 @@ class GuardedController(Wrapper):
 
 
 def _finite_plan(p: Plan) -> bool:
-    return bool(np.isfinite(p.inputs).all() and np.isfinite(p.nominal).all()
-                and np.isfinite(np.asarray(p.lam, dtype=float)).all() and math.isfinite(p.cost))
+    # on lists, as for the state: a plan is tens of entries, and numpy's isfinite + all cost
+    # microseconds a call (a decision is about 50 us)
+    return bool(math.isfinite(p.cost) and all(map(math.isfinite, np.ravel(p.inputs).tolist()))
+                and all(map(math.isfinite, np.ravel(p.nominal).tolist()))
+                and all(map(math.isfinite, np.ravel(np.asarray(p.lam, dtype=float)).tolist())))
 
 
 def protected(scn, inner):

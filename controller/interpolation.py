@@ -117,6 +117,13 @@ class QPTemplate:
         self.Pb = [[d.P[p * n:(p + 1) * n, q * n:(q + 1) * n] for q in range(v + 1)] for p in range(v + 1)]
         self.Gamma = d.Gamma
         self.v = v
+        # the same terms laid out for a few whole-array products a state (numpy's per-call cost
+        # dominates at these sizes): A_in = D x + ds with D[r, p] = dM[p, r]; b_in = (h - s0) - M0 x;
+        # the quadratic forms x'P_pq x of all blocks at once
+        self._D = np.ascontiguousarray(self.dM.transpose(1, 0, 2))  # (rows, v, n)
+        self._hs = self.h - self.s0
+        self._P4 = np.array(self.Pb)  # (v+1, v+1, n, n)
+        self._G2 = 2 * self.Gamma
 
     @property
     def rows(self) -> int:
@@ -125,12 +132,9 @@ class QPTemplate:
 
     def at(self, x: np.ndarray) -> QPData:
         """The QP (2.13) at the state ``x``, shape (n,)."""
-        v, Pb = self.v, self.Pb
-        A_in = np.einsum("prn,n->rp", self.dM, x) + self.ds
-        b_in = self.h - self.M0 @ x - self.s0
-        Hq = np.array([[2 * x @ Pb[p][q] @ x for q in range(1, v + 1)] for p in range(1, v + 1)]) + 2 * self.Gamma
-        qv = np.array([2 * x @ Pb[p][0] @ x for p in range(1, v + 1)])
-        return QPData(H=Hq, q=qv, c=float(x @ Pb[0][0] @ x), A_in=A_in, b_in=b_in)
+        Q = (self._P4 @ x) @ x  # Q[p, q] = x' P_pq x
+        return QPData(H=2 * Q[1:, 1:] + self._G2, q=2 * Q[1:, 0], c=float(Q[0, 0]),
+                      A_in=self._D @ x + self.ds, b_in=self._hs - self.M0 @ x)
 
 
 def solve_qp_cvxpy(qp: QPData) -> tuple[str, np.ndarray | None, float | None]:
@@ -169,10 +173,19 @@ class InterpolationMPC:
         self.terminal_reading = d.terminal_reading
         v = d.v
         self._template = QPTemplate(d)
-        self._Phi_pow = np.array([[np.linalg.matrix_power(P, j) for j in range(d.N + 1)] for P in d.Phi_p])
-        self._KPhi_pow = np.array([[d.K[p] @ self._Phi_pow[p, j] for j in range(d.N)] for p in range(d.v + 1)])
+        # x*(j) = Σ_p w_p Φ_p^j x (j <= N) and u*(j) = Σ_p w_p K_p Φ_p^j x (j < N), w = (1 - Σλ, λ):
+        # every Φ_p^j and K_p Φ_p^j stacked, so the plan is two products a state (:meth:`nominal`)
+        pw = [[np.linalg.matrix_power(P, j) for j in range(d.N + 1)] for P in d.Phi_p]
+        self._roll = np.array([np.vstack(pw[p] + [d.K[p] @ pw[p][j] for j in range(d.N)]) for p in range(v + 1)])
+        self._nx = (d.N + 1) * d.n  # rows of the states in _roll, then the inputs
         rows = self._template.rows
         self._rows = rows
+        # DAQP's bounds: Λ in [0, 1] (simple bounds first), A_in Λ <= b_in, 1'Λ <= 1; what does
+        # not depend on x is written once, the x-rows into these buffers at each solve
+        self._daqp_A = np.ones((rows + 1, v))
+        self._daqp_bu = np.ones(v + rows + 1)
+        self._daqp_bl = np.concatenate([np.zeros(v), np.full(rows + 1, -1e30)])
+        self._daqp_sense = np.zeros(v + rows + 1, dtype=np.int32)
         # Dense sparsity patterns kept fixed, so per-solve updates change values only.
         self._Ppat = sp.csc_matrix(np.triu(np.ones((v, v))))
         self._Apat = sp.csc_matrix(np.ones((rows + v + 1, v)))
@@ -234,12 +247,12 @@ class InterpolationMPC:
 
     def _solve_daqp(self, qp: QPData) -> tuple[str, np.ndarray | None, float | None, int]:
         """Dense dual active-set solve (DAQP): exact up to round-off, no state between solves."""
-        v = self.design.v
-        A = np.vstack([qp.A_in, np.ones((1, v))])
-        bu = np.concatenate([np.ones(v), qp.b_in, [1.0]])
-        bl = np.concatenate([np.zeros(v), np.full(qp.b_in.size, -1e30), [-1e30]])
-        sense = np.zeros(bu.size, dtype=np.int32)
-        lam, _, flag, info = daqp.solve(np.ascontiguousarray(qp.H), qp.q.copy(), np.ascontiguousarray(A), bu, bl, sense)
+        v, rows = self.design.v, self._rows
+        A, bu = self._daqp_A, self._daqp_bu  # DAQP reads them and keeps nothing (not reentrant)
+        A[:rows] = qp.A_in
+        bu[v:v + rows] = qp.b_in
+        lam, _, flag, info = daqp.solve(np.ascontiguousarray(qp.H), qp.q.copy(), A, bu, self._daqp_bl,
+                                        self._daqp_sense.copy())
         iters = int(info["iterations"])
         if flag != 1:
             return {-1: "primal infeasible"}.get(flag, f"daqp exit {flag}"), None, None, iters
@@ -315,10 +328,12 @@ class InterpolationMPC:
 
     def nominal(self, x: np.ndarray, lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nominal inputs u*(j), j < N, and states x*(j), j <= N, of (2.13c-e)."""
-        weights = np.concatenate([[1.0 - lam.sum()], lam])
-        xs = np.einsum("p,pjab,b->ja", weights, self._Phi_pow, x)
-        us = np.einsum("p,pjab,b->ja", weights, self._KPhi_pow, x)
-        return us, xs
+        d = self.design
+        weights = np.empty(d.v + 1)
+        weights[0] = 1.0 - lam.sum()
+        weights[1:] = lam
+        z = weights @ (self._roll @ x)
+        return z[self._nx:].reshape(d.N, d.m), z[:self._nx].reshape(d.N + 1, d.n)
 
     def step(self, t: int, x: np.ndarray, u_ahead: np.ndarray | None = None) -> Decision:
         """One decision: measurement x(t) in, plan out.

@@ -148,3 +148,88 @@ def test_plans_are_a_deterministic_function_of_the_measurement(ch2_design, ch2_s
 def test_thesis_p_option_uses_the_printed_matrix(ch2_scenario):
     d = design(ch2_scenario.replace(options={"P_source": "thesis"}))
     assert np.array_equal(d.P, THESIS_P) and d.sigma == THESIS_SIGMA
+
+
+def _two_low_gains(tmp_path):
+    """ch2-event with a second low gain (v = 2): the template's stacking over p is exercised."""
+    from controller.scenario import load_scenario
+
+    f = tmp_path / "two-low-gains.toml"
+    f.write_text('base = "ch2-event"\ngains = ["lqr", [[-0.0333, -0.4527]], [[-0.2, -0.6]]]\n'
+                 'Gamma = 20000.0\n')
+    return load_scenario(str(f))
+
+
+@pytest.mark.parametrize("which", ["ch2-event", "two-low-gains", "triple-integrator"])
+def test_the_qp_at_a_state_is_2_13_written_out_term_by_term(ch2_scenario, tmp_path, which):
+    """Route: (2.13) transcribed row by row in plain loops -- x_p(j) = Φ_p^j x stepped one
+    matrix at a time, each constraint family (2.13f-h) summed over p with λ_0 = 1 - Σλ, the
+    cost z'Pz + Λ'ΓΛ with z = (x, λ_1 x, ..., λ_v x) -- against the template's stacked products
+    (``QPTemplate.at``), compared as values of the objective and of every constraint row at
+    random Λ. Tolerance 1e-9 relative: the same sums in another order."""
+    from pathlib import Path
+
+    from controller.interpolation import QPTemplate
+    from controller.scenario import load_scenario
+
+    scn = {"ch2-event": lambda: ch2_scenario, "two-low-gains": lambda: _two_low_gains(tmp_path),
+           "triple-integrator": lambda: load_scenario(str(Path(__file__).parent / "systems" / "triple-integrator.toml"))}[which]()
+    d = design(scn)
+    tpl = QPTemplate(d)
+    n, v, N = d.n, d.v, d.N
+    tight = d.terminal_reading != "none"
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        x = rng.uniform(d.X.lower, d.X.upper) * 0.5 if hasattr(d.X, "lower") else rng.normal(size=n)
+        qp = tpl.at(x)
+        for _ in range(5):
+            lam = rng.dirichlet(np.ones(v + 1))[1:] * rng.uniform(0.2, 1.0)
+            w = np.concatenate([[1 - lam.sum()], lam])  # λ_0, λ_1..λ_v
+            xp = [[x] for _ in range(v + 1)]
+            for p in range(v + 1):
+                for _ in range(N):
+                    xp[p].append(d.Phi_p[p] @ xp[p][-1])
+            lhs, rhs = [], []
+            for j in range(N):
+                lhs.append(sum(w[p] * (d.X.H @ xp[p][j] + d.hX[p, j]) for p in range(v + 1)))
+                rhs.append(d.X.h)
+                lhs.append(sum(w[p] * (d.U.H @ (d.K[p] @ xp[p][j]) + d.hU[p, j]) for p in range(v + 1)))
+                rhs.append(d.U.h)
+            term = np.zeros(d.Zf.H.shape[0])
+            for p in range(v + 1):
+                zN = d.Zf.H[:, :n] @ xp[p][N] + (d.Zf.H[:, p * n:(p + 1) * n] @ xp[p][N] if p else 0.0)
+                t_p = (d.hZ0[p] if tight else 0.0) + (d.hZp[p] if d.terminal_reading == "literal" and p else 0.0)
+                term = term + w[p] * (zN + t_p)
+            lhs.append(term)
+            rhs.append(d.Zf.h)
+            direct = np.concatenate(lhs) - np.concatenate(rhs)  # <= 0 when Λ is feasible
+            assert np.allclose(qp.A_in @ lam - qp.b_in, direct, rtol=1e-9, atol=1e-9 * np.abs(direct).max())
+            z = np.concatenate([x] + [lam[p - 1] * x for p in range(1, v + 1)])
+            cost = z @ d.P @ z + lam @ d.Gamma @ lam
+            assert np.isclose(0.5 * lam @ qp.H @ lam + qp.q @ lam + qp.c, cost, rtol=1e-9)
+
+
+@pytest.mark.parametrize("which", ["ch2-event", "two-low-gains"])
+def test_the_nominal_plan_is_the_interpolated_closed_loop_stepped_one_step_at_a_time(ch2_scenario, tmp_path, which):
+    """Route: x_p(j+1) = Φ_p x_p(j) stepped one step at a time from x, then x*(j) = Σ_p λ_p
+    x_p(j) and u*(j) = Σ_p λ_p K_p x_p(j) (2.13c-e), against ``nominal``'s stacked powers; and
+    the plan obeys x*(j+1) = A x*(j) + B u*(j). Tolerance 1e-9 relative (another summation order)."""
+    scn = ch2_scenario if which == "ch2-event" else _two_low_gains(tmp_path)
+    d = design(scn)
+    ctrl = InterpolationMPC(d)
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        x = rng.uniform([-30, -10], [30, 10])
+        lam = rng.dirichlet(np.ones(d.v + 1))[1:]
+        w = np.concatenate([[1 - lam.sum()], lam])
+        xp = [x.copy() for _ in range(d.v + 1)]
+        xs, us = [], []
+        for j in range(d.N + 1):
+            xs.append(sum(w[p] * xp[p] for p in range(d.v + 1)))
+            if j < d.N:
+                us.append(sum(w[p] * (d.K[p] @ xp[p]) for p in range(d.v + 1)))
+            xp = [d.Phi_p[p] @ xp[p] for p in range(d.v + 1)]
+        got_u, got_x = ctrl.nominal(x, lam)
+        assert np.allclose(got_x, np.array(xs), rtol=1e-9, atol=1e-9)
+        assert np.allclose(got_u, np.array(us), rtol=1e-9, atol=1e-9)
+        assert np.allclose(got_x[1:], got_x[:-1] @ d.A.T + got_u @ d.B.T, rtol=1e-9, atol=1e-9)
