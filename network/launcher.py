@@ -63,7 +63,7 @@ from controller.errors import EXIT_USAGE, InputError, RunError
 from network import messages as wire
 from network.keys import Keys, check_run_id
 from network.messages import MessageError
-from network.nodes.runtime import WHERE, caller_factory, caller_path, caller_scenario, resolve_run, where_key
+from network.nodes.runtime import RECORDER_NICE, WHERE, caller_factory, caller_path, caller_scenario, resolve_run, where_key
 from network.nodes.startup import startup_progress
 from network import security as sec
 from network.session import SessionError, free_port, node_security, open_session, tcp
@@ -203,6 +203,8 @@ def _node_cmd(name: str, cfg: RunConfig, run_id: str, seed: int, steps: int, por
         # the recorder off the link keys: the shim hands it each hop, and the controller's
         # diagnostics ride on its plans to the shim, which hands them over with the hops
         cmd += ["--links-via", "shim"]
+    if name == "recorder":
+        cmd += ["--nice", str(RECORDER_NICE)]  # off the transmissions' path
     cmd += list(cfg.node_args.get(name, ()))
     return cmd
 

@@ -191,3 +191,54 @@ def test_nodes_waiting_for_a_design_end_when_their_launcher_is_gone(tmp_path):
             launcher.kill()
         for pid in set(_group(launcher.pid)) & set(nodes):
             os.kill(pid, 9)
+
+
+def _nice_of_threads(pid: int) -> set[int]:
+    """The niceness of every thread of ``pid`` (field 19 of /proc/PID/task/TID/stat)."""
+    out = set()
+    for stat in Path(f"/proc/{pid}/task").glob("*/stat"):
+        try:
+            fields = stat.read_text().rpartition(")")[2].split()
+        except OSError:  # a thread that just ended
+            continue
+        out.add(int(fields[16]))  # the fields after the name start at the third, state
+    return out
+
+
+def test_a_node_with_nice_runs_every_thread_at_that_niceness_zenohs_included(tmp_path):
+    """Route: the kernel's view, /proc/PID/task/*/stat of a node started by hand with
+    ``--nice 7`` while it waits for a peer that never comes (its session, and so zenoh's
+    threads, already open): every thread at 7, zenoh's among them (more than the main thread);
+    and ``ncs run`` gives the recorder, alone, RECORDER_NICE."""
+    from network.launcher import _node_cmd
+    from network.nodes.runtime import RECORDER_NICE
+
+    proc = subprocess.Popen([sys.executable, "-m", "network.cli", "node", "recorder", "--run-id", "nice",
+                             "--scenario", "ch2-event", "--nice", "7", "--peers", "1", "--out", str(tmp_path),
+                             "--startup-timeout-s", "30"], cwd=tmp_path, env=_env(),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 20.0
+        threads: set = set()
+        while time.monotonic() < deadline:
+            names = {p.read_text().strip() for p in Path(f"/proc/{proc.pid}/task").glob("*/comm")}
+            if any(n.startswith(("app", "tx")) for n in names):  # zenoh's threads are up
+                threads = _nice_of_threads(proc.pid)
+                break
+            time.sleep(0.05)
+        assert threads == {7}, (threads, names)
+    finally:
+        proc.kill()
+        proc.wait(timeout=10)
+    cfg = RunConfig(scenario="ch2-event", steps=10)
+    ports = {k: 1 for k in ("launcher", "recorder", "shim", "controller", "plant")}
+    cmds = {name: _node_cmd(name, cfg, "r", 0, 10, ports, tmp_path / "r.mcap")
+            for name in ("recorder", "shim", "controller", "plant")}
+    assert cmds["recorder"][cmds["recorder"].index("--nice") + 1] == str(RECORDER_NICE)
+    assert not any("--nice" in c for name, c in cmds.items() if name != "recorder")
+
+
+def test_a_niceness_out_of_range_is_refused_in_one_line(tmp_path):
+    out = _ncs("node", "recorder", "--run-id", "x", "--scenario", "ch2-event", "--nice", "-5",
+               cwd=tmp_path, timeout=30)
+    assert out.returncode == 2 and "--nice" in out.stderr and "0 to 19" in out.stderr, out.stderr

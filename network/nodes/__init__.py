@@ -72,6 +72,8 @@ def node_main(args: argparse.Namespace) -> int:
             raise ValueError(f"--startup-timeout-s: must be > 0, got {args.startup_timeout_s:g}")
         resolve_run(args)  # bad scenario or network table: fail before touching the network
         keys = Keys(args.run_id)
+        if args.nice:
+            os.nice(args.nice)  # this thread's; the session's threads, started next, inherit it
         session = session_from_args(args)
     except (NcsError, ValueError) as exc:
         print(f"ncs node {args.node}: error: {exc}", file=sys.stderr)

@@ -60,6 +60,19 @@ class NodeError(RunError):
 
 
 # -- run configuration shared by every node ------------------------------------------------------
+# the recorder's niceness under ``ncs run``: it hears a message of eight transmissions' hops at a
+# time and writes them, off the path of every transmission; lowered, its writing yields the two
+# shared cores to the nodes on the path (README, "Benchmarks")
+RECORDER_NICE = 10
+
+
+def _niceness(text: str) -> int:
+    value = int(text)
+    if not 0 <= value <= 19:
+        raise argparse.ArgumentTypeError(f"expected 0 to 19 (a raise of priority needs privileges), got {value}")
+    return value
+
+
 def add_run_args(p: argparse.ArgumentParser) -> None:
     """What every node must agree on: run id, scenario, seed, steps, network, time mode."""
     p.add_argument("--run-id", required=True, help="key-space of the run: ncs/<run-id>/...")
@@ -98,6 +111,11 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
                         "message (shim: what ncs run uses; no extra subscriber on the link keys); "
                         "controller: publish each diagnostic on its own key (wire) or attach it to "
                         "the plan for the shim to hand to the recorder with the hops (shim)")
+    p.add_argument("--nice", type=_niceness, default=0, metavar="N",
+                   help="lower this node's scheduling priority by N (0-19) before its session opens, so "
+                        "that its zenoh threads run at it too (ncs run gives the recorder %d: it is off "
+                        "the transmissions' path, and on a machine with few cores its writing competes "
+                        "with them)" % RECORDER_NICE)
     p.add_argument("--out", default="runs", help="recorder: directory of the MCAP file")
     p.add_argument("--recording", default=None, help="recorder: MCAP path (default: OUT/<run-id>.mcap)")
     add_security_args(p)  # --tls DIR (network.security), the launcher's --credentials DIR
