@@ -242,3 +242,71 @@ def test_a_niceness_out_of_range_is_refused_in_one_line(tmp_path):
     out = _ncs("node", "recorder", "--run-id", "x", "--scenario", "ch2-event", "--nice", "-5",
                cwd=tmp_path, timeout=30)
     assert out.returncode == 2 and "--nice" in out.stderr and "0 to 19" in out.stderr, out.stderr
+
+
+def _cpus_of_threads(pid: int) -> set[str]:
+    """The CPU list of every thread of ``pid`` (``Cpus_allowed_list`` of /proc/PID/task/*/status)."""
+    out = set()
+    for status in Path(f"/proc/{pid}/task").glob("*/status"):
+        try:
+            text = status.read_text()
+        except OSError:
+            continue
+        out |= {line.split(":", 1)[1].strip() for line in text.splitlines() if line.startswith("Cpus_allowed_list")}
+    return out
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs")
+def test_a_node_with_cpus_runs_every_thread_there_zenohs_included(tmp_path):
+    """Route: the kernel's view (/proc/PID/task/*/status, Cpus_allowed_list) of a node started
+    by hand with ``--cpus`` of one CPU, while it waits for a peer: every thread on that CPU,
+    zenoh's among them."""
+    cpu = max(os.sched_getaffinity(0))
+    proc = subprocess.Popen([sys.executable, "-m", "network.cli", "node", "shim", "--run-id", "cpus",
+                             "--scenario", "ch2-event", "--cpus", str(cpu), "--peers", "1",
+                             "--startup-timeout-s", "30"], cwd=tmp_path, env=_env(),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 20.0
+        seen: set = set()
+        while time.monotonic() < deadline:
+            names = {p.read_text().strip() for p in Path(f"/proc/{proc.pid}/task").glob("*/comm")}
+            if any(n.startswith(("app", "tx")) for n in names):
+                seen = _cpus_of_threads(proc.pid)
+                break
+            time.sleep(0.05)
+        assert seen == {str(cpu)}, seen
+    finally:
+        proc.kill()
+        proc.wait(timeout=10)
+
+
+def test_cpus_the_process_may_not_use_are_refused_in_one_line(tmp_path):
+    bad = max(os.sched_getaffinity(0)) + 1000
+    out = _ncs("node", "shim", "--run-id", "x", "--scenario", "ch2-event", "--cpus", str(bad), cwd=tmp_path, timeout=30)
+    assert out.returncode == 2 and "--cpus" in out.stderr and "not among those" in out.stderr, out.stderr
+
+
+def test_ncs_run_puts_the_transmissions_path_on_one_cpu_and_the_recorder_on_the_others(tmp_path):
+    """Expected by hand: of CPUs {0, 2, 5}, pick 4 takes the second (4 % 3 = 1), so 2 for the
+    plant, the shim and the controller and {0, 5} for the recorder; one CPU places nothing;
+    and the launcher's node commands carry it (``--pin off``: none)."""
+    from network.launcher import _node_cmd
+    from network.nodes.runtime import node_cpus
+
+    placed = node_cpus({5, 0, 2}, 4)
+    assert placed == {"plant": {2}, "shim": {2}, "controller": {2}, "recorder": {0, 5}}
+    assert node_cpus({3}, 7) == {}
+    ports = {k: 1 for k in ("launcher", "recorder", "shim", "controller", "plant")}
+    for pin in (True, False):
+        cfg = RunConfig(scenario="ch2-event", steps=10, pin=pin)
+        cmds = {name: _node_cmd(name, cfg, "r", 0, 10, ports, tmp_path / "r.mcap")
+                for name in ("recorder", "shim", "controller", "plant")}
+        given = {name: c[c.index("--cpus") + 1] for name, c in cmds.items() if "--cpus" in c}
+        if not pin or len(os.sched_getaffinity(0)) < 2:
+            assert given == {}
+            continue
+        path = {given["plant"], given["shim"], given["controller"]}
+        assert len(path) == 1
+        (cpu,) = path
+        assert set(given["recorder"].split(",")) == {str(c) for c in os.sched_getaffinity(0)} - {cpu}

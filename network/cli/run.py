@@ -40,7 +40,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
                     period_ms=args.period_ms, controller_factory=args.controller_factory,
                     watchdog_s=args.watchdog_s, startup_s=args.startup_timeout_s,
                     progress=not args.json and sys.stderr.isatty(), overwrite=args.overwrite,
-                    min_free_mb=args.min_free_mb)
+                    min_free_mb=args.min_free_mb, pin=args.pin == "auto")
     try:
         summary = run(cfg)
     except (ValueError, SessionError) as exc:
@@ -141,6 +141,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace an existing recording of the same run id")
     p.add_argument("--min-free-mb", type=float, default=100.0, metavar="MB",
                    help="refuse to start with less free space than this where the recording goes (default 100)")
+    p.add_argument("--pin", choices=("auto", "off"), default="auto",
+                   help="auto (default): with two CPUs or more, the plant, the shim and the controller "
+                        "share one (a transmission crosses them one after the other) and the recorder "
+                        "has the others; off: the OS places the nodes")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=_cmd_run)
 

@@ -74,6 +74,8 @@ def node_main(args: argparse.Namespace) -> int:
         keys = Keys(args.run_id)
         if args.nice:
             os.nice(args.nice)  # this thread's; the session's threads, started next, inherit it
+        if args.cpus:
+            os.sched_setaffinity(0, args.cpus)  # likewise
         session = session_from_args(args)
     except (NcsError, ValueError) as exc:
         print(f"ncs node {args.node}: error: {exc}", file=sys.stderr)

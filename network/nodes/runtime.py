@@ -73,6 +73,50 @@ def _niceness(text: str) -> int:
     return value
 
 
+def _cpu_list(text: str) -> frozenset[int]:
+    try:
+        cpus = frozenset(int(c) for c in text.split(",") if c.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated CPU ids, got {text!r}") from None
+    allowed = os.sched_getaffinity(0)
+    if not cpus or not cpus <= allowed:
+        raise argparse.ArgumentTypeError(f"CPUs {text!r}: not among those this process may use "
+                                         f"({','.join(map(str, sorted(allowed)))})")
+    return cpus
+
+
+def node_cpus(allowed: set[int] | frozenset[int], pick: int) -> dict[str, frozenset[int]]:
+    """Where ``ncs run`` places its nodes: the transmissions' path on one CPU, the recorder on the others.
+
+    A transmission crosses the plant, the shim, the controller and the shim again, one after
+    the other, and only one transmission is in flight: the path is serial. On one CPU each
+    hop hands over to a process on a CPU that is running; spread over idle CPUs, each hop
+    wakes one, which on these machines (virtual CPUs, the host's halt polling) costs more than
+    the hop. Measured: the run's phase 0.83-0.89x, three alternated 10^4-step pairs (README,
+    "Benchmarks"). The recorder, off the path, gets the other CPUs. With fewer than two CPUs
+    nothing is placed.
+
+    Parameters
+    ----------
+    allowed : set of int
+        The CPUs the launcher may use (``os.sched_getaffinity(0)``).
+    pick : int
+        Chooses the path's CPU among them (``pick % len(allowed)`` of the sorted ids; the
+        launcher's pid, so that runs started side by side tend to take different CPUs).
+
+    Returns
+    -------
+    dict
+        Node -> its CPUs; empty when nothing is placed.
+    """
+    cpus = sorted(allowed)
+    if len(cpus) < 2:
+        return {}
+    path = cpus[pick % len(cpus)]
+    rest = frozenset(cpus) - {path}
+    return {"plant": frozenset({path}), "shim": frozenset({path}), "controller": frozenset({path}), "recorder": rest}
+
+
 def add_run_args(p: argparse.ArgumentParser) -> None:
     """What every node must agree on: run id, scenario, seed, steps, network, time mode."""
     p.add_argument("--run-id", required=True, help="key-space of the run: ncs/<run-id>/...")
@@ -116,6 +160,9 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
                         "that its zenoh threads run at it too (ncs run gives the recorder %d: it is off "
                         "the transmissions' path, and on a machine with few cores its writing competes "
                         "with them)" % RECORDER_NICE)
+    p.add_argument("--cpus", type=_cpu_list, default=None, metavar="LIST",
+                   help="run this node on these CPUs only (comma-separated ids), set before its session "
+                        "opens so that its zenoh threads keep to them too (ncs run: node_cpus)")
     p.add_argument("--out", default="runs", help="recorder: directory of the MCAP file")
     p.add_argument("--recording", default=None, help="recorder: MCAP path (default: OUT/<run-id>.mcap)")
     add_security_args(p)  # --tls DIR (network.security), the launcher's --credentials DIR
