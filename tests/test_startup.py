@@ -9,6 +9,7 @@ never finishes.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import subprocess
 import sys
@@ -193,6 +194,29 @@ def test_nodes_waiting_for_a_design_end_when_their_launcher_is_gone(tmp_path):
             os.kill(pid, 9)
 
 
+@contextlib.contextmanager
+def _node_waiting_for_a_peer(tmp_path: Path, node: str, *flags: str):
+    """A node started by hand that waits for a peer that never comes, once zenoh's threads are
+    up (its session open): its pid; killed on leaving."""
+    proc = subprocess.Popen([sys.executable, "-m", "network.cli", "node", node, "--run-id", f"alone-{node}",
+                             "--scenario", "ch2-event", "--peers", "1", "--startup-timeout-s", "30", *flags],
+                            cwd=tmp_path, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 20.0
+        names: set = set()
+        while not any(n.startswith(("app", "tx")) for n in names):
+            assert time.monotonic() < deadline and proc.poll() is None, f"no zenoh threads: {names}"
+            time.sleep(0.05)
+            try:
+                names = {p.read_text().strip() for p in Path(f"/proc/{proc.pid}/task").glob("*/comm")}
+            except OSError:  # a thread ended between the listing and the read
+                continue
+        yield proc.pid
+    finally:
+        proc.kill()
+        proc.wait(timeout=10)
+
+
 def _nice_of_threads(pid: int) -> set[int]:
     """The niceness of every thread of ``pid`` (field 19 of /proc/PID/task/TID/stat)."""
     out = set()
@@ -213,23 +237,8 @@ def test_a_node_with_nice_runs_every_thread_at_that_niceness_zenohs_included(tmp
     from network.launcher import _node_cmd
     from network.nodes.runtime import RECORDER_NICE
 
-    proc = subprocess.Popen([sys.executable, "-m", "network.cli", "node", "recorder", "--run-id", "nice",
-                             "--scenario", "ch2-event", "--nice", "7", "--peers", "1", "--out", str(tmp_path),
-                             "--startup-timeout-s", "30"], cwd=tmp_path, env=_env(),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    try:
-        deadline = time.monotonic() + 20.0
-        threads: set = set()
-        while time.monotonic() < deadline:
-            names = {p.read_text().strip() for p in Path(f"/proc/{proc.pid}/task").glob("*/comm")}
-            if any(n.startswith(("app", "tx")) for n in names):  # zenoh's threads are up
-                threads = _nice_of_threads(proc.pid)
-                break
-            time.sleep(0.05)
-        assert threads == {7}, (threads, names)
-    finally:
-        proc.kill()
-        proc.wait(timeout=10)
+    with _node_waiting_for_a_peer(tmp_path, "recorder", "--nice", "7", "--out", str(tmp_path)) as pid:
+        assert _nice_of_threads(pid) == {7}
     cfg = RunConfig(scenario="ch2-event", steps=10)
     ports = {k: 1 for k in ("launcher", "recorder", "shim", "controller", "plant")}
     cmds = {name: _node_cmd(name, cfg, "r", 0, 10, ports, tmp_path / "r.mcap")
@@ -262,23 +271,8 @@ def test_a_node_with_cpus_runs_every_thread_there_zenohs_included(tmp_path):
     by hand with ``--cpus`` of one CPU, while it waits for a peer: every thread on that CPU,
     zenoh's among them."""
     cpu = max(os.sched_getaffinity(0))
-    proc = subprocess.Popen([sys.executable, "-m", "network.cli", "node", "shim", "--run-id", "cpus",
-                             "--scenario", "ch2-event", "--cpus", str(cpu), "--peers", "1",
-                             "--startup-timeout-s", "30"], cwd=tmp_path, env=_env(),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    try:
-        deadline = time.monotonic() + 20.0
-        seen: set = set()
-        while time.monotonic() < deadline:
-            names = {p.read_text().strip() for p in Path(f"/proc/{proc.pid}/task").glob("*/comm")}
-            if any(n.startswith(("app", "tx")) for n in names):
-                seen = _cpus_of_threads(proc.pid)
-                break
-            time.sleep(0.05)
-        assert seen == {str(cpu)}, seen
-    finally:
-        proc.kill()
-        proc.wait(timeout=10)
+    with _node_waiting_for_a_peer(tmp_path, "shim", "--cpus", str(cpu)) as pid:
+        assert _cpus_of_threads(pid) == {str(cpu)}
 
 
 def test_cpus_the_process_may_not_use_are_refused_in_one_line(tmp_path):
