@@ -100,6 +100,11 @@ def test_run_reproduces_the_reference_trajectory_exactly(tmp_path):
 
 
 def test_two_runs_with_same_seed_and_run_id_record_the_same_content(tmp_path):
+    """Expected value: the other run, message for message in file order. The nodes' reports
+    come after the run's last telemetry but carry the last time each node saw, inside the last
+    batch: the recorder writes that batch with them, in one sorted flush, so the order does not
+    depend on which report arrived first (it did, and this test failed in about two runs of
+    three, before)."""
     a = run(_cfg(tmp_path / "a", run_id="same", network={"delay_ms": 4.0, "jitter_ms": 3.0, "loss": 0.1}))
     b = run(_cfg(tmp_path / "b", run_id="same", network={"delay_ms": 4.0, "jitter_ms": 3.0, "loss": 0.1}))
     ra, rb = read_recording(a["recording"]), read_recording(b["recording"])
@@ -111,6 +116,8 @@ def test_two_runs_with_same_seed_and_run_id_record_the_same_content(tmp_path):
         meta.raw = json.dumps({**meta.data, "git_commit": None}).encode()
     assert ra.content() == rb.content()
     assert len(ra.content()) > 100
+    times = [t for _, t, _ in ra.content()]
+    assert times == sorted(times)  # the reports inside the file's time order, not after it
     assert any("/diag" in m.topic for m in ra.messages)  # diagnostics are recorded, just not compared
 
 

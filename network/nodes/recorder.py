@@ -92,6 +92,11 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
     def try_flush() -> None:
         while watermarks:
             t1, S = watermarks[0]
+            if t1 >= steps and not awaited <= reports:
+                # the run's last batch waits for the nodes' reports: a report's time is the last
+                # the node saw, inside that batch, so all are written in one sorted flush (the
+                # file's order then does not depend on which node's report came first)
+                return
             c = counts
             if (c["tx_up"] >= S and c["rx_up"] + c["drop_up"] >= S and c["tx_down"] + c["drop_up"] >= S
                     and c["rx_down"] + c["drop_down"] + c["drop_up"] >= S):
