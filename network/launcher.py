@@ -63,7 +63,7 @@ from controller.errors import EXIT_USAGE, InputError, RunError
 from network import messages as wire
 from network.keys import Keys, check_run_id
 from network.messages import MessageError
-from network.nodes.runtime import RECORDER_NICE, WHERE, node_cpus, caller_factory, caller_path, caller_scenario, resolve_run, where_key
+from network.nodes.runtime import WHERE, node_cpus, caller_factory, caller_path, caller_scenario, resolve_run, where_key
 from network.nodes.startup import startup_progress
 from network import security as sec
 from network.session import SessionError, free_port, node_security, open_session, tcp
@@ -135,8 +135,10 @@ class RunConfig:
         sessions to anyone who reaches the ports, as before (benchmarks of the cost).
     pin : bool
         Place the nodes (:func:`network.nodes.runtime.node_cpus`): the plant, the shim and the
-        controller on one CPU, the recorder on the others; ``ncs run --pin off`` leaves it to
-        the OS.
+        controller on one CPU, the recorder on the others. ``ncs run`` (and
+        ``ncs bench run``, which measures it) does so unless ``--pin off``; the default here is
+        off, for callers that start runs side by side (``ncs sweep --processes``, tests), where
+        two runs would often take the same CPU.
     """
 
     scenario: str
@@ -156,7 +158,7 @@ class RunConfig:
     overwrite: bool = False
     min_free_mb: float = 100.0
     secure: bool = True  # per-run credentials and access control (False: open sessions, as before)
-    pin: bool = True  # the transmissions' path on one CPU, the recorder on the others (node_cpus)
+    pin: bool = False  # the transmissions' path on one CPU, the recorder on the others (node_cpus)
 
 
 class _Args:
@@ -208,8 +210,6 @@ def _node_cmd(name: str, cfg: RunConfig, run_id: str, seed: int, steps: int, por
         # the recorder off the link keys: the shim hands it each hop, and the controller's
         # diagnostics ride on its plans to the shim, which hands them over with the hops
         cmd += ["--links-via", "shim"]
-    if name == "recorder":
-        cmd += ["--nice", str(RECORDER_NICE)]  # off the transmissions' path
     if cfg.pin and (cpus := node_cpus(os.sched_getaffinity(0), os.getpid()).get(name)):
         cmd += ["--cpus", ",".join(map(str, sorted(cpus)))]
     cmd += list(cfg.node_args.get(name, ()))

@@ -180,7 +180,7 @@ def test_the_qp_at_a_state_is_2_13_written_out_term_by_term(ch2_scenario, tmp_pa
     tight = d.terminal_reading != "none"
     rng = np.random.default_rng(3)
     for _ in range(20):
-        x = rng.uniform(d.X.lower, d.X.upper) * 0.5 if hasattr(d.X, "lower") else rng.normal(size=n)
+        x = rng.normal(size=n) * 3.0  # the QP is compared as a function of x: feasible or not
         qp = tpl.at(x)
         for _ in range(5):
             lam = rng.dirichlet(np.ones(v + 1))[1:] * rng.uniform(0.2, 1.0)
@@ -209,17 +209,23 @@ def test_the_qp_at_a_state_is_2_13_written_out_term_by_term(ch2_scenario, tmp_pa
             assert np.isclose(0.5 * lam @ qp.H @ lam + qp.q @ lam + qp.c, cost, rtol=1e-9)
 
 
-@pytest.mark.parametrize("which", ["ch2-event", "two-low-gains"])
+@pytest.mark.parametrize("which", ["ch2-event", "two-low-gains", "two-carts"])
 def test_the_nominal_plan_is_the_interpolated_closed_loop_stepped_one_step_at_a_time(ch2_scenario, tmp_path, which):
     """Route: x_p(j+1) = Φ_p x_p(j) stepped one step at a time from x, then x*(j) = Σ_p λ_p
     x_p(j) and u*(j) = Σ_p λ_p K_p x_p(j) (2.13c-e), against ``nominal``'s stacked powers; and
-    the plan obeys x*(j+1) = A x*(j) + B u*(j). Tolerance 1e-9 relative (another summation order)."""
-    scn = ch2_scenario if which == "ch2-event" else _two_low_gains(tmp_path)
+    the plan obeys x*(j+1) = A x*(j) + B u*(j). v = 1 and 2, and m = 2 inputs (two-carts).
+    Tolerance 1e-9 relative (another summation order)."""
+    from pathlib import Path
+
+    from controller.scenario import load_scenario
+
+    scn = {"ch2-event": lambda: ch2_scenario, "two-low-gains": lambda: _two_low_gains(tmp_path),
+           "two-carts": lambda: load_scenario(str(Path(__file__).parent / "systems" / "two-carts.toml"))}[which]()
     d = design(scn)
     ctrl = InterpolationMPC(d)
     rng = np.random.default_rng(4)
     for _ in range(20):
-        x = rng.uniform([-30, -10], [30, 10])
+        x = rng.normal(size=d.n) * 3.0
         lam = rng.dirichlet(np.ones(d.v + 1))[1:]
         w = np.concatenate([[1 - lam.sum()], lam])
         xp = [x.copy() for _ in range(d.v + 1)]

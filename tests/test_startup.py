@@ -197,10 +197,12 @@ def test_nodes_waiting_for_a_design_end_when_their_launcher_is_gone(tmp_path):
 @contextlib.contextmanager
 def _node_waiting_for_a_peer(tmp_path: Path, node: str, *flags: str):
     """A node started by hand that waits for a peer that never comes, once zenoh's threads are
-    up (its session open): its pid; killed on leaving."""
+    up (its session open): its pid; killed on leaving. numpy's BLAS may start a thread of its
+    own at import (OPENBLAS_NUM_THREADS=2), before the node sets anything."""
     proc = subprocess.Popen([sys.executable, "-m", "network.cli", "node", node, "--run-id", f"alone-{node}",
                              "--scenario", "ch2-event", "--peers", "1", "--startup-timeout-s", "30", *flags],
-                            cwd=tmp_path, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                            cwd=tmp_path, env={**_env(), "OPENBLAS_NUM_THREADS": "2"},
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         deadline = time.monotonic() + 20.0
         names: set = set()
@@ -215,42 +217,6 @@ def _node_waiting_for_a_peer(tmp_path: Path, node: str, *flags: str):
     finally:
         proc.kill()
         proc.wait(timeout=10)
-
-
-def _nice_of_threads(pid: int) -> set[int]:
-    """The niceness of every thread of ``pid`` (field 19 of /proc/PID/task/TID/stat)."""
-    out = set()
-    for stat in Path(f"/proc/{pid}/task").glob("*/stat"):
-        try:
-            fields = stat.read_text().rpartition(")")[2].split()
-        except OSError:  # a thread that just ended
-            continue
-        out.add(int(fields[16]))  # the fields after the name start at the third, state
-    return out
-
-
-def test_a_node_with_nice_runs_every_thread_at_that_niceness_zenohs_included(tmp_path):
-    """Route: the kernel's view, /proc/PID/task/*/stat of a node started by hand with
-    ``--nice 7`` while it waits for a peer that never comes (its session, and so zenoh's
-    threads, already open): every thread at 7, zenoh's among them (more than the main thread);
-    and ``ncs run`` gives the recorder, alone, RECORDER_NICE."""
-    from network.launcher import _node_cmd
-    from network.nodes.runtime import RECORDER_NICE
-
-    with _node_waiting_for_a_peer(tmp_path, "recorder", "--nice", "7", "--out", str(tmp_path)) as pid:
-        assert _nice_of_threads(pid) == {7}
-    cfg = RunConfig(scenario="ch2-event", steps=10)
-    ports = {k: 1 for k in ("launcher", "recorder", "shim", "controller", "plant")}
-    cmds = {name: _node_cmd(name, cfg, "r", 0, 10, ports, tmp_path / "r.mcap")
-            for name in ("recorder", "shim", "controller", "plant")}
-    assert cmds["recorder"][cmds["recorder"].index("--nice") + 1] == str(RECORDER_NICE)
-    assert not any("--nice" in c for name, c in cmds.items() if name != "recorder")
-
-
-def test_a_niceness_out_of_range_is_refused_in_one_line(tmp_path):
-    out = _ncs("node", "recorder", "--run-id", "x", "--scenario", "ch2-event", "--nice", "-5",
-               cwd=tmp_path, timeout=30)
-    assert out.returncode == 2 and "--nice" in out.stderr and "0 to 19" in out.stderr, out.stderr
 
 
 def _cpus_of_threads(pid: int) -> set[str]:
@@ -275,10 +241,12 @@ def test_a_node_with_cpus_runs_every_thread_there_zenohs_included(tmp_path):
         assert _cpus_of_threads(pid) == {str(cpu)}
 
 
-def test_cpus_the_process_may_not_use_are_refused_in_one_line(tmp_path):
-    bad = max(os.sched_getaffinity(0)) + 1000
-    out = _ncs("node", "shim", "--run-id", "x", "--scenario", "ch2-event", "--cpus", str(bad), cwd=tmp_path, timeout=30)
-    assert out.returncode == 2 and "--cpus" in out.stderr and "not among those" in out.stderr, out.stderr
+@pytest.mark.parametrize("value,says", [(None, "not among those"), (",", "no CPU id"), ("x", "comma-separated")])
+def test_cpus_the_process_may_not_use_are_refused_with_exit_2_naming_the_option(tmp_path, value, says):
+    value = value if value is not None else str(max(os.sched_getaffinity(0)) + 1000)
+    out = _ncs("node", "shim", "--run-id", "x", "--scenario", "ch2-event", "--cpus", value, cwd=tmp_path, timeout=30)
+    last = out.stderr.strip().splitlines()[-1]
+    assert out.returncode == 2 and "--cpus" in last and says in last, out.stderr
 
 
 def test_ncs_run_puts_the_transmissions_path_on_one_cpu_and_the_recorder_on_the_others(tmp_path):

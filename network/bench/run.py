@@ -318,7 +318,7 @@ def run_steps(scenario: str, steps: int, factory: str | None) -> dict:
 
     with tempfile.TemporaryDirectory() as out:
         summary = run(RunConfig(scenario=scenario, steps=steps, out=out, run_id="bench",
-                                controller_factory=factory))
+                                controller_factory=factory, pin=True))  # as ncs run places its nodes
         # only what is needed, through the file's index (a long run's recording is large)
         with open(summary["recording"], "rb") as fh:
             reader = make_reader(fh)

@@ -22,7 +22,8 @@ from typing import Callable
 import zenoh
 
 from controller.errors import NcsError
-from network.nodes.runtime import EXIT_USAGE, STARTUP, absolute_node_paths, add_run_args, resolve_run, start_status
+from network.nodes.runtime import (EXIT_USAGE, STARTUP, absolute_node_paths, add_run_args, place_process, resolve_run,
+                                   start_status)
 from network.keys import Keys
 from network.session import add_session_args, session_from_args
 
@@ -72,10 +73,7 @@ def node_main(args: argparse.Namespace) -> int:
             raise ValueError(f"--startup-timeout-s: must be > 0, got {args.startup_timeout_s:g}")
         resolve_run(args)  # bad scenario or network table: fail before touching the network
         keys = Keys(args.run_id)
-        if args.nice:
-            os.nice(args.nice)  # this thread's; the session's threads, started next, inherit it
-        if args.cpus:
-            os.sched_setaffinity(0, args.cpus)  # likewise
+        place_process(args.cpus)  # before the session: its threads inherit it
         session = session_from_args(args)
     except (NcsError, ValueError) as exc:
         print(f"ncs node {args.node}: error: {exc}", file=sys.stderr)

@@ -60,29 +60,41 @@ class NodeError(RunError):
 
 
 # -- run configuration shared by every node ------------------------------------------------------
-# the recorder's niceness under ``ncs run``: it hears a message of eight transmissions' hops at a
-# time and writes them, off the path of every transmission; lowered, its writing yields the two
-# shared cores to the nodes on the path (README, "Benchmarks")
-RECORDER_NICE = 10
-
-
-def _niceness(text: str) -> int:
-    value = int(text)
-    if not 0 <= value <= 19:
-        raise argparse.ArgumentTypeError(f"expected 0 to 19 (a raise of priority needs privileges), got {value}")
-    return value
-
-
 def _cpu_list(text: str) -> frozenset[int]:
     try:
         cpus = frozenset(int(c) for c in text.split(",") if c.strip())
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated CPU ids, got {text!r}") from None
+    if not cpus:
+        raise argparse.ArgumentTypeError(f"no CPU id in {text!r}")
     allowed = os.sched_getaffinity(0)
-    if not cpus or not cpus <= allowed:
+    if not cpus <= allowed:
         raise argparse.ArgumentTypeError(f"CPUs {text!r}: not among those this process may use "
                                          f"({','.join(map(str, sorted(allowed)))})")
     return cpus
+
+
+def place_process(cpus: frozenset[int] | None = None) -> None:
+    """Keep every thread of this process on ``cpus`` (None: leave them where they are).
+
+    Linux applies it to one thread at a time, and a thread inherits it from the one that starts
+    it: set before the session opens, zenoh's threads get it, and each thread that exists
+    already (numpy's BLAS starts one at import) is set here by its id.
+
+    Raises
+    ------
+    ValueError
+        When the kernel refuses (the CPUs are no longer this process's to use).
+    """
+    if not cpus:
+        return
+    for tid in sorted(int(t) for t in os.listdir("/proc/self/task")):
+        try:
+            os.sched_setaffinity(tid, cpus)
+        except ProcessLookupError:  # a thread that has ended
+            continue
+        except OSError as exc:
+            raise ValueError(f"--cpus {','.join(map(str, sorted(cpus)))}: {exc.strerror}") from None
 
 
 def node_cpus(allowed: set[int] | frozenset[int], pick: int) -> dict[str, frozenset[int]]:
@@ -155,14 +167,9 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
                         "message (shim: what ncs run uses; no extra subscriber on the link keys); "
                         "controller: publish each diagnostic on its own key (wire) or attach it to "
                         "the plan for the shim to hand to the recorder with the hops (shim)")
-    p.add_argument("--nice", type=_niceness, default=0, metavar="N",
-                   help="lower this node's scheduling priority by N (0-19) before its session opens, so "
-                        "that its zenoh threads run at it too (ncs run gives the recorder %d: it is off "
-                        "the transmissions' path, and on a machine with few cores its writing competes "
-                        "with them)" % RECORDER_NICE)
     p.add_argument("--cpus", type=_cpu_list, default=None, metavar="LIST",
-                   help="run this node on these CPUs only (comma-separated ids), set before its session "
-                        "opens so that its zenoh threads keep to them too (ncs run: node_cpus)")
+                   help="run every thread of this node on these CPUs only (comma-separated ids), set "
+                        "before its session opens (ncs run --pin auto: node_cpus)")
     p.add_argument("--out", default="runs", help="recorder: directory of the MCAP file")
     p.add_argument("--recording", default=None, help="recorder: MCAP path (default: OUT/<run-id>.mcap)")
     add_security_args(p)  # --tls DIR (network.security), the launcher's --credentials DIR
