@@ -307,6 +307,10 @@ HOP_TOPICS = ("tx/uplink/measurement", "rx/uplink/measurement", "tx/downlink/pla
 def run_steps(scenario: str, steps: int, factory: str | None) -> dict:
     """Per-step wall time of the plant process of ``ncs run`` (zero delay, no loss), and its total.
 
+    The nodes are placed as ``ncs run`` places them (``pin``: the path on one CPU,
+    :func:`network.nodes.runtime.node_cpus`); the floor's relays are left to the OS, where bare
+    relays are faster.
+
     ``total_s`` is the launcher's whole :func:`network.launcher.run`: the nodes' start-up (the
     controller's design from the cache), the run and the summary read from the recording.
     ``sizes`` are the median payload bytes of the four hops of a transmission and of the
