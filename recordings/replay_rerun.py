@@ -42,6 +42,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
+import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 
@@ -210,6 +211,22 @@ def set_polygon(P: Polytope) -> np.ndarray:
 
 def _closed(V: np.ndarray) -> np.ndarray:
     return np.vstack([V, V[:1]])
+
+
+_STRIPS_TYPE = rr.components.LineStrip2DBatch([np.zeros((1, 2))]).as_arrow_array().type
+
+
+def _strips(strips: Sequence[np.ndarray]) -> pa.Array:
+    """Line strips (each an (k, 2) array) as one Arrow list array of Rerun's ``LineStrip2D``
+    type: the points joined once with numpy. (Rerun converts a list of strips one strip at a
+    time, in Python: a quarter of a second for the 10^4 strips of 2000 plan overlays.)"""
+    sizes = np.fromiter((len(s) for s in strips), np.int32, len(strips))
+    offsets = np.zeros(len(strips) + 1, np.int32)
+    np.cumsum(sizes, out=offsets[1:])
+    points = (np.concatenate(strips).astype(np.float32, copy=False).reshape(-1) if len(strips)
+              else np.zeros(0, np.float32))
+    inner = pa.FixedSizeListArray.from_arrays(pa.array(points), type=_STRIPS_TYPE.value_type)
+    return pa.ListArray.from_arrays(pa.array(offsets), inner, type=_STRIPS_TYPE)
 
 
 def _plan_columns(plans) -> tuple:
@@ -520,7 +537,7 @@ class _Logger:
             counts.append(c)
         tk = np.array([p.t for p in plans], dtype=np.int64)
         self.send(self.path("phase/plan/nominal"), tk,
-                  lambda rows: rr.LineStrips2D.columns(strips=nominal_strips[rows],
+                  lambda rows: rr.LineStrips2D.columns(strips=_strips(nominal_strips[rows]),
                                                        colors=np.tile([255, 200, 60], (len(tk[rows]), 1)),
                                                        radii=np.full(len(tk[rows]), -1.0)))
         self.report.entities[self.path("phase/plan/nominal")] = len(tk)
@@ -529,7 +546,7 @@ class _Logger:
             ends = np.concatenate([[0], np.cumsum(counts)])
             self.send(self.path("phase/plan/thresholds"), tk,
                       lambda rows: rr.LineStrips2D.columns(
-                          strips=threshold_strips[ends[rows.start]:ends[min(rows.stop, len(counts))]]
+                          strips=_strips(threshold_strips[ends[rows.start]:ends[min(rows.stop, len(counts))]])
                       ).partition(counts[rows]))
             self.report.entities[self.path("phase/plan/thresholds")] = len(tk)
         if failed:

@@ -442,3 +442,21 @@ def test_the_constraint_sets_polygon_is_the_qhull_one():
     assert len(sets) >= 3
     for P in sets:
         np.testing.assert_allclose(canonical(set_polygon(P)), canonical(P.polygon()), atol=1e-9)
+
+
+def test_strips_built_at_once_equal_rerun_s_own_conversion():
+    """The plan overlays' strips go to Rerun as one Arrow array (replay_rerun._strips: the
+    points joined with numpy). Route: Rerun's own conversion of the same list of strips, one
+    strip at a time; ragged lengths, a single point, and no strip at all."""
+    import rerun as rr
+
+    from recordings.replay_rerun import _strips
+
+    rng = np.random.default_rng(3)
+    for sizes in ([5, 3, 9, 1, 4], [2], []):
+        strips = [rng.normal(size=(k, 2)) * 30 for k in sizes]
+        ours = _strips(strips)
+        theirs = rr.components.LineStrip2DBatch(strips).as_arrow_array() if strips else \
+            rr.components.LineStrip2DBatch([]).as_arrow_array()
+        assert ours.type == theirs.type
+        assert ours.to_pylist() == theirs.to_pylist()
