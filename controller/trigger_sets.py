@@ -143,6 +143,54 @@ class TriggerTables:
         arrays = [*self.NA, *self.S, *itertools.chain(*self.NpA), *itertools.chain(*self.Sp), self.A, *self.gens]
         return int(sum(np.asarray(a).size for a in arrays))
 
+    def step_halfspaces(self, i: int, lam: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """The half-spaces of plan step ``i`` for many λ* at once (facet route).
+
+        What :meth:`TriggerSets.halfspaces` gives one plan at step i, for each row of ``lam``:
+        the plans are grouped by their active p-blocks (:func:`active_blocks`), which fix the
+        normals, and the x-block's offsets ``w @ S_i`` of all plans are one matrix product. The
+        normals are the same arrays; the offsets can differ from one plan's vector product in
+        the last bit (about 1e-16): for drawing the sets (``ncs replay``), not for the plant's
+        test, which must be format 3's numbers.
+
+        Parameters
+        ----------
+        i : int
+            1 <= i <= N - 1.
+        lam : ndarray, shape (B, v)
+            λ* of B plans.
+
+        Returns
+        -------
+        list of (rows, G, g)
+            ``rows`` (indices into ``lam``), ``G`` shape (r, n) the group's normals, ``g`` shape
+            (len(rows), r) each plan's offsets.
+
+        Raises
+        ------
+        ValueError
+            On the generator route, or a step outside 1..N-1.
+        """
+        if self.route != ROUTE_FACETS:
+            raise ValueError("trigger sets of the generator route have no half-space list (too many facets)")
+        if not 1 <= i <= self.steps:
+            raise ValueError(f"plan step {i} has no trigger set (1..{self.steps})")
+        lam = np.asarray(lam, dtype=float).reshape(-1, self.v)
+        k = i - 1
+        weights = np.concatenate([1.0 - lam.sum(axis=1, keepdims=True), lam], axis=1)
+        x_block = weights @ self.S[k]  # (B, r_i)
+        groups: dict[tuple[int, ...], list[int]] = {}
+        for b, on in enumerate(lam > 1e-12):  # active_blocks, row by row
+            groups.setdefault(tuple(int(p) + 1 for p in np.flatnonzero(on)), []).append(b)
+        out = []
+        for active, rows in groups.items():
+            idx = np.asarray(rows, dtype=np.int64)
+            G = np.vstack([self.NA[k]] + [self.NpA[k][p - 1] for p in active])
+            g = np.hstack([x_block[idx]] + [np.broadcast_to(self.Sp[k][p - 1], (idx.size, len(self.Sp[k][p - 1])))
+                                            for p in active])
+            out.append((idx, G, g))
+        return out
+
     def sets_of(self, lam: np.ndarray) -> TriggerSets:
         """The trigger sets of one plan, for the interpolation weights λ*.
 

@@ -47,7 +47,9 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from controller.errors import RunError
+from controller.plan import TRIGGER_EVENT
 from controller.polytope import Polytope, SetError
+from controller.trigger_sets import ROUTE_FACETS
 from recordings.run_data import (LINKS, STATUS_DELIVERED, STATUS_DROPPED, LinkTable, PlanSeries, RunData,
                                  is_event_plan)
 
@@ -297,7 +299,7 @@ class _Logger:
         self.dt = run.dt
         self.release = release and rec is not None
         # what the phase plane draws of the plans (the first few, whole), and how many there were
-        self.overlay_plans = run.plans[:max_plan_overlays] if rec is not None else []
+        self.overlays = _overlays(run.plans, max_plan_overlays if rec is not None else 0)
         self.plan_count = len(run.plans)
 
     def drop(self, *names: str) -> None:
@@ -488,54 +490,28 @@ class _Logger:
 
     def plan_overlays(self) -> None:
         run = self.run
-        plans, self.overlay_plans = self.overlay_plans, []
-        if self.plan_count > len(plans):
+        ov, self.overlays = self.overlays, _overlays([], 0)
+        if self.plan_count > len(ov.t):
             self.report.notes.append(
-                f"{run.label}: prediction and threshold polytopes drawn for the first {len(plans)} of "
+                f"{run.label}: prediction and threshold polytopes drawn for the first {len(ov.t)} of "
                 f"{self.plan_count} plans (raise max_plan_overlays to draw more)")
-        if not plans:
+        if not len(ov.t):
             return
-        nominal_strips: list[np.ndarray] = []
-        threshold_strips: list[np.ndarray] = []
-        counts: list[int] = []
-        cache: dict[bytes, np.ndarray | None] = {}
+        drawn: dict[int, list[np.ndarray]] = {}  # plan -> its threshold strips, by step
         failed = 0
-        draw_sets = run.n == 2
-        if draw_sets:  # every threshold set to draw, its polygon computed in batches
-            todo: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
-            for plan in plans:
-                if is_event_plan(plan):
-                    for i, (G, g) in enumerate(zip(plan.G, plan.g), start=1):
-                        if i >= plan.nominal.shape[0]:
-                            break
-                        G, g = np.asarray(G, float), np.asarray(g, float)
-                        todo.setdefault(G.tobytes() + g.tobytes(), (G, g))
-            for key, poly in zip(todo, threshold_polygons(list(todo.values()))):
-                if poly is not None:
-                    cache[key] = poly
-        for plan in plans:
-            nom = np.asarray(plan.nominal, float)[:, :2]
-            nominal_strips.append(nom)
-            c = 0
-            if draw_sets and is_event_plan(plan):
-                for i, (G, g) in enumerate(zip(plan.G, plan.g), start=1):
-                    if i >= nom.shape[0]:
-                        break
-                    key = np.asarray(G, float).tobytes() + np.asarray(g, float).tobytes()
-                    if key not in cache:
-                        try:
-                            cache[key] = threshold_polygon(G, g)
-                        except (SetError, ValueError):
-                            # An empty or unbounded threshold set has no polygon to draw.
-                            cache[key] = None
-                    poly = cache[key]
-                    if poly is None:
+        if run.n == 2:
+            where, sets = _threshold_sets(ov)
+            for (b, i), (G, g), poly in zip(where, sets, threshold_polygons(sets)):
+                if poly is None:  # the exact route: an empty or unbounded set has no polygon
+                    try:
+                        poly = threshold_polygon(G, g)
+                    except (SetError, ValueError):
                         failed += 1
                         continue
-                    threshold_strips.append(_closed(nom[i] + poly))
-                    c += 1
-            counts.append(c)
-        tk = np.array([p.t for p in plans], dtype=np.int64)
+                drawn.setdefault(b, []).append(_closed(ov.nominal[b][i] + poly))
+        counts = [len(drawn.get(b, ())) for b in range(len(ov.t))]
+        threshold_strips = [strip for b in range(len(ov.t)) for strip in drawn.get(b, ())]
+        nominal_strips, tk = ov.nominal, ov.t
         self.send(self.path("phase/plan/nominal"), tk,
                   lambda rows: rr.LineStrips2D.columns(strips=_strips(nominal_strips[rows]),
                                                        colors=np.tile([255, 200, 60], (len(tk[rows]), 1)),
@@ -551,6 +527,75 @@ class _Logger:
             self.report.entities[self.path("phase/plan/thresholds")] = len(tk)
         if failed:
             self.report.notes.append(f"{run.label}: {failed} threshold set(s) empty or unbounded, not drawn")
+
+
+@dataclass
+class _Overlays:
+    """What the phase plane draws of a run's first plans (:func:`_overlays`).
+
+    ``t`` (B,) their steps; ``nominal`` their nominal predictions' (x1, x2), each (L+1, 2);
+    ``event`` (B,) whether a plan has threshold sets (:func:`recordings.run_data.is_event_plan`);
+    ``lam`` and ``tables`` its λ* and trigger tables.
+    """
+
+    t: np.ndarray
+    nominal: list
+    event: np.ndarray
+    lam: list
+    tables: list
+
+
+def _overlays(plans, count: int) -> _Overlays:
+    """The first ``count`` plans' overlays: from a :class:`PlanSeries`' columns (no
+    :class:`~controller.plan.Plan` is built; the plans kept whole, up to the first that was
+    not), or from the plans of a simulated run."""
+    if isinstance(plans, PlanSeries):
+        c = min(int(count), len(plans))
+        whole = np.flatnonzero(~plans.full[:c])
+        c = int(whole[0]) if whole.size else c
+        cols, n = plans.cols, plans.n
+        at, flat = np.asarray(cols["nominal_at"], np.int64), np.asarray(cols["nominal"], float)
+        lam_at, lam = np.asarray(cols["lam_at"], np.int64), np.asarray(cols["lam"], float)
+        event = np.array([plans.tables is not None and cols["kind"][b] == TRIGGER_EVENT and plans.horizon[b] > 1
+                          for b in range(c)], bool)
+        return _Overlays(t=plans.t[:c].copy(), nominal=[flat[at[b]:at[b + 1]].reshape(-1, n)[:, :2] for b in range(c)],
+                         event=event, lam=[lam[lam_at[b]:lam_at[b + 1]] for b in range(c)],
+                         tables=[plans.tables] * c)
+    chosen = list(plans[:count]) if count > 0 else []
+    return _Overlays(t=np.array([p.t for p in chosen], np.int64),
+                     nominal=[np.asarray(p.nominal, float)[:, :2] for p in chosen],
+                     event=np.array([is_event_plan(p) for p in chosen], bool),
+                     lam=[np.asarray(p.lam, float) for p in chosen], tables=[p.trigger for p in chosen])
+
+
+def _threshold_sets(ov: _Overlays) -> tuple[list[tuple[int, int]], list[tuple[np.ndarray, np.ndarray]]]:
+    """Every threshold set the overlays draw: ``(plan, step)`` and ``(G, g)``, by plan and step.
+
+    A plan's steps i = 1, 2, ... while its prediction reaches them (i < L + 1) and its tables
+    have them (i <= N - 1), as :attr:`controller.plan.Plan.G` lists them; the half-spaces of
+    many plans at once (:meth:`controller.trigger_sets.TriggerTables.step_halfspaces`). Tables
+    of the generator route have no half-space list: their sets are not drawn.
+    """
+    found: list[tuple[tuple[int, int], tuple[np.ndarray, np.ndarray]]] = []
+    groups: dict[int, tuple[Any, list[int]]] = {}
+    for b in np.flatnonzero(ov.event):
+        T = ov.tables[b]
+        groups.setdefault(id(T), (T, []))[1].append(int(b))
+    for T, members in groups.values():
+        if T.route != ROUTE_FACETS:
+            continue
+        members_a = np.asarray(members, np.int64)
+        lam = np.array([ov.lam[b] for b in members], float).reshape(len(members), T.v)
+        reach = np.array([ov.nominal[b].shape[0] for b in members])
+        for i in range(1, T.steps + 1):
+            live = np.flatnonzero(reach > i)
+            if not live.size:
+                break
+            for rows, G, g in T.step_halfspaces(i, lam[live]):
+                for j, r in enumerate(rows):
+                    found.append(((int(members_a[live[r]]), i), (G, g[j])))
+    found.sort(key=lambda item: item[0])
+    return [w for w, _ in found], [gs for _, gs in found]
 
 
 def _lane_range(ranges: dict[str, tuple[float, float]], contents: list[str]) -> rrb.ScalarAxis | None:

@@ -460,3 +460,44 @@ def test_strips_built_at_once_equal_rerun_s_own_conversion():
             rr.components.LineStrip2DBatch([]).as_arrow_array()
         assert ours.type == theirs.type
         assert ours.to_pylist() == theirs.to_pylist()
+
+
+@pytest.mark.parametrize("source", ["simulated", "recorded"])
+def test_each_plan_s_threshold_strips_are_its_own_sets(source, event_run, tmp_path):
+    """The overlays build the threshold sets of many plans at once
+    (TriggerTables.step_halfspaces; from a recording's plan columns without building a Plan).
+    Route: each plan on its own, its half-spaces as the plant rebuilds them (Plan.G / Plan.g,
+    format 3's numbers) and the polytope module's vertex enumeration (qhull), moved to the
+    plan's nominal state; the .rrd's strips read back must be those sets, plan by plan and step
+    by step, within float32 (about 1e-6 relative: 1e-4 at |x| ~ 30). On a simulated run (a list
+    of Plan) and on the event golden read from its file (a PlanSeries, overlays capped at 150
+    of its plans)."""
+    from recordings.make_golden import GOLDEN_DIR
+    from recordings.mcap_io import run_data_from_file
+
+    run = event_run if source == "simulated" else run_data_from_file(GOLDEN_DIR / "ch2-event.mcap", plans=150)
+    cap = 150
+    out = tmp_path / "overlays.rrd"
+    export_rrd(run, out, max_plan_overlays=cap)
+    data = read_back(out)
+    strips = data["phase/plan/thresholds"]["LineStrips2D:strips"]
+    plans = list(run.plans[:cap])
+    assert data["phase/plan/nominal"]["step"] == [p.t for p in plans]
+    drawn = 0
+    for k, plan in enumerate(plans):
+        expected = []
+        for i, (G, g) in enumerate(zip(plan.G, plan.g), start=1):
+            if i >= plan.nominal.shape[0]:
+                break
+            expected.append(plan.nominal[i, :2] + Polytope(np.asarray(G), np.asarray(g)).polygon())
+        got = [np.array(s) for s in strips[k]]
+        assert len(got) == len(expected), plan.t
+        for V, E in zip(got, expected):
+            assert np.allclose(V[0], V[-1])  # closed
+            V = V[:-1]
+            assert V.shape == E.shape
+            # the same vertices, whatever the first one is
+            dist = np.abs(V[:, None, :] - E[None, :, :]).max(axis=2)
+            assert np.all(dist.min(axis=1) <= 1e-4 * max(1.0, np.abs(E).max()))
+            drawn += 1
+    assert drawn >= 100

@@ -213,3 +213,38 @@ def test_plan_tables_must_fit_the_plan():
     with pytest.raises(ValueError, match="trigger tables"):
         Plan(t=0, inputs=np.zeros((3, 1)), nominal=np.zeros((4, 3)), kind=TRIGGER_EVENT, lam=np.array([0.5]))
     assert isinstance(T, TriggerTables)
+
+
+def test_many_plans_half_spaces_at_once_are_each_plan_s_format3_half_spaces():
+    """TriggerTables.step_halfspaces (the replay's overlays: every plan's set of one step at
+    once, grouped by active blocks). Route: the former design block's half-spaces, plan by plan
+    (full_halfspaces_format3). Two low gains on a 2-D double integrator, λ* drawn with blocks
+    on and off (every active set occurs, λ = 0 and a λ at the 1e-12 threshold among them): the
+    normals equal exactly, the offsets within 1e-15 of their scale (one matrix product against
+    one vector product per plan: the last bit may differ)."""
+    A = np.array([[1.0, 1.0], [0.0, 1.0]])
+    B = np.array([[0.5], [1.0]])
+    gains = [lqr_gain(A, B, np.eye(2), r * np.eye(1)) for r in (1.0, 30.0, 500.0)]
+    Phi = [A + B @ K for K in gains]
+    Wz = Zonotope(np.diag([0.1, 0.05]), np.zeros(2))
+    N = 4
+    T = trigger_tables(A, Phi, Wz, N)
+    assert T.route == ROUTE_FACETS and T.v == 2
+    rng = np.random.default_rng(5)
+    lam = rng.uniform(0.0, 0.5, (40, 2)) * rng.integers(0, 2, (40, 2))
+    lam[:3] = [[0.0, 0.0], [1e-12, 0.2], [0.5, 0.5]]
+    seen = set()
+    for i in range(1, N):
+        covered = []
+        for rows, G, g in T.step_halfspaces(i, lam):
+            assert g.shape == (len(rows), G.shape[0])
+            for j, b in enumerate(rows):
+                G_ref, g_ref = full_halfspaces_format3(A, Phi, Wz, N, lam[b])
+                assert np.array_equal(G, G_ref[i - 1])
+                assert np.allclose(g[j], g_ref[i - 1], rtol=0, atol=1e-15 * max(1.0, np.abs(g_ref[i - 1]).max()))
+                seen.add(tuple(lam[b] > 1e-12))
+            covered.extend(rows.tolist())
+        assert sorted(covered) == list(range(len(lam)))
+    assert seen == {(False, False), (True, False), (False, True), (True, True)}
+    with pytest.raises(ValueError, match="no trigger set"):
+        T.step_halfspaces(N, lam)
