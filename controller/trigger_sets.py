@@ -149,9 +149,9 @@ class TriggerTables:
         What :meth:`TriggerSets.halfspaces` gives one plan at step i, for each row of ``lam``:
         the plans are grouped by their active p-blocks (:func:`active_blocks`), which fix the
         normals, and the x-block's offsets ``w @ S_i`` of all plans are one matrix product. The
-        normals are the same arrays; the offsets can differ from one plan's vector product in
-        the last bit (about 1e-16): for drawing the sets (``ncs replay``), not for the plant's
-        test, which must be format 3's numbers.
+        normals are equal; an offset can differ from one plan's vector product by one step in
+        its last bit (about 1e-16 relative): for drawing the sets (``ncs replay``), not for the
+        plant's test, which must be format 3's numbers.
 
         Parameters
         ----------
@@ -175,7 +175,8 @@ class TriggerTables:
             raise ValueError("trigger sets of the generator route have no half-space list (too many facets)")
         if not 1 <= i <= self.steps:
             raise ValueError(f"plan step {i} has no trigger set (1..{self.steps})")
-        lam = np.asarray(lam, dtype=float).reshape(-1, self.v)
+        lam = np.asarray(lam, dtype=float)
+        lam = lam.reshape(-1, self.v) if self.v else lam.reshape(len(lam), 0)
         k = i - 1
         weights = np.concatenate([1.0 - lam.sum(axis=1, keepdims=True), lam], axis=1)
         x_block = weights @ self.S[k]  # (B, r_i)

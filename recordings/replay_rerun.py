@@ -494,7 +494,8 @@ class _Logger:
         if self.plan_count > len(ov.t):
             self.report.notes.append(
                 f"{run.label}: prediction and threshold polytopes drawn for the first {len(ov.t)} of "
-                f"{self.plan_count} plans (raise max_plan_overlays to draw more)")
+                f"{self.plan_count} plans " + ("(the run was read with only these plans whole)" if ov.cut
+                                               else "(raise max_plan_overlays to draw more)"))
         if not len(ov.t):
             return
         drawn: dict[int, list[np.ndarray]] = {}  # plan -> its threshold strips, by step
@@ -535,7 +536,8 @@ class _Overlays:
 
     ``t`` (B,) their steps; ``nominal`` their nominal predictions' (x1, x2), each (L+1, 2);
     ``event`` (B,) whether a plan has threshold sets (:func:`recordings.run_data.is_event_plan`);
-    ``lam`` and ``tables`` its λ* and trigger tables.
+    ``lam`` and ``tables`` its λ* and trigger tables; ``cut``: fewer than asked, because the
+    run was read with only its first plans whole.
     """
 
     t: np.ndarray
@@ -543,25 +545,31 @@ class _Overlays:
     event: np.ndarray
     lam: list
     tables: list
+    cut: bool = False
 
 
 def _overlays(plans, count: int) -> _Overlays:
     """The first ``count`` plans' overlays: from a :class:`PlanSeries`' columns (no
     :class:`~controller.plan.Plan` is built; the plans kept whole, up to the first that was
     not), or from the plans of a simulated run."""
+    count = max(0, int(count))
     if isinstance(plans, PlanSeries):
-        c = min(int(count), len(plans))
+        c = min(count, len(plans))
         whole = np.flatnonzero(~plans.full[:c])
-        c = int(whole[0]) if whole.size else c
+        c, cut = (int(whole[0]), True) if whole.size else (c, False)
         cols, n = plans.cols, plans.n
-        at, flat = np.asarray(cols["nominal_at"], np.int64), np.asarray(cols["nominal"], float)
-        lam_at, lam = np.asarray(cols["lam_at"], np.int64), np.asarray(cols["lam"], float)
+        # copies of the drawn plans' part of the flat columns, so that the run's columns can go
+        # once sent (export_rrd's release) while the overlays wait for the phase plane
+        at, lam_at = np.asarray(cols["nominal_at"][:c + 1], np.int64), np.asarray(cols["lam_at"][:c + 1], np.int64)
+        flat = np.array(np.asarray(cols["nominal"], float)[at[0]:at[-1]]) if c else np.zeros(0)
+        lam = np.array(np.asarray(cols["lam"], float)[lam_at[0]:lam_at[-1]]) if c else np.zeros(0)
+        at, lam_at = at - at[0], lam_at - lam_at[0]
         event = np.array([plans.tables is not None and cols["kind"][b] == TRIGGER_EVENT and plans.horizon[b] > 1
                           for b in range(c)], bool)
         return _Overlays(t=plans.t[:c].copy(), nominal=[flat[at[b]:at[b + 1]].reshape(-1, n)[:, :2] for b in range(c)],
                          event=event, lam=[lam[lam_at[b]:lam_at[b + 1]] for b in range(c)],
-                         tables=[plans.tables] * c)
-    chosen = list(plans[:count]) if count > 0 else []
+                         tables=[plans.tables] * c, cut=cut)
+    chosen = list(plans[:count])
     return _Overlays(t=np.array([p.t for p in chosen], np.int64),
                      nominal=[np.asarray(p.nominal, float)[:, :2] for p in chosen],
                      event=np.array([is_event_plan(p) for p in chosen], bool),

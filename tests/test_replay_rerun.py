@@ -456,33 +456,22 @@ def test_strips_built_at_once_equal_rerun_s_own_conversion():
     for sizes in ([5, 3, 9, 1, 4], [2], []):
         strips = [rng.normal(size=(k, 2)) * 30 for k in sizes]
         ours = _strips(strips)
-        theirs = rr.components.LineStrip2DBatch(strips).as_arrow_array() if strips else \
-            rr.components.LineStrip2DBatch([]).as_arrow_array()
+        theirs = rr.components.LineStrip2DBatch(strips).as_arrow_array()
         assert ours.type == theirs.type
         assert ours.to_pylist() == theirs.to_pylist()
 
 
-@pytest.mark.parametrize("source", ["simulated", "recorded"])
-def test_each_plan_s_threshold_strips_are_its_own_sets(source, event_run, tmp_path):
-    """The overlays build the threshold sets of many plans at once
-    (TriggerTables.step_halfspaces; from a recording's plan columns without building a Plan).
-    Route: each plan on its own, its half-spaces as the plant rebuilds them (Plan.G / Plan.g,
-    format 3's numbers) and the polytope module's vertex enumeration (qhull), moved to the
-    plan's nominal state; the .rrd's strips read back must be those sets, plan by plan and step
-    by step, within float32 (about 1e-6 relative: 1e-4 at |x| ~ 30). On a simulated run (a list
-    of Plan) and on the event golden read from its file (a PlanSeries, overlays capped at 150
-    of its plans)."""
-    from recordings.make_golden import GOLDEN_DIR
-    from recordings.mcap_io import run_data_from_file
-
-    run = event_run if source == "simulated" else run_data_from_file(GOLDEN_DIR / "ch2-event.mcap", plans=150)
-    cap = 150
+def _strips_are_the_plans_own_sets(run, cap: int, tmp_path) -> int:
+    """Export ``run`` with ``cap`` overlays and check each drawn plan's strips against its own
+    sets (the route of the test below); returns how many sets were checked and the report."""
     out = tmp_path / "overlays.rrd"
-    export_rrd(run, out, max_plan_overlays=cap)
+    report = export_rrd(run, out, max_plan_overlays=cap)
     data = read_back(out)
     strips = data["phase/plan/thresholds"]["LineStrips2D:strips"]
     plans = list(run.plans[:cap])
     assert data["phase/plan/nominal"]["step"] == [p.t for p in plans]
+    assert len(strips) == len(plans)
+    eps32 = float(np.finfo(np.float32).eps)
     drawn = 0
     for k, plan in enumerate(plans):
         expected = []
@@ -493,11 +482,67 @@ def test_each_plan_s_threshold_strips_are_its_own_sets(source, event_run, tmp_pa
         got = [np.array(s) for s in strips[k]]
         assert len(got) == len(expected), plan.t
         for V, E in zip(got, expected):
-            assert np.allclose(V[0], V[-1])  # closed
+            assert np.array_equal(V[0], V[-1])  # closed
             V = V[:-1]
             assert V.shape == E.shape
-            # the same vertices, whatever the first one is
+            # the same vertices, whatever the first one is: each of ours is one of theirs and
+            # each of theirs one of ours, within float32's rounding of the positions
             dist = np.abs(V[:, None, :] - E[None, :, :]).max(axis=2)
-            assert np.all(dist.min(axis=1) <= 1e-4 * max(1.0, np.abs(E).max()))
+            tol = 4 * eps32 * max(1.0, float(np.abs(E).max()))
+            assert np.all(dist.min(axis=1) <= tol) and np.all(dist.min(axis=0) <= tol)
             drawn += 1
-    assert drawn >= 100
+    return drawn, report
+
+
+@pytest.mark.parametrize("source", ["simulated", "list of plans", "recorded"])
+def test_each_plan_s_threshold_strips_are_its_own_sets(source, event_run, tmp_path):
+    """The overlays build the threshold sets of many plans at once
+    (TriggerTables.step_halfspaces; from a run's plan columns without building a Plan).
+    Route: each plan on its own, its half-spaces as the plant rebuilds them (Plan.G / Plan.g,
+    format 3's numbers) and the polytope module's vertex enumeration (qhull), moved to the
+    plan's nominal state; the .rrd's strips read back must be those sets, plan by plan and step
+    by step, within float32's rounding (4 eps32 of the largest coordinate). On a simulated run
+    (its plans packed: a PlanSeries), the same run with its plans as a list of Plan, and the
+    event golden read from its file (overlays capped at 150 of its plans)."""
+    import dataclasses
+
+    from recordings.make_golden import GOLDEN_DIR
+    from recordings.mcap_io import run_data_from_file
+
+    if source == "recorded":
+        run = run_data_from_file(GOLDEN_DIR / "ch2-event.mcap", plans=150)
+    else:
+        run = event_run if source == "simulated" else dataclasses.replace(event_run, plans=list(event_run.plans))
+    drawn, report = _strips_are_the_plans_own_sets(run, 150, tmp_path)
+    assert drawn >= (100 if source == "recorded" else 40)
+    if source == "recorded":
+        assert any("first 150 of 225 plans (raise max_plan_overlays" in n for n in report.notes)
+
+
+def test_overlays_stop_at_the_plans_read_whole_and_say_so(tmp_path):
+    """A run read with only its first 20 plans whole (run_data_from_file(plans=20)) draws
+    those 20 however many overlays are asked for, each its own sets (route as above), and the
+    note says why, not to raise the cap; a negative cap draws none."""
+    from recordings.make_golden import GOLDEN_DIR
+    from recordings.mcap_io import run_data_from_file
+
+    run = run_data_from_file(GOLDEN_DIR / "ch2-event.mcap", plans=20)
+    drawn, report = _strips_are_the_plans_own_sets(run, 20, tmp_path)
+    assert drawn >= 20
+    out = tmp_path / "more.rrd"
+    report = export_rrd(run, out, max_plan_overlays=150)
+    assert len(read_back(out)["phase/plan/nominal"]["step"]) == 20
+    assert any("first 20 of 225 plans (the run was read with only these plans whole)" in n for n in report.notes)
+    report = export_rrd(run, tmp_path / "none.rrd", max_plan_overlays=-1)
+    assert "phase/plan/nominal" not in report.entities
+
+
+def test_ncs_replay_refuses_a_negative_overlay_cap(tmp_path, capsys):
+    """--max-overlays N < 0 is bad input: exit status 2 and a message naming the option."""
+    from network.cli import main
+    from recordings.make_golden import GOLDEN_DIR
+
+    assert main(["replay", str(GOLDEN_DIR / "ch2-event.mcap"), "--rrd", str(tmp_path / "x.rrd"),
+                 "--max-overlays", "-1"]) == 2
+    assert "--max-overlays" in capsys.readouterr().err
+    assert not (tmp_path / "x.rrd").exists()

@@ -233,13 +233,14 @@ def test_many_plans_half_spaces_at_once_are_each_plan_s_format3_half_spaces():
     rng = np.random.default_rng(5)
     lam = rng.uniform(0.0, 0.5, (40, 2)) * rng.integers(0, 2, (40, 2))
     lam[:3] = [[0.0, 0.0], [1e-12, 0.2], [0.5, 0.5]]
+    refs = [full_halfspaces_format3(A, Phi, Wz, N, row) for row in lam]
     seen = set()
     for i in range(1, N):
         covered = []
         for rows, G, g in T.step_halfspaces(i, lam):
             assert g.shape == (len(rows), G.shape[0])
             for j, b in enumerate(rows):
-                G_ref, g_ref = full_halfspaces_format3(A, Phi, Wz, N, lam[b])
+                G_ref, g_ref = refs[b]
                 assert np.array_equal(G, G_ref[i - 1])
                 assert np.allclose(g[j], g_ref[i - 1], rtol=0, atol=1e-15 * max(1.0, np.abs(g_ref[i - 1]).max()))
                 seen.add(tuple(lam[b] > 1e-12))

@@ -111,6 +111,8 @@ def _warn(verb: str, runs: list[RunData] | list[RunStats]) -> None:
 def cmd_replay(args: argparse.Namespace) -> int:
     from recordings.replay_rerun import ScreenshotError, export_rrd, screenshot, viewer_binary
 
+    if args.max_overlays < 0:
+        raise UsageError(f"--max-overlays: N must be 0 or more, got {args.max_overlays}")
     runs = [load_run(p, label, plans=max(args.max_overlays, 1)) for p, label in zip(args.recordings, _labels(args.recordings))]
     _warn("replay", runs)
     out = Path(args.rrd) if args.rrd else Path(args.recordings[0]).with_suffix(".rrd")
