@@ -64,13 +64,15 @@ from network import messages as wire
 from network.keys import Keys, check_run_id
 from network.messages import MessageError
 from network.nodes.runtime import WHERE, node_cpus, caller_factory, caller_path, caller_scenario, resolve_run, where_key
-from network.nodes.startup import startup_progress
+from network.nodes.startup import RUNNING, startup_progress
 from network import security as sec
 from network.session import SessionError, free_port, node_security, open_session, tcp
 from recordings.analysis import recorded_summary
 from recordings.mcap_io import run_counts_from_file
 
 ORDER = ("recorder", "shim", "controller", "plant")
+# Seconds between the launcher's go messages until the plant says it runs (_Monitor.follow).
+GO_REPEAT_S = 0.5
 
 
 class NodeInputError(InputError):
@@ -412,7 +414,7 @@ def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
 
             bar = tqdm(total=steps, desc=f"ncs run {run_id}", unit="step", file=sys.stderr, leave=False)
         started = True
-        session.put(keys.control_go, wire.encode(wire.control("plant", verb="go")))
+        state.go(session)
         t_go = time.monotonic()
         state.follow(q, session, cfg.watchdog_s, bar)
         wall_run = time.monotonic() - t_go
@@ -498,6 +500,7 @@ class _Monitor:
         self.where: dict[str, dict] = {}  # the nodes' hop counters, as they answered ``where``
         self.rejected = 0  # malformed messages on the keys the launcher reads
         self.queue: queue.Queue | None = None
+        self.go_at = 0.0  # when the last go was put
         self._probe_t = time.monotonic()
         self.realtime = False  # set by the launcher: the stall probe runs in real time only
         self._outputs: dict[str, tuple] = {}
@@ -680,16 +683,34 @@ class _Monitor:
                 return name, f"hung (messages waiting on it, none answered for {watchdog_s:g} s)"
         return None
 
+    def go(self, session) -> None:
+        """Tell the plant to start (again every :data:`GO_REPEAT_S` until it says it runs:
+        :meth:`follow`)."""
+        session.put(self.keys.control_go, wire.encode(wire.control("plant", verb="go")))
+        self.go_at = time.monotonic()
+
+    def plant_running(self) -> bool:
+        """Whether the plant has said it runs, or anything of the run has come (telemetry, a report)."""
+        return self.doing.get("plant") == RUNNING or self.step > 0 or bool(self.reports)
+
     def follow(self, q: queue.Queue, session, watchdog_s: float, bar) -> None:
         self.queue = q
         last = time.monotonic()
         stopping = False
+        running = False
         while "recorder" not in self.reports:
             try:
                 self._take(*q.get(timeout=0.05), bar)
                 last = time.monotonic()
             except queue.Empty:
                 pass
+            if not running:
+                # a go put before this session knew the plant's subscriber (their declarations
+                # can come after the plant's ready) reaches nobody: repeat it until the plant
+                # says it runs (seen once in CI: "plant hung at step 0" after every node was ready)
+                running = self.plant_running()
+                if not running and time.monotonic() - self.go_at >= GO_REPEAT_S:
+                    self.go(session)
             if not stopping and "plant" in self.reports:
                 stopping = True
                 if self.reports["plant"].get("aborted"):

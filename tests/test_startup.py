@@ -272,3 +272,40 @@ def test_ncs_run_puts_the_transmissions_path_on_one_cpu_and_the_recorder_on_the_
         assert len(path) == 1
         (cpu,) = path
         assert set(given["recorder"].split(",")) == {str(c) for c in os.sched_getaffinity(0)} - {cpu}
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_a_lost_go_is_repeated_and_the_run_completes_as_simulated(tmp_path, monkeypatch):
+    """The launcher's first go reaches nobody (as when it is put before the launcher's session
+    knows the plant's subscriber: CI saw a run hang at step 0 once every node was ready). The
+    launcher repeats the go until the plant says it runs, so the run completes; route: the
+    same run's trigger instants and Jp from ``ncs simulate``, in process, which has no go."""
+    from controller.scenario import builtin
+    from network import launcher
+    from plant.simulation import simulate
+    from recordings.metrics import summarize
+
+    dropped = []
+
+    class FirstGoLost:
+        def __init__(self, session):
+            self._session = session
+
+        def put(self, key, payload, *a, **k):
+            if str(key).endswith("/control/go") and not dropped:
+                dropped.append(key)
+                return None
+            return self._session.put(key, payload, *a, **k)
+
+        def __getattr__(self, name):
+            return getattr(self._session, name)
+
+    real_open = launcher.open_session
+    monkeypatch.setattr(launcher, "open_session", lambda *a, **k: FirstGoLost(real_open(*a, **k)))
+    got = run(RunConfig(scenario="ch2-event", seed=0, steps=40, out=str(tmp_path), watchdog_s=20.0))
+    assert dropped, "the first go was not put"
+    scn = builtin("ch2-event")
+    ref = summarize(scn, simulate(scn, seed=0, steps=40), 0)
+    assert got["steps"] == 40 and got["recording_complete"]
+    assert got["trigger_times"] == ref["trigger_times"] and got["Jp"] == ref["Jp"]

@@ -15,6 +15,7 @@ from network.keys import Keys
 from network.messages import MessageError
 from network.nodes.runtime import (await_subscriber, EXIT_FAILED, MALFORMED, TELEMETRY_BATCH, Inbox, announce_ready,
                                    control_verb, malformed, parse_injections, resolve_run, wait_alive, wait_exit)
+from network.nodes.startup import RUNNING, STARTUP, status_message
 from network.session import access_controlled, publisher
 from plant.loop import PlantLoop
 from plant.simulation import disturbance_sequence, make_plant
@@ -78,6 +79,11 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
                 break
             if key.endswith("/control/stop"):
                 return EXIT_FAILED
+        # say so: the launcher repeats its go until it hears this (a go put before the
+        # launcher's session knew this node's subscriber reaches nobody); a repeated go that
+        # arrives later is a control message the loop ignores
+        STARTUP.phase = RUNNING
+        session.put(keys.root + "/control/status", status_message("plant"))
 
     counts = loop.counts
     inbox.progress = counts  # meas_sent, answers: what the launcher asks for on a hang

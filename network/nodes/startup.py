@@ -98,6 +98,9 @@ class StartUp:
 
 STARTUP = StartUp()
 
+# What the plant says on ``control/status`` once it has the launcher's go (its run has begun).
+RUNNING = "running"
+
 
 def status_message(node: str) -> bytes:
     """The ``control/status`` message: what ``node`` is doing and for how long it has."""
