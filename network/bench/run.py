@@ -13,7 +13,11 @@ the same invocation, on the same machine:
   shim, plant: the controller's diagnostic attached to its plan, and the shim handing a
   recorder the hops of eight transmissions and their diagnostics in one message), through bare relay
   processes (four processes, this one the plant), with the payload sizes of the run's
-  recording and the same session options, and no work at all.
+  recording and the same session options, and no work at all. It is measured twice, just
+  before and just after the run (2000 round trips each), and the ratio is against the median
+  of both: on these machines the same relays' median moves by up to a third from one minute
+  to the next, so one block of a second is a poor estimate of the floor the run saw. The
+  payload sizes come from a short run of the same scenario first (300 steps).
 
 The aims (issue 11): a step with a transmission costs at most 3x the floor; a step without
 one at most 2x the same step in ``simulate``; a whole run (start-up and summary included) at
@@ -159,7 +163,7 @@ def _wait_ready(ready, count: int, timeout_s: float = 30.0) -> None:
         seen.add(str(sample.key_expr))
 
 
-def relay_loop(size: int = 8192, n: int = 1000, sizes: tuple[int, ...] | None = None) -> dict:
+def relay_loop(size: int = 8192, n: int = 2000, sizes: tuple[int, ...] | None = None) -> dict:
     """The floor of one transmission: the run's hops through bare relays, with the run's payload sizes.
 
     plant -> shim -> controller -> shim -> plant, the controller's diagnostic attached to its
@@ -181,7 +185,7 @@ def relay_loop(size: int = 8192, n: int = 1000, sizes: tuple[int, ...] | None = 
     Returns
     -------
     dict
-        ``median`` and ``p99`` of the loop, microseconds, and the ``sizes`` used.
+        ``median`` and ``p99`` of the loop, microseconds, its ``samples`` and the ``sizes`` used.
     """
     from network.session import free_port, open_session, publisher, tcp
 
@@ -225,7 +229,10 @@ def _port_free(port: int) -> bool:
 
 
 def _timed_round_trips(pub, sub, payload: bytes, n: int) -> dict:
-    """Median and p99 (us) of ``n`` put-then-receive round trips, after 100 warm-up ones."""
+    """Median and p99 (us) of ``n`` put-then-receive round trips, after 100 warm-up ones.
+
+    ``samples`` holds the round trips themselves (us), for pooling several blocks.
+    """
     for _ in range(100):
         pub.put(payload)
         sub.recv()
@@ -235,7 +242,7 @@ def _timed_round_trips(pub, sub, payload: bytes, n: int) -> dict:
         pub.put(payload)
         sub.recv()
         ts[i] = time.perf_counter() - t
-    return {"median": float(np.median(ts) * 1e6), "p99": float(np.percentile(ts, 99) * 1e6)}
+    return {"median": float(np.median(ts) * 1e6), "p99": float(np.percentile(ts, 99) * 1e6), "samples": ts * 1e6}
 
 
 def ping_pong(sizes: tuple[int, ...] = (64, 8192), n: int = 2000) -> dict[int, dict]:
@@ -352,12 +359,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
+SIZING_STEPS = 300  # the short run whose recording gives the floor's payload sizes
+
+
+def floor_around(blocks: list[dict]) -> dict:
+    """The floor from relay blocks measured around the run: the median and p99 of all their round trips.
+
+    ``blocks`` are :func:`relay_loop` results; the result has each block's own median too
+    (``blocks``), so that a reader sees how far the machine moved during the run.
+    """
+    pooled = np.concatenate([b["samples"] for b in blocks])
+    return {"median": float(np.median(pooled)), "p99": float(np.percentile(pooled, 99)),
+            "blocks": [b["median"] for b in blocks], "sizes": blocks[0]["sizes"]}
+
+
 def main(args: argparse.Namespace) -> int:
     """Run the benchmark with the parsed options and print its report; exit status 0."""
     sim = simulate_steps(args.scenario, args.steps, args.controller_factory)
+    sizes = run_steps(args.scenario, min(args.steps, SIZING_STEPS), args.controller_factory)["sizes"]
+    before = relay_loop(sizes=sizes)
     net = run_steps(args.scenario, args.steps, args.controller_factory)
+    after = relay_loop(sizes=sizes)
     rtt = ping_pong()
-    loop = relay_loop(sizes=net["sizes"])
+    loop = floor_around([before, after])
+    for r in rtt.values():
+        r.pop("samples")
     ratios = {"with_tx_vs_floor": net["with"] / max(loop["median"], 1e-9),
               "without_tx_vs_simulate": net["without"] / max(sim["without"], 1e-9),
               "whole_run_vs_simulate": net["total_s"] / max(sim["total_s"], 1e-9)}
@@ -377,7 +403,8 @@ def main(args: argparse.Namespace) -> int:
     a, b, c, d, e = loop["sizes"]
     print(f"  floor: the run's puts (4 a round trip, and 1 in 8 to the recorder) through bare relays, 4 processes (plant>shim>controller>shim>plant, the "
           f"controller's diagnostic attached to its plan, the shim handing a recorder 8 transmissions' hops in one "
-          f"message), payloads {a}/{b}/{c}/{d} B + {e} B, no work: {loop['median']:.1f} (p99 {loop['p99']:.1f})")
+          f"message), payloads {a}/{b}/{c}/{d} B + {e} B, no work, before and after the run: {loop['median']:.1f} "
+          f"(p99 {loop['p99']:.1f}; before {loop['blocks'][0]:.1f}, after {loop['blocks'][1]:.1f})")
     print(f"  a step with a tx vs the floor:     {ratios['with_tx_vs_floor']:.2f}x (target <= 3)")
     print(f"  a step without a tx vs simulate:   {ratios['without_tx_vs_simulate']:.2f}x (target <= 2)")
     print(f"  whole run vs simulate, {args.steps} steps: {net['total_s']:.1f} s / {sim['total_s']:.1f} s = "
