@@ -206,7 +206,8 @@ def _node_cmd(name: str, cfg: RunConfig, run_id: str, seed: int, steps: int, por
         cmd.append("--realtime")
     if cfg.period_ms:
         cmd += ["--period-ms", str(cfg.period_ms)]
-    if cfg.controller_factory and name == "controller":
+    if cfg.controller_factory and name in ("controller", "recorder"):
+        # the controller builds it; the recorder names it in the file (ncs verify asks for it)
         cmd += ["--controller-factory", cfg.controller_factory]
     if name in ("recorder", "controller"):
         # the recorder off the link keys: the shim hands it each hop, and the controller's

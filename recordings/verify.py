@@ -347,9 +347,12 @@ class _Verifier(RunMessages):
     """
 
     def __init__(self, *, tolerance: float, truncated: bool, format_version: Any,
-                 schemas: Any, build: Callable[[Scenario], Any]) -> None:
+                 schemas: Any, build: Callable[[Scenario], Any], factory: str | None = None,
+                 recorded_factory: Any = None) -> None:
         self.tol, self.truncated, self.format_version, self.schemas, self.build = (
             tolerance, truncated, format_version, schemas, build)
+        self.factory, self.recorded_factory = factory, recorded_factory
+        self.factory_note: str | None = None
         self.ready = False
         self.early: list[tuple] = []  # messages before the metadata
         super().__init__(plans="headers")
@@ -370,12 +373,30 @@ class _Verifier(RunMessages):
             return
         super().add(topic, log_time_ns, msg, nbytes)
 
+    def _check_factory(self, recorded: str | None) -> None:
+        """Refuse to re-solve a run whose controller came from ``--controller-factory`` with another.
+
+        Without this the scenario's controller is re-driven and the recording "diverges" at its
+        first design message, which says nothing about the run. The factory a recording names
+        is not run by itself (a file names code, it does not get to run it): the caller passes
+        the one to verify with, and a different one than the run's is said in a note.
+        """
+        if recorded and self.factory is None:
+            raise RecordingError(
+                f"this run's controller came from --controller-factory {recorded}, not from the scenario: "
+                f"verify it with `ncs verify --controller-factory {recorded}` (a recording names the code "
+                "that made it; it does not run it)")
+        if self.factory is not None and self.factory != recorded:
+            self.factory_note = (f"re-solved with --controller-factory {self.factory}; the run's controller was "
+                                 + (recorded if recorded else "the scenario's"))
+
     def _start(self, meta: dict) -> None:
         from controller.guard import protected
         from plant.simulation import make_plant
 
         self.meta = meta
         _check_format(meta, _value(self.format_version), _value(self.schemas))
+        self._check_factory(_value(self.recorded_factory))
         self.scn = scn = scenario_from_dict(meta["scenario"])
         self.seed = int(meta.get("seed", scn.seed))
         self.network = meta.get("network", scn.network)
@@ -827,6 +848,8 @@ def verify_messages(
     format_version: int | None | Callable[[], int | None] = None,
     schemas: dict[str, dict] | None | Callable[[], dict[str, dict]] = None,
     build: Callable[[Scenario], Any] = build_controller,
+    factory: str | None = None,
+    recorded_factory: str | None | Callable[[], str | None] = None,
 ) -> VerifyResult:
     """Verify one recording's messages (see the module docstring for what is checked).
 
@@ -855,21 +878,30 @@ def verify_messages(
         Builds the fresh controller from the recorded scenario (the registry's
         :func:`~controller.registry.build_controller` by default; the CLI passes one that
         reuses the design cache).
+    factory : str, optional
+        The ``--controller-factory`` that ``build`` loads, when it is not the scenario's
+        controller (named in the result's notes when the run used another).
+    recorded_factory : str or callable, optional
+        The ``--controller-factory`` the run's controller came from (its file's ``ncs``
+        metadata record, ``controller_factory``); a callable is asked when the metadata
+        arrives. A run that names one is verified only with a ``factory``.
 
     Raises
     ------
     RecordingError
         When the recording holds no metadata, an unsupported format version, or a scenario
-        that does not load.
+        that does not load, or when its controller came from a factory and none is given.
     """
     if not (isinstance(tolerance, (int, float)) and math.isfinite(tolerance) and tolerance >= 0):
         raise ValueError(f"tolerance must be a finite number >= 0, got {tolerance!r}")
     v = _Verifier(tolerance=float(tolerance), truncated=False, format_version=format_version,
-                  schemas=schemas, build=build)
+                  schemas=schemas, build=build, factory=factory, recorded_factory=recorded_factory)
     v.feed(messages)
     v.truncated = truncated() if callable(truncated) else bool(truncated)
     res = VerifyResult(tolerance=float(tolerance))
     v.finish(res)
+    if v.factory_note:
+        res.notes.append(v.factory_note)
     order = ("channels", "deliveries", "drops", "plans", "states", "fallback_steps")
     res.counts = {k: res.counts[k] for k in order if k in res.counts}
     return res

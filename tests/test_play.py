@@ -129,6 +129,17 @@ def test_the_third_party_example_passes_the_same_law_and_fails_ch2_event(tmp_pat
                         "--run-id", "lqr", "--out", str(tmp_path), "--controller-factory", FACTORY],
                        capture_output=True, text=True, timeout=240, env=ENV, cwd=ROOT)
     assert r.returncode == 0, r.stderr
+    # ncs verify of that run: only with its factory (which agrees), not with the scenario's
+    # controller (which would "diverge" at its design message); another law diverges
+    from controller.errors import UsageError
+    from network.cli.verify import verify_file
+
+    with pytest.raises(UsageError, match="came from --controller-factory .*test_run_multiprocess.py:fixed_gain"):
+        verify_file(tmp_path / "lqr.mcap")
+    res = verify_file(tmp_path / "lqr.mcap", factory=FACTORY)
+    assert res.ok and not res.incomplete and res.counts["plans"] == 20 and res.notes == [], res.notes
+    other = verify_file(tmp_path / "lqr.mcap", factory="controller.registry:build_controller")
+    assert not other.ok and other.first.check == "controller" and "the run's controller was" in other.notes[0]
     for rec, run_id, ok in ((tmp_path / "lqr.mcap", "lqr", True), (CH2, "ch2-event", False)):
         port = free_port()
         proc = _example(run_id, port)

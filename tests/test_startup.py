@@ -101,7 +101,9 @@ def test_a_design_slower_than_the_idle_timeout_completes_and_verifies(tmp_path):
     got = run(RunConfig(scenario="ch2-event", steps=60, out=str(tmp_path), watchdog_s=10.0,
                         controller_factory=f"{HERE}:slow_thesis_design", idle_timeout_s=SLOW_DESIGN_S / 2))
     assert got["steps"] == 60 and got["recording_complete"]
-    verify = _ncs("verify", got["recording"], cwd=tmp_path, timeout=100)
+    # re-solved with the run's own factory (a run made with one is verified only so)
+    verify = _ncs("verify", got["recording"], "--controller-factory", f"{HERE}:slow_thesis_design",
+                  cwd=tmp_path, timeout=100)
     assert verify.returncode == 0, verify.stdout + verify.stderr
 
 

@@ -220,3 +220,34 @@ def test_a_recording_without_its_design_message_fails_the_controller_check(ch2_e
 def test_event_plans_carry_lambda_and_no_halfspaces(ch2_event):
     plans = [m["plan"] for t, _n, m in ch2_event if "/tx/downlink/" in t and m["plan"]["kind"] == "event"]
     assert plans and all("G" not in p and len(p["lam"]) == 1 for p in plans)
+
+
+def test_a_run_whose_controller_came_from_a_factory_is_not_re_solved_with_the_scenarios(ch2_event):
+    """A run made with ``--controller-factory`` names it in its metadata record: verify without
+    one refuses in a line naming it, instead of re-driving the scenario's controller (which, for
+    another law, "diverges" at its first design message, as ``ncs verify`` did before)."""
+    with pytest.raises(RecordingError, match=r"--controller-factory /x/lqr\.py:gain.*ncs verify --controller-factory"):
+        verify_messages(ch2_event, format_version=FORMAT_VERSION, recorded_factory=lambda: "/x/lqr.py:gain")
+
+
+def test_a_factory_given_to_verify_builds_the_controller_and_a_different_one_is_noted(ch2_event):
+    """The factory given is the one re-solved with (a counting builder sees the recorded
+    scenario once); when it is not the run's, a note names both. The recording is the
+    scenario's controller's, so the registry's builder under a factory's name still agrees."""
+    from controller.registry import build_controller
+
+    built = []
+
+    def counting(scn):
+        built.append(scn.controller)
+        return build_controller(scn)
+
+    res = verify_messages(ch2_event, format_version=FORMAT_VERSION, build=counting, factory="controller.registry:build_controller",
+                          recorded_factory=lambda: None)
+    assert res.ok, res.first.line()
+    assert len(built) == 1
+    assert res.notes == ["re-solved with --controller-factory controller.registry:build_controller; "
+                         "the run's controller was the scenario's"]
+    same = verify_messages(ch2_event, format_version=FORMAT_VERSION, build=counting, factory="/x/lqr.py:gain",
+                           recorded_factory="/x/lqr.py:gain")
+    assert same.ok and same.notes == []

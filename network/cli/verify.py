@@ -1,6 +1,7 @@
 """CLI verbs ``verify`` and ``golden`` (recordings as regression tests).
 
-``ncs verify RECORDING.mcap [MORE.mcap ...] [--tolerance T] [--allow-incomplete] [--json]``
+``ncs verify RECORDING.mcap [MORE.mcap ...] [--tolerance T] [--allow-incomplete]
+[--controller-factory SPEC] [--json]``
 re-drives a fresh controller and plant from each recording (:mod:`recordings.verify`). Exit
 status: 0 when every recording agrees, 1 at the first divergence (one line: check, time,
 topic, field, recorded value, replayed value) or when a recording is incomplete (unless
@@ -25,27 +26,42 @@ if TYPE_CHECKING:  # recordings.verify (the solvers, cvxpy) is imported when a v
     from recordings.verify import VerifyResult
 
 
-def verify_file(path: str | Path, tolerance: float = 0.0) -> VerifyResult:
+def verify_file(path: str | Path, tolerance: float = 0.0, factory: str | None = None) -> VerifyResult:
     """Read one recording and verify it.
+
+    ``factory``: ``MODULE:CALLABLE`` or ``FILE.py:CALLABLE`` (the file the caller's) building
+    the controller to re-solve with, as ``ncs run --controller-factory`` took it; default the
+    scenario's controller on the cached design. A recording whose controller came from a
+    factory names it, and is verified only with one.
 
     Raises
     ------
     UsageError
         The file does not exist or is not a readable recording, holds no metadata, or is of a
-        format version this ncs does not verify.
+        format version this ncs does not verify; a factory that does not load; a run made with
+        a factory verified without one.
     """
     from network.design_cache import cached_controller
+    from network.nodes.runtime import caller_factory, load_factory
     from recordings.mcap_io import RecordingStream
     from recordings.verify import RecordingError, verify_messages
 
     path = Path(path)
     if not path.is_file():
         raise UsageError(f"{path}: no such recording")
+    build = cached_controller
+    if factory is not None:
+        factory = caller_factory(factory)
+        try:
+            build = load_factory(factory)
+        except (ValueError, ImportError) as exc:
+            raise UsageError(str(exc)) from None
     stream = RecordingStream(path)  # one pass over the file, chunk by chunk: memory does not grow with it
     try:
         result = verify_messages(stream, tolerance=tolerance, truncated=lambda: not stream.complete,
                                  format_version=lambda: recording_format_version(stream.metadata),
-                                 schemas=lambda: stream.schemas, build=cached_controller)
+                                 schemas=lambda: stream.schemas, build=build, factory=factory,
+                                 recorded_factory=lambda: stream.metadata.get("controller_factory"))
     except OSError as exc:
         raise UsageError(f"{path}: cannot read the recording: {exc}") from None
     except RecordingError as exc:
@@ -76,7 +92,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
     status = 0
     reports = []
     for path in args.recordings:
-        res = verify_file(path, args.tolerance)
+        res = verify_file(path, args.tolerance, args.controller_factory)
         failed = not res.ok or (res.incomplete and not args.allow_incomplete)
         status = max(status, int(failed))
         if args.json:
@@ -126,6 +142,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="tolerance on floats: |a - b| <= T max(1, |b|), absolute below 1, relative above (default 0: exact)")
     p.add_argument("--allow-incomplete", action="store_true",
                    help="exit 0 for a truncated recording whose intact prefix agrees")
+    p.add_argument("--controller-factory", default=None, metavar="SPEC",
+                   help="re-solve with the controller MODULE:CALLABLE or FILE.py:CALLABLE builds, as the run's "
+                        "`ncs run --controller-factory` did (a run made so is verified only with one)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=cmd_verify)
 

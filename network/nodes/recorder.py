@@ -67,8 +67,12 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
     meta = {"type": "meta", "run_id": args.run_id, "scenario": scn.to_dict(), "seed": seed, "steps": steps,
             "network": scn.to_dict()["network"], "mode": "realtime" if args.realtime else "virtual",
             "versions": package_versions(), "git_commit": git_commit()}
+    # a controller from --controller-factory is named in the file's metadata record only (the
+    # meta message's schema is the format's): verify then asks for it instead of re-solving
+    # with the scenario's controller
+    factory = {"controller_factory": args.controller_factory} if args.controller_factory else {}
     writer = RecordingWriter(path, {**{k: v for k, v in meta.items() if k != "type"},
-                                    "format_version": wire.FORMAT_VERSION})
+                                    "format_version": wire.FORMAT_VERSION, **factory})
     writer.add(keys.meta, "meta", wire.encode(meta), 0)
     # a FIFO large enough never to push back on the run (at about 10 messages per transmission
     # it holds far more than a run produces between two reads); its recv() is the cheapest
