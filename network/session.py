@@ -170,12 +170,16 @@ LOWLATENCY_ENV = "NCS_ZENOH_LOWLATENCY"
 
 # Zenoh's runtimes in a process (zenoh-runtime, read from this variable when the first session
 # opens): by default five (app, acc, tx, rx with two workers, net), six threads. On two shared
-# cores with five processes of a run, the receive, accept and network work handed over to one
-# application thread, with sends on their own (a put from a subscriber's callback that waits for
-# room in the queue is drained by the tx thread, so nothing waits on itself): about 0.9x the run
-# phase and its CPU (README, "Benchmarks"). A ZENOH_RUNTIME of the user's own is kept.
+# cores with five processes of a run, all of them are handed over to one application thread:
+# the receive, accept and network work about 0.9x the run phase and its CPU, the sends too
+# another 0.93x the step, its floor alike (README, "Benchmarks"). With the sends on that
+# thread, a put from one of Zenoh's callbacks that waited for room in a full queue would wait
+# for itself: no callback of ours puts to the network (a node answers the launcher's ``where``
+# from a thread of its own, :class:`network.nodes.runtime.Inbox`; the others only hand samples
+# to a queue or put to their own session). A ZENOH_RUNTIME of the user's own is kept.
 RUNTIME_ENV = "ZENOH_RUNTIME"
-RUNTIME = "(rx: (handover: app), acc: (handover: app), net: (handover: app), app: (worker_threads: 1))"
+RUNTIME = ("(tx: (handover: app), rx: (handover: app), acc: (handover: app), net: (handover: app), "
+           "app: (worker_threads: 1))")
 
 
 def transport_config(conf: zenoh.Config) -> None:

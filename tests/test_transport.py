@@ -161,15 +161,15 @@ a.close()
 """
 
 
-@pytest.mark.parametrize("env,expected", [({}, ["app", "tx"]),
+@pytest.mark.parametrize("env,expected", [({}, ["app"]),
                                           ({"ZENOH_RUNTIME": "(app: (worker_threads: 2))"},
                                            ["acc", "app", "net", "rx", "tx"])])
 def test_a_session_runs_zenoh_on_the_threads_it_is_given(env, expected):
     """Route: the kernel's list of the process's threads (/proc/self/task, named by zenoh's
     runtimes) in a fresh process whose two sessions are connected and have passed a sample: by
-    default the receive, accept and network runtimes are handed over to the application's,
-    and sends have their own; a ZENOH_RUNTIME of the user's is kept (the receive, accept and
-    network runtimes on threads of their own, as zenoh has them)."""
+    default the send, receive, accept and network runtimes are handed over to the
+    application's one thread; a ZENOH_RUNTIME of the user's is kept (the runtimes on threads
+    of their own, as zenoh has them)."""
     import os
     import subprocess
     import sys

@@ -385,12 +385,17 @@ class Inbox:
         if msg.get("node") not in (self.node, "*"):
             return
         if msg.get("data", {}).get("verb") == WHERE:
-            try:
-                answer_where(self.session, self._keys, self.node, self.progress)
-            except zenoh.ZError:  # closing: nothing to answer for
-                pass
+            # from a thread of its own: this callback runs on the thread that also sends
+            # (network.session.RUNTIME), so a put here that waited for room would wait for itself
+            threading.Thread(target=self._answer_where, daemon=True).start()
             return
         self._local(str(sample.key_expr), payload)
+
+    def _answer_where(self) -> None:
+        try:
+            answer_where(self.session, self._keys, self.node, self.progress)
+        except zenoh.ZError:  # closing: nothing to answer for
+            pass
 
     def _on_side(self, sample: zenoh.Sample) -> None:
         self._local(str(sample.key_expr), sample.payload.to_bytes())
