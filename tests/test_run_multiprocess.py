@@ -61,6 +61,23 @@ def fixed_gain(scn) -> FixedGain:
     return FixedGain(scn)
 
 
+FIRST_DECISION_S = 0.1  # ten periods of 10 ms
+
+
+class SlowFirstDecision(FixedGain):
+    """:class:`FixedGain` whose first decision takes :data:`FIRST_DECISION_S` (a one-time cost)."""
+
+    def step(self, t: int, x: np.ndarray, u_ahead: np.ndarray | None = None) -> Decision:
+        if not getattr(self, "_warm", False):
+            self._warm = True
+            time.sleep(FIRST_DECISION_S)
+        return super().step(t, x, u_ahead)
+
+
+def slow_first_decision(scn) -> SlowFirstDecision:
+    return SlowFirstDecision(scn)
+
+
 def _cfg(tmp_path, **kw) -> RunConfig:
     base = dict(scenario="ch2-event", steps=60, out=str(tmp_path), controller_factory=FACTORY, watchdog_s=10.0)
     base.update(kw)
@@ -239,6 +256,31 @@ def test_realtime_run_completes_against_the_wall_clock(tmp_path):
     assert got["steps"] == 40 and got["network"]["mode"] == "realtime"
     assert got["wall_s"]["run"] >= 40 * 0.010 * 0.9  # it kept to the clock
     assert got["transmissions"]["uplink"]["sent"] == got["solves"] + got["transmissions"]["uplink"]["dropped"]
+
+
+def test_a_realtime_runs_first_plan_is_awaited_and_applied_from_step_0(tmp_path):
+    """Real time, a first decision ten periods long: the schedule starts with the first plan, so
+    step 0 applies it rather than the fallback. Route: the recorded u(0) against sat(K x(0))
+    by hand (the gain and x(0) of the scenario), and the plant's events of the first steps
+    (before the fix: fallback from step 0 and the first plan late, seen diverging at step 2)."""
+    from mcap.reader import make_reader
+
+    got = run(_cfg(tmp_path, steps=30, realtime=True, period_ms=10.0,
+                   controller_factory=f"{HERE}:slow_first_decision"))
+    assert got["steps"] == 30
+    scn = load_scenario("ch2-event")
+    u0 = np.clip(FixedGain.K @ np.asarray(scn.x0, float), -5.0, 5.0)
+    early, first_tel = [], None
+    with open(got["recording"], "rb") as fh:
+        for _s, ch, m in make_reader(fh).iter_messages():
+            msg = json.loads(m.data)
+            if ch.topic.endswith("/plant/event") and msg["vt"] < 3:
+                early.append(msg["kind"])
+            if ch.topic.endswith("/plant/telemetry") and msg["t0"] == 0:
+                first_tel = msg
+    assert first_tel is not None and first_tel["source"][0] == "plan" and first_tel["plan_t"][0] == 0
+    np.testing.assert_allclose(first_tel["u"][0], u0, rtol=0, atol=1e-12)
+    assert "fallback" not in early and "late_plan" not in early, early
 
 
 def test_nodes_started_by_hand_with_explicit_endpoints_make_a_complete_recording(tmp_path):

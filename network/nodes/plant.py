@@ -32,8 +32,12 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
     ``--realtime`` it takes what has arrived at each step's wall-clock instant, and after a
     measurement waits for the answer until the actuation instant at 90 % of the period (a
     plan that arrives before then is applied at this step, as with zero delay; later ones are
-    late); the start-up measurement of the delay-aware loop is waited for without a deadline,
-    and the wall-clock schedule starts with the first plan.
+    late). The run's first measurement (and every start-up measurement of the delay-aware
+    loop) is waited for without a deadline, and the wall-clock schedule starts with the first
+    plan: the first answer pays one-time costs (the controller's first decision, its design
+    message, the first put on each link) that are no part of the loop's timing, and a first
+    plan missed by more than a step left the plant on its fallback from x(0) (seen: the
+    chapter-2 state left the controller's feasible region at step 2 and the run diverged).
 
     Parameters
     ----------
@@ -195,7 +199,8 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
             due_at = None
         loop.begin_step(t)
         publish_events()
-        startup = loop.starting_up
+        # no deadline for the first answer (real time): see the docstring
+        startup = loop.starting_up or loop.next_seq == 0
         meas = loop.measure(t, x)
         reason = None if meas is None else meas.reason
         while meas is not None:
