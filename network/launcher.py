@@ -585,7 +585,7 @@ class _Monitor:
         """Who holds the outstanding transmission when nothing moves (one is in flight at most).
 
         The launcher is off the link keys: it asks the plant, the shim and the controller for
-        their hop counters (``where``; each answers from its subscriber's thread, so a node whose
+        their hop counters (``where``; each answers from a thread of its own, so a node whose
         main loop hangs still answers) and compares them. A node that does not answer within
         ``timeout_s`` is the one blamed.
         """

@@ -173,10 +173,11 @@ LOWLATENCY_ENV = "NCS_ZENOH_LOWLATENCY"
 # cores with five processes of a run, all of them are handed over to one application thread:
 # the receive, accept and network work about 0.9x the run phase and its CPU, the sends too
 # another 0.93x the step, its floor alike (README, "Benchmarks"). With the sends on that
-# thread, a put from one of Zenoh's callbacks that waited for room in a full queue would wait
-# for itself: no callback of ours puts to the network (a node answers the launcher's ``where``
-# from a thread of its own, :class:`network.nodes.runtime.Inbox`; the others only hand samples
-# to a queue or put to their own session). A ZENOH_RUNTIME of the user's own is kept.
+# thread, nothing on it may wait for the application: a subscriber's FIFO that is full makes it
+# wait (so a node's inbox is large, network.nodes.runtime.INBOX_CAPACITY), and no callback of
+# ours puts to the network (a node answers the launcher's ``where`` from a thread of its own;
+# the other callbacks hand samples to a queue or put to their own session). A ZENOH_RUNTIME of
+# the user's own is kept.
 RUNTIME_ENV = "ZENOH_RUNTIME"
 RUNTIME = ("(tx: (handover: app), rx: (handover: app), acc: (handover: app), net: (handover: app), "
            "app: (worker_threads: 1))")

@@ -179,3 +179,76 @@ def test_a_session_runs_zenoh_on_the_threads_it_is_given(env, expected):
                          env=run_env, cwd=HERE.parent.parent)
     assert out.returncode == 0, out.stderr
     assert eval(out.stdout.strip()) == expected  # noqa: S307 -- our own child's printed list
+
+
+
+_FLOOD_PEER = """
+import sys, time
+from network.session import open_session, publisher, tcp, wait_for_peers
+s = open_session([], [tcp(int(sys.argv[1]))])
+back = s.declare_subscriber("f/back")
+flood, status = publisher(s, "f/flood"), publisher(s, "f/status")
+wait_for_peers(s, 1, 20.0, "peer")
+time.sleep(0.5)
+for i in range(int(sys.argv[2])):
+    flood.put(b"x" * 100)
+status.put(b"flooded")
+deadline, got = time.monotonic() + 5.0, None
+while got is None and time.monotonic() < deadline:
+    got = back.try_recv()
+    time.sleep(0.01)
+print("ping" if got is not None else "none", flush=True)
+time.sleep(1.0)
+s.close()
+"""
+
+_FLOOD_NODE = """
+import os, queue, subprocess, sys
+from network.keys import Keys
+from network.nodes.runtime import Inbox
+from network.session import open_session, free_port, publisher, tcp
+port, count = free_port(), int(sys.argv[1])
+s = open_session([tcp(port)], [])
+inbox = Inbox(s, "f/flood", "f/local", Keys("flood"), "node", 60.0, fold_control=False)
+inbox.touch()
+seen = queue.Queue()
+s.declare_subscriber("f/status", lambda sample: seen.put(1))
+back = publisher(s, "f/back")
+peer = subprocess.Popen([sys.executable, "-c", os.environ["FLOOD_PEER"], str(port), str(count)],
+                        stdout=subprocess.PIPE, text=True)
+try:
+    seen.get(timeout=20.0)  # the node's session took the whole flood in (its inbox not read yet)
+    flooded = True
+except queue.Empty:
+    flooded = False
+back.put(b"ping")  # the node sends while its inbox holds the flood
+answer = peer.stdout.readline().strip()
+n = 0
+while inbox.try_recv() is not None:
+    n += 1
+peer.wait(timeout=20)
+print(flooded, answer, n, flush=True)
+inbox.close()
+s.close()
+os._exit(0)  # as a node ends (network.nodes.exit_node_process): no finalisation with Zenoh's threads
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_a_node_flooded_past_zenohs_fifo_default_still_sends():
+    """Route: a real peer process floods a node's inbox (not read) with 2000 messages, more than
+    Zenoh's default FIFO of 256, then waits for the node's put. Zenoh's receiving and sending
+    share the node's one application thread (network.session.RUNTIME): had the FIFO filled,
+    that thread would wait for the node to read, the status after the flood would not be heard
+    and the put would not go out. With the node's inbox (INBOX_CAPACITY) all three happen, and
+    the 2000 are all there afterwards."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"} | {"FLOOD_PEER": _FLOOD_PEER}
+    out = subprocess.run([sys.executable, "-c", _FLOOD_NODE, "2000"], capture_output=True, text=True,
+                         timeout=90, env=env, cwd=HERE.parent.parent)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["True", "ping", "2000"], out.stdout + out.stderr

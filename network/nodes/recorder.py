@@ -74,12 +74,12 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
     writer = RecordingWriter(path, {**{k: v for k, v in meta.items() if k != "type"},
                                     "format_version": wire.FORMAT_VERSION, **factory})
     writer.add(keys.meta, "meta", wire.encode(meta), 0)
-    # a FIFO large enough never to push back on the run (at about 10 messages per transmission
-    # it holds far more than a run produces between two reads); its recv() is the cheapest
-    # receive path, and on two shared cores the recorder's CPU is the run's CPU
+    # a FIFO large enough never to push back on the run (INBOX_CAPACITY, as every node's: at
+    # about 10 messages per transmission it holds far more than a run produces between two
+    # reads); its recv() is the cheapest receive path
     via_shim = getattr(args, "links_via", "wire") == "shim"
     inbox = Inbox(session, keys.root + ("/*/*" if via_shim else "/**"), keys.root + "/recorder/local", keys,
-                  "recorder", args.idle_timeout_s, fold_control=False, capacity=1 << 20)
+                  "recorder", args.idle_timeout_s, fold_control=False)
     hops = hops_key(keys)
     announce_ready(session, keys, "recorder", args)
     counts = {k: 0 for k in ("tx_up", "rx_up", "tx_down", "rx_down", "drop_up", "drop_down")}

@@ -52,6 +52,12 @@ from network.nodes.startup import (EXIT_FAILED, STARTUP, STARTUP_TIMEOUT_S, anno
                                    start_status, wait_alive)
 
 TELEMETRY_BATCH = 100
+# A node's inbox (its subscriber's FIFO). Zenoh's receiving and sending share one thread
+# (network.session.RUNTIME): when a FIFO is full that thread waits for the node to read, and
+# sends nothing meanwhile, so a node blocked in a put waiting for room in the send queue would
+# never read again. Zenoh's default of 256 can fill when a peer floods a node (`ncs play
+# --fast` into a controller); this much cannot, and holds only what is waiting.
+INBOX_CAPACITY = 1 << 20
 EXIT_USAGE = 2
 
 
@@ -340,7 +346,7 @@ class Inbox:
     fold_control : bool
         Fold the control messages addressed to this node (or ``*``) into the inbox.
     capacity : int or None
-        Size of the subscriber's FIFO (None: Zenoh's default).
+        Size of the subscriber's FIFO (None: :data:`INBOX_CAPACITY`).
     """
 
     def __init__(self, session: zenoh.Session, key: str, wake_key: str, keys: Keys, node: str,
@@ -355,14 +361,12 @@ class Inbox:
         self.gave_up: str | None = None
         self._stop = False
         # the node's hop counters, set by its main loop: answered on the launcher's ``where``
-        # (from the callback thread, so a node whose main loop hangs still answers)
+        # (from a thread of its own, so a node whose main loop hangs still answers)
         self.progress: dict = {}
         self.attachment: bytes | None = None  # the last message's attachment (not a side message's)
         self._keys = keys
-        if capacity is None:
-            self.sub = session.declare_subscriber(key)
-        else:
-            self.sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
+        capacity = INBOX_CAPACITY if capacity is None else capacity
+        self.sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
         self._side = []
         if fold_control:
             self._side.append(session.declare_subscriber(keys.root + "/control/*", self._on_control))
@@ -385,8 +389,8 @@ class Inbox:
         if msg.get("node") not in (self.node, "*"):
             return
         if msg.get("data", {}).get("verb") == WHERE:
-            # from a thread of its own: this callback runs on the thread that also sends
-            # (network.session.RUNTIME), so a put here that waited for room would wait for itself
+            # from a thread of its own: this callback runs on the thread that also sends and
+            # receives (network.session.RUNTIME), which is kept free of anything that can wait
             threading.Thread(target=self._answer_where, daemon=True).start()
             return
         self._local(str(sample.key_expr), payload)
