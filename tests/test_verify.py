@@ -230,24 +230,49 @@ def test_a_run_whose_controller_came_from_a_factory_is_not_re_solved_with_the_sc
         verify_messages(ch2_event, format_version=FORMAT_VERSION, recorded_factory=lambda: "/x/lqr.py:gain")
 
 
-def test_a_factory_given_to_verify_builds_the_controller_and_a_different_one_is_noted(ch2_event):
-    """The factory given is the one re-solved with (a counting builder sees the recorded
-    scenario once); when it is not the run's, a note names both. The recording is the
-    scenario's controller's, so the registry's builder under a factory's name still agrees."""
-    from controller.registry import build_controller
-
-    built = []
-
-    def counting(scn):
-        built.append(scn.controller)
-        return build_controller(scn)
-
-    res = verify_messages(ch2_event, format_version=FORMAT_VERSION, build=counting, factory="controller.registry:build_controller",
+def test_a_factory_other_than_the_runs_is_noted_and_the_runs_own_is_not(ch2_event):
+    """The note names both when the factory given is not the one the run recorded (here the
+    scenario's own controller under a factory's name, so the plans still agree), and there is
+    none when it is the same."""
+    res = verify_messages(ch2_event, format_version=FORMAT_VERSION, factory="controller.registry:build_controller",
                           recorded_factory=lambda: None)
     assert res.ok, res.first.line()
-    assert len(built) == 1
     assert res.notes == ["re-solved with --controller-factory controller.registry:build_controller; "
                          "the run's controller was the scenario's"]
-    same = verify_messages(ch2_event, format_version=FORMAT_VERSION, build=counting, factory="/x/lqr.py:gain",
+    same = verify_messages(ch2_event, format_version=FORMAT_VERSION, factory="/x/lqr.py:gain",
                            recorded_factory="/x/lqr.py:gain")
     assert same.ok and same.notes == []
+
+
+def test_verify_file_loads_a_relative_factory_and_re_solves_with_it(monkeypatch):
+    """``verify_file`` with ``FILE.py:CALLABLE`` relative to the working directory, on the event
+    golden (recorded with the scenario's controller): the fixed gain of
+    tests/test_run_multiprocess.py is another law, so the controller check diverges (its design
+    message has no tables) and the note names both; the same golden with the registry's builder
+    by module name agrees. The file's own error is bad input in one line."""
+    from pathlib import Path
+
+    from controller.errors import UsageError
+    from network.cli.verify import verify_file
+    from recordings.make_golden import GOLDEN_DIR, GOLDEN_TOLERANCE
+
+    root = Path(__file__).resolve().parent.parent
+    monkeypatch.chdir(root)
+    other = verify_file(GOLDEN_DIR / "ch2-event.mcap", GOLDEN_TOLERANCE, factory="tests/test_run_multiprocess.py:fixed_gain")
+    assert not other.ok and other.first.check == "controller" and other.first.time == 0
+    assert other.notes == [f"re-solved with --controller-factory {root / 'tests/test_run_multiprocess.py'}:fixed_gain; "
+                           "the run's controller was the scenario's"]
+    same = verify_file(GOLDEN_DIR / "ch2-event.mcap", GOLDEN_TOLERANCE, factory="controller.registry:build_controller")
+    assert same.ok, same.first.line()
+
+
+def test_a_factory_file_that_does_not_load_is_bad_input(tmp_path):
+    """A syntax error in the factory's file: a one-line UsageError (exit 2), not a traceback."""
+    from controller.errors import UsageError
+    from network.cli.verify import verify_file
+    from recordings.make_golden import GOLDEN_DIR
+
+    bad = tmp_path / "bad.py"
+    bad.write_text("def f(:\n")
+    with pytest.raises(UsageError, match=r"bad\.py:f: does not load: SyntaxError"):
+        verify_file(GOLDEN_DIR / "ch2-event.mcap", factory=f"{bad}:f")

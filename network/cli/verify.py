@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -51,17 +52,19 @@ def verify_file(path: str | Path, tolerance: float = 0.0, factory: str | None = 
         raise UsageError(f"{path}: no such recording")
     build = cached_controller
     if factory is not None:
-        factory = caller_factory(factory)
+        factory = real_factory(caller_factory(factory))
         try:
             build = load_factory(factory)
-        except (ValueError, ImportError) as exc:
+        except ValueError as exc:
             raise UsageError(str(exc)) from None
+        except Exception as exc:  # noqa: BLE001 -- the user's file: any error in it is bad input
+            raise UsageError(f"--controller-factory {factory}: does not load: {type(exc).__name__}: {exc}") from None
     stream = RecordingStream(path)  # one pass over the file, chunk by chunk: memory does not grow with it
     try:
         result = verify_messages(stream, tolerance=tolerance, truncated=lambda: not stream.complete,
                                  format_version=lambda: recording_format_version(stream.metadata),
                                  schemas=lambda: stream.schemas, build=build, factory=factory,
-                                 recorded_factory=lambda: stream.metadata.get("controller_factory"))
+                                 recorded_factory=lambda: real_factory(stream.metadata.get("controller_factory")))
     except OSError as exc:
         raise UsageError(f"{path}: cannot read the recording: {exc}") from None
     except RecordingError as exc:
@@ -69,6 +72,15 @@ def verify_file(path: str | Path, tolerance: float = 0.0, factory: str | None = 
     if stream.error:
         result.notes.insert(0, f"read up to the last complete chunk: {stream.error}")
     return result
+
+
+def real_factory(spec: str | None) -> str | None:
+    """``FILE.py:CALLABLE`` with the file's real path (symlinks resolved), so that the factory
+    given and the one a recording names compare by the file they are in; others unchanged."""
+    if not isinstance(spec, str):
+        return None
+    target, sep, name = spec.rpartition(":")
+    return f"{os.path.realpath(target)}:{name}" if sep and target.endswith(".py") else spec
 
 
 def recording_format_version(metadata: dict) -> int | None:
