@@ -12,7 +12,7 @@ the same invocation, on the same machine:
 * the floor of a transmission: the same hops as in ``ncs run`` (plant, shim, controller,
   shim, plant: the controller's diagnostic attached to its plan, and the shim handing a
   recorder the hops of eight transmissions and their diagnostics in one message), through bare relay
-  processes (four processes, this one the plant), with the payload sizes of the run's
+  processes (four processes, this one the plant), with the payload sizes of a run's
   recording and the same session options, and no work at all. It is measured twice, just
   before and just after the run (2000 round trips each), and the ratio is against the median
   of both: on these machines the same relays' median moves by up to a third from one minute
@@ -189,7 +189,9 @@ def relay_loop(size: int = 8192, n: int = 2000, sizes: tuple[int, ...] | None = 
     """
     from network.session import free_port, open_session, publisher, tcp
 
-    sizes = tuple(sizes) if sizes is not None else (size,) * 5
+    # an empty payload is the relays' "stop": a hop of 0 bytes (a sizing run without such a
+    # message) is sent as 1 byte
+    sizes = tuple(max(1, int(s)) for s in sizes) if sizes is not None else (max(1, size),) * 5
     p0, p1 = free_port(), free_port()
     while p1 + 1 == p0 or not _port_free(p1 + 1):
         p1 = free_port()
@@ -275,6 +277,7 @@ def ping_pong(sizes: tuple[int, ...] = (64, 8192), n: int = 2000) -> dict[int, d
         out = {}
         for size in sizes:
             out[size] = _timed_round_trips(pub, sub, b"x" * size, n)
+            out[size].pop("samples")
         pub.put(b"")
         child.wait(timeout=10)
     finally:
@@ -382,8 +385,6 @@ def main(args: argparse.Namespace) -> int:
     after = relay_loop(sizes=sizes)
     rtt = ping_pong()
     loop = floor_around([before, after])
-    for r in rtt.values():
-        r.pop("samples")
     ratios = {"with_tx_vs_floor": net["with"] / max(loop["median"], 1e-9),
               "without_tx_vs_simulate": net["without"] / max(sim["without"], 1e-9),
               "whole_run_vs_simulate": net["total_s"] / max(sim["total_s"], 1e-9)}
