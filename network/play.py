@@ -194,9 +194,22 @@ def max_abs_diff(a: Any, b: Any) -> float:
     return 0.0
 
 
-def controller_command(loaded: Loaded, endpoint: str, run_id: str, timeout_s: float) -> list[str]:
-    """``python -m network.nodes controller ...`` for the recording's scenario, connecting to ``endpoint``."""
+def controller_command(loaded: Loaded, endpoint: str, run_id: str, timeout_s: float,
+                       factory: str | None = None) -> list[str]:
+    """``python -m network.nodes controller ...`` for the recording's scenario, connecting to ``endpoint``.
+
+    ``factory``: the ``--controller-factory`` the node builds (default the scenario's
+    controller). A recording whose controller came from a factory names it
+    (``controller_factory`` in its ``ncs`` metadata record), and is self-tested only with one:
+    the scenario's controller would "diverge" at its first design message, which says nothing
+    about the run (as ``ncs verify``, :mod:`network.cli.verify`).
+    """
     meta = loaded.rec.metadata
+    recorded = meta.get("controller_factory")
+    if recorded and factory is None:
+        raise InputError(f"this run's controller came from --controller-factory {recorded}, not from the "
+                         f"scenario: self-test it with `--controller-factory {recorded}` (a recording names the "
+                         "code that made it; it does not run it)")
     name = str(meta.get("scenario", {}).get("name", ""))
     if name not in BUILTINS:
         raise InputError(f"the recording's scenario {name!r} is not a built-in one: start its controller "
@@ -204,12 +217,14 @@ def controller_command(loaded: Loaded, endpoint: str, run_id: str, timeout_s: fl
     return [sys.executable, "-m", "network.nodes", "controller", "--run-id", run_id, "--scenario", name,
             "--seed", str(int(meta.get("seed", 0))), "--steps", str(int(meta.get("steps", 1))),
             "--network-json", json.dumps(meta.get("network", {})), "--connect", endpoint,
-            "--idle-timeout-s", str(max(timeout_s, 5.0) + 5.0), "--startup-timeout-s", "600"]
+            "--idle-timeout-s", str(max(timeout_s, 5.0) + 5.0), "--startup-timeout-s", "600",
+            *(["--controller-factory", factory] if factory else [])]
 
 
 def test_controller(loaded: Loaded, *, connect: list[str] | None = None, run_id: str | None = None,
                     tolerance: float = 0.0, timeout_s: float = 10.0, startup_timeout_s: float = 300.0,
-                    cfg: list[str] = (), peers_timeout_s: float = PEERS_TIMEOUT_S) -> TestResult:
+                    cfg: list[str] = (), peers_timeout_s: float = PEERS_TIMEOUT_S,
+                    factory: str | None = None) -> TestResult:
     """Send the recorded deliveries to a live controller and compare its answers with the recording.
 
     Parameters
@@ -230,6 +245,9 @@ def test_controller(loaded: Loaded, *, connect: list[str] | None = None, run_id:
         ``--cfg KEY:VALUE`` entries of the test's Zenoh session.
     peers_timeout_s : float
         With ``connect``: the controller's endpoint reachable within this long.
+    factory : str, optional
+        Self-test: the ``--controller-factory`` the controller node builds
+        (:func:`controller_command`).
 
     Returns
     -------
@@ -241,8 +259,12 @@ def test_controller(loaded: Loaded, *, connect: list[str] | None = None, run_id:
         The controller's endpoint is not reachable (exit status 2).
     PlayError
         The self-test's controller node did not start.
+    InputError
+        A self-test of a run made with a controller factory, without one.
     """
     rid = check_run_id(run_id or loaded.run_id)
+    if not connect:  # the self-test's command, checked before any session opens (InputError)
+        controller_command(loaded, "", rid, timeout_s, factory)
     keys = Keys(rid)
     proc = None
     if connect:
@@ -258,7 +280,7 @@ def test_controller(loaded: Loaded, *, connect: list[str] | None = None, run_id:
             wait_for_peers(session, 1, peers_timeout_s, "ncs play")
             time.sleep(SUBSCRIBE_GRACE_S)
         else:
-            proc = subprocess.Popen(controller_command(loaded, tcp(port), rid, timeout_s),
+            proc = subprocess.Popen(controller_command(loaded, tcp(port), rid, timeout_s, factory),
                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
             _wait_ready(q, proc, startup_timeout_s)
             time.sleep(SUBSCRIBE_GRACE_S)

@@ -140,6 +140,13 @@ def test_the_third_party_example_passes_the_same_law_and_fails_ch2_event(tmp_pat
     assert res.ok and not res.incomplete and res.counts["plans"] == 20 and res.notes == [], res.notes
     other = verify_file(tmp_path / "lqr.mcap", factory="controller.registry:build_controller")
     assert not other.ok and other.first.check == "controller" and "the run's controller was" in other.notes[0]
+    # ncs play's self-test likewise: refused without the factory, every plan matched with it
+    r = _play(str(tmp_path / "lqr.mcap"), "--test-controller")
+    assert r.returncode == 2 and "--controller-factory" in r.stderr and "fixed_gain" in r.stderr, r.stderr
+    r = _play(str(tmp_path / "lqr.mcap"), "--test-controller", "--controller-factory", FACTORY, "--json")
+    assert r.returncode == 0, r.stderr
+    counts = json.loads(r.stdout)
+    assert counts["matched"] == counts["measurements"] == 20
     for rec, run_id, ok in ((tmp_path / "lqr.mcap", "lqr", True), (CH2, "ch2-event", False)):
         port = free_port()
         proc = _example(run_id, port)

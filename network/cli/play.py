@@ -36,6 +36,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--timeout-s", type=float, default=10.0, help="per answer (default 10)")
     p.add_argument("--startup-timeout-s", type=float, default=300.0,
                    help="self-test: the controller node's design and ready (default 300)")
+    p.add_argument("--controller-factory", default=None, metavar="SPEC",
+                   help="self-test: the controller node builds MODULE:CALLABLE or FILE.py:CALLABLE, as the run's "
+                        "`ncs run --controller-factory` did (a run made so is self-tested only with one)")
     p.add_argument("--json", action="store_true", help="controller test: the counts as JSON")
     add_session_args(p)
     p.set_defaults(func=cmd_play)
@@ -50,11 +53,16 @@ def cmd_play(args: argparse.Namespace) -> int:
     loaded = player.load(args.recording)
     for note in loaded.notes:
         print(f"ncs play: note: {note}", file=sys.stderr)
+    if args.controller_factory and not (args.test_controller and not args.connect):
+        raise UsageError("--controller-factory: only for the self-test (--test-controller without --connect)")
     if args.test_controller:
+        from network.nodes.runtime import caller_factory
+
         res = player.test_controller(loaded, connect=args.connect or None, run_id=args.run_id,
                                      tolerance=args.tolerance, timeout_s=args.timeout_s,
                                      startup_timeout_s=args.startup_timeout_s, cfg=args.cfg,
-                                     peers_timeout_s=args.peers_timeout_s)
+                                     peers_timeout_s=args.peers_timeout_s,
+                                     factory=caller_factory(args.controller_factory))
         if args.json:
             print(json.dumps(res.as_json()))
         if res.timed_out:
