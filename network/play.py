@@ -28,7 +28,7 @@ from network.keys import Keys, check_run_id
 from network.messages import MessageError
 from network.session import PEERS_TIMEOUT_S, free_port, open_session, publisher, tcp, wait_for_peers
 from recordings.mcap_io import Recording, read_recording
-from recordings.verify import Divergence, _check_format, first_difference
+from recordings.verify import Divergence, _check_format, factory_refusal, first_difference
 
 KEY_SETS = ("uplink", "downlink", "all")
 REPORT_PAUSE_S = 0.3  # between the last message of the run and the nodes' reports
@@ -207,9 +207,7 @@ def controller_command(loaded: Loaded, endpoint: str, run_id: str, timeout_s: fl
     meta = loaded.rec.metadata
     recorded = meta.get("controller_factory")
     if recorded and factory is None:
-        raise InputError(f"this run's controller came from --controller-factory {recorded}, not from the "
-                         f"scenario: self-test it with `--controller-factory {recorded}` (a recording names the "
-                         "code that made it; it does not run it)")
+        raise InputError(factory_refusal(recorded, "self-test it with `ncs play --test-controller"))
     name = str(meta.get("scenario", {}).get("name", ""))
     if name not in BUILTINS:
         raise InputError(f"the recording's scenario {name!r} is not a built-in one: start its controller "

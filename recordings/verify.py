@@ -382,10 +382,7 @@ class _Verifier(RunMessages):
         the one to verify with, and a different one than the run's is said in a note.
         """
         if recorded and self.factory is None:
-            raise RecordingError(
-                f"this run's controller came from --controller-factory {recorded}, not from the scenario: "
-                f"verify it with `ncs verify --controller-factory {recorded}` (a recording names the code "
-                "that made it; it does not run it)")
+            raise RecordingError(factory_refusal(recorded, "verify it with `ncs verify"))
         if self.factory is not None and self.factory != recorded:
             self.factory_note = (f"re-solved with --controller-factory {self.factory}; the run's controller was "
                                  + (recorded if recorded else "the scenario's"))
@@ -838,6 +835,13 @@ class _Verifier(RunMessages):
             self.triggers.advance(self.telemetry.x, tel.steps, final=True)
         found = [recording, network, controller, plant, self.triggers.result]
         res.divergences = [d for d in found if d is not None]
+
+
+def factory_refusal(recorded: str, how: str) -> str:
+    """Why a run whose controller came from ``--controller-factory recorded`` is not re-solved
+    with the scenario's controller, and ``how`` to re-solve it (``ncs verify``, ``ncs play``)."""
+    return (f"this run's controller came from --controller-factory {recorded}, not from the scenario: "
+            f"{how} --controller-factory {recorded}` (a recording names the code that made it; it does not run it)")
 
 
 def verify_messages(
