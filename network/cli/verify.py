@@ -30,7 +30,7 @@ if TYPE_CHECKING:  # recordings.verify (the solvers, cvxpy) is imported when a v
 def verify_file(path: str | Path, tolerance: float = 0.0, factory: str | None = None) -> VerifyResult:
     """Read one recording and verify it.
 
-    ``factory``: ``MODULE:CALLABLE`` or ``FILE.py:CALLABLE`` (the file the caller's) building
+    ``factory``: ``MODULE:CALLABLE`` or ``FILE.py:CALLABLE`` (a file relative to the working directory) building
     the controller to re-solve with, as ``ncs run --controller-factory`` took it; default the
     scenario's controller on the cached design. A recording whose controller came from a
     factory names it, and is verified only with one.
