@@ -203,3 +203,36 @@ def test_launcher_makes_a_relative_trace_override_absolute(tmp_path, monkeypatch
     monkeypatch.chdir(tmp_path)
     cfg = caller_config(RunConfig(scenario="ch2-event", network={"trace": "net/trace.csv", "loss": 0.0}))
     assert cfg.network == {"trace": str(tmp_path / "net" / "trace.csv"), "loss": 0.0}
+
+
+def test_a_realtime_runs_last_measurement_left_unanswered_gets_a_row_past_the_end():
+    """A real-time run can end while the controller still computes its last answer (seen in CI:
+    a least-violation solve at a state far outside the region, longer than what was left of a
+    2 ms-period run), so the recording has the measurement but no plan for it. Route: a perfect
+    run's messages (plant.simulation through the wire declarations) marked real time, the last
+    plan's hops and diagnostic taken out; by hand, its row is the next downlink seq with a
+    delay from its step to the run's end (a replay then applies it nowhere, as the run did),
+    where before the trace had no row and a replay took its first row (delay 0)."""
+    from network.cli.trace import trace_rows
+    from plant.simulation import simulate
+    from recordings.run_data import messages_from_trajectory
+
+    scn = load_scenario("ch2-event").replace(steps=40)
+    traj = simulate(scn)
+    msgs = messages_from_trajectory(scn, traj, scn.seed, run_id="t")
+    for _t, _n, m in msgs:
+        if m["type"] == "meta":
+            m["mode"] = "realtime"
+    plans = [m["seq"] for _t, _n, m in msgs if m["type"] in ("plan", "plan_rx")]
+    last = max(plans)
+    kept = [(t, n, m) for t, n, m in msgs
+            if not (m["type"] in ("plan", "plan_rx") and m["seq"] == last)
+            and not (m["type"] == "diag" and m["data"].get("seq") == last)]
+    rows, info = trace_rows(kept, "seq")
+    down = [r for r in rows if r["link"] == "downlink"]
+    t_last = int(traj.trigger_times[-1])  # the step of the last measurement
+    assert down[-1] == {"link": "downlink", "seq": last, "delay_ms": repr((40 - t_last) * 1000.0 * scn.sampling_period_s),
+                        "lost": 0}
+    assert len(down) == last + 1 and info["downlink"]["rows"] == last + 1
+    assert any(f"uplink seq {last}: not answered" in note for note in info["notes"])
+    assert info["exact_until_step"] is None

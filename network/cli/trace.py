@@ -14,7 +14,9 @@ What the recording measured:
   the actuation instant) or ``k`` steps late (its ``late_plan`` event). The trace puts that
   round trip on the downlink, as ``k`` sampling periods of the scenario's time (0 when on
   time), and 0 on the uplink: replayed in virtual time, each plan takes force at the step it
-  did. (The exact milliseconds within a step are not in the recording.) One thing a trace
+  did. (The exact milliseconds within a step are not in the recording.) The answer to a last
+  measurement still being computed at the run's end, which the recording does not hold at
+  all, gets a downlink row past the end (as a plan still on its way). One thing a trace
   cannot carry: a loss whose drop notice reached the plant after its resend time (a slow round
   trip) makes the real-time plant recover late, where a virtual-time drop notice stands for
   the timeout itself; ``ncs trace`` names each such loss and the step from which a replay
@@ -139,8 +141,44 @@ def trace_rows(messages: list[tuple], by: str = "seq") -> tuple[list[dict], dict
             rows.append(row)
             count += 1
             lost_count += int(lost)
+        if realtime and link == "downlink":
+            count += _unanswered(run, tel.steps, step_ms, by, rows, info)
         info[link] = {"rows": count, "lost": lost_count}
     return rows, info
+
+
+def _unanswered(run, steps: int, step_ms: float, by: str, rows: list[dict], info: dict) -> int:
+    """Real time: a row for the answer still being computed when the run ended (rows added).
+
+    The last measurement the controller was given may have no plan in the recording at all
+    (seen: a decision at a state far outside the feasible region, a least-violation solve
+    longer than what was left of a 2 ms-period run). A replay's controller answers it, and
+    without a row that answer would take the trace's first row (a trace repeats past its
+    end) and take force at once; its row is a delay to past the run's end, as for a plan still
+    on its way (the next downlink seq; by time, the measurement's send time, when the replay's
+    controller sends it). Only the last measurements can be so: the controller answers in order.
+    """
+    answered = {int(msg.answers) for msg in run.messages("downlink")}
+    delivered = [msg for msg in run.messages("uplink") if msg.status == "delivered"]
+    last = max(answered, default=-1)
+    added = 0
+    for msg in delivered:
+        if int(msg.seq) in answered:
+            continue
+        if int(msg.seq) < last:
+            first = info["exact_until_step"]
+            info["exact_until_step"] = int(msg.step) if first is None else min(first, int(msg.step))
+            info["notes"].append(f"uplink seq {msg.seq}: delivered but never answered, before later answers: a "
+                                 f"replay parts from the run at step {msg.step}")
+            continue
+        seq = len(run.messages("downlink")) + added
+        row = {"link": "downlink", "delay_ms": repr((steps - int(msg.step)) * step_ms), "lost": 0}
+        row["seq" if by == "seq" else "t_s"] = seq if by == "seq" else repr(float(msg.sent_s))
+        rows.append(row)
+        added += 1
+        info["notes"].append(f"uplink seq {msg.seq}: not answered before the run's end (step {steps}); its answer's "
+                             f"row (downlink seq {seq}) is a delay past the end")
+    return added
 
 
 def write_trace(path: str | Path, rows: list[dict], info: dict, source: str) -> Path:
