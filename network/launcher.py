@@ -73,6 +73,7 @@ from recordings.mcap_io import run_counts_from_file
 ORDER = ("recorder", "shim", "controller", "plant")
 # Seconds between the launcher's go messages until the plant says it runs (_Monitor.follow).
 GO_REPEAT_S = 0.5
+REPORT_GRACE_S = 2.0  # a node that exited: how long its report may still take to arrive
 
 
 class NodeInputError(InputError):
@@ -550,7 +551,21 @@ class _Monitor:
             if code is not None and name not in allowed:
                 if code == 0 and name in self.reports:
                     continue
+                if name not in self.reports and self._report_comes(name):
+                    continue  # its report says why it ended (the caller reads it next)
                 self._fail(name, f"died (exit status {code})", session)
+
+    def _report_comes(self, name: str, grace_s: float = REPORT_GRACE_S) -> bool:
+        """Whether the report of a node that has exited arrives within ``grace_s`` (read as it
+        comes): a node that ends the run itself (the plant, on a state that is no longer finite)
+        exits right after its report, which may still be on its way."""
+        deadline = time.monotonic() + grace_s
+        while self.queue is not None and name not in self.reports and time.monotonic() < deadline:
+            try:
+                self._take(*self.queue.get(timeout=0.05), None)
+            except queue.Empty:
+                pass
+        return name in self.reports
 
     def _take(self, key: str, payload: bytes, bar) -> None:
         rel = key[len(self.keys.root) + 1:]

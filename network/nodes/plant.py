@@ -94,6 +94,7 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
     rows: dict[str, list] = {k: [] for k in ("x", "u", "w", "trigger", "source", "plan_t")}
     t0 = 0
     aborted = None
+    diverged = None  # the plant's own reason to end the run (aborted: the launcher's too)
     t_start = time.monotonic()
 
     def publish_events() -> None:
@@ -238,7 +239,7 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
         if not np.isfinite(x_next).all():
             # the state overflowed: nothing after this step can be simulated (or sent: JSON has no
             # infinity); the run ends with step t-1, its last finite state recorded
-            aborted = f"the state is not finite after step {t} (the run diverged)"
+            aborted = diverged = f"the state is not finite after step {t} (the run diverged)"
             break
         for k, v in (("x", x.tolist()), ("u", act.u.tolist()), ("w", w[t].tolist()), ("trigger", reason),
                      ("source", act.source), ("plan_t", act.plan_t)):
@@ -266,5 +267,10 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
             session.put(keys.control_stop, wire.encode(wire.control(node, verb="stop")))
     if aborted is None:
         wait_exit(inbox, "plant")
+    elif diverged is not None and not args.start_after:
+        # the launcher answers the report of a run that ends here with its abort: waiting for
+        # it keeps the session open until the report is out (closed at once, a report queued on
+        # Zenoh's sending thread was seen lost, and the launcher named an exit of status 1)
+        wait_exit(inbox, "plant", timeout_s=5.0)
     inbox.close()
     return 0 if aborted is None else EXIT_FAILED
