@@ -461,6 +461,8 @@ def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
     # peak resident sets in MB (the kernel's VmHWM): the launcher's after the summary, each node's
     # as last read while it ran (issue 11, item 3: none may grow with the run)
     summary["peak_rss_MB"] = {"launcher": peak_rss_mb(os.getpid()), **state.peak_mb}
+    # each node's CPU over the run's phase (from the go to the plant's report), milliseconds
+    summary["cpu_ms"] = cpu_between(state.cpu_at_go, state.cpu_at_end)
     shutil.rmtree(logdir, ignore_errors=True)
     return summary
 
@@ -479,6 +481,47 @@ def peak_rss_mb(pid: int) -> float | None:
     except (OSError, ValueError, IndexError):
         return None
     return None
+
+
+def thread_cpu_ns(pid: int) -> tuple[int, int] | None:
+    """CPU time a process has used so far: (its main thread, its other threads), nanoseconds.
+
+    The first field of each thread's ``/proc/PID/task/TID/schedstat`` (the scheduler's time on
+    a CPU, to the nanosecond). A node's main thread runs its Python loop; the others are
+    Zenoh's runtime (network.session.RUNTIME) and the node's watchdogs. A thread that has
+    ended no longer counts. None when the process is gone or the kernel keeps no schedstat.
+    """
+    main = other = 0
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return None
+    for tid in tids:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/schedstat", "rb") as f:
+                ns = int(f.read().split()[0])
+        except FileNotFoundError:  # a thread that ended meanwhile
+            continue
+        except (OSError, ValueError, IndexError):
+            return None
+        if int(tid) == pid:
+            main = ns
+        else:
+            other += ns
+    return main, other
+
+
+def cpu_between(before: dict, after: dict) -> dict[str, dict[str, float]]:
+    """Per process, the CPU milliseconds of its main thread and of its other threads from ``before`` to ``after``.
+
+    Both map a name to :func:`thread_cpu_ns`; a name missing from either (or None) is left out.
+    """
+    out = {}
+    for name, b in before.items():
+        a = after.get(name)
+        if a is not None and b is not None:
+            out[name] = {"main": (a[0] - b[0]) / 1e6, "other": max(0, a[1] - b[1]) / 1e6}
+    return out
 
 
 def _remove_unstarted(procs: dict, recording: Path) -> None:
@@ -508,6 +551,10 @@ class _Monitor:
         self._outputs: dict[str, tuple] = {}
         self.peak_mb: dict[str, float] = {}  # each node's peak resident set (VmHWM), as last read
         self._mem_t = 0.0
+        # each node's CPU (thread_cpu_ns) at the first go and when the plant has reported: what
+        # the run's phase cost each (ncs bench run prints it per transmission)
+        self.cpu_at_go: dict[str, tuple[int, int] | None] = {}
+        self.cpu_at_end: dict[str, tuple[int, int] | None] = {}
 
     def sample_memory(self, every_s: float = 0.5) -> None:
         """Read each live node's peak resident set (at most every ``every_s`` seconds)."""
@@ -702,6 +749,8 @@ class _Monitor:
     def go(self, session) -> None:
         """Tell the plant to start (again every :data:`GO_REPEAT_S` until it says it runs:
         :meth:`follow`)."""
+        if not self.cpu_at_go:
+            self.cpu_at_go = {name: thread_cpu_ns(p.pid) for name, p in self.procs.items()}
         session.put(self.keys.control_go, wire.encode(wire.control("plant", verb="go")))
         self.go_at = time.monotonic()
 
@@ -729,6 +778,8 @@ class _Monitor:
                     self.go(session)
             if not stopping and "plant" in self.reports:
                 stopping = True
+                # the plant waits for its stop: every node is still there to be read
+                self.cpu_at_end = {name: thread_cpu_ns(p.pid) for name, p in self.procs.items()}
                 if self.reports["plant"].get("aborted"):
                     self._fail("plant", f"stopped: {self.reports['plant']['aborted']}", session)
                 for node in ("controller", "shim"):

@@ -160,7 +160,7 @@ def analyze(run: RunStats) -> dict:
     ``trigger_reasons`` (counts), ``links`` (per link, :func:`link_summary`), ``recoveries``,
     ``fallback_steps``, ``events`` (counts by kind), ``label``, ``intact`` and ``problems``
     (what is damaged or missing). Only the wall-clock keys of ``ncs run`` (``pids``,
-    ``wall_s``, ``peak_rss_MB``) are not in a recording.
+    ``wall_s``, ``peak_rss_MB``, ``cpu_ms``) are not in a recording.
     """
     out = recorded_summary(run)
     counted = {k: out.pop(k) for k in ("transmissions", "network", "recording_complete")}

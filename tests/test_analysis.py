@@ -209,7 +209,7 @@ def test_ncs_analyze_of_a_missing_file_is_a_usage_error(tmp_path, capsys):
 
 
 # -- against a real `ncs run` ------------------------------------------------------------------------
-WALL_CLOCK_KEYS = {"pids", "wall_s", "peak_rss_MB"}  # the only keys of `ncs run --json` a recording cannot hold
+WALL_CLOCK_KEYS = {"pids", "wall_s", "peak_rss_MB", "cpu_ms"}  # the only keys of `ncs run --json` a recording cannot hold
 
 
 @pytest.mark.slow

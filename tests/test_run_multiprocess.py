@@ -104,6 +104,13 @@ def test_run_over_zenoh_equals_single_process_simulation_for_the_thesis_controll
     # zenoh, so none is below 30 MB; none of these short runs needs 1 GB
     assert set(got["peak_rss_MB"]) == set(got["pids"])
     assert all(30 < mb < 1024 for mb in got["peak_rss_MB"].values()), got["peak_rss_MB"]
+    # each node's CPU over the run's phase (go to the plant's report), against the wall clock: a
+    # node's one Python thread cannot use more CPU than the phase lasted (1 ms: the launcher
+    # reads the nodes one after the other), and each did some work
+    assert set(got["cpu_ms"]) == {"plant", "controller", "shim", "recorder"}
+    run_ms = got["wall_s"]["run"] * 1e3
+    assert all(0 < c["main"] <= run_ms + 1.0 and c["other"] >= 0 for c in got["cpu_ms"].values()), (
+        got["cpu_ms"], run_ms)
 
 
 def test_run_reproduces_the_reference_trajectory_exactly(tmp_path):

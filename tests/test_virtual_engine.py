@@ -22,7 +22,7 @@ from recordings.run_data import run_data_from_messages
 from recordings.virtual_run import in_process_summary
 
 # what differs between two runs of one configuration: wall-clock and solve-time keys
-WALL_KEYS = ("wall_s", "pids", "peak_rss_MB", "solve_time_us", "recording")
+WALL_KEYS = ("wall_s", "pids", "peak_rss_MB", "cpu_ms", "solve_time_us", "recording")
 
 
 def test_the_engine_shares_the_nodes_constants():

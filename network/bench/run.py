@@ -17,7 +17,11 @@ the same invocation, on the same machine:
   before and just after the run (2000 round trips each), and the ratio is against the median
   of both: on these machines the same relays' median moves by up to a third from one minute
   to the next, so one block of a second is a poor estimate of the floor the run saw. The
-  payload sizes come from a short run of the same scenario first (300 steps).
+  payload sizes come from a short run of the same scenario first (300 steps);
+* where the CPU goes: each process's CPU per transmission, its own Python thread and its other
+  threads (Zenoh's runtime, watchdogs) apart, over the run's phase (the launcher's
+  ``cpu_ms``) and over the floor's round trips. The run's path keeps a CPU busy, so this is
+  what its step is made of.
 
 The aims (issue 11): a step with a transmission costs at most 3x the floor; a step without
 one at most 2x the same step in ``simulate``; a whole run (start-up and summary included) at
@@ -32,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -185,8 +190,11 @@ def relay_loop(size: int = 8192, n: int = 2000, sizes: tuple[int, ...] | None = 
     Returns
     -------
     dict
-        ``median`` and ``p99`` of the loop, microseconds, its ``samples`` and the ``sizes`` used.
+        ``median`` and ``p99`` of the loop, microseconds, its ``samples``, the ``sizes`` used,
+        and ``cpu_ms``: each process's CPU over the round trips (warm-up included, ``round_trips``
+        of them), as the launcher counts a run's (:func:`network.launcher.cpu_between`).
     """
+    from network.launcher import cpu_between, thread_cpu_ns
     from network.session import free_port, open_session, publisher, tcp
 
     # an empty payload is the relays' "stop": a hop of 0 bytes (a sizing run without such a
@@ -206,7 +214,10 @@ def relay_loop(size: int = 8192, n: int = 2000, sizes: tuple[int, ...] | None = 
     try:
         _wait_ready(ready, len(kids))
         time.sleep(0.2)
+        pids = {"plant": os.getpid(), **{role: k.pid for role, k in zip(("shim", "controller", "recorder"), kids)}}
+        cpu0 = {name: thread_cpu_ns(pid) for name, pid in pids.items()}
         stats = _timed_round_trips(pub, sub, b"x" * sizes[0], n)
+        cpu = cpu_between(cpu0, {name: thread_cpu_ns(pid) for name, pid in pids.items()})
         pub.put(b"")
         for k in kids:
             k.wait(timeout=10)
@@ -216,7 +227,7 @@ def relay_loop(size: int = 8192, n: int = 2000, sizes: tuple[int, ...] | None = 
                 k.kill()
                 k.wait(timeout=5)
         session.close()
-    return {**stats, "sizes": list(sizes)}
+    return {**stats, "sizes": list(sizes), "cpu_ms": cpu, "round_trips": n + WARM_UP}
 
 
 def _port_free(port: int) -> bool:
@@ -230,12 +241,15 @@ def _port_free(port: int) -> bool:
     return True
 
 
+WARM_UP = 100  # round trips before the timed ones
+
+
 def _timed_round_trips(pub, sub, payload: bytes, n: int) -> dict:
     """Median and p99 (us) of ``n`` put-then-receive round trips, after 100 warm-up ones.
 
     ``samples`` holds the round trips themselves (us), for pooling several blocks.
     """
-    for _ in range(100):
+    for _ in range(WARM_UP):
         pub.put(payload)
         sub.recv()
     ts = np.empty(n)
@@ -350,7 +364,7 @@ def run_steps(scenario: str, steps: int, factory: str | None) -> dict:
             "with_p99": diag["step_us"]["with"]["p99"], "without_p99": diag["step_us"]["without"]["p99"],
             "per_step": summary["wall_s"]["per_step_us"], "solves": summary["solves"],
             "decision": summary["solve_time_us"]["median"] or 0.0, "total_s": summary["wall_s"]["total"],
-            "sizes": sizes}
+            "sizes": sizes, "cpu_us": cpu_per_transmission(summary.get("cpu_ms", {}), summary["solves"])}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -372,8 +386,23 @@ def floor_around(blocks: list[dict]) -> dict:
     (``blocks``), so that a reader sees how far the machine moved during the run.
     """
     pooled = np.concatenate([b["samples"] for b in blocks])
+    trips = sum(b["round_trips"] for b in blocks)
+    cpu = {name: {part: sum(b["cpu_ms"][name][part] for b in blocks) * 1e3 / trips for part in ("main", "other")}
+           for name in blocks[0]["cpu_ms"] if all(name in b["cpu_ms"] for b in blocks)}
     return {"median": float(np.median(pooled)), "p99": float(np.percentile(pooled, 99)),
-            "blocks": [b["median"] for b in blocks], "sizes": blocks[0]["sizes"]}
+            "blocks": [b["median"] for b in blocks], "sizes": blocks[0]["sizes"], "cpu_us": cpu}
+
+
+def cpu_per_transmission(cpu_ms: dict, transmissions: int) -> dict:
+    """Each node's CPU of a run (``cpu_ms`` of its summary) per transmission, microseconds."""
+    return {name: {part: v * 1e3 / max(transmissions, 1) for part, v in parts.items()} for name, parts in cpu_ms.items()}
+
+
+def _cpu_line(cpu_us: dict) -> str:
+    order = ("plant", "shim", "controller", "recorder")
+    parts = [f"{name} {cpu_us[name]['main']:.0f}+{cpu_us[name]['other']:.0f}" for name in order if name in cpu_us]
+    total = sum(c["main"] + c["other"] for c in cpu_us.values())
+    return f"{', '.join(parts)}; total {total:.0f}"
 
 
 def main(args: argparse.Namespace) -> int:
@@ -406,6 +435,10 @@ def main(args: argparse.Namespace) -> int:
           f"controller's diagnostic attached to its plan, the shim handing a recorder 8 transmissions' hops in one "
           f"message), payloads {a}/{b}/{c}/{d} B + {e} B, no work, before and after the run: {loop['median']:.1f} "
           f"(p99 {loop['p99']:.1f}; before {loop['blocks'][0]:.1f}, after {loop['blocks'][1]:.1f})")
+    print("  CPU per transmission (each process's own Python thread + its other threads, Zenoh's):")
+    print(f"    ncs run   {_cpu_line(net['cpu_us'])} (the run's phase over its {net['solves']} transmissions, "
+          "steps without one included)")
+    print(f"    floor     {_cpu_line(loop['cpu_us'])} (its round trips)")
     print(f"  a step with a tx vs the floor:     {ratios['with_tx_vs_floor']:.2f}x (target <= 3)")
     print(f"  a step without a tx vs simulate:   {ratios['without_tx_vs_simulate']:.2f}x (target <= 2)")
     print(f"  whole run vs simulate, {args.steps} steps: {net['total_s']:.1f} s / {sim['total_s']:.1f} s = "

@@ -19,7 +19,7 @@ summary under its own name. Nested summary blocks (``transmissions``, ``network`
 struct columns, not flattened: the summary's names stay exactly as ``ncs run --json`` prints
 them, and the grid key ``network.compensate_steps`` cannot collide with the summary's own
 ``network`` block (Arrow, DuckDB and Polars address ``transmissions.uplink.sent`` directly).
-Wall-clock keys (``wall_s``, ``pids``, ``peak_rss_MB``, ``solve_time_us``) are left out, so the same sweep gives
+Wall-clock keys (``wall_s``, ``pids``, ``peak_rss_MB``, ``cpu_ms``, ``solve_time_us``) are left out, so the same sweep gives
 the same table; per-run wall time stays in the journal.
 """
 
@@ -46,7 +46,7 @@ JOURNAL = "journal.jsonl"
 RESULTS = "results.parquet"
 RECORDINGS = "recordings"
 # keys of a run's summary that depend on the wall clock or the host: not in the table
-WALL_CLOCK_KEYS = ("wall_s", "pids", "solve_time_us", "peak_rss_MB")
+WALL_CLOCK_KEYS = ("wall_s", "pids", "solve_time_us", "peak_rss_MB", "cpu_ms")
 # keys the sweep fills itself (the same in both modes)
 OWN_KEYS = ("recording", "run_id")
 PARQUET_EVERY_S = 5.0
