@@ -127,24 +127,30 @@ def trace_rows(messages: list[tuple], by: str = "seq") -> tuple[list[dict], dict
                     delay = (tel.steps - t_meas) * step_ms  # still on its way when the run ended
                     info["notes"].append(f"downlink seq {seq}: took no force before the run's end "
                                          f"(step {tel.steps}); its delay is a lower bound")
-            row = {"link": link, "delay_ms": "" if lost else repr(delay), "lost": int(lost)}
-            if by == "seq":
-                row["seq"] = seq
-            else:
-                t_s = float(msg.sent_s)  # as network.shim.Link.judge indexes it (vt * step_ms / 1000)
+            t_s = float(msg.sent_s)  # as network.shim.Link.judge indexes it (vt * step_ms / 1000)
+            if by != "seq":
                 if t_s in seen_t:
                     info["notes"].append(f"{link} seq {seq}: sent at the same time as the one before; a trace by "
                                          "time keeps the first")
                     continue
                 seen_t.add(t_s)
-                row["t_s"] = repr(t_s)
-            rows.append(row)
+            rows.append(_row(link, None if lost else delay, by, seq, t_s))
             count += 1
             lost_count += int(lost)
         if realtime and link == "downlink":
             count += _unanswered(run, tel.steps, step_ms, by, rows, info)
         info[link] = {"rows": count, "lost": lost_count}
     return rows, info
+
+
+def _row(link: str, delay_ms: float | None, by: str, seq: int, t_s: float) -> dict:
+    """One trace row: a delay (None: lost), indexed by ``seq`` or by the send time ``t_s`` (``by``)."""
+    row = {"link": link, "delay_ms": "" if delay_ms is None else repr(delay_ms), "lost": int(delay_ms is None)}
+    if by == "seq":
+        row["seq"] = seq
+    else:
+        row["t_s"] = repr(t_s)
+    return row
 
 
 def _unanswered(run, steps: int, step_ms: float, by: str, rows: list[dict], info: dict) -> int:
@@ -172,9 +178,7 @@ def _unanswered(run, steps: int, step_ms: float, by: str, rows: list[dict], info
                                  f"replay parts from the run at step {msg.step}")
             continue
         seq = len(run.messages("downlink")) + added
-        row = {"link": "downlink", "delay_ms": repr((steps - int(msg.step)) * step_ms), "lost": 0}
-        row["seq" if by == "seq" else "t_s"] = seq if by == "seq" else repr(float(msg.sent_s))
-        rows.append(row)
+        rows.append(_row("downlink", (steps - int(msg.step)) * step_ms, by, seq, float(msg.sent_s)))
         added += 1
         info["notes"].append(f"uplink seq {msg.seq}: not answered before the run's end (step {steps}); its answer's "
                              f"row (downlink seq {seq}) is a delay past the end")
