@@ -483,15 +483,16 @@ def peak_rss_mb(pid: int) -> float | None:
     return None
 
 
-def thread_cpu_ns(pid: int) -> tuple[int, int] | None:
-    """CPU time a process has used so far: (its main thread, its other threads), nanoseconds.
+def thread_cpu_ns(pid: int) -> tuple[int, dict[int, int]] | None:
+    """CPU time each thread of a process has used so far: ``(pid, {tid: ns})``.
 
     The first field of each thread's ``/proc/PID/task/TID/schedstat`` (the scheduler's time on
-    a CPU, to the nanosecond). A node's main thread runs its Python loop; the others are
-    Zenoh's runtime (network.session.RUNTIME) and the node's watchdogs. A thread that has
-    ended no longer counts. None when the process is gone or the kernel keeps no schedstat.
+    a CPU, to the nanosecond). A node's main thread (tid = pid) runs its Python loop; the others
+    are Zenoh's runtime (network.session.RUNTIME) and the node's watchdogs. None when the
+    process is gone, when its main thread could not be read, or when the kernel keeps no
+    schedstat (or there is no ``/proc``).
     """
-    main = other = 0
+    threads: dict[int, int] = {}
     try:
         tids = os.listdir(f"/proc/{pid}/task")
     except OSError:
@@ -499,28 +500,30 @@ def thread_cpu_ns(pid: int) -> tuple[int, int] | None:
     for tid in tids:
         try:
             with open(f"/proc/{pid}/task/{tid}/schedstat", "rb") as f:
-                ns = int(f.read().split()[0])
-        except FileNotFoundError:  # a thread that ended meanwhile
+                threads[int(tid)] = int(f.read().split()[0])
+        except (FileNotFoundError, ProcessLookupError):  # a thread (or the process) that ended meanwhile
             continue
         except (OSError, ValueError, IndexError):
             return None
-        if int(tid) == pid:
-            main = ns
-        else:
-            other += ns
-    return main, other
+    return (pid, threads) if pid in threads else None
 
 
 def cpu_between(before: dict, after: dict) -> dict[str, dict[str, float]]:
     """Per process, the CPU milliseconds of its main thread and of its other threads from ``before`` to ``after``.
 
     Both map a name to :func:`thread_cpu_ns`; a name missing from either (or None) is left out.
+    A thread is counted from ``before`` (or from its start, when it started after) to
+    ``after``; what a thread that ended in between used is not in ``after``, and is left out.
     """
     out = {}
     for name, b in before.items():
         a = after.get(name)
-        if a is not None and b is not None:
-            out[name] = {"main": (a[0] - b[0]) / 1e6, "other": max(0, a[1] - b[1]) / 1e6}
+        if a is None or b is None:
+            continue
+        pid, now = a
+        then = b[1]
+        other = sum(ns - then.get(tid, 0) for tid, ns in now.items() if tid != pid)
+        out[name] = {"main": (now[pid] - then[pid]) / 1e6, "other": other / 1e6}
     return out
 
 
@@ -553,8 +556,8 @@ class _Monitor:
         self._mem_t = 0.0
         # each node's CPU (thread_cpu_ns) at the first go and when the plant has reported: what
         # the run's phase cost each (ncs bench run prints it per transmission)
-        self.cpu_at_go: dict[str, tuple[int, int] | None] = {}
-        self.cpu_at_end: dict[str, tuple[int, int] | None] = {}
+        self.cpu_at_go: dict[str, tuple[int, dict[int, int]] | None] = {}
+        self.cpu_at_end: dict[str, tuple[int, dict[int, int]] | None] = {}
 
     def sample_memory(self, every_s: float = 0.5) -> None:
         """Read each live node's peak resident set (at most every ``every_s`` seconds)."""

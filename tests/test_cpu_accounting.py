@@ -52,8 +52,9 @@ def test_thread_cpu_ns_agrees_with_each_threads_own_clock():
     finally:
         child.stdin.close()
         child.wait(timeout=30)
-    assert got is not None
-    main_s, other_s = got[0] / 1e9, got[1] / 1e9
+    assert got is not None and got[0] == child.pid
+    main_s = got[1][child.pid] / 1e9
+    other_s = sum(ns for tid, ns in got[1].items() if tid != child.pid) / 1e9
     assert own_main >= 0.2 and own_other >= 0.3
     assert own_main - 0.005 <= main_s <= own_main + 0.05, (main_s, own_main)
     assert own_other - 0.005 <= other_s <= own_other + 0.05, (other_s, own_other)
@@ -65,12 +66,34 @@ def test_thread_cpu_ns_of_a_process_that_is_gone_is_none():
     assert thread_cpu_ns(child.pid) is None
 
 
+def test_a_process_whose_main_thread_cannot_be_read_is_none(monkeypatch):
+    """No schedstat for the main thread (a kernel without it, a process exiting mid-read): None,
+    not a reading of 0 that would make the next difference negative."""
+    import builtins
+
+    real_open = builtins.open
+
+    def no_schedstat(path, *args, **kwargs):
+        if str(path).endswith("/schedstat"):
+            raise FileNotFoundError(path)
+        return real_open(path, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "open", no_schedstat)
+    import os
+    assert thread_cpu_ns(os.getpid()) is None
+
+
 def test_cpu_between_and_the_benchs_figures_by_hand():
-    """Differences in ms, a node missing from either reading left out; the floor pooled over
-    its blocks' round trips and a run divided by its transmissions, computed by hand."""
-    before = {"plant": (1_000_000, 5_000_000), "shim": (0, 0), "gone": (1, 1)}
-    after = {"plant": (4_000_000, 6_000_000), "shim": (2_000_000, 500_000), "gone": None}
-    assert cpu_between(before, after) == {"plant": {"main": 3.0, "other": 1.0}, "shim": {"main": 2.0, "other": 0.5}}
+    """Differences in ms by thread, computed by hand: a thread that started in between counts
+    from 0, one that ended in between is left out (not subtracted from the others), a node
+    missing from either reading is left out; the floor pooled over its blocks' round trips and
+    a run divided by its transmissions."""
+    before = {"plant": (10, {10: 1_000_000, 11: 5_000_000, 12: 300_000_000}), "shim": (20, {20: 0}),
+              "gone": (30, {30: 1})}
+    # plant: thread 12 ended (its 300 ms are not taken from the others), thread 13 started
+    after = {"plant": (10, {10: 4_000_000, 11: 6_000_000, 13: 2_000_000}), "shim": (20, {20: 2_000_000, 21: 500_000}),
+             "gone": None}
+    assert cpu_between(before, after) == {"plant": {"main": 3.0, "other": 3.0}, "shim": {"main": 2.0, "other": 0.5}}
     blocks = [{"samples": [100.0, 300.0], "median": 200.0, "sizes": [1] * 5, "round_trips": 1000,
                "cpu_ms": {"plant": {"main": 30.0, "other": 60.0}}},
               {"samples": [200.0], "median": 200.0, "sizes": [1] * 5, "round_trips": 3000,

@@ -364,7 +364,8 @@ def run_steps(scenario: str, steps: int, factory: str | None) -> dict:
             "with_p99": diag["step_us"]["with"]["p99"], "without_p99": diag["step_us"]["without"]["p99"],
             "per_step": summary["wall_s"]["per_step_us"], "solves": summary["solves"],
             "decision": summary["solve_time_us"]["median"] or 0.0, "total_s": summary["wall_s"]["total"],
-            "sizes": sizes, "cpu_us": cpu_per_transmission(summary.get("cpu_ms", {}), summary["solves"])}
+            "sizes": sizes,
+            "cpu_us": cpu_per_transmission(summary.get("cpu_ms", {}), summary["transmissions"]["uplink"]["sent"])}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -398,11 +399,17 @@ def cpu_per_transmission(cpu_ms: dict, transmissions: int) -> dict:
     return {name: {part: v * 1e3 / max(transmissions, 1) for part, v in parts.items()} for name, parts in cpu_ms.items()}
 
 
+PATH = ("plant", "shim", "controller")  # the processes a transmission crosses (one CPU in ncs run)
+
+
 def _cpu_line(cpu_us: dict) -> str:
-    order = ("plant", "shim", "controller", "recorder")
+    if not cpu_us:
+        return "n/a (no per-thread counts on this system)"
+    order = (*PATH, "recorder")
     parts = [f"{name} {cpu_us[name]['main']:.0f}+{cpu_us[name]['other']:.0f}" for name in order if name in cpu_us]
+    path = sum(c["main"] + c["other"] for name, c in cpu_us.items() if name in PATH)
     total = sum(c["main"] + c["other"] for c in cpu_us.values())
-    return f"{', '.join(parts)}; total {total:.0f}"
+    return f"{', '.join(parts)}; the path (plant + shim + controller) {path:.0f}, all {total:.0f}"
 
 
 def main(args: argparse.Namespace) -> int:
@@ -436,8 +443,7 @@ def main(args: argparse.Namespace) -> int:
           f"message), payloads {a}/{b}/{c}/{d} B + {e} B, no work, before and after the run: {loop['median']:.1f} "
           f"(p99 {loop['p99']:.1f}; before {loop['blocks'][0]:.1f}, after {loop['blocks'][1]:.1f})")
     print("  CPU per transmission (each process's own Python thread + its other threads, Zenoh's):")
-    print(f"    ncs run   {_cpu_line(net['cpu_us'])} (the run's phase over its {net['solves']} transmissions, "
-          "steps without one included)")
+    print(f"    ncs run   {_cpu_line(net['cpu_us'])} (the run's phase, steps without a transmission included)")
     print(f"    floor     {_cpu_line(loop['cpu_us'])} (its round trips)")
     print(f"  a step with a tx vs the floor:     {ratios['with_tx_vs_floor']:.2f}x (target <= 3)")
     print(f"  a step without a tx vs simulate:   {ratios['without_tx_vs_simulate']:.2f}x (target <= 2)")
