@@ -62,7 +62,7 @@ MODULES = [
     "network.cli.trace",
     "network.sweep.spec",
     "network.sweep.runner",
-    "network.sweep.cli",
+    "network.cli.sweep",
     "network.bench.sweep",
     "recordings.fronts",
     "recordings.fronts_plots",

@@ -28,7 +28,7 @@ VERBS = {
     "network.cli.run": ("run", "node"),
     "network.cli.play": ("play",),
     "network.cli.trace": ("trace",),
-    "network.sweep.cli": ("sweep",),
+    "network.cli.sweep": ("sweep",),
     "network.cli.certs": ("certs",),
 }
 VERB_MODULES = list(VERBS)

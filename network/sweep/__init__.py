@@ -7,7 +7,7 @@
   (:func:`recordings.virtual_run.in_process_summary`) or as real ``ncs run`` processes,
   journals each result as it finishes and writes ``results.parquet``; a rerun resumes by
   ``config_hash``;
-* :mod:`network.sweep.cli` is the verb.
+* the verb is :mod:`network.cli.sweep`, with the other verbs.
 
 The fronts (communication against Jp) are computed by :mod:`recordings.fronts` and drawn by
 :mod:`recordings.fronts_plots`.
