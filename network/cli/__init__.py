@@ -10,7 +10,9 @@ exits 2, a failed design, run or check (:class:`~controller.errors.RunError`) ex
 from __future__ import annotations
 
 import argparse
+import difflib
 import importlib
+import re
 import signal
 import sys
 import threading
@@ -51,9 +53,45 @@ def parse_seeds(text: str) -> list[int]:
         raise UsageError(f"--seeds: expected N or A-B with 0 <= A <= B, got {text!r}") from None
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line naming the argument, with a suggestion.
+
+    argparse prints the whole usage before its error (12 lines for ``ncs simulate --seed
+    abc``), and leaves an unknown option of a verb to the top-level parser, which names no
+    verb. Here the verb's own parser reports it, ``ncs simulate: error: unrecognized argument
+    --stpes (did you mean --steps?)``, and exits 2; ``--help`` still prints the usage.
+    Sub-parsers inherit the class (argparse's ``parser_class``).
+    """
+
+    def parse_known_args(self, args=None, namespace=None):
+        namespace, extras = super().parse_known_args(args, namespace)
+        if extras:
+            # an argument no parser took is an error of this (the innermost) parser
+            self.error(f"unrecognized argument{'s' if len(extras) > 1 else ''} {' '.join(extras)}")
+        return namespace, extras
+
+    def error(self, message: str):
+        """Print ``PROG: error: MESSAGE`` and a close match when there is one; exit 2."""
+        print(f"{self.prog}: error: {message}{self._suggestion(message)}", file=sys.stderr)
+        self.exit(2)
+
+    def _suggestion(self, message: str) -> str:
+        unknown = re.match(r"unrecognized arguments? (\S+)", message)
+        if unknown and unknown.group(1).startswith("-"):
+            word, known = unknown.group(1).split("=", 1)[0], [o for o in self._option_string_actions
+                                                              if o.startswith("--")]
+        else:
+            choice = re.search(r"invalid choice: '([^']*)' \(choose from (.*)\)$", message)
+            if not choice:
+                return f" (see {self.prog} --help)" if "required" in message else ""
+            word, known = choice.group(1), re.findall(r"'([^']*)'", choice.group(2))
+        close = difflib.get_close_matches(word, known, n=1, cutoff=0.6)
+        return f" (did you mean {close[0]}?)" if close else f" (see {self.prog} --help)"
+
+
 def build_parser(verb: str | None = None) -> argparse.ArgumentParser:
     """The ``ncs`` parser: every verb, or only ``verb``'s module when it is a known verb."""
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="ncs",
         description="Event- and self-triggered robust MPC, co-simulated over Zenoh, recorded to MCAP.",
     )
