@@ -64,3 +64,20 @@ def test_help_still_prints_the_usage(capsys):
         main(["simulate", "--help"])
     assert stop.value.code == 0
     assert capsys.readouterr().out.startswith("usage: ncs simulate")
+
+
+@pytest.mark.parametrize("argv", [["scenarios"], ["simulate", "ch2-event", "--json", "--steps", "20"]],
+                         ids=["scenarios", "simulate-json"])
+def test_a_closed_pipe_ends_quietly(argv):
+    """``ncs ... | head -c 50`` (item 5): a real process whose stdout's reader is closed before
+    it writes; the route is the process's own stderr and status, read by the OS. Nothing on
+    stderr (no BrokenPipeError traceback), and the shell's SIGPIPE status 128 + 13."""
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "network.cli", *argv], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
+    proc.stdout.close()
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) == 128 + 13
+    assert err == ""

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import difflib
 import importlib
+import os
 import re
 import signal
 import sys
@@ -116,7 +117,8 @@ def main(argv: list[str] | None = None) -> int:
 
     SIGTERM is handled like Ctrl-C (``kill`` of an ``ncs run`` stops its nodes and leaves a
     readable recording, where the default action killed the launcher alone and left its four
-    nodes running the rest of the run), with the shell's status for it, 143.
+    nodes running the rest of the run), with the shell's status for it, 143. A closed stdout
+    (the reader of a pipe exited) ends quietly with the status of SIGPIPE, 141.
     """
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser(argv[0] if argv else None)
@@ -136,6 +138,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"ncs {args.verb}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # the reader went away (``ncs ... --json | head -c 50``): end quietly, with the shell's
+        # status for SIGPIPE; stdout goes to /dev/null so the flush at exit cannot raise again
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
