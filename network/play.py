@@ -24,6 +24,7 @@ from typing import Any, Callable
 from controller.errors import InputError, RunError
 from controller.scenario import BUILTINS
 from network import messages as wire
+from network.cli import recording_path
 from network.keys import Keys, check_run_id
 from network.messages import MessageError
 from network.session import PEERS_TIMEOUT_S, free_port, open_session, publisher, tcp, wait_for_peers
@@ -57,9 +58,7 @@ def load(path: str | Path) -> Loaded:
     InputError
         No such file, not a recording, or another format version (exit status 2).
     """
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(f"{p}: no such recording")
+    p = recording_path(path)
     rec = read_recording(p)
     meta = dict(rec.metadata)
     if not meta:

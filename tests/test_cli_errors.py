@@ -13,9 +13,12 @@ from network.cli import main
 
 
 def _error_lines(capsys, argv: list[str]) -> list[str]:
-    with pytest.raises(SystemExit) as stop:
-        main(argv)
-    assert stop.value.code == 2
+    """stderr's lines of ``ncs ARGV``, which must exit 2 (argparse's exit, or main's status)."""
+    try:
+        status = main(argv)
+    except SystemExit as stop:
+        status = stop.code
+    assert status == 2
     captured = capsys.readouterr()
     assert captured.out == ""
     return captured.err.splitlines()
@@ -81,3 +84,31 @@ def test_a_closed_pipe_ends_quietly(argv):
     err = proc.stderr.read().decode()
     assert proc.wait(timeout=120) == 128 + 13
     assert err == ""
+
+
+@pytest.mark.parametrize("verb", ["analyze", "verify", "replay", "play"])
+def test_a_directory_given_as_a_recording_is_named_a_directory(verb, tmp_path, capsys):
+    """Item 6: ``ncs analyze DIR`` said "no such recording" of a folder that exists. Route: a real
+    folder; the words the issue asks for."""
+    (line,) = _error_lines(capsys, [verb, str(tmp_path)])
+    assert line.startswith(f"ncs {verb}: error: {tmp_path}: is a directory"), line
+
+
+@pytest.mark.parametrize("verb", ["analyze", "verify", "replay", "play"])
+def test_a_file_that_is_not_mcap_is_named_not_an_mcap_file(verb, tmp_path, capsys):
+    """Item 6: ``ncs verify some.toml`` said "no run metadata". Route: a real scenario file
+    (TOML text), and an empty file."""
+    toml = tmp_path / "some.toml"
+    toml.write_text('base = "ch2-event"\n')
+    (line,) = _error_lines(capsys, [verb, str(toml)])
+    assert line.startswith(f"ncs {verb}: error: {toml}: not an MCAP file"), line
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    (line,) = _error_lines(capsys, [verb, str(empty)])
+    assert line.startswith(f"ncs {verb}: error: {empty}: not an MCAP file (it is empty"), line
+
+
+def test_a_recording_that_does_not_exist_is_still_no_such_recording(tmp_path, capsys):
+    """The third case keeps its words."""
+    (line,) = _error_lines(capsys, ["verify", str(tmp_path / "nope.mcap")])
+    assert line == f"ncs verify: error: {tmp_path / 'nope.mcap'}: no such recording"

@@ -17,6 +17,7 @@ import re
 import signal
 import sys
 import threading
+from pathlib import Path
 
 from controller.errors import NcsError, UsageError
 
@@ -88,6 +89,33 @@ class OneLineParser(argparse.ArgumentParser):
             word, known = choice.group(1), re.findall(r"'([^']*)'", choice.group(2))
         close = difflib.get_close_matches(word, known, n=1, cutoff=0.6)
         return f" (did you mean {close[0]}?)" if close else f" (see {self.prog} --help)"
+
+
+def recording_path(path: str | Path) -> Path:
+    """``path`` as a recording to read: an existing file that starts with MCAP's magic.
+
+    Raises
+    ------
+    UsageError
+        Naming what is wrong (exit status 2): no such file, a directory, or a file that is not
+        MCAP (a scenario's TOML given to ``ncs verify``), checked before any reader sees it.
+    """
+    from recordings.mcap_io import _MAGIC  # the format's 8 magic bytes, declared by the reader
+
+    path = Path(path)
+    if path.is_dir():
+        raise UsageError(f"{path}: is a directory, not a recording (give the .mcap file inside it)")
+    if not path.is_file():
+        raise UsageError(f"{path}: no such recording")
+    try:
+        with path.open("rb") as fh:
+            head = fh.read(len(_MAGIC))
+    except OSError as exc:
+        raise UsageError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    if head != _MAGIC:
+        what = "it is empty" if not head else f"it starts with {head!r}"
+        raise UsageError(f"{path}: not an MCAP file ({what}; a recording starts with {_MAGIC!r})")
+    return path
 
 
 def build_parser(verb: str | None = None) -> argparse.ArgumentParser:

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from controller.errors import UsageError
+from network.cli import recording_path
 
 if TYPE_CHECKING:
     from recordings.run_counts import RunStats
@@ -83,9 +84,7 @@ def load_counts(path: str | Path, label: str | None = None) -> RunStats:
 
 
 def _read(path: str | Path, reader):
-    path = Path(path)
-    if not path.is_file():
-        raise UsageError(f"{path}: no such recording")
+    path = recording_path(path)
     try:
         return reader(path)
     except OSError as exc:

@@ -32,6 +32,7 @@ import sys
 from pathlib import Path
 
 from controller.errors import UsageError
+from network.cli import recording_path
 from controller.settings import LINK_NAMES
 
 BY = {"seq": "seq", "time": "t_s"}
@@ -219,9 +220,7 @@ def cmd_trace(args: argparse.Namespace) -> int:
     """``ncs trace``: read the recording, write the trace, say what it holds (exit 0; 2 for bad input)."""
     from recordings.mcap_io import read_recording
 
-    src = Path(args.recording)
-    if not src.is_file():
-        raise UsageError(f"{src}: no such recording")
+    src = recording_path(args.recording)
     try:
         rec = read_recording(src)
     except (OSError, ValueError) as exc:

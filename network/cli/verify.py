@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from controller.errors import UsageError
+from network.cli import recording_path
 
 if TYPE_CHECKING:  # recordings.verify (the solvers, cvxpy) is imported when a verb needs it
     from recordings.verify import VerifyResult
@@ -47,9 +48,7 @@ def verify_file(path: str | Path, tolerance: float = 0.0, factory: str | None = 
     from recordings.mcap_io import RecordingStream
     from recordings.verify import RecordingError, verify_messages
 
-    path = Path(path)
-    if not path.is_file():
-        raise UsageError(f"{path}: no such recording")
+    path = recording_path(path)
     build = cached_controller
     if factory is not None:
         factory = real_factory(caller_factory(factory))
