@@ -12,10 +12,24 @@ STAMP := $(VENV)/.installed
 
 .PHONY: setup main test test-fast bench mutate soak
 
+# The version is checked before anything is made, and a .venv made here whose install fails is
+# removed, so that the next `make setup` starts afresh instead of reusing a broken one. An
+# existing .venv of another version is refused with the command that removes it.
+PY_VERSION := import platform; print(platform.python_version())
 $(STAMP): pyproject.toml
-	@test -x $(VENV)/bin/python || test -n "$(PY)" || { echo "make: no Python 3.11-3.13 found (tried $(PY_CANDIDATES)); install one or pass PY=/path/to/python3.x" >&2; exit 1; }
-	test -x $(VENV)/bin/python || $(PY) -m venv $(VENV)
-	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check -e '.[test]'
+	@if test -x $(VENV)/bin/python; then \
+	  $(VENV)/bin/python -c '$(PY_IN_RANGE)' >/dev/null 2>&1 || { echo "make: $(VENV)/ holds Python $$($(VENV)/bin/python -c '$(PY_VERSION)' 2>/dev/null || echo '(unknown)'), not 3.11-3.13; remove it (rm -rf $(VENV)) and run make setup again" >&2; exit 1; }; \
+	  made=""; \
+	else \
+	  test -n "$(PY)" || { echo "make: no Python 3.11-3.13 found (tried $(PY_CANDIDATES)); install one or pass PY=/path/to/python3.x" >&2; exit 1; }; \
+	  $(PY) -c '$(PY_IN_RANGE)' >/dev/null 2>&1 || { echo "make: PY=$(PY) is Python $$($(PY) -c '$(PY_VERSION)' 2>/dev/null || echo '(not runnable)'), not 3.11-3.13; pass PY=/path/to/python3.x" >&2; exit 1; }; \
+	  echo "$(PY) -m venv $(VENV)"; \
+	  $(PY) -m venv $(VENV) || { rm -rf $(VENV); exit 1; }; \
+	  made=yes; \
+	fi; \
+	echo "$(VENV)/bin/python -m pip install -e '.[test]'"; \
+	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check -e '.[test]' || { \
+	  if test -n "$$made"; then rm -rf $(VENV); echo "make: the install failed; the new $(VENV)/ is removed" >&2; fi; exit 1; }
 	touch $(STAMP)
 
 setup: $(STAMP)
