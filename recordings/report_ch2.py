@@ -20,6 +20,9 @@ from controller.polytope import Polytope
 from controller.scenario import Scenario
 
 RADIAL_ANGLES = 1440
+# The version of design_report's contents: a report kept beside a cached design (ncs design)
+# is reused only under the same number, so a change to what it computes or how bumps it.
+REPORT_FORMAT = 1
 
 
 def gain_terminal_region(d: Design, p: int) -> Polytope:

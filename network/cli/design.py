@@ -54,6 +54,59 @@ def _json_default(o):
     raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
 
 
+def cached_ch2_report(d, key: str) -> dict:
+    """``report_ch2.design_report(d)``, kept beside the cached design ``key`` and reused.
+
+    The report is a pure function of the design (its region areas are 1,459 LPs, 75 % of an
+    ``ncs design`` whose design is cached), so it is stored as ``<key>.report.json`` in the
+    design cache's folder, under the design's hash and ``report_ch2.REPORT_FORMAT``, with a
+    digest of its own text. A file that does not parse or whose key, format or digest differ is
+    recomputed and rewritten (atomically), never trusted; a disk that cannot be written costs
+    the next call a recomputation, not this one.
+
+    Parameters
+    ----------
+    d : Design
+    key : str
+        The design's :func:`network.design_cache.design_hash`.
+
+    Returns
+    -------
+    dict
+    """
+    import hashlib
+    import os
+    import tempfile
+
+    from network.design_cache import cache_dir
+    from recordings import report_ch2
+
+    path = cache_dir() / f"{key}.report.json"
+    stamp = {"key": key, "format": report_ch2.REPORT_FORMAT}
+    try:
+        stored = json.loads(path.read_text())
+        text = json.dumps(stored["report"], sort_keys=True)
+        if {k: stored.get(k) for k in stamp} == stamp and stored["digest"] == hashlib.sha256(text.encode()).hexdigest():
+            return stored["report"]
+    except (OSError, ValueError, KeyError, TypeError):
+        pass  # absent or not to be trusted: recomputed below
+    report = json.loads(json.dumps(report_ch2.design_report(d), default=_json_default))
+    digest = hashlib.sha256(json.dumps(report, sort_keys=True).encode()).hexdigest()
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".json.tmp")
+        try:
+            with os.fdopen(fd, "w") as fh:
+                json.dump({**stamp, "digest": digest, "report": report}, fh)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+    except OSError:
+        pass
+    return report
+
+
 def _design(args: argparse.Namespace) -> int:
     from controller.registry import build_controller
     from controller.scenario import CLASSIC_FAMILIES
@@ -68,7 +121,7 @@ def _design(args: argparse.Namespace) -> int:
         d, key, hit = cached_design(scn)
         ctrl = InterpolationMPC.from_scenario(scn, design=d)
         extra = {"design_hash": key, "design_cached": hit}
-        report = report_ch2.design_report(ctrl.design)
+        report = cached_ch2_report(ctrl.design, key)
         figures = (lambda out: report_ch2.design_figures(ctrl.design, out))
     elif scn.controller in CLASSIC_FAMILIES:
         from recordings import report_baselines
