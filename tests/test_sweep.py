@@ -316,3 +316,54 @@ def test_the_classic_baselines_sweep_like_the_thesis_controllers(tmp_path):
                 + np.einsum("ti,ij,tj->t", traj.u, load_scenario(r["scenario"]).R, traj.u))), rel=1e-12)
     lossy = [r for r in rows if r["network.loss"] == 0.2]
     assert sum(r["transmissions"]["uplink"]["dropped"] + r["transmissions"]["downlink"]["dropped"] for r in lossy) > 0
+
+
+# -- one schema ---------------------------------------------------------------------------------
+def test_two_sweeps_tables_concatenate_whatever_their_rows_hold(tmp_path):
+    """Issue 32, item 9: a column null in every row (``error`` where nothing failed,
+    ``recording`` without ``--record``, ``H`` of chapter-2 runs) was written as Arrow type null,
+    and two sweeps' tables did not concatenate. Route: three real sweeps, one with nothing
+    failed and nothing recorded, one with a failure and recordings, one of chapter 3; pyarrow's
+    own ``concat_tables`` (which refuses differing schemas) joins them, and the columns keep
+    the types written here by hand."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    plain = _spec(tmp_path, 'scenarios = ["ch2-event"]\nseeds = "0"\nsteps = 5\n[grid]\n"x0" = [[-30, 10]]\n', "a.toml")
+    failing = _spec(tmp_path, 'scenarios = ["ch2-event"]\nseeds = "0"\nsteps = 5\n[grid]\n"x0" = [[30, 10], [-30, 10]]\n',
+                    "b.toml")
+    ch3 = _spec(tmp_path, 'scenarios = ["ch3-self"]\nseeds = "0"\nsteps = 5\n[grid]\n"x0" = [[-10, 4]]\n', "c.toml")
+    tables = []
+    for spec, extra in ((plain, []), (failing, ["--record"]), (ch3, [])):
+        out = tmp_path / spec.stem
+        assert main(["sweep", str(spec), "--out", str(out), "--workers", "1", *extra]) == 0
+        tables.append(pq.read_table(out / "results.parquet"))
+    a, b, c = tables
+    assert [r["error"] for r in a.to_pylist()] == [None] and [r["recording"] for r in a.to_pylist()] == [None]
+    assert any(r["error"] for r in b.to_pylist()) and any(r["recording"] for r in b.to_pylist())
+    assert c.to_pylist()[0]["H"]
+    for t in tables:
+        assert t.schema.field("error").type == pa.string()
+        assert t.schema.field("recording").type == pa.string()
+        assert t.schema.field("H").type == pa.list_(pa.int64())
+        assert t.schema.field("Jp").type == pa.float64()
+        assert t.schema.field("x0").type == pa.list_(pa.int64())
+    joined = pa.concat_tables(tables)
+    assert joined.num_rows == 4
+
+
+def test_config_hash_is_what_readme_says_it_is(tmp_path):
+    """Issue 32, item 11: README called ``config_hash`` a SHA-256, and it is 16 hex digits.
+    Route: hashlib's SHA-256 of the canonical JSON written here, cut to the length README
+    states, against the hash a real sweep's table holds."""
+    import hashlib
+    import re
+
+    readme = (ROOT / "README.md").read_text()
+    said = re.search(r"`config_hash` \(the first (\d+) hex digits of the SHA-256 of the resolved\s+scenario, "
+                     r"seed and steps\)", readme)
+    assert said, "README's config_hash wording"
+    spec = _spec(tmp_path, 'scenarios = ["ch2-event"]\nseeds = "3"\nsteps = 4\n')
+    (config,) = expand(load_spec(spec))
+    text = json.dumps({"scenario": config.scenario_dict, "seed": 3, "steps": 4}, sort_keys=True, separators=(",", ":"), allow_nan=True)
+    assert config.config_hash == hashlib.sha256(text.encode()).hexdigest()[:int(said.group(1))]

@@ -254,12 +254,95 @@ def table_rows(configs: list[Config], keys: list[str], done: dict[str, dict]) ->
     return rows
 
 
-def results_table(rows: list[dict]):
-    """The rows as a :class:`pyarrow.Table` (columns: the union of the rows' keys, in order).
+LINK_COUNTS = ("sent", "delivered", "dropped", "late", "rejected", "bytes")
+NETWORK_COUNTS = ("late_plans", "expired_plans", "fallback_steps", "fallback_events", "resends", "losses_seen",
+                  "unexpected")
+NODES = ("plant", "controller", "shim", "recorder")
+
+
+def table_schema() -> dict:
+    """The declared Arrow type of every column the sweep fills itself and of every key of the
+    run's summary (:func:`recordings.metrics.run_summary`, :func:`recordings.analysis.transmissions`,
+    :func:`recordings.analysis.network_summary`), in the table's order.
+
+    The types do not depend on the rows: a column that is null in every row (``error`` in a
+    sweep where nothing failed, ``recording`` without ``--record``, ``H`` of chapter-2 runs)
+    keeps its declared type, so that two sweeps' tables concatenate (pyarrow, polars).
+
+    Returns
+    -------
+    dict
+        Column name -> ``pyarrow.DataType``.
+    """
+    import pyarrow as pa
+
+    i64, f64, text, flag = pa.int64(), pa.float64(), pa.string(), pa.bool_()
+    link = pa.struct([(k, i64) for k in LINK_COUNTS])
+    network = pa.struct([("fallback", text), *((k, i64) for k in NETWORK_COUNTS),
+                         ("rejected", pa.struct([(k, i64) for k in NODES])), ("mode", text),
+                         ("compensate_steps", i64)])
+    return {"scenario": text, "seed": i64, "config_hash": text, "system": text, "status": text, "error": text,
+            "run_id": text, "recording": text,
+            "controller": text, "steps": i64, "Jp": f64, "solves": i64, "avg_sampling_period": f64,
+            "triggers_first_30": i64, "trigger_times": pa.list_(i64), "inter_event_times": pa.list_(i64),
+            "lambda_first": pa.list_(f64), "constraint_violations": i64, "diverged": flag,
+            "infeasible_solves": i64, "terminal_reading": text,
+            "transmissions": pa.struct([("uplink", link), ("downlink", link)]), "network": network,
+            "recording_complete": flag, "H": pa.list_(i64)}
+
+
+def grid_types(configs: list[Config], keys: list[str]) -> dict:
+    """The Arrow type of each grid column, from every configuration's value (not only the rows
+    done so far: a resumed sweep's table keeps its types); string where no value is set.
+
+    Parameters
+    ----------
+    configs : list of Config
+    keys : list of str
+
+    Returns
+    -------
+    dict
+        Key -> ``pyarrow.DataType``.
+    """
+    import pyarrow as pa
+
+    out = {}
+    for k in keys:
+        t = pa.array([c.values.get(k) for c in configs]).type
+        out[k] = pa.string() if pa.types.is_null(t) else t
+    return out
+
+
+def _same(a: Any, b: Any) -> bool:
+    """``a == b`` for JSON-like values, NaN equal to NaN, an integer equal to its float (a
+    conversion's round trip: a grid of ``[0, 0.05]`` is a float column)."""
+    if isinstance(a, bool) or isinstance(b, bool):
+        return a is b
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
+        return a == b or (isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b))
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    return a == b and type(a) is type(b)
+
+
+def results_table(rows: list[dict], grid: dict | None = None):
+    """The rows as a :class:`pyarrow.Table` of the declared schema.
+
+    Columns: the grid keys (typed by ``grid``), then every column of :func:`table_schema` (present
+    even when no row has it, with its declared type), then any other key of the rows (a
+    controller factory's own summary keys; inferred, string where null throughout). A value
+    the declared type would change (Arrow drops unknown struct fields and truncates floats
+    silently, so every conversion is checked by its round trip), or a column whose shapes
+    differ across scenarios, is kept as JSON text.
 
     Parameters
     ----------
     rows : list of dict
+    grid : dict, optional
+        Grid key -> Arrow type (:func:`grid_types`); default: inferred from the rows.
 
     Returns
     -------
@@ -267,32 +350,44 @@ def results_table(rows: list[dict]):
     """
     import pyarrow as pa
 
-    names: list[str] = []
+    declared = table_schema()
+    types = {**(grid or {}), **declared}
+    names: list[str] = [k for k in (grid or {})]
+    for r in rows:
+        names += [k for k in r if k not in names and k not in declared]
+    names += [k for k in declared if k not in names]
     for r in rows:
         names += [k for k in r if k not in names]
     columns = {}
     for k in names:
         values = [r.get(k) for r in rows]
         try:
-            columns[k] = pa.array(values)
-        except (pa.ArrowInvalid, pa.ArrowTypeError):
+            arr = pa.array(values, types.get(k))
+            if k in types and not _same(arr.to_pylist(), values):
+                raise pa.ArrowInvalid(f"{k}: the declared type {types[k]} changes a value")
+            if pa.types.is_null(arr.type):
+                arr = pa.array(values, pa.string())
+            columns[k] = arr
+        except (pa.ArrowInvalid, pa.ArrowTypeError, OverflowError):
             # mixed shapes across scenarios (a list here, a number there): kept as JSON text
             columns[k] = pa.array([None if v is None else json.dumps(v) for v in values], pa.string())
     return pa.table(columns)
 
 
-def write_results(rows: list[dict], path: Path) -> None:
+def write_results(rows: list[dict], path: Path, grid: dict | None = None) -> None:
     """Write ``results.parquet`` atomically (a temporary file renamed into place).
 
     Parameters
     ----------
     rows : list of dict
     path : Path
+    grid : dict, optional
+        The grid columns' types (:func:`grid_types`).
     """
     import pyarrow.parquet as pq
 
     tmp = path.with_name(path.name + ".tmp")
-    pq.write_table(results_table(rows), tmp)
+    pq.write_table(results_table(rows, grid), tmp)
     os.replace(tmp, path)
 
 
@@ -464,6 +559,7 @@ def run_sweep(
     record_dir = str((out / RECORDINGS).resolve()) if record else None
     jobs = [Job(c.config_hash, c.run_id, c.scenario_dict, c.seed, c.steps, mode, record_dir) for c in todo]
     run_wall: list[float] = []
+    grid = grid_types(configs, keys)
     if jobs:
         if ray is not None:
             stream: Iterable[dict] = _ray(jobs, ray, workers)
@@ -484,15 +580,15 @@ def run_sweep(
                 if on_result is not None:
                     on_result(entry)
                 if time.monotonic() - last_write > PARQUET_EVERY_S:
-                    write_results(table_rows(configs, keys, done), results)
+                    write_results(table_rows(configs, keys, done), results, grid)
                     last_write = time.monotonic()
         finally:
             bar.close()
             journal.close()
             if hasattr(stream, "close"):
                 stream.close()
-            write_results(table_rows(configs, keys, done), results)  # also after an interrupt
+            write_results(table_rows(configs, keys, done), results, grid)  # also after an interrupt
     rows = table_rows(configs, keys, done)
-    write_results(rows, results)
+    write_results(rows, results, grid)
     return SweepResult(rows=rows, computed=len(run_wall), results=results,
                        wall_s=time.perf_counter() - t0, run_wall_s=run_wall)
