@@ -20,7 +20,6 @@ inputs, ``v`` interpolation weights.
 
 from __future__ import annotations
 
-import json
 import math
 from array import array
 from collections.abc import Sequence
@@ -32,7 +31,7 @@ import numpy as np
 
 from controller.plan import TRIGGER_EVENT, Plan, RelativeRule
 from controller.polytope import Polytope
-from network.messages import MessageError, tables_from_design
+from network.messages import MessageError, encode, tables_from_design
 
 LINKS = ("uplink", "downlink")
 
@@ -222,8 +221,10 @@ def topic_parts(topic: str) -> tuple[str, list[str]]:
 
 
 def wire_size(msg: dict) -> int:
-    """Bytes of a message on the wire (the compact JSON of :func:`network.messages.encode`)."""
-    return len(json.dumps(msg, separators=(",", ":"), allow_nan=False))
+    """Bytes of a message on the wire: the length of :func:`network.messages.encode`'s output,
+    the encoder that sends (orjson, which writes 3.369e-05 as ``0.00003369``: one byte more
+    than :mod:`json`'s ``3.369e-05``)."""
+    return len(encode(msg))
 
 
 _STATUSES = (STATUS_DELIVERED, STATUS_DROPPED, STATUS_UNKNOWN)
