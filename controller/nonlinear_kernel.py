@@ -1,203 +1,262 @@
 """The nonlinear chapter 3 decision's inner loop, compiled: scenario rollouts and their costs.
 
 :class:`controller.nonlinear_minmax.NonlinearMinMaxMPC` evaluates, for each SQP iterate of
-each H, the Euler-discretised Chen–Allgöwer model over 9 scenarios and 8 steps, with the
-sensitivities of states, inputs, costs and constraint rows to the 8 offsets. In numpy that is
-a few hundred calls on arrays of 45 x 8 per evaluation, about 0.9 ms of interpreter and
-dispatch overhead for a few thousand flops (issue 11, item 5: the decision took 4.1-6.3 ms
-median against a 2 ms target; the profile is in README, "Benchmarks"). Here the same
-arithmetic runs as plain loops compiled by numba (``cache=True``: compiled once per machine
-into ``__pycache__``, then loaded).
+each H, the model over S scenarios and N steps, with the sensitivities of states, inputs,
+costs and constraint rows to the N·m offsets. In numpy that is hundreds of calls on small
+arrays, about 0.9 ms of interpreter and dispatch overhead for a few thousand flops (issue 11);
+here the same arithmetic runs as plain loops compiled by numba.
 
-The formulas are those of the numpy code they replace; the tests check them against an
-independent numpy route, the model's own step and Jacobians one scenario at a time
-(``tests/test_nonlinear_minmax.py``). For row s with multiplier mu_s, offsets c_s and horizon
-H_s,
+This file is a template, not a module that runs on its own: the functions below call
+``model_f`` and ``model_jac``, which :mod:`controller.nonlinear_codegen` prints from a user's
+model (its f as written, its Jacobians from sympy) and appends to a copy of this text. That
+copy is one module per model, compiled by numba with ``cache=True`` into its own
+``__pycache__`` (once per machine and model, then loaded).
 
-    u_j = c_j (j < H_s),  u_j = K x_j + c_j (j >= H_s)
-    x1+ = x1 + T (x2 + u (mu + (1 - mu) x1)) + v1
-    x2+ = x2 + T (x1 + u (mu - 4 (1 - mu) x2)) + v2
+For row s with parameters p_s, disturbance v_s, offsets c_s (N blocks of m) and horizon H_s::
 
-with forward sensitivities to c, the weighted cost ``sum_j w_j (x_j'Q x_j + R u_j^2) +
-x_N' P x_N`` (w_j = 1/beta before H, 1 after) and its gradient, the Gauss-Newton Hessian of the
-first row of each request (the nominal scenario), and the constraint rows ``H x - h`` /
-``H u - h`` with their Jacobians. No fast-math: the results are IEEE double arithmetic in the
-order written, the same on every run and process. A NaN cost or constraint value makes its
-request's maximum NaN (as numpy's ``max`` did), and a NaN row is never left out of the QP.
+    u_j = c_j (j < H_s),  u_j = K x_j + c_j (j >= H_s),  x_{j+1} = f(x_j, u_j, p_s, v_s)
+
+with forward sensitivities d x_{j+1} = f_x d x_j + f_u d u_j, the weighted cost
+``sum_j w_j (x_j'Q x_j + u_j'R u_j) + x_N' P x_N`` (w_j = 1/beta before H, 1 after) and its
+gradient, the Gauss-Newton Hessian of the first row of each request (the nominal scenario),
+and the constraint rows ``H x - h`` / ``H u - h`` with their Jacobians. No fast-math: IEEE
+double arithmetic in the order written, the same on every run and process. A NaN cost or
+constraint value makes its request's maximum NaN, and a NaN row is never left out of the QP.
 """
 
 from __future__ import annotations
+
+import math  # noqa: F401  (the generated model functions call math.*)
 
 import numpy as np
 from numba import njit
 
 
 @njit(cache=True)
-def rollout_rows(x, C, Hs, mu, v, k0, k1, T, xs, us, dxs, dus):  # pragma: no cover - compiled
+def rollout_rows(x, C, Hs, Ps, Vs, K, xs, us, dxs, dus):  # pragma: no cover - compiled
     """Fill the scenario predictions and their sensitivities to the offsets, row by row.
 
     Parameters
     ----------
-    x : ndarray, shape (2,)
+    x : ndarray, shape (n,)
         The measured state (every row starts there).
-    C : ndarray, shape (S, N)
-        Offsets of each row.
+    C : ndarray, shape (S, N*m)
+        Offsets of each row (step-major: entry j*m + a is input a at step j).
     Hs : ndarray of int64, shape (S,)
         Horizon of each row (inputs before it are the offsets alone).
-    mu : ndarray, shape (S,)
-    v : ndarray, shape (S, 2)
-        Each row's parameter and additive disturbance, held over the horizon.
-    k0, k1 : float
-        The feedback gain K.
-    T : float
-        The Euler step.
-    xs, us, dxs, dus : ndarray, shapes (S, N+1, 2), (S, N), (S, N+1, 2, N), (S, N, N)
+    Ps, Vs : ndarray, shapes (S, p), (S, q)
+        Each row's parameters and disturbances, held over the horizon.
+    K : ndarray, shape (m, n)
+        The feedback gain after H.
+    xs, us, dxs, dus : ndarray, shapes (S, N+1, n), (S, N, m), (S, N+1, n, N*m), (S, N, m, N*m)
         Outputs (overwritten).
     """
-    S, N = C.shape
+    S, NC = C.shape
+    n = x.shape[0]
+    m = K.shape[0]
+    N = NC // m
+    fx = np.empty((n, n))
+    fu = np.empty((n, m))
+    xn = np.empty(n)
+    u = np.empty(m)
     for s in range(S):
-        om = 1.0 - mu[s]
-        om2 = -4.0 * om
-        x1, x2 = x[0], x[1]
-        xs[s, 0, 0], xs[s, 0, 1] = x1, x2
-        for n in range(N):
-            dxs[s, 0, 0, n] = 0.0
-            dxs[s, 0, 1, n] = 0.0
+        for i in range(n):
+            xs[s, 0, i] = x[i]
+            for c in range(NC):
+                dxs[s, 0, i, c] = 0.0
         for j in range(N):
-            if j < Hs[s]:
-                u = C[s, j]
-                for n in range(N):
-                    dus[s, j, n] = 0.0
-            else:
-                u = k0 * x1 + k1 * x2 + C[s, j]
-                for n in range(N):
-                    dus[s, j, n] = k0 * dxs[s, j, 0, n] + k1 * dxs[s, j, 1, n]
-            dus[s, j, j] += 1.0
-            us[s, j] = u
-            a = mu[s] + om * x1
-            b = mu[s] + om2 * x2
-            Tu = T * u
-            f1, f2 = 1.0 + Tu * om, 1.0 + Tu * om2
-            for n in range(N):
-                d1, d2, du = dxs[s, j, 0, n], dxs[s, j, 1, n], dus[s, j, n]
-                dxs[s, j + 1, 0, n] = f1 * d1 + T * d2 + T * a * du
-                dxs[s, j + 1, 1, n] = f2 * d2 + T * d1 + T * b * du
-            x1, x2 = x1 + T * (x2 + u * a) + v[s, 0], x2 + T * (x1 + u * b) + v[s, 1]
-            xs[s, j + 1, 0], xs[s, j + 1, 1] = x1, x2
+            for a in range(m):
+                if j < Hs[s]:
+                    val = C[s, j * m + a]
+                    for c in range(NC):
+                        dus[s, j, a, c] = 0.0
+                else:
+                    acc = 0.0
+                    for i in range(n):
+                        acc += K[a, i] * xs[s, j, i]
+                    val = acc + C[s, j * m + a]
+                    for c in range(NC):
+                        d = 0.0
+                        for i in range(n):
+                            d += K[a, i] * dxs[s, j, i, c]
+                        dus[s, j, a, c] = d
+                dus[s, j, a, j * m + a] += 1.0
+                us[s, j, a] = val
+                u[a] = val
+            model_jac(xs[s, j], u, Ps[s], Vs[s], xn, fx, fu)  # noqa: F821  (generated)
+            for i in range(n):
+                for c in range(NC):
+                    acc = 0.0
+                    for k in range(n):
+                        acc += fx[i, k] * dxs[s, j, k, c]
+                    for a in range(m):
+                        acc += fu[i, a] * dus[s, j, a, c]
+                    dxs[s, j + 1, i, c] = acc
+                xs[s, j + 1, i] = xn[i]
 
 
 @njit(cache=True)
-def evaluate_rows(x, C, Hs, mu, v, k0, k1, T, beta, Q, R, P, HX, hX, HF, hF, hu, hU, S0):  # pragma: no cover
-    """Rollouts, costs, gradients, nominal Gauss-Newton Hessians and constraint rows of K requests.
+def step_points(X, U, Ps, Vs, out):  # pragma: no cover - compiled
+    """f at many points: ``out[k] = f(X[k], U[k], Ps[k], Vs[k])``.
 
-    Rows come in K blocks of ``S0`` (one block per request; the block's first row is its
+    Parameters
+    ----------
+    X, U, Ps, Vs : ndarray, shapes (S, n), (S, m), (S, p), (S, q)
+    out : ndarray, shape (S, n)
+        Output (overwritten).
+    """
+    for k in range(X.shape[0]):
+        model_f(X[k], U[k], Ps[k], Vs[k], out[k])  # noqa: F821  (generated)
+
+
+@njit(cache=True)
+def evaluate_rows(x, C, Hs, Ps, Vs, K, beta, Q, R, P, HX, hX, HF, hF, HU, hU, S0):  # pragma: no cover
+    """Rollouts, costs, gradients, nominal Gauss-Newton Hessians and constraint rows of several requests.
+
+    Rows come in blocks of ``S0`` (one block per request; the block's first row is its
     nominal scenario, whose Hessian is formed).
 
     Parameters
     ----------
-    x, C, Hs, mu, v, k0, k1, T
-        As :func:`rollout_rows` (S = K * S0 rows).
+    x, C, Hs, Ps, Vs, K
+        As :func:`rollout_rows` (S = requests * S0 rows).
     beta : float
         The weights are 1/beta before each row's H, 1 after.
-    Q : ndarray, shape (2, 2)
-    R : float
-    P : ndarray, shape (2, 2)
-    HX, hX : ndarray, shapes (rx, 2), (rx,)
+    Q, R, P : ndarray, shapes (n, n), (m, m), (n, n)
+    HX, hX : ndarray, shapes (rx, n), (rx,)
         The tightened state constraints, at steps 1..N-1.
-    HF, hF : ndarray, shapes (rf, 2), (rf,)
+    HF, hF : ndarray, shapes (rf, n), (rf,)
         The terminal set, at step N.
-    hu, hU : ndarray, shapes (ru,), (ru,)
-        The tightened input constraints ``hu * u <= hU`` (one input).
+    HU, hU : ndarray, shapes (ru, m), (ru,)
+        The tightened input constraints.
     S0 : int
         Scenarios per request.
 
     Returns
     -------
     J : ndarray, shape (S,)
-    gJ : ndarray, shape (S, N)
-    Hgn : ndarray, shape (K, N, N)
-    vals : ndarray, shape (K, M)
-        The kept constraint rows' values, per request in the order: X at steps 1..N-1 (by
-        step, scenario, facet), X_f at N (by scenario, facet), U by step (by step, scenario,
-        facet; before the request's H only the first scenario's rows, as those inputs are
-        shared). Request k's rows are the first ``counts[k]``.
-    rows : ndarray, shape (K, M, N)
+    gJ : ndarray, shape (S, N*m)
+    Hgn : ndarray, shape (requests, N*m, N*m)
+    vals : ndarray, shape (requests, M)
+        The constraint rows' values, per request in the order: X at steps 1..N-1 (by step,
+        scenario, facet), X_f at N (by scenario, facet), U by step (by step, scenario, facet;
+        before the request's H only the first scenario's rows, as those inputs are shared).
+        Request k's rows are the first ``counts[k]``.
+    rows : ndarray, shape (requests, M, N*m)
         Their Jacobians.
-    counts : ndarray of int64, shape (K,)
-    Jmax, gmax : ndarray, shape (K,)
-        Each request's largest scenario cost and largest kept constraint value.
+    counts : ndarray of int64, shape (requests,)
+    Jmax, gmax : ndarray, shape (requests,)
+        Each request's largest scenario cost and largest constraint value.
     xs, us, dxs, dus
         The rollouts (:func:`rollout_rows`).
     """
-    S, N = C.shape
-    K = S // S0
-    xs = np.empty((S, N + 1, 2))
-    us = np.empty((S, N))
-    dxs = np.empty((S, N + 1, 2, N))
-    dus = np.empty((S, N, N))
-    rollout_rows(x, C, Hs, mu, v, k0, k1, T, xs, us, dxs, dus)
+    S, NC = C.shape
+    n = x.shape[0]
+    m = K.shape[0]
+    N = NC // m
+    KR = S // S0
+    xs = np.empty((S, N + 1, n))
+    us = np.empty((S, N, m))
+    dxs = np.empty((S, N + 1, n, NC))
+    dus = np.empty((S, N, m, NC))
+    rollout_rows(x, C, Hs, Ps, Vs, K, xs, us, dxs, dus)
     J = np.zeros(S)
-    gJ = np.zeros((S, N))
-    Hgn = np.zeros((K, N, N))
+    gJ = np.zeros((S, NC))
+    Hgn = np.zeros((KR, NC, NC))
     rx, rf, ru = hX.shape[0], hF.shape[0], hU.shape[0]
     n_x, n_f = (N - 1) * S0 * rx, S0 * rf
     M = n_x + n_f + N * S0 * ru
-    vals = np.empty((K, M))
-    rows = np.empty((K, M, N))
-    counts = np.empty(K, np.int64)
-    for k in range(K):
+    vals = np.empty((KR, M))
+    rows = np.empty((KR, M, NC))
+    counts = np.empty(KR, np.int64)
+    for k in range(KR):
         h = min(Hs[k * S0], N)
         counts[k] = n_x + n_f + ru * (h + (N - h) * S0)
-    q = np.empty(2)
+    q = np.empty(n)
+    r = np.empty(m)
+    Wd = np.empty((n, NC))
+    Wu = np.empty((m, NC))
     for s in range(S):
         k, sc = s // S0, s % S0
         h = min(Hs[s], N)
         nominal = sc == 0
         for j in range(N + 1):
-            x1, x2 = xs[s, j, 0], xs[s, j, 1]
+            W = Q if j < N else P
+            w = (1.0 / beta if j < Hs[s] else 1.0) if j < N else 1.0
+            for b in range(n):  # q = x'W, as the gradient 2 x'W dx uses it
+                acc = 0.0
+                for a in range(n):
+                    acc += xs[s, j, a] * W[a, b]
+                q[b] = acc
+            xWx = 0.0
+            for b in range(n):
+                xWx += q[b] * xs[s, j, b]
+            uRu = 0.0
             if j < N:
-                w = 1.0 / beta if j < Hs[s] else 1.0
-                q[0] = x1 * Q[0, 0] + x2 * Q[1, 0]  # x'Q, as the gradient 2 x'Q dx uses it
-                q[1] = x1 * Q[0, 1] + x2 * Q[1, 1]
-                u = us[s, j]
-                J[s] += w * (q[0] * x1 + q[1] * x2) + R * w * u * u
-                for n in range(N):
-                    gJ[s, n] += 2.0 * w * (q[0] * dxs[s, j, 0, n] + q[1] * dxs[s, j, 1, n]) \
-                        + 2.0 * R * w * u * dus[s, j, n]
-                if nominal:
-                    for n in range(N):
-                        a1, a2, an = dxs[s, j, 0, n], dxs[s, j, 1, n], dus[s, j, n]
-                        for m in range(N):
-                            b1, b2 = dxs[s, j, 0, m], dxs[s, j, 1, m]
-                            Hgn[k, n, m] += 2.0 * w * (a1 * (Q[0, 0] * b1 + Q[0, 1] * b2)
-                                                      + a2 * (Q[1, 0] * b1 + Q[1, 1] * b2)
-                                                      + R * an * dus[s, j, m])
-            else:
-                q[0] = x1 * P[0, 0] + x2 * P[1, 0]
-                q[1] = x1 * P[0, 1] + x2 * P[1, 1]
-                J[s] += q[0] * x1 + q[1] * x2
-                for n in range(N):
-                    gJ[s, n] += 2.0 * (q[0] * dxs[s, j, 0, n] + q[1] * dxs[s, j, 1, n])
-                if nominal:
-                    for n in range(N):
-                        a1, a2 = dxs[s, j, 0, n], dxs[s, j, 1, n]
-                        for m in range(N):
-                            b1, b2 = dxs[s, j, 0, m], dxs[s, j, 1, m]
-                            Hgn[k, n, m] += 2.0 * (a1 * (P[0, 0] * b1 + P[0, 1] * b2)
-                                                  + a2 * (P[1, 0] * b1 + P[1, 1] * b2))
+                for b in range(m):
+                    acc = 0.0
+                    for a in range(m):
+                        acc += us[s, j, a] * R[a, b]
+                    r[b] = acc
+                for b in range(m):
+                    uRu += r[b] * us[s, j, b]
+            J[s] += w * xWx + w * uRu
+            for c in range(NC):
+                g = 0.0
+                for b in range(n):
+                    g += q[b] * dxs[s, j, b, c]
+                if j < N:
+                    for b in range(m):
+                        g += r[b] * dus[s, j, b, c]
+                gJ[s, c] += 2.0 * w * g
+            if nominal:
+                for a in range(n):  # Wd = W dx
+                    for c in range(NC):
+                        acc = 0.0
+                        for b in range(n):
+                            acc += W[a, b] * dxs[s, j, b, c]
+                        Wd[a, c] = acc
+                if j < N:
+                    for a in range(m):
+                        for c in range(NC):
+                            acc = 0.0
+                            for b in range(m):
+                                acc += R[a, b] * dus[s, j, b, c]
+                            Wu[a, c] = acc
+                for c1 in range(NC):
+                    for c2 in range(NC):
+                        acc = 0.0
+                        for a in range(n):
+                            acc += dxs[s, j, a, c1] * Wd[a, c2]
+                        if j < N:
+                            for a in range(m):
+                                acc += dus[s, j, a, c1] * Wu[a, c2]
+                        Hgn[k, c1, c2] += 2.0 * w * acc
             # constraint rows of this row: X at 1..N-1, X_f at N, U at 0..N-1
             if 1 <= j < N:
                 base = ((j - 1) * S0 + sc) * rx
-                for r in range(rx):
-                    vals[k, base + r] = HX[r, 0] * x1 + HX[r, 1] * x2 - hX[r]
-                    for n in range(N):
-                        rows[k, base + r, n] = HX[r, 0] * dxs[s, j, 0, n] + HX[r, 1] * dxs[s, j, 1, n]
+                for i in range(rx):
+                    acc = 0.0
+                    for a in range(n):
+                        acc += HX[i, a] * xs[s, j, a]
+                    vals[k, base + i] = acc - hX[i]
+                    for c in range(NC):
+                        acc = 0.0
+                        for a in range(n):
+                            acc += HX[i, a] * dxs[s, j, a, c]
+                        rows[k, base + i, c] = acc
             elif j == N:
                 base = n_x + sc * rf
-                for r in range(rf):
-                    vals[k, base + r] = HF[r, 0] * x1 + HF[r, 1] * x2 - hF[r]
-                    for n in range(N):
-                        rows[k, base + r, n] = HF[r, 0] * dxs[s, j, 0, n] + HF[r, 1] * dxs[s, j, 1, n]
+                for i in range(rf):
+                    acc = 0.0
+                    for a in range(n):
+                        acc += HF[i, a] * xs[s, j, a]
+                    vals[k, base + i] = acc - hF[i]
+                    for c in range(NC):
+                        acc = 0.0
+                        for a in range(n):
+                            acc += HF[i, a] * dxs[s, j, a, c]
+                        rows[k, base + i, c] = acc
             if j < h and sc == 0:  # a shared input: one scenario's rows
                 base = n_x + n_f + j * ru
             elif j < N and j >= h:
@@ -205,16 +264,22 @@ def evaluate_rows(x, C, Hs, mu, v, k0, k1, T, beta, Q, R, P, HX, hX, HF, hF, hu,
             else:
                 base = -1
             if base >= 0:
-                for r in range(ru):
-                    vals[k, base + r] = us[s, j] * hu[r] - hU[r]
-                    for n in range(N):
-                        rows[k, base + r, n] = dus[s, j, n] * hu[r]
-    Jmax = np.full(K, -np.inf)
-    gmax = np.full(K, -np.inf)
+                for i in range(ru):
+                    acc = 0.0
+                    for a in range(m):
+                        acc += HU[i, a] * us[s, j, a]
+                    vals[k, base + i] = acc - hU[i]
+                    for c in range(NC):
+                        acc = 0.0
+                        for a in range(m):
+                            acc += HU[i, a] * dus[s, j, a, c]
+                        rows[k, base + i, c] = acc
+    Jmax = np.full(KR, -np.inf)
+    gmax = np.full(KR, -np.inf)
     for s in range(S):  # NaN wins, as in numpy's max (``v > nan`` is False, so it stays)
         if J[s] != J[s] or J[s] > Jmax[s // S0]:
             Jmax[s // S0] = J[s]
-    for k in range(K):
+    for k in range(KR):
         for i in range(counts[k]):
             if vals[k, i] != vals[k, i] or vals[k, i] > gmax[k]:
                 gmax[k] = vals[k, i]
@@ -236,10 +301,10 @@ def sqp_qp(J, gJ, Hgn, g, G, radius, rho, reg):  # pragma: no cover - compiled
     Parameters
     ----------
     J : ndarray, shape (S,)
-    gJ : ndarray, shape (S, N)
-    Hgn : ndarray, shape (N, N)
+    gJ : ndarray, shape (S, NC)
+    Hgn : ndarray, shape (NC, NC)
     g : ndarray, shape (M,)
-    G : ndarray, shape (M, N)
+    G : ndarray, shape (M, NC)
     radius, rho, reg : float
 
     Returns

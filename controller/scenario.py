@@ -10,7 +10,7 @@ TOML layout (every key optional except where a built-in base is absent)::
     base = "ch2-event"            # start from a built-in and override
     name = "my-plant"
     controller = "event"          # see CONTROLLERS
-    plant = "linear"              # linear | chen-allgower (see PLANT_MODELS)
+    plant = "linear"              # linear, or "model" with a [model] table (see PLANT_MODELS)
     A = [[1.1, 1.0], [0.0, 1.3]]
     B = [[1.0], [1.0]]
     X = { lower = [-30, -10], upper = [30, 10] }      # or { H = [[...]], h = [...] }
@@ -31,6 +31,16 @@ TOML layout (every key optional except where a built-in base is absent)::
     terminal_reading = "x-block"
     [network]                     # delay, loss, fallback (controller/settings.py)
     delay_ms = 0.0
+    [model]                       # a nonlinear plant instead of A, B, W (controller/nonlinear_model.py)
+    states = ["theta", "omega"]
+    inputs = ["tau"]
+    f = ["theta + 0.05*omega", "omega + 0.05*(19.62*sin(theta) + 4*tau)"]
+
+Nonlinear models. With a ``[model]`` table (:mod:`controller.nonlinear_model`) the plant is
+x(t+1) = f(x, u, w, v); A and B are not given (they are f's linearisation at the origin with the
+nominal parameters, computed exactly by :func:`controller.nonlinear_codegen.linearisation`),
+nor is W (the box of the model's disturbances, :attr:`NonlinearModel.disturbance_box`). The
+built-in Chen–Allgöwer example is such a file (``controller/models/chen-allgower.toml``).
 
 Disturbances. Without ``E`` the plant is (2.1), x+ = A x + B u + w with w ∈ W ⊂ R^n. With
 ``E`` (shape (n, q)) it is x+ = A x + B u + E w with w ∈ W ⊂ R^q: the plant adds the n-vector
@@ -58,12 +68,11 @@ from typing import Any, Callable
 
 import numpy as np
 
-from controller.chen_allgower import chen_allgower_mapping
 from controller.errors import ScenarioError
+from controller.nonlinear_model import NonlinearModel, parse_model
 from controller.polytope import Polytope, SetError, Zonotope, box_as_zonotope
 from controller.settings import resolve_trace_path
 from controller.settings import (
-    ChenAllgowerSettings,
     ControllerOptions,
     InterpolationOptions,
     MinMaxOptions,
@@ -85,7 +94,8 @@ SAMPLED_CH2_FAMILIES = ("periodic-h",)  # the ch. 2 periodic MPC sampled every h
 CLASSIC_FAMILIES = RELATIVE_FAMILIES + SAMPLED_CH2_FAMILIES
 CONTROLLER_FAMILIES = CH2_FAMILIES + CH3_LINEAR_FAMILIES + CH3_NONLINEAR_FAMILIES + CLASSIC_FAMILIES
 # Plant models by name; plant/simulation.py maps each to its constructor (tested to agree).
-PLANT_MODELS = ("linear", "chen-allgower")
+PLANT_MODELS = ("linear", "model")
+MODELS_DIR = Path(__file__).parent / "models"  # the built-in model files
 
 
 @dataclass(frozen=True)
@@ -125,9 +135,11 @@ class Scenario:
         Network settings (delay, jitter, loss, fallback) as given (parsed into :attr:`net`).
     plant : str
         The plant model (a name of :data:`PLANT_MODELS`): ``linear`` is (2.1) with A, B;
-        ``chen-allgower`` the nonlinear chapter 3 example (A, B are then its linearisation).
+        ``model`` the nonlinear plant of ``model`` (A, B are then its linearisation).
     E : ndarray, shape (n, q), optional
         Disturbance input matrix (x+ = A x + B u + E w); None means the identity (2.1).
+    model : NonlinearModel, optional
+        The ``[model]`` table of a nonlinear plant (:mod:`controller.nonlinear_model`).
 
     Attributes
     ----------
@@ -135,9 +147,6 @@ class Scenario:
         The parsed ``network`` table.
     opts : InterpolationOptions, MinMaxOptions or NonlinearMinMaxOptions
         The parsed ``options`` of the controller family.
-    model : ChenAllgowerSettings
-        The Chen–Allgöwer model's parameters (from the options of a nonlinear family, else
-        the defaults); read by the ``chen-allgower`` plant.
 
     Raises
     ------
@@ -166,6 +175,7 @@ class Scenario:
     network: dict = field(default_factory=dict)
     plant: str = "linear"
     E: np.ndarray | None = None
+    model: NonlinearModel | None = None
     net: NetworkSettings = field(init=False, repr=False, compare=False)
     opts: ControllerOptions = field(init=False, repr=False, compare=False)
 
@@ -173,6 +183,11 @@ class Scenario:
         # parsed here, so that every scenario (built, loaded or replaced) carries checked settings
         object.__setattr__(self, "net", NetworkSettings.from_mapping(self.network))
         object.__setattr__(self, "opts", controller_options(self.controller, self.options, self.N, self.n, self.m))
+        if self.controller in CH3_NONLINEAR_FAMILIES and self.model is None:
+            raise ScenarioError(f"controller '{self.controller}' needs a [model] table (the plant's f: "
+                                f"states, inputs, f; see docs/chapter3.md)")
+        if (self.model is None) != (self.plant != "model"):
+            raise ScenarioError("field 'plant': \"model\" goes with a [model] table, and only with one")
 
     @property
     def is_ch2(self) -> bool:
@@ -183,13 +198,6 @@ class Scenario:
     def is_periodic(self) -> bool:
         """Whether the controller solves at every step (H = 1)."""
         return self.controller in PERIODIC_FAMILIES
-
-    @property
-    def model(self) -> ChenAllgowerSettings:
-        """The Chen–Allgöwer model's parameters (see the class docstring)."""
-        if isinstance(self.opts, NonlinearMinMaxOptions):
-            return self.opts.model
-        return ChenAllgowerSettings()
 
     @property
     def disturbance_set(self) -> Polytope | Zonotope:
@@ -258,6 +266,7 @@ class Scenario:
             "options": _jsonable(self.options), "network": _jsonable(self.network),
             "plant": self.plant,
             **({} if self.E is None else {"E": arr(self.E)}),
+            **({} if self.model is None else {"model": _jsonable(self.model.table)}),
         }
 
 
@@ -289,7 +298,7 @@ def controller_options(controller: str, options: dict, N: int, n: int, m: int) -
     if controller in CH3_LINEAR_FAMILIES:
         return MinMaxOptions.from_mapping(options, controller, N, n, m, periodic)
     if controller in CH3_NONLINEAR_FAMILIES:
-        return NonlinearMinMaxOptions.from_mapping(options, controller, N, periodic)
+        return NonlinearMinMaxOptions.from_mapping(options, controller, N, periodic, n)
     if controller in RELATIVE_FAMILIES:
         return RelativeTriggerOptions.from_mapping(options, controller)
     if controller in SAMPLED_CH2_FAMILIES:
@@ -426,32 +435,64 @@ def _disturbance_set(value: Any, dim: int, with_E: bool) -> Polytope | Zonotope:
 
 KNOWN_KEYS = {
     "base", "name", "controller", "A", "B", "X", "U", "W", "gains", "N", "Gamma", "Q", "R",
-    "x0", "steps", "seed", "sampling_period_s", "disturbance", "options", "network", "plant", "E",
+    "x0", "steps", "seed", "sampling_period_s", "disturbance", "options", "network", "plant", "E", "model",
 }
+
+
+def legacy_chen_allgower(data: dict) -> dict:
+    """A scenario mapping of the retired ``plant = "chen-allgower"`` form, as a ``[model]`` mapping.
+
+    Recordings made before models were data name that plant and keep the model's parameters in
+    ``options`` (``T``, ``mu_nominal``, ``mu_delta``, ``mu_law``, ``omega``). This rewrites them
+    into the form of ``controller/models/chen-allgower.toml`` (same f, same mu stream), so that
+    ``ncs verify`` and replay still read them. Any other mapping is returned as it is.
+    """
+    if data.get("plant") != "chen-allgower":
+        return data
+    out = {k: v for k, v in data.items() if k not in ("A", "B", "W", "plant")}
+    opts = dict(out.get("options", {}))
+    T, mu0, dmu = opts.pop("T", 0.2), opts.pop("mu_nominal", 0.5), opts.pop("mu_delta", 0.05)
+    if "mu_law" in opts:
+        opts["parameter_law"] = opts.pop("mu_law")
+    opts.setdefault("omega", 0.08)
+    W = _disturbance_set(data.get("W", {"lower": [-5e-4] * 2, "upper": [5e-4] * 2}), 2, False)
+    hw = np.asarray(W.support(np.eye(2)), float)
+    template = tomllib.loads((MODELS_DIR / "chen-allgower.toml").read_text())["model"]
+    out["model"] = {**template, "constants": {"T": T}, "parameters": {"mu": [mu0 - dmu, mu0 + dmu]},
+                    "nominal": {"mu": mu0}, "disturbances": {"v1": [-hw[0], hw[0]], "v2": [-hw[1], hw[1]]}}
+    out["options"] = opts
+    return out
 
 
 def scenario_from_mapping(data: dict, base: Scenario | None = None) -> Scenario:
     """Build and validate a scenario from a mapping (a parsed TOML file), over ``base``."""
+    data = legacy_chen_allgower(data)
     unknown = set(data) - KNOWN_KEYS
     if unknown:
         raise ScenarioError(f"unknown field '{sorted(unknown)[0]}' (known: {', '.join(sorted(KNOWN_KEYS))})")
     if base is None and "base" in data:
         base = builtin(str(data["base"]))
     get = lambda key, default=None: data.get(key, getattr(base, key, default) if base else default)  # noqa: E731
+    model_raw = data["model"] if "model" in data else (base.model.table if base is not None and base.model else None)
+    model = None if model_raw is None else parse_model(model_raw)
     for key in ("A", "B", "X", "U", "W", "N", "x0", "controller"):
-        if get(key) is None:
+        if get(key) is None and not (model is not None and key in ("A", "B", "W")):
             raise ScenarioError(f"missing field '{key}' (or give base = a built-in scenario)")
-    A = _matrix(get("A"), "A")
-    n = A.shape[0]
-    if A.shape != (n, n):
-        raise ScenarioError(f"field 'A': must be square, got {A.shape[0]}x{A.shape[1]}")
-    B = _matrix(get("B"), "B", (n, None))
-    m = B.shape[1]
+    if model is not None:
+        A, B, W, E = _model_system(model, data)
+        n, m = model.n, model.m
+    else:
+        A = _matrix(get("A"), "A")
+        n = A.shape[0]
+        if A.shape != (n, n):
+            raise ScenarioError(f"field 'A': must be square, got {A.shape[0]}x{A.shape[1]}")
+        B = _matrix(get("B"), "B", (n, None))
+        m = B.shape[1]
+        E_raw = get("E")
+        E = None if E_raw is None else _matrix(E_raw, "E", (n, None))
+        W = _disturbance_set(get("W"), n if E is None else E.shape[1], E is not None)
     X = _polytope(get("X"), "X", n)
     U = _polytope(get("U"), "U", m)
-    E_raw = get("E")
-    E = None if E_raw is None else _matrix(E_raw, "E", (n, None))
-    W = _disturbance_set(get("W"), n if E is None else E.shape[1], E is not None)
     gains_raw = get("gains", ("lqr",))
     if isinstance(gains_raw, (str, np.ndarray)):
         gains_raw = [gains_raw]
@@ -494,7 +535,7 @@ def scenario_from_mapping(data: dict, base: Scenario | None = None) -> Scenario:
     dist = get("disturbance", "uniform")
     if dist not in DISTURBANCES:
         raise ScenarioError(f"field 'disturbance': one of {', '.join(DISTURBANCES)}, got {dist!r}")
-    plant = get("plant", "linear")
+    plant = "model" if model is not None else get("plant", "linear")
     if plant not in PLANT_MODELS:
         raise ScenarioError(f"field 'plant': one of {', '.join(PLANT_MODELS)}, got {plant!r}")
     controller = str(get("controller"))
@@ -515,8 +556,33 @@ def scenario_from_mapping(data: dict, base: Scenario | None = None) -> Scenario:
         name=str(get("name", "custom")), controller=controller, A=A, B=B, X=X, U=U, W=W,
         gains=tuple(gains), N=int(N), Gamma=Gamma, Q=Q, R=R, x0=x0, steps=int(steps),
         seed=int(seed), sampling_period_s=float(dt), disturbance=dist, options=options,
-        network=network, plant=str(plant), E=E,
+        network=network, plant=str(plant), E=E, model=model,
     )
+
+
+def _model_system(model: NonlinearModel, data: dict) -> tuple[np.ndarray, np.ndarray, Polytope, None]:
+    """A, B (f's linearisation at the origin, exact), W (the disturbances' box) of a [model] scenario.
+
+    A recording's scenario carries A, B and W as well (for readers that want the dimensions):
+    given in ``data``, they must be what the model gives, else they are refused by name.
+    """
+    from controller.nonlinear_codegen import linearisation
+
+    A, B = linearisation(model)
+    lo, hi = model.disturbance_box
+    W = Polytope.box(lo, hi)
+    if "E" in data:
+        raise ScenarioError("field 'E': a [model] scenario's disturbances enter through f; leave E out")
+    for key, M in (("A", A), ("B", B)):
+        if key in data and not (np.shape(data[key]) == M.shape and np.array_equal(np.asarray(data[key], float), M)):
+            raise ScenarioError(f"field '{key}': a [model] scenario's {key} is f's linearisation at the origin; "
+                                f"leave it out")
+    if "W" in data:
+        given = _disturbance_set(data["W"], model.n, False)
+        if not (isinstance(given, Polytope) and given.H.shape == W.H.shape and np.array_equal(given.H, W.H)
+                and np.array_equal(given.h, W.h)):
+            raise ScenarioError("field 'W': a [model] scenario's W is the box of its disturbances; leave it out")
+    return A, B, W, None
 
 
 def load_scenario(spec: str) -> Scenario:
@@ -595,9 +661,11 @@ def _ch3(controller: str, beta: float) -> Callable[[], Scenario]:
 
 def _ch3_nonlinear(controller: str) -> Callable[[], Scenario]:
     def make() -> Scenario:
-        # the periodic baseline is the standard min-max (beta = 1), SPEC
-        return scenario_from_mapping(chen_allgower_mapping(controller,
-                                                           beta=1.0 if controller in PERIODIC_FAMILIES else 5.0))
+        # a model file like any user's; the periodic baseline is the standard min-max (beta = 1), SPEC
+        data = tomllib.loads((MODELS_DIR / "chen-allgower.toml").read_text())
+        data.update(name=controller, controller=controller)
+        data["options"]["beta"] = 1.0 if controller in PERIODIC_FAMILIES else 5.0
+        return scenario_from_mapping(data)
     return make
 
 

@@ -23,8 +23,6 @@ from typing import Any, Mapping, Union
 
 import numpy as np
 
-from controller.chen_allgower import DEFAULTS as CA_DEFAULTS
-from controller.chen_allgower import MU_LAWS
 from controller.errors import ScenarioError
 
 # -- shared parsing of one value ------------------------------------------------------------
@@ -699,68 +697,28 @@ class MinMaxOptions:
         return cls(settings=settings, K=K)
 
 
-# -- the Chen–Allgöwer model and its nonlinear controller -----------------------------------
-@dataclass(frozen=True)
-class ChenAllgowerSettings:
-    """The Euler-discretised Chen–Allgöwer model's parameters (plant and controller share them)."""
+# -- the nonlinear chapter-3 controllers -------------------------------------------------------
+PARAMETER_LAWS = ("uniform", "vertices", "nominal", "low", "high")
+"""How a nonlinear plant draws its parameters w(t) each step (:mod:`plant.nonlinear`)."""
+PARAMETER_STREAM = 0x6D75
+"""Second entry of the parameter generator's seed sequence ("mu": the stream the built-in
+Chen–Allgöwer plant drew its mu from), independent of the additive-disturbance stream."""
 
-    T: float = CA_DEFAULTS["T"]
-    """Euler step (0.2: see :mod:`controller.chen_allgower` for why not 0.1)."""
-    mu_nominal: float = CA_DEFAULTS["mu_nominal"]
-    """Centre of the uncertain parameter's interval (the linearisation's mu)."""
-    mu_delta: float = CA_DEFAULTS["mu_delta"]
-    """Half-width of the interval: mu in [mu_nominal - mu_delta, mu_nominal + mu_delta]."""
-    mu_law: str = "uniform"
-    """How the plant draws mu(t): one of :data:`controller.chen_allgower.MU_LAWS`."""
 
-    KEYS = ("T", "mu_nominal", "mu_delta", "mu_law")
-
-    def __post_init__(self) -> None:
-        _number(self.T, "options.T", lo=0.0, lo_open=True)
-        _number(self.mu_nominal, "options.mu_nominal")
-        _number(self.mu_delta, "options.mu_delta", lo=0.0)
-        _choice(self.mu_law, "options.mu_law", MU_LAWS)
-
-    @property
-    def mu_lo(self) -> float:
-        """Lower end of the mu interval."""
-        return self.mu_nominal - self.mu_delta
-
-    @property
-    def mu_hi(self) -> float:
-        """Upper end of the mu interval."""
-        return self.mu_nominal + self.mu_delta
-
-    @classmethod
-    def from_mapping(cls, options: Mapping[str, Any]) -> ChenAllgowerSettings:
-        """The model's keys of an ``[options]`` table (other keys are ignored here).
-
-        Parameters
-        ----------
-        options : mapping
-
-        Returns
-        -------
-        ChenAllgowerSettings
-
-        Raises
-        ------
-        ScenarioError
-            For a bad value.
-        """
-        kw: dict[str, Any] = {k: _number(options[k], f"options.{k}") for k in ("T", "mu_nominal", "mu_delta")
-                              if k in options}
-        if "mu_law" in options:
-            kw["mu_law"] = options["mu_law"]
-        return cls(**kw)
+def _omega(value: Any, n: int | None) -> float | tuple[float, ...] | None:
+    """``options.omega``: a half-width > 0 for every state, or one per state."""
+    if isinstance(value, (list, tuple)):
+        vals = tuple(_number(v, "options.omega", lo=0.0, lo_open=True) for v in value)
+        if n is not None and len(vals) != n:
+            raise ScenarioError(f"field 'options.omega': one half-width per state ({n}), got {len(vals)}")
+        return vals
+    return _number(value, "options.omega", lo=0.0, lo_open=True, what="a number > 0 or a list of them")
 
 
 @dataclass(frozen=True)
 class NonlinearMinMaxOptions:
     """Options of the nonlinear chapter-3 controllers (``ch3-nonlinear-self``, ``-periodic``)."""
 
-    model: ChenAllgowerSettings
-    """The model's parameters (T, mu interval, mu law)."""
     beta: float = 5.0
     """Relaxation factor beta >= 1 of the first H stage costs."""
     horizons: tuple[int, ...] = (1, 2, 3, 4, 5)
@@ -769,22 +727,28 @@ class NonlinearMinMaxOptions:
     """H* rule, as for the linear controller."""
     margin: float = 0.02
     """Back-off of X and U as a fraction of their bounds (absorbs what the scenario set misses)."""
-    omega: float = CA_DEFAULTS["omega"]
-    """Half-width of the box Omega in which X_f is computed (0.08: the built-in example's)."""
+    omega: float | tuple[float, ...] | None = None
+    """Half-width of the box Omega in which X_f is computed: one for every state, or one per
+    state. None (the default): the design picks it (:func:`controller.nonlinear_minmax.terminal_design`)."""
     terminal_scale: float = 1.0
     """Factor on the LMI's P (> 1 adds margin for the nonlinearity)."""
+    parameter_law: str = "uniform"
+    """How the plant draws its parameters each step: one of :data:`PARAMETER_LAWS`."""
 
-    KEYS = ("beta", "h_rule", "horizons", "margin", "omega", "terminal_scale")
+    KEYS = ("beta", "h_rule", "horizons", "margin", "omega", "terminal_scale", "parameter_law")
 
     def __post_init__(self) -> None:
         _number(self.beta, "options.beta", lo=1.0, what="a number >= 1 (thesis cost)")
         _choice(self.h_rule, "options.h_rule", H_RULES)
         _number(self.margin, "options.margin", lo=0.0, hi=0.99)
-        _number(self.omega, "options.omega", lo=0.0, lo_open=True)
+        if self.omega is not None:
+            _omega(self.omega, None)
         _number(self.terminal_scale, "options.terminal_scale", lo=0.0, lo_open=True)
+        _choice(self.parameter_law, "options.parameter_law", PARAMETER_LAWS)
 
     @classmethod
-    def from_mapping(cls, options: Mapping[str, Any], family: str, N: int, periodic: bool) -> NonlinearMinMaxOptions:
+    def from_mapping(cls, options: Mapping[str, Any], family: str, N: int, periodic: bool,
+                     n: int | None = None) -> NonlinearMinMaxOptions:
         """Parse the ``[options]`` of a nonlinear chapter-3 scenario.
 
         Parameters
@@ -796,6 +760,8 @@ class NonlinearMinMaxOptions:
             Prediction horizon (bounds the candidate H).
         periodic : bool
             True for the periodic baseline (H = 1 only).
+        n : int, optional
+            The number of states (the length of a per-state ``omega``).
 
         Returns
         -------
@@ -806,14 +772,15 @@ class NonlinearMinMaxOptions:
         ScenarioError
             For an unknown key or a bad value.
         """
-        _reject_unknown(options, cls.KEYS + ChenAllgowerSettings.KEYS, family)
-        kw: dict[str, Any] = {k: _number(options[k], f"options.{k}") for k in ("beta", "margin", "omega",
-                                                                               "terminal_scale") if k in options}
-        if "h_rule" in options:
-            kw["h_rule"] = options["h_rule"]
-        return cls(model=ChenAllgowerSettings.from_mapping(options), horizons=_horizons(options, N, periodic), **kw)
-
-
+        _reject_unknown(options, cls.KEYS, family)
+        kw: dict[str, Any] = {k: _number(options[k], f"options.{k}") for k in ("beta", "margin", "terminal_scale")
+                              if k in options}
+        for k in ("h_rule", "parameter_law"):
+            if k in options:
+                kw[k] = options[k]
+        if "omega" in options:
+            kw["omega"] = _omega(options["omega"], n)
+        return cls(horizons=_horizons(options, N, periodic), **kw)
 
 
 # -- [options] of the classic baselines (controller/classic.py) ------------------------------

@@ -1,4 +1,4 @@
-"""The chapter-2 design kept on disk: computed once per scenario and software, then reused.
+"""The offline designs kept on disk (chapter 2, and chapter 3's nonlinear one): computed once per scenario and software, then reused.
 
 The offline design (:func:`controller.interpolation_design.design`) is a pure function of the
 scenario's design-relevant fields, so it is stored under a content hash of those fields and of
@@ -151,6 +151,36 @@ def _digest(arrays: dict[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
+def _load_arrays(path: Path, key: str) -> dict[str, np.ndarray] | None:
+    """The arrays stored at ``path`` under ``key``, or None when absent, unreadable or inconsistent."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        stored_key = str(arrays.pop("__key__"))
+        digest = str(arrays.pop("__digest__"))
+        if stored_key != key or digest != _digest(arrays):
+            return None
+        return arrays
+    except Exception:  # noqa: BLE001 - any unreadable or inconsistent file is recomputed
+        return None
+
+
+def _save_arrays(path: Path, key: str, arrays: dict[str, np.ndarray]) -> None:
+    """Store ``arrays`` with their digest at ``path`` under ``key`` (a temporary file renamed into place)."""
+    arrays = dict(arrays)
+    arrays["__digest__"] = np.array(_digest(arrays))
+    arrays["__key__"] = np.array(key)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
 def load_design(path: Path, key: str) -> Design | None:
     """The design stored at ``path`` under ``key``, or None when it is absent or not to be trusted.
 
@@ -164,15 +194,10 @@ def load_design(path: Path, key: str) -> Design | None:
     -------
     Design or None
     """
+    arrays = _load_arrays(path, key)
     try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-        stored_key = str(arrays.pop("__key__"))
-        digest = str(arrays.pop("__digest__"))
-        if stored_key != key or digest != _digest(arrays):
-            return None
-        return _from_arrays(arrays)
-    except Exception:  # noqa: BLE001 - any unreadable or inconsistent file is recomputed
+        return None if arrays is None else _from_arrays(arrays)
+    except Exception:  # noqa: BLE001 - a file of another layout is recomputed
         return None
 
 
@@ -185,18 +210,7 @@ def save_design(path: Path, key: str, d: Design) -> None:
     key : str
     d : Design
     """
-    arrays = _to_arrays(d)
-    arrays["__digest__"] = np.array(_digest(arrays))
-    arrays["__key__"] = np.array(key)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    _save_arrays(path, key, _to_arrays(d))
 
 
 def cached_design(scn: Scenario) -> tuple[Design, str, bool]:
@@ -227,8 +241,77 @@ def cached_design(scn: Scenario) -> tuple[Design, str, bool]:
     return d, key, False
 
 
+# -- the nonlinear chapter-3 design ----------------------------------------------------------
+NONLINEAR_FORMAT = 1
+NONLINEAR_PACKAGES = ("numpy", "scipy", "cvxpy", "clarabel", "numba", "sympy", "ncs-cosim")
+
+
+def nonlinear_design_hash(scn: Scenario) -> str:
+    """The content hash of a nonlinear chapter-3 scenario's design (model, sets, weights, options, versions).
+
+    Parameters
+    ----------
+    scn : Scenario
+        With a ``model``.
+
+    Returns
+    -------
+    str
+        64 hexadecimal digits.
+    """
+    versions = {}
+    for name in NONLINEAR_PACKAGES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = "absent"
+    opts = dataclasses.asdict(scn.opts)
+    key = {"format": NONLINEAR_FORMAT, "versions": versions, "model": scn.model.table, "X": _set(scn.X),
+           "U": _set(scn.U), "Q": scn.Q.tolist(), "R": scn.R.tolist(),
+           "options": {k: opts[k] for k in ("omega", "terminal_scale")}}
+    return hashlib.sha256(json.dumps(key, sort_keys=True, default=list).encode()).hexdigest()
+
+
+def cached_nonlinear_design(scn: Scenario, kernel=None):
+    """The design of a nonlinear chapter-3 scenario from the cache, computed and stored when missing.
+
+    Parameters
+    ----------
+    scn : Scenario
+    kernel : module, optional
+        The model's compiled kernel (loaded when the design must be computed).
+
+    Returns
+    -------
+    design : controller.nonlinear_minmax.NonlinearDesign
+    key : str
+        Its :func:`nonlinear_design_hash`.
+    hit : bool
+        Whether it came from the cache.
+    """
+    from controller.nonlinear_minmax import NonlinearDesign, nonlinear_design
+
+    key = nonlinear_design_hash(scn)
+    path = cache_dir() / f"nl-{key}.npz"
+    a = _load_arrays(path, key) if path.exists() else None
+    if a is not None and {"K", "P", "sigma", "Xf.H", "Xf.h", "residual_bound", "disturbance_bound",
+                          "omega"} <= a.keys():
+        d = NonlinearDesign(K=a["K"], P=a["P"], sigma=float(a["sigma"]), Xf=Polytope(a["Xf.H"], a["Xf.h"]),
+                            residual_bound=a["residual_bound"], disturbance_bound=a["disturbance_bound"],
+                            omega=a["omega"])
+        return d, key, True
+    d = nonlinear_design(scn, kernel)
+    arrays = {"K": d.K, "P": d.P, "sigma": np.asarray(d.sigma), "Xf.H": d.Xf.H, "Xf.h": d.Xf.h,
+              "residual_bound": d.residual_bound, "disturbance_bound": d.disturbance_bound, "omega": d.omega}
+    try:
+        _save_arrays(path, key, arrays)
+    except OSError:
+        pass  # a read-only or full disk costs the next run a recomputation, not this one
+    return d, key, False
+
+
 def cached_controller(scn: Scenario):
-    """The scenario's controller; a chapter-2 one built on the cached design.
+    """The scenario's controller; a chapter-2 or nonlinear chapter-3 one built on the cached design.
 
     Parameters
     ----------
@@ -239,7 +322,12 @@ def cached_controller(scn: Scenario):
     Controller
     """
     from controller.registry import build_controller
+    from controller.scenario import CH3_NONLINEAR_FAMILIES
 
+    if scn.controller in CH3_NONLINEAR_FAMILIES:
+        from controller.nonlinear_minmax import NonlinearMinMaxMPC
+
+        return NonlinearMinMaxMPC.from_scenario(scn, design=cached_nonlinear_design(scn)[0])
     if not scn.is_ch2:
         return build_controller(scn)
     from controller.interpolation import InterpolationMPC

@@ -54,23 +54,24 @@ class Trajectory:
     plan_t: list[int] = field(default_factory=list)
 
 
-def _chen_allgower(scn: Scenario):
-    from plant.chen_allgower import plant_from_scenario
+def _nonlinear(scn: Scenario):
+    from plant.nonlinear import NonlinearPlant
 
-    return plant_from_scenario(scn)
+    law = getattr(scn.opts, "parameter_law", "uniform")  # a linear family on a model plant: uniform
+    return NonlinearPlant(scn.model, scn.x0, parameter_law=law, seed=scn.seed)
 
 
 # The constructors of controller.scenario.PLANT_MODELS.
 PLANTS = {
     "linear": lambda scn: LinearPlant(scn.A, scn.B, scn.x0),
-    "chen-allgower": _chen_allgower,
+    "model": _nonlinear,
 }
 
 
 def make_plant(scn: Scenario, seed: int | None = None) -> Plant:
     """The plant model named by the scenario's ``plant`` field, reset with the run's seed.
 
-    A plant with parametric uncertainty (plant/chen_allgower.py) draws it from ``seed``, so
+    A plant with parametric uncertainty (plant/nonlinear.py) draws it from ``seed``, so
     that every place that builds the plant (simulation, plant node, verify) gets the same
     realisation.
 

@@ -408,16 +408,19 @@ def reproduce_ch3_nonlinear(seeds: list[int], steps: int = 80, v_bounds: tuple[f
     ``v_bounds`` sweeps the additive disturbance (1e-6: practically only the parametric
     uncertainty in mu, which vanishes with u near the origin). mu is i.i.d. uniform.
     """
-    from controller.polytope import Polytope
-    from plant.chen_allgower import chen_allgower_scenario
+    from controller.scenario import builtin, scenario_from_mapping
     from plant.simulation import simulate
     from recordings.metrics import summarize
 
     rows = []
     for vb in v_bounds:
-        W = Polytope.box([-vb, -vb], [vb, vb])
         for name, b in (("ch3-nonlinear-periodic", 1.0), ("ch3-nonlinear-self", beta)):
-            scn = chen_allgower_scenario(name, beta=b).replace(W=W, steps=steps)
+            data = builtin(name).to_dict()
+            for key in ("A", "B", "W"):
+                del data[key]  # f's linearisation and the disturbances' box: the model gives them
+            data["model"]["disturbances"] = {k: [-vb, vb] for k in data["model"]["disturbances"]}
+            data["options"]["beta"], data["steps"] = b, steps
+            scn = scenario_from_mapping(data)
             per = []
             for seed in seeds:
                 per.append(summarize(scn, simulate(scn, seed=seed), seed))
@@ -441,21 +444,27 @@ def reproduce_ch3_nonlinear(seeds: list[int], steps: int = 80, v_bounds: tuple[f
 
 
 def nonlinear_design_report(ctrl) -> dict:
-    """``ncs design ch3-nonlinear-* --json``: the terminal ingredients of the nonlinear design."""
+    """``ncs design ch3-nonlinear-* --json``: the model and the terminal ingredients of the nonlinear design."""
+    model = ctrl.model
     return {
         "family": ctrl.family,
-        "reconstructed": "scenario-based min-max over 9 constant vertex scenarios, SQP (ours)",
+        "reconstructed": f"scenario-based min-max over {len(ctrl.scen_p)} constant vertex scenarios, SQP (ours)",
         "beta": ctrl.beta, "h_rule": ctrl.h_rule, "horizons": list(ctrl.horizons), "N": ctrl.N,
-        "T": ctrl.T, "mu_interval": [ctrl.mu_lo, ctrl.mu_hi],
+        "states": list(model.states), "inputs": list(model.inputs),
+        "parameters": {k: list(v) for k, v in model.parameters.items()}, "nominal": dict(model.nominal),
+        "disturbances": {k: list(v) for k, v in model.disturbances.items()},
+        "scenarios": len(ctrl.scen_p), "A": ctrl.design_A.tolist(), "B": ctrl.design_B.tolist(),
         "K": ctrl.K.tolist(), "P": ctrl.P.tolist(), "sigma": ctrl.sigma,
-        "xf_facets": {"H": ctrl.Xf.H.tolist(), "h": ctrl.Xf.h.tolist()},
-        "xf_area": ctrl.Xf.volume(), "residual_bound": ctrl.residual_bound.tolist(),
-        "margin": ctrl.margin,
+        "omega": ctrl.design.omega.tolist(),
+        "xf_facets": {"H": ctrl.Xf.H.tolist(), "h": ctrl.Xf.h.tolist()}, "xf_facet_count": int(len(ctrl.Xf.h)),
+        **({"xf_area": ctrl.Xf.volume()} if model.n == 2 else {}),
+        "residual_bound": ctrl.residual_bound.tolist(),
+        "disturbance_bound": ctrl.design.disturbance_bound.tolist(), "margin": ctrl.margin,
     }
 
 
 def nonlinear_design_figures(ctrl, out_dir) -> list[Path]:
-    """X_f and the nominal/scenario predictions of the first decision from x(0) = DEFAULTS (ours).
+    """X_f and the nominal/scenario predictions of the first decision from the scenario's x(0) (ours).
 
     No region of attraction is computed for the nonlinear case. The decision is taken by a
     copy of ``ctrl``, so the controller the caller holds keeps its warm start.
@@ -467,16 +476,16 @@ def nonlinear_design_figures(ctrl, out_dir) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from controller.chen_allgower import DEFAULTS
-
+    if ctrl.model.n != 2:
+        return []  # the picture is of the plane
     probe = copy.deepcopy(ctrl)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    x0 = np.asarray(DEFAULTS["x0"], float)
+    x0 = np.asarray(ctrl.x0, float)
     dec = probe.step(0, x0)
     H = dec.plan.horizon
     best = next(s for s in probe.last_solutions if s.H == H)
-    xs, _, _, _ = probe.rollout(x0, best.c, H, probe.scen_mu, probe.scen_v)
+    xs, _, _, _ = probe.rollout(x0, best.c, H, probe.scen_p, probe.scen_v)
     fig, ax = plt.subplots(figsize=(6, 5))
     V = probe.Xf.polygon()
     V = np.vstack([V, V[:1]])
@@ -484,9 +493,9 @@ def nonlinear_design_figures(ctrl, out_dir) -> list[Path]:
     for s in range(xs.shape[0]):
         ax.plot(xs[s, :, 0], xs[s, :, 1], lw=1 if s else 2, color="k" if s == 0 else "tab:blue",
                 label="nominal" if s == 0 else ("vertex scenarios" if s == 1 else None))
-    ax.set_title(f"Chen-Allgower (ours): scenario predictions from x(0), H*={H}", fontsize=9)
-    ax.set_xlabel("x1")
-    ax.set_ylabel("x2")
+    ax.set_title(f"{ctrl.name}: scenario predictions from x(0), H*={H}", fontsize=9)
+    ax.set_xlabel(ctrl.model.states[0])
+    ax.set_ylabel(ctrl.model.states[1])
     ax.legend(fontsize=7)
     path = out / "fig3_nonlinear_terminal_set.png"
     fig.tight_layout()

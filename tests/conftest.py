@@ -18,6 +18,9 @@ from controller.scenario import load_scenario
 
 _CACHE = tempfile.mkdtemp(prefix="ncs-test-cache-")
 os.environ["NCS_CACHE_DIR"] = _CACHE
+# Generated model kernels are keyed by their own text (controller/nonlinear_codegen.py), so a
+# folder kept between sessions is safe and spares each session numba's first compilation.
+os.environ.setdefault("NCS_KERNEL_DIR", os.path.join(os.path.dirname(__file__), "..", ".pytest_cache", "ncs-kernels"))
 
 
 def pytest_sessionfinish(session, exitstatus):

@@ -1,16 +1,52 @@
-"""Chen–Allgöwer plant and the scenario-based nonlinear self-triggered min-max MPC (ours)."""
+"""The built-in nonlinear example (the Chen–Allgöwer model file) and the scenario-based min-max MPC (ours).
+
+The oracles here are written by hand from the Chen–Allgöwer equations (``_step`` and
+``_jacobians`` below), a route independent of the model file's parser, sympy's derivatives and
+the generated numba kernel.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from controller.chen_allgower import MU_STREAM, chen_allgower_step
 from controller.registry import build_controller
-from controller.scenario import builtin
-from plant.chen_allgower import ChenAllgowerPlant, chen_allgower_scenario
+from controller.scenario import builtin, scenario_from_mapping
+from controller.settings import PARAMETER_STREAM
+from plant.nonlinear import NonlinearPlant
 from plant.simulation import make_plant, simulate
 from recordings.metrics import summarize
+
+T = 0.2  # the model file's Euler step
+
+
+def _step(x, u, mu, T=T):
+    """The Euler step of the Chen–Allgöwer system, by hand (batch over the leading axes)."""
+    x = np.asarray(x, float)
+    u = np.asarray(u, float).reshape(x.shape[:-1])
+    x1, x2 = x[..., 0], x[..., 1]
+    return np.stack([x1 + T * (x2 + u * (mu + (1 - mu) * x1)), x2 + T * (x1 + u * (mu - 4 * (1 - mu) * x2))], axis=-1)
+
+
+def _jacobians(x, u, mu, T=T):
+    """(df/dx, df/du) of :func:`_step`, differentiated by hand."""
+    x = np.asarray(x, float)
+    batch = x.shape[:-1]
+    u = np.asarray(u, float).reshape(batch)
+    mu = np.broadcast_to(np.asarray(mu, float), batch)
+    fx = np.empty(batch + (2, 2))
+    fx[..., 0, 0] = 1 + T * u * (1 - mu)
+    fx[..., 0, 1] = T
+    fx[..., 1, 0] = T
+    fx[..., 1, 1] = 1 - T * u * 4 * (1 - mu)
+    fu = T * np.stack([mu + (1 - mu) * x[..., 0], mu - 4 * (1 - mu) * x[..., 1]], axis=-1)
+    return fx, fu
+
+
+def _scenario(name: str, law: str = "uniform", disturbance: str = "uniform", **changes):
+    data = builtin(name).to_dict()
+    data["options"]["parameter_law"] = law
+    return scenario_from_mapping({**data, "disturbance": disturbance, **changes})
 
 
 @pytest.fixture(scope="module")
@@ -18,46 +54,72 @@ def ctrl():
     return build_controller(builtin("ch3-nonlinear-self"))
 
 
+def _plant(law="uniform", seed=0):
+    return NonlinearPlant(builtin("ch3-nonlinear-self").model, np.zeros(2), parameter_law=law, seed=seed)
+
+
 def test_plant_step_is_the_euler_discretisation():
-    x, u, mu, T = np.array([0.3, -0.2]), 1.5, 0.47, 0.2
-    x1, x2 = x
-    expected = x + T * np.array([x2 + u * (mu + (1 - mu) * x1), x1 + u * (mu - 4 * (1 - mu) * x2)])
-    np.testing.assert_allclose(chen_allgower_step(x, u, mu, T), expected)
+    """Route: the hand-written Euler step against the model file's f as the plant interprets it."""
+    f = builtin("ch3-nonlinear-self").model.evaluator()
+    x, u, mu, v = np.array([0.3, -0.2]), 1.5, 0.47, np.array([1e-4, -2e-4])
+    np.testing.assert_array_equal(f(x, [u], [mu], v), _step(x, u, mu) + v)
 
 
-def test_mu_sequence_is_reproducible_from_the_seed_and_independent_of_the_inputs():
-    a = ChenAllgowerPlant(np.zeros(2), T=0.2, mu_lo=0.45, mu_hi=0.55, mu_law="uniform", seed=4)
-    b = ChenAllgowerPlant(np.zeros(2), T=0.2, mu_lo=0.45, mu_hi=0.55, mu_law="uniform", seed=4)
+def test_the_linearisation_is_the_hand_derivative_at_the_origin():
+    """Route: df/dx and df/du by hand at x = 0, u = 0, mu = 0.5 against the scenario's A, B (sympy)."""
+    scn = builtin("ch3-nonlinear-self")
+    fx, fu = _jacobians(np.zeros(2), 0.0, 0.5)
+    np.testing.assert_allclose(scn.A, fx, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(scn.B, fu[:, None], rtol=0, atol=1e-15)
+
+
+def test_the_compiled_jacobians_are_the_hand_derivatives(ctrl):
+    """Route: the hand-written Jacobians against the generated kernel's (sympy, then numba) at random points."""
+    rng = np.random.default_rng(2)
+    out, fx, fu = np.empty(2), np.empty((2, 2)), np.empty((2, 1))
+    for _ in range(20):
+        x, u, mu, v = rng.uniform(-1, 1, 2), rng.uniform(-2, 2, 1), rng.uniform(0.45, 0.55), rng.uniform(-1e-3, 1e-3, 2)
+        ctrl.kernel.model_jac(x, u, np.array([mu]), v, out, fx, fu)
+        hx, hu = _jacobians(x, u[0], mu)
+        np.testing.assert_allclose(fx, hx, rtol=1e-14, atol=1e-15)
+        np.testing.assert_allclose(fu[:, 0], hu, rtol=1e-14, atol=1e-15)
+        np.testing.assert_allclose(out, _step(x, u[0], mu) + v, rtol=1e-15, atol=1e-16)
+
+
+def test_parameter_sequence_is_reproducible_from_the_seed_and_independent_of_the_inputs():
+    a, b = _plant(seed=4), _plant(seed=4)
     for t in range(20):
         a.step(np.array([0.1 * t]), np.zeros(2))
         b.step(np.array([-1.0]), np.zeros(2))
-    assert a.mu_history == b.mu_history
-    assert all(0.45 <= m <= 0.55 for m in a.mu_history)
-    c = ChenAllgowerPlant(np.zeros(2), T=0.2, mu_lo=0.45, mu_hi=0.55, mu_law="uniform", seed=5)
+    assert np.array_equal(a.parameter_history, b.parameter_history)
+    assert all(0.45 <= p[0] <= 0.55 for p in a.parameter_history)
+    c = _plant(seed=5)
     c.step(np.zeros(1), np.zeros(2))
-    assert c.mu_history[0] != a.mu_history[0]
+    assert c.parameter_history[0][0] != a.parameter_history[0][0]
 
 
 def test_vertex_law_draws_only_the_interval_ends():
-    p = ChenAllgowerPlant(np.zeros(2), T=0.2, mu_lo=0.45, mu_hi=0.55, mu_law="vertices", seed=1)
+    p = _plant("vertices", seed=1)
     for _ in range(30):
         p.step(np.zeros(1), np.zeros(2))
-    assert set(p.mu_history) == {0.45, 0.55}
+    assert {float(q[0]) for q in p.parameter_history} == {0.45, 0.55}
 
 
-def test_simulation_reseeds_mu_with_the_run_seed():
+def test_simulation_reseeds_the_parameters_with_the_run_seed():
     """Route: the mu stream of a seed drawn with numpy's generator directly (module docstring of
-    plant/chen_allgower.py: one uniform per step from SeedSequence([seed, MU_STREAM]))."""
+    plant/nonlinear.py: one uniform per parameter and step from SeedSequence([seed, 0x6D75]),
+    the stream the hand-written Chen–Allgöwer plant drew, so the built-in's runs are unchanged)."""
     scn = builtin("ch3-nonlinear-periodic")
-    lo, hi = 0.5 - 0.05, 0.5 + 0.05
+    lo, hi = 0.45, 0.55
+    assert PARAMETER_STREAM == 0x6D75
     for seed in (0, 3):
         plant = make_plant(scn, seed)
-        assert isinstance(plant, ChenAllgowerPlant)
+        assert isinstance(plant, NonlinearPlant)
         for _ in range(20):
             plant.step(np.zeros(1), np.zeros(2))
-        rng = np.random.default_rng(np.random.SeedSequence([seed, MU_STREAM]))
-        np.testing.assert_allclose(plant.mu_history, lo + rng.uniform(size=20) * (hi - lo), rtol=0, atol=1e-15)
-    assert scn.plant == "chen-allgower" and scn.to_dict()["plant"] == "chen-allgower"
+        rng = np.random.default_rng(np.random.SeedSequence([seed, 0x6D75]))
+        np.testing.assert_array_equal(np.ravel(plant.parameter_history), lo + rng.uniform(size=20) * (hi - lo))
+    assert scn.plant == "model" and scn.to_dict()["model"]["parameters"] == {"mu": [0.45, 0.55]}
 
 
 def test_rollout_sensitivities_match_finite_differences(ctrl):
@@ -65,36 +127,38 @@ def test_rollout_sensitivities_match_finite_differences(ctrl):
     x = np.array([-0.2, 0.15])
     c = rng.normal(scale=0.3, size=ctrl.N)
     for H in (1, 3):
-        xs, us, dxs, dus = ctrl.rollout(x, c, H, ctrl.scen_mu, ctrl.scen_v)
+        xs, us, dxs, dus = ctrl.rollout(x, c, H, ctrl.scen_p, ctrl.scen_v)
         for i in range(ctrl.N):
             e = np.zeros(ctrl.N)
             e[i] = 1e-6
-            xp, up, _, _ = ctrl.rollout(x, c + e, H, ctrl.scen_mu, ctrl.scen_v)
+            xp, up, _, _ = ctrl.rollout(x, c + e, H, ctrl.scen_p, ctrl.scen_v)
             np.testing.assert_allclose((xp - xs) / 1e-6, dxs[..., i], atol=1e-4)
             np.testing.assert_allclose((up - us) / 1e-6, dus[..., i], atol=1e-4)
 
 
 def test_terminal_set_is_invariant_for_the_nonlinear_map_on_samples(ctrl):
+    """Route: the hand-written step at X_f's vertices and random points inside, every mu and v vertex."""
     rng = np.random.default_rng(1)
     Vf = ctrl.Xf.vertices()
     pts = np.vstack([Vf, rng.uniform(Vf.min(0), Vf.max(0), size=(200, 2))])
     pts = pts[ctrl.Xf.contains(pts)]
+    vb = 0.0005
     for x in pts:
         u = float(np.clip(ctrl.K @ x, -2, 2)[0])
-        for mu in (ctrl.mu_lo, ctrl.mu_hi):
-            for v in ctrl.V.vertices():
-                assert ctrl.Xf.contains(chen_allgower_step(x, u, mu, ctrl.T) + v, tol=1e-9)
+        for mu in (0.45, 0.55):
+            for v in ((vb, vb), (vb, -vb), (-vb, vb), (-vb, -vb)):
+                assert ctrl.Xf.contains(_step(x, u, mu) + np.array(v), tol=1e-9)
 
 
-@pytest.mark.parametrize("mu_law,dist", [("uniform", "uniform"), ("vertices", "vertices")])
-def test_periodic_closed_loop_satisfies_constraints_under_random_and_extreme_uncertainty(mu_law, dist):
-    scn = chen_allgower_scenario("ch3-nonlinear-periodic", beta=1.0, mu_law=mu_law).replace(disturbance=dist)
+@pytest.mark.parametrize("law", ["uniform", "vertices"])
+def test_periodic_closed_loop_satisfies_constraints_under_random_and_extreme_uncertainty(law):
+    scn = _scenario("ch3-nonlinear-periodic", law, law)
     r = summarize(scn, simulate(scn, seed=0, steps=40), 0)
     assert r["constraint_violations"] == 0 and r["infeasible_solves"] == 0
 
 
 def test_self_triggered_closed_loop_satisfies_constraints_and_samples_less_in_the_transient():
-    scn = chen_allgower_scenario("ch3-nonlinear-self", mu_law="vertices").replace(disturbance="vertices")
+    scn = _scenario("ch3-nonlinear-self", "vertices", "vertices")
     r = summarize(scn, simulate(scn, seed=1, steps=30), 1)
     assert r["constraint_violations"] == 0 and r["infeasible_solves"] == 0
     assert r["solves"] < 30 and max(r["H"]) > 1
@@ -108,16 +172,15 @@ def test_self_triggered_closed_loop_over_seeds_and_initial_states(seed):
     rng = np.random.default_rng(seed)
     for law in ("uniform", "vertices"):
         x0 = rng.uniform([-0.4, -0.3], [0.4, 0.3])
-        scn = chen_allgower_scenario("ch3-nonlinear-self", mu_law=law).replace(disturbance=law, x0=x0)
+        scn = _scenario("ch3-nonlinear-self", law, law, x0=x0.tolist())
         r = summarize(scn, simulate(scn, seed=seed, steps=60), seed)
         assert r["constraint_violations"] == 0, x0
 
 
 def _old_rollout(ctrl, x, c, H, mu, v):
-    """The rollout before the rewrite: the model's own step and Jacobians, einsum per step."""
-    from controller.chen_allgower import chen_allgower_jacobians
-
-    S, N, T = len(mu), ctrl.N, ctrl.T
+    """The rollout before the kernel: the hand-written step and Jacobians, einsum per step."""
+    S, N = len(mu), ctrl.N
+    mu, v = np.asarray(mu, float).reshape(S), np.asarray(v, float).reshape(S, 2)
     xs, us = np.zeros((S, N + 1, 2)), np.zeros((S, N))
     dxs, dus = np.zeros((S, N + 1, 2, N)), np.zeros((S, N, N))
     xs[:, 0] = x
@@ -129,15 +192,15 @@ def _old_rollout(ctrl, x, c, H, mu, v):
             uj, du = xs[:, j] @ k + c[j], np.einsum("i,sin->sn", k, dxs[:, j])
         du[:, j] += 1.0
         us[:, j], dus[:, j] = uj, du
-        fx, fu = chen_allgower_jacobians(xs[:, j], uj, mu, T)
-        xs[:, j + 1] = chen_allgower_step(xs[:, j], uj, mu, T) + v
+        fx, fu = _jacobians(xs[:, j], uj, mu)
+        xs[:, j + 1] = _step(xs[:, j], uj, mu) + v
         dxs[:, j + 1] = np.einsum("sab,sbn->san", fx, dxs[:, j]) + fu[:, :, None] * du[:, None, :]
     return xs, us, dxs, dus
 
 
 def _old_evaluate(ctrl, x, c, H):
     """The evaluation before the rewrite (one H, loops over the steps for the constraint rows)."""
-    xs, us, dxs, dus = _old_rollout(ctrl, x, c, H, ctrl.scen_mu, ctrl.scen_v)
+    xs, us, dxs, dus = _old_rollout(ctrl, x, c, H, ctrl.scen_p, ctrl.scen_v)
     w = np.array([1.0 / ctrl.beta if j < H else 1.0 for j in range(ctrl.N)])  # the stage weights
     Q, R, P = ctrl.Q, ctrl.R[0, 0], ctrl.P
     J = (np.einsum("j,sji,ik,sjk->s", w, xs[:, :-1], Q, xs[:, :-1]) + R * (us ** 2) @ w
@@ -157,13 +220,13 @@ def _old_evaluate(ctrl, x, c, H):
         sl = slice(0, 1) if j < H else slice(None)
         vals.append((us[sl, j][:, None] @ ctrl.Ut.H.T - ctrl.Ut.h).reshape(-1))
         rows.append(np.einsum("r,sn->srn", ctrl.Ut.H[:, 0], dus[sl, j]).reshape(-1, ctrl.N))
-    return J, gJ, Hgn, np.concatenate(vals), np.vstack(rows), xs, us
+    return J, gJ, Hgn, np.concatenate(vals), np.vstack(rows), xs, us[:, :, None]
 
 
 def test_the_fast_decision_equals_the_route_before_the_rewrite():
-    """Route: the code before the speed-up (tests' _old_rollout/_old_evaluate: the model's step
-    and Jacobians per scenario, one H at a time, in numpy). The compiled evaluation of several
-    (c, H) (``controller.nonlinear_kernel``) equals it request by request to 1e-12, and whole
+    """Route: the code before the compiled kernel (tests' _old_rollout/_old_evaluate: the
+    hand-written step and Jacobians per scenario, one H at a time, in numpy). The generated
+    kernel's evaluation of several (c, H) equals it request by request to 1e-12, and whole
     decisions -- the lockstep SQP on the compiled evaluation and QP assembly against the same
     SQP fed by the old evaluation one request at a time (its maxima by numpy) -- agree to
     solver tolerance (same H*, inputs to 1e-9) on closed-loop states."""
@@ -201,10 +264,9 @@ def test_the_qp_without_the_rows_that_cannot_bind_has_the_full_qps_minimiser():
     import cvxpy as cp
     import daqp
 
-    from controller.nonlinear_kernel import sqp_qp
-
     scn = builtin("ch3-nonlinear-self")
     ctrl = build_controller(scn)
+    sqp_qp = ctrl.kernel.sqp_qp
     rng = np.random.default_rng(5)
     rho, N = 1e4, ctrl.N
     dropped = 0
@@ -232,10 +294,9 @@ def test_a_decision_compiles_nothing_the_design_did_not():
     (``Dispatcher.signatures``). Building the controller compiles (or loads) every kernel with
     the argument types a decision uses, so closed-loop decisions, from a cold start and warm,
     add no signature: the first decision's deadline does not pay a compilation."""
-    from controller import nonlinear_kernel as nk
-
     scn = builtin("ch3-nonlinear-self")
     ctrl = build_controller(scn)
+    nk = ctrl.kernel
     kernels = (nk.evaluate_rows, nk.sqp_qp, nk.rollout_rows)
     before = [len(k.signatures) for k in kernels]
     assert all(n >= 1 for n in before)

@@ -11,7 +11,7 @@ from controller.plan import Decision
 from controller.protocols import Controller, Plant, check_controller
 from controller.registry import build_controller
 from controller.scenario import BUILTINS, builtin
-from plant.chen_allgower import ChenAllgowerPlant
+from plant.nonlinear import NonlinearPlant
 from plant.simulation import make_plant
 
 NAMES = sorted(BUILTINS)
@@ -81,22 +81,26 @@ def test_check_controller_names_what_a_factory_object_lacks():
     assert check_controller(ctrl, "ch3-self") is ctrl
 
 
-def test_the_plants_transition_draws_the_next_mu_like_step():
+def _ca_plant(x0, seed):
+    return NonlinearPlant(builtin("ch3-nonlinear-self").model, np.asarray(x0, float), "uniform", seed=seed)
+
+
+def test_the_plants_transition_draws_the_next_parameters_like_step():
     """Route: a second plant of the same seed stepped from the same state."""
-    a = ChenAllgowerPlant(np.array([0.1, -0.2]), T=0.2, mu_lo=0.45, mu_hi=0.55, mu_law="uniform", seed=3)
-    b = ChenAllgowerPlant(np.array([0.1, -0.2]), T=0.2, mu_lo=0.45, mu_hi=0.55, mu_law="uniform", seed=3)
+    a, b = _ca_plant([0.1, -0.2], 3), _ca_plant([0.1, -0.2], 3)
     u, w = np.array([0.4]), np.array([0.01, 0.0])
     x1 = a.step(u, w)
-    assert np.array_equal(b.transition(b.x0, u, w), x1) and a.mu_history == b.mu_history
+    assert np.array_equal(b.transition(b.x0, u, w), x1)
+    assert np.array_equal(a.parameter_history, b.parameter_history)
 
 
-def test_reset_with_a_seed_restarts_the_mu_stream_of_that_seed():
+def test_reset_with_a_seed_restarts_the_parameter_stream_of_that_seed():
     """Route: a plant constructed with that seed."""
-    p = ChenAllgowerPlant(np.zeros(2), T=0.2, mu_lo=0.45, mu_hi=0.55, mu_law="uniform", seed=0)
+    p = _ca_plant(np.zeros(2), 0)
     p.step(np.zeros(1), np.zeros(2))
     x0 = p.reset(seed=7)
-    q = ChenAllgowerPlant(np.zeros(2), T=0.2, mu_lo=0.45, mu_hi=0.55, mu_law="uniform", seed=7)
+    q = _ca_plant(np.zeros(2), 7)
     for _ in range(5):
         p.step(np.zeros(1), np.zeros(2))
         q.step(np.zeros(1), np.zeros(2))
-    assert np.array_equal(x0, np.zeros(2)) and p.mu_history == q.mu_history
+    assert np.array_equal(x0, np.zeros(2)) and np.array_equal(p.parameter_history, q.parameter_history)

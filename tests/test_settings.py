@@ -8,7 +8,6 @@ import json
 import numpy as np
 import pytest
 
-from controller.chen_allgower import DEFAULTS
 from controller.errors import ScenarioError
 from controller.nonlinear_minmax import NonlinearMinMaxMPC
 from controller.scenario import (
@@ -34,7 +33,6 @@ from controller.settings import (
 )
 from network.cli import main
 from network.shim import links_from_network
-from plant.chen_allgower import ChenAllgowerPlant, plant_from_scenario
 
 ONE_PER_FAMILY = {"event": "ch2-event", "periodic": "ch2-periodic", "ch3-self": "ch3-self",
                   "ch3-periodic": "ch3-periodic", "ch3-tube-self": "ch3-tube-self",
@@ -91,8 +89,9 @@ def test_bad_chapter_3_options_name_the_field(bad, field):
         scn.replace(options={**scn.options, **bad})
 
 
-@pytest.mark.parametrize("bad, field", [({"T": 0.0}, "T"), ({"mu_law": "gaussian"}, "mu_law"),
-                                        ({"omega": -1.0}, "omega"), ({"mu_delta": "wide"}, "mu_delta")])
+@pytest.mark.parametrize("bad, field", [({"parameter_law": "gaussian"}, "parameter_law"), ({"omega": -1.0}, "omega"),
+                                        ({"omega": [0.1, 0.2, 0.3]}, "omega"), ({"margin": "wide"}, "margin"),
+                                        ({"mu_delta": 0.1}, "mu_delta")])
 def test_bad_nonlinear_options_name_the_field(bad, field):
     scn = builtin("ch3-nonlinear-self")
     with pytest.raises(ScenarioError, match=f"options.{field}"):
@@ -135,21 +134,25 @@ def test_the_shim_takes_the_parsed_settings_or_a_raw_table_alike():
     assert a["downlink"].delay.delay_ms == 7.0 and a["uplink"].loss.p_bg == pytest.approx(0.25)
 
 
-def test_the_chen_allgower_model_has_one_set_of_defaults():
-    # constructors take the model's parameters without defaults; the scenario's are DEFAULTS
-    for cls, names in ((ChenAllgowerPlant, ("T", "mu_lo", "mu_hi")), (NonlinearMinMaxMPC, ("T", "omega"))):
-        params = inspect.signature(cls.__init__).parameters
-        assert all(params[p].default is inspect.Parameter.empty for p in names)
+def test_the_chen_allgower_example_is_a_model_file_with_no_code_of_its_own():
+    """Route: the shipped file read as plain TOML, against the built-in scenario."""
+    import tomllib
+
+    from controller.scenario import MODELS_DIR
+
+    data = tomllib.loads((MODELS_DIR / "chen-allgower.toml").read_text())
     scn = builtin("ch3-nonlinear-self")
-    plant = plant_from_scenario(scn)
-    assert plant.T == scn.model.T == DEFAULTS["T"] == 0.2
-    assert scn.opts.omega == DEFAULTS["omega"] == 0.08
-    assert (plant.mu_lo, plant.mu_hi) == pytest.approx((0.45, 0.55))
+    assert scn.model.table == data["model"] and scn.plant == "model"
+    assert scn.opts.omega == data["options"]["omega"] == 0.08
+    assert builtin("ch3-nonlinear-periodic").opts.beta == 1.0 and scn.opts.beta == 5.0
+    params = inspect.signature(NonlinearMinMaxMPC.__init__).parameters
+    assert all(params[p].default is inspect.Parameter.empty for p in ("beta", "horizons", "margin"))
 
 
-def test_a_linear_scenario_on_the_chen_allgower_plant_gets_the_default_model():
-    scn = builtin("ch3-self").replace(plant="chen-allgower")
-    assert scn.model.T == DEFAULTS["T"] and np.isclose(scn.model.mu_lo, 0.45)
+def test_a_nonlinear_family_without_a_model_is_refused_by_name():
+    scn = builtin("ch3-self")
+    with pytest.raises(ScenarioError, match=r"needs a \[model\] table"):
+        scn.replace(controller="ch3-nonlinear-self", options={})
 
 
 @pytest.mark.parametrize("name", sorted(BUILTINS))

@@ -138,7 +138,7 @@ def bench_nonlinear(steps: int = 200, echo: bool = True) -> dict:
            "target_ms": 2.0, "sampling_period_ms": 10.0}
     if echo:
         print(f"nonlinear ch. 3 decision (ch3-nonlinear-self, H = 1..{max(ctrl.horizons)}, "
-              f"{len(ctrl.scen_mu)} scenarios), {out['decisions']} decisions of a {steps}-step closed loop")
+              f"{len(ctrl.scen_p)} scenarios), {out['decisions']} decisions of a {steps}-step closed loop")
         print(f"  median {out['median_ms']:.2f} ms (CPU {out['cpu_median_ms']:.2f} ms), p99 {out['p99_ms']:.2f} ms;"
               f" target <= 2 ms, period 10 ms")
     return out

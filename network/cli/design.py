@@ -109,7 +109,7 @@ def cached_ch2_report(d, key: str) -> dict:
 
 def _design(args: argparse.Namespace) -> int:
     from controller.registry import build_controller
-    from controller.scenario import CLASSIC_FAMILIES
+    from controller.scenario import CH3_NONLINEAR_FAMILIES, CLASSIC_FAMILIES
 
     scn = _scenario(args)
     extra = {}
@@ -129,6 +129,16 @@ def _design(args: argparse.Namespace) -> int:
         ctrl = build_controller(scn)
         report = report_baselines.design_report(ctrl)
         figures = (lambda out: [])
+    elif scn.controller in CH3_NONLINEAR_FAMILIES:
+        from controller.nonlinear_minmax import NonlinearMinMaxMPC
+        from network.design_cache import cached_nonlinear_design
+        from recordings import report_ch3
+
+        d, key, hit = cached_nonlinear_design(scn)
+        ctrl = NonlinearMinMaxMPC.from_scenario(scn, design=d)
+        extra = {"design_hash": key, "design_cached": hit}
+        report = report_ch3.design_report(ctrl)
+        figures = (lambda out: report_ch3.design_figures(ctrl, out))
     else:
         from recordings import report_ch3
 
