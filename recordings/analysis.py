@@ -25,6 +25,11 @@ from recordings.metrics import summary_of
 from recordings.run_counts import RunStats
 from recordings.run_data import LINKS
 
+# What a valid recording may lack without being damaged: ``ncs play`` does not play the
+# ``/diag`` messages (wall-clock solve times), so a run recorded again from a play has none.
+# These lines of ``RunStats.problems`` are notes (``notes``), and leave ``intact`` true.
+NOT_DAMAGE = ("no solve times in the recording (controller diagnostics missing)",)
+
 # The chapter-2 controllers' default reading of (2.13h) (controller/interpolation.py), used
 # when neither the recording's metadata nor the scenario's options name one.
 CH2_DEFAULT_TERMINAL_READING = "x-block"
@@ -158,8 +163,9 @@ def analyze(run: RunStats) -> dict:
     ``run_id`` (recounted from the messages; a disagreement with the nodes' own recorded
     counters is listed under ``problems``). Then ``inter_event`` (distribution),
     ``trigger_reasons`` (counts), ``links`` (per link, :func:`link_summary`), ``recoveries``,
-    ``fallback_steps``, ``events`` (counts by kind), ``label``, ``intact`` and ``problems``
-    (what is damaged or missing). Only the wall-clock keys of ``ncs run`` (``pids``,
+    ``fallback_steps``, ``events`` (counts by kind), ``label``, ``intact``, ``problems``
+    (what is damaged or missing) and ``notes`` (what a valid recording lacks, :data:`NOT_DAMAGE`:
+    the controller's diagnostics of a recording made again from ``ncs play``). Only the wall-clock keys of ``ncs run`` (``pids``,
     ``wall_s``, ``peak_rss_MB``, ``cpu_ms``) are not in a recording.
     """
     out = recorded_summary(run)
@@ -182,10 +188,12 @@ def analyze(run: RunStats) -> dict:
     if "recording" in run.metadata:
         out["recording"] = run.metadata["recording"]
     out["run_id"] = run.metadata.get("run_id")
-    problems = list(run.problems) + _check_against_reports(run, out["transmissions"], out["network"])
+    problems = [p for p in run.problems if p not in NOT_DAMAGE]
+    problems += _check_against_reports(run, out["transmissions"], out["network"])
     out["label"] = run.label
     out["intact"] = not problems
     out["problems"] = problems
+    out["notes"] = [p for p in run.problems if p in NOT_DAMAGE]
     return out
 
 
@@ -237,4 +245,6 @@ def comparison_table(analyses: Sequence[dict]) -> str:
     for a in analyses:
         for p in a["problems"]:
             lines.append(f"{a['label']}: {p}")
+        for note in a.get("notes", ()):
+            lines.append(f"{a['label']}: note: {note}")
     return "\n".join(lines)

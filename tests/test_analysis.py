@@ -305,3 +305,29 @@ def test_the_golden_event_recording_analyses_with_its_plans_rebuilt():
     out = analyze(run_counts_from_file(GOLDEN_DIR / "ch2-event.mcap"))
     assert out["intact"], out["problems"]
     assert out["transmissions"]["downlink"]["sent"] == len(run.plans)
+
+
+def test_a_recording_without_controller_diagnostics_is_intact_with_a_note(event_case, tmp_path, capsys):
+    """Issue 32, item 14: ``ncs play --fast`` into ``ncs node recorder`` records the run again
+    without its ``/diag`` messages (play does not send them), and ``ncs analyze`` called that
+    valid recording damaged (``intact NO``) where ``ncs verify`` said OK. Route: a real MCAP of
+    the run's messages with every ``/diag`` topic left out, as such a re-recording is; the
+    verdicts of ``ncs verify`` and ``ncs analyze`` on that file. Missing diagnostics are a note,
+    not damage."""
+    from recordings.mcap_io import is_diag
+
+    _, _, _, msgs = event_case
+    path = _write_mcap([m for m in msgs if not is_diag(m[0])], tmp_path / "replayed.mcap")
+    code, _, err = _ncs(["verify", str(path)], capsys)
+    assert code == 0, err
+    code, out, err = _ncs(["analyze", str(path), "--json"], capsys)
+    assert code == 0, err
+    a = json.loads(out)
+    assert a["intact"] is True and a["problems"] == []
+    assert a["notes"] == ["no solve times in the recording (controller diagnostics missing)"]
+    assert err == "ncs analyze: note: replayed: no solve times in the recording (controller diagnostics missing)\n"
+    other = _write_mcap(msgs, tmp_path / "original.mcap")
+    code, out, err = _ncs(["analyze", str(path), str(other)], capsys)
+    rows = {line.split()[0]: line.split()[-1] for line in out.splitlines()[2:4]}
+    assert rows == {"replayed": "yes", "original": "yes"}
+    assert "replayed: note: no solve times in the recording (controller diagnostics missing)" in out

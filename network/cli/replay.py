@@ -102,9 +102,12 @@ def _labels(paths: list[str]) -> list[str]:
 
 
 def _warn(verb: str, runs: list[RunData] | list[RunStats]) -> None:
+    from recordings.analysis import NOT_DAMAGE
+
     for run in runs:
         for p in run.problems:
-            print(f"ncs {verb}: warning: {run.label}: {p}", file=sys.stderr)
+            kind = "note" if p in NOT_DAMAGE else "warning"  # missing diagnostics are not damage
+            print(f"ncs {verb}: {kind}: {run.label}: {p}", file=sys.stderr)
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
