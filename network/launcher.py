@@ -450,8 +450,15 @@ def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
             shutil.rmtree(creds, ignore_errors=True)
     # the summary is what was recorded: recounted from the recording, as `ncs analyze` does, in
     # one streaming pass that keeps nothing per step (recordings/run_counts.py)
-    summary = recorded_summary(run_counts_from_file(recording))
+    try:
+        stats = run_counts_from_file(recording)
+        summary = recorded_summary(stats)
+    except Exception as exc:  # noqa: BLE001 -- named in one line with the recording, never a traceback
+        raise RunFailed(f"the run ended but its recording cannot be summarised ({type(exc).__name__}: {exc}); "
+                        f"node logs kept in {logdir}", "recorder", recording) from None
     summary["recording"] = str(recording)
+    # what the nodes rejected, named (the counts are in network.rejected): issue 28
+    summary["rejections"] = stats.rejections
     summary["run_id"] = run_id
     summary["pids"] = {"launcher": os.getpid(), **{k: p.pid for k, p in procs.items()}}
     if state.rejected:  # malformed messages on the keys the launcher reads (absent when none)

@@ -16,6 +16,8 @@ from __future__ import annotations
 import functools
 import math
 import os
+import sys
+from dataclasses import dataclass
 from itertools import chain
 from typing import Any, Callable
 
@@ -54,15 +56,40 @@ def _max_message_bytes() -> int:
 MAX_MESSAGE_BYTES = _max_message_bytes()
 
 
-_NUM = {"type": "number"}
+# Every number on the wire has its range (issue 28). Floats: finite (JSON has no infinity, and
+# every receiver refuses NaN); integers: within int64, which every reader's arrays hold; virtual
+# times: at least 0 and below what MCAP's log time (unsigned 64-bit nanoseconds) can hold. A run's
+# receivers also check the run's own limits (:class:`RunLimits`: steps, sampling period).
+INT64_MAX = 2 ** 63 - 1
+FLOAT_MAX = sys.float_info.max
+LOG_TIME_MAX_NS = 2 ** 64 - 1  # MCAP's log time: nanoseconds in an unsigned 64-bit field
+# the largest virtual time (steps) whose log time fits at a sampling period of 1 s; a run with a
+# longer period has a lower limit (RunLimits.vt_max)
+VT_MAX = float(LOG_TIME_MAX_NS // 10 ** 9)
+
+_NUM = {"type": "number", "minimum": -FLOAT_MAX, "maximum": FLOAT_MAX}
 _VEC = {"type": "array", "items": _NUM}
 _MAT = {"type": "array", "items": _VEC}
+
+
+def _int(lo: int = 0, hi: int = INT64_MAX, description: str | None = None) -> dict:
+    """An integer field within [lo, hi] (by default a count or step: 0 .. int64's largest)."""
+    out: dict = {"type": "integer", "minimum": lo, "maximum": hi}
+    if description:
+        out["description"] = description
+    return out
+
+
+def _vt(description: str = "virtual send time (steps)") -> dict:
+    return {"type": "number", "minimum": 0, "maximum": VT_MAX, "description": description}
+
+
 _HOP = {
     "type": "object",
     "description": "Added by the shim when it forwards a message: what the link did to it.",
     "properties": {
-        "delay_ms": {"type": "number", "minimum": 0},
-        "vt_delivered": {"type": "number", "description": "virtual delivery time (steps)"},
+        "delay_ms": {"type": "number", "minimum": 0, "maximum": FLOAT_MAX},
+        "vt_delivered": _vt("virtual delivery time (steps)"),
         "late": {"type": "boolean", "description": "delay above the link's deadline"},
     },
     "required": ["delay_ms", "vt_delivered", "late"],
@@ -84,12 +111,12 @@ def _obj(title: str, description: str, properties: dict, required: list[str]) ->
 
 
 _MEAS_PROPS = {
-    "seq": {"type": "integer", "minimum": 0, "description": "per-link sequence number (uplink)"},
-    "t": {"type": "integer", "minimum": 0, "description": "virtual step of the measurement"},
-    "vt": {"type": "number", "minimum": 0, "description": "virtual send time (steps)"},
+    "seq": _int(description="per-link sequence number (uplink)"),
+    "t": _int(description="virtual step of the measurement"),
+    "vt": _vt(),
     "x": {**_VEC, "description": "measured state x(t), shape (n,)"},
     "reason": {"enum": REASONS, "description": "why the sensor sent (plant.plan_buffer)"},
-    "resend": {"type": "integer", "minimum": 0, "description": "how many losses this recovers"},
+    "resend": _int(description="how many losses this recovers"),
     "u_ahead": {**_MAT, "description": "shape (d, m): inputs the plant applies at t..t+d-1 from what it "
                                        "holds (network.compensate_steps = d; empty when d = 0 and at t = 0)"},
 }
@@ -97,17 +124,16 @@ _PLAN_BODY = {
     "type": "object",
     "description": "controller.plan.Plan",
     "properties": {
-        "t": {"type": "integer", "minimum": 0},
+        "t": _int(description="the step the plan starts at"),
         "inputs": {**_MAT, "minItems": 1, "description": "shape (L, m), L >= H: the whole prediction"},
         "nominal": {**_MAT, "description": "shape (L+1, n)"},
-        "sample_after": {"type": "integer", "minimum": 1,
-                         "description": "H: the next measurement is due at step t+H at the latest"},
+        "sample_after": _int(1, description="H: the next measurement is due at step t+H at the latest"),
         "kind": {"enum": ["event", "scheduled", "relative"]},
         "relative": {
             "type": "object",
             "description": "kind relative only (controller.plan.RelativeRule): the plant sends at plan step "
                            "i >= 1 when ||x - ref|| > sigma ||x|| in this norm",
-            "properties": {"sigma": {"type": "number", "minimum": 0}, "norm": {"enum": ["1", "2", "inf"]},
+            "properties": {"sigma": {"type": "number", "minimum": 0, "maximum": FLOAT_MAX}, "norm": {"enum": ["1", "2", "inf"]},
                            "ref": {**_VEC, "description": "x(t_k), shape (n,)"}},
             "required": ["sigma", "norm", "ref"],
             "additionalProperties": False,
@@ -116,7 +142,7 @@ _PLAN_BODY = {
                                        "plan's threshold sets"},
         "cost": _NUM,
         "status": {"type": "string"},
-        "iterations": {"type": "integer"},
+        "iterations": _int(-INT64_MAX - 1),
         "note": {"type": "string"},
     },
     "required": ["t", "inputs", "nominal", "sample_after", "kind", "lam", "cost", "status",
@@ -124,9 +150,9 @@ _PLAN_BODY = {
     "additionalProperties": False,
 }
 _PLAN_PROPS = {
-    "seq": {"type": "integer", "minimum": 0, "description": "per-link sequence number (downlink)"},
-    "answers": {"type": "integer", "minimum": 0, "description": "uplink seq of the measurement"},
-    "vt": {"type": "number", "minimum": 0, "description": "virtual send time (steps)"},
+    "seq": _int(description="per-link sequence number (downlink)"),
+    "answers": _int(description="uplink seq of the measurement"),
+    "vt": _vt(),
     "plan": _PLAN_BODY,
 }
 
@@ -144,14 +170,14 @@ _TABLES = {
     "description": "controller.trigger_sets.TriggerTables: the trigger sets (2.17) of any λ*",
     "properties": {
         "route": {"enum": ["facets", "generators"]},
-        "n": {"type": "integer", "minimum": 1},
-        "v": {"type": "integer", "minimum": 0},
-        "N": {"type": "integer", "minimum": 1},
+        "n": _int(1),
+        "v": _int(),
+        "N": _int(1),
         "facets": {"type": "array", "items": _FACET_STEP, "description": "route facets: N-1 steps"},
         "A": {**_MAT, "description": "route generators: A (n, n)"},
         "gens": {"type": "array", "items": _MAT,
                  "description": "route generators: per p, [Φ_p G_W, ..., Φ_p^(N-1) G_W] (n, (N-1) k_w)"},
-        "k_w": {"type": "integer", "minimum": 0, "description": "route generators: generators of W"},
+        "k_w": _int(description="route generators: generators of W"),
     },
     "required": ["route", "n", "v", "N"],
     "additionalProperties": False,
@@ -174,34 +200,34 @@ SCHEMAS: dict[str, dict] = {
         "design", "Controller -> plant, once at start-up (and recorded): the trigger tables from which "
         "the plant rebuilds every event plan's threshold sets out of its λ*; null for controllers "
         "without them.",
-        {"node": {"type": "string"}, "vt": {"type": "number", "minimum": 0},
+        {"node": {"type": "string"}, "vt": _vt(),
          "tables": {**_TABLES, "type": ["object", "null"]}},
         ["node", "vt", "tables"]),
     "drop": _obj(
         "drop", "The shim's loss model dropped a message (stands for the sender's timeout).",
         {
             "link": {"enum": ["uplink", "downlink"]},
-            "seq": {"type": "integer", "minimum": 0},
-            "answers": {"type": "integer", "minimum": 0, "description": "uplink seq concerned"},
-            "vt": {"type": "number", "minimum": 0, "description": "virtual send time (steps)"},
+            "seq": _int(),
+            "answers": _int(description="uplink seq concerned"),
+            "vt": _vt(),
             "model": {"type": "string", "description": "which loss model and state dropped it"},
         },
         ["link", "seq", "answers", "vt", "model"]),
     "telemetry": _obj(
         "telemetry", "Per-step plant telemetry for steps t0 <= t < t1 (a batch).",
         {
-            "t0": {"type": "integer", "minimum": 0},
-            "t1": {"type": "integer", "minimum": 1},
+            "t0": _int(),
+            "t1": _int(1),
             "x": {**_MAT, "description": "x(t), shape (t1-t0, n)"},
             "x_next": {**_VEC, "description": "x(t1), the state after the batch"},
             "u": {**_MAT, "description": "applied u(t), shape (t1-t0, m)"},
             "w": {**_MAT, "description": "disturbance w(t), shape (t1-t0, n)"},
             "trigger": {"type": "array", "items": {"enum": [*REASONS, None]}},
             "source": {"type": "array", "items": {"enum": ["plan", "fallback"]}},
-            "plan_t": {"type": "array", "items": {"type": "integer"},
+            "plan_t": {"type": "array", "items": _int(-1),
                        "description": "step of the plan whose input was applied (-1: fallback)"},
-            "meas_sent": {"type": "integer", "minimum": 0, "description": "measurements sent so far"},
-            "answers": {"type": "integer", "minimum": 0, "description": "plans or drops received so far"},
+            "meas_sent": _int(description="measurements sent so far"),
+            "answers": _int(description="plans or drops received so far"),
         },
         ["t0", "t1", "x", "x_next", "u", "w", "trigger", "source", "plan_t", "meas_sent", "answers"]),
     "event": _obj(
@@ -209,26 +235,26 @@ SCHEMAS: dict[str, dict] = {
         "rejected message.",
         {
             "node": {"type": "string"},
-            "vt": {"type": "number", "minimum": 0},
+            "vt": _vt(),
             "kind": {"type": "string"},
             "detail": {"type": "object"},
         },
         ["node", "vt", "kind", "detail"]),
     "report": _obj(
         "report", "A node's final counters: its last message before it closes.",
-        {"node": {"type": "string"}, "vt": {"type": "number"}, "data": {"type": "object"}},
+        {"node": {"type": "string"}, "vt": _vt("the last virtual time the node saw"), "data": {"type": "object"}},
         ["node", "vt", "data"]),
     "diag": _obj(
         "diag", "Wall-clock diagnostics (solve times, latencies): not deterministic.",
-        {"node": {"type": "string"}, "vt": {"type": "number"}, "data": {"type": "object"}},
+        {"node": {"type": "string"}, "vt": _vt("virtual time of the diagnostic"), "data": {"type": "object"}},
         ["node", "vt", "data"]),
     "meta": _obj(
         "meta", "Run metadata: the scenario as resolved, seed, versions, commit.",
         {
             "run_id": {"type": "string"},
             "scenario": {"type": "object"},
-            "seed": {"type": "integer"},
-            "steps": {"type": "integer"},
+            "seed": _int(),
+            "steps": _int(),
             "network": {"type": "object"},
             "mode": {"enum": ["virtual", "realtime"]},
             "versions": {"type": "object"},
@@ -278,6 +304,12 @@ def _compile(schema: dict, where: str = "") -> Callable[[Any, str], None]:
             if _is_type(v, "number") and v < lo:
                 raise MessageError(f"field {path}: {v!r} is less than the minimum {lo}")
         checks.append(_min)
+    if "maximum" in schema:
+        hi = schema["maximum"]
+        def _max(v: Any, path: str) -> None:
+            if _is_type(v, "number") and v > hi:
+                raise MessageError(f"field {path}: {v!r} is more than the maximum {hi}")
+        checks.append(_max)
     depth = _numeric_depth(schema)
     if depth:
         # vectors and matrices of numbers are most of a plan: one tight loop, no closure per entry
@@ -331,12 +363,18 @@ def _compile(schema: dict, where: str = "") -> Callable[[Any, str], None]:
     return run
 
 
+def _any_finite(schema: dict) -> bool:
+    """Whether ``schema`` is a number field whose range is every finite float (:data:`_NUM`)."""
+    return (schema.get("type") == "number" and set(schema) <= {"type", "description", "minimum", "maximum"}
+            and schema.get("minimum", -FLOAT_MAX) == -FLOAT_MAX and schema.get("maximum", FLOAT_MAX) == FLOAT_MAX)
+
+
 def _numeric_depth(schema: dict) -> int:
-    """d > 0 if ``schema`` is exactly a d-deep nested array of numbers, else 0."""
+    """d > 0 if ``schema`` is exactly a d-deep nested array of numbers of any finite value, else 0."""
     if set(schema) - {"type", "items", "description", "minItems"} or schema.get("type") != "array":
         return 0
     item = schema.get("items", {})
-    if item.get("type") == "number" and set(item) <= {"type", "description"}:
+    if _any_finite(item):
         return 1
     d = _numeric_depth(item) if "minItems" not in item else 0
     return d + 1 if d else 0
@@ -397,7 +435,8 @@ _CHECKERS = {name: _compile(s) for name, s in SCHEMAS.items()}
 
 # -- the same checks as straight-line code: whether a message passes, at a node's receive rate --
 _GEN_KEYWORDS = frozenset({"$schema", "title", "description", "type", "properties", "required",
-                           "additionalProperties", "const", "enum", "minimum", "items", "minItems"})
+                           "additionalProperties", "const", "enum", "minimum", "maximum", "items",
+                           "minItems"})
 _GEN_TYPES = {
     "number": "((type({v}) is float and _isfinite({v})) or type({v}) is int)",
     "integer": "(type({v}) is int or (type({v}) is float and {v}.is_integer()))",
@@ -454,6 +493,8 @@ def _generate(schema: dict, name: str) -> Callable[[Any], bool] | None:
             out(f"{ind}if not ({' or '.join(_GEN_TYPES[ty].format(v=v) for ty in types)}): return False")
         if "minimum" in sc:
             out(f"{ind}if {_GEN_TYPES['number'].format(v=v)} and {v} < {const(sc['minimum'])}: return False")
+        if "maximum" in sc:
+            out(f"{ind}if {_GEN_TYPES['number'].format(v=v)} and {v} > {const(sc['maximum'])}: return False")
         if "items" in sc:
             e = f"v{next(names)}"
             out(f"{ind}if isinstance({v}, list):")
@@ -559,12 +600,59 @@ def parse(payload: bytes) -> dict:
     return obj
 
 
-def validate(kind: str, msg: dict, n: int | None = None, m: int | None = None) -> dict:
+@dataclass(frozen=True)
+class RunLimits:
+    """What one run's receivers know beyond the schemas: the largest step and virtual time.
+
+    Parameters
+    ----------
+    t_max : int
+        The largest step a message may name (``t``, a plan's ``t``, telemetry's ``t0``/``t1``,
+        ``plan_t``): the run's steps plus the delay-aware loop's lead (a plan starts d steps
+        after its measurement).
+    vt_max : float
+        The largest virtual time (``vt``, ``hop.vt_delivered``): the one whose MCAP log time
+        (``vt * sampling period`` in ns) still fits in 64 bits.
+    """
+
+    t_max: int
+    vt_max: float
+
+
+def run_limits(steps: int, sampling_period_s: float, lead: int = 0) -> RunLimits:
+    """The :class:`RunLimits` of a run of ``steps`` steps at ``sampling_period_s`` (lead: d)."""
+    vt_max = min(VT_MAX, float(LOG_TIME_MAX_NS // 10 ** 9) / float(sampling_period_s)) if sampling_period_s > 0 else VT_MAX
+    return RunLimits(t_max=int(steps) + max(int(lead), 0), vt_max=vt_max)
+
+
+def _check_limits(kind: str, msg: dict, limits: RunLimits) -> None:
+    """:class:`MessageError` when a validated message names a step or a time beyond the run's."""
+    vt_max, t_max = limits.vt_max, limits.t_max
+    vt = msg.get("vt")
+    if vt is not None and vt > vt_max:
+        raise MessageError(f"{kind} message, field vt: {vt!r} is beyond the run's last loggable time {vt_max:g}")
+    hop = msg.get("hop")
+    if isinstance(hop, dict) and hop["vt_delivered"] > vt_max:
+        raise MessageError(f"{kind} message, field hop.vt_delivered: {hop['vt_delivered']!r} is beyond the run's "
+                           f"last loggable time {vt_max:g}")
+    steps = [("t", msg.get("t")), ("t0", msg.get("t0")), ("t1", msg.get("t1"))]
+    if isinstance(msg.get("plan"), dict):
+        steps.append(("plan.t", msg["plan"]["t"]))
+    if kind == "telemetry" and msg["plan_t"]:
+        steps.append(("plan_t", max(msg["plan_t"])))
+    for name, t in steps:
+        if t is not None and t > t_max:
+            raise MessageError(f"{kind} message, field {name}: {t!r} is beyond the run's last step {t_max}")
+
+
+def validate(kind: str, msg: dict, n: int | None = None, m: int | None = None,
+             limits: RunLimits | None = None) -> dict:
     """``msg`` itself if it satisfies the schema of ``kind`` (and dimensions n, m if given).
 
     The dimensions are checked for measurements (x: n, u_ahead rows: m), plans (inputs rows:
     m, nominal: L+1 rows of n) and telemetry (t1 > t0, every per-step array t1 - t0 long, x
-    and w rows n, x_next n, u rows m). Numbers are finite everywhere (JSON has no NaN).
+    and w rows n, x_next n, u rows m). Numbers are finite everywhere (JSON has no NaN), and
+    within their schema's range; with ``limits``, steps and virtual times within the run's.
 
     Raises
     ------
@@ -590,33 +678,23 @@ def validate(kind: str, msg: dict, n: int | None = None, m: int | None = None) -
         _check_plan_dims(msg["plan"], n, m)
     if kind == "telemetry":
         _check_telemetry_dims(msg, n, m)
+    if limits is not None:
+        _check_limits(kind, msg, limits)
     return msg
 
 
-def decode(kind: str, payload: bytes, n: int | None = None, m: int | None = None) -> dict:
-    """Parse and validate one received message of type ``kind``."""
-    msg = parse(payload)
-    if msg.get("type") != kind:
-        raise MessageError(f"expected a {kind} message, got type {msg.get('type')!r}")
-    return validate(kind, msg, n, m)
+def decode(kind: str, payload: bytes, n: int | None = None, m: int | None = None,
+           limits: RunLimits | None = None) -> dict:
+    """Parse and validate one received message of type ``kind``.
 
-
-def decode_forwarded(kind: str, payload: bytes, n: int | None = None, m: int | None = None,
-                     checked: bool = True) -> dict:
-    """Parse one message the shim forwarded (``measurement_rx``, ``plan_rx``); validate it unless ``checked``.
-
-    ``checked``: the message comes from the trust boundary, which validated it (the schema and
-    the scenario's n and m) before it appended its hop; under the run's access control only the
-    shim may put on the rx keys (:func:`network.session.access_controlled`). Its type is still
-    checked. Without access control anyone may put there, and the whole message is validated
-    as :func:`decode` does.
+    Every receiver validates what it receives from every role, the shim's copies included:
+    the shim is a node like the others, and a buggy one must not crash the plant or the
+    controller (issue 28).
     """
-    if not checked:
-        return decode(kind, payload, n, m)
     msg = parse(payload)
     if msg.get("type") != kind:
         raise MessageError(f"expected a {kind} message, got type {msg.get('type')!r}")
-    return msg
+    return validate(kind, msg, n, m, limits)
 
 
 def _check_len(v: list, size: int, where: str) -> None:

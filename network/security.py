@@ -56,6 +56,42 @@ def check_role(role: str) -> str:
 
 
 # -- who may say what ------------------------------------------------------------------------------
+# The control verbs (issue 28): the key each is said on (under ``ncs/<run>/control/``) and the
+# roles that may say it. A node acts on a verb only when it comes on its key, and the access
+# control lets no other role put on that key (:func:`put_keys`), so no node can stop, abort or
+# end another by a verb on a key of its own (``control/ready``, ``control/status``). With a
+# launcher it alone says go, stop and abort (and asks ``where``); without one (nodes started by
+# hand) only the plant says stop, at the end of its steps (:data:`HAND_STARTED_VERBS`).
+CONTROL_VERBS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "go": ("go", ("launcher",)),
+    "stop": ("stop", ("launcher",)),
+    "abort": ("stop", ("launcher",)),
+    "where": ("stop", ("launcher",)),
+    "exit": ("exit", ("recorder",)),
+}
+HAND_STARTED_VERBS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "stop": ("stop", ("plant",)),
+    "exit": ("exit", ("recorder",)),
+}
+
+
+def control_verbs(launcher: bool = True) -> dict[str, tuple[str, tuple[str, ...]]]:
+    """Verb -> (its key under ``control/``, the roles that may say it), with or without a launcher."""
+    return CONTROL_VERBS if launcher else HAND_STARTED_VERBS
+
+
+def verb_allowed(verb: str, key_chunk: str, launcher: bool = True) -> bool:
+    """Whether ``verb``, arriving on ``control/<key_chunk>``, is acted on (its key, :func:`control_verbs`)."""
+    entry = control_verbs(launcher).get(verb)
+    return entry is not None and entry[0] == key_chunk
+
+
+def _control_put_keys(keys: Keys, role: str, launcher: bool) -> list[str]:
+    """The ``control/<verb key>`` keys ``role`` may put on: those of the verbs it may say."""
+    chunks = sorted({k for k, roles in control_verbs(launcher).values() if role in roles})
+    return [f"{keys.root}/control/{c}" for c in chunks]
+
+
 def put_keys(keys: Keys, role: str, launcher: bool = True) -> list[str]:
     """The key expressions ``role`` may put on (read from the node programs).
 
@@ -76,19 +112,22 @@ def put_keys(keys: Keys, role: str, launcher: bool = True) -> list[str]:
         Every role may also put its own ``<role>/event``, ``diag`` and ``report`` and say
         ``control/ready`` and ``control/status``. The plant puts the uplink's first hop and
         the telemetry, the controller the downlink's first hop and its design, the shim both
-        second hops, the drop notices and the recorder's copy of each hop (``shim/hops``), the
-        recorder ``control/exit``, the launcher all of ``control/**``; the plant, the shim and
-        the controller answer the launcher's ``where`` on ``control/where``. Nobody puts ``meta`` (the recorder writes it into the file only).
+        second hops, the drop notices and the recorder's copy of each hop (``shim/hops``); the
+        keys of the control verbs are their senders' alone (:data:`CONTROL_VERBS`: the
+        launcher ``control/go`` and ``control/stop``, the recorder ``control/exit``; without a
+        launcher the plant ``control/stop``); the plant, the shim and the controller answer the
+        launcher's ``where`` on ``control/where``. Nobody puts ``meta`` (the recorder writes it
+        into the file only).
     """
     check_role(role)
     r = keys.root
     own = {
-        "plant": [f"{r}/tx/uplink/**", keys.telemetry] + ([] if launcher else [keys.control_stop]),
-        "controller": [f"{r}/tx/downlink/**", keys.design],
-        "shim": [f"{r}/rx/**", keys.drop_uplink, keys.drop_downlink, keys.shim_hops],
-        "recorder": [keys.control_exit],
-        "launcher": [f"{r}/control/**"],
-    }[role]
+        "plant": [keys.tx_uplink, keys.telemetry],
+        "controller": [keys.tx_downlink, keys.design],
+        "shim": [keys.rx_uplink, keys.rx_downlink, keys.drop_uplink, keys.drop_downlink, keys.shim_hops],
+        "recorder": [],
+        "launcher": [],
+    }[role] + _control_put_keys(keys, role, launcher)
     where = [keys.control_where] if role in ("plant", "controller", "shim") else []
     return own + where + [keys.event(role), keys.diag(role), keys.report(role), keys.control_ready,
                           f"{r}/control/status"]

@@ -233,16 +233,6 @@ def session_from_args(args: argparse.Namespace) -> zenoh.Session:
     return open_session(args.listen, args.connect, args.mode, args.cfg, security)
 
 
-def access_controlled(args: argparse.Namespace) -> bool:
-    """Whether a node's session runs under the run's access control (``--credentials`` or ``--tls``).
-
-    Then only the shim may put on the ``rx`` keys (:func:`network.security.put_keys`), and what
-    arrives there is the shim's copy of a message it has validated: the trust boundary is the
-    shim, and the receiving node need not check the schema again (:func:`network.messages.decode_forwarded`).
-    """
-    return bool(getattr(args, "credentials", None) or getattr(args, "tls", None))
-
-
 def wait_for_peers(session: zenoh.Session, count: int, timeout_s: float, what: str) -> None:
     """Block until the session has ``count`` peers (or routers), else :class:`SessionError`."""
     deadline = time.monotonic() + timeout_s

@@ -53,6 +53,9 @@ def _i32(v: int) -> int:
     return min(max(int(v), _I32[0]), _I32[1])
 
 
+REJECTIONS_KEPT = 20  # rejected messages a summary names (all are counted)
+
+
 @dataclass
 class RunStats:
     """What a recording's summary and analysis read: counts, and the per-solve lists they print.
@@ -88,6 +91,9 @@ class RunStats:
         The plant's ``late_plan`` events with ``expired``.
     rejected_by_link : Counter
         The shim's ``rejected`` events by link.
+    rejections : list of dict
+        The first :data:`REJECTIONS_KEPT` ``rejected`` events of any node: ``node``, ``key``
+        and ``error`` (what ``ncs run`` names).
     problems : list of str
     complete : bool
         False when the file itself is truncated or damaged (set by the file reader).
@@ -113,6 +119,7 @@ class RunStats:
     event_kinds: Counter
     expired_plans: int
     rejected_by_link: Counter
+    rejections: list = field(default_factory=list)
     problems: list = field(default_factory=list)
     complete: bool = True
 
@@ -204,6 +211,7 @@ class RunCounts(RunMessages):
         self.event_kinds: Counter = Counter()
         self.expired_plans = 0
         self.rejected_by_link: Counter = Counter()
+        self.rejections: list[dict] = []
         self.feed(messages)
 
     # -- a chunk's link messages at once ------------------------------------------------------------
@@ -373,6 +381,9 @@ class RunCounts(RunMessages):
             self.expired_plans += 1
         if node == "shim" and kind == "rejected":
             self.rejected_by_link[detail.get("link")] += 1
+        if kind == "rejected" and len(self.rejections) < REJECTIONS_KEPT:
+            self.rejections.append({"node": str(node), "key": str(detail.get("key", "?")),
+                                    "error": str(detail.get("error", "?"))[:300]})
 
     # -- the end --------------------------------------------------------------------------------
     def _link(self, link: str, problems: list[str]) -> tuple[dict, dict]:
@@ -556,7 +567,7 @@ class RunCounts(RunMessages):
             solve_times_s=st[np.isfinite(st)],
             links={"uplink": up_sum, "downlink": down_sum}, event_counts=self.event_counts,
             event_kinds=self.event_kinds, expired_plans=self.expired_plans,
-            rejected_by_link=self.rejected_by_link, problems=problems)
+            rejected_by_link=self.rejected_by_link, rejections=self.rejections, problems=problems)
 
 def _unique_rows(seq: np.ndarray) -> np.ndarray | None:
     """:func:`recordings.run_data._last_rows` of ``seq``, or None when those rows are all of

@@ -271,6 +271,20 @@ def _array_difference(rec: np.ndarray, rep: np.ndarray, tol: float) -> tuple[tup
     return idx, float(rec[idx]), float(rep[idx])
 
 
+def schema_layout(schema: Any) -> Any:
+    """A schema without its ranges and prose (``minimum``, ``maximum``, ``description``): the layout.
+
+    The ranges are what every receiver checks (issue 28 gave every number one); they narrow
+    what a node may send to what correct nodes always sent, so a recording of the same format
+    whose embedded schemas predate them holds the same messages, and is read the same.
+    """
+    if isinstance(schema, dict):
+        return {k: schema_layout(v) for k, v in schema.items() if k not in ("minimum", "maximum", "description")}
+    if isinstance(schema, list):
+        return [schema_layout(v) for v in schema]
+    return schema
+
+
 def _check_schemas(schemas: dict[str, dict]) -> None:
     """Refuse a recording whose embedded message schemas are not this ncs's (another format)."""
     from network.messages import SCHEMAS
@@ -280,9 +294,9 @@ def _check_schemas(schemas: dict[str, dict]) -> None:
         if ours is None:
             raise RecordingError(f"the recording has messages of type {name!r}, which this ncs does not know: "
                                  "it was written by another version of ncs; verify it with that version or re-record it")
-        recorded = json.loads(json.dumps(schemas[name], sort_keys=True))
-        if recorded != json.loads(json.dumps(ours, sort_keys=True)):
-            diff = first_difference(recorded, json.loads(json.dumps(ours)), name, 0.0)
+        recorded = schema_layout(json.loads(json.dumps(schemas[name], sort_keys=True)))
+        if not isinstance(schemas[name], dict) or recorded != schema_layout(json.loads(json.dumps(ours, sort_keys=True))):
+            diff = first_difference(recorded, schema_layout(json.loads(json.dumps(ours))), name, 0.0)
             where = diff[0] if diff else name
             raise RecordingError(f"the recording's schema of {name!r} messages differs from this ncs's (at {where}): "
                                  "it is of another format version; re-record it (`ncs golden regenerate` for the goldens)")

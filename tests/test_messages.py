@@ -151,26 +151,74 @@ def test_message_of_another_type_or_not_json_is_refused():
         wire.decode("plan", b'{"type": "plan", ')
 
 
-def test_a_forwarded_message_is_validated_in_full_unless_it_came_through_the_trust_boundary():
-    """Route: hand-made copies of the shim's forwarding (``forwarded_bytes``). Without access
-    control (``checked=False``) a plan_rx of the wrong dimension, or with a field of the wrong
-    type, is refused as :func:`decode` refuses it; from the shim under access control
-    (``checked=True``) the same bytes are only parsed, and a good copy reads back the same
-    either way. A payload that is not JSON, has an infinity or another type is refused both ways."""
+def test_a_forwarded_message_is_validated_in_full_the_shims_copies_too():
+    """Route: hand-made copies of the shim's forwarding (``forwarded_bytes``). The shim is not
+    trusted (issue 28): its copy of a plan of the wrong dimension, with a field of the wrong
+    type, without its fields or beyond a range is refused as any message is; a good copy reads
+    back as the sender's message with its hop."""
     good = wire.plan_message(0, 0, 7.0, _plan())
     payload = wire.encode(good)
     fwd = wire.forwarded_bytes(payload, good, 0.0, 7.0, False)
-    assert wire.decode_forwarded("plan_rx", fwd, 2, 1, checked=True) == wire.decode_forwarded(
-        "plan_rx", fwd, 2, 1, checked=False) == wire.decode("plan_rx", fwd, 2, 1)
-    wrong_dim = wire.forwarded_bytes(payload, good, 0.0, 7.0, False)  # read as m = 2
+    assert wire.decode("plan_rx", fwd, 2, 1) == {**good, "type": "plan_rx",
+                                                  "hop": {"delay_ms": 0.0, "vt_delivered": 7.0, "late": False}}
     with pytest.raises(MessageError, match="inputs"):
-        wire.decode_forwarded("plan_rx", wrong_dim, 2, 2, checked=False)
-    assert wire.decode_forwarded("plan_rx", wrong_dim, 2, 2, checked=True)["seq"] == 0
-    bad_type = fwd.replace(b'"seq":0', b'"seq":"zero"')
-    with pytest.raises(MessageError, match="seq"):
-        wire.decode_forwarded("plan_rx", bad_type, 2, 1, checked=False)
+        wire.decode("plan_rx", fwd, 2, 2)  # read as m = 2
+    for broken, field in ((fwd.replace(b'"seq":0', b'"seq":"zero"'), "seq"), (b'{"type":"plan_rx"}', "seq"),
+                          (fwd.replace(b'"vt":7.0', b'"vt":-1'), "vt"),
+                          (fwd.replace(b'"seq":0', b'"seq":18446744073709551615'), "seq"),
+                          (fwd.replace(b'"vt_delivered":7.0', b'"vt_delivered":1e300'), "vt_delivered")):
+        with pytest.raises(MessageError, match=field):
+            wire.decode("plan_rx", broken, 2, 1)
     for broken in (b'{"type":"plan_rx",', fwd.replace(b'"vt":7.0', b'"vt":1e999'),
                    fwd.replace(b'"type":"plan_rx"', b'"type":"measurement_rx"')):
-        for checked in (False, True):
-            with pytest.raises(MessageError):
-                wire.decode_forwarded("plan_rx", broken, 2, 1, checked=checked)
+        with pytest.raises(MessageError):
+            wire.decode("plan_rx", broken, 2, 1)
+
+
+def test_every_number_of_every_schema_has_a_minimum_and_a_maximum():
+    """Route: a walk of :data:`network.messages.SCHEMAS` (the declarations, not the checker):
+    every ``number`` and ``integer`` field declares both bounds; integers stay within int64;
+    virtual times start at 0 and end where MCAP's log time (2^64 ns) ends at a 1 s period."""
+    found = []
+
+    def walk(sc, path):
+        if isinstance(sc, dict):
+            types = sc.get("type")
+            types = (types,) if isinstance(types, str) else tuple(types or ())
+            if {"number", "integer"} & set(types):
+                found.append(path)
+                assert "minimum" in sc and "maximum" in sc, path
+                if "integer" in types:
+                    assert -2 ** 63 <= sc["minimum"] and sc["maximum"] <= 2 ** 63 - 1, path
+                if path.endswith(("vt", "vt_delivered")):
+                    assert sc["minimum"] == 0 and sc["maximum"] * 1e9 <= 2 ** 64, path
+            for k, v in sc.items():
+                walk(v, f"{path}.{k}")
+        elif isinstance(sc, list):
+            for i, v in enumerate(sc):
+                walk(v, f"{path}[{i}]")
+
+    for name, schema in wire.SCHEMAS.items():
+        walk(schema, name)
+    assert len(found) > 40
+
+
+def test_the_runs_limits_refuse_a_step_or_a_time_beyond_the_run():
+    """Route: :func:`network.messages.run_limits` of a 100-step run at 10 s with d = 2, against
+    hand-picked messages: step 102 is the last a plan may start at (99 + d, with t1 = 100 the
+    last telemetry end); a vt whose log time at 10 s passes 2^64 ns is refused, one below is not
+    (the schemas' own bound, at 1 s, is ten times higher)."""
+    lim = wire.run_limits(100, 10.0, 2)
+    assert lim.t_max == 102 and lim.vt_max == pytest.approx(2 ** 64 / 1e9 / 10.0, rel=1e-9)
+    assert wire.run_limits(100, 0.01).vt_max == wire.VT_MAX
+    meas = wire.measurement(0, 99, 99.0, np.zeros(2), "initial")
+    wire.validate("measurement", meas, 2, 1, lim)
+    with pytest.raises(MessageError, match="field t: 103 is beyond the run's last step 102"):
+        wire.validate("measurement", {**meas, "t": 103}, 2, 1, lim)
+    with pytest.raises(MessageError, match="beyond the run's last loggable time"):
+        wire.validate("measurement", {**meas, "vt": 2e9}, 2, 1, lim)
+    wire.validate("measurement", {**meas, "vt": 1.8e9}, 2, 1, lim)
+    wire.validate("measurement", {**meas, "vt": 2e9}, 2, 1)
+    ev = wire.event("plant", 1e300, "x")
+    with pytest.raises(MessageError, match="maximum"):
+        wire.validate("event", ev)

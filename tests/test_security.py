@@ -247,7 +247,7 @@ def test_each_role_may_put_only_on_its_keys():
         "controller": [k.tx_downlink, k.design, k.diag("controller"), k.event("controller"), k.report("controller")],
         "shim": [k.rx_uplink, k.rx_downlink, k.drop_uplink, k.drop_downlink, k.event("shim"), k.report("shim")],
         "recorder": [k.report("recorder"), k.control_exit],
-        "launcher": [k.control_go, k.control_stop, k.control_exit],  # all of control/**
+        "launcher": [k.control_go, k.control_stop],  # the verbs' keys: go, stop (abort, where)
     }
     every = sorted({key for keys in own.values() for key in keys} | {k.meta})
     for role, mine in own.items():
@@ -257,8 +257,48 @@ def test_each_role_may_put_only_on_its_keys():
             assert may == (key in mine), (role, key)
         for common in (k.control_ready, k.root + "/control/status"):
             assert any(e.includes(zenoh.KeyExpr(common)) for e in allowed)
-    # with no launcher (nodes started by hand) the plant ends the run itself
+    # with no launcher (nodes started by hand) the plant ends the run itself, and no other
+    # node may say stop
     assert k.control_stop in sec.put_keys(k, "plant", launcher=False)
+    for role in ("controller", "shim", "recorder"):
+        assert k.control_stop not in sec.put_keys(k, role, launcher=False)
+    # nobody may put on a node's inbox wake keys (under the rx and tx subscriptions)
+    for role in sec.ROLES:
+        allowed = [zenoh.KeyExpr(e) for e in sec.put_keys(k, role)]
+        for local in (k.root + "/rx/downlink/local", k.root + "/rx/uplink/local", k.root + "/tx/local"):
+            assert not any(e.includes(zenoh.KeyExpr(local)) for e in allowed), (role, local)
+
+
+def test_a_verb_is_acted_on_only_on_its_key_and_its_keys_are_its_senders_alone():
+    """Issue 28 item 2. Route: the verb table (:data:`network.security.CONTROL_VERBS`) against
+    :func:`network.nodes.runtime.control_verb` and :func:`network.security.put_keys`: an abort
+    on ``control/status`` or a stop on ``control/ready`` (keys every role may put on) is no verb;
+    each verb's key is put on by the roles that may say it and by no other role."""
+    from network.nodes.runtime import STARTUP, control_verb
+
+    k = Keys("r")
+    abort = wire.encode(wire.control("*", verb="abort", reason="x"))
+    stop = wire.encode(wire.control("*", verb="stop"))
+    was = STARTUP.parent_pid
+    try:
+        STARTUP.parent_pid = os.getpid()  # a node of a launcher
+        assert control_verb(abort, k.control_stop)[0] == "abort"
+        assert control_verb(stop, k.control_stop)[0] == "stop"
+        for key in (k.root + "/control/status", k.control_ready, k.control_where, k.control_go, k.control_exit):
+            assert control_verb(abort, key) == ("", {}) and control_verb(stop, key) == ("", {}), key
+        STARTUP.parent_pid = None  # started by hand: the plant's stop only
+        assert control_verb(stop, k.control_stop)[0] == "stop"
+        assert control_verb(abort, k.control_stop) == ("", {})
+    finally:
+        STARTUP.parent_pid = was
+    for launcher in (True, False):
+        verbs = sec.control_verbs(launcher)
+        for chunk in {c for c, _ in verbs.values()}:
+            senders = {r for c, roles in verbs.values() if c == chunk for r in roles}
+            key = zenoh.KeyExpr(f"{k.root}/control/{chunk}")
+            for role in sec.ROLES:
+                may = any(zenoh.KeyExpr(e).includes(key) for e in sec.put_keys(k, role, launcher))
+                assert may == (role in senders), (launcher, chunk, role)
 
 
 _ECHO = r"""

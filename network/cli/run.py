@@ -62,6 +62,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
         n = summary["network"]
         print(f"  late plans {n['late_plans']}, fallback steps {n['fallback_steps']} ({n['fallback']}), "
               f"resends {n['resends']}")
+        rejected = {k: v for k, v in (n.get("rejected") or {}).items() if v}
+        if rejected or summary.get("launcher_rejected"):
+            counts = {**rejected, **({"launcher": summary["launcher_rejected"]} if summary.get("launcher_rejected")
+                                     else {})}
+            print("  rejected messages: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
+            for r in summary.get("rejections", [])[:5]:
+                print(f"    {r['node']}: {r['key']}: {r['error'][:160]}")
         print(f"  recording: {summary['recording']}")
     if args.strict:
         faults = strict_faults(summary)

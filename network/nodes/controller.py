@@ -17,8 +17,8 @@ from network import messages as wire
 from network.keys import Keys
 from network.messages import MessageError
 from network.nodes.runtime import (await_subscriber, EXIT_FAILED, MALFORMED, Inbox, announce_ready, control_verb, load_factory,
-                                   malformed, parse_injections, resolve_run, wait_exit)
-from network.session import access_controlled, publisher
+                                   malformed, parse_injections, resolve_run, run_limits_of, wait_exit)
+from network.session import publisher
 
 # -- controller ------------------------------------------------------------------------------------
 def run_controller(args: argparse.Namespace, session: zenoh.Session) -> int:
@@ -58,7 +58,7 @@ def run_controller(args: argparse.Namespace, session: zenoh.Session) -> int:
                   args.idle_timeout_s)
     inbox.progress["plans_sent"] = 0
     diag_via_shim = getattr(args, "links_via", "wire") == "shim"
-    trusted = access_controlled(args)  # only the shim, which validated it, puts on rx/uplink
+    limits = run_limits_of(scn, steps)  # every message is checked in full, the shim's too
     announce_ready(session, keys, "controller", args)
     seq = solves = rejected = infeasible = 0
     lam_first = None
@@ -67,13 +67,13 @@ def run_controller(args: argparse.Namespace, session: zenoh.Session) -> int:
     while True:
         key, payload = inbox.recv()
         if "/control/" in key:
-            verb, data = control_verb(payload)
+            verb, data = control_verb(payload, key)
             if verb in ("stop", "abort"):
                 stop_reason = verb
                 break
             continue
         try:
-            msg = wire.decode_forwarded("measurement_rx", payload, n, m, checked=trusted)
+            msg = wire.decode("measurement_rx", payload, n, m, limits)
         except MessageError as exc:
             rejected += 1
             pub_event.put(wire.encode(wire.event("controller", last_vt, "rejected", key=key, error=str(exc))))

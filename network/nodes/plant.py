@@ -14,9 +14,10 @@ from network import messages as wire
 from network.keys import Keys
 from network.messages import MessageError
 from network.nodes.runtime import (await_subscriber, EXIT_FAILED, MALFORMED, TELEMETRY_BATCH, Inbox, announce_ready,
-                                   control_verb, malformed, parse_injections, resolve_run, wait_alive, wait_exit)
+                                   control_verb, malformed, parse_injections, resolve_run, run_limits_of, wait_alive,
+                                   wait_exit)
 from network.nodes.startup import RUNNING, STARTUP, status_message
-from network.session import access_controlled, publisher
+from network.session import publisher
 from plant.loop import PlantLoop
 from plant.simulation import disturbance_sequence, make_plant
 from recordings.metrics import percentile_us
@@ -60,7 +61,7 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
     period_s = (args.period_ms if args.period_ms else 1000.0 * scn.sampling_period_s) / 1000.0
 
     injections = parse_injections(args.inject)
-    trusted = access_controlled(args)  # only the shim, which validated it, puts on rx/downlink
+    limits = run_limits_of(scn, steps)  # every message is checked in full, the shim's too
     plant = make_plant(scn, seed)
     w = disturbance_sequence(scn, seed, steps)
     x = plant.reset()
@@ -79,9 +80,10 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
         # wait for the launcher's go: every other node has declared its subscribers by then
         while True:
             key, payload = inbox.recv()
-            if key.endswith("/control/go"):
+            verb, _ = control_verb(payload, key)
+            if verb == "go":
                 break
-            if key.endswith("/control/stop"):
+            if verb in ("stop", "abort"):
                 return EXIT_FAILED
         # say so: the launcher repeats its go until it hears this (a go put before the
         # launcher's session knew this node's subscriber reaches nobody); a repeated go that
@@ -112,22 +114,24 @@ def run_plant(args: argparse.Namespace, session: zenoh.Session) -> int:
         """
         nonlocal aborted
         if "/control/" in key:
-            verb, data = control_verb(payload)
+            verb, data = control_verb(payload, key)
             if verb == "abort":
                 aborted = data.get("reason", "aborted by the launcher")
             return
         try:
             if key == keys.design:
-                design["tables"] = wire.tables_from_design(wire.decode("design", payload), n)
+                if design["received"]:  # the tables come once; the recorder keeps the first too
+                    raise MessageError("a second design message mid-run: the run's trigger tables came once")
+                design["tables"] = wire.tables_from_design(wire.decode("design", payload, limits=limits), n)
                 design["received"] = True
                 early, design["early"] = design["early"], []
                 for item in early:
                     handle(*item, t)
                 return
             if key.endswith("/drop"):
-                msg = wire.decode("drop", payload)
+                msg = wire.decode("drop", payload, limits=limits)
             else:
-                msg = wire.decode_forwarded("plan_rx", payload, n, m, checked=trusted)
+                msg = wire.decode("plan_rx", payload, n, m, limits)
                 if not design["received"]:
                     design["early"].append((key, payload))
                     return

@@ -12,9 +12,10 @@ import zenoh
 
 from network import messages as wire
 from network.keys import NODES, Keys
-from network.messages import MessageError
+from network.messages import LOG_TIME_MAX_NS, MessageError
 from network.nodes.runtime import (EXIT_FAILED, Inbox, NodeError, announce_ready, control_verb, git_commit,
-                                   hops_key, package_versions, resolve_run, unpack_hops)
+                                   hops_key, package_versions, resolve_run, run_limits_of,
+                                   unpack_hops)
 from recordings.mcap_io import RecordingWriter, vt_to_ns
 
 # -- recorder --------------------------------------------------------------------------------------
@@ -92,6 +93,8 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
     validated_tx: dict[tuple[str, int], bytes] = {}
     abort_reason = None
     local_key = keys.root + "/recorder/local"
+    limits = run_limits_of(scn, steps)
+    hop_keys = set(topic_count) | {keys.diag("controller")}  # what a part of the shim's hops may be
 
     def try_flush() -> None:
         while watermarks:
@@ -112,43 +115,67 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
     def reject(key: str, payload: bytes, exc: Exception) -> None:
         nonlocal rejected
         rejected += 1
-        ev = wire.event("recorder", 0.0, "rejected", key=key, error=str(exc),
+        error = str(exc) if isinstance(exc, MessageError) else f"{type(exc).__name__}: {exc}"
+        ev = wire.event("recorder", 0.0, "rejected", key=key, error=error,
                         payload=payload[:2000].decode("utf-8", "replace"))
         writer.add(keys.event("recorder"), "event", wire.encode(ev), writer_time_hint(writer))
 
-    def take(key: str, payload: bytes, vt: float | None) -> None:
-        """Record one message; ``vt`` given: a side of a hop the shim accepted (not parsed again)."""
-        rel = key[len(keys.root) + 1:]
-        kind = _TYPE_OF.get(rel)
-        if vt is not None and kind is not None:
-            counts[topic_count[key]] += 1
-            writer.add(key, kind, payload, vt_to_ns(vt, dt))
-            return
-        kind = kind or _node_kind(rel)
+    design_kept = False
+
+    def take(key: str, payload: bytes, part: bool) -> None:
+        """Record one message (``part``: a side of a hop the shim handed over).
+
+        Every message is checked as the nodes check theirs (size, schema and ranges, the
+        scenario's n and m, the run's steps and the log time it would be written at), the
+        shim's parts too: the shim is not trusted (issue 28). What fails is recorded as a
+        ``rejected`` event, never on its channel (so never a send); what would make the
+        recording unreadable -- a second design message, whose tables the readers would re-drive
+        the run from -- is kept apart the same way. Nothing a message holds can stop the
+        recorder: an error no check foresaw is a rejection too.
+        """
+        nonlocal design_kept
         try:
-            # every message is checked as the nodes check it (size, schema, the scenario's n and
-            # m): what fails is recorded as a rejection, never on its channel (so never a send)
-            if kind is None:
+            rel = key[len(keys.root) + 1:] if key.startswith(keys.root + "/") else key
+            kind = _TYPE_OF.get(rel) or _node_kind(rel)
+            if kind is None or not key.startswith(keys.root + "/"):
                 raise MessageError(f"{rel} is not a key of the run")
+            if kind == "meta" and not part:
+                # the run's meta is the recorder's own, written first; under the run's access
+                # control nobody can put one, and `ncs play` republishes a recording's: not kept
+                return
+            if part and key not in hop_keys:
+                raise MessageError(f"the shim's hops hold a part on {rel}, which is no side of a hop")
             msg = wire.parse(payload)
             if msg.get("type") != kind:
                 raise MessageError(f"expected a {kind} message on {rel}, got type {msg.get('type')!r}")
             seq = msg.get("seq") if type(msg.get("seq")) is int else None
             if not (kind.endswith("_rx") and wire.is_forwarded_copy(
                     payload, msg, validated_tx.pop((kind[:-3], seq), None))):
-                wire.validate(kind, msg, scn.n, scn.m)  # (an exact copy of a valid send: its hop only)
+                wire.validate(kind, msg, scn.n, scn.m, limits)  # (an exact copy of a valid send: its hop only)
+            elif msg["hop"]["vt_delivered"] > limits.vt_max:
+                raise MessageError(f"{kind} message, field hop.vt_delivered: beyond the run's last loggable time")
             if kind in ("event", "report", "diag") and msg["node"] != rel.partition("/")[0]:
                 raise MessageError(f"a {kind} of node {msg['node']!r} on {rel}")
-        except MessageError as exc:
+            if kind == "design":
+                if design_kept:
+                    raise MessageError("a second design message mid-run: the recording keeps the run's first, "
+                                       "from which its readers re-drive the plans")
+                wire.tables_from_design(msg, scn.n)
+            log_ns = vt_to_ns(message_vt(msg), dt)
+            if not 0 <= log_ns <= LOG_TIME_MAX_NS:
+                raise MessageError(f"log time {log_ns} ns does not fit MCAP's 64 bits")
+        except Exception as exc:  # noqa: BLE001 -- the recorder never dies on a message: recorded, counted
             reject(key, payload, exc)
             return
         if kind in ("measurement", "plan"):
             validated_tx[(kind, msg["seq"])] = payload  # until its forwarded copy (or its drop) arrives
         elif kind == "drop":
             validated_tx.pop(("measurement" if msg["link"] == "uplink" else "plan", msg["seq"]), None)
+        elif kind == "design":
+            design_kept = True
         if key in topic_count:
             counts[topic_count[key]] += 1
-        writer.add(key, kind, payload, vt_to_ns(message_vt(msg), dt))
+        writer.add(key, kind, payload, log_ns)
         if kind == "telemetry":
             watermarks.append((int(msg["t1"]), int(msg["meas_sent"])))
         if kind == "report":
@@ -171,7 +198,7 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
         rel = key[len(keys.root) + 1:]
         if rel.startswith("control/"):
             try:
-                verb, data = control_verb(payload)
+                verb, data = control_verb(payload, key)
             except MessageError:
                 continue
             if verb == "abort":
@@ -192,10 +219,10 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
             except MessageError as exc:
                 parts = []
                 reject(key, payload, exc)
-            for part in parts:
-                take(*part)
+            for part_key, part_payload, _vt in parts:
+                take(part_key, part_payload, True)  # logged at the time the message itself says
         else:
-            take(key, payload, None)
+            take(key, payload, False)
         try_flush()
         if awaited <= reports and grace is None:
             break

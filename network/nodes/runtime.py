@@ -45,6 +45,7 @@ from controller.scenario import BUILTINS, Scenario, load_scenario
 from network import messages as wire
 from network.keys import Keys
 from network.messages import MessageError
+from network.security import verb_allowed
 from network.session import add_security_args
 # the start-up (handshake, waits, status) lives in network.nodes.startup; the node programs
 # import it from here with the rest of the runtime
@@ -222,6 +223,11 @@ def resolve_run(args: argparse.Namespace) -> tuple[Scenario, int, int]:
     return scn, seed, steps
 
 
+def run_limits_of(scn: Scenario, steps: int) -> wire.RunLimits:
+    """The run's limits on the steps and virtual times its messages name (:func:`network.messages.run_limits`)."""
+    return wire.run_limits(steps, scn.sampling_period_s, compensation_of(scn))
+
+
 # -- paths: resolved against the caller's working directory ---------------------------------------
 def caller_path(path: str) -> str:
     """``path`` made absolute against this process's working directory (the caller's).
@@ -365,6 +371,7 @@ class Inbox:
         self.progress: dict = {}
         self.attachment: bytes | None = None  # the last message's attachment (not a side message's)
         self._keys = keys
+        self._nonce = os.urandom(16).hex().encode() + b"|"  # marks this inbox's own side messages
         capacity = INBOX_CAPACITY if capacity is None else capacity
         self.sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
         self._side = []
@@ -376,8 +383,10 @@ class Inbox:
         self._watch.start()
 
     def _local(self, key: str, payload: bytes) -> None:
-        # the original key travels in the attachment so the node can tell side messages apart
-        self.session.put(self.wake_key, payload, attachment=key.encode(),
+        # the original key travels in the attachment so the node can tell side messages apart,
+        # after a nonce of this inbox: a put of another session on the wake key (which lies under
+        # the node's subscription) cannot pass for a side message of another key (issue 28)
+        self.session.put(self.wake_key, payload, attachment=self._nonce + key.encode(),
                          allowed_destination=zenoh.Locality.SESSION_LOCAL)
 
     def _on_control(self, sample: zenoh.Sample) -> None:
@@ -388,7 +397,7 @@ class Inbox:
             return
         if msg.get("node") not in (self.node, "*"):
             return
-        if msg.get("data", {}).get("verb") == WHERE:
+        if control_verb(payload, str(sample.key_expr))[0] == WHERE:
             # from a thread of its own: this callback runs on the thread that also sends and
             # receives (network.session.RUNTIME), which is kept free of anything that can wait
             threading.Thread(target=self._answer_where, daemon=True).start()
@@ -461,8 +470,9 @@ class Inbox:
     def _take(self, sample: zenoh.Sample) -> tuple[str, bytes]:
         att = sample.attachment
         key = str(sample.key_expr)
-        if att is not None and key == self.wake_key:
-            key, self.attachment = att.to_bytes().decode(), None
+        raw = None if att is None else att.to_bytes()
+        if raw is not None and key == self.wake_key and raw.startswith(self._nonce):
+            key, self.attachment = raw[len(self._nonce):].decode(), None
         else:
             self.attachment = None if att is None else att.to_bytes()
         self._arrived(key)
@@ -581,14 +591,23 @@ def unpack_hops(data: bytes) -> list[tuple[str, bytes, float | None]]:
     return out
 
 
-def control_verb(payload: bytes) -> tuple[str, dict]:
-    """(verb, data) of a control message; ``("", {})`` for one that is not a valid control message."""
+def control_verb(payload: bytes, key: str) -> tuple[str, dict]:
+    """(verb, data) of a control message on ``key`` that is to be acted on, else ``("", {})``.
+
+    A verb is acted on only on its own key (:data:`network.security.CONTROL_VERBS`; without a
+    launcher, :data:`network.security.HAND_STARTED_VERBS`): an ``abort`` on ``control/status``,
+    where every role may put, or a ``stop`` on ``control/ready``, is nothing (issue 28). ``("",
+    {})`` too for a message that is not a valid control message.
+    """
+    chunk = key.rpartition("/control/")[2] if "/control/" in key else ""
     try:
         data = wire.validate("control", wire.parse(payload))["data"]
     except MessageError:
         return "", {}
     verb = data.get("verb", "")
-    return (verb, data) if isinstance(verb, str) else ("", {})
+    if not isinstance(verb, str) or not verb_allowed(verb, chunk, launcher=STARTUP.parent_pid is not None):
+        return "", {}
+    return verb, data
 
 
 def await_subscriber(pub: Any, timeout_s: float = 10.0) -> bool:
@@ -618,7 +637,7 @@ def wait_exit(inbox: Inbox, node: str, timeout_s: float = 10.0) -> None:
         except NodeError:
             return
         if key.endswith("/control/exit") or key.endswith("/control/stop"):
-            verb, _ = control_verb(payload)
+            verb, _ = control_verb(payload, key)
             if verb in ("exit", "abort"):
                 return
 

@@ -13,7 +13,7 @@ from network import messages as wire
 from network.keys import Keys
 from network.messages import MessageError
 from network.nodes.runtime import (HopBatch, Inbox, announce_ready, await_subscriber, control_verb, hops_key,
-                                   resolve_run, wait_exit)
+                                   resolve_run, run_limits_of, wait_exit)
 from network.shim import links_from_network
 from network.session import publisher
 
@@ -28,6 +28,7 @@ def run_shim(args: argparse.Namespace, session: zenoh.Session) -> int:
     keys = Keys(args.run_id)
     n, m = scn.n, scn.m
     links = links_from_network(scn.net, seed, scn.sampling_period_s)
+    limits = run_limits_of(scn, steps)
     realtime = bool(args.realtime)
     pub = {"uplink": publisher(session, keys.rx_uplink), "downlink": publisher(session, keys.rx_downlink)}
     pub_drop = {"uplink": publisher(session, keys.drop_uplink), "downlink": publisher(session, keys.drop_downlink)}
@@ -83,7 +84,7 @@ def run_shim(args: argparse.Namespace, session: zenoh.Session) -> int:
         else:
             key, payload = inbox.recv()
         if "/control/" in key:
-            verb, _ = control_verb(payload)
+            verb, _ = control_verb(payload, key)
             if verb in ("stop", "abort"):
                 stop_reason = verb
                 break
@@ -93,10 +94,10 @@ def run_shim(args: argparse.Namespace, session: zenoh.Session) -> int:
             continue
         try:
             if link == "uplink":
-                msg = wire.decode("measurement", payload, n, m)
+                msg = wire.decode("measurement", payload, n, m, limits)
                 answers = msg["seq"]
             else:
-                msg = wire.decode("plan", payload, n, m)
+                msg = wire.decode("plan", payload, n, m, limits)
                 answers = msg["answers"]
         except MessageError as exc:
             links[link].counters.rejected += 1
