@@ -11,6 +11,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 
@@ -25,6 +26,7 @@ ROOT = Path(__file__).resolve().parent.parent
 GOLDEN = sorted((ROOT / "recordings" / "golden").glob("*.mcap"))
 CH2 = ROOT / "recordings" / "golden" / "ch2-event.mcap"
 EXAMPLE = ROOT / "docs" / "examples" / "lqr_controller.py"
+EXAMPLE_SCENARIO = ROOT / "docs" / "examples" / "lqr_scenario.toml"  # the example's recording (wire-contract.md)
 # the example's law, u = sat(K x) in 3-step scheduled plans, as the multi-process tests' controller
 FACTORY = f"{Path(__file__).resolve().parent / 'test_run_multiprocess.py'}:fixed_gain"
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -117,15 +119,62 @@ def test_an_altered_plan_is_named(tmp_path):
     assert "DIVERGED" in r.stdout and "seq=5:plan.inputs[1][0]" in r.stdout, r.stdout + r.stderr
 
 
-def _example(run_id: str, port: int) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, str(EXAMPLE), "--run-id", run_id, "--listen", tcp(port)],
+def _example(run_id: str, port: int, program: Path = EXAMPLE) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, str(program), "--run-id", run_id, "--listen", tcp(port)],
                             env={**os.environ, "PYTHONPATH": ""}, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+EXAMPLE_GAIN = "K = np.array([[-0.4991, -0.9546]])"
+
+
+def _example_with_gain_off(tmp_path: Path) -> Path:
+    """A copy of the example controller whose gain is K x 1.001 (issue 32, item 12)."""
+    text = EXAMPLE.read_text()
+    assert text.count(EXAMPLE_GAIN) == 1
+    off = tmp_path / "lqr_gain_off.py"
+    off.write_text(text.replace(EXAMPLE_GAIN, "K = 1.001 * np.array([[-0.4991, -0.9546]])"))
+    return off
+
+
+def _load_example(path: Path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_documented_recording_keeps_the_examples_inputs_inside_u(tmp_path):
+    """Issue 32, item 12: the example's recording saturated at ±5 throughout, so a copy of the
+    example with K x 1.001 answered every measurement alike. Route: the documented run's law
+    (the factory ``fixed_gain``) simulated in process on the documented scenario, its inputs
+    read with numpy (strictly inside |u| <= 5 on every step); then the example's ``plan`` and
+    the K x 1.001 copy's on each sampled state, compared as ``ncs play`` compares (tolerance
+    0): every plan differs."""
+    from controller.scenario import load_scenario
+    from network.nodes.runtime import load_factory
+    from plant.simulation import simulate
+    from recordings.verify import first_difference
+
+    scn = load_scenario(str(EXAMPLE_SCENARIO))
+    traj = simulate(scn, seed=0, steps=60, controller=load_factory(FACTORY)(scn))
+    assert np.abs(traj.u).max() < 5.0 - 1e-6
+    example, off = _load_example(EXAMPLE), _load_example(_example_with_gain_off(tmp_path))
+    sampled = traj.trigger_times
+    assert len(sampled) == 20
+    for t in sampled:
+        a, b = example.plan(t, traj.x[t].tolist()), off.plan(t, traj.x[t].tolist())
+        assert first_difference(a, b, "plan", 0.0) is not None, t
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_the_third_party_example_passes_the_same_law_and_fails_ch2_event(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "network.cli", "run", "ch2-event", "--steps", "60",
+    """The documented example (docs/wire-contract.md) on the documented recording: it passes, a
+    copy with K x 1.001 and the thesis' recording fail. Route: real processes, the verdicts of
+    ``ncs play`` and ``ncs verify``."""
+    r = subprocess.run([sys.executable, "-m", "network.cli", "run", str(EXAMPLE_SCENARIO), "--steps", "60",
                         "--run-id", "lqr", "--out", str(tmp_path), "--controller-factory", FACTORY],
                        capture_output=True, text=True, timeout=240, env=ENV, cwd=ROOT)
     assert r.returncode == 0, r.stderr
@@ -141,15 +190,23 @@ def test_the_third_party_example_passes_the_same_law_and_fails_ch2_event(tmp_pat
     other = verify_file(tmp_path / "lqr.mcap", factory="controller.registry:build_controller")
     assert not other.ok and other.first.check == "controller" and "the run's controller was" in other.notes[0]
     # ncs play's self-test likewise: refused without the factory, every plan matched with it
-    r = _play(str(tmp_path / "lqr.mcap"), "--test-controller")
+    # (the self-test starts the controller node of a built-in scenario: a run of ch2-event itself)
+    r = subprocess.run([sys.executable, "-m", "network.cli", "run", "ch2-event", "--steps", "60",
+                        "--run-id", "lqr-builtin", "--out", str(tmp_path), "--controller-factory", FACTORY],
+                       capture_output=True, text=True, timeout=240, env=ENV, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    r = _play(str(tmp_path / "lqr-builtin.mcap"), "--test-controller")
     assert r.returncode == 2 and "--controller-factory" in r.stderr and "fixed_gain" in r.stderr, r.stderr
-    r = _play(str(tmp_path / "lqr.mcap"), "--test-controller", "--controller-factory", FACTORY, "--json")
+    r = _play(str(tmp_path / "lqr-builtin.mcap"), "--test-controller", "--controller-factory", FACTORY, "--json")
     assert r.returncode == 0, r.stderr
     counts = json.loads(r.stdout)
     assert counts["matched"] == counts["measurements"] == 20
-    for rec, run_id, ok in ((tmp_path / "lqr.mcap", "lqr", True), (CH2, "ch2-event", False)):
+    # the example passes; a copy with K x 1.001 fails on the same recording (issue 32, item 12)
+    cases = ((tmp_path / "lqr.mcap", "lqr", EXAMPLE, True), (tmp_path / "lqr.mcap", "lqr", _example_with_gain_off(tmp_path), False),
+             (CH2, "ch2-event", EXAMPLE, False))
+    for rec, run_id, program, ok in cases:
         port = free_port()
-        proc = _example(run_id, port)
+        proc = _example(run_id, port, program)
         try:
             r = _play(str(rec), "--test-controller", "--connect", tcp(port), "--timeout-s", "10", "--json")
         finally:
