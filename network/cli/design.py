@@ -325,16 +325,30 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", metavar="DIR", help="write the trajectory figures as PNG")
     p.set_defaults(func=_simulate)
 
-    p = sub.add_parser("reproduce", help="the thesis' comparison tables, ours beside theirs")
-    p.add_argument("chapter", choices=["ch2", "ch3", "baselines"])
-    p.add_argument("--seeds", default="0-9", metavar="A-B")
-    p.add_argument("--betas", help="ch3: comma-separated beta values")
-    p.add_argument("--scenario", metavar="FILE", help="ch2: compare event vs periodic on this scenario "
-                   "(built-in name or TOML file; default ch2-event)")
-    p.add_argument("--loss", type=float, default=0.0, metavar="P",
-                   help="baselines: loss probability per link (real runs over Zenoh; default 0: in process)")
-    p.add_argument("--controllers", metavar="A,B", help="baselines: only these rows (default: all)")
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=_reproduce)
+    # one sub-parser per comparison, so that `ncs reproduce baselines --help` lists its own
+    # options (and an option of another comparison is refused by name)
+    p = sub.add_parser("reproduce", help="the thesis' comparison tables, ours beside theirs",
+                       description="The thesis' comparisons, ours beside theirs: `ncs reproduce CHAPTER --help` "
+                                   "lists each one's options.")
+    chapters = p.add_subparsers(dest="chapter", metavar="CHAPTER")
+    chapters.required = True
+    for chapter, text in (("ch2", "Table 2.1: event-triggered against periodic, ours beside the thesis'"),
+                          ("ch3", "chapter 3: self-triggered min-max MPC against its baselines, over beta"),
+                          ("baselines", "the classic trigger rules beside the thesis' controllers")):
+        q = chapters.add_parser(chapter, help=text, description=text + ".")
+        q.add_argument("--seeds", default="0-9", metavar="A-B", help="disturbance seeds (default 0-9)")
+        if chapter == "ch2":
+            q.add_argument("--scenario", metavar="FILE", help="compare event vs periodic on this scenario "
+                           "(built-in name or TOML file; default ch2-event)")
+        if chapter == "ch3":
+            q.add_argument("--betas", help="comma-separated beta values (default 1,2,5,10)")
+        if chapter == "baselines":
+            q.add_argument("--loss", type=float, default=0.0, metavar="P",
+                           help="loss probability per link (real runs over Zenoh; default 0: in process)")
+            q.add_argument("--controllers", metavar="A,B", help="only these rows (default: all)")
+        q.add_argument("--json", action="store_true", help="print one JSON object")
+        q.set_defaults(func=_reproduce, **{k: v for k, v in (("scenario", None), ("betas", None), ("loss", 0.0),
+                                                            ("controllers", None))
+                                         if not any(a.dest == k for a in q._actions)})
 
     _register_bench(sub)

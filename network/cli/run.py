@@ -141,7 +141,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--startup-timeout-s", type=float, default=STARTUP_TIMEOUT_S, metavar="S",
                    help="time for every node to be ready, the controller's design included; "
                         f"after it the run fails naming the slow node (default {STARTUP_TIMEOUT_S:g})")
-    p.add_argument("--controller-factory", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--controller-factory", default=None, metavar="SPEC",
+                   help="MODULE:CALLABLE or FILE.py:CALLABLE building the controller from the scenario, "
+                        "instead of the scenario's own (the recording names it; docs/wire-contract.md)")
     p.add_argument("--strict", action="store_true",
                    help="exit 1 for a completed run with constraint violations, infeasible solves, deadline "
                         "misses or divergence (for CI)")
