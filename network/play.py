@@ -161,13 +161,14 @@ class TestResult:
     rejected: int = 0
     first_divergence: Divergence | None = None
     max_abs_diff: float = 0.0
-    timed_out: str | None = None
+    timed_out: int = 0  # measurements left unanswered within --timeout-s (the first ends the test)
+    timeout: str | None = None  # which, in words
     notes: list[str] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
         """A match: every measurement answered as recorded, nothing rejected."""
-        return self.first_divergence is None and self.timed_out is None and self.rejected == 0
+        return self.first_divergence is None and self.timed_out == 0 and self.rejected == 0
 
     def as_json(self) -> dict:
         """The counts of ``--json``."""
@@ -352,8 +353,9 @@ def _exchange(loaded: Loaded, session: Any, keys: Keys, q: queue.Queue, tol: flo
         while answer is None:
             left = deadline - time.monotonic()
             if left <= 0:
-                res.timed_out = (f"no answer to the measurement of step {meas.data['t']} (seq {seq}) "
-                                 f"within {timeout_s:g} s")
+                res.timed_out += 1
+                res.timeout = (f"no answer to the measurement of step {meas.data['t']} (seq {seq}) "
+                               f"within {timeout_s:g} s")
                 return res
             try:
                 key, payload = q.get(timeout=left)

@@ -56,6 +56,16 @@ def test_schema_files_are_current():
             f"docs/schemas/{name} is stale: run python -m network.wire_schemas"
 
 
+def test_the_json_of_a_controller_test_holds_counts_timed_out_included():
+    """Issue 32, item 11: ``timed_out`` was null (or a sentence) where the other keys are counts.
+    Route: the documented key list (docs/wire-contract.md) and the JSON types by hand: every
+    count an int, 0 for a test where nothing happened yet."""
+    counts = player.TestResult().as_json()
+    assert {k: counts[k] for k in ("measurements", "answered", "matched", "rejected", "timed_out")} == \
+        {"measurements": 0, "answered": 0, "matched": 0, "rejected": 0, "timed_out": 0}
+    assert type(counts["timed_out"]) is int
+
+
 def test_max_abs_diff_and_retarget():
     assert player.max_abs_diff({"a": [1.0, 2.0]}, {"a": [1.5, 2.0], "b": 3}) == 0.5
     assert player.retarget("ncs/r1/tx/uplink/measurement", "r1", "r2") == "ncs/r2/tx/uplink/measurement"
@@ -213,6 +223,7 @@ def test_the_third_party_example_passes_the_same_law_and_fails_ch2_event(tmp_pat
             proc.kill()
             proc.wait(timeout=10)
         counts = json.loads(r.stdout)
+        assert counts["timed_out"] == 0  # a count, 0 where every measurement was answered (issue 32, item 11)
         if ok:
             assert r.returncode == 0, r.stderr
             assert counts["matched"] == counts["measurements"] > 0
@@ -243,8 +254,9 @@ def test_garbage_answers_are_rejected_and_counted(tmp_path):
     assert r.returncode == 1
     counts = json.loads(r.stdout)
     assert counts["rejected"] >= 1 and counts["answered"] == 0
+    assert counts["timed_out"] == 1  # a count (issue 32, item 11): the first unanswered measurement ends the test
     err = r.stderr.strip().splitlines()
-    assert len(err) == 1 and "rejected" in err[0]
+    assert len(err) == 1 and "rejected" in err[0] and "FAILED: no answer to the measurement of step 0" in err[0]
 
 
 @pytest.mark.slow

@@ -67,7 +67,7 @@ def cmd_play(args: argparse.Namespace) -> int:
             print(json.dumps(res.as_json()))
         if res.timed_out:
             extra = f"; {res.rejected} answers rejected ({res.notes[0]})" if res.rejected else ""
-            print(f"ncs play: FAILED: {res.timed_out}{extra}", file=sys.stderr)
+            print(f"ncs play: FAILED: {res.timeout}{extra}", file=sys.stderr)
         elif res.first_divergence is not None:
             print(f"ncs play: DIVERGED: {res.first_divergence.line()}", file=sys.stderr if args.json else sys.stdout)
         elif res.rejected:
