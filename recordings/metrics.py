@@ -23,6 +23,10 @@ if TYPE_CHECKING:  # a reader of recordings needs no simulator (and not the cont
 # one array (a simulation) or batch by batch (a recording read as it streams): both routes
 # add the same floats in the same order, so they agree to the last bit.
 COST_BLOCK = 4096
+# Families whose plans' horizon is a cap, not a decision: the relative event-triggered rule
+# (controller/classic.py) sends its plan with H = max_interval and the sensor fires when the
+# rule does, so the summary's ``H`` lists the intervals realised between solves instead.
+REALISED_H_FAMILIES = ("etc-relative",)
 
 
 class CostSum:
@@ -170,7 +174,8 @@ def run_summary(
     plans : sequence of Plan
         The plans of those solves, in order: ``lambda_first`` is the first plan's λ,
         ``infeasible_solves`` counts those not ``optimal``, and ``H`` (not for the
-        chapter-2 controllers, :data:`controller.scenario.CH2_FAMILIES`) lists every plan's horizon.
+        chapter-2 controllers, :data:`controller.scenario.CH2_FAMILIES`) lists every plan's horizon
+        (for :data:`REALISED_H_FAMILIES`, the interval to the next solve, or to the run's end).
     Q, R : ndarray
         Stage-cost weights of Jp.
     X, U : Polytope
@@ -246,7 +251,11 @@ def summary_of(*, scenario: str, controller: str, seed: int, steps: int, Jp: flo
         "terminal_reading": terminal_reading,
         "solve_time_us": percentile_us(solve_times_s),
     }
-    if controller not in CH2_FAMILIES:
+    if controller in REALISED_H_FAMILIES:
+        # the plan's horizon is the rule's cap (10): H is the interval the rule realised, to the
+        # next solve (the last plan's: to the run's end)
+        out["H"] = np.diff(np.asarray([*times, T], np.int64)).tolist() if times else []
+    elif controller not in CH2_FAMILIES:
         out["H"] = np.asarray(horizons, np.int64).tolist()
     return out
 

@@ -165,3 +165,26 @@ def test_ncs_run_equals_simulate_for_etc_relative_bytes_included(tmp_path):
         assert got[key] == ref[key], key
     tx = got["transmissions"]
     assert tx["uplink"]["bytes"] + tx["downlink"]["bytes"] == wire_bytes(traj)
+
+
+def test_etc_relatives_h_is_the_interval_the_rule_realised_not_its_cap():
+    """Issue 32, item 11: for etc-relative the summary's ``H`` was the cap (10) on every plan.
+    Route: the trigger instants of the run, differenced with numpy up to the run's end, and
+    the same summary recounted from the run's recording (``ncs analyze``'s path)."""
+    import json
+
+    from recordings.analysis import analyze
+    from recordings.run_counts import run_counts
+    from recordings.run_data import messages_from_trajectory
+
+    scn = builtin("etc-relative")
+    ctrl = build_controller(scn)
+    T = 200
+    traj = simulate(scn, seed=0, steps=T, controller=ctrl)
+    summary = summarize(scn, traj, 0, ctrl)
+    times = np.asarray(traj.trigger_times)
+    expected = np.diff(np.append(times, T))
+    assert summary["H"] == expected.tolist()
+    assert len(set(summary["H"])) > 1 and max(summary["H"]) <= 10  # the built-in's cap, max_interval = 10
+    msgs = [(t, ns, json.loads(wire.encode(m))) for t, ns, m in messages_from_trajectory(scn, traj, 0, run_id="r")]
+    assert analyze(run_counts(msgs))["H"] == expected.tolist()
