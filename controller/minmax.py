@@ -36,7 +36,8 @@ import numpy as np
 from controller.gains import joint_terminal_design, lqr_gain, terminal_weight_lmi
 from controller.invariant import maximal_rpi
 from controller.minmax_qp import EpigraphQP, HorizonSolution, MinMaxError, horizon_tables, vertex_sequences
-from controller.minmax_worst import BoundWorstCase, BranchBoundWorstCase, check_size, count_vertex_sequences
+from controller.minmax_worst import (BoundWorstCase, BranchBoundWorstCase, check_bound_size, check_size,
+                                     count_vertex_sequences)
 from controller.plan import TRIGGER_SCHEDULED, Decision, Plan
 from controller.polytope import Polytope, Zonotope, box_as_zonotope, linprog
 from controller.errors import ScenarioError, SetError
@@ -191,6 +192,8 @@ class SelfTriggeredMinMaxMPC(SelfTriggeredBase):
         self.vertex_sequences = count_vertex_sequences(V, self.N)
         if exact:
             check_size(V, self.N, settings.max_vertex_sequences)
+        elif settings.worst_case:
+            check_bound_size(V, self.N, len(settings.horizons), settings.max_sdp_size)
         enumerate_rows = exact and self.vertex_sequences <= settings.enumerate_up_to
         self.worst_case_route = ("nominal cost" if not settings.worst_case else "bound (S-procedure)"
                                  if not exact else "enumerated" if enumerate_rows else "branch and bound")

@@ -122,6 +122,51 @@ def check_size(V: Polytope | Zonotope, N: int, limit: int) -> int:
     return count
 
 
+SDP_SECONDS_PER_SIDE4 = 3.7e-7
+"""Measured cost of one S-procedure SDP (:func:`diagonal_bound`, cvxpy + Clarabel) of side p,
+in seconds per p^4 (2-core machine, December 2026: p = 60: 5.6 s, p = 80: 15 s and 0.66 GB;
+the time grows about as p^4)."""
+SDP_MB_PER_SIDE4 = 1.6e-5
+"""The same SDP's peak memory, in MB per p^4 (p = 80: 0.66 GB)."""
+
+
+def check_bound_size(V: Polytope | Zonotope, N: int, horizons: int, limit: int) -> int:
+    """Refuse, before any SDP is built, a ``"bound"`` worst case whose offline SDPs are too large.
+
+    The bound route solves one SDP per candidate horizon, with a PSD constraint of side
+    p = N q (q: the dimension of a stage point of V: n for a polytope, its generators for a
+    zonotope). Its cost grows about as p^4 (:data:`SDP_SECONDS_PER_SIDE4`).
+
+    Parameters
+    ----------
+    V : Polytope or Zonotope
+    N : int
+    horizons : int
+        How many SDPs (one per candidate H).
+    limit : int
+        ``options.max_sdp_size``: the largest side p admitted.
+
+    Returns
+    -------
+    int
+        The side p.
+
+    Raises
+    ------
+    ScenarioError
+        When p exceeds the limit (one line with the estimate of time and memory).
+    """
+    q = V.G.shape[1] if isinstance(V, Zonotope) else V.dim
+    side = int(N) * q
+    if side > limit:
+        secs = SDP_SECONDS_PER_SIDE4 * side ** 4
+        mb = SDP_MB_PER_SIDE4 * side ** 4
+        raise ScenarioError(f"field 'options.max_sdp_size': the \"bound\" worst case solves {horizons} SDP(s) of "
+                            f"side N*q = {N}*{q} = {side} (about {secs:.3g} s and {mb / 1024:.3g} GB each, "
+                            f"offline), over the limit {limit}; shorten N or raise the limit")
+    return side
+
+
 def _blocks(tab, v0: np.ndarray, G: np.ndarray):
     """t-space data of a horizon: Gbar, v0bar, and the quadratic Mt = Gbar' Psi Gbar."""
     N = tab.weights.size

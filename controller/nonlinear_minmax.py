@@ -108,7 +108,8 @@ class NonlinearDesign:
 def _vertices(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Every vertex of the box [lo, hi] (a zero-width side counts once), shape (2^k, len(lo))."""
     sides = [(a,) if a == b else (a, b) for a, b in zip(lo.tolist(), hi.tolist())]
-    return np.array(list(itertools.product(*sides)), float).reshape(-1, len(lo))
+    points = list(itertools.product(*sides))  # [()] for an empty box: one point in R^0
+    return np.array(points, float).reshape(len(points), len(lo))
 
 
 def bounding_half_widths(S: Polytope) -> np.ndarray:
@@ -329,8 +330,13 @@ class NonlinearMinMaxMPC(SelfTriggeredBase):
         vlo, vhi = model.disturbance_box
         Pv = _vertices(lo, hi) if len(lo) else np.zeros((1, 0))
         Vv = _vertices(vlo[:q], vhi[:q])
-        self.scen_p = np.vstack([model.nominal_parameters[None, :]] + [np.repeat(p[None, :], len(Vv), 0) for p in Pv])
-        self.scen_v = np.vstack([np.zeros((1, q)), np.tile(Vv, (len(Pv), 1))])
+        rows, seen = [], set()
+        for p, v in [(model.nominal_parameters, np.zeros(q))] + [(p, v) for p in Pv for v in Vv]:
+            if (key := (tuple(p), tuple(v))) not in seen:  # a vertex that is the nominal point counts once
+                seen.add(key)
+                rows.append((p, v))
+        self.scen_p = np.array([p for p, _ in rows], float).reshape(len(rows), len(lo))
+        self.scen_v = np.array([v for _, v in rows], float).reshape(len(rows), q)
         self.Xt = Polytope(X.H, X.h * (1 - self.margin))
         self.Ut = Polytope(U.H, U.h * (1 - self.margin))
         self._warm: dict[int, np.ndarray] = {}

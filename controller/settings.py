@@ -607,6 +607,10 @@ class MinMaxSettings:
     max_vertex_sequences: int = 2 ** 20
     """Limit of the exact route: above this many vertex sequences per horizon (``|T|^N``) the
     design is refused before any table is built (:func:`controller.minmax_worst.check_size`)."""
+    max_sdp_size: int = 80
+    """Limit of the ``"bound"`` route: above this side N·q of its offline SDPs the design is
+    refused before any is built (:func:`controller.minmax_worst.check_bound_size`; side 80
+    takes about 15 s and 0.7 GB per horizon here)."""
     enumerate_up_to: int = 4096
     """The exact route tabulates every vertex sequence (one product per cut search, fastest)
     up to this many, and runs branch and bound above; 0 forces branch and bound."""
@@ -616,7 +620,7 @@ class MinMaxSettings:
         _choice(self.h_rule, "options.h_rule", H_RULES)
         _choice(self.qp_backend, "options.qp_backend", QP_BACKENDS)
         _choice(self.worst_case_method, "options.worst_case", WORST_CASE_METHODS)
-        for name in ("max_vertex_sequences", "enumerate_up_to"):
+        for name in ("max_vertex_sequences", "enumerate_up_to", "max_sdp_size"):
             val = getattr(self, name)
             if not isinstance(val, (int, np.integer)) or isinstance(val, bool) or val < 0:
                 raise ScenarioError(f"field 'options.{name}': an integer >= 0, got {val!r}")
@@ -645,11 +649,11 @@ class MinMaxOptions:
 
     settings: MinMaxSettings
     """``beta``, ``h_rule``, ``horizons`` (forced to ``(1,)`` for ch3-periodic), ``qp_backend``,
-    ``worst_case`` (``exact`` | ``bound``) and ``max_vertex_sequences``."""
+    ``worst_case`` (``exact`` | ``bound``), ``max_vertex_sequences`` and ``max_sdp_size``."""
     K: str | np.ndarray = "lqr"
     """The feedback gain after H: ``lqr``, ``joint`` (designed with P by one LMI) or an (m, n) matrix."""
 
-    KEYS = ("beta", "h_rule", "horizons", "K", "qp_backend", "worst_case", "max_vertex_sequences")
+    KEYS = ("beta", "h_rule", "horizons", "K", "qp_backend", "worst_case", "max_vertex_sequences", "max_sdp_size")
 
     @classmethod
     def from_mapping(cls, options: Mapping[str, Any], family: str, N: int, n: int, m: int,
@@ -682,7 +686,8 @@ class MinMaxOptions:
         settings = MinMaxSettings(beta=beta, horizons=_horizons(options, N, periodic),
                                   h_rule=options.get("h_rule", "min"), qp_backend=options.get("qp_backend", "daqp"),
                                   worst_case_method=options.get("worst_case", "exact"),
-                                  max_vertex_sequences=options.get("max_vertex_sequences", 2 ** 20))
+                                  max_vertex_sequences=options.get("max_vertex_sequences", 2 ** 20),
+                                  max_sdp_size=options.get("max_sdp_size", 80))
         K = options.get("K", "lqr")
         if isinstance(K, str):
             _choice(K, "options.K", K_DESIGNS)

@@ -7,6 +7,8 @@ the generated numba kernel.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -302,3 +304,18 @@ def test_a_decision_compiles_nothing_the_design_did_not():
     assert all(n >= 1 for n in before)
     simulate(scn, steps=12, controller=ctrl)
     assert [len(k.signatures) for k in kernels] == before
+
+
+def test_a_recording_of_the_hand_written_example_verifies_on_the_model_file(capsys):
+    """Route: a recording made over real processes by the code before models were data (the
+    hand-written Chen–Allgöwer plant, Jacobians and kernel; ``tests/data/legacy-chen-allgower.mcap``,
+    the golden of that code, in its retired ``plant = "chen-allgower"`` form). Re-driven by the
+    model file's plant and the generated kernel, every state, plan and trigger agrees to 1e-14
+    (relative, ``|a - b| <= 1e-14 max(1, |b|)``): the plans differ from the old ones in the last
+    bit or two (sympy's Jacobians round differently from the hand-written ones), the states and
+    the mu draws not at all."""
+    from network.cli import main as ncs
+
+    path = Path(__file__).resolve().parent / "data" / "legacy-chen-allgower.mcap"
+    assert ncs(["verify", "--tolerance", "1e-14", str(path)]) == 0
+    assert "OK" in capsys.readouterr().out

@@ -25,9 +25,12 @@ STEPS = 60
 pytestmark = pytest.mark.slow
 
 
+NONLINEAR = ["pendulum", "inverted-pendulum", "van-der-pol", "motor-pendulum"]  # [model] files (chapter 3)
+
+
 @pytest.mark.parametrize("name", ["double-integrator", "triple-integrator", "two-carts", "cart-pole",
-                                  "stable-2d", "mass-chain"])
-def test_user_system_runs_over_processes_as_simulated_and_verifies_and_replays(name, tmp_path):
+                                  "stable-2d", "mass-chain", *NONLINEAR])
+def test_user_system_runs_over_processes_as_simulated_and_verifies_and_replays(name, tmp_path, capsys):
     from network.cli.replay import load_run
     from network.cli.verify import verify_file
     from network.design_cache import cached_controller
@@ -52,3 +55,8 @@ def test_user_system_runs_over_processes_as_simulated_and_verifies_and_replays(n
 
     entities = {chunk.entity_path.lstrip("/") for chunk in RrdReader(rrd).stream()}
     assert any(e.startswith("plant/state") for e in entities), sorted(entities)
+    from network.cli import main as ncs
+
+    capsys.readouterr()
+    assert ncs(["analyze", str(rec_path)]) == 0
+    assert name in capsys.readouterr().out

@@ -1,7 +1,7 @@
 """Chapter-2 design and decision over the thesis' system and user systems, at several horizons.
 
 ``ncs bench design [SCENARIO ...] [--horizons 5,10,20] [--repeats 300] [--json]``. Without
-scenarios: the thesis' example (``ch2-event``) and every ``tests/systems/*.toml``. Per system
+scenarios: the thesis' example (``ch2-event``) and every linear ``tests/systems/*.toml``. Per system
 and horizon N: the design time (:func:`controller.interpolation_design.design`), the rows of
 the QP (2.13), the decision time (median and p99 of ``step`` over closed-loop states), the
 bytes of the plan at x(0) on the wire (:func:`network.messages.encode`) and the time of the
@@ -145,7 +145,9 @@ def main(args: argparse.Namespace) -> int:
         raise UsageError(f"--horizons: comma-separated integers, got {args.horizons!r}") from None
     if args.repeats < 1 or any(h < 1 for h in horizons):
         raise UsageError("--repeats and --horizons must be positive")
-    specs = args.scenarios or ["ch2-event"] + [str(p) for p in sorted(SYSTEMS_DIR.glob("*.toml"))]
+    # the linear systems: the [model] files are chapter 3's (``ncs bench minmax FILE``)
+    linear = [p for p in sorted(SYSTEMS_DIR.glob("*.toml")) if "[model]" not in p.read_text()]
+    specs = args.scenarios or ["ch2-event"] + [str(p) for p in linear]
     result = bench_design(specs, horizons, args.repeats,
                           progress=lambda label: print(f"bench design: {label}", file=sys.stderr))
     if args.json:

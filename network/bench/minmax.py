@@ -28,13 +28,15 @@ import time
 import numpy as np
 
 
-def bench_minmax(samples: int = 20, seed: int = 0, backend: str = "daqp", echo: bool = True) -> dict:
-    """Time one ``ch3-self`` decision (every horizon) by our solver and by cvxpy + Clarabel.
+def bench_minmax(samples: int = 20, seed: int = 0, backend: str = "daqp", echo: bool = True,
+                 spec: str = "ch3-self") -> dict:
+    """Time one linear chapter-3 decision (every horizon) by our solver and by cvxpy + Clarabel.
 
     Parameters
     ----------
     samples : int
-        Number of random states (uniform in the box [-12, 12] x [-5, 5]).
+        Number of random states (``ch3-self``: uniform in the box [-12, 12] x [-5, 5]; another
+        scenario: uniform in 0.4 times the bounding box of its X).
     seed : int
         Seed of the states.
     backend : {"daqp", "osqp"}
@@ -56,10 +58,21 @@ def bench_minmax(samples: int = 20, seed: int = 0, backend: str = "daqp", echo: 
     from controller.registry import build_controller
     from controller.scenario import builtin
 
-    scn = builtin("ch3-self")
+    from controller.errors import ScenarioError
+    from controller.scenario import CH3_LINEAR_FAMILIES, load_scenario
+
+    scn = builtin("ch3-self") if spec == "ch3-self" else load_scenario(spec)
+    if scn.controller not in CH3_LINEAR_FAMILIES:
+        raise ScenarioError(f"{spec}: controller {scn.controller!r} is not a linear chapter-3 one "
+                            f"({', '.join(CH3_LINEAR_FAMILIES)}) and it has no [model] table")
     ctrl = build_controller(scn.replace(options={**scn.options, "qp_backend": backend}))
     rng = np.random.default_rng(seed)
-    states = [rng.uniform([-12, -5], [12, 5]) for _ in range(samples)]
+    if spec == "ch3-self":
+        lo, hi = np.array([-12.0, -5.0]), np.array([12.0, 5.0])
+    else:
+        hi = 0.4 * np.asarray(scn.X.support(np.eye(scn.n)), float)
+        lo = -0.4 * np.asarray(scn.X.support(-np.eye(scn.n)), float)
+    states = [rng.uniform(lo, hi) for _ in range(samples)]
     ctrl.step(0, states[0])  # first call pays for lazy setup
     fast, ref, diffs = [], [], []
     for x in states:
@@ -97,50 +110,94 @@ def bench_minmax(samples: int = 20, seed: int = 0, backend: str = "daqp", echo: 
 
 
 
-def bench_nonlinear(steps: int = 200, echo: bool = True) -> dict:
-    """Time the nonlinear chapter 3 decision (``ch3-nonlinear-self``) in its closed loop.
+TARGETS_MS = {(2, 8): 2.0, (3, 6): 10.0}
+"""Decision-time targets (issue 27): n = 2, N = 8 within 2 ms; n = 3, N = 6 within 10 ms."""
 
-    Wall and CPU time per decision (every H), over the decisions of a ``simulate`` run of
-    ``steps`` steps; the target is 2 ms (a fifth of the 10 ms period, so ``--realtime`` holds).
+
+def bench_nonlinear(spec: str = "ch3-nonlinear-self", steps: int | None = None, echo: bool = True) -> dict:
+    """Time a nonlinear chapter 3 scenario: its cold design and its decision in closed loop.
+
+    The design is timed cold: the model's kernel is generated and compiled by numba into an
+    empty folder (no cache), then K, P and X_f are computed (no design cache). The decision
+    (every H) is timed, wall and CPU, over the decisions of a ``simulate`` run.
 
     Parameters
     ----------
-    steps : int
-        Steps of the closed loop.
+    spec : str
+        A built-in name or a scenario file with a ``[model]`` table.
+    steps : int, optional
+        Steps of the closed loop (the scenario's, at most 300, by default).
     echo : bool
         Print the report.
 
     Returns
     -------
     dict
-        ``decisions``, ``median_ms``, ``p99_ms`` (wall), ``cpu_median_ms``.
+        ``n``, ``N``, ``scenarios``, ``compile_s``, ``design_s``, ``decisions``, ``median_ms``,
+        ``p99_ms`` (wall), ``cpu_median_ms``, ``avg_sampling_period`` and ``target_ms`` (None
+        where issue 27 sets none).
     """
-    from controller.registry import build_controller
-    from controller.scenario import builtin
+    import os
+    import tempfile
+
+    from controller.errors import ScenarioError
+    from controller.nonlinear_codegen import load_kernel
+    from controller.nonlinear_minmax import NonlinearMinMaxMPC, nonlinear_design
+    from controller.scenario import load_scenario
     from plant.simulation import simulate
 
-    scn = builtin("ch3-nonlinear-self")
-    ctrl = build_controller(scn)
+    scn = load_scenario(spec)
+    if scn.model is None:
+        raise ScenarioError(f"{spec}: no [model] table (a linear chapter-3 scenario is timed without --nonlinear)")
+    scn = scn.replace(steps=steps or min(scn.steps, 300))
+    saved = os.environ.get("NCS_KERNEL_DIR")
+    with tempfile.TemporaryDirectory(prefix="ncs-bench-kernel-") as tmp:
+        os.environ["NCS_KERNEL_DIR"] = tmp
+        try:
+            from controller import nonlinear_codegen
+
+            nonlinear_codegen._KERNELS.clear()
+            t0 = time.perf_counter()
+            kernel = load_kernel(scn.model)
+            t1 = time.perf_counter()
+            design = nonlinear_design(scn, kernel)
+            t2 = time.perf_counter()
+            ctrl = NonlinearMinMaxMPC.from_scenario(scn, design=design)  # compiles the kernel for its types
+            t3 = time.perf_counter()
+        finally:
+            nonlinear_codegen._KERNELS.clear()
+            if saved is None:
+                os.environ.pop("NCS_KERNEL_DIR", None)
+            else:
+                os.environ["NCS_KERNEL_DIR"] = saved
     decide = ctrl.step
     cpu: list[float] = []
 
     def timed(*a, **k):
-        t0 = time.process_time()
+        c0 = time.process_time()
         out = decide(*a, **k)
-        cpu.append(time.process_time() - t0)
+        cpu.append(time.process_time() - c0)
         return out
 
     ctrl.step = timed
-    traj = simulate(scn, steps=steps, controller=ctrl)
+    traj = simulate(scn, controller=ctrl)
     wall = np.array(traj.solve_times_s)
-    out = {"decisions": int(wall.size), "median_ms": float(np.median(wall) * 1e3),
+    n, N = scn.n, scn.N
+    out = {"scenario": scn.name, "n": n, "m": scn.m, "N": N, "horizons": list(ctrl.horizons),
+           "scenarios": int(len(ctrl.scen_p)), "compile_s": (t1 - t0) + (t3 - t2), "design_s": t2 - t1,
+           "cold_total_s": t3 - t0, "decisions": int(wall.size), "median_ms": float(np.median(wall) * 1e3),
            "p99_ms": float(np.percentile(wall, 99) * 1e3), "cpu_median_ms": float(np.median(cpu) * 1e3),
-           "target_ms": 2.0, "sampling_period_ms": 10.0}
+           "avg_sampling_period": float(scn.steps / max(len(traj.trigger_times), 1)),
+           "target_ms": TARGETS_MS.get((n, N)), "steps": scn.steps}
     if echo:
-        print(f"nonlinear ch. 3 decision (ch3-nonlinear-self, H = 1..{max(ctrl.horizons)}, "
-              f"{len(ctrl.scen_p)} scenarios), {out['decisions']} decisions of a {steps}-step closed loop")
-        print(f"  median {out['median_ms']:.2f} ms (CPU {out['cpu_median_ms']:.2f} ms), p99 {out['p99_ms']:.2f} ms;"
-              f" target <= 2 ms, period 10 ms")
+        target = f"target <= {out['target_ms']:g} ms" if out["target_ms"] else "no target set for this size"
+        print(f"nonlinear ch. 3 decision ({scn.name}, n = {n}, m = {scn.m}, N = {N}, H = "
+              f"{min(ctrl.horizons)}..{max(ctrl.horizons)}, {out['scenarios']} scenarios)")
+        print(f"  cold design {out['cold_total_s']:.1f} s (kernel generated and compiled {out['compile_s']:.1f} s, "
+              f"K, P, X_f {out['design_s']:.1f} s); target <= 60 s")
+        print(f"  {out['decisions']} decisions of a {scn.steps}-step closed loop: median {out['median_ms']:.2f} ms "
+              f"(CPU {out['cpu_median_ms']:.2f} ms), p99 {out['p99_ms']:.2f} ms; {target}")
+        print(f"  average sampling period {out['avg_sampling_period']:.3f} steps")
     return out
 
 
@@ -260,6 +317,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="exact vs bound worst case on n-fold integrators (n = 2..4, N = 5, 10)")
     parser.add_argument("--nonlinear", action="store_true",
                         help="the nonlinear chapter 3 decision in its closed loop (ch3-nonlinear-self)")
+    parser.add_argument("scenario", nargs="?", default=None,
+                        help="a scenario file or built-in: a [model] file times its cold design and decisions "
+                             "(as --nonlinear), a linear chapter-3 one its decision against cvxpy")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -269,12 +329,17 @@ def main(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps(rows))
         return 0
-    if args.nonlinear:
-        out = bench_nonlinear(echo=not args.json)
+    nonlinear = args.nonlinear
+    if args.scenario is not None:
+        from controller.scenario import load_scenario
+
+        nonlinear = load_scenario(args.scenario).model is not None
+    if nonlinear:
+        out = bench_nonlinear(args.scenario or "ch3-nonlinear-self", echo=not args.json)
         if args.json:
             print(json.dumps(out))
         return 0
-    out = bench_minmax(args.samples, args.seed, args.backend, echo=not args.json)
+    out = bench_minmax(args.samples, args.seed, args.backend, echo=not args.json, spec=args.scenario or "ch3-self")
     if args.json:
         print(json.dumps(out))
     return 0
