@@ -1,8 +1,8 @@
 """Communication-performance fronts of a sweep: pure computation over its result rows.
 
 A *point* is one controller (scenario) with one setting of the sweep's other keys under one
-network condition, summarised over its seeds: the mean and the 90 % interval (the 5th and
-95th percentiles, numpy's default linear interpolation) of
+network condition, summarised over its seeds: the mean, the median and the 90 % interval (the
+5th and 95th percentiles, numpy's default linear interpolation) of
 
 * ``Jp``, the performance index of the run;
 * ``tx_per_step``: messages sent on both links (uplink + downlink ``transmissions.*.sent``)
@@ -13,7 +13,9 @@ The network condition of a row is the values of its ``network.*`` grid keys; its
 grid keys (``options.beta``, ``N``, ...) tell the points of one controller apart. Within a
 condition and a system (the row's ``system``: the same plant, sets, weights, x(0) and T, so
 that Jp is on one scale) a point is on the *front* for a metric when no other point has both
-a lower mean Jp and a lower mean of that metric (Pareto, both minimised). Failed runs are counted, not
+a lower mean Jp and a lower mean of that metric (Pareto, both minimised); with ``stat="median"``
+(``ncs sweep --stat median``) the medians stand for the means, so that one diverging seed
+does not move a point (it moved a mean Jp from 25 to 43.7). Failed runs are counted, not
 averaged. Drawn by :mod:`recordings.fronts_plots`.
 """
 
@@ -25,6 +27,7 @@ import numpy as np
 
 METRICS = ("tx_per_step", "bytes_per_step")
 INTERVAL = (5.0, 95.0)  # percentiles of the 90 % interval over seeds
+STATS = ("mean", "median")  # what stands for a point's seeds (ncs sweep --stat)
 NETWORK_PREFIX = "network."
 
 
@@ -52,7 +55,7 @@ def row_metrics(row: dict) -> dict[str, float]:
 def _stat(values: Sequence[float]) -> dict:
     v = np.asarray(values, dtype=float)
     lo, hi = np.percentile(v, INTERVAL)
-    return {"mean": float(v.mean()), "lo": float(lo), "hi": float(hi)}
+    return {"mean": float(v.mean()), "median": float(np.median(v)), "lo": float(lo), "hi": float(hi)}
 
 
 def condition_label(condition: dict[str, Any]) -> str:
@@ -67,15 +70,15 @@ def params_label(params: dict[str, Any]) -> str:
     return ", ".join(f"{k} {v}" for k, v in params.items() if v is not None)
 
 
-def _pareto(points: list[dict], metric: str) -> None:
+def _pareto(points: list[dict], metric: str, stat: str) -> None:
     for p in points:
         p["front"][metric] = not any(
-            q is not p and q["Jp"]["mean"] <= p["Jp"]["mean"] and q[metric]["mean"] <= p[metric]["mean"]
-            and (q["Jp"]["mean"] < p["Jp"]["mean"] or q[metric]["mean"] < p[metric]["mean"])
+            q is not p and q["Jp"][stat] <= p["Jp"][stat] and q[metric][stat] <= p[metric][stat]
+            and (q["Jp"][stat] < p["Jp"][stat] or q[metric][stat] < p[metric][stat])
             for q in points)
 
 
-def front_points(rows: Sequence[dict], keys: Sequence[str]) -> list[dict]:
+def front_points(rows: Sequence[dict], keys: Sequence[str], stat: str = "mean") -> list[dict]:
     """The points of the fronts, one per (scenario, other keys, network condition).
 
     Parameters
@@ -84,6 +87,8 @@ def front_points(rows: Sequence[dict], keys: Sequence[str]) -> list[dict]:
         The rows of ``results.parquet`` (``pyarrow.parquet.read_table(...).to_pylist()``).
     keys : sequence of str
         The sweep's grid keys.
+    stat : str
+        ``mean`` or ``median`` (:data:`STATS`): what stands for a point's seeds on the front.
 
     Returns
     -------
@@ -91,9 +96,17 @@ def front_points(rows: Sequence[dict], keys: Sequence[str]) -> list[dict]:
         In first-seen order. Each: ``scenario``, ``controller``, ``condition`` (network key ->
         value), ``condition_label``, ``params`` (other key -> value), ``params_label``,
         ``system``, ``seeds`` (of the runs that finished), ``failed`` (count), ``Jp``,
-        ``tx_per_step``, ``bytes_per_step`` (each ``{"mean", "lo", "hi"}``; None without a
-        finished run) and ``front`` (metric -> on the Pareto front of its condition and system).
+        ``tx_per_step``, ``bytes_per_step`` (each ``{"mean", "median", "lo", "hi"}``; None
+        without a finished run), ``stat`` and ``front`` (metric -> on the Pareto front of its
+        condition and system, by ``stat``).
+
+    Raises
+    ------
+    ValueError
+        ``stat`` is not one of :data:`STATS`.
     """
+    if stat not in STATS:
+        raise ValueError(f"stat: one of {', '.join(STATS)}, got {stat!r}")
     net_keys = [k for k in keys if k.startswith(NETWORK_PREFIX)]
     other_keys = [k for k in keys if not k.startswith(NETWORK_PREFIX)]
     groups: dict[tuple, dict] = {}
@@ -116,7 +129,7 @@ def front_points(rows: Sequence[dict], keys: Sequence[str]) -> list[dict]:
              "condition": g["condition"],
              "condition_label": condition_label(g["condition"]), "params": g["params"],
              "params_label": params_label(g["params"]), "seeds": [int(r["seed"]) for r in g["ok"]],
-             "failed": g["failed"], "front": {}}
+             "failed": g["failed"], "stat": stat, "front": {}}
         for name in ("Jp",) + METRICS:
             p[name] = _stat([m[name] for m in ms]) if ms else None
         points.append(p)
@@ -126,7 +139,7 @@ def front_points(rows: Sequence[dict], keys: Sequence[str]) -> list[dict]:
     for group in by_condition.values():
         finished = [p for p in group if p["Jp"] is not None]
         for metric in METRICS:
-            _pareto(finished, metric)
+            _pareto(finished, metric, stat)
         for p in group:
             if p["Jp"] is None:
                 p["front"] = {m: False for m in METRICS}

@@ -367,3 +367,104 @@ def test_config_hash_is_what_readme_says_it_is(tmp_path):
     (config,) = expand(load_spec(spec))
     text = json.dumps({"scenario": config.scenario_dict, "seed": 3, "steps": 4}, sort_keys=True, separators=(",", ":"), allow_nan=True)
     assert config.config_hash == hashlib.sha256(text.encode()).hexdigest()[:int(said.group(1))]
+
+
+# -- the fronts' pictures and statistics (issue 32, item 10) --------------------------------------
+def _row(scenario: str, system: str, seed: int, Jp: float, sent: int, loss: float = 0.0) -> dict:
+    """A results row by hand: ``sent`` messages on each link over 100 steps, 100 bytes each."""
+    link = {"sent": sent, "bytes": 100 * sent}
+    return {"scenario": scenario, "controller": scenario, "system": system, "status": "ok", "seed": seed,
+            "steps": 100, "Jp": Jp, "transmissions": {"uplink": link, "downlink": link}, "network.loss": loss}
+
+
+@pytest.fixture
+def drawn(monkeypatch):
+    """The figures ``write_fronts`` saves, caught at ``Figure.savefig`` (then saved as usual)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    figures = []
+    save = Figure.savefig
+
+    def keep(self, *args, **kwargs):
+        figures.append(self)
+        return save(self, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", keep)
+    return figures
+
+
+def _two_systems_two_conditions() -> list[dict]:
+    rows = []
+    for loss in (0.0, 0.1):
+        for seed in range(3):
+            rows.append(_row("ch2-event", "sys-ch2", seed, 20.0 + seed, 150, loss))
+            rows.append(_row("ch3-self", "sys-ch3", seed, 1.5 + seed / 10, 190, loss))
+    return rows
+
+
+def test_the_fronts_title_fits_in_a_figure_of_two_conditions(drawn, tmp_path):
+    """The title was clipped on both sides with two conditions. Route: matplotlib's own
+    renderer, the suptitle's drawn extent inside the figure's."""
+    from recordings.fronts import front_points
+    from recordings.fronts_plots import write_fronts
+
+    write_fronts(front_points(_two_systems_two_conditions(), ["network.loss"]), tmp_path,
+                 title="ncs sweep docs/sweeps/study.toml")
+    assert len(drawn) == 2
+    for fig in drawn:
+        fig.canvas.draw()
+        box, title = fig.bbox, fig._suptitle.get_window_extent()
+        assert box.x0 <= title.x0 and title.x1 <= box.x1 and title.y1 <= box.y1, (title, box)
+
+
+def test_the_fronts_mark_each_system_and_define_jp(drawn, tmp_path):
+    """Points of different systems shared axes without a mark: each system has its marker
+    (ch2-event's and ch3-self's differ), the legend names both systems, and the Jp axis reads
+    its definition, (1/T) Σ x'Qx + u'Ru. Route: the drawn lines' own markers and labels."""
+    from recordings.fronts import front_points
+    from recordings.fronts_plots import write_fronts
+
+    write_fronts(front_points(_two_systems_two_conditions(), ["network.loss"]), tmp_path)
+    fig = drawn[0]
+    ax = fig.axes[0]
+    markers = {c.get_label(): c.lines[0].get_marker() for c in ax.containers}  # errorbar: (data line, caps, bars)
+    assert set(markers) == {"ch2-event", "ch3-self"} and markers["ch2-event"] != markers["ch3-self"], markers
+    legend_texts = [t.get_text() for leg in fig.legends for t in leg.get_texts()]
+    assert "system sys-ch2" in legend_texts and "system sys-ch3" in legend_texts, legend_texts
+    assert ax.get_xlabel().startswith("Jp = (1/T) Σ_{t<T} x(t)ᵀQ x(t) + u(t)ᵀR u(t)"), ax.get_xlabel()
+
+
+def test_stat_median_ranks_the_points_by_their_medians():
+    """``--stat median`` beside the mean: one diverging seed moves a mean, not a median. Route:
+    numpy's median of the rows, and a Pareto verdict worked by hand. A: Jp over seeds 25, 25,
+    25, 25, 100 (mean 40, median 25) at 1.0 message per step; B: Jp 30 on every seed at 0.9.
+    By the means B dominates A (30 < 40, 0.9 < 1.0); by the medians neither does (25 < 30 but
+    1.0 > 0.9)."""
+    from recordings.fronts import front_points
+
+    rows = [_row("A", "s", seed, jp, 50) for seed, jp in enumerate([25, 25, 25, 25, 100])]
+    rows += [_row("B", "s", seed, 30.0, 45) for seed in range(5)]
+    by_mean = {p["scenario"]: p for p in front_points(rows, [])}
+    by_median = {p["scenario"]: p for p in front_points(rows, [], stat="median")}
+    assert by_mean["A"]["Jp"]["median"] == np.median([25, 25, 25, 25, 100]) == 25.0
+    assert by_mean["A"]["Jp"]["mean"] == 40.0 and by_mean["A"]["tx_per_step"]["median"] == 1.0
+    assert by_mean["A"]["front"]["tx_per_step"] is False and by_mean["B"]["front"]["tx_per_step"] is True
+    assert by_median["A"]["front"]["tx_per_step"] is True and by_median["B"]["front"]["tx_per_step"] is True
+    with pytest.raises(ValueError, match="stat"):
+        front_points(rows, [], stat="mode")
+
+
+def test_ncs_sweep_takes_stat_median(tmp_path, capsys):
+    """The option on the command line: ``--stat median`` is accepted and its fronts are drawn
+    (the points printed carry it); a statistic not offered is one line, exit 2."""
+    spec = _spec(tmp_path, 'scenarios = ["ch2-event"]\nseeds = "0-1"\nsteps = 4\n')
+    assert main(["sweep", str(spec), "--out", str(tmp_path / "out"), "--workers", "1", "--stat", "median",
+                 "--json"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert {p["stat"] for p in printed["fronts"]["points"]} == {"median"}
+    with pytest.raises(SystemExit) as stop:
+        main(["sweep", str(spec), "--stat", "mode"])
+    assert stop.value.code == 2
