@@ -155,3 +155,43 @@ def test_readme_baselines_row_of_etc_relative_on_a_perfect_network_is_what_repro
     readme = [r for r in table_rows(README, "etc-relative") if "| perfect |" in r]
     assert readme, "README's baselines table has no etc-relative / perfect row"
     assert rows_agree(readme[0], row), (readme[0], row)
+
+
+def rounds_to(printed: str, value: float) -> bool:
+    """Whether ``printed`` is ``value`` rounded to the decimals shown (half a unit, and 1e-7 of
+    slack for solvers that end a few 1e-9 apart on another machine). Stricter than
+    :func:`rows_agree`, which admits a whole unit: README's 4.0351 for a computed 4.0350446
+    passed it (issue 32, item 11)."""
+    decimals = len(printed.split(".")[1]) if "." in printed else 0
+    return abs(float(printed) - value) <= 0.5 * 10.0 ** -decimals + 1e-7
+
+
+@pytest.mark.inprocess
+def test_readme_table_2_1_prints_ours_rounded_as_reproduce_ch2_computes():
+    """Route: ``reproduce_ch2`` over seeds 0-9, each of our means, minima and maxima (average
+    period and Jp) in README's two rows checked to be the computed value rounded."""
+    from controller.scenario import builtin
+    from recordings.report_ch2 import reproduce_ch2
+
+    table = reproduce_ch2(builtin("ch2-event"), list(range(10)))["table"]
+    for name in ("periodic", "event"):
+        cells = [c.strip() for c in table_rows(README, name)[0].split("|")[1:-1]]
+        for cell, key in ((cells[2], "avg_sampling_period"), (cells[4], "Jp")):
+            printed = re.fullmatch(r"(\S+) \[(\S+), (\S+)\]", cell).groups()
+            for text, stat in zip(printed, ("mean", "min", "max")):
+                assert rounds_to(text, table[name][key][stat]), (name, key, stat, text, table[name][key][stat])
+
+
+@pytest.mark.inprocess
+def test_readme_baselines_bytes_per_step_on_a_perfect_network_are_reproduces_rounded():
+    """Route: ``reproduce_baselines`` over seeds 0-9 in process (``ncs reproduce baselines
+    --seeds 0-9``): each perfect-network row's bytes per step in README is the computed mean
+    rounded (README said 760.1 for ch2-periodic's 760.04)."""
+    from recordings.report_baselines import reproduce_baselines
+
+    out = reproduce_baselines(list(range(10)))
+    for row in out["rows"]:
+        readme = [r for r in table_rows(README, row["controller"]) if "| perfect |" in r]
+        assert readme, row["controller"]
+        printed = readme[0].split("|")[-2].strip()
+        assert rounds_to(printed, row["bytes_per_step"]), (row["controller"], printed, row["bytes_per_step"])
