@@ -5,9 +5,11 @@ tree gets the change, and the fast suite (``pytest -m 'not slow' -x``) runs on t
 mutant is *killed* when a test fails, and *survives* when the suite passes. The score is the
 share killed; survivors are named, and README's development section lists them.
 
-The first five are the bugs an audit planted (issue 16); the others guard the rules the
+The first five are the bugs an audit planted (issue 16); the next guard the rules the
 README states (the fallback, the trigger schedule, the delay compensation, the loss model,
-the RPI recursion, the H* tie rule).
+the RPI recursion, the H* tie rule); the last three are those issue 32's audit found the
+suite blind to (the Pontryagin difference of an asymmetric set, the inter-event median of
+``ncs analyze``, the journal's repair of a line a kill cut).
 
 Usage: ``python tests/mutate.py [--list] [NAME ...]``.
 """
@@ -65,6 +67,15 @@ MUTANTS = [
            "tightening = np.asarray(disturbance.support(Hk @ E))"),
     Mutant("h-star-ties-to-the-smaller-horizon", "controller/minmax.py",
            "return max(tied, key=lambda s: s.H)", "return min(tied, key=lambda s: s.H)"),
+    # the three that survived issue 32's audit
+    Mutant("pontryagin-difference-of-minus-s", "controller/polytope.py",
+           "return Polytope(self.H, self.h - np.asarray(S.support(self.H)))",
+           "return Polytope(self.H, self.h - np.asarray(S.support(-self.H)))"),
+    Mutant("inter-event-median-is-the-mean", "recordings/analysis.py",
+           '"median": float(np.median(gaps)) if gaps else None,', '"median": float(np.mean(gaps)) if gaps else None,'),
+    Mutant("journal-repair-of-a-cut-line-inverted", "network/sweep/runner.py",
+           'if path.exists() and path.stat().st_size and not path.read_bytes().endswith(b"\\n"):',
+           'if path.exists() and path.stat().st_size and path.read_bytes().endswith(b"\\n"):'),
 ]
 
 

@@ -6,6 +6,7 @@ import json
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from controller.scenario import builtin
@@ -331,3 +332,19 @@ def test_a_recording_without_controller_diagnostics_is_intact_with_a_note(event_
     rows = {line.split()[0]: line.split()[-1] for line in out.splitlines()[2:4]}
     assert rows == {"replayed": "yes", "original": "yes"}
     assert "replayed: note: no solve times in the recording (controller diagnostics missing)" in out
+
+
+def test_the_inter_event_statistics_are_numpys_over_the_trigger_instants(event_case):
+    """Issue 32's blind spot: no test read ``inter_event``'s median, mean, min or max (a median
+    computed as a mean passed). Route: the simulation's own trigger instants, differenced and
+    reduced by numpy; the run's gaps are skewed (mostly 1, a few 4 and 5), so the median (1)
+    and the mean (about 1.6) differ."""
+    _, traj, _, msgs = event_case
+    gaps = np.diff(np.asarray(traj.trigger_times))
+    got = analyze(run_counts(_json_roundtrip(msgs)))["inter_event"]
+    assert np.median(gaps) != np.mean(gaps)
+    assert got["median"] == float(np.median(gaps))
+    assert got["mean"] == pytest.approx(float(np.mean(gaps)), rel=1e-15)
+    assert (got["min"], got["max"]) == (int(gaps.min()), int(gaps.max()))
+    values, counts = np.unique(gaps, return_counts=True)
+    assert got["histogram"] == {str(int(v)): int(c) for v, c in zip(values, counts)}

@@ -63,6 +63,34 @@ def test_pontryagin_difference_by_sampling(seed):
         assert D.contains(x, tol=1e-9) == inside_all
 
 
+def test_pontryagin_difference_of_an_asymmetric_set_by_hand():
+    """Issue 32's blind spot: S centred at 0 is symmetric, so S.support(-H) passed for S.support(H).
+    Route: by hand, X = [-3, 3] x [-2, 2] and S the triangle (0, 0), (1, 0), (0, 1): x + s stays
+    in X for every s in S iff x1 + 1 <= 3, x1 >= -3, x2 + 1 <= 2 and x2 >= -2, so X ⊖ S is the
+    box [-3, 2] x [-2, 1] (with -S it would be [-2, 3] x [-1, 2])."""
+    X = Polytope.box([-3, -2], [3, 2])
+    S = Polytope.from_vertices(np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]))
+    D = X.pontryagin_diff(S)
+    E = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+    assert np.allclose(D.support(E), [2.0, 3.0, 1.0, 2.0], atol=1e-9)
+    assert D.contains(np.array([-2.9, -1.9])) and not D.contains(np.array([2.5, 0.0]))
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 10_000))
+def test_pontryagin_difference_of_an_off_centre_zonotope_by_sampling(seed):
+    """Route: the definition checked point by point with numpy (x + every vertex of S in X),
+    for zonotopes whose centre is off the origin (not symmetric about 0)."""
+    rng = np.random.default_rng(seed)
+    X = Polytope.box([-3, -2], [3, 2])
+    S = Zonotope(rng.normal(size=(2, 2)) * 0.3, rng.uniform(0.2, 0.8, size=2) * rng.choice([-1, 1], size=2))
+    D = X.pontryagin_diff(S)
+    Vs = S.vertices()
+    for x in rng.uniform([-3, -2], [3, 2], size=(200, 2)):
+        inside_all = bool(np.all(X.H @ (x[:, None] + Vs.T) <= X.h[:, None] + 1e-9))
+        assert D.contains(x, tol=1e-9) == inside_all
+
+
 @settings(max_examples=20, deadline=None)
 @given(st.integers(0, 10_000))
 def test_preimage_and_image_membership(seed):

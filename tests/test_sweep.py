@@ -468,3 +468,27 @@ def test_ncs_sweep_takes_stat_median(tmp_path, capsys):
     with pytest.raises(SystemExit) as stop:
         main(["sweep", str(spec), "--stat", "mode"])
     assert stop.value.code == 2
+
+
+def test_the_journal_finishes_a_line_a_kill_cut_before_it_appends(tmp_path):
+    """Issue 32's blind spot: the resume test always killed between whole lines, so the repair
+    of a cut last line could be inverted unseen. Route: a journal written by hand, one whole
+    line and one cut mid-line (no newline), then one entry appended: the file's lines are the
+    whole one, the cut one alone, the new one; the journal reads the whole and the new entries
+    (the cut run is computed again). A journal that ends on a whole line gets no blank line."""
+    from network.sweep.runner import Journal
+
+    path = tmp_path / JOURNAL
+    whole = json.dumps({"config_hash": "aaaa", "status": "ok"})
+    cut = json.dumps({"config_hash": "bbbb", "status": "ok"})[:17]
+    path.write_text(whole + "\n" + cut)
+    journal = Journal(path)
+    journal.append({"config_hash": "cccc", "status": "ok"})
+    journal.close()
+    assert path.read_text().split("\n") == [whole, cut, json.dumps({"config_hash": "cccc", "status": "ok"}), ""]
+    assert set(read_journal(path)) == {"aaaa", "cccc"}
+    journal = Journal(path)  # now ends on a whole line
+    journal.append({"config_hash": "dddd", "status": "ok"})
+    journal.close()
+    assert "" not in path.read_text().split("\n")[:-1]
+    assert set(read_journal(path)) == {"aaaa", "cccc", "dddd"}
