@@ -563,8 +563,10 @@ def scenario_from_mapping(data: dict, base: Scenario | None = None) -> Scenario:
 def _model_system(model: NonlinearModel, data: dict) -> tuple[np.ndarray, np.ndarray, Polytope, None]:
     """A, B (f's linearisation at the origin, exact), W (the disturbances' box) of a [model] scenario.
 
-    A recording's scenario carries A, B and W as well (for readers that want the dimensions):
-    given in ``data``, they must be what the model gives, else they are refused by name.
+    A recording's scenario (:meth:`Scenario.to_dict`) carries A, B and W as well, for readers
+    that want the dimensions, with ``plant = "model"``: with that marker they are the derived
+    copies and are computed again (a sweep that changes ``model.parameters`` changes them).
+    Without it, a file's A, B or W must be what the model gives, else they are refused by name.
     """
     from controller.nonlinear_codegen import linearisation
 
@@ -573,6 +575,8 @@ def _model_system(model: NonlinearModel, data: dict) -> tuple[np.ndarray, np.nda
     W = Polytope.box(lo, hi)
     if "E" in data:
         raise ScenarioError("field 'E': a [model] scenario's disturbances enter through f; leave E out")
+    if data.get("plant") == "model":
+        return A, B, W, None
     for key, M in (("A", A), ("B", B)):
         if key in data and not (np.shape(data[key]) == M.shape and np.array_equal(np.asarray(data[key], float), M)):
             raise ScenarioError(f"field '{key}': a [model] scenario's {key} is f's linearisation at the origin; "

@@ -163,3 +163,15 @@ def test_the_bound_route_refuses_a_size_past_its_limit_with_the_estimate():
 def test_parse_model_keeps_the_table_as_given():
     table = tomllib.loads(PENDULUM)["model"]
     assert parse_model(table).table == table
+
+
+def test_a_recorded_dict_with_changed_model_parameters_derives_its_linearisation_again():
+    """A sweep sets ``model.*`` keys on ``to_dict()`` (which carries A, B, W and plant = "model"):
+    A is computed again. Route: dA[1][1]/d(nominal m) by hand, 1 - T b / (m l^2) at m = 1.05."""
+    d = load_scenario(str(SYSTEMS / "pendulum.toml")).to_dict()
+    d["model"]["nominal"] = {"m": 1.05}
+    scn = scenario_from_mapping(d)
+    assert scn.A[1, 1] == pytest.approx(1 - 0.05 * 0.1 / (1.05 * 0.5 ** 2), rel=1e-15)
+    del d["plant"]
+    with pytest.raises(ScenarioError, match="field 'A'"):
+        scenario_from_mapping(d)  # a file's own A must be the model's
