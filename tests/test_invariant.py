@@ -17,7 +17,16 @@ def is_robustly_invariant(O: Polytope, Phi: np.ndarray, D, E=None, tol=1e-7) -> 
 
 
 def test_scalar_example_matches_closed_form():
-    # x+ = 0.5 x + w, |w| <= 1, |x| <= 10: the maximal RPI set is |x| <= 10 (0.5*10+1 <= 10).
+    """Route: by hand, an example whose maximal RPI set is strictly inside the constraint set
+    (issue 32: the old example's answer was the constraint set itself, which a recursion that
+    stopped at k = 0 also returns). x+ = -0.5 x + w, |w| <= 1, x in Y = [-10, 2]. The rows of
+    k = 1 are -0.5 x + 1 <= 2 (x >= -2) and -0.5 x - 1 >= -10 (x <= 18); later rows are looser
+    (k = 2: 0.25 x + 1.5 <= 2, x <= 2; k = 3: x >= -2 again), so O_inf = [-2, 2]. It is
+    invariant (-0.5 [-2, 2] + [-1, 1] = [-2, 2]) and maximal (x < -2 gives -0.5 x + 1 > 2)."""
+    O = maximal_rpi(np.array([[-0.5]]), Polytope.box([-10], [2]), Polytope.box([-1], [1]))
+    assert np.isclose(O.support(np.array([1.0])), 2.0, atol=1e-9)
+    assert np.isclose(O.support(np.array([-1.0])), 2.0, atol=1e-9)
+    # the first example: 0.5 * 10 + 1 <= 10, so there the set is all of |x| <= 10
     O = maximal_rpi(np.array([[0.5]]), Polytope.box([-10], [10]), Polytope.box([-1], [1]))
     assert np.isclose(O.support(np.array([1.0])), 10.0)
 

@@ -193,9 +193,30 @@ def test_reproduce_ch2_takes_a_scenario_file(capsys):
 
 
 def test_bench_design_prints_a_row_per_horizon(capsys):
+    """The printed table, parsed: a header and one row per horizon, in order. The N = 5 row's
+    n, m and N are the thesis system's by hand (2, 1, 5), its plan bytes those of the first
+    plan as orjson writes it here (the wire's encoder, called directly), its decision median
+    at most its p99; the N = 10 row is the failure README describes (x(0) infeasible), with
+    its message. Issue 32: the test read substrings only."""
+    import orjson
+
+    from network import messages as wire
+
     assert main(["bench", "design", "ch2-event", "--horizons", "5,10", "--repeats", "20"]) == 0
-    out = capsys.readouterr().out
-    assert "ch2-event" in out and "failed: field 'x0'" in out  # N = 10: x(0) is infeasible
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[1].split() == ["system", "n", "m", "N", "design", "s", "QP", "rows", "dec", "med", "us", "dec",
+                                "p99", "us", "plan", "B", "trig", "us", "route"]
+    assert len(lines) == 4, lines
+    cells = lines[2].split()
+    assert cells[:4] == ["ch2-event", "2", "1", "5"]
+    design_s, qp_rows, med, p99, plan_b, trig = float(cells[4]), int(cells[5]), int(cells[6]), int(cells[7]), \
+        int(cells[8]), float(cells[9])
+    assert design_s > 0 and qp_rows > 0 and 0 < med <= p99 and trig > 0 and cells[10] in ("facets", "generators")
+    scn = load_scenario("ch2-event").replace(N=5)
+    plan = InterpolationMPC.from_scenario(scn).step(0, scn.x0).plan
+    assert plan_b == len(orjson.dumps(wire.plan_message(0, 0, 0.0, plan)))
+    assert lines[3].split()[:3] == ["ch2-event", "10", "failed:"]
+    assert "failed: field 'x0': [-30, 10] is outside the feasible region of (2.13) with N = 10" in lines[3]
 
 
 def test_a_thin_W_is_inflated_and_the_trigger_samples_less_often():

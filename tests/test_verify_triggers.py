@@ -10,6 +10,7 @@ and the forged loops differ.
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from controller.registry import build_controller
@@ -52,10 +53,32 @@ def _from_step_2(original, self, t, x):
 
 
 def test_a_faithful_recording_passes_the_trigger_check():
-    """Route: the same loop made the recording; nothing to find."""
+    """Route: the run's trigger instants checked here against the rule (2.14) by numpy, from
+    each plan's own sets and the recorded states (issue 32: the test had the same loop on both
+    sides). Between two sampling instants t_k < t_k+1 every deviation e = x(t) - x̂_i (i = t - t_k)
+    satisfies G_i e <= g_i; at t_k+1 it leaves T_i (reason threshold) or i = H (exhausted).
+    On that recording, verify's trigger check, which re-drives the plant loop, must agree."""
     scn = builtin("ch2-event").replace(steps=STEPS)
-    res = _verify(_recording(scn, simulate(scn, seed=0, steps=STEPS)))
+    traj = simulate(scn, seed=0, steps=STEPS)
+    times = [*traj.trigger_times, STEPS]
+    assert len(traj.plans) == len(traj.trigger_times)
+    reasons = {"threshold": 0, "exhausted": 0}
+    for k, plan in enumerate(traj.plans):
+        for t in range(times[k] + 1, min(times[k + 1], STEPS - 1) + 1):
+            i = t - times[k]
+            inside = i < plan.horizon and bool(np.all(plan.G[i - 1] @ (traj.x[t] - plan.nominal[i])
+                                                       <= plan.g[i - 1] + 1e-9))
+            if t < times[k + 1]:
+                assert inside, (t, i)
+            else:
+                assert not inside, (t, i)
+                reason = "exhausted" if i == plan.horizon else "threshold"
+                assert traj.trigger_reasons[k + 1] == reason
+                reasons[reason] += 1
+    assert reasons["threshold"] > 0 and reasons["exhausted"] > 0  # both rules were exercised
+    res = _verify(_recording(scn, traj))
     assert res.ok, res.first.line()
+    assert res.counts["plans"] == len(traj.plans) and res.counts["states"] == STEPS
 
 
 def test_a_threshold_tested_from_plan_step_2_is_named_at_the_first_skipped_trigger(monkeypatch):
