@@ -86,7 +86,7 @@ def run_mutant(mutant: Mutant, pytest_args: list[str]) -> tuple[bool, float, str
             shutil.copytree(ROOT / folder, Path(tmp) / folder,
                             ignore=shutil.ignore_patterns("__pycache__", "*.pyc", "golden"))
         shutil.copytree(ROOT / "recordings" / "golden", Path(tmp) / "recordings" / "golden")
-        for name in ("pyproject.toml", "README.md"):
+        for name in ("pyproject.toml", "README.md", "Makefile"):  # tests/test_make_setup.py reads the Makefile
             shutil.copy(ROOT / name, Path(tmp) / name)
         shutil.copytree(ROOT / "docs", Path(tmp) / "docs")
         target = Path(tmp) / mutant.path
