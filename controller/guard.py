@@ -165,9 +165,7 @@ def protected(scn, inner):
 
 def guard_of(ctrl) -> GuardedController | None:
     """The :class:`GuardedController` in ``ctrl`` (itself or inside a delay compensation), or None."""
-    while ctrl is not None and not isinstance(ctrl, GuardedController):
-        ctrl = getattr(ctrl, "inner", None)
-    return ctrl
+    return next((c for c in Wrapper.layers(ctrl) if isinstance(c, GuardedController)), None)
 
 
 def controller_class(ctrl) -> str:

@@ -9,7 +9,7 @@ concrete types.
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from typing import Iterator, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -141,6 +141,24 @@ class Wrapper:
     def reset(self) -> None:
         """Reset the inner controller."""
         self.inner.reset()
+
+    @staticmethod
+    def layers(ctrl: object) -> Iterator[object]:
+        """``ctrl`` and each controller it wraps, outermost first (a :class:`Wrapper`'s ``inner``,
+        down to the first controller that wraps none).
+
+        Parameters
+        ----------
+        ctrl : object
+            A controller, or None (no layers).
+
+        Yields
+        ------
+        object
+        """
+        while ctrl is not None:
+            yield ctrl
+            ctrl = ctrl.inner if isinstance(ctrl, Wrapper) else None
 
 
 class SelfTriggeredBase:

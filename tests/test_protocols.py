@@ -104,3 +104,26 @@ def test_reset_with_a_seed_restarts_the_parameter_stream_of_that_seed():
         p.step(np.zeros(1), np.zeros(2))
         q.step(np.zeros(1), np.zeros(2))
     assert np.array_equal(x0, np.zeros(2)) and np.array_equal(p.parameter_history, q.parameter_history)
+
+
+def test_the_layers_of_a_wrapped_controller_are_read_off_the_wrapper_protocol(controllers):
+    """The guard finds itself inside a delay compensation through ``Wrapper.layers`` (issue 32,
+    the house: it used ``getattr(ctrl, "inner", None)``). Route: the layers built here by hand,
+    outermost first; an object that merely has an attribute named ``inner`` is not a wrapper."""
+    from controller.guard import GuardedController, controller_class, guard_of
+    from controller.protocols import Wrapper
+
+    scn = builtin("ch2-event")
+    plain = controllers["ch2-event"]
+    guard = GuardedController(plain, scn.n, scn.m)
+    outer = DelayCompensated(guard, scn.A, scn.B, 1)
+    assert list(Wrapper.layers(outer)) == [outer, guard, plain]
+    assert list(Wrapper.layers(None)) == []
+    assert guard_of(outer) is guard and guard_of(guard) is guard and guard_of(plain) is None
+    assert controller_class(guard) == type(plain).__name__ and controller_class(outer) == "DelayCompensated"
+
+    class NotAWrapper:
+        inner = guard
+
+    obj = NotAWrapper()
+    assert list(Wrapper.layers(obj)) == [obj] and guard_of(obj) is None
