@@ -63,7 +63,8 @@ from controller.errors import EXIT_USAGE, InputError, RunError
 from network import messages as wire
 from network.keys import Keys, check_run_id
 from network.messages import MessageError
-from network.nodes.runtime import WHERE, node_cpus, caller_factory, caller_path, caller_scenario, resolve_run, where_key
+from network.nodes.runtime import (WHERE, node_cpus, caller_factory, caller_path, caller_scenario, resolve_run,
+                                   run_limits_of, where_key)
 from network.nodes.startup import RUNNING, startup_progress
 from network import security as sec
 from network.session import SessionError, free_port, node_security, open_session, tcp
@@ -410,6 +411,7 @@ def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
             err.close()
         state = _Monitor(keys, procs, logdir, recording)
         state.realtime = bool(cfg.realtime)
+        state.limits = run_limits_of(scn, steps)
         state.wait_ready(q, cfg.startup_s, cfg.progress)
         if cfg.progress:
             from tqdm import tqdm
@@ -554,6 +556,7 @@ class _Monitor:
         self.step = 0  # the last step reached: the end of the latest telemetry batch
         self.where: dict[str, dict] = {}  # the nodes' hop counters, as they answered ``where``
         self.rejected = 0  # malformed messages on the keys the launcher reads
+        self.limits: wire.RunLimits | None = None  # the run's steps and loggable times (set by the launcher)
         self.queue: queue.Queue | None = None
         self.go_at = 0.0  # when the last go was put
         self._probe_t = time.monotonic()
@@ -631,7 +634,7 @@ class _Monitor:
             # is counted and ignored, it never ends the run
             msg = wire.parse(payload)
             kind = "telemetry" if rel == "plant/telemetry" else "report" if rel.endswith("/report") else "control"
-            wire.validate(kind, msg)
+            wire.validate(kind, msg, limits=self.limits)
             if kind == "report" and msg["node"] != rel.partition("/")[0]:
                 raise MessageError(f"a report of node {msg['node']!r} on {rel}")
         except MessageError:

@@ -532,6 +532,42 @@ def _generate(schema: dict, name: str) -> Callable[[Any], bool] | None:
 _PASSES = {name: fn for name, s in SCHEMAS.items() if (fn := _generate(s, f"passes_{name}")) is not None}
 
 
+def schema_layout(schema: Any) -> Any:
+    """A schema without its ranges and prose (``minimum``, ``maximum``, ``description``): its layout.
+
+    The ranges (issue 28 gave every number one) narrow what a node may send to what correct
+    nodes always sent: a recording of the same format whose embedded schemas predate them holds
+    the same messages (:func:`recordings.verify._check_schemas` compares layouts).
+    """
+    if isinstance(schema, dict):
+        return {k: schema_layout(v) for k, v in schema.items() if k not in ("minimum", "maximum", "description")}
+    if isinstance(schema, list):
+        return [schema_layout(v) for v in schema]
+    return schema
+
+
+_LAYOUT_PASSES = {name: fn for name, s in SCHEMAS.items()
+                  if (fn := _generate(schema_layout(s), f"layout_{name}")) is not None}
+
+
+def range_violation(kind: str, msg: Any) -> str | None:
+    """Why ``msg``, in the layout of a ``kind`` message, has a value beyond its schema's range; else None.
+
+    None too for a message that passes, or that is not in the layout at all (a field of
+    another type, one missing): the readers of recordings judge those themselves, message by
+    message. A value beyond its range (a seq of 2^64 - 1, a vt of -1 or 1e300) is what they
+    cannot hold (issue 28).
+    """
+    passes, layout = _PASSES.get(kind), _LAYOUT_PASSES.get(kind)
+    if passes is None or layout is None or passes(msg) or not layout(msg):
+        return None
+    try:
+        _CHECKERS[kind](msg, "")
+    except MessageError as exc:
+        return f"{kind} message, {exc}"
+    return None
+
+
 @functools.cache
 def _validator(kind: str):
     """``jsonschema``'s validator of a schema, built on first use (jsonschema and its

@@ -28,7 +28,7 @@ from network.cli import recording_path
 from network.keys import Keys, check_run_id
 from network.messages import MessageError
 from network.session import PEERS_TIMEOUT_S, free_port, open_session, publisher, tcp, wait_for_peers
-from recordings.mcap_io import Recording, read_recording
+from recordings.mcap_io import Recording, read_recording, stand_in_meta
 from recordings.verify import Divergence, _check_format, factory_refusal, first_difference
 
 KEY_SETS = ("uplink", "downlink", "all")
@@ -61,8 +61,10 @@ def load(path: str | Path) -> Loaded:
     p = recording_path(path)
     rec = read_recording(p)
     meta = dict(rec.metadata)
+    metas = [m.data for m in rec.messages if isinstance(m.data, dict) and m.data.get("type") == "meta"]
+    if not metas:
+        stand_in_meta(meta, p, rec.complete)  # another program's ncs metadata record: refused, naming what it lacks
     if not meta:
-        metas = [m.data for m in rec.messages if isinstance(m.data, dict) and m.data.get("type") == "meta"]
         meta = metas[0] if metas else {}
     if not meta and not rec.messages:
         raise InputError(f"{p}: not a readable recording ({rec.error})")

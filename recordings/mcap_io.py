@@ -19,6 +19,7 @@ from __future__ import annotations
 import gc
 import io
 import json
+import os
 import struct
 import zlib
 from contextlib import contextmanager
@@ -35,8 +36,9 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
+from controller.errors import EXIT_USAGE, NcsError
 from network.keys import is_diag
-from network.messages import SCHEMAS
+from network.messages import SCHEMAS, MessageError, range_violation, validate
 from recordings.run_data import RunData, RunMessages, run_data_from_messages, telemetry_from_batches
 
 if TYPE_CHECKING:  # recordings.run_counts (and the metrics it sums with) is imported by the reader that needs it
@@ -190,15 +192,60 @@ class Recording:
             ``(topic, log_time_ns, message, payload bytes)``.
         """
         out = [(m.topic, m.log_time_ns, m.data, len(m.raw)) for m in self.messages]
-        if "scenario" in self.metadata and not any(
-                isinstance(m.data, dict) and m.data.get("type") == "meta" for m in self.messages):
-            out.insert(0, (f"ncs/{self.metadata.get('run_id', 'run')}/meta", 0, {"type": "meta", **self.metadata}, 0))
+        if not any(isinstance(m.data, dict) and m.data.get("type") == "meta" for m in self.messages):
+            meta = stand_in_meta(self.metadata, self.path, self.complete)
+            if meta is not None:
+                out.insert(0, (f"ncs/{meta['run_id']}/meta", 0, meta, 0))
         return out
 
     def content(self, include_diag: bool = False) -> list[tuple[str, int, bytes]]:
         """(topic, log time, payload) of every message: what two identical runs share."""
         return [(m.topic, m.log_time_ns, m.raw) for m in self.messages
                 if include_diag or not is_diag(m.topic)]
+
+
+def schema_violation(schema_name: str, msg: Any) -> str | None:
+    """Why a recorded message cannot be read: a value beyond its schema's range (None: it is
+    within, or the channel's schema is not one of ours).
+
+    The readers check what they read against the schemas, as the nodes check what they receive
+    (issue 28): a seq of 2^64 - 1 or a vt of 1e300 is damage, never a crash further down. A
+    message in another shape (a field of another type, one missing) is judged by the readers
+    themselves, message by message, as before (:func:`network.messages.range_violation`).
+    """
+    if schema_name not in SCHEMAS or not isinstance(msg, dict):
+        return None
+    return range_violation(schema_name, msg)
+
+
+def stand_in_meta(metadata: dict, path: Path | str, complete: bool = True) -> dict | None:
+    """The meta message a file's ``ncs`` metadata record stands in for, when the file has none.
+
+    None for a file whose record is empty, or for a file cut short whose record lacks the run
+    (its meta message may be what was cut: the readers say the recording has no run metadata).
+    A whole file whose record is there but is not an ncs run's -- another program's ``ncs``
+    record -- is refused, naming what it lacks or which field is wrong.
+
+    Raises
+    ------
+    RecordingRefused
+    """
+    if not metadata:
+        return None
+    required = [k for k in SCHEMAS["meta"]["required"] if k != "type"]
+    missing = [k for k in required if k not in metadata]
+    if missing and not complete:
+        return None
+    if missing:
+        raise RecordingRefused(f"{path}: its ncs metadata record is not an ncs run's: it lacks "
+                               f"{', '.join(missing)} (and the file has no meta message either)")
+    known = set(SCHEMAS["meta"]["properties"])
+    meta = {"type": "meta", **{k: v for k, v in metadata.items() if k in known}}
+    try:
+        validate("meta", meta)
+    except MessageError as exc:
+        raise RecordingRefused(f"{path}: its ncs metadata record is not an ncs run's: {exc}") from None
+    return {"type": "meta", **metadata}
 
 
 @contextmanager
@@ -224,29 +271,53 @@ _RECORD_AND_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # the two, for a message re
 
 _MAGIC = b"\x89MCAP0\r\n"
 _CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, uncompressed crc, compression length
+# A chunk's records, decompressed, are at most this long: the recorder's chunks are 64 KiB and
+# a message at most NCS_MAX_MESSAGE_BYTES (1 MB); a larger size field is damage, refused before
+# anything is allocated.
+MAX_CHUNK_BYTES = 1 << 30
+
+
+class RecordingRefused(NcsError):
+    """A file that is MCAP but not an ncs recording (another encoding, foreign metadata): exit status 2.
+
+    Not a ``ValueError`` (which the readers take for damage, and read the prefix before it): the
+    file is refused whole, in one line that names it and what makes it foreign.
+    """
+
+    exit_status = EXIT_USAGE
 
 
 def _top_records(fh) -> Iterator[tuple[int, bytes]]:
     """The records of an MCAP file outside its chunks, ``(opcode, body)``, up to the footer.
 
     The data section's CRC (in the ``DataEnd`` record) is checked; the message indexes and the
-    summary section are read past without being parsed (nothing here needs them).
+    summary section are read past without being parsed (nothing here needs them). Each record's
+    length is checked against what is left of the file before its body is read: one flipped
+    byte in a length field is damage, not a request for exabytes of memory.
 
     Raises
     ------
     McapError, EOFError
-        Bad magic, a CRC mismatch, or a file that ends inside a record.
+        Bad magic, a CRC mismatch, a length beyond the file's end, or a file that ends inside
+        a record.
     """
+    size = os.fstat(fh.fileno()).st_size
     magic = fh.read(8)
     if magic != _MAGIC:
         raise McapError(f"not an MCAP file (magic {magic[:8]!r})")
     crc = zlib.crc32(magic)
     in_data = True
+    pos = 8
     while True:
         head = fh.read(9)
         if len(head) < 9:
             raise EOFError("the file ends inside a record header")
         opcode, length = _RECORD_HEAD.unpack(head)
+        pos += 9
+        if length > size - pos:
+            raise EOFError(f"a record at byte {pos - 9} (opcode {opcode:#x}) claims {length} bytes, but the file "
+                           f"has {size - pos} left (a damaged length, or a file cut short)")
+        pos += length
         body = fh.read(length)
         if len(body) < length:
             raise EOFError(f"the file ends inside a record (opcode {opcode:#x}, {length} bytes)")
@@ -269,6 +340,11 @@ def _top_records(fh) -> Iterator[tuple[int, bytes]]:
 def _chunk_record(body: bytes) -> Chunk:
     """A chunk record's fields from its body (the compressed records are not copied)."""
     start, end, size, crc, clen = _CHUNK_HEAD.unpack_from(body, 0)
+    if size > MAX_CHUNK_BYTES:
+        raise McapError(f"a chunk claims {size} bytes uncompressed, above the {MAX_CHUNK_BYTES} a recording's "
+                        "chunk holds (a damaged size field)")
+    if clen > len(body) - 32:
+        raise McapError(f"a chunk's compression name claims {clen} bytes, beyond the chunk")
     compression = bytes(body[32:32 + clen]).decode()
     (n,) = struct.unpack_from("<Q", body, 32 + clen)
     data = memoryview(body)[40 + clen:40 + clen + n]
@@ -327,13 +403,21 @@ class RecordingStream:
         for batch in self.batches():
             with paused_gc():
                 items = [(topic, log_ns, decode_json(payload), len(payload)) for topic, _s, log_ns, payload in batch]
-            for item in items:
+            for (topic, name, log_ns, _p), item in zip(batch, items):
+                if (why := schema_violation(name, item[2])) is not None:
+                    self.invalid(topic, log_ns, why)
+                    return
                 if not saw_meta and isinstance(item[2], dict) and item[2].get("type") == "meta":
                     saw_meta = True
                 yield item
         stand_in = None if saw_meta else self.metadata_message()
         if stand_in is not None:
             yield stand_in
+
+    def invalid(self, topic: str, log_ns: int, why: str) -> None:
+        """Stop at a message that fails its schema: the file is damaged from there on."""
+        self.complete = False
+        self.error = f"a message on {topic} at log time {log_ns} ns fails its schema ({why}); read up to it"
 
     def metadata_message(self) -> tuple[str, int, dict, int] | None:
         """The file's ``ncs`` metadata record as the meta message it stands in for (read
@@ -344,12 +428,13 @@ class RecordingStream:
         tuple or None
             ``(topic, 0, message, 0)``.
         """
-        if "scenario" not in self.metadata:
+        meta = stand_in_meta(self.metadata, self.path, self.complete)
+        if meta is None:
             return None
-        topic = f"ncs/{self.metadata.get('run_id', 'run')}/meta"
+        topic = f"ncs/{meta['run_id']}/meta"
         if self.topics is not None and not self.topics(topic):
             return None
-        return topic, 0, {"type": "meta", **self.metadata}, 0
+        return topic, 0, meta, 0
 
     def batches(self) -> Iterator[list[tuple[str, str, int, bytes]]]:
         """The messages undecoded, one list per chunk: ``(topic, schema name, log_time_ns, payload)``."""
@@ -379,11 +464,19 @@ class RecordingStream:
         accept = self.topics
 
         def channel(record: Channel) -> None:
+            if record.message_encoding != "json":
+                raise RecordingRefused(
+                    f"{self.path}: channel {record.topic!r} is encoded {record.message_encoding!r}: an ncs recording's "
+                    "messages are JSON (message encoding 'json'); this is another program's MCAP file")
             wanted = accept is None or bool(accept(record.topic))
             channels[record.id] = (record.topic, schema_names.get(record.schema_id, ""), wanted,
                                    wanted and group is not None and bool(group(record.topic)))
 
         def schema(record: Schema) -> None:
+            if record.encoding not in ("jsonschema", ""):
+                raise RecordingRefused(
+                    f"{self.path}: schema {record.name!r} is encoded {record.encoding!r}: an ncs recording's schemas "
+                    "are JSON Schema (encoding 'jsonschema'); this is another program's MCAP file")
             schema_names[record.id] = record.name
             self.schemas[record.name] = json.loads(record.data) if record.data else {}
 
@@ -412,6 +505,8 @@ class RecordingStream:
                         saw_data_end = True
                     elif opcode == Opcode.FOOTER:
                         saw_footer = True
+            except RecordingRefused:
+                raise
             # a cut file ends inside a record (EOFError, a short struct), or a cut chunk fails
             # to decompress or its CRC check
             except (McapError, EOFError, struct.error, ValueError, KeyError, zstandard.ZstdError) as exc:
@@ -481,9 +576,14 @@ def read_recording(path: str | Path) -> Recording:
     stream = RecordingStream(path)
     for batch in stream.batches():
         with paused_gc():
-            rec.messages.extend(RecordedMessage(topic=topic, log_time_ns=log_ns, schema=name,
-                                                data=decode_json(payload), raw=payload)
-                                for topic, name, log_ns, payload in batch)
+            got = [RecordedMessage(topic=topic, log_time_ns=log_ns, schema=name, data=decode_json(payload), raw=payload)
+                   for topic, name, log_ns, payload in batch]
+        bad = next(((m, why) for m in got if (why := schema_violation(m.schema, m.data)) is not None), None)
+        if bad is not None:
+            rec.messages.extend(got[:got.index(bad[0])])
+            stream.invalid(bad[0].topic, bad[0].log_time_ns, bad[1])
+            break
+        rec.messages.extend(got)
     rec.metadata, rec.schemas, rec.complete, rec.error = stream.metadata, stream.schemas, stream.complete, stream.error
     return rec
 
@@ -623,14 +723,30 @@ def feed_by_topic(stream: RecordingStream, reader: RunMessages) -> None:
     reader : RunMessages
     """
     add, add_links = reader.add, reader.add_link_payloads
-    for batch, links in stream.grouped_batches(lambda topic: reader.link_of(topic) is not None):
+    batches = stream.grouped_batches(lambda topic: reader.link_of(topic) is not None)
+    for batch, links in batches:
         with paused_gc():
-            for topic, _name, log_ns, payload in batch:
-                add(topic, log_ns, decode_json(payload), len(payload))
+            for topic, name, log_ns, payload in batch:
+                msg = decode_json(payload)
+                if (why := schema_violation(name, msg)) is not None:
+                    stream.invalid(topic, log_ns, why)
+                    batches.close()
+                    return
+                add(topic, log_ns, msg, len(payload))
             for topic, (times, payloads) in links.items():
-                if not add_links(topic, payloads):
-                    for log_ns, payload in zip(times, payloads):
-                        add(topic, log_ns, decode_json(payload), len(payload))
+                # a group goes in in one call, its types checked by the reader's own decoder; one
+                # it refuses (another shape, a number beyond 64 bits) is read one message at a
+                # time, each checked against its schema
+                if add_links(topic, payloads):
+                    continue
+                for log_ns, payload in zip(times, payloads):
+                    msg = decode_json(payload)
+                    name = msg.get("type") if isinstance(msg, dict) else None
+                    if (why := schema_violation(str(name), msg)) is not None:
+                        stream.invalid(topic, log_ns, why)
+                        batches.close()
+                        return
+                    add(topic, log_ns, msg, len(payload))
     stand_in = None if reader.meta is not None else stream.metadata_message()  # as the iteration does
     if stand_in is not None:
         add(*stand_in)

@@ -35,7 +35,7 @@ import orjson
 from controller.errors import InputError
 from controller.scenario import Scenario, ScenarioError, scenario_from_mapping
 from controller.registry import build_controller
-from network.messages import FORMAT_VERSION, design_message, plan_to_wire
+from network.messages import FORMAT_VERSION, design_message, plan_to_wire, schema_layout
 from network.shim import links_from_network
 from recordings.run_data import LINKS, RunMessages, SeqSet, Telemetry
 from recordings.verify_triggers import TriggerCheck
@@ -269,20 +269,6 @@ def _array_difference(rec: np.ndarray, rep: np.ndarray, tol: float) -> tuple[tup
         return None
     idx = tuple(int(i) for i in np.argwhere(bad)[0])
     return idx, float(rec[idx]), float(rep[idx])
-
-
-def schema_layout(schema: Any) -> Any:
-    """A schema without its ranges and prose (``minimum``, ``maximum``, ``description``): the layout.
-
-    The ranges are what every receiver checks (issue 28 gave every number one); they narrow
-    what a node may send to what correct nodes always sent, so a recording of the same format
-    whose embedded schemas predate them holds the same messages, and is read the same.
-    """
-    if isinstance(schema, dict):
-        return {k: schema_layout(v) for k, v in schema.items() if k not in ("minimum", "maximum", "description")}
-    if isinstance(schema, list):
-        return [schema_layout(v) for v in schema]
-    return schema
 
 
 def _check_schemas(schemas: dict[str, dict]) -> None:

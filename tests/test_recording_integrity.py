@@ -200,3 +200,104 @@ def _pids_of(tmp_path: Path, proc: subprocess.Popen) -> dict[str, int]:
                 pids[node] = int(pid)
     assert "recorder" in pids, f"recorder process not found among the launcher's children: {out!r}"
     return pids
+
+
+# -- damaged and foreign files (issue 28, item 5): one line from every tool, never a traceback ------
+TOOLS = (["analyze"], ["verify"], ["replay"], ["trace", "--out", "{tmp}/t.csv"], ["play", "--fast"])
+
+
+def _each_tool(path: Path, tmp_path: Path, capsys) -> dict[str, tuple[int, list[str]]]:
+    """Every reading verb of ``ncs`` on ``path``: verb -> (exit status, stderr lines). A traceback
+    would surface here as the exception itself."""
+    out = {}
+    for argv in TOOLS:
+        argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+        code = ncs([argv[0], str(path), *argv[1:]])
+        out[argv[0]] = (code, [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()])
+    return out
+
+
+def test_a_flipped_byte_in_the_footers_length_is_damage_read_up_to_it_in_one_line(tmp_path, capsys):
+    """Route: the golden ch2-event recording with one bit set in the high bytes of its footer
+    record's length (the record before the closing magic: opcode 0x02, length 20). The length is
+    checked against the file's size before anything is read: every tool reads what comes before
+    and names the damage in one line (verify: incomplete, exit 1; the others exit 0)."""
+    data = bytearray((REPO / "recordings" / "golden" / "ch2-event.mcap").read_bytes())
+    pos = len(data) - 8 - 20 - 9
+    assert data[pos] == 0x02 and int.from_bytes(data[pos + 1:pos + 9], "little") == 20
+    data[pos + 6] ^= 0x40  # length 20 + 2^46: a MemoryError before the check
+    bad = tmp_path / "footer.mcap"
+    bad.write_bytes(bytes(data))
+    got = _each_tool(bad, tmp_path, capsys)
+    for verb, (code, err) in got.items():
+        assert code == (1 if verb == "verify" else 0), (verb, code, err)
+        damage = [ln for ln in err if "claims" in ln and "bytes" in ln]
+        assert len(damage) == 1, (verb, err)
+    assert ncs(["verify", "--allow-incomplete", str(bad)]) == 0
+
+
+def _foreign_protobuf(path: Path) -> Path:
+    """An MCAP file of another program: a protobuf schema and channel, bytes that are not UTF-8."""
+    from mcap.writer import Writer
+
+    with open(path, "wb") as fh:
+        w = Writer(fh)
+        w.start(profile="", library="another program")
+        sid = w.register_schema(name="foxglove.Log", encoding="protobuf", data=b"\x0a\x05hello\xff\xfe")
+        cid = w.register_channel(topic="/log", message_encoding="protobuf", schema_id=sid)
+        for i in range(5):
+            w.add_message(channel_id=cid, log_time=i, data=b"\xff\xfe\x00\x81", publish_time=i)
+        w.finish()
+    return path
+
+
+def test_a_foreign_mcap_with_protobuf_channels_is_refused_naming_the_encoding(tmp_path, capsys):
+    """Route: a file written with mcap's own writer, as another program would (protobuf schema
+    and channel). Every tool refuses it with exit 2 and one line that names 'protobuf'."""
+    got = _each_tool(_foreign_protobuf(tmp_path / "protobuf.mcap"), tmp_path, capsys)
+    for verb, (code, err) in got.items():
+        assert code == 2 and len(err) == 1 and "'protobuf'" in err[0], (verb, code, err)
+
+
+def test_a_foreign_mcap_with_an_ncs_metadata_record_is_refused_naming_what_it_lacks(tmp_path, capsys):
+    """Route: another program's file with a metadata record named ``ncs`` (a run id and a note)
+    and JSON channels, no meta message. Every tool refuses it with exit 2 and one line that lists
+    the run metadata it lacks (the meta schema's required fields, written out here)."""
+    from mcap.writer import Writer
+
+    path = tmp_path / "foreign.mcap"
+    with open(path, "wb") as fh:
+        w = Writer(fh)
+        w.start(profile="", library="another program")
+        w.add_metadata("ncs", {"run_id": '"x"', "note": '"not ours"'})
+        sid = w.register_schema(name="thing", encoding="jsonschema", data=b"{}")
+        cid = w.register_channel(topic="/thing", message_encoding="json", schema_id=sid)
+        for i in range(5):
+            w.add_message(channel_id=cid, log_time=i, data=b'{"a": 1}', publish_time=i)
+        w.finish()
+    got = _each_tool(path, tmp_path, capsys)
+    for verb, (code, err) in got.items():
+        assert code == 2 and len(err) == 1, (verb, code, err)
+        assert "lacks scenario, seed, steps, network, mode, versions, git_commit" in err[0], (verb, err)
+
+
+def test_a_recorded_value_beyond_its_range_is_damage_the_readers_stop_at(whole, tmp_path, capsys):
+    """Route: the synthetic recording rewritten with one measurement's seq set to 2^64 - 1 (what
+    the recorder now refuses, issue 28): the readers check what they read against the schemas,
+    read up to it and say where (analyze exits 0 noting the damage; verify says incomplete)."""
+    rec = read_recording(whole)
+    bad = tmp_path / "range.mcap"
+    w = RecordingWriter(bad, {"run_id": "t", "seed": 0}, chunk_size=8 * 1024)
+    hit = False
+    for m in rec.messages:
+        raw = m.raw
+        if not hit and m.topic.endswith("tx/uplink/measurement") and m.data["seq"] == 40:
+            raw = wire.encode({**m.data, "seq": 2 ** 64 - 1})
+            hit = True
+        w.add(m.topic, m.schema, raw, m.log_time_ns)
+    w.close()
+    got = _each_tool(bad, tmp_path, capsys)
+    for verb, (code, err) in got.items():
+        assert code in (0, 1), (verb, code, err)
+        assert any("fails its schema" in ln and "18446744073709551615" in ln for ln in err), (verb, err)
+    assert got["verify"][0] == 1 and got["analyze"][0] == 0
