@@ -4,8 +4,11 @@ controller/ imports no other folder; plant/ imports only controller; network's p
 modules (every module of network/ outside the application shell) import only controller and
 plant; recordings/ imports controller, plant and network's protocol modules; the application
 shell (network/cli/, network/nodes/, network/bench/, network/launcher.py) may import anything,
-and is the one place that imports recordings (the one upward edge). No import cycle among
-files, and the pure core imports no plotting, networking, recording or progress-bar library.
+and is the one place that imports recordings (the one upward edge). The four folders'
+``__init__`` modules are the public API (``controller.load_scenario``, ``plant.simulate``, ...):
+each forwards, on first use, to the shell's :mod:`network.api`, so they belong to the shell
+(and to no core). No import cycle among files, and the pure core imports no plotting,
+networking, recording or progress-bar library.
 
 The import graph is read with :mod:`ast`, so every ``import`` and ``from ... import`` counts,
 function-local ones included (a lazy import is still a dependency). ``from pkg import name``
@@ -25,7 +28,9 @@ PACKAGES = ("controller", "plant", "network", "recordings")
 
 # The application shell: may import anything (the one place that imports recordings).
 SHELL_PACKAGES = ("network.cli", "network.nodes", "network.bench", "network.sweep")
-SHELL_MODULES = ("network.launcher", "network.play")
+SHELL_MODULES = ("network.launcher", "network.play", "network.api")
+# The public API: each folder's __init__ (lazy forwards to network.api).
+API_MODULES = PACKAGES
 
 # Layer -> the layers it may import. "network" is network's protocol modules.
 ALLOWED = {
@@ -41,6 +46,7 @@ CORE_PACKAGES = ("controller", "plant")
 CORE_MODULES = (
     "network.messages", "network.keys", "network.shim", "network.virtual",
     "recordings.metrics", "recordings.analysis", "recordings.run_counts", "recordings.run_data", "recordings.verify",
+    "recordings.run_columns", "recordings.run_messages", "recordings.run_telemetry", "recordings.trajectory_messages",
 )
 FORBIDDEN_IN_CORE = ("matplotlib", "zenoh", "mcap", "rerun", "tqdm")
 
@@ -123,7 +129,8 @@ def build_graph(root: Path, packages: tuple[str, ...] = PACKAGES) -> ImportGraph
 
 def layer(module: str) -> str:
     """The layer of a module: its top folder, with network split into protocol and shell."""
-    if module in SHELL_MODULES or any(module == p or module.startswith(p + ".") for p in SHELL_PACKAGES):
+    if module in SHELL_MODULES or module in API_MODULES or any(module == p or module.startswith(p + ".")
+                                                               for p in SHELL_PACKAGES):
         return "shell"
     return module.split(".")[0]
 
@@ -166,6 +173,8 @@ def upward_edges(graph: ImportGraph) -> list[str]:
 
 def is_core(module: str) -> bool:
     """Whether ``module`` belongs to the pure core."""
+    if module in API_MODULES:
+        return False
     return module.split(".")[0] in CORE_PACKAGES or module in CORE_MODULES
 
 
