@@ -107,12 +107,31 @@ def cached_ch2_report(d, key: str) -> dict:
     return report
 
 
-def _design(args: argparse.Namespace) -> int:
+def design_report(scn, out: str | Path | None = None) -> tuple[dict, object, object, str | None, bool | None]:
+    """``ncs design --json`` of a scenario, and what it was computed from.
+
+    Parameters
+    ----------
+    scn : Scenario
+    out : str or Path, optional
+        Write the design figures there (their paths under ``figures``).
+
+    Returns
+    -------
+    report : dict
+        What ``ncs design --json`` prints.
+    controller : object
+        The controller built on the design.
+    design : object
+        The family's design object (``controller`` itself where the family keeps no other).
+    design_hash : str or None
+    cached : bool or None
+    """
     from controller.registry import build_controller
     from controller.scenario import CH3_NONLINEAR_FAMILIES, CLASSIC_FAMILIES
 
-    scn = _scenario(args)
-    extra = {}
+    extra: dict = {}
+    key = hit = None
     if scn.is_ch2:
         from controller.interpolation import InterpolationMPC
         from network.design_cache import cached_design
@@ -120,15 +139,14 @@ def _design(args: argparse.Namespace) -> int:
 
         d, key, hit = cached_design(scn)
         ctrl = InterpolationMPC.from_scenario(scn, design=d)
-        extra = {"design_hash": key, "design_cached": hit}
         report = cached_ch2_report(ctrl.design, key)
-        figures = (lambda out: report_ch2.design_figures(ctrl.design, out))
+        figures = (lambda where: report_ch2.design_figures(ctrl.design, where))
     elif scn.controller in CLASSIC_FAMILIES:
         from recordings import report_baselines
 
-        ctrl = build_controller(scn)
+        ctrl = d = build_controller(scn)
         report = report_baselines.design_report(ctrl)
-        figures = (lambda out: [])
+        figures = (lambda where: [])
     elif scn.controller in CH3_NONLINEAR_FAMILIES:
         from controller.nonlinear_minmax import NonlinearMinMaxMPC
         from network.design_cache import cached_nonlinear_design
@@ -136,18 +154,24 @@ def _design(args: argparse.Namespace) -> int:
 
         d, key, hit = cached_nonlinear_design(scn)
         ctrl = NonlinearMinMaxMPC.from_scenario(scn, design=d)
-        extra = {"design_hash": key, "design_cached": hit}
         report = report_ch3.design_report(ctrl)
-        figures = (lambda out: report_ch3.design_figures(ctrl, out))
+        figures = (lambda where: report_ch3.design_figures(ctrl, where))
     else:
         from recordings import report_ch3
 
-        ctrl = build_controller(scn)
+        ctrl = d = build_controller(scn)
         report = report_ch3.design_report(ctrl)
-        figures = (lambda out: report_ch3.design_figures(ctrl, out))
+        figures = (lambda where: report_ch3.design_figures(ctrl, where))
+    if key is not None:
+        extra = {"design_hash": key, "design_cached": hit}
     report = {"scenario": scn.name, "controller": scn.controller, **extra, **report}
-    if args.out:
-        report["figures"] = [str(p) for p in figures(Path(args.out))]
+    if out:
+        report["figures"] = [str(p) for p in figures(Path(out))]
+    return report, ctrl, d, key, hit
+
+
+def _design(args: argparse.Namespace) -> int:
+    report = design_report(_scenario(args), args.out)[0]
     if args.json:
         print(json.dumps(report, default=_json_default))
     else:
