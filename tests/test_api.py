@@ -150,3 +150,35 @@ def test_run_over_processes_gives_the_frame_and_messages_of_the_simulation(tmp_p
     m = lossy.messages()
     assert (m["delivered"] == False).any()  # noqa: E712  (the shim's drops)
     assert lossy.summary["transmissions"]["uplink"]["dropped"] == int((~m.loc[m.link == "uplink", "delivered"].astype(bool)).sum())
+
+
+@pytest.mark.parametrize("fmt", ["parquet", "csv"])
+def test_ncs_export_writes_the_frame(fmt, tmp_path, capsys):
+    """Route: the file read back by pyarrow (parquet) or the csv module, against the API's frame."""
+    from network.cli import main as ncs
+
+    rec = GOLDEN_DIR / "ch2-event-loss.mcap"
+    out = tmp_path / f"f.{fmt}"
+    assert ncs(["export", str(rec), "--format", fmt, "--out", str(out)]) == 0
+    assert capsys.readouterr().out.strip() == str(out)
+    want = recordings.read(rec).frame()
+    if fmt == "parquet":
+        import pyarrow.parquet as pq
+
+        table = pq.read_table(out)
+        assert table.column_names == list(want.columns)
+        np.testing.assert_array_equal(np.asarray(table.column("x0")), want["x0"].to_numpy())
+        assert table.column("reason").to_pylist() == want["reason"].tolist()
+    else:
+        import csv
+
+        rows = list(csv.DictReader(out.open()))
+        assert len(rows) == len(want) and list(rows[0]) == list(want.columns)
+        assert [float(r["u0"]) for r in rows] == want["u0"].tolist()  # repr of a float reads back exactly
+        assert [r["triggered"] == "True" for r in rows] == want["triggered"].tolist()
+
+
+def test_ncs_export_of_a_missing_file_is_one_line_and_exit_2(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "network.cli", "export", str(tmp_path / "none.mcap")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1

@@ -34,6 +34,7 @@ VERBS = {
     "network.cli.trace": ("trace",),
     "network.cli.sweep": ("sweep",),
     "network.cli.certs": ("certs",),
+    "network.cli.export": ("export",),
 }
 VERB_MODULES = list(VERBS)
 
