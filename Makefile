@@ -10,7 +10,7 @@ endif
 VENV := .venv
 STAMP := $(VENV)/.installed
 
-.PHONY: setup main test test-fast bench mutate soak
+.PHONY: setup main test test-fast docs bench mutate soak
 
 # The version is checked before anything is made, and a .venv made here whose install fails is
 # removed, so that the next `make setup` starts afresh instead of reusing a broken one. An
@@ -27,8 +27,8 @@ $(STAMP): pyproject.toml
 	  $(PY) -m venv $(VENV) || { rm -rf $(VENV); exit 1; }; \
 	  made=yes; \
 	fi; \
-	echo "$(VENV)/bin/python -m pip install -e '.[test]'"; \
-	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check -e '.[test]' || { \
+	echo "$(VENV)/bin/python -m pip install -e '.[test,docs]'"; \
+	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check -e '.[test,docs]' || { \
 	  if test -n "$$made"; then rm -rf $(VENV); echo "make: the install failed; the new $(VENV)/ is removed" >&2; fi; exit 1; }
 	touch $(STAMP)
 
@@ -62,6 +62,12 @@ test: $(STAMP)
 
 test-fast: $(STAMP)
 	$(FAST_PARALLEL)
+
+# The documentation site into build/docs/ (index.html): README as the landing page, docs/, the
+# API reference from the docstrings (mkdocstrings), and the notebooks of docs/notebooks/
+# executed and rendered. mkdocs runs --strict: a broken link or reference fails the build.
+docs: $(STAMP)
+	$(VENV)/bin/python docs/build_site.py
 
 # The four printed benchmarks of `ncs bench NAME` (about 2 min: `replay` goes to 10^5 steps).
 bench: $(STAMP)
