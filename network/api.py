@@ -127,8 +127,8 @@ def design(scenario: str | Scenario) -> DesignResult:
     --------
     >>> import controller
     >>> d = controller.design("ch2-event")
-    >>> round(d.report["sigma"], 1)
-    8186.2
+    >>> round(d.report["sigma"], 1)  # the thesis prints 8186.2, truncated
+    8186.3
     """
     from network.cli.design import design_report
 

@@ -182,3 +182,19 @@ def test_ncs_export_of_a_missing_file_is_one_line_and_exit_2(tmp_path):
     r = subprocess.run([sys.executable, "-m", "network.cli", "export", str(tmp_path / "none.mcap")],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("module", ["controller", "plant", "network.api"])
+def test_the_documented_examples_run(module):
+    """The Examples sections of the API's docstrings, run by doctest (their printed results are the expectation)."""
+    import doctest
+    import importlib
+
+    mod = importlib.import_module(module)
+    finder = doctest.DocTestFinder(exclude_empty=True)
+    runner = doctest.DocTestRunner(optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
+    tests = [t for t in finder.find(mod, module, globs={}) if t.examples]
+    assert tests, f"{module} documents no example"
+    for t in tests:
+        runner.run(t)
+    assert runner.summarize(verbose=False).failed == 0
