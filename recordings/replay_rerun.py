@@ -50,6 +50,8 @@ from controller.errors import RunError
 from controller.plan import TRIGGER_EVENT
 from controller.polytope import Polytope, SetError
 from controller.trigger_sets import ROUTE_FACETS
+from recordings.phase_sets import (RUN_COLORS, DesignSets, PhaseFrame, design_sets, input_names,
+                                   interval_bounds, phase_frame, state_names)
 from recordings.run_data import (LINKS, STATUS_DELIVERED, STATUS_DROPPED, LinkTable, PlanSeries, RunData,
                                  is_event_plan)
 
@@ -66,11 +68,19 @@ REASON_COLORS = {
 OTHER_REASON_COLOR = (120, 200, 120)
 TRIGGER_MARK_COLOR = (200, 200, 200)
 LINK_COLORS = {"uplink": (70, 160, 230), "downlink": (240, 140, 50)}
+DROP_COLORS = {"uplink": (225, 60, 60), "downlink": (160, 40, 120)}
+X_BOUND_COLOR = (235, 90, 90)
+U_BOUND_COLOR = (235, 90, 90)
+AXES_COLOR = (170, 170, 170)
+AXIS_NAME_COLOR = (230, 230, 230)
 
 # Default cap on the plans whose prediction and threshold polytopes are drawn in the phase
 # plane: each costs a vertex enumeration per plan step, and beyond a few thousand nobody
 # scrubs through them one by one.
 MAX_PLAN_OVERLAYS = 2000
+
+# The timeline the views open on: virtual time in seconds (``step`` is the other one)
+TIMELINE = "sim_time"
 
 # Memory that does not grow with the run: each entity's rows go to Rerun in pieces of at most
 # PIECE_ROWS rows (its encoder's buffers scale with the chunk), and the export waits for the
@@ -94,6 +104,10 @@ class ExportReport:
         Things left out, and why (e.g. plan overlays beyond the cap).
     ranges : dict
         Entity path -> (min, max) of the scalars logged there (sets the plots' y ranges).
+    views : dict
+        View name -> its id in the blueprint (:func:`screenshot` of one view).
+    layouts : list of PhaseLayout
+        Each run's phase plane (bounds, sets, legend), in the order of the runs.
     """
 
     path: Path
@@ -101,6 +115,24 @@ class ExportReport:
     ranges: dict[str, tuple[float, float]] = field(default_factory=dict)
     seconds: float = 0.0
     notes: list[str] = field(default_factory=list)
+    views: dict[str, str] = field(default_factory=dict)
+    layouts: list = field(default_factory=list)
+
+
+def view_ids(bp: rrb.Blueprint) -> dict[str, str]:
+    """Every view of a blueprint by name: ``{name: id}`` (walks its containers)."""
+    out: dict[str, str] = {}
+
+    def walk(item) -> None:
+        if isinstance(item, rrb.View):
+            out[str(item.name)] = str(item.id)
+        for child in getattr(item, "contents", None) or []:
+            if isinstance(child, (rrb.View, rrb.Container)):
+                walk(child)
+
+    for part in bp.root_container.contents if hasattr(bp.root_container, "contents") else []:
+        walk(part)
+    return out
 
 
 def entity_prefix(label: str) -> str:
@@ -257,6 +289,82 @@ def _link_columns(msgs) -> tuple | None:
             np.array([np.nan if m.measured_delay_ms is None else m.measured_delay_ms for m in msgs], float))
 
 
+def series_names(scenario: dict) -> tuple[list[str], list[str]]:
+    """The legend's names of the states and inputs: ``theta (x1)`` where the model names them,
+    else ``x1`` (the entity paths stay ``x1``, ``u1``, ...)."""
+    xs, us = state_names(scenario), input_names(scenario)
+    return ([x if x == f"x{i + 1}" else f"{x} (x{i + 1})" for i, x in enumerate(xs)],
+            [u if u == f"u{j + 1}" else f"{u} (u{j + 1})" for j, u in enumerate(us)])
+
+
+def _tick_text(value: float, ticks: np.ndarray) -> str:
+    step = float(np.min(np.diff(ticks))) if len(ticks) > 1 else 1.0
+    digits = max(0, -int(np.floor(np.log10(step) + 1e-9))) if step > 0 else 0
+    return f"{value:.{digits}f}"
+
+
+@dataclass
+class PhaseLayout:
+    """What one run's phase plane shows and where: the plane ``(i, j)``, the design's sets
+    (:func:`recordings.phase_sets.design_sets`), the frame (view bounds, ticks, legend place:
+    :func:`recordings.phase_sets.phase_frame`) and the legend's entries ``(text, colour)``.
+
+    Computed once per run and read by both the blueprint (the view's bounds) and the logger
+    (the axes and legend drawn into the plane): the replay and the live view build it the same
+    way (:meth:`of`), so their phase planes are one layout.
+    """
+
+    plane: tuple
+    sets: DesignSets
+    frame: PhaseFrame | None
+    legend: list
+
+    @classmethod
+    def of(cls, run_or_scenario: RunData | dict, plane: tuple[int, int] = (0, 1), *, compute_sets: bool = True,
+           reasons: Sequence[str] = (), views: int = 1) -> "PhaseLayout":
+        """The layout of a run (or of a scenario, for a live view before any data).
+
+        Parameters
+        ----------
+        run_or_scenario : RunData or dict
+            A run, or its scenario as resolved (:meth:`controller.scenario.Scenario.to_dict`).
+        plane : (int, int)
+            The states drawn, 0-based.
+        compute_sets : bool
+            Build the design's sets (False: X only; the sizing pass of :func:`export_rrd`).
+        reasons : sequence of str
+            Trigger reasons to list in the legend (default: a run's own).
+        views : int
+            Phase planes stacked in the column (their nominal height shrinks with it).
+        """
+        from recordings.phase_sets import VIEW_PX
+
+        scenario = run_or_scenario.scenario if isinstance(run_or_scenario, RunData) else run_or_scenario
+        if isinstance(run_or_scenario, RunData) and not reasons:
+            reasons = list(dict.fromkeys(run_or_scenario.trigger_reasons))
+        n = len(scenario["A"])
+        if n < 2:
+            return cls(plane=tuple(plane), sets=DesignSets(), frame=None, legend=[])
+        sets = design_sets(scenario, plane) if compute_sets else DesignSets()
+        legend = [(ps.label, ps.color) for ps in sets.sets]
+        legend += [("trajectory", RUN_COLORS["trajectory"]), ("state at the time cursor", RUN_COLORS["state"]),
+                   ("nominal prediction of the plan in force", RUN_COLORS["nominal"])]
+        if n == 2 and str(scenario.get("controller")) == "event":
+            legend.append(("threshold sets of the plan in force", RUN_COLORS["thresholds"]))
+        legend += [(f"trigger: {r}", REASON_COLORS.get(r, OTHER_REASON_COLOR)) for r in reasons]
+        # the sizing pass has no sets: room for those a design defines (X and three)
+        rows = len(legend) + (0 if compute_sets else 3)
+        frame = phase_frame(scenario, plane, rows, (VIEW_PX[0], VIEW_PX[1] / max(views, 1)))
+        return cls(plane=tuple(plane), sets=sets, frame=frame, legend=legend)
+
+    def visual_bounds(self) -> rrb.VisualBounds2D | None:
+        """The view's bounds, in the view's coordinates (the plane's y flipped)."""
+        if self.frame is None:
+            return None
+        (x0, y0), (x1, y1) = self.frame.bounds
+        return rrb.VisualBounds2D(x_range=(float(x0), float(x1)), y_range=(float(-y1), float(-y0)))
+
+
 class _Sender:
     """Passes ``log`` / ``send_columns`` calls on to a recording stream, waiting for the file
     writer after every ``flush_rows`` rows sent.
@@ -292,14 +400,17 @@ class _Logger:
     """
 
     def __init__(self, rec: _Sender | None, run: RunData, prefix: str, report: ExportReport,
-                 max_plan_overlays: int, title: str, release: bool = False) -> None:
+                 max_plan_overlays: int, title: str, release: bool = False,
+                 layout: "PhaseLayout | None" = None) -> None:
         self.rec, self.run, self.prefix, self.report = rec, run, prefix, report
         self.max_plan_overlays = max_plan_overlays
         self.title = title
         self.dt = run.dt
+        self.layout = layout if layout is not None else PhaseLayout.of(run, compute_sets=False)
+        self.plane = self.layout.plane
         self.release = release and rec is not None
         # what the phase plane draws of the plans (the first few, whole), and how many there were
-        self.overlays = _overlays(run.plans, max_plan_overlays if rec is not None else 0)
+        self.overlays = _overlays(run.plans, max_plan_overlays if rec is not None else 0, self.plane)
         self.plan_count = len(run.plans)
 
     def drop(self, *names: str) -> None:
@@ -361,12 +472,34 @@ class _Logger:
         run = self.run
         T = run.steps
         kx = np.arange(run.x.shape[0])
+        xs, us = series_names(run.scenario)
         for i in range(run.n):
-            self.scalars(f"plant/state/x{i + 1}", kx, run.x[:, i], f"x{i + 1}")
+            self.scalars(f"plant/state/x{i + 1}", kx, run.x[:, i], xs[i])
         for j in range(run.m):
-            self.scalars(f"plant/input/u{j + 1}", np.arange(T), run.u[:, j], f"u{j + 1}")
+            self.scalars(f"plant/input/u{j + 1}", np.arange(T), run.u[:, j], us[j])
         for i in range(run.w.shape[1]):
             self.scalars(f"plant/disturbance/w{i + 1}", np.arange(T), run.w[:, i], f"w{i + 1}")
+
+    def constraints(self) -> None:
+        """The bounds of X and U on the state and input lanes: each component's interval over
+        the set, a line from step 0 to the run's last step (its expected length: a live view
+        draws them before the run)."""
+        run = self.run
+        last = int(run.metadata.get("steps") or 0) or max(run.steps, 1)
+        k = np.array([0, last], np.int64)
+        for name, comp, color in (("X", "x", X_BOUND_COLOR), ("U", "u", U_BOUND_COLOR)):
+            if name not in run.scenario:
+                continue
+            lo, hi = interval_bounds(run.polytope(name))
+            names = (state_names if comp == "x" else input_names)(run.scenario)
+            for i in range(lo.size):
+                # both lines of a component under one name: one legend entry, with the numbers
+                # (a short lane shows few ticks)
+                label = f"{name}: {names[i]} in [{lo[i]:.4g}, {hi[i]:.4g}]"
+                for side, value in (("min", lo[i]), ("max", hi[i])):
+                    if np.isfinite(value):
+                        self.scalars(f"constraints/{name}/{comp}{i + 1}_{side}", k, np.full(2, value),
+                                     label, color=color)
 
     def controller(self) -> None:
         run = self.run
@@ -417,7 +550,7 @@ class _Logger:
             if x.size:
                 x_s = sent_s[x]
                 self.scalars(f"network/{link}/dropped", self.step_of(x_s), np.arange(1, x.size + 1),
-                             f"{link} dropped", color=(200, 40, 40), sim_s=x_s)
+                             f"{link} dropped", color=DROP_COLORS[link], sim_s=x_s)
 
     def step_of(self, seconds: np.ndarray) -> np.ndarray:
         """The step during which a virtual time falls (a delivery at 3.4 dt is seen at step 3)."""
@@ -437,60 +570,107 @@ class _Logger:
             self.report.entities[entity] = len(tk)
         for reason in dict.fromkeys(reasons):
             sel = reasons == reason
-            self.scalars(f"trigger/{entity_prefix(str(reason))}", tk[sel], gaps[sel], f"{reason} (inter-event)",
+            self.scalars(f"trigger/{entity_prefix(str(reason))}", tk[sel], gaps[sel], str(reason),
                          color=REASON_COLORS.get(reason, OTHER_REASON_COLOR), points=True)
         # The trigger instants marked on the state and input plots as well.
         kx = tk[tk < run.x.shape[0]]
         for i in range(run.n):
-            self.scalars(f"trigger/on_state/x{i + 1}", kx, run.x[kx, i], f"x{i + 1} at trigger",
+            self.scalars(f"trigger/on_state/x{i + 1}", kx, run.x[kx, i], "trigger instants",
                          color=TRIGGER_MARK_COLOR, points=True, marker_size=1.5)
         ku = tk[tk < run.steps]
         for j in range(run.m):
-            self.scalars(f"trigger/on_input/u{j + 1}", ku, run.u[ku, j], f"u{j + 1} at trigger",
+            self.scalars(f"trigger/on_input/u{j + 1}", ku, run.u[ku, j], "trigger instants",
                          color=TRIGGER_MARK_COLOR, points=True, marker_size=1.5)
 
     def phase(self) -> None:
+        """The phase plane: y up (a flip of the plane's y under ``phase``), X and the design's
+        sets, axes with ticks and the states' names, a legend, the trajectory, the current
+        state, the trigger states, and each plan's prediction and threshold sets."""
         run = self.run
         if self.rec is None:
             return
         if run.n < 2:
             self.report.notes.append(f"{run.label}: no phase plane (the state has one component)")
             return
-        rec = self.rec
+        rec, lay = self.rec, self.layout
+        i, j = self.plane
+        # Rerun's 2-D views have y down: the plane's entities sit under a transform that turns
+        # it up, so that they hold the states themselves (the view's bounds are flipped with it)
+        rec.log(self.path("phase"), rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
+        self.report.entities[self.path("phase")] = 1
         if run.n > 2:
-            self.report.notes.append(f"{run.label}: phase plane shows (x1, x2) only; sets are not drawn for n > 2")
-        else:
-            try:
-                X = set_polygon(run.polytope("X"))
-                rec.log(self.path("phase/X"), rr.LineStrips2D([_closed(X)], colors=[(200, 200, 200)],
-                                                                radii=[-1.0]), static=True)
-                self.report.entities[self.path("phase/X")] = 1
-            except (KeyError, SetError) as exc:
-                self.report.notes.append(f"{run.label}: constraint set X not drawn ({exc})")
-        xy = run.x[:, :2]
+            self.report.notes.append(f"{run.label}: phase plane of ({lay.frame.names if lay.frame else (i, j)}) "
+                                     "(--plane i,j chooses); threshold sets are drawn for n = 2 only")
+        for ps in lay.sets.sets:
+            entity = self.path("phase/X" if ps.key == "X" else f"phase/sets/{ps.key}")
+            rec.log(entity, rr.LineStrips2D([_closed(V) for V in ps.polygons], colors=[ps.color],
+                                            radii=[-1.5 if ps.key == "X" else -1.0]), static=True)
+            self.report.entities[entity] = 1
+        self.report.notes.extend(f"{run.label}: {note}" for note in lay.sets.notes)
+        self.axes()
+        xy = run.x[:, [i, j]]
         xy = xy[np.all(np.isfinite(xy), axis=1)]
         if xy.shape[0] == 0:
             return
-        rec.log(self.path("phase/trajectory"), rr.LineStrips2D([xy], colors=[(90, 130, 200)], radii=[-0.75]),
-                static=True)
+        rec.log(self.path("phase/trajectory"), rr.LineStrips2D([xy], colors=[RUN_COLORS["trajectory"]],
+                                                               radii=[-0.75]), static=True)
         self.report.entities[self.path("phase/trajectory")] = 1
         k = np.arange(xy.shape[0])
+        # the state at the time cursor over every set and line of the plane
+        rec.log(self.path("phase/state"), rr.Points2D.from_fields(draw_order=100.0), static=True)
         self.send(self.path("phase/state"), k,
                   lambda rows: rr.Points2D.columns(positions=xy[rows], radii=np.full(len(k[rows]), -5.0),
-                                                   colors=np.tile([255, 255, 255], (len(k[rows]), 1))))
+                                                   colors=np.tile(RUN_COLORS["state"], (len(k[rows]), 1))))
         self.report.entities[self.path("phase/state")] = len(k)
         if run.trigger_times:
             tk = np.array(run.trigger_times)
             tk = tk[tk < run.x.shape[0]]
             colors = [REASON_COLORS.get(r, OTHER_REASON_COLOR) for r in run.trigger_reasons[: len(tk)]]
-            rec.log(self.path("phase/triggers"), rr.Points2D(run.x[tk, :2], colors=colors, radii=-3.0,
+            rec.log(self.path("phase/triggers"), rr.Points2D(run.x[tk][:, [i, j]], colors=colors, radii=-3.0,
                                                              labels=None), static=True)
             self.report.entities[self.path("phase/triggers")] = 1
         self.plan_overlays()
 
+    def axes(self) -> None:
+        """The plane's axes (a frame at X's bounds, ticks, their values, the states' names) and
+        its legend (one coloured entry per thing drawn), static, in the plane's coordinates."""
+        lay, rec = self.layout, self.rec
+        f = lay.frame
+        if f is None:
+            self.report.notes.append(f"{self.run.label}: no axes in the phase plane (X is unbounded in it)")
+        else:
+            (x0, y0), (x1, y1) = f.box
+            px = f.px
+            tick = 6 * px
+            strips = [np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]])]
+            strips += [np.array([[t, y0], [t, y0 - tick]]) for t in f.ticks[0]]
+            strips += [np.array([[x0, y], [x0 - tick, y]]) for y in f.ticks[1]]
+            rec.log(self.path("phase/axes/frame"), rr.LineStrips2D(strips, colors=[AXES_COLOR], radii=[-0.75]),
+                    static=True)
+            # a label is drawn centred under its point: the x ticks' under the frame, the y ticks'
+            # left of it, raised by half a label's height to sit level with its tick
+            pos = [[t, y0 - tick] for t in f.ticks[0]] + [[x0 - 30 * px, y + 8 * px] for y in f.ticks[1]]
+            text = [_tick_text(t, f.ticks[0]) for t in f.ticks[0]] + [_tick_text(y, f.ticks[1]) for y in f.ticks[1]]
+            rec.log(self.path("phase/axes/ticks"), rr.Points2D(pos, labels=text, colors=[AXES_COLOR], radii=[-0.5],
+                                                              show_labels=True), static=True)
+            rec.log(self.path("phase/axes/names"),
+                    rr.Points2D([[0.5 * (x0 + x1), y0 - 24 * px], [x0 - 30 * px, y1 + 22 * px]],
+                                labels=[f"{f.names[0]} →", f"↑ {f.names[1]}"], colors=[AXIS_NAME_COLOR],
+                                radii=[-0.5], show_labels=True), static=True)
+            for e in ("phase/axes/frame", "phase/axes/ticks", "phase/axes/names"):
+                self.report.entities[self.path(e)] = 1
+            entries = lay.legend
+            if entries:
+                at = f.legend_at
+                pos = [at - np.array([0.0, r * f.legend_step]) for r in range(len(entries))]
+                rec.log(self.path("phase/legend"),
+                        rr.Points2D(pos, labels=[e[0] for e in entries], colors=[e[1] for e in entries],
+                                    radii=[-2.5], show_labels=True), static=True)
+                self.report.entities[self.path("phase/legend")] = 1
+
     def plan_overlays(self) -> None:
         run = self.run
-        ov, self.overlays = self.overlays, _overlays([], 0)
+        ov, self.overlays = self.overlays, _overlays([], 0, self.plane)
         if self.plan_count > len(ov.t):
             self.report.notes.append(
                 f"{run.label}: prediction and threshold polytopes drawn for the first {len(ov.t)} of "
@@ -515,10 +695,13 @@ class _Logger:
         nominal_strips, tk = ov.nominal, ov.t
         self.send(self.path("phase/plan/nominal"), tk,
                   lambda rows: rr.LineStrips2D.columns(strips=_strips(nominal_strips[rows]),
-                                                       colors=np.tile([255, 200, 60], (len(tk[rows]), 1)),
+                                                       colors=np.tile(RUN_COLORS["nominal"], (len(tk[rows]), 1)),
                                                        radii=np.full(len(tk[rows]), -1.0)))
         self.report.entities[self.path("phase/plan/nominal")] = len(tk)
         if threshold_strips:
+            # one colour for every strip (a single instance is applied to all), as in the legend
+            self.rec.log(self.path("phase/plan/thresholds"),
+                         rr.LineStrips2D.from_fields(colors=[RUN_COLORS["thresholds"]]), static=True)
             # Rows with no polytope (scheduled plans) clear the previous plan's polytopes.
             ends = np.concatenate([[0], np.cumsum(counts)])
             self.send(self.path("phase/plan/thresholds"), tk,
@@ -548,7 +731,7 @@ class _Overlays:
     cut: bool = False
 
 
-def _overlays(plans, count: int) -> _Overlays:
+def _overlays(plans, count: int, plane: tuple[int, int] = (0, 1)) -> _Overlays:
     """The first ``count`` plans' overlays: from a :class:`PlanSeries`' columns (no
     :class:`~controller.plan.Plan` is built; the plans kept whole, up to the first that was
     not), or from the plans of a simulated run."""
@@ -566,12 +749,13 @@ def _overlays(plans, count: int) -> _Overlays:
         at, lam_at = at - at[0], lam_at - lam_at[0]
         event = np.array([plans.tables is not None and cols["kind"][b] == TRIGGER_EVENT and plans.horizon[b] > 1
                           for b in range(c)], bool)
-        return _Overlays(t=plans.t[:c].copy(), nominal=[flat[at[b]:at[b + 1]].reshape(-1, n)[:, :2] for b in range(c)],
+        return _Overlays(t=plans.t[:c].copy(), nominal=[flat[at[b]:at[b + 1]].reshape(-1, n)[:, list(plane)]
+                                                                for b in range(c)],
                          event=event, lam=[lam[lam_at[b]:lam_at[b + 1]] for b in range(c)],
                          tables=[plans.tables] * c, cut=cut)
     chosen = list(plans[:count])
     return _Overlays(t=np.array([p.t for p in chosen], np.int64),
-                     nominal=[np.asarray(p.nominal, float)[:, :2] for p in chosen],
+                     nominal=[np.asarray(p.nominal, float)[:, list(plane)] for p in chosen],
                      event=np.array([is_event_plan(p) for p in chosen], bool),
                      lam=[np.asarray(p.lam, float) for p in chosen], tables=[p.trigger for p in chosen])
 
@@ -626,14 +810,22 @@ def _lane_range(ranges: dict[str, tuple[float, float]], contents: list[str]) -> 
 
 
 def blueprint(runs: Sequence[RunData], prefixes: Sequence[str],
-              ranges: dict[str, tuple[float, float]] | None = None) -> rrb.Blueprint:
-    """The trigger-timing layout: stacked time series on one linked time axis, phase plane beside.
+              ranges: dict[str, tuple[float, float]] | None = None,
+              layouts: Sequence[PhaseLayout] | None = None) -> rrb.Blueprint:
+    """The trigger-timing layout: a grid of time series on one linked time axis (state with
+    X's bounds, input with U's, λ* or H, transmissions, inter-event times by reason, the
+    trigger log), the phase plane beside, y up.
 
     With several runs, each time series view overlays all of them, and each run has its own
-    trigger lane and phase plane. ``ranges`` (entity -> (min, max)) fixes the y axes.
+    trigger lane and phase plane. ``ranges`` (entity -> (min, max)) fixes the y axes;
+    ``layouts`` (one :class:`PhaseLayout` per run) the phase planes' bounds. The replay
+    (:func:`export_rrd`) and the live view (:mod:`recordings.live_rerun`) both call this.
+    The time axis is virtual time in seconds (``sim_time``); ``step`` is the other timeline.
     """
     link = rrb.TimeAxis(link=rrb.components.LinkAxis.LinkToGlobal)
     ranges = ranges or {}
+    layouts = list(layouts) if layouts is not None else [PhaseLayout.of(r, compute_sets=False, views=len(runs))
+                                                         for r in runs]
 
     def series(name: str, *rests: str, only: Sequence[str] | None = None) -> rrb.TimeSeriesView:
         # "- path" excludes (Rerun's query syntax)
@@ -643,51 +835,47 @@ def blueprint(runs: Sequence[RunData], prefixes: Sequence[str],
                                   axis_y=_lane_range(ranges, contents),
                                   plot_legend=rrb.PlotLegend(corner="RightTop", visible=True))
 
-    has_lambda = any(r.plans and r.plans[0].lam.size for r in runs)
+    has_lambda = any(str(r.scenario.get("controller")) in ("event", "periodic") for r in runs)
     controller_lane = (series("λ* (interpolation)", "controller/lambda/**") if has_lambda
                        else series("H (steps to next sample)", "controller/H"))
-    lanes = [
-        series("state x (dots: trigger instants)", "plant/state/**", "trigger/on_state/**"),
-        series("input u (dots: trigger instants)", "plant/input/**", "trigger/on_input/**"),
-        controller_lane,
-        series("transmissions (cumulative)", *(f"network/{lk}/{what}" for lk in LINKS
-                                               for what in ("sent", "delivered", "dropped"))),
-    ]
+    xs, us = state_names(runs[0].scenario), input_names(runs[0].scenario)
+    state_lane = series(f"state {', '.join(xs)} and X", "plant/state/**", "trigger/on_state/**", "constraints/X/**")
+    input_lane = series(f"input {', '.join(us)} and U", "plant/input/**", "trigger/on_input/**", "constraints/U/**")
+    # sent and dropped: the deliveries are in the details tab (four entries fit a lane's legend)
+    transmissions = series("transmissions (cumulative count)", *(f"network/{lk}/{what}" for lk in LINKS
+                                                                 for what in ("sent", "dropped")))
+    trigger_lanes = []
     for p, run in zip(prefixes, runs):
-        title = f"triggers: inter-event time by reason{' (' + run.label + ')' if len(runs) > 1 else ''}"
-        lanes.append(series(title, "trigger/**", "- trigger/on_state/**", "- trigger/on_input/**", only=[p]))
+        title = f"inter-event time (steps) by trigger reason{' (' + run.label + ')' if len(runs) > 1 else ''}"
+        trigger_lanes.append(series(title, "trigger/**", "- trigger/on_state/**", "- trigger/on_input/**", only=[p]))
+    log = rrb.TextLogView(name="trigger reasons", origin="/",
+                          contents=[f"/{_path(p, 'trigger/reason')}" for p in prefixes]
+                          + [f"/{_path(p, 'controller/status')}" for p in prefixes])
     phase_views = []
-    for p, run in zip(prefixes, runs):
-        bounds = None
-        if "X" in run.scenario and run.n == 2:
-            try:
-                V = set_polygon(run.polytope("X"))
-                lo, hi = V.min(axis=0), V.max(axis=0)
-                pad = 0.05 * (hi - lo)
-                bounds = rrb.VisualBounds2D(x_range=(lo[0] - pad[0], hi[0] + pad[0]),
-                                            y_range=(lo[1] - pad[1], hi[1] + pad[1]))
-            except SetError:
-                bounds = None
-        phase_views.append(rrb.Spatial2DView(name=f"phase plane{' ' + run.label if len(runs) > 1 else ''}",
-                                             origin=f"/{_path(p, 'phase')}", visual_bounds=bounds))
-    # The trigger log goes on top: the headless viewer's notifications cover the top right.
-    right = rrb.Vertical(rrb.TextLogView(name="trigger reasons", origin="/",
-                                         contents=[f"/{_path(p, 'trigger/reason')}" for p in prefixes]
-                                         + [f"/{_path(p, 'controller/status')}" for p in prefixes]),
-                         *phase_views,
-                         row_shares=[2] + [5] * len(phase_views))
-    main = rrb.Horizontal(rrb.Vertical(*lanes), right, column_shares=[3, 2], name="trigger timing")
+    for p, run, lay in zip(prefixes, runs, layouts):
+        names = lay.frame.names if lay.frame is not None else ()
+        what = f" ({names[0]}, {names[1]})" if names else ""
+        phase_views.append(rrb.Spatial2DView(
+            name=f"phase plane{what}{' ' + run.label if len(runs) > 1 else ''}", origin="/",
+            contents=[f"/{_path(p, 'phase')}/**"], visual_bounds=lay.visual_bounds()))
+    # three columns at 1280 px: state and input tall enough for their ticks; the controller,
+    # the links and the triggers; the trigger log above the phase plane
+    main = rrb.Horizontal(rrb.Vertical(state_lane, input_lane),
+                          rrb.Vertical(controller_lane, transmissions, *trigger_lanes),
+                          rrb.Vertical(log, *phase_views, row_shares=[1] + [4] * len(phase_views)),
+                          column_shares=[3, 3, 4], name="trigger timing")
     details = rrb.Vertical(
         series("disturbance w", "plant/disturbance/**"),
         series("solve time (µs)", "controller/solve_time_us"),
         series("optimal cost", "controller/cost"),
+        series("deliveries (cumulative count)", *(f"network/{lk}/delivered" for lk in LINKS)),
         series("observed delay (ms)", *(f"network/{lk}/delay_ms" for lk in LINKS)),
         series("message size (bytes)", *(f"network/{lk}/bytes" for lk in LINKS)),
         name="details",
     )
     return rrb.Blueprint(
         rrb.Tabs(main, details, active_tab=0),
-        rrb.TimePanel(timeline="step", play_state="following", state="collapsed"),
+        rrb.TimePanel(timeline=TIMELINE, play_state="following", state="collapsed"),
         collapse_panels=True,
     )
 
@@ -700,6 +888,7 @@ def export_rrd(
     recording_id: str | None = None,
     flush_rows: int = FLUSH_ROWS,
     release: bool = False,
+    plane: tuple[int, int] = (0, 1),
 ) -> ExportReport:
     """Write one or several runs to a .rrd file with the trigger-timing blueprint.
 
@@ -721,6 +910,8 @@ def export_rrd(
         time, so that the export does not hold the run and its Rerun columns at once (the runs
         keep their label, metadata, scenario and problems; their steps, plans and messages
         are left empty). For a caller that reads nothing of them afterwards (``ncs replay``).
+    plane : (int, int)
+        The two states of the phase plane, 0-based (``ncs replay --plane i,j``, 1-based).
 
     Returns
     -------
@@ -743,21 +934,29 @@ def export_rrd(
     # before any data: a first pass computes only the ranges, then each column is built,
     # sent and dropped in turn (nothing of the run is held twice).
     sizing = ExportReport(path=path)
-    for run, prefix in zip(runs, prefixes):
-        dry = _Logger(None, run, prefix, sizing, max_plan_overlays, run.label if len(runs) > 1 else "")
+    for run in runs:
+        if not (0 <= plane[0] < run.n and 0 <= plane[1] < run.n) and run.n >= 2:
+            raise ValueError(f"plane {plane[0] + 1},{plane[1] + 1}: {run.label} has states 1..{run.n}")
+    layouts = [PhaseLayout.of(run, plane, views=len(runs)) for run in runs]
+    for run, prefix, lay in zip(runs, prefixes, layouts):
+        dry = _Logger(None, run, prefix, sizing, max_plan_overlays, run.label if len(runs) > 1 else "", layout=lay)
         dry.plant()
+        dry.constraints()
         dry.controller()
         dry.network()
         dry.triggers()
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id or "+".join(p or runs[0].label
                                                                                    for p in prefixes))
-    rec.save(path, default_blueprint=blueprint(runs, prefixes, sizing.ranges))
+    bp = blueprint(runs, prefixes, sizing.ranges, layouts)
+    report.views, report.layouts = view_ids(bp), layouts
+    rec.save(path, default_blueprint=bp)
     try:
         sender = _Sender(rec, flush_rows)
-        for run, prefix in zip(runs, prefixes):
+        for run, prefix, lay in zip(runs, prefixes, layouts):
             log = _Logger(sender, run, prefix, report, max_plan_overlays, run.label if len(runs) > 1 else "",
-                          release=release)
+                          release=release, layout=lay)
             log.plant()
+            log.constraints()
             log.drop("w")
             log.controller()
             log.drop("plans", "solve_times_s")
@@ -805,13 +1004,20 @@ def free_loopback_port() -> int:
 
 
 def screenshot(rrd: str | Path, out_png: str | Path, *, width: int = 1280, height: int = 720,
-               port: int | None = None, settle_s: float = 1.0, timeout_s: float = 30.0) -> Path:
+               port: int | None = None, settle_s: float = 1.0, timeout_s: float = 30.0,
+               at_s: float | None = None, view: str | None = None) -> Path:
     """Render a .rrd headless (with its blueprint) and save a PNG of the whole viewer.
 
     Starts its own viewer process bound to 127.0.0.1 on its own port, opens the file, waits
     until the viewer reports nothing left to load (the command line's ``--screenshot-to``
     can fire before lazily loaded chunks arrive and leave empty plots), lets it draw for
     ``settle_s`` and saves the screenshot; the process is ended before returning.
+
+    ``at_s`` (virtual seconds) puts the time cursor there first, paused, on the ``sim_time``
+    timeline: the phase plane then shows the state, the plan and the threshold sets of that
+    moment (``ncs replay --at-step K`` passes the step's time; without it the cursor follows
+    to the end, where no plan's sets are drawn). ``view`` (a view's id,
+    :attr:`ExportReport.views`) saves that view alone.
 
     Raises
     ------
@@ -851,8 +1057,10 @@ def screenshot(rrd: str | Path, out_png: str | Path, *, width: int = 1280, heigh
             if time.monotonic() > deadline:
                 raise ScreenshotError(f"the viewer was still loading {rrd.name} after {timeout_s:.0f} s")
             time.sleep(0.1)
+        if at_s is not None:
+            client.set_time(TIMELINE, duration=float(at_s), play_state="paused")
         time.sleep(settle_s)
-        client.save_screenshot(str(out_png))
+        client.save_screenshot(str(out_png), view_id=view)
         while not out_png.is_file():
             if time.monotonic() > deadline:
                 raise ScreenshotError(f"the viewer did not write {out_png} within {timeout_s:.0f} s")

@@ -546,3 +546,233 @@ def test_ncs_replay_refuses_a_negative_overlay_cap(tmp_path, capsys):
                  "--max-overlays", "-1"]) == 2
     assert "--max-overlays" in capsys.readouterr().err
     assert not (tmp_path / "x.rrd").exists()
+
+
+# -- issue 31: a view a control engineer reads at a glance ---------------------------------------
+def _views(item, kind) -> list:
+    """Every view of ``kind`` in a blueprint item (walking its containers)."""
+    import rerun.blueprint as rrb
+
+    if isinstance(item, kind):
+        return [item]
+    found = []
+    for child in getattr(item, "contents", None) or []:
+        if isinstance(child, (rrb.View, rrb.Container)):
+            found += _views(child, kind)
+    return found
+
+
+def _blueprint_of(run, **kw):
+    from recordings.replay_rerun import PhaseLayout, blueprint
+
+    layout = PhaseLayout.of(run, **kw)
+    return blueprint([run], [""], None, [layout]), layout
+
+
+def _visual_bounds(view) -> tuple[list, list]:
+    """(x_range, y_range) of a Spatial2DView, read from its blueprint property (Rerun's Range2D)."""
+    prop = view.properties["VisualBounds2D"]
+    batch = next(b for b in prop.as_component_batches() if "range" in str(b.component_descriptor()).lower())
+    rng = batch.as_arrow_array().to_pylist()[0]
+    return rng["x_range"] if isinstance(rng, dict) else rng[0], rng["y_range"] if isinstance(rng, dict) else rng[1]
+
+
+def test_phase_plane_turns_y_up_and_its_view_bounds_frame_x_with_room_for_axes_and_legend(event_run, event_rrd):
+    """The 2-D view (y down in Rerun) shows the plane under a transform that flips y: read back
+    from the .rrd, ``phase`` carries scale (1, -1, 1); the view's bounds (read from the
+    blueprint) are the frame's with y negated, and hold X's box, which holds x(0)."""
+    import rerun.blueprint as rrb
+
+    static = read_back(event_rrd)["phase"]["static"]
+    scale = next(v for k, v in static.items() if k.endswith("scale"))
+    assert np.array(scale).reshape(-1).tolist() == [1.0, -1.0, 1.0]
+    bp, layout = _blueprint_of(event_run)
+    (view,) = _views(bp.root_container, rrb.Spatial2DView)
+    xr, yr = _visual_bounds(view)
+    (vx0, vy0), (vx1, vy1) = layout.frame.bounds
+    assert np.allclose(xr, [vx0, vx1]) and np.allclose(yr, [-vy1, -vy0])
+    (x0, y0), (x1, y1) = layout.frame.box
+    assert (x0, y0, x1, y1) == (-30, -10, 30, 10)  # X of ch2-event
+    assert vx0 < x0 < x1 < vx1 and vy0 < y0 < y1 < vy1
+    assert np.array_equal(event_run.x[0], [-30.0, 10.0])  # the upper left corner of X, y up
+
+
+def test_phase_plane_has_axes_with_ticks_and_state_names_and_a_legend_of_every_set(event_run, event_rrd):
+    data = read_back(event_rrd)
+    ticks = data["phase/axes/ticks"]["static"]
+    labels = ticks["Points2D:labels"][0]
+    assert {"-30", "-10", "0", "10", "30", "-5", "5"} <= set(labels)
+    names = data["phase/axes/names"]["static"]["Points2D:labels"][0]
+    assert names == ["x1 →", "↑ x2"]
+    legend = data["phase/legend"]["static"]["Points2D:labels"][0]
+    for entity, text in (("phase/X", "X (state constraints)"), ("phase/sets/feasible", "feasible region"),
+                         ("phase/sets/terminal", "Z_f onto x (terminal set)"),
+                         ("phase/sets/rpi", "minimal RPI set of A + B K_0")):
+        assert entity in data and text in legend
+    assert "threshold sets of the plan in force" in legend
+    assert {f"trigger: {r}" for r in event_run.trigger_reasons} <= set(legend)
+
+
+def test_design_sets_are_nested_as_the_design_says():
+    """Route: each set against what defines it. ch2-event: x(0) is feasible (the controller
+    accepted it), so the feasible region holds it; Z_f onto x and the feasible region lie in X;
+    the RPI set holds the origin and lies in Z_f's projection. ch3-self: X_f is the
+    controller's own (its vertices), inside the feasible region."""
+    from scipy.spatial import Delaunay
+
+    from recordings.phase_sets import design_sets
+
+    def inside(poly, pts, tol=1e-6):
+        c = poly.mean(axis=0)
+        grown = c + (poly - c) * (1 + tol)
+        return Delaunay(grown).find_simplex(np.atleast_2d(pts)) >= 0
+
+    for name in ("ch2-event", "ch3-self"):
+        scn = builtin(name)
+        sets = {s.key: s.polygons[0] for s in design_sets(scn.to_dict()).sets}
+        assert set(sets) == {"X", "feasible", "terminal", "rpi"}
+        assert inside(sets["feasible"], 0.99 * scn.x0).all()  # x(0) is a corner of X: just inside it
+        for key in ("feasible", "terminal", "rpi"):
+            assert np.all(scn.X.contains(sets[key], tol=1e-6)), (name, key)
+        assert inside(sets["rpi"], np.zeros(2)).all()
+        assert inside(sets["terminal"], sets["rpi"]).all()
+    from network.design_cache import cached_controller
+
+    ctrl = cached_controller(builtin("ch3-self"))
+    assert np.allclose(np.sort(sets["terminal"], axis=0), np.sort(ctrl.Xf.polygon(), axis=0), atol=1e-9)
+
+
+def test_lanes_draw_the_bounds_of_x_and_u_over_the_run_and_time_in_seconds(event_run, event_rrd):
+    from recordings.phase_sets import interval_bounds
+
+    data = read_back(event_rrd)
+    for name, comp, dims in (("X", "x", event_run.n), ("U", "u", event_run.m)):
+        lo, hi = interval_bounds(event_run.polytope(name))
+        for i in range(dims):
+            for side, value in (("min", lo[i]), ("max", hi[i])):
+                slot = data[f"constraints/{name}/{comp}{i + 1}_{side}"]
+                assert slot["step"] == [0, STEPS] and np.array_equal(scalars(slot), [value, value])
+    bp, _ = _blueprint_of(event_run)
+    lanes = {str(v.name): v for v in _views(bp.root_container, __import__("rerun.blueprint").blueprint.TimeSeriesView)}
+    state = lanes["state x1, x2 and X"]
+    contents = str(state.contents)
+    assert "/constraints/X/**" in contents and "/plant/state/**" in contents
+    assert "/constraints/U/**" in str(lanes["input u1 and U"].contents)
+    panel = bp.time_panel if hasattr(bp, "time_panel") else None
+    timeline = next(v for k, v in vars(panel).items() if "timeline" in k) if panel is not None else None
+    assert "sim_time" in str(timeline)
+
+
+def test_each_lane_s_legend_has_few_enough_entries_to_be_whole_at_1280x720(event_run):
+    """A series' name is its legend entry; entries of the same name are one (the bounds of a
+    component, the trigger dots of every state). At 1280x720 a lane shows five entries."""
+    import rerun.blueprint as rrb
+
+    bp, _ = _blueprint_of(event_run)
+    path = Path(__file__).parent / "_i31.rrd"
+    try:
+        export_rrd(event_run, path)
+        data = read_back(path)
+    finally:
+        path.unlink(missing_ok=True)
+    names = {e: d["static"].get("SeriesLines:names", d["static"].get("SeriesPoints:names")) for e, d in data.items()
+             if "static" in d}
+    for view in _views(bp.root_container.contents[0].contents[0], rrb.TimeSeriesView):
+        inc = [c.strip() for c in str(view.contents).replace("[", "").replace("]", "").replace("'", "").split(",")]
+        shown = set()
+        for e, n in names.items():
+            if n and any(f"/{e}" == c or (c.endswith("/**") and f"/{e}".startswith(c[:-2])) for c in inc
+                         if not c.startswith("-")) and not any(
+                    c.startswith("- ") and f"/{e}".startswith(c[2:].rstrip("*").rstrip("/")) for c in inc):
+                shown.add(str(n[0]))
+        assert 0 < len(shown) <= 5, (view.name, shown)
+
+
+def test_series_and_axes_take_the_model_s_state_and_input_names(tmp_path):
+    """A scenario with a [model] table names its states and inputs (tests/systems/pendulum.toml:
+    theta, omega, tau): the legend's series names and the phase plane's axes use them."""
+    from controller.scenario import load_scenario
+    from recordings.replay_rerun import series_names
+
+    scn = load_scenario(str(Path(__file__).parent / "systems" / "pendulum.toml"))
+    xs, us = series_names(scn.to_dict())
+    assert xs == ["theta (x1)", "omega (x2)"] and us == ["tau (u1)"]
+    from recordings.replay_rerun import PhaseLayout
+
+    assert PhaseLayout.of(scn.to_dict(), compute_sets=False).frame.names == ("theta", "omega")
+
+
+def test_plane_i_j_projects_an_n3_system_onto_the_chosen_states(tmp_path, capsys):
+    """--plane 1,3 on the triple integrator (n = 3): the trajectory drawn is (x1, x3), X is
+    its box's projection, the view is named for the two states; a plane outside 1..n is refused."""
+    from controller.scenario import load_scenario
+    from network.cli import main
+    from recordings.phase_sets import parse_plane
+
+    scn = load_scenario(str(Path(__file__).parent / "systems" / "triple-integrator.toml"))
+    run = run_data_from_trajectory(scn, simulate(scn, seed=0, steps=20), 0, label="tri")
+    out = tmp_path / "tri.rrd"
+    report = export_rrd(run, out, plane=(0, 2))
+    data = read_back(out)
+    traj = np.array(data["phase/trajectory"]["static"]["LineStrips2D:strips"][0][0])
+    assert np.allclose(traj, run.x[:, [0, 2]], atol=1e-5)
+    X = np.array(data["phase/X"]["static"]["LineStrips2D:strips"][0][0])
+    assert np.allclose(X.min(axis=0), [-10, -5]) and np.allclose(X.max(axis=0), [10, 5])
+    assert "phase plane (x1, x3)" in report.views
+    assert parse_plane("2,3", 3) == (1, 2)
+    for bad in ("1,1", "0,2", "1,4", "x"):
+        with pytest.raises(ValueError, match="--plane"):
+            parse_plane(bad, 3)
+
+
+def test_ncs_replay_refuses_at_step_without_screenshot_and_beyond_the_run(tmp_path, capsys):
+    from network.cli import main
+    from recordings.make_golden import GOLDEN_DIR
+
+    rec = str(GOLDEN_DIR / "ch2-event.mcap")
+    assert main(["replay", rec, "--rrd", str(tmp_path / "x.rrd"), "--at-step", "3"]) == 2
+    assert "--at-step" in capsys.readouterr().err
+    assert main(["replay", rec, "--rrd", str(tmp_path / "x.rrd"), "--screenshot", str(tmp_path / "x.png"),
+                 "--at-step", "100000"]) == 2
+    assert "--at-step" in capsys.readouterr().err
+    assert main(["replay", rec, "--rrd", str(tmp_path / "x.rrd"), "--plane", "1,3"]) == 2
+    assert "--plane" in capsys.readouterr().err
+
+
+def test_screenshot_draws_x0_of_ch2_event_in_the_upper_left_of_x(event_run, tmp_path):
+    """The phase view alone, at step 0 (the white dot is the state at the time cursor): its
+    pixel is computed from the view's known bounds (Rerun fits them into the view keeping one
+    scale for both axes, centred), y up; the dot found in the picture is there, in the upper
+    left quarter of X's frame, and not at the y-down mirror image."""
+    reason = _ensure_vulkan()
+    if reason:
+        pytest.skip(reason)
+    import matplotlib.image as mpimg
+
+    rrd = tmp_path / "ev.rrd"
+    report = export_rrd(event_run, rrd)
+    (name,) = [v for v in report.views if v.startswith("phase plane")]
+    try:
+        png = screenshot(rrd, tmp_path / "phase.png", view=report.views[name], at_s=1e-6)
+    except ScreenshotError as exc:
+        pytest.fail(str(exc))
+    img = (mpimg.imread(png)[..., :3] * 255).astype(int)
+    H, W = img.shape[:2]
+    (vx0, vy0), (vx1, vy1) = report.layouts[0].frame.bounds
+    s = min(W / (vx1 - vx0), H / (vy1 - vy0))
+    cx, cy = 0.5 * (vx0 + vx1), 0.5 * (vy0 + vy1)
+
+    def pixel(x, y):  # y up: larger y is a smaller row
+        return W / 2 + (x - cx) * s, H / 2 - (y - cy) * s
+
+    want = pixel(*event_run.x[0])
+    (bx0, by0), (bx1, by1) = report.layouts[0].frame.box
+    left, top = pixel(bx0, by1)
+    right, bottom = pixel(bx1, by0)
+    assert want[0] < (left + right) / 2 and want[1] < (top + bottom) / 2  # the upper left quarter
+    rows, cols = np.nonzero(np.all(img >= 245, axis=2))
+    near = (np.abs(cols - want[0]) <= 12) & (np.abs(rows - want[1]) <= 12)
+    assert near.sum() >= 12, f"no white state dot near {want} (white pixels: {len(rows)})"
+    assert abs(cols[near].mean() - want[0]) <= 4 and abs(rows[near].mean() - want[1]) <= 4
+    mirror = pixel(event_run.x[0][0], -event_run.x[0][1])
+    assert not np.any((np.abs(cols - mirror[0]) <= 4) & (np.abs(rows - mirror[1]) <= 4))

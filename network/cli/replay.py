@@ -1,6 +1,6 @@
 """CLI verbs over recordings: ``ncs replay`` (to Rerun) and ``ncs analyze`` (trigger timing).
 
-``ncs replay RECORDING.mcap [MORE.mcap ...] [--rrd OUT.rrd] [--spawn] [--screenshot OUT.png]``
+``ncs replay RECORDING.mcap [MORE.mcap ...] [--rrd OUT.rrd] [--spawn] [--screenshot OUT.png [--at-step K]] [--plane i,j]``
     Converts recordings to one Rerun recording (several side by side, each under its label),
     with the trigger-timing blueprint; opens the viewer, or renders a PNG headless.
 
@@ -121,19 +121,37 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if out.suffix != ".rrd":
         raise UsageError(f"--rrd: the output should end in .rrd, got {out}")
     steps = sum(r.steps for r in runs)
+    plane = (0, 1)
+    if args.plane:
+        from recordings.phase_sets import parse_plane
+
+        try:
+            plane = parse_plane(args.plane, min(r.n for r in runs))
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+    if args.at_step is not None:
+        if not args.screenshot:
+            raise UsageError("--at-step: needs --screenshot (it chooses the step the screenshot shows)")
+        last = max(r.steps for r in runs)
+        if not 0 <= args.at_step <= last:
+            raise UsageError(f"--at-step: K must be in 0..{last}, got {args.at_step}")
+    dt = runs[0].dt
     # the runs are given up to the export, which lets each column go once sent: memory that
     # does not grow with the recording (issue 11)
-    report = export_rrd(runs, out, max_plan_overlays=args.max_overlays, release=True)
+    report = export_rrd(runs, out, max_plan_overlays=args.max_overlays, release=True, plane=plane)
     print(f"{out}: {len(report.entities)} entities, {steps} steps, written in {report.seconds:.2f} s")
     for note in report.notes:
         print(f"  note: {note}")
     if args.screenshot:
         try:
-            png = screenshot(out, args.screenshot, width=args.width, height=args.height)
+            # a microsecond past the step's time: what is logged at the step itself is in force
+            at_s = None if args.at_step is None else args.at_step * dt + 1e-6
+            png = screenshot(out, args.screenshot, width=args.width, height=args.height, at_s=at_s)
         except ScreenshotError as exc:
             print(f"ncs replay: error: screenshot: {exc}", file=sys.stderr)
             return 1
-        print(f"{png}: screenshot {args.width}x{args.height}")
+        print(f"{png}: screenshot {args.width}x{args.height}"
+              + ("" if args.at_step is None else f" at step {args.at_step} ({args.at_step * dt:g} s)"))
     if args.spawn:
         # The viewer outlives this command: it is the user's window, closed by the user.
         subprocess.Popen([viewer_binary(), str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
@@ -187,6 +205,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--spawn", action="store_true", help="open the Rerun viewer on the result")
     p.add_argument("--screenshot", metavar="OUT.png",
                    help="render headless to a PNG (needs a Vulkan driver: Debian's mesa-vulkan-drivers)")
+    p.add_argument("--at-step", type=int, default=None, metavar="K",
+                   help="with --screenshot: put the time cursor at step K first, so the phase plane shows "
+                        "that step's state, plan and threshold sets (default: the end, following)")
+    p.add_argument("--plane", default=None, metavar="i,j",
+                   help="the two states of the phase plane, 1-based (default 1,2; for n > 2 systems)")
     p.add_argument("--width", type=int, default=1280, help="screenshot width (default 1280)")
     p.add_argument("--height", type=int, default=720, help="screenshot height (default 720)")
     p.add_argument("--max-overlays", type=int, default=2000, metavar="N",
