@@ -35,6 +35,7 @@ VERBS = {
     "network.cli.sweep": ("sweep",),
     "network.cli.certs": ("certs",),
     "network.cli.export": ("export",),
+    "network.cli.audit": ("audit",),
 }
 VERB_MODULES = list(VERBS)
 
