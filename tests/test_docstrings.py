@@ -72,6 +72,12 @@ MODULES = [
     "recordings.fronts",
     "recordings.fronts_plots",
     "network.security",
+    "network.api",
+    "recordings.result",
+    "recordings.audit",
+    "network.cli.audit",
+    "network.cli.export",
+    "network.design_cache",
 ]
 
 _SECTION = re.compile(r"^\s*(\S.*?)\s*\n\s*-{3,}\s*$", re.MULTILINE)
