@@ -321,7 +321,7 @@ class PhaseLayout:
 
     @classmethod
     def of(cls, run_or_scenario: RunData | dict, plane: tuple[int, int] = (0, 1), *, compute_sets: bool = True,
-           reasons: Sequence[str] = (), views: int = 1) -> "PhaseLayout":
+           views: int = 1) -> "PhaseLayout":
         """The layout of a run (or of a scenario, for a live view before any data).
 
         Parameters
@@ -332,16 +332,12 @@ class PhaseLayout:
             The states drawn, 0-based.
         compute_sets : bool
             Build the design's sets (False: X only; the sizing pass of :func:`export_rrd`).
-        reasons : sequence of str
-            Trigger reasons to list in the legend (default: a run's own).
         views : int
             Phase planes stacked in the column (their nominal height shrinks with it).
         """
         from recordings.phase_sets import VIEW_PX
 
         scenario = run_or_scenario.scenario if isinstance(run_or_scenario, RunData) else run_or_scenario
-        if isinstance(run_or_scenario, RunData) and not reasons:
-            reasons = list(dict.fromkeys(run_or_scenario.trigger_reasons))
         n = len(scenario["A"])
         if n < 2:
             return cls(plane=tuple(plane), sets=DesignSets(), frame=None, legend=[])
@@ -351,7 +347,9 @@ class PhaseLayout:
                    ("nominal prediction of the plan in force", RUN_COLORS["nominal"])]
         if n == 2 and str(scenario.get("controller")) == "event":
             legend.append(("threshold sets of the plan in force", RUN_COLORS["thresholds"]))
-        legend += [(f"trigger: {r}", REASON_COLORS.get(r, OTHER_REASON_COLOR)) for r in reasons]
+        # one entry for the trigger states: their colours are the reasons', named in the
+        # inter-event lane's legend (and a live view does not know the reasons to come)
+        legend.append(("trigger states (colour: reason, as in the inter-event lane)", TRIGGER_MARK_COLOR))
         # the sizing pass has no sets: room for those a design defines (X and three)
         rows = len(legend) + (0 if compute_sets else 3)
         frame = phase_frame(scenario, plane, rows, (VIEW_PX[0], VIEW_PX[1] / max(views, 1)))

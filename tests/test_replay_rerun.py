@@ -58,8 +58,8 @@ def read_back(path: Path) -> dict[str, dict]:
             cols[name] = col.to_pylist()
         entity = chunk.entity_path.lstrip("/")
         slot = out.setdefault(entity, {"static": {}})
-        if chunk.is_static:
-            slot["static"].update(cols)
+        if chunk.is_static:  # the last write of a static component is what it holds
+            slot["static"].update({name: values[-1:] for name, values in cols.items()})
             continue
         for name, values in cols.items():
             slot.setdefault(name, []).extend(values)
@@ -610,7 +610,7 @@ def test_phase_plane_has_axes_with_ticks_and_state_names_and_a_legend_of_every_s
                          ("phase/sets/rpi", "minimal RPI set of A + B K_0")):
         assert entity in data and text in legend
     assert "threshold sets of the plan in force" in legend
-    assert {f"trigger: {r}" for r in event_run.trigger_reasons} <= set(legend)
+    assert "trigger states (colour: reason, as in the inter-event lane)" in legend
 
 
 def test_design_sets_are_nested_as_the_design_says():
@@ -770,9 +770,10 @@ def test_screenshot_draws_x0_of_ch2_event_in_the_upper_left_of_x(event_run, tmp_
     left, top = pixel(bx0, by1)
     right, bottom = pixel(bx1, by0)
     assert want[0] < (left + right) / 2 and want[1] < (top + bottom) / 2  # the upper left quarter
-    rows, cols = np.nonzero(np.all(img >= 245, axis=2))
-    near = (np.abs(cols - want[0]) <= 12) & (np.abs(rows - want[1]) <= 12)
+    # the dot is shaded (brightest at its centre); X's border and the frame are greys <= 215
+    rows, cols = np.nonzero(np.all(img >= 225, axis=2))
+    near = (np.abs(cols - want[0]) <= 10) & (np.abs(rows - want[1]) <= 10)
     assert near.sum() >= 12, f"no white state dot near {want} (white pixels: {len(rows)})"
-    assert abs(cols[near].mean() - want[0]) <= 4 and abs(rows[near].mean() - want[1]) <= 4
+    assert abs(cols[near].mean() - want[0]) <= 3 and abs(rows[near].mean() - want[1]) <= 3
     mirror = pixel(event_run.x[0][0], -event_run.x[0][1])
     assert not np.any((np.abs(cols - mirror[0]) <= 4) & (np.abs(rows - mirror[1]) <= 4))
