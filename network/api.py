@@ -296,7 +296,7 @@ def run(scenario: str | Scenario, seed: int = 0, steps: int | None = None, out: 
         A node died or hung (the recording is readable up to the failure).
     """
     from network.launcher import RunConfig, run as _run
-    from network.sweep.runner import toml_text
+    from network.sweeps.runner import toml_text
 
     spec: str
     if isinstance(scenario, Scenario):
@@ -336,7 +336,7 @@ def sweep(spec_path_or_dict: str | Path | dict, out: str | Path | None = None, w
     import pandas as pd
 
     from network.cli.sweep import sweep as _sweep
-    from network.sweep.runner import toml_text
+    from network.sweeps.runner import toml_text
 
     if isinstance(spec_path_or_dict, dict):
         d = dict(spec_path_or_dict)

@@ -73,7 +73,7 @@ MUTANTS = [
            "return Polytope(self.H, self.h - np.asarray(S.support(-self.H)))"),
     Mutant("inter-event-median-is-the-mean", "recordings/analysis.py",
            '"median": float(np.median(gaps)) if gaps else None,', '"median": float(np.mean(gaps)) if gaps else None,'),
-    Mutant("journal-repair-of-a-cut-line-inverted", "network/sweep/runner.py",
+    Mutant("journal-repair-of-a-cut-line-inverted", "network/sweeps/runner.py",
            'if path.exists() and path.stat().st_size and not path.read_bytes().endswith(b"\\n"):',
            'if path.exists() and path.stat().st_size and path.read_bytes().endswith(b"\\n"):'),
 ]

@@ -198,3 +198,10 @@ def test_the_documented_examples_run(module):
     for t in tests:
         runner.run(t)
     assert runner.summarize(verbose=False).failed == 0
+
+
+def test_network_sweep_stays_the_function_after_the_sweep_engine_is_imported():
+    """The engine's package is network.sweeps: importing it binds network.sweeps, not network.sweep."""
+    import network.sweeps.runner  # noqa: F401
+
+    assert network.sweep.__module__ == "network.api" and callable(network.sweep)

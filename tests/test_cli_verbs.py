@@ -40,11 +40,11 @@ def test_analyze_does_not_import_the_optimisers():
 
 def test_every_verb_is_registered_from_network_cli():
     """The house rule (issue 32): the parsers of the ``ncs`` verbs live in ``network/cli/``.
-    Route: the verb table's module names, and the files of ``network/sweep/`` read as text
+    Route: the verb table's module names, and the files of ``network/sweeps/`` read as text
     (none builds a parser)."""
     from pathlib import Path
 
     assert all(module.startswith("network.cli.") for module in VERBS), list(VERBS)
-    sweep_dir = Path(__file__).resolve().parents[1] / "network" / "sweep"
+    sweep_dir = Path(__file__).resolve().parents[1] / "network" / "sweeps"
     for path in sweep_dir.glob("*.py"):
         assert "add_parser(" not in path.read_text(), path.name

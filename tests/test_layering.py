@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("controller", "plant", "network", "recordings")
 
 # The application shell: may import anything (the one place that imports recordings).
-SHELL_PACKAGES = ("network.cli", "network.nodes", "network.bench", "network.sweep")
+SHELL_PACKAGES = ("network.cli", "network.nodes", "network.bench", "network.sweeps")
 SHELL_MODULES = ("network.launcher", "network.play", "network.api")
 # The public API: each folder's __init__ (lazy forwards to network.api).
 API_MODULES = PACKAGES

@@ -22,8 +22,8 @@ import numpy as np
 import pytest
 
 from network.cli import main, parse_seeds
-from network.sweep.runner import JOURNAL, read_journal, run_sweep
-from network.sweep.spec import expand, load_spec
+from network.sweeps.runner import JOURNAL, read_journal, run_sweep
+from network.sweeps.spec import expand, load_spec
 
 ROOT = Path(__file__).resolve().parent.parent
 SPECS = ROOT / "docs" / "sweeps"
@@ -476,7 +476,7 @@ def test_the_journal_finishes_a_line_a_kill_cut_before_it_appends(tmp_path):
     line and one cut mid-line (no newline), then one entry appended: the file's lines are the
     whole one, the cut one alone, the new one; the journal reads the whole and the new entries
     (the cut run is computed again). A journal that ends on a whole line gets no blank line."""
-    from network.sweep.runner import Journal
+    from network.sweeps.runner import Journal
 
     path = tmp_path / JOURNAL
     whole = json.dumps({"config_hash": "aaaa", "status": "ok"})

@@ -8,7 +8,7 @@ the issue's size; ``--runs`` makes it smaller), perfect network:
 * the baseline: the same R runs one by one in this process
   (:func:`recordings.virtual_run.in_process_summary`, each scenario built from its dict as a
   worker does), the sum of their wall times;
-* ``ncs sweep`` of them (:func:`network.sweep.runner.run_sweep`, a fresh folder each time, the
+* ``ncs sweep`` of them (:func:`network.sweeps.runner.run_sweep`, a fresh folder each time, the
   journal and ``results.parquet`` written as in a real sweep) at 1 worker, at 2 workers and
   with ``--ray local`` (2 CPUs; the cluster's start-up is timed and printed apart);
 * the overhead: the 1-worker sweep's wall time over the baseline (aim: <= 1.2x), and over the
@@ -51,8 +51,8 @@ def bench_sweep(scenario: str = "ch2-event", runs: int = 1000, steps: int = 1000
         printed ``lines``.
     """
     from controller.scenario import scenario_from_mapping
-    from network.sweep.runner import run_sweep
-    from network.sweep.spec import SweepSpec, expand
+    from network.sweeps.runner import run_sweep
+    from network.sweeps.spec import SweepSpec, expand
     from recordings.virtual_run import in_process_summary
 
     spec = SweepSpec(path=Path(scenario).resolve() if Path(scenario).exists() else Path.cwd() / "bench.toml",

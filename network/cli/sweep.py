@@ -21,7 +21,7 @@ def sweep(spec_path: str | Path, out: str | Path | None = None, *, workers: int 
     workers : int, optional
     ray : str, optional
     processes, record, progress : bool
-        See :func:`network.sweep.runner.run_sweep`.
+        See :func:`network.sweeps.runner.run_sweep`.
     stat : str
         ``mean`` or ``median``: what stands for a point's seeds in the fronts
         (:func:`recordings.fronts.front_points`).
@@ -37,8 +37,8 @@ def sweep(spec_path: str | Path, out: str | Path | None = None, *, workers: int 
     UsageError, ScenarioError
         A bad spec (exit status 2).
     """
-    from network.sweep.runner import check_ray_address, run_sweep
-    from network.sweep.spec import expand, load_spec
+    from network.sweeps.runner import check_ray_address, run_sweep
+    from network.sweeps.spec import expand, load_spec
     from recordings.fronts import front_points
     from recordings.fronts_plots import write_fronts
 
