@@ -34,10 +34,11 @@ RUN_COLORS = {
     "trajectory": (90, 130, 200),
     "state": (255, 255, 255),
     "nominal": (255, 200, 60),
-    "thresholds": (230, 80, 60),
+    "thresholds": (0, 225, 255),
+    "tube": (0, 225, 255),
 }
 
-# the feasible region of a chapter 2 design: the union over a grid of λ of the fixed-λ sets
+# the feasible and terminal regions of a chapter 2 design: unions over a grid of λ of fixed-λ sets
 LAMBDA_GRID = 41
 RADIAL_DIRECTIONS = 720
 FEASIBLE_DIRECTIONS = 72  # support LPs per horizon of a chapter 3 feasible set
@@ -104,6 +105,7 @@ class DesignSets:
 
     sets: list = field(default_factory=list)
     notes: list = field(default_factory=list)
+    tube: list = field(default_factory=list)  # R_1..R_N (tube_sections), each (k, 2), about the origin
 
 
 def state_names(scenario: dict) -> list[str]:
@@ -238,19 +240,20 @@ def design_sets(scenario: dict, plane: tuple[int, int] = (0, 1)) -> DesignSets:
 
     - chapter 2 (``event``, ``periodic``): the feasible region of (2.13), the union over a grid
       of :data:`LAMBDA_GRID` values of λ of the sets where (2.13) holds for that λ (each a
-      polytope in x, the λ-terms being fixed), so an inner approximation; Z_f projected onto x;
-      the minimal RPI set of x+ = (A + B K_0) x + w (outer approximation). Feasible region:
-      n = 2 only.
+      polytope in x, the λ-terms being fixed), so an inner approximation; the terminal region
+      {x : ∃ λ, (x, λ_1 x, ..., λ_v x) ∈ Z_f} on the same grid; the minimal RPI set of
+      x+ = (A + B K_0) x + w (outer approximation). Feasible and terminal regions: n = 2 only.
     - chapter 3, linear (``ch3-*`` min-max and tube): the feasible region, the union over the
       configured H of the feasible sets of P_N^H (n = 2 only: ``feasible_set``); X_f; the
-      minimal RPI set of x+ = (A + B K) x + v.
+      minimal RPI set of x+ = (A + B K) x + v; and the tube sections (``tube``,
+      :func:`tube_sections`) that each plan's tube is drawn with.
     - chapter 3, nonlinear: X_f (its feasible region and an RPI set of the nonlinear loop are
       not computed).
 
     Anything not drawn is said in ``notes``.
     """
     found = _design_sets(json.dumps(scenario, sort_keys=True, default=_jsonable), tuple(plane))
-    return DesignSets(sets=list(found.sets), notes=list(found.notes))
+    return DesignSets(sets=list(found.sets), notes=list(found.notes), tube=list(found.tube))
 
 
 def _jsonable(o):
@@ -311,14 +314,21 @@ def _ch2_sets(d, plane: tuple[int, int], n: int, out: DesignSets) -> None:
             out.sets.append(PhaseSet("feasible", "feasible region", [region], SET_COLORS["feasible"]))
     else:
         out.notes.append("feasible region not drawn for n > 2")
-    try:
-        V = d.Zf.vertices()[:, :n][:, list(plane)]
-        from scipy.spatial import ConvexHull
-
-        out.sets.append(PhaseSet("terminal", "Z_f onto x (terminal set)", [V[ConvexHull(V).vertices]],
-                                 SET_COLORS["terminal"]))
-    except (SetError, ValueError) as exc:
-        out.notes.append(f"Z_f not drawn ({exc})")
+    if n == 2:
+        # the terminal region of the interpolation, {x : ∃ λ, (x, λ_1 x, ..., λ_v x) ∈ Z_f}
+        # (Fig. 2.1's "interpolated"; Z_f's plain projection onto x is larger than it): for a
+        # fixed λ the set (H_f0 + Σ λ_p H_fp) x <= h_f, its union over the grid of λ
+        Hf, hf = np.asarray(d.Zf.H, float), np.asarray(d.Zf.h, float)
+        blocks = [Hf[:, p * n:(p + 1) * n] for p in range(d.v + 1)]
+        region = radial_union([(blocks[0] + sum(lam[p - 1] * blocks[p] for p in range(1, d.v + 1)), hf)
+                               for lam in _simplex_grid(d.v, LAMBDA_GRID)])
+        if region is None:
+            out.notes.append("terminal region not drawn (Z_f does not hold the origin)")
+        else:
+            out.sets.append(PhaseSet("terminal", "terminal region {x : (x, λx) in Z_f}", [region],
+                                     SET_COLORS["terminal"]))
+    else:
+        out.notes.append("terminal region not drawn for n > 2")
     W = d.Wset if isinstance(d.Wset, Zonotope) else box_as_zonotope(d.Wset)
     _rpi(d.Phi_p[0], W, plane, "A + B K_0", out)
 
@@ -348,6 +358,21 @@ def _ch3_sets(ctrl, plane: tuple[int, int], n: int, out: DesignSets) -> None:
         return
     V = ctrl.V if isinstance(ctrl.V, Zonotope) else box_as_zonotope(ctrl.V)
     _rpi(ctrl.A + ctrl.B @ ctrl.K, V, plane, "A + B K", out)
+    if V is not None:
+        out.tube = tube_sections(ctrl.A, V, ctrl.N, plane)
+
+
+def tube_sections(A: np.ndarray, V: Zonotope, N: int, plane: tuple[int, int]) -> list[np.ndarray]:
+    """``R_j = V ⊕ A V ⊕ ... ⊕ A^{j-1} V``, j = 1..N, in the plane (exact polygons): where
+    the disturbance takes the state in j steps of a self-triggered plan's open-loop inputs
+    (u_j = c_j before the next sample), so the plan's tube is ``nominal[j] ⊕ R_j``."""
+    n = A.shape[0]
+    out, M, gens = [], np.eye(n), []
+    for _ in range(N):
+        gens.append(M @ V.G)
+        M = A @ M
+        out.append(zonotope_in_plane(Zonotope(np.hstack(gens), np.zeros(n)), plane))
+    return out
 
 
 def _rpi(Phi: np.ndarray, W: Zonotope | None, plane: tuple[int, int], gain: str, out: DesignSets) -> None:

@@ -347,6 +347,8 @@ class PhaseLayout:
                    ("nominal prediction of the plan in force", RUN_COLORS["nominal"])]
         if n == 2 and str(scenario.get("controller")) == "event":
             legend.append(("threshold sets of the plan in force", RUN_COLORS["thresholds"]))
+        if sets.tube:
+            legend.append(("tube of the plan in force (to its next sample)", RUN_COLORS["tube"]))
         # one entry for the trigger states: their colours are the reasons', named in the
         # inter-event lane's legend (and a live view does not know the reasons to come)
         legend.append(("trigger states (colour: reason, as in the inter-event lane)", TRIGGER_MARK_COLOR))
@@ -709,6 +711,20 @@ class _Logger:
             self.report.entities[self.path("phase/plan/thresholds")] = len(tk)
         if failed:
             self.report.notes.append(f"{run.label}: {failed} threshold set(s) empty or unbounded, not drawn")
+        tube = self.layout.sets.tube
+        if tube and ov.horizon is not None:
+            # the tube of each plan until its next sample: nominal[j] + R_j, j = 1..H, R_j the
+            # set the disturbance reaches in j open-loop steps (recordings.phase_sets.tube_sections)
+            tcounts = [min(int(ov.horizon[b]), ov.nominal[b].shape[0] - 1, len(tube)) for b in range(len(ov.t))]
+            tube_strips = [_closed(ov.nominal[b][j] + tube[j - 1]) for b in range(len(ov.t))
+                           for j in range(1, tcounts[b] + 1)]
+            tends = np.concatenate([[0], np.cumsum(tcounts)])
+            entity = self.path("phase/plan/tube")
+            self.rec.log(entity, rr.LineStrips2D.from_fields(colors=[RUN_COLORS["tube"]]), static=True)
+            self.send(entity, tk, lambda rows: rr.LineStrips2D.columns(
+                strips=_strips(tube_strips[tends[rows.start]:tends[min(rows.stop, len(tcounts))]])
+            ).partition(tcounts[rows]))
+            self.report.entities[entity] = len(tk)
 
 
 @dataclass
@@ -718,7 +734,7 @@ class _Overlays:
     ``t`` (B,) their steps; ``nominal`` their nominal predictions' (x1, x2), each (L+1, 2);
     ``event`` (B,) whether a plan has threshold sets (:func:`recordings.run_data.is_event_plan`);
     ``lam`` and ``tables`` its λ* and trigger tables; ``cut``: fewer than asked, because the
-    run was read with only its first plans whole.
+    run was read with only its first plans whole; ``horizon`` (B,) each plan's H.
     """
 
     t: np.ndarray
@@ -727,6 +743,7 @@ class _Overlays:
     lam: list
     tables: list
     cut: bool = False
+    horizon: np.ndarray | None = None  # (B,) H of each plan (its tube's steps)
 
 
 def _overlays(plans, count: int, plane: tuple[int, int] = (0, 1)) -> _Overlays:
@@ -750,12 +767,13 @@ def _overlays(plans, count: int, plane: tuple[int, int] = (0, 1)) -> _Overlays:
         return _Overlays(t=plans.t[:c].copy(), nominal=[flat[at[b]:at[b + 1]].reshape(-1, n)[:, list(plane)]
                                                                 for b in range(c)],
                          event=event, lam=[lam[lam_at[b]:lam_at[b + 1]] for b in range(c)],
-                         tables=[plans.tables] * c, cut=cut)
+                         tables=[plans.tables] * c, cut=cut, horizon=np.asarray(plans.horizon[:c], np.int64))
     chosen = list(plans[:count])
     return _Overlays(t=np.array([p.t for p in chosen], np.int64),
                      nominal=[np.asarray(p.nominal, float)[:, list(plane)] for p in chosen],
                      event=np.array([is_event_plan(p) for p in chosen], bool),
-                     lam=[np.asarray(p.lam, float) for p in chosen], tables=[p.trigger for p in chosen])
+                     lam=[np.asarray(p.lam, float) for p in chosen], tables=[p.trigger for p in chosen],
+                     horizon=np.array([p.horizon for p in chosen], np.int64))
 
 
 def _threshold_sets(ov: _Overlays) -> tuple[list[tuple[int, int]], list[tuple[np.ndarray, np.ndarray]]]:

@@ -606,7 +606,7 @@ def test_phase_plane_has_axes_with_ticks_and_state_names_and_a_legend_of_every_s
     assert names == ["x1 →", "↑ x2"]
     legend = data["phase/legend"]["static"]["Points2D:labels"][0]
     for entity, text in (("phase/X", "X (state constraints)"), ("phase/sets/feasible", "feasible region"),
-                         ("phase/sets/terminal", "Z_f onto x (terminal set)"),
+                         ("phase/sets/terminal", "terminal region {x : (x, λx) in Z_f}"),
                          ("phase/sets/rpi", "minimal RPI set of A + B K_0")):
         assert entity in data and text in legend
     assert "threshold sets of the plan in force" in legend
@@ -614,10 +614,10 @@ def test_phase_plane_has_axes_with_ticks_and_state_names_and_a_legend_of_every_s
 
 
 def test_design_sets_are_nested_as_the_design_says():
-    """Route: each set against what defines it. ch2-event: x(0) is feasible (the controller
-    accepted it), so the feasible region holds it; Z_f onto x and the feasible region lie in X;
-    the RPI set holds the origin and lies in Z_f's projection. ch3-self: X_f is the
-    controller's own (its vertices), inside the feasible region."""
+    """Route: each set against what defines it. x(0) is feasible (the controller accepted it),
+    so the feasible region holds it; every set lies in X; the RPI set holds the origin and lies
+    in the terminal set, which lies in the feasible region. ch3-self: X_f is the controller's
+    own (its vertices)."""
     from scipy.spatial import Delaunay
 
     from recordings.phase_sets import design_sets
@@ -636,6 +636,7 @@ def test_design_sets_are_nested_as_the_design_says():
             assert np.all(scn.X.contains(sets[key], tol=1e-6)), (name, key)
         assert inside(sets["rpi"], np.zeros(2)).all()
         assert inside(sets["terminal"], sets["rpi"]).all()
+        assert inside(sets["feasible"], 0.999 * sets["terminal"]).all(), name  # the terminal set is feasible
     from network.design_cache import cached_controller
 
     ctrl = cached_controller(builtin("ch3-self"))
@@ -777,3 +778,29 @@ def test_screenshot_draws_x0_of_ch2_event_in_the_upper_left_of_x(event_run, tmp_
     assert abs(cols[near].mean() - want[0]) <= 3 and abs(rows[near].mean() - want[1]) <= 3
     mirror = pixel(event_run.x[0][0], -event_run.x[0][1])
     assert not np.any((np.abs(cols - mirror[0]) <= 4) & (np.abs(rows - mirror[1]) <= 4))
+
+
+def test_a_self_triggered_plan_s_tube_is_its_prediction_plus_the_disturbance_s_reach(tmp_path):
+    """ch3-self: each plan's tube, drawn to its next sample, is nominal[j] + R_j, j = 1..H.
+    Route: R_j = V + A V + ... + A^(j-1) V for the box V = [-v, v] has the half-widths
+    sum_i |A^i| v (support along each axis); each strip's extent about nominal[j] is that."""
+    from network.design_cache import cached_controller
+
+    scn = builtin("ch3-self")
+    run = run_data_from_trajectory(scn, simulate(scn, seed=0, steps=30), 0, label="s")
+    out = tmp_path / "s.rrd"
+    export_rrd(run, out)
+    data = read_back(out)
+    ctrl = cached_controller(scn)
+    v = np.asarray(ctrl.V.support(np.eye(2)), float)
+    tubes = data["phase/plan/tube"]["LineStrips2D:strips"]
+    assert data["phase/plan/tube"]["step"] == run.trigger_times
+    checked = 0
+    for plan, strips in zip(run.plans, tubes):
+        assert len(strips) == min(plan.horizon, plan.nominal.shape[0] - 1, ctrl.N)
+        for j, strip in enumerate(strips, start=1):
+            half = sum(np.abs(np.linalg.matrix_power(ctrl.A, i)) @ v for i in range(j))
+            V = np.array(strip) - plan.nominal[j]
+            assert np.allclose(V.max(axis=0), half, atol=1e-4) and np.allclose(V.min(axis=0), -half, atol=1e-4)
+            checked += 1
+    assert checked >= len(run.plans)
