@@ -230,7 +230,7 @@ def read(path: str | Path) -> Result:
     """
     from network.cli.replay import load_counts
     from recordings.analysis import analyze
-    from recordings.mcap_io import plant_trajectory, read_recording
+    from recordings.mcap_io import read_recording
 
     path = Path(path)
     summary = analyze(load_counts(path))
@@ -238,6 +238,26 @@ def read(path: str | Path) -> Result:
         rec = read_recording(path)
     except (OSError, ValueError, KeyError) as exc:
         raise UsageError(f"{path}: cannot read the recording: {exc}") from None
+    res = result_from_recording(rec, summary)
+    res.recording = path
+    return res
+
+
+def result_from_recording(rec, summary: dict) -> Result:
+    """A :class:`~recordings.result.Result` of a recording's messages (read back, or an in-process run's).
+
+    Parameters
+    ----------
+    rec : recordings.mcap_io.Recording
+    summary : dict
+
+    Returns
+    -------
+    Result
+        ``recording`` None (:func:`read` sets it).
+    """
+    from recordings.mcap_io import plant_trajectory
+
     scn = scenario_from_mapping(dict(rec.metadata["scenario"]))
     tr = plant_trajectory(rec)
     T = int(np.asarray(tr["u"]).shape[0])
@@ -261,7 +281,7 @@ def read(path: str | Path) -> Result:
     reason = [None if r is None else str(r) for r in tr["trigger"]]
     return Result(scenario=scn, summary=summary, x=np.asarray(tr["x"], float), u=np.asarray(tr["u"], float),
                   w=np.asarray(tr["w"], float), reason=reason[:T], plan_t=np.asarray(tr["plan_t"], np.int64),
-                  source=[str(s) for s in tr["source"]], recording=path, message_rows=rows)
+                  source=[str(s) for s in tr["source"]], message_rows=rows)
 
 
 def run(scenario: str | Scenario, seed: int = 0, steps: int | None = None, out: str | Path = "runs",

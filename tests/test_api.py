@@ -205,3 +205,34 @@ def test_network_sweep_stays_the_function_after_the_sweep_engine_is_imported():
     import network.sweeps.runner  # noqa: F401
 
     assert network.sweep.__module__ == "network.api" and callable(network.sweep)
+
+
+def test_a_sweep_keeps_frames_and_audit_columns(tmp_path):
+    """Route: plant.simulate of each configuration's own scenario and seed (the sweep runs them
+    in its in-process engine); the audit columns against ncs audit's own verdict of a run
+    recorded by the same sweep."""
+    from network.cli.sweep import sweep as cli_sweep
+    from network.sweeps.spec import expand, load_spec
+    from recordings.audit import audit_recording
+
+    spec = tmp_path / "s.toml"
+    spec.write_text('scenarios = ["ch3-self"]\nseeds = "0-1"\nsteps = 25\n[grid]\n"network.loss" = [0.0, 0.3]\n')
+    out = tmp_path / "sw"
+    cli_sweep(spec, out, workers=1, frames=True, record=True)
+    df = pd.read_parquet(out / "results.parquet")
+    assert df["audit_unexplained"].dtype == np.int64 and (df["audit_unexplained"] == 0).all()
+    for c in expand(load_spec(spec)):
+        frame = pd.read_parquet(out / "frames" / f"{c.config_hash}.parquet")
+        from controller.scenario import scenario_from_mapping
+
+        want = plant.simulate(scenario_from_mapping(c.scenario_dict), seed=c.seed, steps=c.steps).frame()
+        # parquet reads the text columns back as pandas' string dtype: compare the values
+        for col in ("reason", "source"):
+            assert [None if pd.isna(v) else v for v in frame[col]] == list(want[col])
+        pd.testing.assert_frame_equal(frame.drop(columns=["reason", "source"]), want.drop(columns=["reason", "source"]),
+                                      check_exact=True)
+        row = df[df["config_hash"] == c.config_hash].iloc[0]
+        audit = audit_recording(read_recording(row["recording"]))
+        firsts = [g["first_broken_step"] for g in audit["guarantees"] if g["first_broken_step"] is not None]
+        want_first = min(firsts) if firsts else None
+        assert (None if pd.isna(row["audit_first_broken"]) else int(row["audit_first_broken"])) == want_first

@@ -10,7 +10,7 @@ from pathlib import Path
 
 def sweep(spec_path: str | Path, out: str | Path | None = None, *, workers: int | None = None,
           ray: str | None = None, processes: bool = False, record: bool = False,
-          progress: bool = False, stat: str = "mean") -> dict:
+          progress: bool = False, stat: str = "mean", frames: bool = False) -> dict:
     """Run a sweep spec end to end; what ``ncs sweep --json`` prints.
 
     Parameters
@@ -20,7 +20,7 @@ def sweep(spec_path: str | Path, out: str | Path | None = None, *, workers: int 
         The sweep's folder (default ``sweeps/<spec name>``).
     workers : int, optional
     ray : str, optional
-    processes, record, progress : bool
+    processes, record, progress, frames : bool
         See :func:`network.sweeps.runner.run_sweep`.
     stat : str
         ``mean`` or ``median``: what stands for a point's seeds in the fronts
@@ -48,7 +48,7 @@ def sweep(spec_path: str | Path, out: str | Path | None = None, *, workers: int 
     configs = expand(spec)
     out = Path(out) if out is not None else Path("sweeps") / Path(spec_path).stem
     result = run_sweep(configs, spec.keys, out, workers=workers, ray=ray, processes=processes,
-                       record=record, progress=progress)
+                       record=record, progress=progress, frames=frames)
     points = front_points(result.rows, spec.keys, stat)
     files = write_fronts(points, out, title=f"ncs sweep {Path(spec_path).name}")
     return {"runs": len(result.rows), "failed": result.failed, "results": str(result.results),
@@ -58,7 +58,7 @@ def sweep(spec_path: str | Path, out: str | Path | None = None, *, workers: int 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
     out = sweep(args.spec, args.out, workers=args.workers, ray=args.ray, processes=args.processes,
-                record=args.record, progress=sys.stderr.isatty(), stat=args.stat)
+                record=args.record, progress=sys.stderr.isatty(), stat=args.stat, frames=args.frames)
     computed = out.pop("computed")
     if args.json:
         print(json.dumps(out))
@@ -85,6 +85,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "start one here (pip install 'ncs-cosim[ray]')")
     p.add_argument("--processes", action="store_true", help="each configuration as a real `ncs run` over Zenoh")
     p.add_argument("--record", action="store_true", help="keep one MCAP per run in DIR/recordings")
+    p.add_argument("--frames", action="store_true",
+                   help="keep each run's per-step frame (one row per step) as DIR/frames/<config_hash>.parquet")
     p.add_argument("--stat", choices=("mean", "median"), default="mean",
                    help="what stands for a point's seeds in the fronts (default mean; median: one diverging "
                         "seed does not move a point)")

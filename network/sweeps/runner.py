@@ -45,6 +45,7 @@ from network.sweeps.spec import Config
 JOURNAL = "journal.jsonl"
 RESULTS = "results.parquet"
 RECORDINGS = "recordings"
+FRAMES = "frames"
 # keys of a run's summary that depend on the wall clock or the host: not in the table
 WALL_CLOCK_KEYS = ("wall_s", "pids", "solve_time_us", "peak_rss_MB", "cpu_ms")
 # keys the sweep fills itself (the same in both modes)
@@ -67,6 +68,9 @@ class Job:
         ``in-process`` or ``processes`` (a real ``ncs run``).
     record_dir : str or None
         Where to keep the run's MCAP (``<record_dir>/<run_id>.mcap``); None keeps none.
+    frames_dir : str or None
+        Where to write the run's per-step frame (``<frames_dir>/<config_hash>.parquet``,
+        :meth:`recordings.result.Result.frame`); None writes none.
     """
 
     config_hash: str
@@ -76,6 +80,7 @@ class Job:
     steps: int
     mode: str = "in-process"
     record_dir: str | None = None
+    frames_dir: str | None = None
 
 
 def _one_line(exc: BaseException) -> str:
@@ -113,21 +118,52 @@ def toml_text(d: dict) -> str:
     return "".join(f"{json.dumps(str(k))} = {value(v)}\n" for k, v in d.items() if v is not None)
 
 
+def _after_run(job: Job, rec, summary: dict) -> dict:
+    """The audit's columns of a run, and its frame when asked (``--frames``)."""
+    from recordings.audit import audit_recording
+
+    audit = audit_recording(rec)
+    firsts = [g["first_broken_step"] for g in audit["guarantees"] if g["first_broken_step"] is not None]
+    summary["audit_unexplained"] = int(audit["unexplained"])
+    summary["audit_first_broken"] = min(firsts) if firsts else None
+    if job.frames_dir is not None:
+        from network.api import result_from_recording
+
+        path = Path(job.frames_dir) / f"{job.config_hash}.parquet"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        result_from_recording(rec, summary).frame().to_parquet(tmp, index=False)
+        os.replace(tmp, path)
+    return summary
+
+
 def _summary_in_process(job: Job) -> dict:
     from controller.scenario import scenario_from_mapping
-    from recordings.virtual_run import in_process_summary
+    from network.design_cache import cached_controller
+    from network.virtual import run_in_process
+    from recordings.analysis import recorded_summary
+    from recordings.mcap_io import RecordedMessage, Recording
+    from recordings.run_counts import run_counts
+    from recordings.virtual_run import write_recording
 
     scn = scenario_from_mapping(job.scenario_dict)
     record = None if job.record_dir is None else Path(job.record_dir) / f"{job.run_id}.mcap"
+    run = run_in_process(scn, job.seed, job.steps, run_id=job.run_id, controller_factory=cached_controller)
+    summary = dict(recorded_summary(run_counts(run.messages)))  # what in_process_summary gives
+    summary["run_id"] = run.metadata["run_id"]
     if record is not None:
         record.parent.mkdir(parents=True, exist_ok=True)
-    summary = dict(in_process_summary(scn, job.seed, job.steps, run_id=job.run_id, record=record))
+        write_recording(run, record)
     summary["recording"] = None if record is None else str(record)
-    return summary
+    rec = Recording(path=Path(job.run_id), metadata=run.metadata, complete=True,
+                    messages=[RecordedMessage(topic, ns, "", data, raw)
+                              for (topic, ns, data, _), raw in zip(run.messages, run.payloads)])
+    return _after_run(job, rec, summary)
 
 
 def _summary_processes(job: Job) -> dict:
     from network.launcher import RunConfig, run
+    from recordings.mcap_io import read_recording
 
     tmp = Path(tempfile.mkdtemp(prefix=f"ncs-sweep-{job.run_id}-"))
     try:
@@ -135,6 +171,7 @@ def _summary_processes(job: Job) -> dict:
         scenario.write_text(toml_text(job.scenario_dict))
         out = job.record_dir if job.record_dir is not None else str(tmp)
         summary = run(RunConfig(scenario=str(scenario), seed=job.seed, steps=job.steps, run_id=job.run_id, out=out))
+        summary = _after_run(job, read_recording(summary["recording"]), summary)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     if job.record_dir is None:
@@ -288,7 +325,7 @@ def table_schema() -> dict:
             "lambda_first": pa.list_(f64), "constraint_violations": i64, "diverged": flag,
             "infeasible_solves": i64, "terminal_reading": text,
             "transmissions": pa.struct([("uplink", link), ("downlink", link)]), "network": network,
-            "recording_complete": flag, "H": pa.list_(i64)}
+            "recording_complete": flag, "H": pa.list_(i64), "audit_unexplained": i64, "audit_first_broken": i64}
 
 
 def grid_types(configs: list[Config], keys: list[str]) -> dict:
@@ -511,6 +548,7 @@ def run_sweep(
     record: bool = False,
     progress: bool = False,
     on_result: Callable[[dict], None] | None = None,
+    frames: bool = False,
 ) -> SweepResult:
     """Run every configuration not yet in ``out``'s journal; write ``results.parquet``.
 
@@ -535,6 +573,9 @@ def run_sweep(
         A progress bar (count and ETA) on stderr.
     on_result : callable, optional
         Called with each journal line as it is written.
+    frames : bool
+        Write one Parquet per run, ``out/frames/<config_hash>.parquet``, in the columns of
+        :meth:`recordings.result.Result.frame` (trajectories without MCAP).
 
     Returns
     -------
@@ -557,7 +598,8 @@ def run_sweep(
     todo = [c for c in configs if c.config_hash not in done]
     mode = "processes" if processes else "in-process"
     record_dir = str((out / RECORDINGS).resolve()) if record else None
-    jobs = [Job(c.config_hash, c.run_id, c.scenario_dict, c.seed, c.steps, mode, record_dir) for c in todo]
+    frames_dir = str((out / FRAMES).resolve()) if frames else None
+    jobs = [Job(c.config_hash, c.run_id, c.scenario_dict, c.seed, c.steps, mode, record_dir, frames_dir) for c in todo]
     run_wall: list[float] = []
     grid = grid_types(configs, keys)
     if jobs:
