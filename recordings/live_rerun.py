@@ -258,7 +258,8 @@ class _State:
             if r.steps:
                 self.log.scalars(rest, np.array(r.steps, np.int64), np.array(r.values, float), style["name"],
                                  color=style.get("color"), points=style.get("points", False),
-                                 sim_s=np.array(r.sim, float), marker_size=style.get("marker_size", 3.0))
+                                 sim_s=np.array(r.sim, float), marker_size=style.get("marker_size", 3.0),
+                                 shared=style.get("shared", False))
                 r.steps.clear(), r.values.clear(), r.sim.clear()
         if self.new_plans and self.live.rec is not None:
             self.log.overlays = _overlays(self.new_plans, len(self.new_plans), self.log.plane)
@@ -427,11 +428,11 @@ class _State:
             xk = self.x[k] if k < self.x.shape[0] else self.x_next
             for i in range(self.n):
                 self.row(f"trigger/on_state/x{i + 1}", k, xk[i], name="trigger instants", color=TRIGGER_MARK_COLOR,
-                         points=True, marker_size=1.5)
+                         points=True, marker_size=1.5, shared=True)
             if k < self.T:
                 for j in range(self.m):
                     self.row(f"trigger/on_input/u{j + 1}", k, float(self.u_at(k, j)), name="trigger instants",
-                             color=TRIGGER_MARK_COLOR, points=True, marker_size=1.5)
+                             color=TRIGGER_MARK_COLOR, points=True, marker_size=1.5, shared=True)
         self.marks = keep
 
     def u_at(self, k: int, j: int) -> float:

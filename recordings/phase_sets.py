@@ -271,7 +271,7 @@ def _design_sets(key: str, plane: tuple[int, int]) -> DesignSets:
     n = len(scenario["A"])
     X = Polytope(np.asarray(scenario["X"]["H"], float), np.asarray(scenario["X"]["h"], float))
     try:
-        out.sets.append(PhaseSet("X", "X (state constraints)", [polytope_in_plane(X, plane)], SET_COLORS["X"]))
+        out.sets.append(PhaseSet("X", "X (constraints)", [polytope_in_plane(X, plane)], SET_COLORS["X"]))
     except SetError as exc:
         out.notes.append(f"X not drawn ({exc})")
     family = str(scenario.get("controller", ""))
@@ -325,7 +325,7 @@ def _ch2_sets(d, plane: tuple[int, int], n: int, out: DesignSets) -> None:
         if region is None:
             out.notes.append("terminal region not drawn (Z_f does not hold the origin)")
         else:
-            out.sets.append(PhaseSet("terminal", "terminal region {x : (x, λx) in Z_f}", [region],
+            out.sets.append(PhaseSet("terminal", "terminal region (Z_f)", [region],
                                      SET_COLORS["terminal"]))
     else:
         out.notes.append("terminal region not drawn for n > 2")
@@ -345,7 +345,7 @@ def _ch3_sets(ctrl, plane: tuple[int, int], n: int, out: DesignSets) -> None:
         if region is None:
             out.notes.append("feasible region not drawn (empty)")
         else:
-            out.sets.append(PhaseSet("feasible", "feasible region (union over H)", [region], SET_COLORS["feasible"]))
+            out.sets.append(PhaseSet("feasible", "feasible region", [region], SET_COLORS["feasible"]))
     else:
         out.notes.append("feasible region not drawn" + (" (nonlinear model)" if nonlinear else " for n > 2"))
     try:
@@ -384,7 +384,7 @@ def _rpi(Phi: np.ndarray, W: Zonotope | None, plane: tuple[int, int], gain: str,
     except SetError as exc:
         out.notes.append(f"RPI set not drawn ({exc})")
         return
-    out.sets.append(PhaseSet("rpi", f"minimal RPI set of {gain}", [zonotope_in_plane(Z, plane)], SET_COLORS["rpi"]))
+    out.sets.append(PhaseSet("rpi", "minimal RPI set", [zonotope_in_plane(Z, plane)], SET_COLORS["rpi"]))
 
 
 def _simplex_grid(v: int, points: int) -> np.ndarray:
@@ -403,18 +403,23 @@ def nice_ticks(lo: float, hi: float, target: int = 5) -> np.ndarray:
         return np.array([lo]) if math.isfinite(lo) else np.zeros(0)
     raw = (hi - lo) / max(target - 1, 1)
     mag = 10 ** math.floor(math.log10(raw))
-    step = min((s * mag for s in (1, 2, 5, 10) if s * mag >= raw), default=10 * mag)
-    first = math.ceil(lo / step - 1e-9) * step
-    ticks = np.arange(first, hi + step * 1e-9, step)
-    return np.round(ticks, 12)
+    steps = sorted({s * mag * f for s in (1, 2, 5) for f in (0.1, 1, 10)})
+    step = min((s for s in steps if s >= raw), default=steps[-1])
+    while True:  # at least two ticks: a scale (a smaller step where one round step is too wide)
+        first = math.ceil(lo / step - 1e-9) * step
+        ticks = np.arange(first, hi + step * 1e-9, step)
+        smaller = [s for s in steps if s < step]
+        if len(ticks) >= 2 or not smaller:
+            return np.round(ticks, 12)
+        step = smaller[-1]
 
 
 # the phase plane's nominal size in pixels at 1280x720 (the right column of the layout), and the
 # room its tick labels, axis names and legend take (pixels; converted to data units per view)
 VIEW_PX = (500.0, 470.0)
-MARGIN_PX = {"left": 62.0, "bottom": 44.0, "top": 26.0, "right": 12.0}
+MARGIN_PX = {"left": 62.0, "bottom": 44.0, "top": 36.0, "right": 12.0}
 LEGEND_ROW_PX = 19.0
-LEGEND_WIDTH_PX = 230.0
+LEGEND_WIDTH_PX = 200.0
 
 
 def phase_frame(scenario: dict, plane: tuple[int, int], legend_rows: int,
@@ -431,7 +436,6 @@ def phase_frame(scenario: dict, plane: tuple[int, int], legend_rows: int,
         return None
     span = hi - lo
     names = tuple(state_names(scenario)[k] for k in plane)
-    ticks = (nice_ticks(lo[0], hi[0], 7), nice_ticks(lo[1], hi[1], 7))
     W, H = view_px
     m = MARGIN_PX
     legend_h = legend_rows * LEGEND_ROW_PX + 8.0
@@ -439,11 +443,16 @@ def phase_frame(scenario: dict, plane: tuple[int, int], legend_rows: int,
     below = min(w0 / span[0], (h0 - legend_h) / span[1])  # px per unit, legend below
     right = min((w0 - LEGEND_WIDTH_PX) / span[0], h0 / span[1])  # legend to the right
     s = max(below, right, 1e-12)
+    # a tick label every 55 px across (five characters) and every 40 px up, at most 7
+    ticks = (nice_ticks(lo[0], hi[0], int(np.clip(span[0] * s / 55.0, 2, 7))),
+             nice_ticks(lo[1], hi[1], int(np.clip(span[1] * s / 40.0, 2, 7))))
     view_lo = lo - np.array([m["left"], m["bottom"] + (legend_h if below >= right else 0.0)]) / s
     view_hi = hi + np.array([m["right"] + (LEGEND_WIDTH_PX if below < right else 0.0), m["top"]]) / s
     if below >= right:
         legend_at = np.array([lo[0] + 0.5 * span[0], lo[1] - (m["bottom"] + 6.0) / s])
     else:
         legend_at = np.array([hi[0] + (m["right"] + LEGEND_WIDTH_PX / 2) / s, hi[1] - 4.0 / s])
+        # a legend taller than the frame: the view reaches down to its last entry
+        view_lo = np.array([view_lo[0], min(view_lo[1], legend_at[1] - (legend_h + 12.0) / s)])
     return PhaseFrame(plane=tuple(plane), names=names, box=(lo, hi), bounds=(view_lo, view_hi), ticks=ticks,
                       legend_at=legend_at, legend_step=LEGEND_ROW_PX / s, px=1.0 / s)

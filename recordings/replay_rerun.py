@@ -343,15 +343,15 @@ class PhaseLayout:
             return cls(plane=tuple(plane), sets=DesignSets(), frame=None, legend=[])
         sets = design_sets(scenario, plane) if compute_sets else DesignSets()
         legend = [(ps.label, ps.color) for ps in sets.sets]
-        legend += [("trajectory", RUN_COLORS["trajectory"]), ("state at the time cursor", RUN_COLORS["state"]),
-                   ("nominal prediction of the plan in force", RUN_COLORS["nominal"])]
+        legend += [("trajectory", RUN_COLORS["trajectory"]), ("state (time cursor)", RUN_COLORS["state"]),
+                   ("prediction (plan in force)", RUN_COLORS["nominal"])]
         if n == 2 and str(scenario.get("controller")) == "event":
-            legend.append(("threshold sets of the plan in force", RUN_COLORS["thresholds"]))
+            legend.append(("threshold sets (plan in force)", RUN_COLORS["thresholds"]))
         if sets.tube:
-            legend.append(("tube of the plan in force (to its next sample)", RUN_COLORS["tube"]))
+            legend.append(("tube to next sample (plan in force)", RUN_COLORS["tube"]))
         # one entry for the trigger states: their colours are the reasons', named in the
         # inter-event lane's legend (and a live view does not know the reasons to come)
-        legend.append(("trigger states (colour: reason, as in the inter-event lane)", TRIGGER_MARK_COLOR))
+        legend.append(("trigger states (colour: reason)", TRIGGER_MARK_COLOR))
         # the sizing pass has no sets: room for those a design defines (X and three)
         rows = len(legend) + (0 if compute_sets else 3)
         frame = phase_frame(scenario, plane, rows, (VIEW_PX[0], VIEW_PX[1] / max(views, 1)))
@@ -448,7 +448,10 @@ class _Logger:
 
     def scalars(self, rest: str, steps: np.ndarray, values: np.ndarray, name: str,
                 color: tuple[int, int, int] | None = None, points: bool = False,
-                sim_s: np.ndarray | None = None, marker_size: float = 3.0) -> None:
+                sim_s: np.ndarray | None = None, marker_size: float = 3.0, shared: bool = False) -> None:
+        """One scalar entity (non-finite values left out), its style and its rows. ``shared``:
+        its legend name is the same for every run of a recording (not prefixed with the run's
+        label), so that equal names make one legend entry (the sets' bounds, the trigger dots)."""
         values = np.asarray(values, float)
         keep = np.isfinite(values)
         if not np.any(keep):
@@ -460,7 +463,7 @@ class _Logger:
         self.report.ranges[entity] = (float(values[keep].min()), float(values[keep].max()))
         if self.rec is None:
             return
-        label = f"{self.title}: {name}" if self.title else name
+        label = f"{self.title}: {name}" if self.title and not shared else name
         style = (rr.SeriesPoints(names=label, colors=color, marker_sizes=marker_size) if points
                  else rr.SeriesLines(names=label, colors=color))
         self.rec.log(entity, style, static=True)
@@ -499,7 +502,7 @@ class _Logger:
                 for side, value in (("min", lo[i]), ("max", hi[i])):
                     if np.isfinite(value):
                         self.scalars(f"constraints/{name}/{comp}{i + 1}_{side}", k, np.full(2, value),
-                                     label, color=color)
+                                     label, color=color, shared=True)
 
     def controller(self) -> None:
         run = self.run
@@ -576,11 +579,11 @@ class _Logger:
         kx = tk[tk < run.x.shape[0]]
         for i in range(run.n):
             self.scalars(f"trigger/on_state/x{i + 1}", kx, run.x[kx, i], "trigger instants",
-                         color=TRIGGER_MARK_COLOR, points=True, marker_size=1.5)
+                         color=TRIGGER_MARK_COLOR, points=True, marker_size=1.5, shared=True)
         ku = tk[tk < run.steps]
         for j in range(run.m):
             self.scalars(f"trigger/on_input/u{j + 1}", ku, run.u[ku, j], "trigger instants",
-                         color=TRIGGER_MARK_COLOR, points=True, marker_size=1.5)
+                         color=TRIGGER_MARK_COLOR, points=True, marker_size=1.5, shared=True)
 
     def phase(self) -> None:
         """The phase plane: y up (a flip of the plane's y under ``phase``), X and the design's
@@ -654,7 +657,7 @@ class _Logger:
             rec.log(self.path("phase/axes/ticks"), rr.Points2D(pos, labels=text, colors=[AXES_COLOR], radii=[-0.5],
                                                               show_labels=True), static=True)
             rec.log(self.path("phase/axes/names"),
-                    rr.Points2D([[0.5 * (x0 + x1), y0 - 24 * px], [x0 - 30 * px, y1 + 22 * px]],
+                    rr.Points2D([[0.5 * (x0 + x1), y0 - 24 * px], [x0 - 30 * px, y1 + 34 * px]],
                                 labels=[f"{f.names[0]} →", f"↑ {f.names[1]}"], colors=[AXIS_NAME_COLOR],
                                 radii=[-0.5], show_labels=True), static=True)
             for e in ("phase/axes/frame", "phase/axes/ticks", "phase/axes/names"):
@@ -862,8 +865,10 @@ def blueprint(runs: Sequence[RunData], prefixes: Sequence[str],
                                                                  for what in ("sent", "dropped")))
     trigger_lanes = []
     for p, run in zip(prefixes, runs):
-        title = f"inter-event time (steps) by trigger reason{' (' + run.label + ')' if len(runs) > 1 else ''}"
-        trigger_lanes.append(series(title, "trigger/**", "- trigger/on_state/**", "- trigger/on_input/**", only=[p]))
+        title = f"inter-event time (steps) by reason{' (' + run.label + ')' if len(runs) > 1 else ''}"
+        # the initial trigger has no inter-event time (its 0 is a placeholder): in the log only
+        trigger_lanes.append(series(title, "trigger/**", "- trigger/on_state/**", "- trigger/on_input/**",
+                                    "- trigger/initial", only=[p]))
     log = rrb.TextLogView(name="trigger reasons", origin="/",
                           contents=[f"/{_path(p, 'trigger/reason')}" for p in prefixes]
                           + [f"/{_path(p, 'controller/status')}" for p in prefixes])
@@ -877,7 +882,8 @@ def blueprint(runs: Sequence[RunData], prefixes: Sequence[str],
     # three columns at 1280 px: state and input tall enough for their ticks; the controller,
     # the links and the triggers; the trigger log above the phase plane
     main = rrb.Horizontal(rrb.Vertical(state_lane, input_lane),
-                          rrb.Vertical(controller_lane, transmissions, *trigger_lanes),
+                          rrb.Vertical(controller_lane, transmissions, *trigger_lanes,
+                                       row_shares=[2, 4] + [2] * len(trigger_lanes)),
                           rrb.Vertical(log, *phase_views, row_shares=[1] + [4] * len(phase_views)),
                           column_shares=[3, 3, 4], name="trigger timing")
     details = rrb.Vertical(

@@ -601,16 +601,17 @@ def test_phase_plane_has_axes_with_ticks_and_state_names_and_a_legend_of_every_s
     data = read_back(event_rrd)
     ticks = data["phase/axes/ticks"]["static"]
     labels = ticks["Points2D:labels"][0]
-    assert {"-30", "-10", "0", "10", "30", "-5", "5"} <= set(labels)
+    # X is [-30, 30] x [-10, 10]: both axes labelled from end to end, round steps
+    assert labels[:7] == ["-30", "-20", "-10", "0", "10", "20", "30"] and labels[7:] == ["-10", "0", "10"]
     names = data["phase/axes/names"]["static"]["Points2D:labels"][0]
     assert names == ["x1 →", "↑ x2"]
     legend = data["phase/legend"]["static"]["Points2D:labels"][0]
-    for entity, text in (("phase/X", "X (state constraints)"), ("phase/sets/feasible", "feasible region"),
-                         ("phase/sets/terminal", "terminal region {x : (x, λx) in Z_f}"),
-                         ("phase/sets/rpi", "minimal RPI set of A + B K_0")):
+    for entity, text in (("phase/X", "X (constraints)"), ("phase/sets/feasible", "feasible region"),
+                         ("phase/sets/terminal", "terminal region (Z_f)"),
+                         ("phase/sets/rpi", "minimal RPI set")):
         assert entity in data and text in legend
-    assert "threshold sets of the plan in force" in legend
-    assert "trigger states (colour: reason, as in the inter-event lane)" in legend
+    assert "threshold sets (plan in force)" in legend
+    assert "trigger states (colour: reason)" in legend
 
 
 def test_design_sets_are_nested_as_the_design_says():
