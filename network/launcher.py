@@ -59,6 +59,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import zenoh
+
 from controller.errors import EXIT_USAGE, InputError, RunError
 from network import messages as wire
 from network.keys import Keys, check_run_id
@@ -431,6 +433,8 @@ def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
             raise _PortTaken() from exc
         raise RunFailed(f"{exc}; node logs kept in {logdir}", exc.node, exc.recording, exc.summary) from exc
     except BaseException as exc:
+        if started and isinstance(exc, KeyboardInterrupt):
+            _stop_nodes(session, keys, procs, exc)
         if not started:
             _remove_unstarted(procs, recording)
         if isinstance(exc, NodeInputError):
@@ -536,6 +540,29 @@ def cpu_between(before: dict, after: dict) -> dict[str, dict[str, float]]:
     return out
 
 
+STOP_WAIT_S = 10.0  # after a signal: how long the nodes have to end and the recorder to close the file
+
+
+def _stop_nodes(session, keys: Keys, procs: dict, exc: BaseException) -> None:
+    """SIGINT or SIGTERM of a running ``ncs run``: abort the nodes and wait for them, bounded.
+
+    The recorder takes the plant's last telemetry and the shim's last hops, writes that the
+    run was stopped and at which step, and finishes the file (its summary section and footer):
+    the recording reads whole (``ncs verify``: "stopped at step N"). Killing the nodes at once,
+    as before, cut the file in the middle of a record. A second signal ends the wait (the
+    caller's clean-up then kills what is left).
+    """
+    name = "SIGTERM" if type(exc).__name__ == "Terminated" else "SIGINT"
+    try:
+        session.put(keys.control_stop, wire.encode(wire.control("*", verb="abort", reason=f"stopped by {name}")))
+        deadline = time.monotonic() + STOP_WAIT_S
+        for p in [procs[n] for n in ("recorder", *[n for n in procs if n != "recorder"]) if n in procs]:
+            while p.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.02)
+    except (zenoh.ZError, KeyboardInterrupt):
+        pass  # a second signal, or the session already closed: the caller kills what is left
+
+
 def _remove_unstarted(procs: dict, recording: Path) -> None:
     """After a failed start-up: stop the nodes and remove the recording, which holds no step."""
     for p in procs.values():
@@ -582,7 +609,7 @@ class _Monitor:
 
     def _fail(self, node: str, what: str, session=None) -> None:
         if session is not None:
-            session.put(self.keys.control_stop, wire.encode(wire.control("*", verb="abort", reason=what)))
+            session.put(self.keys.control_stop, wire.encode(wire.control("*", verb="abort", reason=f"{node} {what}")))
             deadline = time.monotonic() + 5.0
             # the recorder closes the file after the plant's last telemetry; without a recorder,
             # the plant's own exit says its last telemetry is out

@@ -212,6 +212,7 @@ class RunCounts(RunMessages):
         self.expired_plans = 0
         self.rejected_by_link: Counter = Counter()
         self.rejections: list[dict] = []
+        self.stopped: dict | None = None
         self.feed(messages)
 
     # -- a chunk's link messages at once ------------------------------------------------------------
@@ -381,6 +382,8 @@ class RunCounts(RunMessages):
             self.expired_plans += 1
         if node == "shim" and kind == "rejected":
             self.rejected_by_link[detail.get("link")] += 1
+        if node == "recorder" and kind == "stopped":
+            self.stopped = detail  # where and why the run was stopped (the recorder finished the file)
         if kind == "rejected" and len(self.rejections) < REJECTIONS_KEPT:
             self.rejections.append({"node": str(node), "key": str(detail.get("key", "?")),
                                     "error": str(detail.get("error", "?"))[:300]})
@@ -473,6 +476,9 @@ class RunCounts(RunMessages):
         if expected and T == 0:
             problems.append(f"no plant telemetry is intact (0 of {expected} steps): the recording is "
                             "truncated or damaged before its first batch; nothing per step to analyse")
+        elif expected and T < expected and self.stopped is not None:
+            problems.append(f"the run was stopped at step {T} of {expected} "
+                            f"({self.stopped.get('reason', 'no reason given')}); analysed the steps it ran")
         elif expected and T < expected:
             problems.append(
                 f"plant telemetry is intact for steps 0..{T - 1} of {expected} ({expected - T} missing:"

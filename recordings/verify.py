@@ -100,12 +100,15 @@ class VerifyResult:
     counts : dict
         What was compared: ``plans``, ``states``, ``deliveries``, ``drops``, ``channels``, ...
     incomplete : bool
-        The recording ends early (truncated file, or telemetry short of the run's steps):
-        only its intact prefix was verified.
+        The recording ends early (truncated file, or telemetry short of the run's steps
+        without the recorder saying the run was stopped): only its intact prefix was verified.
     notes : list of str
         Facts worth a line that are not divergences (incomplete prefix, fallbacks unchecked).
     tolerance : float
         Tolerance on floats (0.0: exact; else absolute below 1, relative above: :func:`within`).
+    stopped_at : int or None
+        The step at which the run was stopped (a signal, a node that died or hung, its
+        launcher gone), when the recorder said so in a file it finished whole; None otherwise.
     """
 
     divergences: list[Divergence] = field(default_factory=list)
@@ -113,6 +116,7 @@ class VerifyResult:
     incomplete: bool = False
     notes: list[str] = field(default_factory=list)
     tolerance: float = 0.0
+    stopped_at: int | None = None
 
     @property
     def ok(self) -> bool:
@@ -436,6 +440,8 @@ class _Verifier(RunMessages):
         self.inputs: dict[int, np.ndarray] = {}
         self.inputs_end: list[tuple[int, int]] = []
         self.meas_wait: list[tuple] = []  # (seq, t, x, u_ahead, topic)
+        self.last_meas_step = -1  # the step of the last measurement recorded (where a cut-short run's hops end)
+        self.stopped: dict | None = None  # the recorder's "stopped" event: where and why the run was stopped
         self.meas_first = _Candidate()
         self.x_first = _Candidate()
         self.u_first = _Candidate()
@@ -451,6 +457,7 @@ class _Verifier(RunMessages):
         self.n_tx[link] += 1
         self.tx_distinct[link].add(seq)
         if link == "uplink":
+            self.last_meas_step = max(self.last_meas_step, int(msg["t"]))
             self.triggers.measurement(seq, topic, msg)
             self.meas_wait.append((seq, int(msg["t"]), np.asarray(msg["x"], float),
                                    np.asarray(msg.get("u_ahead", []), float), topic))
@@ -493,6 +500,14 @@ class _Verifier(RunMessages):
             self._judge(link, seq, self.tx_wait[link].pop(seq), None, item)
         else:
             self.drop_wait[link].setdefault(seq, item)
+
+    def on_event(self, msg: dict) -> None:
+        """The recorder's ``stopped`` event (a run stopped by a signal, a failure, its launcher
+        gone): the run ends there, and the file was finished whole."""
+        detail = msg.get("detail")
+        if msg.get("node") == "recorder" and msg.get("kind") == "stopped" and isinstance(detail, dict):
+            self.stopped = detail
+        super().on_event(msg)
 
     def on_design(self, topic: str, msg: dict) -> None:
         super().on_design(topic, msg)
@@ -820,20 +835,39 @@ class _Verifier(RunMessages):
         _check_format(self.meta, _value(self.format_version), _value(self.schemas))  # every schema read
         tel = self.telemetry.result(self.scn.n, self.scn.m)
         expected = int(self.meta.get("steps", self.scn.steps))
-        res.incomplete = bool(self.truncated) or tel.steps < expected
-        if res.incomplete:
+        stopped = self.stopped is not None and not self.truncated and tel.steps < expected
+        res.incomplete = bool(self.truncated) or (tel.steps < expected and not stopped)
+        if stopped:
+            res.stopped_at = tel.steps
+            res.notes.append(f"the run was stopped at step {tel.steps} of {expected} "
+                             f"({self.stopped.get('reason', 'no reason given')}); the file is whole: verified to there")
+        elif res.incomplete:
             res.notes.append(f"recording incomplete: telemetry for {tel.steps} of {expected} steps"
                              + ("; the file is truncated" if self.truncated else "")
                              + ": verified the intact prefix")
+        partial = res.incomplete or stopped
         recording = self._recording_end(res)
         res.counts["deliveries"] = sum(self.n_rx.values())
         res.counts["drops"] = sum(self.n_drop.values())
-        network = self._network_end(not res.incomplete)
-        controller = self._controller_end(res.incomplete, res)
+        network = self._network_end(not partial)
+        controller = self._controller_end(partial, res)
         plant = self._plant_end(tel, res)
         if tel.steps:
             self.triggers.advance(self.telemetry.x, tel.steps, final=True)
-        found = [recording, network, controller, plant, self.triggers.result]
+        trigger = self.triggers.result
+        if partial and self.last_meas_step < tel.steps:
+            # a run cut short by a node that died holding hops (the shim hands the recorder eight
+            # transmissions' at a time): the plant's telemetry goes on past the last transmission
+            # recorded, and what it applied or sent there cannot be replayed from the recording.
+            # Those steps are not verified; what the file holds up to there is (issue 28).
+            cut = self.last_meas_step
+            past = [d for d in (plant, trigger) if d is not None and d.time > cut]
+            if past:
+                plant, trigger = (None if d in past else d for d in (plant, trigger))
+                res.notes.append(f"steps after {cut}, the last with a recorded measurement, not verified: the "
+                                 "recording holds no hops of the transmissions after it (the node that held them "
+                                 "stopped before handing them over)")
+        found = [recording, network, controller, plant, trigger]
         res.divergences = [d for d in found if d is not None]
 
 

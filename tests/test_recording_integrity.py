@@ -145,12 +145,15 @@ def _left_running(pgid: int, within_s: float) -> list[int]:
 @pytest.mark.slow
 @pytest.mark.timeout(180)
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-def test_a_run_stopped_by_a_signal_leaves_a_recording_that_verify_and_analyze_read(tmp_path, sig, capsys):
-    """Ctrl-C or ``kill``: the launcher stops its nodes (none is left running, by /proc) and
-    exits 130 or 143; the recording is finished, says it is incomplete, and verifies.
+def test_a_run_stopped_by_a_signal_ends_its_nodes_and_closes_the_recording_whole(tmp_path, sig, capsys):
+    """Ctrl-C or ``kill``: the launcher aborts its nodes and waits for them (none is left
+    running, by /proc), and exits 130 or 143; the recorder takes the last telemetry and hops,
+    says at which step the run was stopped and why, and finishes the file: it reads whole
+    (footer and summary section), and ``ncs verify`` says "stopped at step N" -- not
+    incomplete -- and passes without --allow-incomplete; analyze says the same.
 
-    Before SIGTERM was handled, the launcher died alone and its four nodes ran the rest of
-    the run, writing on while this test verified the file.
+    Before issue 28 the launcher killed the nodes at once: the file ended inside a record and
+    everything after the last flush was lost.
     """
     proc, target = _start_long_run(tmp_path)
     try:
@@ -163,30 +166,78 @@ def test_a_run_stopped_by_a_signal_leaves_a_recording_that_verify_and_analyze_re
             proc.wait(timeout=20)
     assert proc.returncode == {signal.SIGINT: 130, signal.SIGTERM: 143}[sig]
     rec, res = _verify(target)
-    assert res.incomplete, "a stopped run's recording must say it is incomplete"
+    assert rec.complete, rec.error
+    steps = plant_steps(rec)
+    assert not res.incomplete and res.stopped_at == steps > 0, (res.incomplete, res.stopped_at, steps)
     assert res.ok, res.first.line()
-    assert ncs(["verify", "--allow-incomplete", str(target)]) == 0
+    name = {signal.SIGINT: "SIGINT", signal.SIGTERM: "SIGTERM"}[sig]
+    stopped = [m.data["detail"] for m in rec.on("recorder/event") if m.data["kind"] == "stopped"]
+    assert stopped == [{"step": steps, "reason": f"stopped by {name}"}]
     capsys.readouterr()
+    assert ncs(["verify", str(target)]) == 0
+    assert f"OK, stopped at step {steps}" in capsys.readouterr().out
     assert ncs(["analyze", str(target)]) == 0
-    assert "truncated" in capsys.readouterr().err
+    assert f"the run was stopped at step {steps}" in capsys.readouterr().err
+
+
+def plant_steps(rec) -> int:
+    """The steps the plant's recorded telemetry covers (the end of its last batch)."""
+    return max(int(m.data["t1"]) for m in rec.on("plant/telemetry"))
+
+
+def _run_dirs() -> set[str]:
+    """The credentials directories of runs of id ``stopped`` in the system's temp folder."""
+    import tempfile
+
+    return {p.name for p in Path(tempfile.gettempdir()).glob("ncs-stopped-cred-*")}
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(180)
-def test_nodes_whose_launcher_is_killed_mid_run_end_and_leave_a_readable_recording(tmp_path):
+def test_nodes_whose_launcher_is_killed_mid_run_end_remove_its_credentials_and_close_the_recording(tmp_path):
     """SIGKILL (no clean-up possible): each node sees its launcher's PID gone and ends within
-    seconds (by /proc), and the recording reads back up to where it stopped and verifies."""
+    seconds (by /proc); the first to see it removes the run's credentials directory (passwords
+    inside), the recorder the run id's lock file holding the dead launcher's pid; the recording
+    reads whole, up to where it stopped, and verifies."""
+    before = _run_dirs()
     proc, target = _start_long_run(tmp_path)
     try:
+        assert len(_run_dirs() - before) == 1, "the run's credentials directory"
         proc.kill()
         proc.wait(timeout=20)
         assert _left_running(proc.pid, 15.0) == [], "nodes outlived their launcher"
     finally:
         if _group(proc.pid):
             os.killpg(proc.pid, signal.SIGKILL)
+    assert _run_dirs() - before == set(), "the credentials directory outlived the run"
+    assert not target.with_name(target.name + ".lock").exists()
     rec = read_recording(target)
-    assert rec.on("tx/uplink/measurement")
-    assert ncs(["verify", "--allow-incomplete", str(target)]) == 0
+    assert rec.complete and rec.on("tx/uplink/measurement")
+    assert ncs(["verify", str(target)]) == 0
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+@pytest.mark.parametrize("node", ["plant", "controller", "shim"])
+def test_after_any_single_nodes_sigkill_verify_allow_incomplete_reports_no_false_divergence(tmp_path, node, capsys):
+    """SIGKILL of one node mid-run (the shim holds up to eight transmissions' hops for the
+    recorder, and dies with them): the run fails naming the node, and ``ncs verify
+    --allow-incomplete`` agrees with what the recording holds -- steps after the last recorded
+    transmission are named as not verified, never as a divergence. (The recorder's own SIGKILL:
+    test_a_run_whose_recorder_is_killed_leaves_a_readable_incomplete_recording.)"""
+    proc, target = _start_long_run(tmp_path)
+    try:
+        os.kill(_pids_of(tmp_path, proc)[node], signal.SIGKILL)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None or _group(proc.pid):
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=20)
+    assert proc.returncode == 1 and f"{node} died (exit status -9)" in err
+    capsys.readouterr()
+    code = ncs(["verify", "--allow-incomplete", str(target)])
+    out = capsys.readouterr()
+    assert code == 0, out.out + out.err
 
 
 def _pids_of(tmp_path: Path, proc: subprocess.Popen) -> dict[str, int]:

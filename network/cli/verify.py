@@ -90,7 +90,8 @@ def recording_format_version(metadata: dict) -> int | None:
 
 def _result_json(path: str, res: VerifyResult) -> dict:
     return {
-        "recording": path, "ok": res.ok, "incomplete": res.incomplete, "tolerance": res.tolerance,
+        "recording": path, "ok": res.ok, "incomplete": res.incomplete, "stopped_at": res.stopped_at,
+        "tolerance": res.tolerance,
         "counts": res.counts, "notes": res.notes,
         "first": None if res.first is None else vars(res.first),
         "divergences": [vars(d) for d in res.divergences],
@@ -114,7 +115,8 @@ def cmd_verify(args: argparse.Namespace) -> int:
         if res.ok:
             what = ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in res.counts.items())
             tol = "exactly" if res.tolerance == 0 else f"within {res.tolerance:g}"
-            state = "INCOMPLETE, prefix agrees" if res.incomplete else "OK"
+            state = ("INCOMPLETE, prefix agrees" if res.incomplete
+                     else f"OK, stopped at step {res.stopped_at}" if res.stopped_at is not None else "OK")
             print(f"{path}: {state} ({what} agree {tol})")
         else:
             print(f"{path}: DIVERGES at {res.first.line()}")

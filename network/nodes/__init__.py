@@ -67,7 +67,7 @@ def node_main(args: argparse.Namespace) -> int:
     doing on ``control/status`` (:mod:`network.nodes.startup`).
     """
     absolute_node_paths(args)
-    STARTUP.configure(args.startup_timeout_s, args.parent_pid)
+    STARTUP.configure(args.startup_timeout_s, args.parent_pid, getattr(args, "credentials", None))
     try:
         if not args.startup_timeout_s > 0:
             raise ValueError(f"--startup-timeout-s: must be > 0, got {args.startup_timeout_s:g}")

@@ -13,6 +13,7 @@ import zenoh
 from network import messages as wire
 from network.keys import NODES, Keys
 from network.messages import LOG_TIME_MAX_NS, MessageError
+from network.nodes.startup import STARTUP
 from network.nodes.runtime import (EXIT_FAILED, Inbox, NodeError, announce_ready, control_verb, git_commit,
                                    hops_key, package_versions, resolve_run, run_limits_of,
                                    unpack_hops)
@@ -87,6 +88,7 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
     topic_count = {keys.tx_uplink: "tx_up", keys.rx_uplink: "rx_up", keys.tx_downlink: "tx_down",
                    keys.rx_downlink: "rx_down", keys.drop_uplink: "drop_up", keys.drop_downlink: "drop_down"}
     watermarks: list[tuple[int, int]] = []  # (t1, meas_sent) of telemetry batches not flushed yet
+    reached = 0  # the last step of the plant's telemetry: where a stopped run ends
     reports: set[str] = set()
     awaited = {"plant", "controller", "shim"}
     rejected = 0
@@ -133,7 +135,7 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
         the run from -- is kept apart the same way. Nothing a message holds can stop the
         recorder: an error no check foresaw is a rejection too.
         """
-        nonlocal design_kept
+        nonlocal design_kept, reached
         try:
             rel = key[len(keys.root) + 1:] if key.startswith(keys.root + "/") else key
             kind = _TYPE_OF.get(rel) or _node_kind(rel)
@@ -178,6 +180,7 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
         writer.add(key, kind, payload, log_ns)
         if kind == "telemetry":
             watermarks.append((int(msg["t1"]), int(msg["meas_sent"])))
+            reached = max(reached, int(msg["t1"]))
         if kind == "report":
             reports.add(str(msg["node"]))
 
@@ -227,6 +230,14 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
         if awaited <= reports and grace is None:
             break
     inbox.close()
+    if STARTUP.parent_pid is not None and STARTUP.launcher_gone() is not None:
+        _remove_stale_lock(path, STARTUP.parent_pid)
+    if abort_reason is not None:
+        # the run was stopped (a signal, a node that died or hung, the launcher gone): say so in
+        # the file, at the last step the plant's telemetry reached, so that readers know where
+        # and why it ends (ncs verify: "stopped at step N"), and the file is still finished whole
+        ev = wire.event("recorder", float(reached), "stopped", step=reached, reason=str(abort_reason)[:500])
+        writer.add(keys.event("recorder"), "event", wire.encode(ev), vt_to_ns(reached, dt))
     writer.close()
     report = {"path": str(path), "messages": writer.written, "rejected": rejected,
               "aborted": abort_reason, "reports": sorted(reports)}
@@ -235,6 +246,17 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
         session.put(keys.control_exit, wire.encode(wire.control("*", verb="exit")))
         time.sleep(0.05)  # let the exit reach the others before this session closes
     return 0 if abort_reason is None else EXIT_FAILED
+
+
+def _remove_stale_lock(path: Path, launcher_pid: int) -> None:
+    """Remove ``<recording>.lock`` when it holds the pid of this run's launcher, which is gone
+    (killed with SIGKILL: it could not remove it itself)."""
+    lock = path.with_name(path.name + ".lock")
+    try:
+        if lock.read_text().split()[:1] == [str(launcher_pid)]:
+            lock.unlink()
+    except (OSError, IndexError):
+        pass
 
 
 def writer_time_hint(writer: Any) -> int:

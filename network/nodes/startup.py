@@ -13,9 +13,11 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import shutil
 import sys
 import threading
 import time
+from pathlib import Path
 from typing import Iterator
 
 import zenoh
@@ -23,6 +25,7 @@ import zenoh
 from network import messages as wire
 from network.keys import Keys
 from network.messages import MessageError
+from network.security import CREDENTIALS_FILE
 from network.session import PEERS_TIMEOUT_S, SessionError, wait_for_peers
 
 EXIT_FAILED = 1
@@ -46,17 +49,21 @@ class StartUp:
         ``--startup-timeout-s``.
     parent_pid : int or None
         ``--parent-pid`` (set by the launcher).
+    credentials : str or None
+        ``--credentials DIR`` of a node started by a launcher: removed when the launcher is gone.
     """
 
-    def __init__(self, timeout_s: float = STARTUP_TIMEOUT_S, parent_pid: int | None = None) -> None:
+    def __init__(self, timeout_s: float = STARTUP_TIMEOUT_S, parent_pid: int | None = None,
+                 credentials: str | None = None) -> None:
         self.t0 = time.monotonic()
-        self.timeout_s, self.parent_pid = float(timeout_s), parent_pid
+        self.timeout_s, self.parent_pid, self.credentials = float(timeout_s), parent_pid, credentials
         self.phase = "starting"
         self.ready = False
 
-    def configure(self, timeout_s: float, parent_pid: int | None = None) -> None:
+    def configure(self, timeout_s: float, parent_pid: int | None = None, credentials: str | None = None) -> None:
         """Set the limits from the node's command line (the clock keeps running from the start)."""
         self.timeout_s, self.parent_pid = float(timeout_s), parent_pid
+        self.credentials = credentials if parent_pid is not None else None
 
     @contextlib.contextmanager
     def doing(self, phase: str) -> Iterator[None]:
@@ -82,8 +89,25 @@ class StartUp:
         launcher died (killed, SIGKILL): without this check they ran the rest of the run.
         """
         if self.parent_pid is not None and os.getppid() != self.parent_pid:
+            self.remove_credentials()
             return f"the launcher (PID {self.parent_pid}) is gone"
         return None
+
+    def remove_credentials(self) -> None:
+        """Remove the run's credentials directory, which a launcher that is gone cannot remove.
+
+        Only the launcher's own kind of directory (``ncs-<run>-cred-*`` holding the credentials
+        file) is removed: the sessions are open, and nothing reads it again. A SIGKILL of the
+        launcher left its passwords on disk (issue 28); whichever node sees it gone first
+        removes them.
+        """
+        d = self.credentials
+        if d is None:
+            return
+        self.credentials = None
+        path = Path(d)
+        if path.name.startswith("ncs-") and "-cred-" in path.name and (path / CREDENTIALS_FILE).is_file():
+            shutil.rmtree(path, ignore_errors=True)
 
     def given_up(self) -> str | None:
         """Why the start-up must end now (time-out, launcher gone), or None."""
