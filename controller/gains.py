@@ -30,6 +30,33 @@ if TYPE_CHECKING:
     import cvxpy as cp
 
 
+def uncontrollable_modes(A: np.ndarray, B: np.ndarray, tol: float = 1e-9) -> list[tuple[complex, int]]:
+    """The modes of A that B cannot move (PBH test), stable or not, with the controllability rank.
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, n)
+    B : ndarray, shape (n, m)
+    tol : float, optional
+        Relative singular-value threshold of the rank test.
+
+    Returns
+    -------
+    list of (complex, int)
+        ``(lambda, rank of [B, AB, ...])`` per uncontrollable eigenvalue; empty for a
+        controllable pair.
+    """
+    n = A.shape[0]
+    out = []
+    for lam in np.linalg.eigvals(A):
+        s = np.linalg.svd(np.hstack([A - lam * np.eye(n), B]), compute_uv=False)
+        if s[n - 1] <= tol * max(1.0, s[0]):
+            C = np.hstack([np.linalg.matrix_power(A, k) @ B for k in range(n)])
+            out.append((complex(lam).real if abs(complex(lam).imag) < 1e-12 else complex(lam),
+                        int(np.linalg.matrix_rank(C))))
+    return out
+
+
 def check_stabilisable(A: np.ndarray, B: np.ndarray, tol: float = 1e-9) -> None:
     """Refuse a pair (A, B) with a mode |λ| >= 1 that B cannot move (PBH test).
 

@@ -58,7 +58,7 @@ from controller.interpolation_design import design as _design
 from controller.plan import TRIGGER_EVENT, TRIGGER_SCHEDULED, Decision, Plan
 from controller.polytope import linprog
 from controller.protocols import refuse_u_ahead
-from controller.scenario import CH2_FAMILIES, Scenario
+from controller.scenario import CH2_FAMILIES, Scenario, check_x0_in_X
 from controller.trigger_sets import TriggerTables
 
 
@@ -225,6 +225,7 @@ class InterpolationMPC:
             the fallback).
         """
         ctrl = cls(_design(scn) if design is None else design, scn.controller)
+        check_x0_in_X(scn)
         if ctrl.terminal_reading != "literal":
             status, lam, _, _ = ctrl.solve(scn.x0)
             if lam is None:

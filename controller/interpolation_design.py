@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from controller.errors import DesignInputError
-from controller.gains import check_stabilisable, lqr_gain, terminal_weight
+from controller.gains import check_stabilisable, lqr_gain, terminal_weight, uncontrollable_modes
 from controller.invariant import maximal_rpi, spectral_radius
 from controller.polytope import Polytope, SetError, Zonotope, cartesian_power
 from controller.scenario import Scenario, ScenarioError
@@ -249,6 +249,14 @@ def design(scn: Scenario) -> Design:
     try:
         Zf = maximal_rpi(Phi, Y, cartesian_power(Wset, v + 1), max_iter=opts.rpi_max_iter)
     except SetError as exc:
+        stuck = uncontrollable_modes(A, B)
+        if "unbounded" in str(exc) and stuck:
+            lam, rank = stuck[0]
+            raise DesignInputError(
+                f"terminal set (2.9) is unbounded: the pair (A, B) is not controllable (the mode lambda = "
+                f"{lam:.4g} is stable but B cannot move it; controllability rank {rank} < {n}), so the "
+                f"partition states x_p are free along it and (2.9) bounds nothing there; remove the mode from "
+                f"the model or make it reachable") from None
         raise DesignInputError(f"terminal set (2.9): {exc}") from None
 
     # (2.11) terminal weight.

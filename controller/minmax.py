@@ -42,7 +42,7 @@ from controller.plan import TRIGGER_SCHEDULED, Decision, Plan
 from controller.polytope import Polytope, Zonotope, box_as_zonotope, linprog
 from controller.errors import ScenarioError, SetError
 from controller.protocols import SelfTriggeredBase, refuse_u_ahead
-from controller.scenario import Scenario
+from controller.scenario import Scenario, check_x0_in_X
 from controller.settings import H_RULES, MinMaxOptions, MinMaxSettings
 
 
@@ -291,6 +291,7 @@ class SelfTriggeredMinMaxMPC(SelfTriggeredBase):
         ctrl = cls.from_data(scn.A, scn.B, scn.Q, scn.R, scn.X, scn.U, disturbance_set(scn), scn.N, K,
                              opts.settings)
         x0 = np.asarray(scn.x0, float)
+        check_x0_in_X(scn)
         ctrl.x0_feasible_horizons = ctrl.feasible_horizons(x0)
         if not ctrl.x0_feasible_horizons:
             # found at design time rather than as fallback steps in the run (issue 10, bad input)

@@ -64,7 +64,7 @@ from controller.nonlinear_model import NonlinearModel
 from controller.plan import TRIGGER_SCHEDULED, Decision, Plan
 from controller.polytope import Polytope, SetError
 from controller.protocols import SelfTriggeredBase, refuse_u_ahead
-from controller.scenario import Scenario
+from controller.scenario import Scenario, check_x0_in_X
 from controller.settings import NonlinearMinMaxOptions
 
 OMEGA_FRACTIONS = (1.0, 0.7, 0.5, 0.35, 0.25, 0.18, 0.125, 0.09, 0.0625, 0.045, 0.03, 0.02, 0.0125, 0.008)
@@ -375,6 +375,7 @@ class NonlinearMinMaxMPC(SelfTriggeredBase):
         if scn.model is None:
             raise DesignInputError(f"controller '{scn.controller}' needs a [model] table")
         o = _options(scn)
+        check_x0_in_X(scn)
         kernel = load_kernel(scn.model)
         design = design or nonlinear_design(scn, kernel)
         ctrl = cls(scn.model, design, scn.X, scn.U, scn.Q, scn.R, scn.N, beta=o.beta, horizons=o.horizons,

@@ -270,6 +270,25 @@ class Scenario:
         }
 
 
+def check_x0_in_X(scn: Scenario) -> None:
+    """Refuse an x(0) outside X by that name (before a feasibility test would call it infeasible).
+
+    Parameters
+    ----------
+    scn : Scenario
+
+    Raises
+    ------
+    ScenarioError
+        Naming x(0) and the constraint rows it violates.
+    """
+    x0 = np.asarray(scn.x0, float)
+    excess = scn.X.H @ x0 - scn.X.h
+    if np.any(excess > 1e-9):
+        raise ScenarioError(f"field 'x0': {np.round(x0, 6).tolist()} is outside X (by {float(excess.max()):.4g} "
+                            f"on its row {int(np.argmax(excess))})")
+
+
 def controller_options(controller: str, options: dict, N: int, n: int, m: int) -> ControllerOptions:
     """The parsed ``[options]`` of a controller family (:mod:`controller.settings`).
 
@@ -493,7 +512,11 @@ def scenario_from_mapping(data: dict, base: Scenario | None = None) -> Scenario:
         W = _disturbance_set(get("W"), n if E is None else E.shape[1], E is not None)
     X = _polytope(get("X"), "X", n)
     U = _polytope(get("U"), "U", m)
-    gains_raw = get("gains", ("lqr",))
+    family = str(get("controller"))
+    for key in ("gains", "Gamma"):
+        _unread(data, key, family)
+    # a family that reads no gains or no Gamma takes the neutral ones, not a base's
+    gains_raw = ("lqr",) if "gains" in UNREAD_FIELDS.get(family, ()) else get("gains", ("lqr",))
     if isinstance(gains_raw, (str, np.ndarray)):
         gains_raw = [gains_raw]
     gains: list = []
@@ -508,7 +531,7 @@ def scenario_from_mapping(data: dict, base: Scenario | None = None) -> Scenario:
     if not isinstance(N, (int, np.integer)) or isinstance(N, bool) or N < 1:
         raise ScenarioError(f"field 'N': must be a positive integer, got {N!r}")
     v = max(len(gains) - 1, 0)
-    Gamma_raw = get("Gamma", 0.0)
+    Gamma_raw = 0.0 if "Gamma" in UNREAD_FIELDS.get(family, ()) else get("Gamma", 0.0)
     if np.ndim(Gamma_raw) and np.size(Gamma_raw) == 0:
         Gamma = np.zeros((0, 0))  # no low gains: ``to_dict`` writes the 0 x 0 matrix as []
     elif np.ndim(Gamma_raw):
@@ -517,6 +540,10 @@ def scenario_from_mapping(data: dict, base: Scenario | None = None) -> Scenario:
         Gamma = float(Gamma_raw) * np.eye(max(v, 1))[:v, :v]
     if Gamma.shape != (v, v):
         raise ScenarioError(f"field 'Gamma': expected {v}x{v} (one row per low gain), got {Gamma.shape}")
+    if not np.all(np.isfinite(Gamma)) or not np.allclose(Gamma, Gamma.T) or (
+            v and np.min(np.linalg.eigvalsh((Gamma + Gamma.T) / 2)) < -1e-12):
+        raise ScenarioError(f"field 'Gamma': must be finite, symmetric and positive semidefinite (the weight "
+                            f"Λ'ΓΛ of (2.13)), got {Gamma_raw!r}")
     Q = _matrix(get("Q", np.eye(n)), "Q", (n, n))
     R = _matrix(get("R", np.eye(m)), "R", (m, m))
     for name_, M in (("Q", Q), ("R", R)):
@@ -587,6 +614,35 @@ def _model_system(model: NonlinearModel, data: dict) -> tuple[np.ndarray, np.nda
                 and np.array_equal(given.h, W.h)):
             raise ScenarioError("field 'W': a [model] scenario's W is the box of its disturbances; leave it out")
     return A, B, W, None
+
+
+# The top-level fields a family does not read: given with a value other than the neutral one
+# ("lqr", a zero Gamma), they are refused by name (chapter 3 takes its gain from options.K and
+# weighs no interpolation; the relative rules interpolate nothing); not given, the family takes
+# the neutral value, not its base's (so a dict form reads back as it was written).
+UNREAD_FIELDS = {
+    **{f: ("gains", "Gamma") for f in CH3_LINEAR_FAMILIES},
+    **{f: ("gains", "Gamma") for f in CH3_NONLINEAR_FAMILIES},
+    **{f: ("Gamma",) for f in RELATIVE_FAMILIES},
+}
+
+
+def _unread(data: dict, key: str, family: str) -> None:
+    """Refuse ``data[key]`` where the family does not read ``key`` and the value is not the neutral one."""
+    if key not in data or key not in UNREAD_FIELDS.get(family, ()):
+        return
+    raw = data[key]
+    if key == "gains":
+        neutral = raw == "lqr" or (isinstance(raw, (list, tuple)) and list(raw) == ["lqr"])
+    else:
+        try:
+            neutral = bool(np.all(np.asarray(raw, dtype=float) == 0))
+        except (TypeError, ValueError):
+            neutral = False
+    if not neutral:
+        why = ("chapter 3 takes its feedback gain from options.K" if key == "gains"
+               else "it weighs no interpolation")
+        raise ScenarioError(f"field '{key}': controller '{family}' does not read it ({why}); remove it")
 
 
 def load_scenario(spec: str) -> Scenario:

@@ -125,3 +125,45 @@ class Result:
         Q, R = self.scenario.Q, self.scenario.R
         x, u = self.x[: self.steps], self.u
         return float((np.einsum("ti,ij,tj->", x, Q, x) + np.einsum("ti,ij,tj->", u, R, u)) / max(self.steps, 1))
+
+
+def result_from_recording(rec, summary: dict) -> Result:
+    """A :class:`~recordings.result.Result` of a recording's messages (read back, or an in-process run's).
+
+    Parameters
+    ----------
+    rec : recordings.mcap_io.Recording
+    summary : dict
+
+    Returns
+    -------
+    Result
+        ``recording`` None (:func:`read` sets it).
+    """
+    from controller.scenario import scenario_from_mapping
+    from recordings.mcap_io import plant_trajectory
+
+    scn = scenario_from_mapping(dict(rec.metadata["scenario"]))
+    tr = plant_trajectory(rec)
+    T = int(np.asarray(tr["u"]).shape[0])
+    dt = float(scn.sampling_period_s)
+    fate: dict[tuple[str, int], bool] = {}
+    for m in rec.messages:
+        topic = m.topic.split("/", 2)[-1]
+        if topic in ("rx/uplink/measurement", "rx/downlink/plan"):
+            fate[(topic.split("/")[1], int(m.data["seq"]))] = True
+        elif topic in ("shim/uplink/drop", "shim/downlink/drop"):
+            fate.setdefault((topic.split("/")[1], int(m.data["seq"])), False)
+    rows = []
+    for m in rec.messages:
+        topic = m.topic.split("/", 2)[-1]
+        if topic not in ("tx/uplink/measurement", "tx/downlink/plan"):
+            continue
+        link, seq, vt = topic.split("/")[1], int(m.data["seq"]), float(m.data["vt"])
+        rows.append({"time_s": vt * dt, "step": int(np.floor(vt)), "link": link, "key": topic, "seq": seq,
+                     "bytes": len(m.raw), "delivered": fate.get((link, seq))})
+    rows.sort(key=lambda r: (r["time_s"], r["link"] != "uplink", r["seq"]))
+    reason = [None if r is None else str(r) for r in tr["trigger"]]
+    return Result(scenario=scn, summary=summary, x=np.asarray(tr["x"], float), u=np.asarray(tr["u"], float),
+                  w=np.asarray(tr["w"], float), reason=reason[:T], plan_t=np.asarray(tr["plan_t"], np.int64),
+                  source=[str(s) for s in tr["source"]], message_rows=rows)

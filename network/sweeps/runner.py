@@ -127,7 +127,7 @@ def _after_run(job: Job, rec, summary: dict) -> dict:
     summary["audit_unexplained"] = int(audit["unexplained"])
     summary["audit_first_broken"] = min(firsts) if firsts else None
     if job.frames_dir is not None:
-        from network.api import result_from_recording
+        from recordings.result import result_from_recording
 
         path = Path(job.frames_dir) / f"{job.config_hash}.parquet"
         path.parent.mkdir(parents=True, exist_ok=True)
