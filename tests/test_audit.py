@@ -181,3 +181,17 @@ def test_a_foreign_file_is_one_line_and_exit_2(tmp_path):
     r = subprocess.run([sys.executable, "-m", "network.cli", "audit", str(p)], capture_output=True, text=True,
                        timeout=60)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_ncs_analyze_prints_the_audits_verdict(capsys):
+    """Route: ncs audit's own JSON of the same recording, against analyze's last line."""
+    path = GOLDEN_DIR / "ch2-event-delay-loss.mcap"
+    assert ncs(["analyze", str(path)]) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    audit = audit_recording(read_recording(path))
+    broken = [g for g in audit["guarantees"] if not g["held"]]
+    assert last.startswith(f"audit: {len(broken)} of {len(audit['guarantees'])} broke, 0 unexplained")
+    for g in broken:
+        assert f"{g['name']} broke at step {g['first_broken_step']} (explained by {g['explained_by']})" in last
+    assert ncs(["analyze", str(path), "--no-audit"]) == 0
+    assert "audit:" not in capsys.readouterr().out

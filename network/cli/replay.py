@@ -194,7 +194,21 @@ def cmd_analyze(args: argparse.Namespace) -> int:
             print(f"{key:24s} {json.dumps(val, default=_json_default)}")
     else:
         print(comparison_table(analyses))
+    if not args.no_audit:
+        for path, label in zip(args.recordings, _labels(args.recordings)):
+            print(f"{label + ': ' if len(args.recordings) > 1 else ''}{_audit_verdict(path)}")
     return 0
+
+
+def _audit_verdict(path: str) -> str:
+    """``ncs audit``'s one-line verdict of a recording, or why there is none."""
+    from recordings.audit import audit_recording, verdict
+    from recordings.mcap_io import read_recording
+
+    try:
+        return verdict(audit_recording(read_recording(path)))
+    except (KeyError, ValueError, TypeError) as exc:
+        return f"audit: not available ({type(exc).__name__}: {exc})"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -222,4 +236,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true",
                    help="one JSON object (the keys of `ncs run --json`, plus the analysis); {\"runs\": [...]} for several")
     p.add_argument("--plots", metavar="DIR", help="write communication-vs-performance and inter-event PNGs to DIR")
+    p.add_argument("--no-audit", action="store_true",
+                   help="leave out the last line, ncs audit's verdict (the audit re-solves each decision)")
     p.set_defaults(func=cmd_analyze)
