@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import queue
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -35,6 +36,7 @@ from recordings.run_data import RunData
 
 DEFAULT_CONNECT = "rerun+http://127.0.0.1:9876/proxy"
 SEND_EVERY_S = 0.1  # rows are gathered and sent at most this often (Rerun batches them too)
+SWITCH_INTERVAL_S = 0.0002  # the GIL's switch interval while a live view runs (LiveView.__init__)
 VIEWER_FLUSH_S = 1.0  # at the end, what a viewer is given to take the rest
 TRAJECTORY_EVERY_S = 1.0  # the static trajectory and trigger states are re-sent this often (and at the end)
 
@@ -81,11 +83,19 @@ class TeeWriter:
         self._pending.append((int(log_time_ns), topic, bytes(payload)))
 
     def flush_before(self, log_time_ns: int | None = None) -> int:
+        """The writer's flush; the view gets the same messages, and the telemetry batch logged
+        at ``log_time_ns`` itself (the recorder flushes up to a batch's end exclusive, so the
+        file has each batch one batch later; the view shows it at once). Messages at that
+        time come after it in the file's order, but ``controller/*`` ones: the view reads
+        those (solve times) in any order."""
         if log_time_ns is None:
             ready, self._pending = self._pending, []
         else:
-            ready = [p for p in self._pending if p[0] < log_time_ns]
-            self._pending = [p for p in self._pending if p[0] >= log_time_ns]
+            def now(p: tuple) -> bool:
+                return p[0] < log_time_ns or (p[0] == log_time_ns and p[1].endswith("/plant/telemetry"))
+
+            ready = [p for p in self._pending if now(p)]
+            self._pending = [p for p in self._pending if not now(p)]
         ready.sort()
         self.live.feed(ready)
         return self.writer.flush_before(log_time_ns)
@@ -130,7 +140,16 @@ class LiveView:
         self.error: str | None = None
         self.rec: rr.RecordingStream | None = None
         self._meta = meta
+        # the design's sets now, before the run (up to a second), not in the run's time
+        self.layout = PhaseLayout.of(self.scenario)
         self._queue: queue.Queue = queue.Queue()
+        # The view's thread shares the recorder's GIL with its Zenoh callbacks: held for
+        # Python's default 5 ms at a time, it kept the recorder's receive waiting, Zenoh's
+        # blocking congestion control pushed back on the shim, and a step with a transmission
+        # took 60 % longer (ncs bench run --rerun, docs/replay.md). Switching every 0.2 ms
+        # leaves the step as it is; the interval is the process's, restored at close.
+        self._switch = sys.getswitchinterval()
+        sys.setswitchinterval(min(self._switch, SWITCH_INTERVAL_S))
         self._thread = threading.Thread(target=self._work, name="ncs-live-rerun", daemon=True)
         self._thread.start()
 
@@ -152,6 +171,7 @@ class LiveView:
         """
         self._queue.put(None)
         self._thread.join(timeout=timeout_s)
+        sys.setswitchinterval(self._switch)
         if self._thread.is_alive():
             self.error = self.error or f"the live view was still sending after {timeout_s:g} s (a viewer gone?): left"
             return
@@ -169,10 +189,9 @@ class LiveView:
         self.rec.disconnect()
 
     def _open(self) -> None:
-        """The layout (the design's sets: up to a second), the stream, its blueprint: in the
-        view's thread, so that the recorder is ready for the run at once (messages queue)."""
+        """The stream and its blueprint, in the view's thread: a viewer that is slow to answer
+        (Rerun waits up to 5 s for one that is not there) does not hold the recorder up."""
         meta = self._meta
-        self.layout = PhaseLayout.of(self.scenario)
         rec = rr.RecordingStream(APPLICATION_ID, recording_id=str(meta.get("run_id", "run")))
         bp = blueprint([self.run], [""], None, [self.layout])
         if self.target.kind == "spawn":
