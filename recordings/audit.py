@@ -10,8 +10,9 @@ of every step) and the shim's verdicts (drops, delivery times).
 
 Each :class:`Check` is evaluated at every step and reports the steps where it failed. A
 :class:`Guarantee` is a conclusion with its premises: ``held`` when the conclusion never
-failed; ``first_broken_step`` the first step where it did; ``explained_by`` the first premise
-(in time) broken at or before that step, or None. A guarantee broken with no premise broken by
+failed; ``first_broken_step`` the first step where it did; ``explained_by`` the first premise,
+in the order listed (the disturbance and the network before a reading of the thesis), broken at
+or before that step, or None. A guarantee broken with no premise broken by
 then is *unexplained*: a bug, a wrong controller, or a reading of the thesis that does not hold.
 
 What the checks do not take on trust: a plan's feasibility is its own problem's constraints
@@ -118,10 +119,11 @@ class Guarantee:
         """``{"name", "premises", "premises_held", "held", "first_broken_step", "explained_by"}``."""
         c = checks[self.conclusion]
         first = c.first
-        # the earliest premise broken at or before the conclusion; a tie goes to the premise
-        # listed first (the network's before a reading of the thesis)
-        broken = sorted((checks[p].first, i, p) for i, p in enumerate(self.premises) if checks[p].first is not None)
-        explained = next((p for s, _, p in broken if first is not None and s <= first), None)
+        # the first premise, in the order listed (the disturbance's and the network's before a
+        # reading of the thesis, which a whole run breaks at step 0), broken at or before the
+        # conclusion: a loss that came before a break explains it rather than the reading
+        broken = [p for p in self.premises if checks[p].first is not None]
+        explained = next((p for p in broken if first is not None and checks[p].first <= first), None)
         return {"name": self.name, "premises": list(self.premises), "premises_held": not broken,
                 "held": first is None, "first_broken_step": first, "explained_by": explained}
 
