@@ -512,3 +512,36 @@ def verdict(audit: dict) -> str:
     parts = [f"{g['name']} broke at step {g['first_broken_step']} "
              f"({'explained by ' + g['explained_by'] if g['explained_by'] else 'UNEXPLAINED'})" for g in broken]
     return f"audit: {len(broken)} of {len(audit['guarantees'])} broke, {audit['unexplained']} unexplained: " + "; ".join(parts)
+
+
+LANE_HELD, LANE_PREMISE_BROKEN, LANE_BROKEN = 0, 1, 2
+"""The values of a guarantee's lane in ``ncs replay``: held, a premise broken, the guarantee broken."""
+
+
+def lanes(audit: dict) -> dict[str, np.ndarray]:
+    """One lane per guarantee, one value per step (:data:`LANE_HELD`, ...), for ``ncs replay``.
+
+    Parameters
+    ----------
+    audit : dict
+        :func:`audit_recording` of a recording.
+
+    Returns
+    -------
+    dict
+        Guarantee name -> int array of shape (steps,): 2 from its first broken step on, else 1
+        from the first step where one of its premises broke, else 0.
+    """
+    T = int(audit["steps"])
+    t = np.arange(T)
+    firsts = {name: (c["failed_steps"][0] if c["count"] else None) for name, c in audit["checks"].items()}
+    out = {}
+    for g in audit["guarantees"]:
+        lane = np.full(T, LANE_HELD, dtype=np.int64)
+        premise = [firsts[p] for p in g["premises"] if firsts.get(p) is not None]
+        if premise:
+            lane[t >= min(premise)] = LANE_PREMISE_BROKEN
+        if g["first_broken_step"] is not None:
+            lane[t >= g["first_broken_step"]] = LANE_BROKEN
+        out[g["name"]] = lane
+    return out
