@@ -230,6 +230,10 @@ def session_from_args(args: argparse.Namespace) -> zenoh.Session:
     security = None
     if getattr(args, "credentials", None) or getattr(args, "tls", None):
         security = node_security(args.run_id, args.node, args.credentials, args.tls)
+    if security is not None and security.tls:
+        from network.zenoh_log import watch_handshakes
+
+        watch_handshakes(getattr(args, "node", None), args.listen)  # a refused handshake is said, not waited on
     return open_session(args.listen, args.connect, args.mode, args.cfg, security)
 
 
@@ -242,9 +246,11 @@ def wait_for_peers(session: zenoh.Session, count: int, timeout_s: float, what: s
         if have >= count:
             return
         if time.monotonic() > deadline:
+            from network.zenoh_log import refusals_note
+
             raise SessionError(
                 f"{what}: only {have} of {count} zenoh peers reachable after {timeout_s:g} s "
-                "(check --connect endpoints and that the other nodes are running)"
+                "(check --connect endpoints and that the other nodes are running)" + refusals_note()
             )
         time.sleep(0.002)
 

@@ -371,3 +371,38 @@ def test_tls_needs_tls_endpoints_and_readable_certificates(tmp_path):
     with pytest.raises(SessionError, match="shim.key"):
         node_security("t", "shim", tls=str(tmp_path / "c"))
     assert ncs(["certs", str(tmp_path / "c")]) == 2  # a set is there already: --force replaces it
+
+
+@pytest.mark.slow
+def test_a_refused_tls_handshake_is_named_by_both_nodes_with_the_endpoint_and_zenohs_reason(tmp_path):
+    """Issue 28, item 6. Route: two real node processes started by hand with --tls: a recorder
+    with the certificates of one ``ncs certs`` set, a plant with those of another (another CA)
+    waiting for it (--start-after recorder). The plant names the endpoint and Zenoh's reason
+    (its certificate check of the recorder) as soon as it is refused, and again in the one line
+    it exits 2 with; the recorder, whose side Zenoh reports without the peer's address, names
+    its listening endpoint and the TLS alert, and exits 1 saying why."""
+    assert ncs(["certs", str(tmp_path / "a")]) == 0 and ncs(["certs", str(tmp_path / "b")]) == 0
+    ep = f"tls/127.0.0.1:{free_port()}"
+    node = [sys.executable, "-m", "network.nodes"]
+    common = ["--run-id", "tls", "--scenario", "ch2-event"]
+    recorder = subprocess.Popen([*node, "recorder", *common, "--tls", str(tmp_path / "a"), "--listen", ep,
+                                 "--out", str(tmp_path), "--startup-timeout-s", "6"],
+                                cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        plant = subprocess.run([*node, "plant", *common, "--tls", str(tmp_path / "b"), "--connect", ep,
+                                "--start-after", "recorder", "--startup-timeout-s", "3"],
+                               cwd=REPO, capture_output=True, text=True, timeout=60)
+        _, rec_err = recorder.communicate(timeout=60)
+    finally:
+        if recorder.poll() is None:
+            recorder.kill()
+            recorder.wait()
+    refused = f"TLS handshake with {ep} refused: invalid peer certificate"
+    lines = plant.stderr.strip().splitlines()
+    assert plant.returncode == 2 and lines[-1].startswith("ncs node plant: error:"), plant.stderr
+    assert refused in lines[-1] and "not up after 3 s" in lines[-1]
+    assert any(ln.startswith(f"ncs node plant: {refused}") for ln in lines[:-1]), plant.stderr
+    assert "Traceback" not in plant.stderr + rec_err
+    assert recorder.returncode == 1
+    assert f"a peer's TLS handshake on {ep} was refused: received fatal alert" in rec_err, rec_err
+    assert "the run did not begin within 6 s" in rec_err.strip().splitlines()[-1]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 import threading
 import time
 from pathlib import Path
@@ -17,6 +18,7 @@ from network.nodes.startup import STARTUP
 from network.nodes.runtime import (EXIT_FAILED, Inbox, NodeError, announce_ready, control_verb, git_commit,
                                    hops_key, package_versions, resolve_run, run_limits_of,
                                    unpack_hops)
+from network.zenoh_log import refusals_note
 from recordings.mcap_io import RecordingWriter, vt_to_ns
 
 # -- recorder --------------------------------------------------------------------------------------
@@ -195,6 +197,7 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
             key, payload = inbox.recv()
         except NodeError as exc:
             abort_reason = str(exc)
+            print(f"ncs node recorder: {abort_reason}{refusals_note()}", file=sys.stderr, flush=True)
             break
         if key == local_key:
             continue  # the grace timer's wake-up

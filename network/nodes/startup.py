@@ -27,6 +27,7 @@ from network.keys import Keys
 from network.messages import MessageError
 from network.security import CREDENTIALS_FILE
 from network.session import PEERS_TIMEOUT_S, SessionError, wait_for_peers
+from network.zenoh_log import refusals_note
 
 EXIT_FAILED = 1
 STARTUP_TIMEOUT_S = 600.0
@@ -257,7 +258,7 @@ def wait_alive(session: zenoh.Session, keys: Keys, nodes: list[str], timeout_s: 
                 what = ", ".join(f"{n} ({doing[n]})" if n in doing else f"{n} (never heard of)" for n in missing)
                 raise SessionError(f"{node}: {what} not up after {limit_s:g} s "
                                    "(--startup-timeout-s; start them first, or check --connect endpoints "
-                                   "and --run-id)")
+                                   "and --run-id)" + refusals_note())
             if show and now - shown >= 1.0 and now - t0 >= 1.0:
                 shown = now
                 line = startup_progress({n: doing.get(n) for n in missing}, now - t0)
