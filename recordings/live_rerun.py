@@ -35,7 +35,7 @@ from recordings.replay_rerun import (APPLICATION_ID, DROP_COLORS, LINK_COLORS, M
 from recordings.run_data import RunData
 
 DEFAULT_CONNECT = "rerun+http://127.0.0.1:9876/proxy"
-SEND_EVERY_S = 0.1  # rows are gathered and sent at most this often (Rerun batches them too)
+SEND_EVERY_S = 0.25  # rows are gathered and sent at most this often (4 Hz: each send has a fixed cost)
 SWITCH_INTERVAL_S = 0.0002  # the GIL's switch interval while a live view runs (LiveView.__init__)
 VIEWER_FLUSH_S = 1.0  # at the end, what a viewer is given to take the rest
 TRAJECTORY_EVERY_S = 1.0  # the static trajectory and trigger states are re-sent this often (and at the end)
@@ -243,6 +243,7 @@ class _State:
         self.x_next: np.ndarray | None = None
         self.waiting: dict[int, dict] = {}
         self.rows: dict[str, tuple[_Rows, dict]] = {}
+        self.texts: dict[str, list[tuple[int, str, str]]] = {}  # text log rows: (step, text, level)
         self.counts = {(lk, what): 0 for lk in ("uplink", "downlink") for what in ("sent", "delivered", "dropped")}
         self.sent_s: dict[tuple[str, int], float] = {}
         self.up: dict[int, tuple[int, str]] = {}  # uplink seq -> (step, reason) of a send
@@ -280,6 +281,13 @@ class _State:
                                  sim_s=np.array(r.sim, float), marker_size=style.get("marker_size", 3.0),
                                  shared=style.get("shared", False))
                 r.steps.clear(), r.values.clear(), r.sim.clear()
+        for rest, rows in self.texts.items():
+            if rows:
+                steps = np.array([r[0] for r in rows], np.int64)
+                text, level = [r[1] for r in rows], [r[2] for r in rows]
+                self.log.send(self.log.path(rest), steps,
+                              lambda sl, text=text, level=level: rr.TextLog.columns(text=text[sl], level=level[sl]))
+                rows.clear()
         if self.new_plans and self.live.rec is not None:
             self.log.overlays = _overlays(self.new_plans, len(self.new_plans), self.log.plane)
             self.log.plan_count = len(self.log.overlays.t)
@@ -429,8 +437,7 @@ class _State:
                 continue
             gap = 0 if self.last_trigger is None else step - self.last_trigger
             self.last_trigger = step
-            self.log.send(self.log.path("trigger/reason"), np.array([step]),
-                          lambda rows, r=reason: rr.TextLog.columns(text=[r], level=["INFO"]))
+            self.texts.setdefault("trigger/reason", []).append((step, str(reason), "INFO"))
             self.row(f"trigger/{entity_prefix(str(reason))}", step, float(gap), name=str(reason),
                      color=REASON_COLORS.get(reason, OTHER_REASON_COLOR), points=True)
             self.triggers.append((step, reason))
@@ -472,8 +479,7 @@ class _State:
             self.row("controller/solve_time_us", t, self.solve.pop(seq) * 1e6, name="solve time (us)", points=True)
         if p.status != "optimal":
             text = f"{p.status}: {p.note}".rstrip(": ")
-            self.log.send(self.log.path("controller/status"), np.array([t]),
-                          lambda rows: rr.TextLog.columns(text=[text], level=["WARN"]))
+            self.texts.setdefault("controller/status", []).append((t, text, "WARN"))
         if self.overlaid < self.live.max_plan_overlays:
             self.new_plans.append(p)
             self.overlaid += 1

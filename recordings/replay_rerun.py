@@ -408,6 +408,7 @@ class _Logger:
         self.dt = run.dt
         self.layout = layout if layout is not None else PhaseLayout.of(run, compute_sets=False)
         self.plane = self.layout.plane
+        self.styled: set[str] = set()
         self.release = release and rec is not None
         # what the phase plane draws of the plans (the first few, whole), and how many there were
         self.overlays = _overlays(run.plans, max_plan_overlays if rec is not None else 0, self.plane)
@@ -463,10 +464,12 @@ class _Logger:
         self.report.ranges[entity] = (float(values[keep].min()), float(values[keep].max()))
         if self.rec is None:
             return
-        label = f"{self.title}: {name}" if self.title and not shared else name
-        style = (rr.SeriesPoints(names=label, colors=color, marker_sizes=marker_size) if points
-                 else rr.SeriesLines(names=label, colors=color))
-        self.rec.log(entity, style, static=True)
+        if entity not in self.styled:  # static: once (a live view sends an entity's rows in many calls)
+            label = f"{self.title}: {name}" if self.title and not shared else name
+            style = (rr.SeriesPoints(names=label, colors=color, marker_sizes=marker_size) if points
+                     else rr.SeriesLines(names=label, colors=color))
+            self.rec.log(entity, style, static=True)
+            self.styled.add(entity)
         values = values[keep]
         self.send(entity, steps, lambda rows: rr.Scalars.columns(scalars=values[rows]), sim)
 
