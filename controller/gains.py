@@ -73,17 +73,13 @@ def check_stabilisable(A: np.ndarray, B: np.ndarray, tol: float = 1e-9) -> None:
         Naming the mode and the rank of the controllability matrix.
     """
     n = A.shape[0]
-    for lam in np.linalg.eigvals(A):
+    for lam, rank in uncontrollable_modes(A, B, tol):
         if abs(lam) < 1.0 - 1e-12:
             continue
-        s = np.linalg.svd(np.hstack([A - lam * np.eye(n), B]), compute_uv=False)
-        if s[n - 1] <= tol * max(1.0, s[0]):
-            C = np.hstack([np.linalg.matrix_power(A, k) @ B for k in range(n)])
-            rank = np.linalg.matrix_rank(C)
-            raise DesignInputError(f"uncontrollable pair (A, B): the mode lambda = {complex(lam).real:.4g}"
-                                   f"{'' if abs(complex(lam).imag) < 1e-12 else f'{complex(lam).imag:+.4g}j'}"
-                                   f" (|lambda| = {abs(lam):.4g} >= 1) cannot be moved by B "
-                                   f"(controllability rank {rank} < {n})")
+        raise DesignInputError(f"uncontrollable pair (A, B): the mode lambda = {complex(lam).real:.4g}"
+                               f"{'' if abs(complex(lam).imag) < 1e-12 else f'{complex(lam).imag:+.4g}j'}"
+                               f" (|lambda| = {abs(lam):.4g} >= 1) cannot be moved by B "
+                               f"(controllability rank {rank} < {n})")
 
 
 def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:

@@ -43,9 +43,9 @@ def cache_dir() -> Path:
     return Path(base) / "ncs-cosim"
 
 
-def _versions() -> dict[str, str]:
+def _versions(packages: tuple[str, ...] = PACKAGES) -> dict[str, str]:
     out = {}
-    for name in PACKAGES:
+    for name in packages:
         try:
             out[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
@@ -259,14 +259,8 @@ def nonlinear_design_hash(scn: Scenario) -> str:
     str
         64 hexadecimal digits.
     """
-    versions = {}
-    for name in NONLINEAR_PACKAGES:
-        try:
-            versions[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            versions[name] = "absent"
     opts = dataclasses.asdict(scn.opts)
-    key = {"format": NONLINEAR_FORMAT, "versions": versions, "model": scn.model.table, "X": _set(scn.X),
+    key = {"format": NONLINEAR_FORMAT, "versions": _versions(NONLINEAR_PACKAGES), "model": scn.model.table, "X": _set(scn.X),
            "U": _set(scn.U), "Q": scn.Q.tolist(), "R": scn.R.tolist(),
            "options": {k: opts[k] for k in ("omega", "terminal_scale")}}
     return hashlib.sha256(json.dumps(key, sort_keys=True, default=list).encode()).hexdigest()
