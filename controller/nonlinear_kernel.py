@@ -110,6 +110,34 @@ def step_points(X, U, Ps, Vs, out):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _rows(Hm, hm, y, dy, vals, rows, base):  # pragma: no cover - compiled
+    """Constraint rows ``Hm y - hm`` and their Jacobians ``Hm dy`` into ``vals[base:]``, ``rows[base:]``.
+
+    Parameters
+    ----------
+    Hm, hm : ndarray, shapes (r, d), (r,)
+    y : ndarray, shape (d,)
+        A predicted state or input.
+    dy : ndarray, shape (d, NC)
+        Its sensitivity to the offsets.
+    vals, rows : ndarray, shapes (M,), (M, NC)
+        One request's outputs (overwritten from ``base``).
+    base : int
+    """
+    d = y.shape[0]
+    for i in range(Hm.shape[0]):
+        acc = 0.0
+        for a in range(d):
+            acc += Hm[i, a] * y[a]
+        vals[base + i] = acc - hm[i]
+        for c in range(dy.shape[1]):
+            acc = 0.0
+            for a in range(d):
+                acc += Hm[i, a] * dy[a, c]
+            rows[base + i, c] = acc
+
+
+@njit(cache=True)
 def evaluate_rows(x, C, Hs, Ps, Vs, K, beta, Q, R, P, HX, hX, HF, hF, HU, hU, S0):  # pragma: no cover
     """Rollouts, costs, gradients, nominal Gauss-Newton Hessians and constraint rows of several requests.
 
@@ -234,46 +262,13 @@ def evaluate_rows(x, C, Hs, Ps, Vs, K, beta, Q, R, P, HX, hX, HF, hF, HU, hU, S0
                         Hgn[k, c1, c2] += 2.0 * w * acc
             # constraint rows of this row: X at 1..N-1, X_f at N, U at 0..N-1
             if 1 <= j < N:
-                base = ((j - 1) * S0 + sc) * rx
-                for i in range(rx):
-                    acc = 0.0
-                    for a in range(n):
-                        acc += HX[i, a] * xs[s, j, a]
-                    vals[k, base + i] = acc - hX[i]
-                    for c in range(NC):
-                        acc = 0.0
-                        for a in range(n):
-                            acc += HX[i, a] * dxs[s, j, a, c]
-                        rows[k, base + i, c] = acc
+                _rows(HX, hX, xs[s, j], dxs[s, j], vals[k], rows[k], ((j - 1) * S0 + sc) * rx)
             elif j == N:
-                base = n_x + sc * rf
-                for i in range(rf):
-                    acc = 0.0
-                    for a in range(n):
-                        acc += HF[i, a] * xs[s, j, a]
-                    vals[k, base + i] = acc - hF[i]
-                    for c in range(NC):
-                        acc = 0.0
-                        for a in range(n):
-                            acc += HF[i, a] * dxs[s, j, a, c]
-                        rows[k, base + i, c] = acc
+                _rows(HF, hF, xs[s, j], dxs[s, j], vals[k], rows[k], n_x + sc * rf)
             if j < h and sc == 0:  # a shared input: one scenario's rows
-                base = n_x + n_f + j * ru
+                _rows(HU, hU, us[s, j], dus[s, j], vals[k], rows[k], n_x + n_f + j * ru)
             elif j < N and j >= h:
-                base = n_x + n_f + (h + (j - h) * S0 + sc) * ru
-            else:
-                base = -1
-            if base >= 0:
-                for i in range(ru):
-                    acc = 0.0
-                    for a in range(m):
-                        acc += HU[i, a] * us[s, j, a]
-                    vals[k, base + i] = acc - hU[i]
-                    for c in range(NC):
-                        acc = 0.0
-                        for a in range(m):
-                            acc += HU[i, a] * dus[s, j, a, c]
-                        rows[k, base + i, c] = acc
+                _rows(HU, hU, us[s, j], dus[s, j], vals[k], rows[k], n_x + n_f + (h + (j - h) * S0 + sc) * ru)
     Jmax = np.full(KR, -np.inf)
     gmax = np.full(KR, -np.inf)
     for s in range(S):  # NaN wins, as in numpy's max (``v > nan`` is False, so it stays)
