@@ -868,7 +868,7 @@ def blueprint(runs: Sequence[RunData], prefixes: Sequence[str],
                                                                  for what in ("sent", "dropped")))
     trigger_lanes = []
     for p, run in zip(prefixes, runs):
-        title = f"inter-event time (steps) by reason{' (' + run.label + ')' if len(runs) > 1 else ''}"
+        title = f"{run.label + ': ' if len(runs) > 1 else ''}inter-event time (steps) by reason"
         # the initial trigger has no inter-event time (its 0 is a placeholder): in the log only
         trigger_lanes.append(series(title, "trigger/**", "- trigger/on_state/**", "- trigger/on_input/**",
                                     "- trigger/initial", only=[p]))
