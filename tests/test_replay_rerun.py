@@ -549,52 +549,50 @@ def test_ncs_replay_refuses_a_negative_overlay_cap(tmp_path, capsys):
 
 
 # -- issue 31: a view a control engineer reads at a glance ---------------------------------------
-def _views(item, kind) -> list:
-    """Every view of ``kind`` in a blueprint item (walking its containers)."""
-    import rerun.blueprint as rrb
-
-    if isinstance(item, kind):
-        return [item]
-    found = []
-    for child in getattr(item, "contents", None) or []:
-        if isinstance(child, (rrb.View, rrb.Container)):
-            found += _views(child, kind)
-    return found
-
-
-def _blueprint_of(run, **kw):
-    from recordings.replay_rerun import PhaseLayout, blueprint
-
-    layout = PhaseLayout.of(run, **kw)
-    return blueprint([run], [""], None, [layout]), layout
-
-
-def _visual_bounds(view) -> tuple[list, list]:
-    """(x_range, y_range) of a Spatial2DView, read from its blueprint property (Rerun's Range2D)."""
-    prop = view.properties["VisualBounds2D"]
-    batch = next(b for b in prop.as_component_batches() if "range" in str(b.component_descriptor()).lower())
-    rng = batch.as_arrow_array().to_pylist()[0]
-    return rng["x_range"] if isinstance(rng, dict) else rng[0], rng["y_range"] if isinstance(rng, dict) else rng[1]
+def blueprint_back(path: Path) -> dict[str, dict]:
+    """The .rrd's blueprint read back through Rerun's RrdReader: ``{view name: {"class",
+    "origin", "contents", "bounds" (x_range, y_range) or None}}`` and ``"time_panel"``."""
+    reader = RrdReader(path)
+    entities: dict[str, dict] = {}
+    for chunk in reader.stream(store=reader.blueprints()[0]):
+        rb = chunk.to_record_batch()
+        slot = entities.setdefault(chunk.entity_path, {})
+        for name in rb.schema.names:
+            values = rb.column(name).to_pylist()
+            if values and values[-1] is not None:
+                slot[name] = values[-1]
+    views = {}
+    for path_, comps in entities.items():
+        if "ViewBlueprint:display_name" in comps:
+            rng = entities.get(f"{path_}/VisualBounds2D", {}).get("VisualBounds2D:range")
+            views[comps["ViewBlueprint:display_name"][0]] = {
+                "class": comps["ViewBlueprint:class_identifier"][0], "origin": comps["ViewBlueprint:space_origin"][0],
+                "contents": entities.get(f"{path_}/ViewContents", {}).get("ViewContents:query", []),
+                "bounds": None if rng is None else (rng[0]["x_range"], rng[0]["y_range"])}
+    views["time_panel"] = entities.get("/time_panel", {})
+    return views
 
 
-def test_phase_plane_turns_y_up_and_its_view_bounds_frame_x_with_room_for_axes_and_legend(event_run, event_rrd):
+def test_phase_plane_turns_y_up_and_its_view_bounds_frame_x_with_room_for_axes_and_legend(event_run, tmp_path):
     """The 2-D view (y down in Rerun) shows the plane under a transform that flips y: read back
-    from the .rrd, ``phase`` carries scale (1, -1, 1); the view's bounds (read from the
-    blueprint) are the frame's with y negated, and hold X's box, which holds x(0)."""
-    import rerun.blueprint as rrb
-
-    static = read_back(event_rrd)["phase"]["static"]
+    from the .rrd, ``phase`` carries scale (1, -1, 1); the view's bounds, read back from the
+    .rrd's blueprint, are the frame's with y negated, and hold X's box, which holds x(0)."""
+    rrd = tmp_path / "ev.rrd"
+    report = export_rrd(event_run, rrd)
+    static = read_back(rrd)["phase"]["static"]
     scale = next(v for k, v in static.items() if k.endswith("scale"))
     assert np.array(scale).reshape(-1).tolist() == [1.0, -1.0, 1.0]
-    bp, layout = _blueprint_of(event_run)
-    (view,) = _views(bp.root_container, rrb.Spatial2DView)
-    xr, yr = _visual_bounds(view)
-    (vx0, vy0), (vx1, vy1) = layout.frame.bounds
+    views = blueprint_back(rrd)
+    view = views["phase plane (x1, x2)"]
+    assert view["class"] == "2D" and view["contents"] == ["/phase/**"] and view["origin"] == "/"
+    xr, yr = view["bounds"]
+    (vx0, vy0), (vx1, vy1) = report.layouts[0].frame.bounds
     assert np.allclose(xr, [vx0, vx1]) and np.allclose(yr, [-vy1, -vy0])
-    (x0, y0), (x1, y1) = layout.frame.box
+    (x0, y0), (x1, y1) = report.layouts[0].frame.box
     assert (x0, y0, x1, y1) == (-30, -10, 30, 10)  # X of ch2-event
     assert vx0 < x0 < x1 < vx1 and vy0 < y0 < y1 < vy1
     assert np.array_equal(event_run.x[0], [-30.0, 10.0])  # the upper left corner of X, y up
+    assert views["time_panel"]["TimePanelBlueprint:timeline"] == ["sim_time"]  # time in seconds
 
 
 def test_phase_plane_has_axes_with_ticks_and_state_names_and_a_legend_of_every_set(event_run, event_rrd):
@@ -644,7 +642,7 @@ def test_design_sets_are_nested_as_the_design_says():
     assert np.allclose(np.sort(sets["terminal"], axis=0), np.sort(ctrl.Xf.polygon(), axis=0), atol=1e-9)
 
 
-def test_lanes_draw_the_bounds_of_x_and_u_over_the_run_and_time_in_seconds(event_run, event_rrd):
+def test_lanes_draw_the_bounds_of_x_and_u_over_the_run(event_run, event_rrd):
     from recordings.phase_sets import interval_bounds
 
     data = read_back(event_rrd)
@@ -654,40 +652,39 @@ def test_lanes_draw_the_bounds_of_x_and_u_over_the_run_and_time_in_seconds(event
             for side, value in (("min", lo[i]), ("max", hi[i])):
                 slot = data[f"constraints/{name}/{comp}{i + 1}_{side}"]
                 assert slot["step"] == [0, STEPS] and np.array_equal(scalars(slot), [value, value])
-    bp, _ = _blueprint_of(event_run)
-    lanes = {str(v.name): v for v in _views(bp.root_container, __import__("rerun.blueprint").blueprint.TimeSeriesView)}
-    state = lanes["state x1, x2 and X"]
-    contents = str(state.contents)
-    assert "/constraints/X/**" in contents and "/plant/state/**" in contents
-    assert "/constraints/U/**" in str(lanes["input u1 and U"].contents)
-    panel = bp.time_panel if hasattr(bp, "time_panel") else None
-    timeline = next(v for k, v in vars(panel).items() if "timeline" in k) if panel is not None else None
-    assert "sim_time" in str(timeline)
+    views = blueprint_back(event_rrd)
+    assert {"/constraints/X/**", "/plant/state/**"} <= set(views["state x1, x2 and X"]["contents"])
+    assert "/constraints/U/**" in views["input u1 and U"]["contents"]
+    assert views["state x1, x2 and X"]["class"] == "TimeSeries"
 
 
-def test_each_lane_s_legend_has_few_enough_entries_to_be_whole_at_1280x720(event_run):
-    """A series' name is its legend entry; entries of the same name are one (the bounds of a
-    component, the trigger dots of every state). At 1280x720 a lane shows five entries."""
-    import rerun.blueprint as rrb
+def _in_view(entity: str, queries: list[str]) -> bool:
+    """Whether Rerun's view query (``/a/**`` a subtree, ``- /a/**`` excluded) takes ``entity``."""
+    def hit(q: str) -> bool:
+        return f"/{entity}" == q or (q.endswith("/**") and f"/{entity}".startswith(q[:-2]))
 
-    bp, _ = _blueprint_of(event_run)
-    path = Path(__file__).parent / "_i31.rrd"
-    try:
-        export_rrd(event_run, path)
-        data = read_back(path)
-    finally:
-        path.unlink(missing_ok=True)
-    names = {e: d["static"].get("SeriesLines:names", d["static"].get("SeriesPoints:names")) for e, d in data.items()
-             if "static" in d}
-    for view in _views(bp.root_container.contents[0].contents[0], rrb.TimeSeriesView):
-        inc = [c.strip() for c in str(view.contents).replace("[", "").replace("]", "").replace("'", "").split(",")]
-        shown = set()
-        for e, n in names.items():
-            if n and any(f"/{e}" == c or (c.endswith("/**") and f"/{e}".startswith(c[:-2])) for c in inc
-                         if not c.startswith("-")) and not any(
-                    c.startswith("- ") and f"/{e}".startswith(c[2:].rstrip("*").rstrip("/")) for c in inc):
-                shown.add(str(n[0]))
-        assert 0 < len(shown) <= 5, (view.name, shown)
+    return any(hit(q) for q in queries if not q.startswith("- ")) and not any(
+        hit(q[2:]) for q in queries if q.startswith("- "))
+
+
+@pytest.mark.parametrize("two", [False, True], ids=["one run", "two runs"])
+def test_each_lane_s_legend_has_no_more_entries_than_it_shows_at_1280x720(two, event_run, periodic_run, tmp_path):
+    """A series' name is its legend entry, and equal names are one entry (the bounds of a
+    component, the trigger dots). At 1280x720 (docs/replay-*.png, at --at-step) the state and
+    input lanes show 9 entries, the transmissions lane 6, the others 4 (their heights).
+    Route: the .rrd's blueprint and the series' names, read back through Rerun's reader."""
+    rrd = tmp_path / "lanes.rrd"
+    export_rrd([periodic_run, event_run] if two else event_run, rrd)
+    data, views = read_back(rrd), blueprint_back(rrd)
+    names = {e: (d["static"].get("SeriesLines:names") or d["static"].get("SeriesPoints:names") or [[None]])[0][0]
+             for e, d in data.items()}
+    for view_name, view in views.items():
+        if view_name == "time_panel" or view["class"] != "TimeSeries":
+            continue
+        shown = {n for e, n in names.items() if n and _in_view(e, view["contents"])}
+        cap = 9 if view_name.startswith(("state", "input")) else 6 if view_name.startswith(
+            ("transmissions", "deliveries", "observed", "message")) else 4
+        assert 0 < len(shown) <= cap, (view_name, shown)
 
 
 def test_series_and_axes_take_the_model_s_state_and_input_names(tmp_path):
