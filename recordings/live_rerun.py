@@ -1,7 +1,8 @@
 """The live view: a run streamed to Rerun by the recorder, as it records (``ncs run --rerun``).
 
-``--rerun spawn`` starts a viewer, ``connect`` (or ``connect=rerun+http://HOST:PORT/proxy``)
-streams to a running one, ``save=FILE.rrd`` writes what a viewer would be sent. The stream
+``--rerun spawn`` starts a viewer on 127.0.0.1:9876 (or uses the one there), ``connect`` (or
+``connect=rerun+http://HOST:PORT/proxy``) streams to a running one, ``save=FILE.rrd`` writes
+what a viewer would be sent. The stream
 holds the entities of the replay (:mod:`recordings.replay_rerun`), under the same blueprint
 (:func:`recordings.replay_rerun.blueprint` and :class:`recordings.replay_rerun.PhaseLayout`:
 one layout code path), and each entity's rows are the replay's rows of the same recording:
@@ -68,6 +69,36 @@ def parse_target(text: str) -> LiveTarget:
             raise ValueError(f"--rerun save=FILE: the file should end in .rrd, got {where!r}")
         return LiveTarget("save", where)
     raise ValueError(f"--rerun: spawn, connect[=ADDR] or save=FILE.rrd, got {text!r}")
+
+
+SPAWN_PORT = 9876  # Rerun's default port: a viewer already there is reused
+
+
+def spawn_viewer(port: int = SPAWN_PORT, wait_s: float = 10.0) -> str:
+    """A viewer for ``--rerun spawn``: the one on 127.0.0.1:``port`` if it answers, else a new
+    one started there, bound to loopback, in its own session (the user's window: it outlives
+    the run). Returns its address."""
+    import socket
+    import subprocess
+
+    from recordings.replay_rerun import viewer_binary
+
+    url = f"rerun+http://127.0.0.1:{port}/proxy"
+    with socket.socket() as s:
+        if s.connect_ex(("127.0.0.1", port)) == 0:
+            return url
+    proc = subprocess.Popen([viewer_binary(), "--bind", "127.0.0.1", "--port", str(port), "--expect-data-soon"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    deadline = time.monotonic() + wait_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:  # no display, no GPU driver: the live view stops here
+            err = (proc.stderr.read() or b"").decode(errors="replace").strip().splitlines()
+            raise RuntimeError(f"the viewer exited with status {proc.returncode}: {err[-1] if err else ''}")
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return url
+        time.sleep(0.1)
+    raise RuntimeError(f"no viewer answered on 127.0.0.1:{port} within {wait_s:g} s")
 
 
 class TeeWriter:
@@ -195,7 +226,7 @@ class LiveView:
         rec = rr.RecordingStream(APPLICATION_ID, recording_id=str(meta.get("run_id", "run")))
         bp = blueprint([self.run], [""], None, [self.layout])
         if self.target.kind == "spawn":
-            rec.spawn(connect=True, default_blueprint=bp)
+            rec.connect_grpc(spawn_viewer(), default_blueprint=bp)
         elif self.target.kind == "connect":
             rec.connect_grpc(self.target.where, default_blueprint=bp)
         else:

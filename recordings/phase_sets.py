@@ -409,6 +409,8 @@ def nice_ticks(lo: float, hi: float, target: int = 5) -> np.ndarray:
         first = math.ceil(lo / step - 1e-9) * step
         ticks = np.arange(first, hi + step * 1e-9, step)
         smaller = [s for s in steps if s < step]
+        if len(ticks) > max(target, 2) + 1:  # no round step fits: the two ends
+            return np.round(np.array([lo, hi]), 12)
         if len(ticks) >= 2 or not smaller:
             return np.round(ticks, 12)
         step = smaller[-1]

@@ -605,7 +605,8 @@ class _Logger:
         rec.log(self.path("phase"), rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
         self.report.entities[self.path("phase")] = 1
         if run.n > 2:
-            self.report.notes.append(f"{run.label}: phase plane of ({lay.frame.names if lay.frame else (i, j)}) "
+            names = lay.frame.names if lay.frame else (f"x{i + 1}", f"x{j + 1}")
+            self.report.notes.append(f"{run.label}: phase plane of ({names[0]}, {names[1]}) of {run.n} states "
                                      "(--plane i,j chooses); threshold sets are drawn for n = 2 only")
         for ps in lay.sets.sets:
             entity = self.path("phase/X" if ps.key == "X" else f"phase/sets/{ps.key}")

@@ -802,3 +802,14 @@ def test_a_self_triggered_plan_s_tube_is_its_prediction_plus_the_disturbance_s_r
             assert np.allclose(V.max(axis=0), half, atol=1e-4) and np.allclose(V.min(axis=0), -half, atol=1e-4)
             checked += 1
     assert checked >= len(run.plans)
+
+
+def test_phase_plane_ticks_are_round_inside_the_range_and_at_least_two():
+    from recordings.phase_sets import nice_ticks
+
+    assert nice_ticks(-30, 30, 7).tolist() == [-30, -20, -10, 0, 10, 20, 30]
+    assert nice_ticks(-0.5, 0.5, 2).tolist() == [-0.5, 0, 0.5]  # a smaller round step, not one "0"
+    assert nice_ticks(-0.4, 0.4, 2).tolist() == [-0.4, 0.4]  # no round step fits a narrow axis: its ends
+    for lo, hi, k in ((-2, 2, 5), (0, 1, 2), (-10, 10, 3), (-0.08, 0.08, 4), (-7, 13, 6)):
+        t = nice_ticks(lo, hi, k)
+        assert len(t) >= 2 and t[0] >= lo - 1e-12 and t[-1] <= hi + 1e-12 and np.all(np.diff(t) > 0), (lo, hi, t)
