@@ -110,6 +110,7 @@ class TeeWriter:
         self._pending: list[tuple[int, str, bytes]] = []
 
     def add(self, topic: str, msg_type: str, payload: bytes, log_time_ns: int) -> None:
+        """The writer's :meth:`~recordings.mcap_io.RecordingWriter.add`, the message kept for the view too."""
         self.writer.add(topic, msg_type, payload, log_time_ns)
         self._pending.append((int(log_time_ns), topic, bytes(payload)))
 
@@ -132,6 +133,7 @@ class TeeWriter:
         return self.writer.flush_before(log_time_ns)
 
     def close(self) -> None:
+        """Everything still queued to the view and the file; the file finished."""
         self.flush_before(None)
         self.writer.close()
 
