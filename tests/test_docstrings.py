@@ -78,6 +78,9 @@ MODULES = [
     "network.cli.audit",
     "network.cli.export",
     "network.design_cache",
+    "recordings.phase_sets",
+    "recordings.replay_rerun",
+    "recordings.live_rerun",
 ]
 
 _SECTION = re.compile(r"^\s*(\S.*?)\s*\n\s*-{3,}\s*$", re.MULTILINE)
