@@ -463,8 +463,8 @@ def _run_once(cfg: RunConfig, last_attempt: bool) -> dict:
         raise RunFailed(f"the run ended but its recording cannot be summarised ({type(exc).__name__}: {exc}); "
                         f"node logs kept in {logdir}", "recorder", recording) from None
     summary["recording"] = str(recording)
-    # what the nodes rejected, named (the counts are in network.rejected): issue 28
-    summary["rejections"] = stats.rejections
+    if stats.rejections:  # what the nodes rejected, named (absent when none; counts in network.rejected)
+        summary["rejections"] = stats.rejections
     summary["run_id"] = run_id
     summary["pids"] = {"launcher": os.getpid(), **{k: p.pid for k, p in procs.items()}}
     if state.rejected:  # malformed messages on the keys the launcher reads (absent when none)
