@@ -39,6 +39,11 @@ validation:
   anchors: info
 nav:
   - Home: index.md
+  - User guide: guide.md
+  - Results: results.md
+  - Security, hosts and faults: security.md
+  - Benchmarks and limits: benchmarks.md
+  - Development: development.md
   - Notebooks:
       - "Table 2.1 and a front": notebooks/table-2-1-and-a-front.md
       - "Your own system": notebooks/your-own-system.md

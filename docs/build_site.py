@@ -35,6 +35,7 @@ def stage() -> None:
     shutil.copytree(DOCS, STAGE, ignore=shutil.ignore_patterns("build_site.py", "*.ipynb", "__pycache__"))
     readme = (ROOT / "README.md").read_text()
     readme = re.sub(r"\]\(docs/", "](", readme)
+    readme = re.sub(r"\]\((notebooks/[\w-]+)\.ipynb\)", r"](\1.md)", readme)  # the rendered notebook
     (STAGE / "index.md").write_text(readme)
 
 

@@ -14,7 +14,9 @@ import pytest
 
 from network.cli import main
 
-README = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+from docs_text import documentation_text
+
+README = documentation_text()  # README and the pages of docs/ (the Commands table is on docs/guide.md)
 
 
 def _help(capsys, argv: list[str]) -> str:

@@ -13,9 +13,10 @@ import re
 from pathlib import Path
 
 import pytest
+from docs_text import documentation_text
 
 ROOT = Path(__file__).resolve().parents[1]
-README = (ROOT / "README.md").read_text()
+README = documentation_text()  # README and the pages of docs/ (the tables are on docs/results.md and docs/guide.md)
 CHAPTER3 = (ROOT / "docs" / "chapter3.md").read_text()
 
 pytestmark = pytest.mark.slow

@@ -359,7 +359,9 @@ def test_config_hash_is_what_readme_says_it_is(tmp_path):
     import hashlib
     import re
 
-    readme = (ROOT / "README.md").read_text()
+    from docs_text import documentation_text
+
+    readme = documentation_text()
     said = re.search(r"`config_hash` \(the first (\d+) hex digits of the SHA-256 of the resolved\s+scenario, "
                      r"seed and steps\)", readme)
     assert said, "README's config_hash wording"
