@@ -252,11 +252,14 @@ def _close(a, b) -> bool:
 
 
 def _intervals(d: AuditData) -> list[tuple[int, Plan, int]]:
-    """(t_k, plan, t_{k+1}) for each plan, the next plan's step (or T) closing its interval."""
+    """(t_k, plan, t_{k+1}) for each plan within the intact steps, the next plan's step (or T)
+    closing its interval."""
     out = []
     for k, (t, plan) in enumerate(zip(d.plan_steps, d.plans)):
+        if t >= d.steps:
+            break  # a truncated recording: plans past its intact steps have nothing to check against
         nxt = d.plan_steps[k + 1] if k + 1 < len(d.plan_steps) else d.steps
-        out.append((t, plan, nxt))
+        out.append((t, plan, min(nxt, d.steps)))
     return out
 
 

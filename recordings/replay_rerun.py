@@ -145,6 +145,17 @@ def _path(prefix: str, rest: str) -> str:
     return f"{prefix}/{rest}" if prefix else rest
 
 
+AUDIT_COLORS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75)]
+
+
+def guarantee_slug(name: str) -> str:
+    """An entity-path name for a guarantee (``"trigger rule (2.17)"`` -> ``"trigger_rule_2_17"``)."""
+    out = "".join(c if c.isalnum() else "_" for c in name.lower())
+    while "__" in out:
+        out = out.replace("__", "_")
+    return out.strip("_")
+
+
 def threshold_polygon(G: np.ndarray, g: np.ndarray) -> np.ndarray:
     """Vertices (counter-clockwise) of the 2-D threshold set ``{e : G e <= g}``.
 
@@ -474,6 +485,28 @@ class _Logger:
         self.send(entity, steps, lambda rows: rr.Scalars.columns(scalars=values[rows]), sim)
 
     # -- groups ----------------------------------------------------------------------------
+    def guarantees(self, audit: dict | None) -> None:
+        """One lane per guarantee of ``ncs audit`` (0 held, 1 a premise broken, 2 broken), and a
+        text marker at the step where each breaks (:func:`recordings.audit.lanes`)."""
+        if audit is None:
+            return
+        from recordings.audit import lanes
+
+        for i, (name, lane) in enumerate(lanes(audit).items()):
+            steps = np.arange(len(lane))
+            self.scalars(f"audit/{guarantee_slug(name)}", steps, lane.astype(float), name,
+                         color=AUDIT_COLORS[i % len(AUDIT_COLORS)], shared=True)
+        if self.rec is None:
+            return
+        for g in audit["guarantees"]:
+            if g["first_broken_step"] is None:
+                continue
+            why = f"explained by {g['explained_by']}" if g["explained_by"] else "UNEXPLAINED: no premise broke"
+            text = f"{g['name']} broke at step {g['first_broken_step']} ({why})"
+            level = "WARN" if g["explained_by"] else "ERROR"
+            self.send(self.path("audit/broken"), np.array([int(g["first_broken_step"])]),
+                      lambda rows, text=text, level=level: rr.TextLog.columns(text=[text], level=[level]))
+
     def plant(self) -> None:
         run = self.run
         T = run.steps
@@ -834,7 +867,8 @@ def _lane_range(ranges: dict[str, tuple[float, float]], contents: list[str]) -> 
 
 def blueprint(runs: Sequence[RunData], prefixes: Sequence[str],
               ranges: dict[str, tuple[float, float]] | None = None,
-              layouts: Sequence[PhaseLayout] | None = None) -> rrb.Blueprint:
+              layouts: Sequence[PhaseLayout] | None = None,
+              guarantees: Sequence[str] = ()) -> rrb.Blueprint:
     """The trigger-timing layout: a grid of time series on one linked time axis (state with
     X's bounds, input with U's, λ* or H, transmissions, inter-event times by reason, the
     trigger log), the phase plane beside, y up.
@@ -844,6 +878,8 @@ def blueprint(runs: Sequence[RunData], prefixes: Sequence[str],
     ``layouts`` (one :class:`PhaseLayout` per run) the phase planes' bounds. The replay
     (:func:`export_rrd`) and the live view (:mod:`recordings.live_rerun`) both call this.
     The time axis is virtual time in seconds (``sim_time``); ``step`` is the other timeline.
+    ``guarantees`` (the names of ``ncs audit``'s guarantees) adds a tab with a lane per
+    guarantee (0 held, 1 a premise broken, 2 broken) and the log of the steps where they broke.
     """
     link = rrb.TimeAxis(link=rrb.components.LinkAxis.LinkToGlobal)
     ranges = ranges or {}
@@ -899,8 +935,18 @@ def blueprint(runs: Sequence[RunData], prefixes: Sequence[str],
         series("message size (bytes)", *(f"network/{lk}/bytes" for lk in LINKS)),
         name="details",
     )
+    tabs = [main, details]
+    if guarantees:
+        lanes_ = [rrb.TimeSeriesView(name=f"{name}: 0 held, 1 premise broken, 2 broken", origin="/",
+                                     contents=[f"/{_path(p, 'audit/' + guarantee_slug(name))}" for p in prefixes],
+                                     axis_x=link, axis_y=rrb.ScalarAxis(range=(-0.2, 2.2)),
+                                     plot_legend=rrb.PlotLegend(corner="RightTop", visible=len(prefixes) > 1))
+                  for name in guarantees]
+        broken = rrb.TextLogView(name="where a guarantee broke", origin="/",
+                                 contents=[f"/{_path(p, 'audit/broken')}" for p in prefixes])
+        tabs.append(rrb.Vertical(*lanes_, broken, name="guarantees (ncs audit)"))
     return rrb.Blueprint(
-        rrb.Tabs(main, details, active_tab=0),
+        rrb.Tabs(*tabs, active_tab=0),
         rrb.TimePanel(timeline=TIMELINE, play_state="following", state="collapsed"),
         collapse_panels=True,
     )
@@ -915,6 +961,7 @@ def export_rrd(
     flush_rows: int = FLUSH_ROWS,
     release: bool = False,
     plane: tuple[int, int] = (0, 1),
+    audits: Sequence[dict | None] | None = None,
 ) -> ExportReport:
     """Write one or several runs to a .rrd file with the trigger-timing blueprint.
 
@@ -938,6 +985,9 @@ def export_rrd(
         are left empty). For a caller that reads nothing of them afterwards (``ncs replay``).
     plane : (int, int)
         The two states of the phase plane, 0-based (``ncs replay --plane i,j``, 1-based).
+    audits : sequence of dict or None, optional
+        ``ncs audit``'s result of each run (:func:`recordings.audit.audit_recording`): a lane
+        per guarantee in the "guarantees" tab.
 
     Returns
     -------
@@ -964,6 +1014,7 @@ def export_rrd(
         if not (0 <= plane[0] < run.n and 0 <= plane[1] < run.n) and run.n >= 2:
             raise ValueError(f"plane {plane[0] + 1},{plane[1] + 1}: {run.label} has states 1..{run.n}")
     layouts = [PhaseLayout.of(run, plane, views=len(runs)) for run in runs]
+    audits = list(audits) if audits is not None else [None] * len(runs)
     for run, prefix, lay in zip(runs, prefixes, layouts):
         dry = _Logger(None, run, prefix, sizing, max_plan_overlays, run.label if len(runs) > 1 else "", layout=lay)
         dry.plant()
@@ -971,16 +1022,18 @@ def export_rrd(
         dry.controller()
         dry.network()
         dry.triggers()
+    names = list(dict.fromkeys(g["name"] for a in audits if a is not None for g in a["guarantees"]))
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id or "+".join(p or runs[0].label
                                                                                    for p in prefixes))
-    bp = blueprint(runs, prefixes, sizing.ranges, layouts)
+    bp = blueprint(runs, prefixes, sizing.ranges, layouts, guarantees=names)
     report.views, report.layouts = view_ids(bp), layouts
     rec.save(path, default_blueprint=bp)
     try:
         sender = _Sender(rec, flush_rows)
-        for run, prefix, lay in zip(runs, prefixes, layouts):
+        for run, prefix, lay, audit in zip(runs, prefixes, layouts, audits):
             log = _Logger(sender, run, prefix, report, max_plan_overlays, run.label if len(runs) > 1 else "",
                           release=release, layout=lay)
+            log.guarantees(audit)
             log.plant()
             log.constraints()
             log.drop("w")

@@ -195,3 +195,31 @@ def test_ncs_analyze_prints_the_audits_verdict(capsys):
         assert f"{g['name']} broke at step {g['first_broken_step']} (explained by {g['explained_by']})" in last
     assert ncs(["analyze", str(path), "--no-audit"]) == 0
     assert "audit:" not in capsys.readouterr().out
+
+
+def test_ncs_replay_draws_a_lane_per_guarantee_and_marks_where_one_breaks(tmp_path):
+    """Route: the golden's audit read by hand -- on ch2-event-delay-loss the premise "plans on
+    time" breaks at step 0 and the trigger rule at step 1, so its lane is 1 at step 0 and 2
+    from step 1; the terminal-set guarantee never breaks while its premises do (lane 1 from 0).
+    Read back through Rerun's RrdReader (data) and the blueprint's views (test_replay_rerun's
+    readers)."""
+    from test_replay_rerun import blueprint_back, read_back, scalars
+
+    path = GOLDEN_DIR / "ch2-event-delay-loss.mcap"
+    rrd = tmp_path / "a.rrd"
+    assert ncs(["replay", str(path), "--rrd", str(rrd)]) == 0
+    data = read_back(rrd)
+    trig = scalars(data["audit/trigger_rule_2_17"])
+    assert trig[0] == 1 and set(trig[1:]) == {2}
+    assert set(scalars(data["audit/terminal_set_z_f"])) == {1}
+    marks = data["audit/broken"]
+    assert 1 in marks["step"]
+    texts = [t[0] if isinstance(t, list) else t for t in marks["TextLog:text"]]
+    assert any(t.startswith("trigger rule (2.17) broke at step 1 (explained by plans on time)") for t in texts)
+    views = blueprint_back(rrd)
+    audit = audit_recording(read_recording(path))
+    for g in audit["guarantees"]:
+        assert f"{g['name']}: 0 held, 1 premise broken, 2 broken" in views
+    rrd2 = tmp_path / "b.rrd"
+    assert ncs(["replay", str(path), "--rrd", str(rrd2), "--no-audit"]) == 0
+    assert not any(k.startswith("audit/") for k in read_back(rrd2))

@@ -127,7 +127,7 @@ def bench(steps_list: list[int], scenario: str = "ch2-event", echo: bool = True)
             commands = {
                 "simulate": ["simulate", scenario, "--steps", str(steps), "--seed", "0", "--json"],
                 "analyze": ["analyze", str(mcap), "--json"],
-                "replay": ["replay", str(mcap), "--rrd", str(Path(tmp) / f"bench{steps}.rrd")],
+                "replay": ["replay", str(mcap), "--rrd", str(Path(tmp) / f"bench{steps}.rrd"), "--no-audit"],
                 "verify": ["verify", str(mcap)],
             }
             for name, argv in commands.items():

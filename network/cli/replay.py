@@ -138,7 +138,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     dt = runs[0].dt
     # the runs are given up to the export, which lets each column go once sent: memory that
     # does not grow with the recording (issue 11)
-    report = export_rrd(runs, out, max_plan_overlays=args.max_overlays, release=True, plane=plane)
+    audits = None if args.no_audit else [_audit_of(p) for p in args.recordings]
+    report = export_rrd(runs, out, max_plan_overlays=args.max_overlays, release=True, plane=plane, audits=audits)
     print(f"{out}: {len(report.entities)} entities, {steps} steps, written in {report.seconds:.2f} s")
     for note in report.notes:
         print(f"  note: {note}")
@@ -200,6 +201,17 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     return 0
 
 
+def _audit_of(path: str) -> dict | None:
+    """``ncs audit``'s result of a recording, or None where it has none (a foreign family)."""
+    from recordings.audit import audit_recording
+    from recordings.mcap_io import read_recording
+
+    try:
+        return audit_recording(read_recording(path))
+    except (KeyError, ValueError, TypeError):
+        return None
+
+
 def _audit_verdict(path: str) -> str:
     """``ncs audit``'s one-line verdict of a recording, or why there is none."""
     from recordings.audit import audit_recording, verdict
@@ -226,6 +238,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the two states of the phase plane, 1-based (default 1,2; for n > 2 systems)")
     p.add_argument("--width", type=int, default=1280, help="screenshot width (default 1280)")
     p.add_argument("--height", type=int, default=720, help="screenshot height (default 720)")
+    p.add_argument("--no-audit", action="store_true",
+                   help="no 'guarantees' tab (ncs audit's lane per guarantee; the audit re-solves each decision)")
     p.add_argument("--max-overlays", type=int, default=2000, metavar="N",
                    help="draw prediction and threshold polytopes of at most N plans per run (default 2000)")
     p.set_defaults(func=cmd_replay)
