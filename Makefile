@@ -35,7 +35,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 # The thesis' chapter-2 scenario end to end over real processes (plant, controller, shim,
-# recorder over Zenoh on loopback), recorded to MCAP, verified, analysed and replayed to Rerun.
+# recorder over Zenoh on loopback), recorded to MCAP, verified, analysed, audited and replayed to Rerun.
 OUT ?= runs/main
 NCS := $(VENV)/bin/ncs
 main: $(STAMP)
@@ -46,6 +46,7 @@ main: $(STAMP)
 	$(NCS) run ch2-event --seed 0 --delay-ms 4 --loss 0.05 --compensate-steps 1 --run-id ch2-event-s0-delayed --out $(OUT) --overwrite
 	$(NCS) verify $(OUT)/ch2-event-s0.mcap $(OUT)/ch2-periodic-s0.mcap $(OUT)/ch2-event-s0-lossy.mcap $(OUT)/ch2-event-s0-delayed.mcap
 	$(NCS) analyze $(OUT)/ch2-periodic-s0.mcap $(OUT)/ch2-event-s0.mcap $(OUT)/ch2-event-s0-lossy.mcap $(OUT)/ch2-event-s0-delayed.mcap --plots $(OUT)/plots
+	$(NCS) audit $(OUT)/ch2-event-s0.mcap $(OUT)/ch2-periodic-s0.mcap $(OUT)/ch2-event-s0-lossy.mcap $(OUT)/ch2-event-s0-delayed.mcap
 	$(NCS) replay $(OUT)/ch2-periodic-s0.mcap $(OUT)/ch2-event-s0.mcap --rrd $(OUT)/ch2-side-by-side.rrd
 	$(NCS) reproduce ch2 --seeds 0-9
 
