@@ -328,7 +328,7 @@ HOP_TOPICS = ("tx/uplink/measurement", "rx/uplink/measurement", "tx/downlink/pla
               "controller/diag")
 
 
-def run_steps(scenario: str, steps: int, factory: str | None) -> dict:
+def run_steps(scenario: str, steps: int, factory: str | None, rerun: str | None = None) -> dict:
     """Per-step wall time of the plant process of ``ncs run`` (zero delay, no loss), and its total.
 
     The nodes are placed as ``ncs run`` places them (``pin``: the path on one CPU,
@@ -338,7 +338,8 @@ def run_steps(scenario: str, steps: int, factory: str | None) -> dict:
     ``total_s`` is the launcher's whole :func:`network.launcher.run`: the nodes' start-up (the
     controller's design from the cache), the run and the summary read from the recording.
     ``sizes`` are the median payload bytes of the four hops of a transmission and of the
-    controller's diagnostic, in the recording (its first 2000 of each).
+    controller's diagnostic, in the recording (its first 2000 of each). ``rerun``: the live
+    view's target (``ncs run --rerun``), None for none.
     """
     from mcap.reader import make_reader
 
@@ -346,7 +347,8 @@ def run_steps(scenario: str, steps: int, factory: str | None) -> dict:
 
     with tempfile.TemporaryDirectory() as out:
         summary = run(RunConfig(scenario=scenario, steps=steps, out=out, run_id="bench",
-                                controller_factory=factory, pin=True))  # as ncs run places its nodes
+                                controller_factory=factory, pin=True,  # as ncs run places its nodes
+                                node_args={"recorder": ["--rerun", rerun]} if rerun else {}))
         # only what is needed, through the file's index (a long run's recording is large)
         with open(summary["recording"], "rb") as fh:
             reader = make_reader(fh)
@@ -375,6 +377,56 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="steps of each run (default 1000; the whole-run ratio is read at 100000)")
     parser.add_argument("--controller-factory", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--rerun", default=None, metavar="TARGET",
+                        help="measure the live view instead (ncs run --rerun TARGET, e.g. save=/tmp/live.rrd): "
+                             "--pairs runs without it and with it, alternating, and their step times")
+    parser.add_argument("--pairs", type=int, default=4, help="with --rerun: off/on pairs (default 4)")
+
+
+def live_view_cost(scenario: str, steps: int, factory: str | None, rerun: str, pairs: int) -> dict:
+    """The live view's cost on a run's step: ``pairs`` runs without it and with it, alternating
+    (off, on, off, on, ...: the machine's drift falls on both), each :func:`run_steps`.
+
+    Returns
+    -------
+    dict
+        ``off`` and ``on``: per run, the plant's median step with and without a transmission,
+        the whole run per step and the recorder's CPU per transmission (microseconds).
+    """
+    out: dict = {"off": [], "on": []}
+    for _ in range(pairs):
+        for key, target in (("off", None), ("on", rerun)):
+            r = run_steps(scenario, steps, factory, rerun=target)
+            rec = r["cpu_us"].get("recorder", {})
+            out[key].append({"with": r["with"], "without": r["without"], "per_step": r["per_step"],
+                             "recorder_cpu": rec.get("main", 0.0) + rec.get("other", 0.0),
+                             "path_cpu": sum(c["main"] + c["other"] for n, c in r["cpu_us"].items() if n in PATH)})
+    return out
+
+
+def _live_main(args: argparse.Namespace) -> int:
+    if args.pairs < 1:
+        from controller.errors import UsageError
+
+        raise UsageError(f"--pairs: at least 1, got {args.pairs}")
+    from network.cli.run import live_target
+
+    res = live_view_cost(args.scenario, args.steps, args.controller_factory, live_target(args.rerun), args.pairs)
+    if getattr(args, "json", False):
+        print(json.dumps({"scenario": args.scenario, "steps": args.steps, "rerun": args.rerun, **res}))
+        return 0
+    print(f"ncs bench run {args.scenario} --rerun {args.rerun}: {args.pairs} pairs of runs of {args.steps} steps, "
+          "without and with the live view, alternating (microseconds; median [min, max] over the runs)")
+
+    def cell(key: str, what: str) -> str:
+        v = np.array([r[what] for r in res[key]])
+        return f"{np.median(v):8.1f} [{v.min():.1f}, {v.max():.1f}]"
+
+    for what, label in (("with", "plant step with a tx"), ("without", "plant step without a tx"),
+                        ("per_step", "whole run per step"), ("path_cpu", "path CPU per tx"),
+                        ("recorder_cpu", "recorder CPU per tx")):
+        print(f"  {label:24s} off {cell('off', what)}   on {cell('on', what)}")
+    return 0
 
 
 SIZING_STEPS = 300  # the short run whose recording gives the floor's payload sizes
@@ -414,6 +466,8 @@ def _cpu_line(cpu_us: dict) -> str:
 
 def main(args: argparse.Namespace) -> int:
     """Run the benchmark with the parsed options and print its report; exit status 0."""
+    if getattr(args, "rerun", None):
+        return _live_main(args)
     sim = simulate_steps(args.scenario, args.steps, args.controller_factory)
     sizes = run_steps(args.scenario, min(args.steps, SIZING_STEPS), args.controller_factory)["sizes"]
     before = relay_loop(sizes=sizes)

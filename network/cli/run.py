@@ -35,12 +35,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     if not args.startup_timeout_s > 0:
         raise UsageError(f"--startup-timeout-s: must be > 0, got {args.startup_timeout_s:g}")
+    live = live_target(args.rerun) if args.rerun else None
+    node_args = {"recorder": ["--rerun", live]} if live else {}
     cfg = RunConfig(scenario=args.scenario, seed=args.seed, steps=args.steps, run_id=args.run_id,
                     out=args.out, network=_network_overrides(args), realtime=args.realtime,
                     period_ms=args.period_ms, controller_factory=args.controller_factory,
                     watchdog_s=args.watchdog_s, startup_s=args.startup_timeout_s,
                     progress=not args.json and sys.stderr.isatty(), overwrite=args.overwrite,
-                    min_free_mb=args.min_free_mb, pin=args.pin == "auto")
+                    min_free_mb=args.min_free_mb, pin=args.pin == "auto", node_args=node_args)
     try:
         summary = run(cfg)
     except (ValueError, SessionError) as exc:
@@ -76,6 +78,47 @@ def _cmd_run(args: argparse.Namespace) -> int:
             print(f"ncs run: --strict: {'; '.join(faults)}", file=sys.stderr)
             return 1
     return 0
+
+
+def live_target(text: str) -> str | None:
+    """``--rerun``'s value for the recorder node (:func:`recordings.live_rerun.parse_target`):
+    a save file made absolute (the node resolves nothing against the caller's directory), and
+    ``spawn`` done here, where its failure is seen: the viewer started (or found) on
+    127.0.0.1:9876 and the recorder told to connect to it. A viewer that does not start is a
+    warning, and the run goes on without the live view (None).
+
+    Parameters
+    ----------
+    text : str
+        ``spawn``, ``connect``, ``connect=ADDR`` or ``save=FILE.rrd``.
+
+    Returns
+    -------
+    str or None
+
+    Raises
+    ------
+    UsageError
+        Any other value.
+    """
+    from pathlib import Path
+
+    from controller.errors import UsageError
+    from recordings.live_rerun import parse_target, spawn_viewer
+
+    try:
+        target = parse_target(text)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    if target.kind == "save":
+        return f"save={Path(target.where).resolve()}"
+    if target.kind == "spawn":
+        try:
+            return f"connect={spawn_viewer()}"
+        except (RuntimeError, OSError) as exc:
+            print(f"ncs run: warning: --rerun spawn: {exc}; the run goes on without the live view", file=sys.stderr)
+            return None
+    return text
 
 
 def strict_faults(summary: dict) -> list[str]:
@@ -154,6 +197,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="auto (default): with two CPUs or more, the plant, the shim and the controller "
                         "share one (a transmission crosses them one after the other) and the recorder "
                         "has the others; off: the OS places the nodes")
+    p.add_argument("--rerun", default=None, metavar="spawn|connect[=ADDR]|save=FILE.rrd",
+                   help="live view: the recorder streams the run to Rerun as it records it, with the "
+                        "layout of ncs replay (spawn a viewer, connect to one, default "
+                        "rerun+http://127.0.0.1:9876/proxy, or save the stream to a .rrd)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=_cmd_run)
 

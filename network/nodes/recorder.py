@@ -77,6 +77,12 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
     factory = {"controller_factory": args.controller_factory} if args.controller_factory else {}
     writer = RecordingWriter(path, {**{k: v for k, v in meta.items() if k != "type"},
                                     "format_version": wire.FORMAT_VERSION, **factory})
+    live = None
+    if getattr(args, "rerun", None):  # ncs run --rerun: the live view, in a thread of this process
+        from recordings.live_rerun import LiveView
+
+        live = LiveView(args.rerun, meta)
+        writer = live.tee(writer)
     writer.add(keys.meta, "meta", wire.encode(meta), 0)
     # a FIFO large enough never to push back on the run (INBOX_CAPACITY, as every node's: at
     # about 10 messages per transmission it holds far more than a run produces between two
@@ -242,6 +248,10 @@ def run_recorder(args: argparse.Namespace, session: zenoh.Session) -> int:
         ev = wire.event("recorder", float(reached), "stopped", step=reached, reason=str(abort_reason)[:500])
         writer.add(keys.event("recorder"), "event", wire.encode(ev), vt_to_ns(reached, dt))
     writer.close()
+    if live is not None:
+        live.close()
+        if live.error:
+            print(f"ncs node recorder: live view: {live.error} (the recording is whole)", file=sys.stderr)
     report = {"path": str(path), "messages": writer.written, "rejected": rejected,
               "aborted": abort_reason, "reports": sorted(reports)}
     if not session.is_closed():

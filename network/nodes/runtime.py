@@ -179,6 +179,8 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
                         "before its session opens (ncs run --pin auto: node_cpus)")
     p.add_argument("--out", default="runs", help="recorder: directory of the MCAP file")
     p.add_argument("--recording", default=None, help="recorder: MCAP path (default: OUT/<run-id>.mcap)")
+    p.add_argument("--rerun", default=None, metavar="spawn|connect[=ADDR]|save=FILE.rrd",
+                   help="recorder: stream the run to Rerun as it is recorded (recordings.live_rerun)")
     add_security_args(p)  # --tls DIR (network.security), the launcher's --credentials DIR
 
 
