@@ -18,23 +18,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from network import messages as wire
 from network.cli import main as ncs
 from recordings.audit import audit_recording
 from recordings.make_golden import GOLDEN_DIR
-from recordings.mcap_io import RecordingWriter, read_recording
+from recordings.mcap_io import read_recording
 
 GOLDENS = sorted(GOLDEN_DIR.glob("*.mcap"))
 
 
 def _rewrite(src: Path, dst: Path, alter) -> Path:
-    """Copy a recording message by message through ``alter(topic, data) -> data or None``."""
-    rec = read_recording(src)
-    w = RecordingWriter(dst, rec.metadata)
-    for m in rec.messages:
-        data = alter(m.topic, m.data)
-        w.add(m.topic, m.schema, m.raw if data is None else wire.encode(data), m.log_time_ns)
-    w.close()
+    """test_golden's copy of a recording through ``alter``, returning the copy's path."""
+    from test_golden import _rewrite as rewrite
+
+    rewrite(src, dst, alter)
     return dst
 
 
