@@ -32,6 +32,11 @@ _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 _CONNECT = re.compile(r"Unable to connect to configured peer (\S+?)! (.*?)(?: at /\S+\.rs:\d+\.*)?(?:\s*Retry in \S+)?$")
 _ALERT = re.compile(r"zenoh_link_tls::\S+: (received fatal alert: \w+)")
 _TLS_WORDS = ("TLS", "certificate", "alert", "handshake")
+# Zenoh's source locations inside a reason ("... at /root/.cargo/.../tcp.rs:105.]"), and the
+# socket errors a connection attempt meets before any TLS is spoken: the peer not listening yet
+# is not a refused handshake (CI once saw "TLS handshake ... refused: Connection refused").
+_SOURCE = re.compile(r" at /\S+?\.rs:\d+\.?")
+_SOCKET = re.compile(r"os error \d+|Connection refused|Connection reset|timed out|unreachable", re.I)
 
 
 class HandshakeWatch:
@@ -48,9 +53,11 @@ class HandshakeWatch:
         """One line of Zenoh's log: the line to show for a refusal seen for the first time, else None."""
         line = _ANSI.sub("", raw).strip()
         m = _CONNECT.search(line)
-        if m and any(w in m.group(2) for w in _TLS_WORDS):
-            where, why = m.group(1), m.group(2).rstrip(". ")
+        if m:
+            where, why = m.group(1), _SOURCE.sub("", m.group(2)).rstrip(". ")
             why = why.split(": ", 1)[1] if why.startswith("Can not create a new TLS link") and ": " in why else why
+            if not any(w in why for w in _TLS_WORDS) or _SOCKET.search(why):
+                return None  # no listener yet, or unreachable: not a refusal, and Zenoh retries
             key, shown = where, f"TLS handshake with {where} refused: {why}"
         else:
             a = _ALERT.search(line)

@@ -373,6 +373,61 @@ def test_tls_needs_tls_endpoints_and_readable_certificates(tmp_path):
     assert ncs(["certs", str(tmp_path / "c")]) == 2  # a set is there already: --force replaces it
 
 
+# Three lines of Zenoh's own log (1.x, as this machine's runs printed them, colours kept): a
+# connection attempt before the peer listens, a handshake the peer's certificate fails, an alert.
+_ZENOH_NOT_LISTENING = (
+    "\x1b[2m2026-12-24T10:31:04.592078Z\x1b[0m \x1b[34mDEBUG\x1b[0m app-0 ThreadId(02) "
+    "\x1b[2mzenoh::net::runtime::orchestrator\x1b[0m\x1b[2m:\x1b[0m Unable to connect to configured peer "
+    "tls/127.0.0.1:45997! Can not create a new TLS link bound to IpAddress(V4(Ipv4Addr([127, 0, 0, 1]))): "
+    "[127.0.0.1:45997: Connection refused (os error 111) at /root/.cargo/git/checkouts/zenoh-9c599d5ef3e0480e/"
+    "cc83980/io/zenoh-link-commons/src/tcp.rs:105.] at /root/.cargo/git/checkouts/zenoh-9c599d5ef3e0480e/cc83980/"
+    "io/zenoh-link-commons/src/tcp.rs:133. at /root/.cargo/git/checkouts/zenoh-9c599d5ef3e0480e/cc83980/io/"
+    "zenoh-links/zenoh-link-tls/src/unicast.rs:366.. Retry in 20ms.\n")
+_ZENOH_BAD_CERT = (
+    "\x1b[2m2026-12-24T10:31:11.586335Z\x1b[0m \x1b[34mDEBUG\x1b[0m app-0 ThreadId(02) "
+    "\x1b[2mzenoh::net::runtime::orchestrator\x1b[0m\x1b[2m:\x1b[0m Unable to connect to configured peer "
+    "tls/127.0.0.1:45997! Can not create a new TLS link bound to IpAddress(V4(Ipv4Addr([127, 0, 0, 1]))): "
+    "invalid peer certificate: BadSignature at /root/.cargo/git/checkouts/zenoh-9c599d5ef3e0480e/cc83980/io/"
+    "zenoh-links/zenoh-link-tls/src/unicast.rs:378.. Retry in 100ms.\n")
+_ZENOH_ALERT = ("\x1b[2m2026-12-24T10:31:08.831161Z\x1b[0m \x1b[33m WARN\x1b[0m app-1 ThreadId(03) "
+                "\x1b[2mzenoh_link_tls::unicast\x1b[0m\x1b[2m:\x1b[0m received fatal alert: DecryptError. "
+                "Hint: increase the system open file limit.\n")
+
+
+def test_a_peer_not_yet_listening_is_not_a_refused_handshake():
+    """CI once failed here: a plant that tried before the recorder listened kept Zenoh's
+    "Connection refused" as the endpoint's TLS refusal, and the real one (seen a moment later)
+    was dropped as a repeat. Route: Zenoh's own log lines, as real runs printed them, read by a
+    fresh watch in the order the plant met them; the expected lines are written by hand."""
+    from network.zenoh_log import HandshakeWatch
+
+    watch = HandshakeWatch()
+    assert watch.take(_ZENOH_NOT_LISTENING) is None and watch.note() == ""
+    assert watch.take(_ZENOH_BAD_CERT) == "TLS handshake with tls/127.0.0.1:45997 refused: invalid peer certificate: BadSignature"
+    assert watch.take(_ZENOH_BAD_CERT) is None  # once per endpoint
+    watch.listen = ["tls/127.0.0.1:45997"]
+    assert watch.take(_ZENOH_ALERT).startswith("a peer's TLS handshake on tls/127.0.0.1:45997 was refused: "
+                                              "received fatal alert: DecryptError")
+    assert watch.note() == ("; TLS handshake with tls/127.0.0.1:45997 refused: invalid peer certificate: BadSignature; "
+                            "a peer's TLS handshake on tls/127.0.0.1:45997 was refused: received fatal alert: "
+                            "DecryptError (Zenoh does not say from which address)")
+
+
+def _wait_listening(port: int, proc: subprocess.Popen, timeout_s: float) -> None:
+    """Until a socket on 127.0.0.1:port is in LISTEN state (/proc/net/tcp, state 0A), without
+    connecting to it: a probe connection would itself be a failed handshake on the listener's side."""
+    want = f"0100007F:{port:04X}"
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        rows = Path("/proc/net/tcp").read_text().splitlines()[1:]
+        if any(r.split()[1] == want and r.split()[3] == "0A" for r in rows):
+            return
+        if proc.poll() is not None:
+            raise AssertionError(f"the recorder exited ({proc.returncode}) before it listened: {proc.stderr.read()}")
+        time.sleep(0.05)
+    raise AssertionError(f"nothing listened on 127.0.0.1:{port} within {timeout_s} s")
+
+
 @pytest.mark.slow
 def test_a_refused_tls_handshake_is_named_by_both_nodes_with_the_endpoint_and_zenohs_reason(tmp_path):
     """Issue 28, item 6. Route: two real node processes started by hand with --tls: a recorder
@@ -389,6 +444,7 @@ def test_a_refused_tls_handshake_is_named_by_both_nodes_with_the_endpoint_and_ze
                                  "--out", str(tmp_path), "--startup-timeout-s", "6"],
                                 cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
+        _wait_listening(int(ep.rsplit(":", 1)[1]), recorder, timeout_s=30.0)
         plant = subprocess.run([*node, "plant", *common, "--tls", str(tmp_path / "b"), "--connect", ep,
                                 "--start-after", "recorder", "--startup-timeout-s", "3"],
                                cwd=REPO, capture_output=True, text=True, timeout=60)
