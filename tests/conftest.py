@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import tempfile
 
 import pytest
@@ -21,6 +22,14 @@ os.environ["NCS_CACHE_DIR"] = _CACHE
 # Generated model kernels are keyed by their own text (controller/nonlinear_codegen.py), so a
 # folder kept between sessions is safe and spares each session numba's first compilation.
 os.environ.setdefault("NCS_KERNEL_DIR", os.path.join(os.path.dirname(__file__), "..", ".pytest_cache", "ncs-kernels"))
+
+# A suite started in the background of a non-interactive shell (``make test &``, some CI
+# runners) inherits SIGINT *ignored*, and so would every process it starts: the tests that
+# send Ctrl-C to ``ncs run`` or ``ncs play`` then saw a run that simply went on. A Python
+# handler here becomes SIG_DFL across exec, so each child's Python turns SIGINT into
+# KeyboardInterrupt as it does in a terminal.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def pytest_sessionfinish(session, exitstatus):
