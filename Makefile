@@ -16,6 +16,9 @@ STAMP := $(VENV)/.installed
 # removed, so that the next `make setup` starts afresh instead of reusing a broken one. An
 # existing .venv of another version is refused with the command that removes it.
 PY_VERSION := import platform; print(platform.python_version())
+# uv installs the same pins as pip in about 13 s instead of 66 (a fresh .venv, caches warm);
+# should it fail (no wheel, no index it can reach), pip does the install as before.
+UV_VERSION := 0.13.15
 $(STAMP): pyproject.toml
 	@if test -x $(VENV)/bin/python; then \
 	  $(VENV)/bin/python -c '$(PY_IN_RANGE)' >/dev/null 2>&1 || { echo "make: $(VENV)/ holds Python $$($(VENV)/bin/python -c '$(PY_VERSION)' 2>/dev/null || echo '(unknown)'), not 3.11-3.13; remove it (rm -rf $(VENV)) and run make setup again" >&2; exit 1; }; \
@@ -27,8 +30,10 @@ $(STAMP): pyproject.toml
 	  $(PY) -m venv $(VENV) || { rm -rf $(VENV); exit 1; }; \
 	  made=yes; \
 	fi; \
-	echo "$(VENV)/bin/python -m pip install -e '.[test,docs]'"; \
-	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check -e '.[test,docs]' || { \
+	echo "$(VENV)/bin/uv pip install -e '.[test,docs]' (uv $(UV_VERSION); pip if uv cannot)"; \
+	{ $(VENV)/bin/python -m pip install --quiet --disable-pip-version-check uv==$(UV_VERSION) \
+	    && $(VENV)/bin/uv pip install --quiet --python $(VENV)/bin/python -e '.[test,docs]'; } \
+	|| $(VENV)/bin/python -m pip install --quiet --disable-pip-version-check -e '.[test,docs]' || { \
 	  if test -n "$$made"; then rm -rf $(VENV); echo "make: the install failed; the new $(VENV)/ is removed" >&2; fi; exit 1; }
 	touch $(STAMP)
 
@@ -50,16 +55,16 @@ main: $(STAMP)
 	$(NCS) replay $(OUT)/ch2-periodic-s0.mcap $(OUT)/ch2-event-s0.mcap --rrd $(OUT)/ch2-side-by-side.rrd
 	$(NCS) reproduce ch2 --seeds 0-9
 
-# The fast tests (one process each, CPU-bound numpy) on two xdist workers with one BLAS thread
-# each: 95 s against 120-200 s in one process on 2 cores; the slow in-process ones
-# (-m inprocess) with them. The other slow ones start Zenoh nodes and check wall-clock
-# behaviour, so they run one at a time.
+# Everything but the wall-clock tests on two xdist workers with one BLAS thread each (the
+# multi-process runs in virtual time are lock-step, so a loaded core only slows them: 190 s
+# against 355 s one at a time for the slow ones); then, one at a time, the tests marked
+# wallclock: real-time runs, start-up and idle timeouts, signals, a machine-wide netns.
 PARALLEL := OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 $(VENV)/bin/python -m pytest -n 2
 FAST_PARALLEL := $(PARALLEL) -m 'not slow'
 
 test: $(STAMP)
-	$(PARALLEL) -m 'not slow or inprocess'
-	$(VENV)/bin/python -m pytest -m 'slow and not inprocess'
+	$(PARALLEL) -m 'not wallclock'
+	$(VENV)/bin/python -m pytest -m wallclock
 
 test-fast: $(STAMP)
 	$(FAST_PARALLEL)

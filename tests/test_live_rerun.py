@@ -122,6 +122,7 @@ def _row_times_s(path: Path, entity: str) -> np.ndarray:
 
 
 @pytest.mark.slow
+@pytest.mark.wallclock
 def test_a_realtime_run_streams_in_real_time(tmp_path):
     """--realtime at 10 ms a step, 300 steps (3 s): the state's rows were logged as the run
     went (the wall-clock times in their row ids), a batch of the plant's telemetry (100
@@ -135,6 +136,7 @@ def test_a_realtime_run_streams_in_real_time(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.wallclock
 def test_a_viewer_that_goes_away_does_not_stop_the_run(tmp_path):
     """A Rerun gRPC server on a loopback port (the viewer's receiving end, no window), ended
     by its PID a second into a 3 s real-time run with --rerun connect= to it: the run

@@ -33,7 +33,7 @@ STEPS = 150
 PERIOD_MS = 30.0
 NETEM_DELAY_MS = 5.0
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
+pytestmark = [pytest.mark.slow, pytest.mark.wallclock, pytest.mark.timeout(240)]
 
 
 def _ip(*args: str) -> subprocess.CompletedProcess:

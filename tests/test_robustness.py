@@ -300,6 +300,7 @@ def test_a_diverging_run_completes_says_diverged_and_fails_strict(tmp_path, caps
 
 
 # -- stalls, start-up failures, messages ---------------------------------------------------------
+@pytest.mark.wallclock
 def test_a_stopped_controller_in_real_time_is_named_by_the_watchdog_at_the_step_reached(tmp_path):
     """Fault row "SIGSTOP": route, SIGSTOP of the real controller process of a --realtime run
     (the plant goes on with its fallback, so telemetry keeps flowing); the launcher names the

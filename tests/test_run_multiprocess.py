@@ -212,6 +212,7 @@ def test_controller_killed_mid_run_is_named_and_the_recording_reads_up_to_the_fa
     assert rec.on("tx/uplink/measurement")[-1].data["t"] >= 30
 
 
+@pytest.mark.wallclock
 def test_hung_controller_is_caught_by_the_watchdog(tmp_path):
     with pytest.raises(RunFailed) as err:
         run(_cfg(tmp_path, steps=100, watchdog_s=2.0, node_args={"controller": ["--inject", "12:hang"]}))
@@ -258,6 +259,7 @@ def test_run_json_prints_the_summary_keys(tmp_path):
         assert {"sent", "delivered", "dropped", "bytes"} <= set(s["transmissions"][link])
 
 
+@pytest.mark.wallclock
 def test_realtime_run_completes_against_the_wall_clock(tmp_path):
     got = run(_cfg(tmp_path, steps=40, realtime=True, period_ms=10.0))
     assert got["steps"] == 40 and got["network"]["mode"] == "realtime"
@@ -265,6 +267,7 @@ def test_realtime_run_completes_against_the_wall_clock(tmp_path):
     assert got["transmissions"]["uplink"]["sent"] == got["solves"] + got["transmissions"]["uplink"]["dropped"]
 
 
+@pytest.mark.wallclock
 def test_a_realtime_runs_first_plan_is_awaited_and_applied_from_step_0(tmp_path):
     """Real time, a first decision ten periods long: the schedule starts with the first plan, so
     step 0 applies it rather than the fallback. Route: the recorded u(0) against sat(K x(0))
@@ -290,6 +293,7 @@ def test_a_realtime_runs_first_plan_is_awaited_and_applied_from_step_0(tmp_path)
     assert "fallback" not in early and "late_plan" not in early, early
 
 
+@pytest.mark.wallclock
 def test_nodes_started_by_hand_with_explicit_endpoints_make_a_complete_recording(tmp_path):
     """Nodes by hand, the recorder started last: the recording is whole and re-drives exactly.
 

@@ -429,6 +429,7 @@ def _wait_listening(port: int, proc: subprocess.Popen, timeout_s: float) -> None
 
 
 @pytest.mark.slow
+@pytest.mark.wallclock
 def test_a_refused_tls_handshake_is_named_by_both_nodes_with_the_endpoint_and_zenohs_reason(tmp_path):
     """Issue 28, item 6. Route: two real node processes started by hand with --tls: a recorder
     with the certificates of one ``ncs certs`` set, a plant with those of another (another CA)

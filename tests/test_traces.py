@@ -152,6 +152,7 @@ def test_ncs_trace_refuses_a_missing_recording_with_exit_2(tmp_path, capsys):
 
 
 @pytest.mark.slow
+@pytest.mark.wallclock
 @pytest.mark.timeout(300)
 def test_a_realtime_runs_trace_replays_per_seq_in_process_and_through_the_shim_node(tmp_path):
     """A --realtime run's recording -> ncs trace -> replayed: each message meets its row (csv),

@@ -127,6 +127,7 @@ def test_the_recording_holds_both_sides_of_every_hop_under_delay_and_loss(tmp_pa
 
 
 @pytest.mark.slow
+@pytest.mark.wallclock
 @pytest.mark.timeout(120)
 def test_realtime_counts_the_answers_that_arrive_after_the_actuation_instant(tmp_path):
     """Route: by hand -- the controller sleeps 250 ms (over 0.9 of the 150 ms period) in exactly two
