@@ -493,6 +493,9 @@ def scenario_from_mapping(data: dict, base: Scenario | None = None) -> Scenario:
         base = builtin(str(data["base"]))
     get = lambda key, default=None: data.get(key, getattr(base, key, default) if base else default)  # noqa: E731
     model_raw = data["model"] if "model" in data else (base.model.table if base is not None and base.model else None)
+    if isinstance(model_raw, str):
+        raise ScenarioError(f"field 'model': {model_raw!r} names Python code, which runs only from a scenario file "
+                            "the caller names (a recording or a sweep's row carries the model's table instead)")
     model = None if model_raw is None else parse_model(model_raw)
     for key in ("A", "B", "X", "U", "W", "N", "x0", "controller"):
         if get(key) is None and not (model is not None and key in ("A", "B", "W")):
@@ -660,6 +663,10 @@ def load_scenario(spec: str) -> Scenario:
         raise ScenarioError(f"{path}: cannot read: {exc.strerror}") from None
     if isinstance(data.get("network"), dict):
         data["network"] = resolve_trace_path(data["network"], path.parent)  # relative to the file
+    if isinstance(data.get("model"), str):  # model = "my_plant.py:build": the caller named this file
+        from controller.model_code import model_table_from_code
+
+        data["model"] = model_table_from_code(data["model"], path.parent)
     return scenario_from_mapping(data)
 
 

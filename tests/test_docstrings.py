@@ -44,6 +44,7 @@ MODULES = [
     "controller.delay",
     "controller.guard",
     "controller.nonlinear_model",
+    "controller.model_code",
     "controller.nonlinear_codegen",
     "controller.interpolation",
     "controller.interpolation_design",
