@@ -101,9 +101,13 @@ def test_run_over_zenoh_equals_single_process_simulation_for_the_thesis_controll
     assert set(ref) <= set(got)
     assert set(got["pids"]) == {"launcher", "plant", "controller", "shim", "recorder"}
     # every process's peak resident set, read from the kernel (VmHWM): each imports numpy and
-    # zenoh, so none is below 30 MB; none of these short runs needs 1 GB
+    # zenoh, so none is below 30 MB; none of these short runs needs 1 GB. The launcher here is
+    # the test's own process (run() called in it), whose peak holds every test before this one
+    # on its worker (CI saw 1.17 GB): of it, only the reading is checked.
     assert set(got["peak_rss_MB"]) == set(got["pids"])
-    assert all(30 < mb < 1024 for mb in got["peak_rss_MB"].values()), got["peak_rss_MB"]
+    nodes = {k: mb for k, mb in got["peak_rss_MB"].items() if k != "launcher"}
+    assert all(30 < mb < 1024 for mb in nodes.values()), got["peak_rss_MB"]
+    assert got["peak_rss_MB"]["launcher"] > 30
     # each node's CPU over the run's phase (go to the plant's report), against the wall clock: a
     # node's one Python thread cannot use more CPU than the phase lasted (1 ms: the launcher
     # reads the nodes one after the other), and each did some work

@@ -206,7 +206,9 @@ def test_bench_design_prints_a_row_per_horizon(capsys):
     lines = capsys.readouterr().out.splitlines()
     assert lines[1].split() == ["system", "n", "m", "N", "design", "s", "QP", "rows", "dec", "med", "us", "dec",
                                 "p99", "us", "plan", "B", "trig", "us", "route"]
-    assert len(lines) == 4, lines
+    assert len(lines) == 5, lines
+    assert lines[4].startswith("ncs design ch2-event --json in a fresh process: ") and lines[4].endswith(
+        "issue 32's aim: cached <= 1 s)")  # its figures: tests/test_design_report_cache.py
     cells = lines[2].split()
     assert cells[:4] == ["ch2-event", "2", "1", "5"]
     design_s, qp_rows, med, p99, plan_b, trig = float(cells[4]), int(cells[5]), int(cells[6]), int(cells[7]), \

@@ -124,6 +124,41 @@ def bench_design(specs: list[str], horizons: list[int], repeats: int = 300, prog
     return {"rows": rows, "lines": lines}
 
 
+def cli_design_cpu(spec: str = "ch2-event") -> dict:
+    """CPU of ``ncs design SPEC --json`` in a fresh process, with an empty cache, then cached.
+
+    Issue 32, item 8's aim (a cached call at most 1 s of CPU, interpreter start included),
+    measured by the OS: ``getrusage`` of the children, user + system, one child per call,
+    into a temporary ``NCS_CACHE_DIR`` so that the first call designs.
+
+    Parameters
+    ----------
+    spec : str, optional
+        A built-in name or a scenario file.
+
+    Returns
+    -------
+    dict
+        ``first_cpu_s``, ``cached_cpu_s`` and ``cached`` (what the second call's JSON said).
+    """
+    import os
+    import resource
+    import subprocess
+    import sys
+    import tempfile
+
+    cmd = [sys.executable, "-m", "network.cli", "design", spec, "--json"]
+    with tempfile.TemporaryDirectory(prefix="ncs-bench-design-") as cache:
+        env = {**os.environ, "NCS_CACHE_DIR": cache}
+        cpu, out = [], None
+        for _ in range(2):
+            before = resource.getrusage(resource.RUSAGE_CHILDREN)
+            out = subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=600, env=env)
+            after = resource.getrusage(resource.RUSAGE_CHILDREN)
+            cpu.append((after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime))
+    return {"first_cpu_s": cpu[0], "cached_cpu_s": cpu[1], "cached": json.loads(out.stdout)["design_cached"]}
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``ncs bench design``."""
     parser.add_argument("scenarios", nargs="*", help="built-in names or TOML files "
@@ -150,6 +185,11 @@ def main(args: argparse.Namespace) -> int:
     specs = args.scenarios or ["ch2-event"] + [str(p) for p in linear]
     result = bench_design(specs, horizons, args.repeats,
                           progress=lambda label: print(f"bench design: {label}", file=sys.stderr))
+    print("bench design: ncs design ch2-event --json, cold then cached", file=sys.stderr)
+    cli = result["cli"] = cli_design_cpu("ch2-event")
+    result["lines"].append(f"ncs design ch2-event --json in a fresh process: {cli['first_cpu_s']:.2f} s of CPU "
+                           f"designing, {cli['cached_cpu_s']:.2f} s cached ({cli['first_cpu_s'] / cli['cached_cpu_s']:.1f}x; "
+                           "issue 32's aim: cached <= 1 s)")
     if args.json:
         print(json.dumps(result))
     else:
