@@ -59,6 +59,7 @@ def test_live_targets_are_spawn_connect_and_save():
             parse_target(bad)
 
 
+@pytest.mark.wallclock
 def test_feeding_returns_at_once_and_a_viewer_that_is_not_there_stops_nothing(tmp_path):
     """connect= to a loopback port where no viewer listens (as after a viewer went away): every
     feed returns at once (it only queues), close ends within seconds, saying the viewer did
