@@ -56,9 +56,9 @@ main: $(STAMP)
 	$(NCS) reproduce ch2 --seeds 0-9
 
 # Everything but the wall-clock tests on two xdist workers with one BLAS thread each (the
-# multi-process runs in virtual time are lock-step, so a loaded core only slows them: 190 s
-# against 355 s one at a time for the slow ones); then, one at a time, the tests marked
-# wallclock: real-time runs, start-up and idle timeouts, signals, a machine-wide netns.
+# multi-process runs in virtual time are lock-step, so a loaded core only slows them, and a
+# test that waits for a timeout or a signal only waits); then, one at a time, the tests
+# marked wallclock: real-time runs, upper bounds on elapsed time, a machine-wide netns.
 PARALLEL := OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 $(VENV)/bin/python -m pytest -n 2
 FAST_PARALLEL := $(PARALLEL) -m 'not slow'
 

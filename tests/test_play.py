@@ -306,7 +306,6 @@ def test_playback_into_a_recorder_round_trips(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.wallclock
 @pytest.mark.timeout(60)
 def test_ctrl_c_stops_a_looping_play_with_130():
     import signal

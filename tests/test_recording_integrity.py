@@ -93,7 +93,6 @@ def test_a_file_that_is_not_mcap_is_exit_2(tmp_path, capsys):
 
 
 @pytest.mark.slow
-@pytest.mark.wallclock
 @pytest.mark.timeout(180)
 def test_a_run_whose_recorder_is_killed_leaves_a_readable_incomplete_recording(tmp_path):
     """Kill the recorder of a real `ncs run` mid-run: the file reads up to its last chunk."""
@@ -144,7 +143,6 @@ def _left_running(pgid: int, within_s: float) -> list[int]:
 
 
 @pytest.mark.slow
-@pytest.mark.wallclock
 @pytest.mark.timeout(180)
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_a_run_stopped_by_a_signal_ends_its_nodes_and_closes_the_recording_whole(tmp_path, sig, capsys):
@@ -195,7 +193,6 @@ def _run_dirs() -> set[str]:
 
 
 @pytest.mark.slow
-@pytest.mark.wallclock
 @pytest.mark.timeout(180)
 def test_nodes_whose_launcher_is_killed_mid_run_end_remove_its_credentials_and_close_the_recording(tmp_path):
     """SIGKILL (no clean-up possible): each node sees its launcher's PID gone and ends within
@@ -220,7 +217,6 @@ def test_nodes_whose_launcher_is_killed_mid_run_end_remove_its_credentials_and_c
 
 
 @pytest.mark.slow
-@pytest.mark.wallclock
 @pytest.mark.timeout(180)
 @pytest.mark.parametrize("node", ["plant", "controller", "shim"])
 def test_after_any_single_nodes_sigkill_verify_allow_incomplete_reports_no_false_divergence(tmp_path, node, capsys):

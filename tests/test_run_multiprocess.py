@@ -297,7 +297,6 @@ def test_a_realtime_runs_first_plan_is_awaited_and_applied_from_step_0(tmp_path)
     assert "fallback" not in early and "late_plan" not in early, early
 
 
-@pytest.mark.wallclock
 def test_nodes_started_by_hand_with_explicit_endpoints_make_a_complete_recording(tmp_path):
     """Nodes by hand, the recorder started last: the recording is whole and re-drives exactly.
 

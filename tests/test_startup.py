@@ -96,7 +96,6 @@ def test_a_run_from_another_directory_with_relative_paths_lands_where_the_caller
 
 
 @pytest.mark.slow
-@pytest.mark.wallclock
 @pytest.mark.timeout(150)
 def test_a_design_slower_than_the_idle_timeout_completes_and_verifies(tmp_path):
     got = run(RunConfig(scenario="ch2-event", steps=60, out=str(tmp_path), watchdog_s=10.0,
@@ -109,7 +108,6 @@ def test_a_design_slower_than_the_idle_timeout_completes_and_verifies(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.wallclock
 @pytest.mark.timeout(120)
 def test_a_start_up_timeout_shorter_than_the_design_fails_in_one_line_naming_the_controller(tmp_path):
     # 7 s: the line must say "designing", so the nodes' imports must be done by then (under a
@@ -124,7 +122,6 @@ def test_a_start_up_timeout_shorter_than_the_design_fails_in_one_line_naming_the
 
 
 @pytest.mark.slow
-@pytest.mark.wallclock
 @pytest.mark.timeout(60)
 def test_a_node_started_by_hand_waits_past_its_idle_timeout_and_gives_up_at_the_start_up_timeout(tmp_path):
     t0 = time.monotonic()
@@ -137,7 +134,6 @@ def test_a_node_started_by_hand_waits_past_its_idle_timeout_and_gives_up_at_the_
 
 
 @pytest.mark.slow
-@pytest.mark.wallclock
 @pytest.mark.timeout(60)
 def test_a_controller_started_by_hand_that_designs_past_the_start_up_timeout_says_so(tmp_path):
     out = _ncs("node", "controller", "--run-id", "alone", "--scenario", "ch2-event",
@@ -148,7 +144,6 @@ def test_a_controller_started_by_hand_that_designs_past_the_start_up_timeout_say
 
 
 @pytest.mark.slow
-@pytest.mark.wallclock
 @pytest.mark.timeout(60)
 def test_a_plant_started_by_hand_waits_for_the_others_up_to_the_start_up_timeout(tmp_path):
     t0 = time.monotonic()
@@ -173,7 +168,6 @@ def _group(pgid: int) -> list[int]:
 
 
 @pytest.mark.slow
-@pytest.mark.wallclock
 @pytest.mark.timeout(120)
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc")
 def test_nodes_waiting_for_a_design_end_when_their_launcher_is_gone(tmp_path):
