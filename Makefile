@@ -59,11 +59,13 @@ main: $(STAMP)
 # multi-process runs in virtual time are lock-step, so a loaded core only slows them, and a
 # test that waits for a timeout or a signal only waits); then, one at a time, the tests
 # marked wallclock: real-time runs, upper bounds on elapsed time, a machine-wide netns.
-PARALLEL := OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 $(VENV)/bin/python -m pytest -n 2
-FAST_PARALLEL := $(PARALLEL) -m 'not slow'
+# Two workers, not three: with three, a fresh-clone CI run took 10 min 15 s and 16 min of CPU,
+# against 8 min 55 s and 13 min with two (the node processes of three runs at once contend).
+PYTEST := OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 $(VENV)/bin/python -m pytest
+FAST_PARALLEL := $(PYTEST) -n 2 -m 'not slow'
 
 test: $(STAMP)
-	$(PARALLEL) -m 'not wallclock'
+	$(PYTEST) -n 2 -m 'not wallclock'
 	$(VENV)/bin/python -m pytest -m wallclock
 
 test-fast: $(STAMP)
