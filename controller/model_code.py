@@ -40,8 +40,6 @@ module name is refused (:func:`controller.scenario.scenario_from_mapping`).
 
 from __future__ import annotations
 
-import importlib
-import importlib.util
 import inspect
 from collections.abc import Mapping
 from pathlib import Path
@@ -49,6 +47,7 @@ from typing import Any
 
 from controller.errors import ScenarioError
 from controller.nonlinear_model import MODEL_KEYS
+from controller.user_code import CallableSpecError, load_callable
 
 _GROUPS = ("states", "inputs", "constants", "parameters", "disturbances")
 
@@ -73,28 +72,17 @@ def load_model_callable(spec: str, base: Path) -> Any:
     ScenarioError
         A malformed spec, a missing file, a module that fails to import, no such callable.
     """
-    target, sep, name = spec.rpartition(":")
-    if not sep or not target or not name.isidentifier():
-        raise ScenarioError(f"field 'model': {spec!r} is neither a table nor FILE.py:CALLABLE or MODULE:CALLABLE")
     try:
-        if target.endswith(".py"):
-            path = (base / target).resolve()
-            if not path.is_file():
-                raise ScenarioError(f"field 'model': no file {path} (a model module's path is relative to its "
-                                    "scenario file)")
-            loader_spec = importlib.util.spec_from_file_location(f"_ncs_model_{path.stem}", path)
-            module = importlib.util.module_from_spec(loader_spec)
-            loader_spec.loader.exec_module(module)
-        else:
-            module = importlib.import_module(target)
-    except ScenarioError:
-        raise
+        return load_callable(spec, base, module_prefix="_ncs_model_")
+    except CallableSpecError as exc:
+        if exc.kind == "malformed":
+            raise ScenarioError(f"field 'model': {spec!r} is neither a table nor FILE.py:CALLABLE or "
+                                "MODULE:CALLABLE") from None
+        hint = " (a model module's path is relative to its scenario file)" if exc.kind == "no file" else ""
+        raise ScenarioError(f"field 'model': {exc}{hint}") from None
     except Exception as exc:  # the user's module: any failure is theirs, said in one line
-        raise ScenarioError(f"field 'model': {target} failed to load: {type(exc).__name__}: {exc}") from None
-    build = getattr(module, name, None)
-    if not callable(build):
-        raise ScenarioError(f"field 'model': {target} has no callable {name!r}")
-    return build
+        raise ScenarioError(f"field 'model': {spec.rpartition(':')[0]} failed to load: {type(exc).__name__}: "
+                            f"{exc}") from None
 
 
 def expression_text(expr: Any) -> str:
@@ -159,7 +147,7 @@ def trace_f(f: Any, table: Mapping[str, Any]) -> list[str]:
     names: list[str] = []
     for group in _GROUPS:
         value = table.get(group, [] if group in ("states", "inputs") else {})
-        names.extend(value if isinstance(value, list) else list(value) if isinstance(value, Mapping) else [])
+        names.extend(value if isinstance(value, (list, Mapping)) else [])  # a table's names are its keys
     symbols = {n: sympy.Symbol(n) for n in names if isinstance(n, str)}
     try:
         params = inspect.signature(f).parameters.values()

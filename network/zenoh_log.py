@@ -29,10 +29,10 @@ import zenoh
 # the link's error; its TLS link logs an alert it received at warn level.
 ZENOH_LOG_LEVEL = "error,zenoh::net::runtime::orchestrator=debug,zenoh_link_tls=warn"
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
-_CONNECT = re.compile(r"Unable to connect to configured peer (\S+?)! (.*?)(?: at /\S+\.rs:\d+\.*)?(?:\s*Retry in \S+)?$")
+_CONNECT = re.compile(r"Unable to connect to configured peer (\S+?)! (.*?)(?:\s*Retry in \S+)?$")
 _ALERT = re.compile(r"zenoh_link_tls::\S+: (received fatal alert: \w+)")
 _TLS_WORDS = ("TLS", "certificate", "alert", "handshake")
-# Zenoh's source locations inside a reason ("... at /root/.cargo/.../tcp.rs:105.]"), and the
+# Zenoh's source locations, at the end of a reason and inside it ("... at /root/.cargo/.../tcp.rs:105.]"), and the
 # socket errors a connection attempt meets before any TLS is spoken: the peer not listening yet
 # is not a refused handshake (CI once saw "TLS handshake ... refused: Connection refused").
 _SOURCE = re.compile(r" at /\S+?\.rs:\d+\.?")

@@ -45,6 +45,7 @@ MODULES = [
     "controller.guard",
     "controller.nonlinear_model",
     "controller.model_code",
+    "controller.user_code",
     "controller.nonlinear_codegen",
     "controller.interpolation",
     "controller.interpolation_design",

@@ -24,8 +24,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import importlib
-import importlib.util
 import json
 import os
 import subprocess
@@ -283,21 +281,13 @@ def load_factory(spec: str | None) -> Callable[[Scenario], Any]:
         from network.design_cache import cached_controller  # the controller node's alone (scipy, cvxpy)
 
         return _designing(cached_controller)
-    target, sep, name = spec.rpartition(":")
-    if not sep or not target or not name:
-        raise ValueError(f"--controller-factory {spec!r}: expected MODULE:CALLABLE or FILE.py:CALLABLE")
-    if target.endswith(".py"):
-        path = Path(target)
-        if not path.exists():
-            raise ValueError(f"--controller-factory: no file {path}")
-        spec_ = importlib.util.spec_from_file_location(f"_ncs_factory_{path.stem}", path)
-        module = importlib.util.module_from_spec(spec_)
-        spec_.loader.exec_module(module)
-    else:
-        module = importlib.import_module(target)
-    factory = getattr(module, name, None)
-    if not callable(factory):
-        raise ValueError(f"--controller-factory: {target} has no callable {name!r}")
+    from controller.user_code import CallableSpecError, load_callable
+
+    try:
+        factory = load_callable(spec, module_prefix="_ncs_factory_")
+    except CallableSpecError as exc:
+        raise ValueError(f"--controller-factory {spec!r}: {exc}" if exc.kind == "malformed"
+                         else f"--controller-factory: {exc}") from None
     return _designing(factory)
 
 
